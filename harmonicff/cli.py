@@ -1,0 +1,252 @@
+"""The `harmonicff` command line: one thin command per stage, plus run, ls, show, verify, schema, bench.
+
+Every command parses its options, builds validated config and calls a library function. A UserError
+(bad input, missing or corrupt artifact) prints its message on stderr and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+from rich.table import Table
+
+from .errors import UserError
+from .pipeline.common import Progress as ProgressSink
+from .recipes import load_recipe
+from .store import Store
+
+app = typer.Typer(
+    name="harmonicff",
+    help="Data-driven steady-state feedforward design for unknown nonlinear plants.\n\n"
+    "Example: harmonicff run --plant friction --scale quick",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+err = Console(stderr=True)
+out = Console()
+
+PlantOpt = Annotated[str | None, typer.Option("--plant", "-p", help="case study: friction or eha")]
+RecipeOpt = Annotated[Path | None, typer.Option("--recipe", help="recipe TOML file (instead of --plant)")]
+ScaleOpt = Annotated[str | None, typer.Option("--scale", "-s", help="recipe scale: quick, laptop, paper")]
+StoreOpt = Annotated[Path | None, typer.Option("--store", help="artifact store folder [default: ./.harmonicff]")]
+FromOpt = Annotated[str | None, typer.Option("--from", help="parent artifact key (prefix); default: newest")]
+DeviceOpt = Annotated[str | None, typer.Option("--device", help="torch device: cpu or cuda")]
+
+
+class RichProgress(ProgressSink):
+    """Progress bar on stderr: items done, rate, ETA."""
+
+    def __init__(self, quiet: bool = False):
+        self.quiet = quiet or not err.is_terminal and False
+        self._p: Progress | None = None
+        self._task = None
+        self._t0 = 0.0
+
+    def start(self, total: int, label: str, unit: str = "traj") -> None:
+        if self.quiet:
+            return
+        self._p = Progress(
+            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+            TextColumn("{task.fields[info]}"), console=err, transient=False,
+        )
+        self._p.start()
+        self._task = self._p.add_task(label, total=total, rate="", info="")
+        self._unit = unit
+        self._t0 = time.perf_counter()
+
+    def advance(self, n: int = 1, **info) -> None:
+        if self._p is None:
+            return
+        self._p.advance(self._task, n)
+        done = self._p.tasks[0].completed
+        dt = max(time.perf_counter() - self._t0, 1e-9)
+        text = " ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in info.items())
+        self._p.update(self._task, rate=f"{done / dt:,.0f} {self._unit}/s", info=text)
+
+    def stop(self) -> None:
+        if self._p is not None:
+            self._p.stop()
+            self._p = None
+
+    def log(self, message: str) -> None:
+        err.print(message)
+
+
+def _guard(fn):
+    """Run a command body: UserError -> message + exit 2; Ctrl-C -> message + exit 130."""
+    try:
+        return fn()
+    except UserError as exc:
+        err.print(f"[bold red]error:[/] {exc}", highlight=False)
+        raise typer.Exit(exc.exit_code) from None
+    except KeyboardInterrupt:
+        err.print("[bold yellow]interrupted:[/] finished chunks are kept; rerun the same command to resume")
+        raise typer.Exit(130) from None
+
+
+def _store(store: Path | None) -> Store:
+    return Store(store)
+
+
+def _recipe(plant: str | None, recipe: Path | None, scale: str | None, overrides: dict):
+    if recipe is None and plant is None:
+        raise UserError("name a case study with --plant friction|eha, or a recipe file with --recipe FILE")
+    return load_recipe(str(recipe) if recipe else plant, scale, overrides)
+
+
+def _summary(stage: str, res, extra: str = "") -> None:
+    status = "cache hit" if res.cached else "built"
+    err.print(f"[bold]{stage}[/] {res.artifact.short} ({status}) {extra} in {res.seconds:.1f} s", highlight=False)
+    out.print(res.artifact.key, highlight=False)
+
+
+# ---------------------------------------------------------------------------------------- stages
+@app.command(epilog="Example: harmonicff simulate --plant eha --scale quick --samples 500")
+def simulate(
+    plant: PlantOpt = None,
+    recipe: RecipeOpt = None,
+    scale: ScaleOpt = None,
+    samples: Annotated[int | None, typer.Option(help="number of signals (overrides the recipe)")] = None,
+    seed: Annotated[int | None, typer.Option(help="design seed (overrides the recipe)")] = None,
+    device: DeviceOpt = None,
+    store: StoreOpt = None,
+    workers: Annotated[int | None, typer.Option(help="run chunks on a local dask cluster of N workers")] = None,
+    scheduler: Annotated[str | None, typer.Option(help="address of a dask.distributed scheduler")] = None,
+    quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+):
+    """Excite the plant with multisines and record its periodic steady state."""
+
+    def body():
+        ov: dict = {}
+        if samples is not None:
+            ov.setdefault("excitation", {})["samples"] = samples
+        if seed is not None:
+            ov.setdefault("excitation", {})["seed"] = seed
+        if device is not None:
+            ov.setdefault("solver", {})["device"] = device
+        rec, sc = _recipe(plant, recipe, scale, ov)
+        from .pipeline.simulate import run_simulate
+
+        runner = None
+        if workers or scheduler:
+            from .distributed import dask_chunk_runner
+
+            runner = dask_chunk_runner(workers=workers, scheduler=scheduler)
+        res = run_simulate(rec, _store(store), scale=sc, progress=RichProgress(quiet), chunk_runner=runner)
+        m = res.summary
+        _summary("simulate", res, f"({rec.name}, {sc}) {m.get('signals')} signals, {m.get('flagged')} flagged")
+
+    _guard(body)
+
+
+@app.command(epilog="Example: harmonicff spectra --from 3fa2c1")
+def spectra(
+    from_: FromOpt = None,
+    plant: PlantOpt = None,
+    store: StoreOpt = None,
+    quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+):
+    """DFT over whole periods at the grid bins: U_hat, Y_hat per sample."""
+
+    def body():
+        from .pipeline.spectra import run_spectra
+
+        res = run_spectra(_store(store), from_key=from_, plant=plant, progress=RichProgress(quiet))
+        m = res.summary
+        _summary("spectra", res, f"{m.get('usable')} usable / {m.get('samples')} samples")
+
+    _guard(body)
+
+
+# ------------------------------------------------------------------------------------ inspection
+@app.command("ls", epilog="Example: harmonicff ls --stage simulate")
+def ls_(
+    stage: Annotated[str | None, typer.Option(help="only this stage")] = None,
+    store: StoreOpt = None,
+):
+    """List the artifacts in the store, newest first."""
+
+    def body():
+        st = _store(store)
+        t = Table("stage", "key", "plant", "scale", "created", "summary")
+        for a in st.artifacts(stage):
+            m = a.manifest.get("metrics", {})
+            summ = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in list(m.items())[:4])
+            t.add_row(a.stage, a.short, a.plant, a.manifest.get("scale", ""), a.manifest.get("created", "")[:19],
+                      summ)
+        out.print(t)
+
+    _guard(body)
+
+
+@app.command(epilog="Example: harmonicff show 3fa2c1")
+def show(key: str, store: StoreOpt = None):
+    """Print an artifact's manifest (JSON)."""
+    _guard(lambda: out.print_json(json.dumps(_store(store).resolve(key).manifest)))
+
+
+@app.command(epilog="Example: harmonicff verify --all")
+def verify(
+    key: Annotated[str | None, typer.Argument(help="artifact key (prefix)")] = None,
+    all_: Annotated[bool, typer.Option("--all", help="verify every artifact")] = False,
+    store: StoreOpt = None,
+):
+    """Recompute every file digest of the manifest; exit 2 if any artifact is corrupt."""
+
+    def body():
+        st = _store(store)
+        arts = st.artifacts() if all_ or key is None else [st.resolve(key)]
+        bad = 0
+        for a in arts:
+            problems = st.verify(a)
+            if problems:
+                bad += 1
+                err.print(f"[red]CORRUPT[/] {a.stage}/{a.short}: " + "; ".join(problems), highlight=False)
+            else:
+                out.print(f"ok {a.stage}/{a.short} ({len(a.manifest.get('files', {}))} files)", highlight=False)
+        if bad:
+            raise UserError(f"{bad} of {len(arts)} artifact(s) failed verification")
+
+    _guard(body)
+
+
+@app.command(epilog="Example: harmonicff schema eha")
+def schema(
+    name: Annotated[str, typer.Argument(help="recipe, grid, friction, eha, excitation, solver, ...")] = "recipe",
+):
+    """Print the JSON schema of a configuration object."""
+    from .schemas import SCHEMAS
+
+    def body():
+        if name not in SCHEMAS:
+            raise UserError(f"unknown schema {name!r}; valid: {', '.join(SCHEMAS)}")
+        out.print_json(json.dumps(SCHEMAS[name].model_json_schema()))
+
+    _guard(body)
+
+
+def main() -> None:
+    try:
+        app()
+    except SystemExit as exc:
+        sys.exit(exc.code)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,223 @@
+"""Batched fixed-step RK4 to periodic steady state.
+
+Every input is periodic in T0 = 1/f0 and the step divides T0 into N whole steps, so the input needed by
+RK4 (at t, t + dt/2, t + dt) is a table of 2N half-step values per trajectory, computed once per period
+for the trajectories still running. A trajectory runs period by period until the largest
+period-to-period change of its output falls below `settle_tol` (after `min_settle_periods`), then
+`record_periods` whole periods are kept at `record_samples_per_period` samples each. One that has not
+settled after `max_settle_periods` is recorded anyway and flagged `converged = False`; one whose state
+becomes non-finite is stopped and flagged `diverged`. Finished trajectories leave the batch, so a chunk
+costs what its slowest trajectory needs, not chunk size x worst case.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .plants.base import BatchedPlant
+from .spectral import synthesis_matrix
+
+DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+class PeriodicInput:
+    """A batch of periodic inputs, evaluated on the half-step grid of one period."""
+
+    rows: int
+
+    def half_step_table(self, idx: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
+        """Input values (2N, len(idx)) at t = h dt / 2, h = 0..2N-1, for the selected trajectories."""
+        raise NotImplementedError
+
+
+class MultisineInput(PeriodicInput):
+    """Inputs given by packed grid features (S, 2H+1): u = B(t) @ features."""
+
+    def __init__(self, features, harmonics: int, steps_per_period: int, dtype, device):
+        self.features = torch.as_tensor(np.asarray(features), dtype=dtype, device=device)
+        self.rows = self.features.shape[0]
+        th = 2 * math.pi * np.arange(2 * steps_per_period) / (2 * steps_per_period)
+        self.basis = torch.as_tensor(synthesis_matrix(harmonics, th), dtype=dtype, device=device)
+
+    def half_step_table(self, idx):
+        return self.basis @ self.features[idx].T
+
+
+class SampledInput(PeriodicInput):
+    """Inputs given directly as half-step samples (S, 2N) of one period (e.g. the full analytic c(v))."""
+
+    def __init__(self, table, dtype, device):
+        self.table = torch.as_tensor(np.asarray(table), dtype=dtype, device=device)
+        self.rows = self.table.shape[0]
+
+    def half_step_table(self, idx):
+        return self.table[idx].T
+
+
+@dataclass
+class ChunkResult:
+    """Steady state of one chunk of trajectories (numpy, CPU)."""
+
+    y: np.ndarray  # (B, record_periods * samples_per_period) measured output, SI
+    settle_periods: np.ndarray  # (B,) periods run before the first recorded one
+    converged: np.ndarray  # (B,) bool: settled below tolerance
+    diverged: np.ndarray  # (B,) bool: state became non-finite
+    change: np.ndarray  # (B,) period-to-period change at the settling check, SI
+    faults: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (B,) int32 step counts
+    final_state: np.ndarray | None = None  # (B, n_states)
+
+
+def rk4_period(
+    plant: BatchedPlant,
+    x: torch.Tensor,
+    table: torch.Tensor,
+    dt: float,
+    stride: int,
+    faults: dict[str, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Integrate one period; return the final state and y sampled every `stride` steps (B, N/stride).
+
+    `faults`, when given, accumulates per-trajectory step counts of each plant fault mask.
+    """
+    n = table.shape[0] // 2
+    f = plant.derivative
+    half = 0.5 * dt
+    sixth = dt / 6.0
+    ys = []
+    for s in range(n):
+        if s % stride == 0:
+            ys.append(plant.output(x))
+        u0, uh, u1 = table[2 * s], table[2 * s + 1], table[(2 * s + 2) % (2 * n)]
+        k1 = f(x, u0)
+        k2 = f(x + half * k1, uh)
+        k3 = f(x + half * k2, uh)
+        k4 = f(x + dt * k3, u1)
+        x = x + sixth * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        if faults is not None:
+            for name, mask in plant.fault_masks(x).items():
+                faults[name] += mask
+    return x, torch.stack(ys, dim=1)
+
+
+def settle_chunk(
+    plant: BatchedPlant,
+    inp: PeriodicInput,
+    *,
+    dt_s: float,
+    steps_per_period: int,
+    settle_tol: float,
+    min_settle_periods: int,
+    max_settle_periods: int,
+    record_periods: int,
+    record_samples_per_period: int,
+    dtype: torch.dtype = torch.float64,
+    device: str = "cpu",
+    x0: torch.Tensor | None = None,
+    on_period: Callable[[int], None] | None = None,
+) -> ChunkResult:
+    """Run every trajectory of `inp` to periodic steady state and record whole periods.
+
+    Parameters
+    ----------
+    plant : the batched plant
+    inp : the periodic inputs, one per trajectory
+    dt_s, steps_per_period : RK4 step [s] and steps per period (dt_s * steps_per_period = T0)
+    settle_tol : period-to-period max |change| of y [SI] below which a trajectory counts as settled
+    min_settle_periods, max_settle_periods : bounds on periods run before recording
+    record_periods, record_samples_per_period : what is kept after settling
+    on_period : called after every period with the number of trajectories that finished in it
+    """
+    b = inp.rows
+    stride = steps_per_period // record_samples_per_period
+    nrec = record_samples_per_period
+    x = plant.rest_state(b, dtype, device) if x0 is None else x0.to(dtype=dtype, device=device)
+    active = torch.arange(b, device=device)
+    prev = torch.full((b, nrec), float("nan"), dtype=dtype, device=device)
+    y_out = torch.full((b, record_periods * nrec), float("nan"), dtype=dtype, device=device)
+    rec_count = torch.zeros(b, dtype=torch.long, device=device)
+    settle_periods = torch.zeros(b, dtype=torch.long, device=device)
+    converged = torch.zeros(b, dtype=torch.bool, device=device)
+    diverged = torch.zeros(b, dtype=torch.bool, device=device)
+    change_at = torch.full((b,), float("nan"), dtype=dtype, device=device)
+    final = torch.full((b, plant.n_states), float("nan"), dtype=dtype, device=device)
+    faults = {n: torch.zeros(b, dtype=torch.int32, device=device) for n in plant.fault_names}
+    table = inp.half_step_table(active)
+
+    for period in range(1, max_settle_periods + record_periods):
+        f_act = {n: torch.zeros(active.numel(), dtype=torch.int32, device=device) for n in plant.fault_names}
+        x, yp = rk4_period(plant, x, table, dt_s, stride, f_act if f_act else None)
+        for n, c in f_act.items():
+            faults[n].index_add_(0, active, c)
+        bad = ~(torch.isfinite(x).all(dim=1) & torch.isfinite(yp).all(dim=1))
+        recording = rec_count[active] > 0
+        change = (yp - prev[active]).abs().amax(dim=1)
+        settled = ~recording & ~bad & (period >= min_settle_periods) & (change < settle_tol)
+        forced = ~recording & ~bad & ~settled & (period >= max_settle_periods)
+        start = settled | forced
+        rows = active[start]
+        settle_periods[rows] = period - 1
+        converged[rows] = settled[start]
+        change_at[rows] = change[start]
+        take = (start | recording) & ~bad
+        t_rows = active[take]
+        slot = rec_count[t_rows]
+        cols = slot[:, None] * nrec + torch.arange(nrec, device=device)[None, :]
+        y_out[t_rows[:, None], cols] = yp[take]
+        rec_count[t_rows] += 1
+        diverged[active[bad]] = True
+        prev[active] = yp
+        finished = bad | (rec_count[active] >= record_periods)
+        final[active[finished]] = x[finished]
+        n_fin = int(finished.sum())
+        if on_period is not None and n_fin:
+            on_period(n_fin)
+        if n_fin:
+            keep = ~finished
+            active, x = active[keep], x[keep]
+            if active.numel() == 0:
+                break
+            table = inp.half_step_table(active)
+
+    return ChunkResult(
+        y=y_out.cpu().numpy().astype(np.float64),
+        settle_periods=settle_periods.cpu().numpy(),
+        converged=converged.cpu().numpy(),
+        diverged=diverged.cpu().numpy(),
+        change=change_at.cpu().numpy().astype(np.float64),
+        faults={n: c.cpu().numpy() for n, c in faults.items()},
+        final_state=final.cpu().numpy().astype(np.float64),
+    )
+
+
+def simulate_periods(
+    plant: BatchedPlant,
+    inp: PeriodicInput,
+    *,
+    dt_s: float,
+    steps_per_period: int,
+    periods: int,
+    samples_per_period: int,
+    dtype: torch.dtype = torch.float64,
+    device: str = "cpu",
+    x0: torch.Tensor | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """Simulate a fixed number of periods from rest (or x0), recording everything.
+
+    Returns y (B, periods * samples_per_period) [SI], the final state and per-trajectory fault counts.
+    """
+    stride = steps_per_period // samples_per_period
+    idx = torch.arange(inp.rows, device=device)
+    table = inp.half_step_table(idx)
+    x = plant.rest_state(inp.rows, dtype, device) if x0 is None else x0.to(dtype=dtype, device=device)
+    faults = {n: torch.zeros(inp.rows, dtype=torch.int32, device=device) for n in plant.fault_names}
+    ys = []
+    for _ in range(periods):
+        x, yp = rk4_period(plant, x, table, dt_s, stride, faults if faults else None)
+        ys.append(yp)
+    y = torch.cat(ys, dim=1).cpu().numpy().astype(np.float64)
+    return y, x.cpu().numpy().astype(np.float64), {n: c.cpu().numpy() for n, c in faults.items()}

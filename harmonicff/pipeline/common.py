@@ -1,0 +1,55 @@
+"""What every stage shares: the result object, progress reporting, and reading a parent artifact."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import zarr
+
+from ..errors import UserError
+from ..recipes import validate_recipe
+from ..schemas import Recipe
+from ..store import Artifact, Store
+
+
+class Progress:
+    """Progress sink a stage reports into (the CLI draws it with rich; the library default is silent)."""
+
+    def start(self, total: int, label: str, unit: str = "traj") -> None: ...
+
+    def advance(self, n: int = 1, **info) -> None: ...
+
+    def stop(self) -> None: ...
+
+    def log(self, message: str) -> None: ...
+
+
+class NullProgress(Progress):
+    pass
+
+
+@dataclass
+class StageResult:
+    artifact: Artifact
+    cached: bool
+    seconds: float
+    summary: dict = field(default_factory=dict)
+
+
+def parent_artifact(store: Store, stage: str, from_key: str | None, plant: str | None) -> Artifact:
+    """The parent named by --from, else the newest of its stage (for the plant); verified intact."""
+    art = store.resolve(from_key, stage) if from_key else store.latest(stage, plant)
+    store.require_intact(art)
+    return art
+
+
+def recipe_of(art: Artifact) -> Recipe:
+    """The resolved recipe recorded in an artifact's manifest."""
+    raw = art.manifest.get("recipe")
+    if raw is None:
+        raise UserError(f"artifact {art.short} records no recipe; rebuild it with this version")
+    return validate_recipe(raw, f"recipe of artifact {art.short}")
+
+
+def open_zarr(art: Artifact) -> zarr.Group:
+    return zarr.open_group(str(art.file("data.zarr")), mode="r")

@@ -1,0 +1,190 @@
+"""simulate: excite the plant with the recipe's multisine design and record its periodic steady state.
+
+Writes data.zarr with u(t), y(t), t, the design table, and per-trajectory convergence and fault flags.
+Chunks of `solver.chunk_size` trajectories are integrated and written one by one into the artifact's
+temporary folder, with a record of which are done, so an interrupted run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import numpy as np
+import torch
+import zarr
+
+from .. import excitation as excitation_mod
+from ..integrate import DTYPES, MultisineInput, settle_chunk
+from ..plants import build_plant
+from ..schemas import Recipe
+from ..spectral import synthesise
+from ..store import Store, artifact_key
+from .common import NullProgress, Progress, StageResult
+
+STAGE = "simulate"
+FORMAT = 1
+DONE_FILE = "chunks_done.json"
+
+
+def simulate_config(recipe: Recipe) -> dict:
+    """What determines the simulated data (the device does not: results agree to rounding)."""
+    return {
+        "plant": recipe.plant.model_dump(mode="json"),
+        "grid": recipe.grid.model_dump(mode="json"),
+        "excitation": recipe.excitation.model_dump(mode="json"),
+        "solver": recipe.solver.model_dump(mode="json", exclude={"device"}),
+    }
+
+
+def _create_arrays(path: str, recipe: Recipe, design, n_rec: int, plant) -> zarr.Group:
+    s = design.size
+    ch = min(recipe.solver.chunk_size, s)
+    g = zarr.open_group(path, mode="w")
+    nb = len(design.bins)
+
+    def arr(name, shape, dtype, dims, chunks=None, **attrs):
+        a = g.create_array(name, shape=shape, dtype=dtype, chunks=chunks or shape, dimension_names=dims,
+                           fill_value=0)
+        a.attrs.update(attrs)
+        return a
+
+    arr("t_s", (n_rec,), "float64", ("time",), unit="s", note="time since the start of the recorded window")
+    arr("u", (s, n_rec), "float64", ("sample", "time"), (ch, n_rec), unit=plant.input_unit)
+    arr("y", (s, n_rec), "float64", ("sample", "time"), (ch, n_rec), unit=plant.output_unit)
+    arr("bins", (nb,), "int64", ("bin",), note="harmonic index of each design column (0 = DC)")
+    arr("active", (s, nb), "bool", ("sample", "bin"), (ch, nb))
+    arr("amplitude", (s, nb), "float64", ("sample", "bin"), (ch, nb), unit=plant.input_unit,
+        note="sine amplitude; the DC column holds the DC value")
+    arr("phase", (s, nb), "float64", ("sample", "bin"), (ch, nb), unit="rad", note="A sin(k w0 t + phase)")
+    arr("combination", (s,), "int64", ("sample",), (ch,))
+    arr("converged", (s,), "bool", ("sample",), (ch,))
+    arr("diverged", (s,), "bool", ("sample",), (ch,))
+    arr("settle_periods", (s,), "int64", ("sample",), (ch,), note="periods run before the recorded window")
+    arr("settle_change", (s,), "float64", ("sample",), (ch,), unit=plant.output_unit,
+        note="max period-to-period change of y at the settling check")
+    for name in plant.fault_names:
+        arr(f"fault_{name}", (s,), "int32", ("sample",), (ch,), unit="steps")
+    return g
+
+
+def run_simulate(recipe: Recipe, store: Store, *, scale: str = "", progress: Progress | None = None,
+                 chunk_runner=None) -> StageResult:
+    """Simulate the recipe's excitation design; a cache hit if the same artifact exists.
+
+    `chunk_runner`, if given, is called as chunk_runner(pending_chunk_indices, run_one) and may run
+    chunks elsewhere (dask); each call of run_one(i) writes chunk i into the temporary artifact.
+    """
+    progress = progress or NullProgress()
+    t0 = time.perf_counter()
+    config = simulate_config(recipe)
+    key = artifact_key(STAGE, FORMAT, config, {})
+    with store.lock(STAGE, key):
+        hit = store.get(STAGE, key)
+        if hit is not None:
+            return StageResult(hit, True, time.perf_counter() - t0, hit.manifest.get("metrics", {}))
+        tmp = store.temp_folder(STAGE, key)
+        tmp.mkdir(parents=True, exist_ok=True)
+        plant = build_plant(recipe.plant)
+        des = excitation_mod.design(recipe.grid, recipe.excitation)
+        sol = recipe.solver
+        n_rec = sol.record_periods * sol.record_samples_per_period
+        zpath = str(tmp / "data.zarr")
+        done_path = tmp / DONE_FILE
+        done: set[int] = set()
+        if done_path.is_file() and (tmp / "data.zarr").is_dir():
+            done = set(json.loads(done_path.read_text())["done"])
+            progress.log(f"resuming {STAGE} {key[:16]}: {len(done)} chunk(s) already done")
+        else:
+            g = _create_arrays(zpath, recipe, des, n_rec, plant)
+            g["t_s"][:] = np.arange(n_rec) * recipe.grid.period_s / sol.record_samples_per_period
+            g["bins"][:] = des.bins
+        features = des.features(recipe.grid.harmonics)
+        chunk = sol.chunk_size
+        n_chunks = -(-des.size // chunk)
+        pending = [i for i in range(n_chunks) if i not in done]
+        progress.start(des.size, f"simulate {recipe.name}")
+        progress.advance(sum(min(chunk, des.size - i * chunk) for i in done))
+
+        def run_one(i: int) -> None:
+            write_chunk(zpath, recipe, des, features, i, on_period=progress.advance)
+
+        if chunk_runner is None:
+            for i in pending:
+                run_one(i)
+                done.add(i)
+                _write_done(done_path, done)
+        else:
+            chunk_runner(pending, run_one)
+            done.update(pending)
+        progress.stop()
+        done_path.unlink(missing_ok=True)
+        g = zarr.open_group(zpath, mode="r+")
+        metrics = _metrics(g, plant, recipe.grid.period_s)
+        g.attrs.update(
+            stage=STAGE, plant=recipe.plant.model_dump(mode="json"), grid=recipe.grid.model_dump(mode="json"),
+            solver=recipe.solver.model_dump(mode="json"), input_unit=plant.input_unit,
+            output_unit=plant.output_unit, display_unit=plant.display_unit, display_scale=plant.display_scale,
+            combinations=[list(c) for c in des.combinations], metrics=metrics,
+        )
+        manifest = {"plant": recipe.name, "scale": scale, "config": config, "parents": {},
+                    "recipe": recipe.model_dump(mode="json"), "metrics": metrics}
+        art = store.commit(STAGE, key, tmp, manifest)
+    metrics["seconds"] = time.perf_counter() - t0
+    return StageResult(art, False, metrics["seconds"], metrics)
+
+
+def write_chunk(zpath: str, recipe: Recipe, des, features: np.ndarray, i: int, on_period=None) -> None:
+    """Integrate chunk i of the design and write its rows (a whole zarr chunk) into the artifact."""
+    sol = recipe.solver
+    plant = build_plant(recipe.plant)
+    lo, hi = i * sol.chunk_size, min((i + 1) * sol.chunk_size, des.size)
+    dtype = DTYPES[sol.dtype]
+    inp = MultisineInput(features[lo:hi], recipe.grid.harmonics, recipe.steps_per_period, dtype, sol.device)
+    with torch.no_grad():
+        res = settle_chunk(
+            plant, inp, dt_s=sol.dt_s, steps_per_period=recipe.steps_per_period, settle_tol=sol.settle_tol,
+            min_settle_periods=sol.min_settle_periods, max_settle_periods=sol.max_settle_periods,
+            record_periods=sol.record_periods, record_samples_per_period=sol.record_samples_per_period,
+            dtype=dtype, device=sol.device, on_period=on_period,
+        )
+    g = zarr.open_group(zpath, mode="r+")
+    u = synthesise(features[lo:hi], recipe.grid.harmonics, sol.record_samples_per_period, sol.record_periods)
+    g["u"][lo:hi] = u
+    g["y"][lo:hi] = res.y
+    g["active"][lo:hi] = des.active[lo:hi]
+    g["amplitude"][lo:hi] = des.amplitude[lo:hi]
+    g["phase"][lo:hi] = des.phase[lo:hi]
+    g["combination"][lo:hi] = des.combination[lo:hi]
+    g["converged"][lo:hi] = res.converged
+    g["diverged"][lo:hi] = res.diverged
+    g["settle_periods"][lo:hi] = res.settle_periods
+    g["settle_change"][lo:hi] = np.nan_to_num(res.change, nan=np.inf)
+    for name, counts in res.faults.items():
+        g[f"fault_{name}"][lo:hi] = counts
+
+
+def _write_done(path, done: set[int]) -> None:
+    tmp = path.with_suffix(".part")
+    tmp.write_text(json.dumps({"done": sorted(done)}))
+    os.replace(tmp, path)
+
+
+def _metrics(g: zarr.Group, plant, period_s: float) -> dict:
+    conv = g["converged"][:]
+    div = g["diverged"][:]
+    settle = g["settle_periods"][:]
+    m = {
+        "signals": int(conv.size),
+        "converged": int(conv.sum()),
+        "not_converged": int((~conv & ~div).sum()),
+        "diverged": int(div.sum()),
+        "settle_periods_median": float(np.median(settle)),
+        "settle_periods_max": int(settle.max()) if settle.size else 0,
+    }
+    m["settle_s_median"] = m["settle_periods_median"] * period_s
+    for name in plant.fault_names:
+        m[f"trajectories_with_{name}"] = int((g[f"fault_{name}"][:] > 0).sum())
+    m["flagged"] = int((~conv | div).sum())
+    return m

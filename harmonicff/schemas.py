@@ -1,0 +1,346 @@
+"""Pydantic v2 schemas: every configuration object of harmonicff, validated once at the edge.
+
+All models are frozen and forbid unknown keys, so a typo in a recipe is refused rather than ignored.
+Units are SI inside (rad, m, A, Pa, s, Hz); each field's description names its unit.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+TWO_PI = 2.0 * math.pi
+
+
+class Schema(BaseModel):
+    """Base of every schema: immutable, no unknown keys."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+def _check_range(name: str, value: tuple[float, float], nonneg: bool = False) -> tuple[float, float]:
+    lo, hi = value
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"{name} must be finite, got ({lo}, {hi})")
+    if lo >= hi:
+        raise ValueError(f"{name} is inverted or empty: ({lo}, {hi}); give (low, high) with low < high")
+    if nonneg and lo < 0:
+        raise ValueError(f"{name} low end must be >= 0 (an amplitude), got {lo}")
+    return (float(lo), float(hi))
+
+
+# --------------------------------------------------------------------------------------------- grid
+class FrequencyGrid(Schema):
+    """The harmonic grid {0, f0, 2 f0, ..., H f0} shared by excitation, spectra and references."""
+
+    f0_hz: float = Field(gt=0, description="base frequency f0 [Hz]; every signal is periodic in 1/f0")
+    harmonics: int = Field(ge=1, le=200, description="number of harmonics H above DC [-]")
+    include_dc: bool = Field(True, description="whether the DC bin may carry an input component")
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.f0_hz
+
+    @property
+    def n_features(self) -> int:
+        """Length of the packed vector [DC, Re1, Im1, ..., ReH, ImH]."""
+        return 2 * self.harmonics + 1
+
+    @property
+    def bins(self) -> list[int]:
+        """Harmonic indices that may be active input components."""
+        return ([0] if self.include_dc else []) + list(range(1, self.harmonics + 1))
+
+    def bin_of(self, freq_hz: float) -> int:
+        """Harmonic index of a frequency; ValueError naming the nearest bins if it is off the grid."""
+        k = freq_hz / self.f0_hz
+        kr = round(k)
+        if abs(k - kr) > 1e-9 * max(1.0, abs(k)) or kr < 0 or kr > self.harmonics:
+            lo = max(0, math.floor(k))
+            raise ValueError(
+                f"frequency {freq_hz} Hz is not on the grid of f0 = {self.f0_hz} Hz with {self.harmonics} "
+                f"harmonics: it would need bin k = {k:.6g}; nearest bins are {lo * self.f0_hz:g} Hz and "
+                f"{(lo + 1) * self.f0_hz:g} Hz (allowed 0..{self.harmonics * self.f0_hz:g} Hz)"
+            )
+        return int(kr)
+
+
+# ------------------------------------------------------------------------------------------- plants
+class FrictionPlant(Schema):
+    """DC-motor load with Coulomb + Stribeck + viscous friction (paper eqs. DC1-DC2, Table 1)."""
+
+    kind: Literal["friction"] = "friction"
+    a1: float = Field(400.0, gt=0, description="input gain a1 [rad/(V s^2)]")
+    a2: float = Field(355.0, gt=0, description="position stiffness a2 [1/s^2]")
+    alpha1: float = Field(0.04, ge=0, description="Coulomb friction level alpha1 [V]")
+    alpha2: float = Field(0.01, ge=0, description="Stribeck friction level alpha2 [V]")
+    alpha3: float = Field(0.05, ge=0, description="viscous friction alpha3 [V s/rad]")
+    beta1: float = Field(15.0, gt=0, description="Coulomb tanh slope beta1 [s/rad]")
+    beta2: float = Field(15.0, gt=0, description="Stribeck tanh slope beta2 [s/rad]")
+    beta3: float = Field(1.5, gt=0, description="Stribeck tanh slope beta3 [s/rad]")
+
+
+class EHAPlant(Schema):
+    """Electrohydraulic actuator (paper eqs. EH1-spool2, Table 2)."""
+
+    kind: Literal["eha"] = "eha"
+    m_p: float = Field(10.0, gt=0, description="piston mass m_p [kg]")
+    b_p: float = Field(500.0, ge=0, description="piston damping b_p [N s/m]")
+    k_p: float = Field(2e5, gt=0, description="spring stiffness k_p [N/m]")
+    A_p: float = Field(1.5e-3, gt=0, description="piston area A_p [m^2]")
+    beta: float = Field(7e8, gt=0, description="bulk modulus beta [Pa]")
+    V0: float = Field(2.945e-4, gt=0, description="chamber volume at x=0, V0 [m^3]")
+    C_i: float = Field(2e-12, ge=0, description="internal leakage C_i [m^3/(s Pa)]")
+    C_e: float = Field(1e-12, ge=0, description="external leakage C_e [m^3/(s Pa)]")
+    C_d: float = Field(0.61, gt=0, description="discharge coefficient C_d [-]")
+    zeta: float = Field(0.707, gt=0, description="spool damping ratio zeta [-]")
+    omega_n: float = Field(125.66, gt=0, description="spool natural frequency omega_n [rad/s]")
+    k_b: float = Field(0.004, gt=0, description="voice-coil gain k_b [m/A]")
+    W: float = Field(0.0785, gt=0, description="orifice area gradient W [m]")
+    rho: float = Field(870.0, gt=0, description="oil density rho [kg/m^3]")
+    P_s: float = Field(10e6, gt=0, description="supply pressure P_s [Pa]")
+    P_r: float = Field(1e6, ge=0, description="return pressure P_r [Pa]")
+    orifice_law: Literal["clipped", "signed"] = Field(
+        "clipped",
+        description="'clipped': the paper's law, sqrt of max(arg, 0); "
+        "'signed': sign(arg) sqrt(|arg|), i.e. reverse flow when a pressure leaves [P_r, P_s]",
+    )
+
+    @model_validator(mode="after")
+    def _pressures(self) -> EHAPlant:
+        if self.P_s <= self.P_r:
+            raise ValueError(
+                f"P_s ({self.P_s:g} Pa) must exceed P_r ({self.P_r:g} Pa): raise P_s or lower P_r"
+            )
+        return self
+
+    @property
+    def stroke_m(self) -> float:
+        """Half-stroke at which one chamber volume reaches zero [m]."""
+        return self.V0 / self.A_p
+
+
+Plant = Annotated[FrictionPlant | EHAPlant, Field(discriminator="kind")]
+
+
+# --------------------------------------------------------------------------------------- excitation
+class Excitation(Schema):
+    """Multisine design: every combination of active grid components, each filled by Latin Hypercube."""
+
+    min_components: int = Field(1, ge=1, description="fewest active components per signal [-]")
+    max_components: int = Field(3, ge=1, description="most active components per signal [-]")
+    dc_amplitude: tuple[float, float] = Field((0.0, 0.1), description="DC value range [input unit]")
+    ac_amplitude: tuple[float, float] = Field((0.0, 0.35), description="sine amplitude range [input unit]")
+    phase: tuple[float, float] = Field((0.0, TWO_PI), description="phase range [rad]")
+    samples: int = Field(1000, ge=1, description="total number of signals, spread evenly over combinations")
+    seed: int = Field(0, ge=0, description="seed of the Latin Hypercube; same seed, same design")
+
+    @field_validator("dc_amplitude")
+    @classmethod
+    def _dc(cls, v):
+        return _check_range("dc_amplitude", v)
+
+    @field_validator("ac_amplitude")
+    @classmethod
+    def _ac(cls, v):
+        return _check_range("ac_amplitude", v, nonneg=True)
+
+    @field_validator("phase")
+    @classmethod
+    def _ph(cls, v):
+        return _check_range("phase", v)
+
+    @model_validator(mode="after")
+    def _counts(self) -> Excitation:
+        if self.min_components > self.max_components:
+            raise ValueError(
+                f"min_components ({self.min_components}) exceeds max_components ({self.max_components})"
+            )
+        return self
+
+
+# ------------------------------------------------------------------------------------------- solver
+class Solver(Schema):
+    """Fixed-step RK4 to periodic steady state, then whole periods recorded."""
+
+    dt_s: float = Field(gt=0, description="integration step [s]; must divide the period 1/f0")
+    dtype: Literal["float64", "float32"] = Field("float64", description="floating-point precision")
+    settle_tol: float = Field(gt=0, description="max period-to-period change of y to call it settled [SI]")
+    min_settle_periods: int = Field(1, ge=1, description="periods always run before checking [-]")
+    max_settle_periods: int = Field(20, ge=1, description="periods after which a trajectory is flagged [-]")
+    record_periods: int = Field(1, ge=1, description="whole periods recorded after settling [-]")
+    record_samples_per_period: int = Field(
+        200, ge=4, description="samples stored per period; must divide the steps per period [-]"
+    )
+    chunk_size: int = Field(4096, ge=1, description="trajectories integrated together (memory bound) [-]")
+    device: str = Field("cpu", description="torch device: 'cpu' or 'cuda[:n]'")
+
+    @field_validator("device")
+    @classmethod
+    def _device(cls, v: str) -> str:
+        if not (v == "cpu" or v == "cuda" or v.startswith("cuda:")):
+            raise ValueError(f"device must be 'cpu' or 'cuda[:n]', got {v!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _periods(self) -> Solver:
+        if self.min_settle_periods > self.max_settle_periods:
+            raise ValueError("min_settle_periods exceeds max_settle_periods")
+        return self
+
+
+# ------------------------------------------------------------------------------------------ network
+class Network(Schema):
+    """A multilayer perceptron and how to train it."""
+
+    hidden: list[int] = Field(description="widths of the hidden layers [-]")
+    activation: Literal["relu", "tanh", "gelu", "silu"] = "relu"
+    epochs: int = Field(100, ge=1, description="maximum number of epochs [-]")
+    batch_size: int = Field(1024, ge=1, description="minibatch size [-]")
+    lr: float = Field(1e-3, gt=0, description="peak learning rate [-]")
+    lr_schedule: Literal["constant", "step", "onecycle", "cosine"] = Field(
+        "onecycle", description="'step' halves at the midpoint (paper's EHA surrogate)"
+    )
+    weight_decay: float = Field(0.0, ge=0, description="Adam(W) weight decay [-]")
+    patience: int = Field(30, ge=1, description="epochs without validation improvement before stopping [-]")
+    val_fraction: float = Field(0.1, gt=0, lt=0.5, description="held-out validation share [-]")
+    test_fraction: float = Field(0.1, ge=0, lt=0.5, description="held-out test share [-]")
+    seed: int = Field(0, ge=0)
+
+    @field_validator("hidden")
+    @classmethod
+    def _hidden(cls, v: list[int]) -> list[int]:
+        if not v or any(w < 1 for w in v):
+            raise ValueError(f"hidden must be a non-empty list of positive widths, got {v}")
+        return v
+
+
+class ReferenceClass(Schema):
+    """The class of references the generator is trained on (Latin Hypercube over it)."""
+
+    fundamental: int = Field(1, ge=1, description="harmonic index of the fundamental [-]")
+    amplitude: tuple[float, float] = Field(description="fundamental amplitude range [output unit, SI]")
+    phase: tuple[float, float] = Field((0.0, TWO_PI), description="phase range [rad]")
+    extra_harmonics: list[int] = Field(
+        default_factory=list, description="harmonic indices (0 = DC) that may join the fundamental"
+    )
+    max_extra: int = Field(0, ge=0, description="most extra harmonics per reference [-]")
+    extra_decay: float = Field(
+        1.0, gt=0, le=1.0, description="extra harmonic n has amplitude U(0, extra_decay * A1 * f1 / f_n)"
+    )
+    dc_amplitude: tuple[float, float] = Field((0.0, 0.0), description="DC range if 0 is an extra [SI]")
+    samples: int = Field(10000, ge=10, description="number of training references [-]")
+    seed: int = Field(1, ge=0)
+
+    @field_validator("amplitude")
+    @classmethod
+    def _amp(cls, v):
+        return _check_range("references.amplitude", v, nonneg=True)
+
+    @field_validator("phase")
+    @classmethod
+    def _ph(cls, v):
+        return _check_range("references.phase", v)
+
+
+class Generator(Schema):
+    """Generator G: reference spectrum -> input spectrum, trained through the frozen surrogate."""
+
+    network: Network
+    references: ReferenceClass
+    max_components: int = Field(3, ge=1, description="N: most active input components [-]")
+    bin_weights: dict[int, float] = Field(
+        default_factory=dict, description="J_FF weight per harmonic index (default 1) [-]"
+    )
+    peak_input_limit: float | None = Field(None, gt=0, description="actuator limit on peak |u| [input unit]")
+
+
+class Validation(Schema):
+    """How validate plays an input on the physics plant."""
+
+    settle_periods: int = Field(10, ge=1, description="periods simulated before measuring [-]")
+    measure_periods: int = Field(1, ge=1, description="periods over which errors are measured [-]")
+    dt_s: float | None = Field(None, gt=0, description="step for validation (default: the solver's) [s]")
+    validation_references: int = Field(
+        200, ge=0, description="references from the class played on the plant for the MSE [-]"
+    )
+
+
+# ------------------------------------------------------------------------------------------- recipe
+class Recipe(Schema):
+    """One `stages/*.toml` file after its scale and CLI overrides are applied."""
+
+    name: str = Field(description="case-study label used for store look-ups, e.g. 'friction'")
+    plant: Plant
+    grid: FrequencyGrid
+    excitation: Excitation
+    solver: Solver
+    surrogate: Network
+    generator: Generator
+    validation: Validation = Validation()
+
+    @model_validator(mode="after")
+    def _cross(self) -> Recipe:
+        from .plants import build_plant  # local import: plants depend on schemas
+
+        n_bins = len(self.grid.bins)
+        if self.excitation.max_components > n_bins:
+            raise ValueError(
+                f"excitation.max_components ({self.excitation.max_components}) exceeds the {n_bins} "
+                f"grid bins: lower it or widen grid.harmonics"
+            )
+        if self.generator.max_components > n_bins:
+            raise ValueError(
+                f"generator.max_components ({self.generator.max_components}) exceeds the {n_bins} grid bins"
+            )
+        dt_max = build_plant(self.plant).rk4_stable_dt()
+        if self.solver.dt_s > dt_max:
+            raise ValueError(
+                f"solver.dt_s ({self.solver.dt_s:g} s) is too large for RK4 on this plant: its fastest "
+                f"linearised mode needs dt_s < {dt_max:.3g} s; lower dt_s"
+            )
+        steps = self.grid.period_s / self.solver.dt_s
+        if abs(steps - round(steps)) > 1e-6 * steps:
+            raise ValueError(
+                f"solver.dt_s ({self.solver.dt_s:g} s) must divide the period 1/f0 = {self.grid.period_s:g} s "
+                f"into whole steps (got {steps:.6g}); try dt_s = {self.grid.period_s / max(1, round(steps)):.6g}"
+            )
+        steps = round(steps)
+        if steps % self.solver.record_samples_per_period:
+            raise ValueError(
+                f"solver.record_samples_per_period ({self.solver.record_samples_per_period}) must divide the "
+                f"{steps} steps per period"
+            )
+        if self.solver.record_samples_per_period < 2 * self.grid.harmonics + 2:
+            raise ValueError(
+                "solver.record_samples_per_period must exceed twice grid.harmonics (Nyquist) so every "
+                "grid bin is resolved"
+            )
+        for k in self.generator.bin_weights:
+            if not 0 <= k <= self.grid.harmonics:
+                raise ValueError(f"generator.bin_weights names harmonic {k}, outside 0..{self.grid.harmonics}")
+        refs = self.generator.references
+        for k in [refs.fundamental, *refs.extra_harmonics]:
+            if not 0 <= k <= self.grid.harmonics:
+                raise ValueError(f"generator.references names harmonic {k}, outside 0..{self.grid.harmonics}")
+        return self
+
+    @property
+    def steps_per_period(self) -> int:
+        return round(self.grid.period_s / self.solver.dt_s)
+
+
+SCHEMAS: dict[str, type[BaseModel]] = {
+    "recipe": Recipe,
+    "grid": FrequencyGrid,
+    "friction": FrictionPlant,
+    "eha": EHAPlant,
+    "excitation": Excitation,
+    "solver": Solver,
+    "network": Network,
+    "generator": Generator,
+    "references": ReferenceClass,
+    "validation": Validation,
+}

@@ -1,0 +1,108 @@
+"""Spectra at the grid bins: one packing convention, written down once.
+
+Feature vector of a signal on the grid (length 2H + 1):
+
+    [DC, Re c_1, Im c_1, Re c_2, Im c_2, ..., Re c_H, Im c_H]
+
+with the signal  x(t) = DC + sum_k Re(c_k exp(j k w0 t)) = DC + sum_k (Re c_k cos(k w0 t) - Im c_k sin(k w0 t)),
+so |c_k| is the amplitude of the k-th sine:  A sin(k w0 t + phi)  <->  c_k = A exp(j (phi - pi/2)),
+i.e. Re c_k = A sin(phi), Im c_k = -A cos(phi).
+
+Over P whole periods of N samples each, c_k = 2 X[k P] / (P N) and DC = X[0] / (P N) where X is the DFT:
+exact (no window, no leakage) for every signal that is periodic in the period.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def n_features(harmonics: int) -> int:
+    return 2 * harmonics + 1
+
+
+def synthesis_matrix(harmonics: int, phase_rad: np.ndarray) -> np.ndarray:
+    """Matrix B (len(phase), 2H+1) with x = B @ features, at phases w0 t (rad) of the fundamental."""
+    th = np.asarray(phase_rad, dtype=np.float64)
+    cols = [np.ones_like(th)]
+    for k in range(1, harmonics + 1):
+        cols += [np.cos(k * th), -np.sin(k * th)]
+    return np.stack(cols, axis=-1)
+
+
+def synthesise(features: np.ndarray, harmonics: int, samples_per_period: int, periods: int = 1) -> np.ndarray:
+    """Time signal (..., periods * samples_per_period) of packed features (..., 2H+1)."""
+    th = 2 * np.pi * np.arange(periods * samples_per_period) / samples_per_period
+    return np.asarray(features) @ synthesis_matrix(harmonics, th).T
+
+
+def analyse(x: np.ndarray, harmonics: int, periods: int) -> np.ndarray:
+    """Packed features (..., 2H+1) of x (..., periods * N) recorded over whole periods."""
+    x = np.asarray(x, dtype=np.float64)
+    m = x.shape[-1]
+    if m % periods:
+        raise ValueError(f"{m} samples do not split into {periods} whole periods")
+    if harmonics * periods >= m / 2:
+        raise ValueError(f"{m // periods} samples per period cannot resolve {harmonics} harmonics (Nyquist)")
+    spec = np.fft.rfft(x, axis=-1) / m
+    out = np.empty(x.shape[:-1] + (2 * harmonics + 1,), dtype=np.float64)
+    out[..., 0] = spec[..., 0].real
+    ck = 2.0 * spec[..., periods : harmonics * periods + 1 : periods]
+    out[..., 1::2] = ck.real
+    out[..., 2::2] = ck.imag
+    return out
+
+
+def grid_energy(features: np.ndarray) -> np.ndarray:
+    """Mean square of the on-grid part of a signal: DC^2 + sum |c_k|^2 / 2 (Parseval)."""
+    f = np.asarray(features)
+    return f[..., 0] ** 2 + 0.5 * np.sum(f[..., 1:] ** 2, axis=-1)
+
+
+def offgrid_energy_fraction(x: np.ndarray, features: np.ndarray) -> np.ndarray:
+    """Share of the signal's mean square that lies outside the grid bins (0 = all on the grid)."""
+    total = np.mean(np.asarray(x, dtype=np.float64) ** 2, axis=-1)
+    frac = 1.0 - grid_energy(features) / np.where(total > 0, total, 1.0)
+    return np.where(total > 0, np.clip(frac, 0.0, 1.0), 0.0)
+
+
+def to_complex(features):
+    """(DC, c[..., H]) from packed features; numpy or torch."""
+    if isinstance(features, torch.Tensor):
+        return features[..., 0], torch.complex(features[..., 1::2], features[..., 2::2])
+    f = np.asarray(features)
+    return f[..., 0], f[..., 1::2] + 1j * f[..., 2::2]
+
+
+def from_complex(dc, ck) -> np.ndarray:
+    """Packed features from a DC value and complex coefficients c_1..c_H (numpy)."""
+    dc = np.asarray(dc, dtype=np.float64)
+    ck = np.asarray(ck)
+    out = np.empty(dc.shape + (2 * ck.shape[-1] + 1,))
+    out[..., 0] = dc
+    out[..., 1::2] = ck.real
+    out[..., 2::2] = ck.imag
+    return out
+
+
+def bin_amplitudes(features):
+    """Amplitude per bin (..., H+1): |DC| then |c_k|; numpy or torch."""
+    if isinstance(features, torch.Tensor):
+        ac = torch.sqrt(features[..., 1::2] ** 2 + features[..., 2::2] ** 2)
+        return torch.cat([features[..., :1].abs(), ac], dim=-1)
+    f = np.asarray(features)
+    return np.concatenate([np.abs(f[..., :1]), np.hypot(f[..., 1::2], f[..., 2::2])], axis=-1)
+
+
+def sine_features(harmonics: int, components: list[tuple[int, float, float]], dc: float = 0.0) -> np.ndarray:
+    """Packed features of dc + sum A sin(k w0 t + phi) for components (k, A, phi)."""
+    f = np.zeros(2 * harmonics + 1)
+    f[0] = dc
+    for k, a, phi in components:
+        if k == 0:
+            f[0] += a
+            continue
+        f[2 * k - 1] += a * np.sin(phi)
+        f[2 * k] += -a * np.cos(phi)
+    return f

@@ -1,0 +1,35 @@
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+PLANTS = ["friction", "eha"]
+
+
+@pytest.fixture
+def store(tmp_path):
+    return tmp_path / "store"
+
+
+def cli(*args, store=None, check=None, env=None):
+    """Run the installed console script; returns CompletedProcess."""
+    exe = shutil.which("harmonicff")
+    cmd = [exe] if exe else [sys.executable, "-m", "harmonicff"]
+    cmd += [str(a) for a in args]
+    if store is not None:
+        cmd += ["--store", str(store)]
+    e = dict(os.environ, **(env or {}))
+    p = subprocess.run(cmd, capture_output=True, text=True, env=e, cwd=REPO)
+    if check is not None:
+        assert p.returncode == check, f"exit {p.returncode}\nstdout:\n{p.stdout}\nstderr:\n{p.stderr}"
+    return p
+
+
+def tree_snapshot(path: Path) -> dict:
+    if not path.exists():
+        return {}
+    return {str(p.relative_to(path)): p.stat().st_size for p in sorted(path.rglob("*"))}

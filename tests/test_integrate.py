@@ -1,0 +1,120 @@
+"""The batched RK4 steady state agrees with an independent stiff solver, and with the analytic c(v)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.integrate import solve_ivp
+
+from harmonicff.integrate import MultisineInput, SampledInput, settle_chunk, simulate_periods
+from harmonicff.plants import EHA, Friction, build_plant
+from harmonicff.schemas import EHAPlant, FrictionPlant
+from harmonicff.spectral import sine_features, synthesis_matrix
+
+CASES = {
+    # plant, f0, H, dt for the agreement test, inputs (k, A, phi) per trajectory, settle tol
+    "friction": (FrictionPlant(), 1.0, 5, 2.5e-4,
+                 [[(1, 0.3, 0.4), (3, 0.1, 1.0), (0, 0.05, 0)], [(2, 0.25, 2.0), (5, 0.2, 0.3)]], 1e-7),
+    # non-saturating EHA inputs (pressures stay inside [P_r, P_s]) so the sqrt stays smooth
+    "eha": (EHAPlant(), 5.0, 6, 5e-5, [[(1, 0.08, 0.3), (3, 0.03, 1.2)], [(2, 0.06, 0.0), (1, 0.05, 2.0)]], 1e-5),
+}
+
+
+def numpy_rhs(p, u_of_t):
+    """Independent numpy transcription of the paper's equations (DC1-DC2 / EH1-spool2)."""
+    if p.kind == "friction":
+        def fric(v):
+            return p.alpha1 * np.tanh(p.beta1 * v) + p.alpha2 * (np.tanh(p.beta2 * v) - np.tanh(p.beta3 * v)) \
+                + p.alpha3 * v
+
+        return lambda t, x: [x[1], p.a1 * u_of_t(t) - p.a1 * fric(x[1]) - p.a2 * x[0]]
+    co = p.C_d * p.W / math.sqrt(p.rho)
+
+    def eha(t, s):
+        x, v, p1, p2, xs, vs = s
+        if xs >= 0:
+            q1, q2 = co * xs * math.sqrt(max(2 * (p.P_s - p1), 0)), co * xs * math.sqrt(max(2 * (p2 - p.P_r), 0))
+        else:
+            q1, q2 = co * xs * math.sqrt(max(2 * (p1 - p.P_r), 0)), co * xs * math.sqrt(max(2 * (p.P_s - p2), 0))
+        v1, v2 = p.V0 + p.A_p * x, p.V0 - p.A_p * x
+        return [v, (-p.b_p * v - p.k_p * x + p.A_p * (p1 - p2)) / p.m_p,
+                p.beta / v1 * (q1 - p.A_p * v - p.C_i * (p1 - p2) - p.C_e * p1),
+                p.beta / v2 * (-q2 + p.A_p * v + p.C_i * (p1 - p2) - p.C_e * p2),
+                vs, -2 * p.zeta * p.omega_n * vs - p.omega_n**2 * xs + p.k_b * p.omega_n**2 * u_of_t(t)]
+
+    return eha
+
+
+@pytest.mark.parametrize("kind", ["friction", "eha"])
+def test_steady_state_matches_solve_ivp(kind):
+    params, f0, h, dt, comps, tol = CASES[kind]
+    plant = build_plant(params)
+    feats = np.stack([sine_features(h, c) for c in comps])
+    n = round(1 / f0 / dt)
+    inp = MultisineInput(feats, h, n, torch.float64, "cpu")
+    res = settle_chunk(plant, inp, dt_s=dt, steps_per_period=n, settle_tol=tol, min_settle_periods=2,
+                       max_settle_periods=60, record_periods=1, record_samples_per_period=100)
+    assert res.converged.all()
+    w0 = 2 * math.pi * f0
+    for i in range(len(comps)):
+        t_end = (res.settle_periods[i] + 1) / f0
+        t_rec = res.settle_periods[i] / f0 + np.arange(100) / (100 * f0)
+
+        rhs = numpy_rhs(params, lambda t, i=i: synthesis_matrix(h, np.array([w0 * t]))[0] @ feats[i])
+        x0 = plant.rest_state(1, torch.float64, "cpu")[0].numpy()
+        sol = solve_ivp(rhs, (0, t_end), x0, method="LSODA", rtol=1e-10, atol=1e-12 * np.maximum(1, np.abs(x0)),
+                        t_eval=t_rec)
+        assert sol.success
+        y_ref = sol.y[0]
+        rel = np.max(np.abs(res.y[i] - y_ref)) / np.max(np.abs(y_ref))
+        assert rel <= 1e-5, f"{kind} trajectory {i}: relative deviation {rel:.2e}"
+
+
+def test_full_analytic_feedforward_tracks_10deg_sine():
+    """Friction driven by the untruncated c(v) for 10 deg sin(2 pi t) tracks within 1e-3 deg."""
+    plant = Friction(FrictionPlant())
+    amp, w = math.radians(10.0), 2 * math.pi
+    dt, n = 1e-3, 1000
+    t_half = np.arange(2 * n) * dt / 2
+    table = plant.analytic_feedforward(t_half, amp, w)[None, :]
+    res = settle_chunk(plant, SampledInput(table, torch.float64, "cpu"), dt_s=dt, steps_per_period=n,
+                       settle_tol=1e-8, min_settle_periods=2, max_settle_periods=40, record_periods=1,
+                       record_samples_per_period=1000)
+    assert res.converged.all()
+    t = np.arange(1000) * dt
+    err_deg = np.degrees(np.max(np.abs(res.y[0] - amp * np.sin(w * t))))
+    assert err_deg <= 1e-3, err_deg
+    # and it is not trivially small because the input is wrong: drop the friction term and it fails
+    lin = ((plant.p.a2 - w**2) / plant.p.a1 * amp * np.sin(w * t_half))[None, :]
+    y_lin, _, _ = simulate_periods(plant, SampledInput(lin, torch.float64, "cpu"), dt_s=dt, steps_per_period=n,
+                                   periods=10, samples_per_period=1000)
+    assert np.degrees(np.max(np.abs(y_lin[0, -1000:] - amp * np.sin(w * t)))) > 0.5
+
+
+@pytest.mark.parametrize("kind", ["friction", "eha"])
+def test_rk4_step_limit_from_linearisation(kind):
+    """The RK4 step limit comes from the fastest mode at rest: 166 Hz hydraulic mode / ~313 1/s friction pole."""
+    plant = build_plant(FrictionPlant() if kind == "friction" else EHAPlant())
+    lam = np.linalg.eigvals(plant.jacobian_at_rest())
+    if kind == "eha":
+        assert plant.fastest_mode_hz() == pytest.approx(166.2, abs=0.5)
+    else:
+        # x'' + a1 F'(0) x' + a2 x = 0 with F'(0) = alpha1 beta1 + alpha2 (beta2 - beta3) + alpha3
+        p = FrictionPlant()
+        c = p.a1 * (p.alpha1 * p.beta1 + p.alpha2 * (p.beta2 - p.beta3) + p.alpha3)
+        expect = (-c - math.sqrt(c * c - 4 * p.a2)) / 2
+        assert np.min(lam.real) == pytest.approx(expect, rel=1e-9)
+    dt = plant.rk4_stable_dt()
+    z = lam * dt * 1.01
+    assert np.max(np.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24)) > 1  # just beyond: unstable
+
+
+def test_eha_faults_are_counted_not_hidden():
+    """A saturating current drives pressures out of [P_r, P_s]; every such step is counted."""
+    plant = EHA(EHAPlant())
+    feats = np.stack([sine_features(6, [(1, 0.5, 0.0)]), sine_features(6, [(1, 0.05, 0.0)])])
+    inp = MultisineInput(feats, 6, 4000, torch.float64, "cpu")
+    _, _, faults = simulate_periods(plant, inp, dt_s=5e-5, steps_per_period=4000, periods=3, samples_per_period=100)
+    assert faults["pressure_out_of_range"][0] > 0 and faults["sqrt_negative"][0] > 0
+    assert faults["pressure_out_of_range"][1] == 0 and faults["sqrt_negative"][1] == 0

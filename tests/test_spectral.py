@@ -1,0 +1,70 @@
+"""Spectra at the grid bins are exact for on-grid signals and account for off-grid energy."""
+
+import numpy as np
+import pytest
+
+from harmonicff.excitation import design
+from harmonicff.schemas import Excitation, FrequencyGrid
+from harmonicff.spectral import analyse, offgrid_energy_fraction, sine_features, synthesise
+
+
+@pytest.mark.parametrize("h,periods,n", [(5, 1, 200), (6, 3, 100)])
+def test_multisine_coefficients_exact(h, periods, n):
+    rng = np.random.default_rng(3)
+    feats = rng.normal(size=(7, 2 * h + 1))
+    x = synthesise(feats, h, n, periods)
+    assert np.max(np.abs(analyse(x, h, periods) - feats)) < 1e-10
+
+
+def test_sine_convention_amplitude_and_phase():
+    """A sin(k w0 t + phi) -> |c_k| = A, Re c_k = A sin(phi), Im c_k = -A cos(phi); DC as given."""
+    n = 400
+    t = np.arange(n) / n
+    x = 0.3 + 2.0 * np.sin(2 * np.pi * 3 * t + 0.7)
+    f = analyse(x[None, :], 5, 1)[0]
+    assert f[0] == pytest.approx(0.3, abs=1e-12)
+    assert f[5] == pytest.approx(2.0 * np.sin(0.7), abs=1e-12)
+    assert f[6] == pytest.approx(-2.0 * np.cos(0.7), abs=1e-12)
+    assert np.allclose(f, sine_features(5, [(3, 2.0, 0.7)], dc=0.3), atol=1e-12)
+
+
+def test_offgrid_energy_fraction():
+    """sin at 2 Hz (on grid, power 1/2) plus 0.5 sin at 11 Hz (off a 5-harmonic grid, power 1/8) -> 0.2."""
+    n = 200
+    t = np.arange(n) / n
+    x = np.sin(2 * np.pi * 2 * t) + 0.5 * np.sin(2 * np.pi * 11 * t)
+    f = analyse(x[None, :], 5, 1)
+    assert offgrid_energy_fraction(x[None, :], f)[0] == pytest.approx(0.125 / 0.625, abs=1e-12)
+    # a non-periodic remainder (half a cycle per window with 2 periods) is off-grid too
+    x2 = np.sin(2 * np.pi * np.arange(2 * n) / n) + 0.1 * np.sin(np.pi * np.arange(2 * n) / n)
+    f2 = analyse(x2[None, :], 5, 2)
+    assert 0 < offgrid_energy_fraction(x2[None, :], f2)[0] < 0.02
+
+
+@pytest.mark.parametrize("kind,h,dc", [("friction", 5, True), ("eha", 6, True)])
+def test_design_covers_every_combination_and_ranges(kind, h, dc):
+    grid = FrequencyGrid(f0_hz=1.0, harmonics=h, include_dc=dc)
+    exc = Excitation(min_components=1, max_components=3, samples=5000, seed=4, ac_amplitude=(0.0, 0.35))
+    d = design(grid, exc)
+    n_bins = h + 1
+    from math import comb
+
+    assert len(d.combinations) == sum(comb(n_bins, r) for r in (1, 2, 3))
+    assert set(np.unique(d.combination)) == set(range(len(d.combinations)))
+    assert np.all(d.active.sum(axis=1) <= 3) and np.all(d.active.sum(axis=1) >= 1)
+    ac = d.amplitude[:, 1:][d.active[:, 1:]]
+    assert ac.min() >= 0 and ac.max() <= 0.35
+    # Latin Hypercube: within one combination each amplitude stratum holds exactly one sample
+    rows = d.combination == len(d.combinations) - 1
+    col = np.flatnonzero(d.active[rows][0])[-1]
+    a = d.amplitude[rows, col]
+    strata = np.floor(a / 0.35 * rows.sum()).astype(int)
+    assert len(np.unique(strata)) == rows.sum()
+    # deterministic from the seed, different with another seed
+    d2 = design(grid, exc)
+    assert np.array_equal(d.amplitude, d2.amplitude) and np.array_equal(d.phase, d2.phase)
+    d3 = design(grid, exc.model_copy(update={"seed": 5}))
+    assert not np.array_equal(d.amplitude, d3.amplitude)
+    # the design's features are the spectra of its own multisines
+    x = synthesise(d.features(h), h, 64)
+    assert np.max(np.abs(analyse(x, h, 1) - d.features(h))) < 1e-12

@@ -1,0 +1,89 @@
+"""Content-hashed artifacts: same inputs -> same key and a cache hit; any change -> a new key."""
+
+import json
+
+import numpy as np
+import pytest
+import zarr
+
+from harmonicff.pipeline.simulate import run_simulate
+from harmonicff.pipeline.spectra import run_spectra
+from harmonicff.recipes import load_recipe
+from harmonicff.store import Store, artifact_key
+
+from .conftest import PLANTS
+
+
+def small(plant):
+    ov = {"excitation": {"samples": 24}, "solver": {"chunk_size": 16}}
+    if plant == "eha":
+        ov["solver"].update(max_settle_periods=3)
+    return load_recipe(plant, "quick", ov)[0]
+
+
+def test_key_is_canonical():
+    a = artifact_key("simulate", 1, {"b": 1, "a": [1, 2]}, {})
+    b = artifact_key("simulate", 1, {"a": [1, 2], "b": 1}, {})
+    assert a == b and len(a) == 64
+    assert artifact_key("simulate", 2, {"b": 1, "a": [1, 2]}, {}) != a
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_same_recipe_same_key_and_cache_hit(tmp_path, plant):
+    st = Store(tmp_path)
+    rec = small(plant)
+    r1 = run_simulate(rec, st)
+    r2 = run_simulate(rec, st)
+    assert not r1.cached and r2.cached and r1.artifact.key == r2.artifact.key
+    assert st.verify(r1.artifact) == []
+    # design identical across runs: a fresh store gives the same bytes
+    st2 = Store(tmp_path / "other")
+    r3 = run_simulate(rec, st2)
+    assert r3.artifact.key == r1.artifact.key
+    assert r3.artifact.manifest["files"] == r1.artifact.manifest["files"]
+    # one changed parameter -> a new key
+    if plant == "friction":
+        changed = rec.model_copy(update={"plant": rec.plant.model_copy(update={"alpha1": 0.05})})
+    else:
+        changed = rec.model_copy(update={"plant": rec.plant.model_copy(update={"P_s": 11e6})})
+    assert run_simulate(changed, st).artifact.key != r1.artifact.key
+    s1 = run_spectra(st, from_key=r1.artifact.key)
+    s2 = run_spectra(st, from_key=r1.artifact.key)
+    assert s2.cached and s1.artifact.key == s2.artifact.key
+    assert s1.artifact.manifest["parents"] == {"simulate": r1.artifact.key}
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_simulate_artifact_contents(tmp_path, plant):
+    st = Store(tmp_path)
+    rec = small(plant)
+    art = run_simulate(rec, st).artifact
+    g = zarr.open_group(str(art.file("data.zarr")), mode="r")
+    n = rec.excitation.samples
+    assert g["u"].shape == (n, rec.solver.record_samples_per_period) == g["y"].shape
+    assert g["y"].metadata.dimension_names == ("sample", "time")
+    assert g["active"].metadata.dimension_names == ("sample", "bin")
+    assert g.attrs["plant"]["kind"] == plant
+    assert g.attrs["grid"]["f0_hz"] == rec.grid.f0_hz
+    conv, div = g["converged"][:], g["diverged"][:]
+    m = art.manifest["metrics"]
+    assert m["converged"] == conv.sum() and m["flagged"] == (~conv | div).sum()
+    man = json.loads(art.file("manifest.json").read_text())
+    assert man["key"] == art.key and man["config"]["excitation"]["samples"] == n
+    # the spectra of u are the design's multisines exactly
+    sp = run_spectra(st, from_key=art.key).artifact
+    s = zarr.open_group(str(sp.file("data.zarr")), mode="r")
+    from harmonicff.excitation import design
+
+    feats = design(rec.grid, rec.excitation).features(rec.grid.harmonics)
+    assert np.max(np.abs(s["U"][:] - feats)) < 1e-10
+    assert s["usable"][:].sum() == (conv & ~div).sum()
+
+
+def test_latest_parent_of_same_plant(tmp_path):
+    st = Store(tmp_path)
+    f = run_simulate(small("friction"), st).artifact
+    e = run_simulate(small("eha"), st).artifact
+    assert st.latest("simulate", "friction").key == f.key
+    assert st.latest("simulate").key == e.key
+    assert run_spectra(st, plant="friction").artifact.manifest["parents"]["simulate"] == f.key
