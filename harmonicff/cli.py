@@ -174,6 +174,137 @@ def spectra(
     _guard(body)
 
 
+def _maybe_recipe(plant, recipe, scale):
+    """A recipe only when the user names one; otherwise the stage takes its parent's recipe."""
+    if recipe is None and scale is None:
+        return None
+    if plant is None and recipe is None:
+        raise UserError("--scale needs --plant (or --recipe) to know which recipe to load")
+    return _recipe(plant, recipe, scale, {})[0]
+
+
+@app.command("fit-surrogate", epilog="Example: harmonicff fit-surrogate --plant friction")
+def fit_surrogate(
+    from_: FromOpt = None,
+    plant: PlantOpt = None,
+    recipe: RecipeOpt = None,
+    scale: ScaleOpt = None,
+    device: DeviceOpt = None,
+    store: StoreOpt = None,
+    quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+):
+    """Train the surrogate F: U_hat -> Y_hat on a spectra artifact."""
+
+    def body():
+        from .pipeline.surrogate import run_fit_surrogate
+
+        res = run_fit_surrogate(_store(store), from_key=from_, plant=plant, recipe=_maybe_recipe(plant, recipe, scale),
+                                progress=RichProgress(quiet), device=device or "cpu")
+        m = res.summary
+        mse = ", ".join(f"{k}={v:.3g}" for k, v in m.items() if "mse" in k and v is not None)
+        _summary("fit-surrogate", res, f"{mse}; {m.get('signals_used')} signals")
+
+    _guard(body)
+
+
+@app.command("fit-generator", epilog="Example: harmonicff fit-generator --plant eha")
+def fit_generator(
+    from_: FromOpt = None,
+    plant: PlantOpt = None,
+    recipe: RecipeOpt = None,
+    scale: ScaleOpt = None,
+    device: DeviceOpt = None,
+    store: StoreOpt = None,
+    quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+):
+    """Train the generator G: Y_r -> U through the frozen surrogate, with its constraint layer."""
+
+    def body():
+        from .pipeline.generator import run_fit_generator
+
+        res = run_fit_generator(_store(store), from_key=from_, plant=plant, recipe=_maybe_recipe(plant, recipe, scale),
+                                progress=RichProgress(quiet), device=device or "cpu")
+        m = res.summary
+        mse = ", ".join(f"{k}={v:.3g}" for k, v in m.items() if "mse" in k)
+        _summary("fit-generator", res, f"{mse}; {m.get('references')} references")
+
+    _guard(body)
+
+
+def _metrics_table(rows: list[dict]) -> Table:
+    t = Table("reference", "max |e|", "RMS e", "max |e| at input bins", "analytic c(v) max |e|", "components",
+              "class time MSE", "artifact")
+    for m in rows:
+        u = m["unit"]
+        vr = m.get("validation_references") or {}
+        cls = next((f"{v:.4g} {u}²" for k, v in vr.items() if k.startswith("time_mse")), "")
+        an = f"{m['analytic_max_abs_error']:.4g} {u}" if "analytic_max_abs_error" in m else ""
+        t.add_row(m["reference"] + (" (!)" if m.get("outside_training_class") else ""),
+                  f"{m['max_abs_error']:.4g} {u}", f"{m['rms_error']:.4g} {u}", f"{m['max_error_at_input_bins']:.4g} {u}",
+                  an, str(m["input_components"]), cls, m.get("key", "")[:16])
+    return t
+
+
+@app.command(epilog="Example: harmonicff validate --ref square45mm --json")
+def validate(
+    ref: Annotated[str | None, typer.Option("--ref", help="named reference, e.g. sin10deg, square45mm")] = None,
+    ref_file: Annotated[Path | None, typer.Option("--ref-file", help="reference TOML file")] = None,
+    from_: FromOpt = None,
+    plant: PlantOpt = None,
+    store: StoreOpt = None,
+    json_: Annotated[bool, typer.Option("--json", help="print the metrics as JSON on stdout")] = False,
+    quiet: Annotated[bool, typer.Option(help="no progress output")] = False,
+):
+    """Play G's input on the physics plant and report tracking after steady state."""
+
+    def body():
+        from .pipeline.validate import run_validate
+
+        res = run_validate(_store(store), ref_name=ref, ref_file=ref_file, from_key=from_, plant=plant,
+                           progress=RichProgress(quiet))
+        m = dict(res.summary, key=res.artifact.key)
+        if json_:
+            out.print_json(json.dumps(m))
+        else:
+            err.print(_metrics_table([m]))
+            err.print(f"report: {res.artifact.path / 'report.md'}", highlight=False)
+        status = "cache hit" if res.cached else "built"
+        err.print(f"[bold]validate[/] {res.artifact.short} ({status}) in {res.seconds:.1f} s", highlight=False)
+        if not json_:
+            out.print(res.artifact.key, highlight=False)
+
+    _guard(body)
+
+
+@app.command(epilog="Example: harmonicff run --plant friction --scale quick --ref sin10deg")
+def run(
+    plant: PlantOpt = None,
+    recipe: RecipeOpt = None,
+    scale: ScaleOpt = None,
+    ref: Annotated[list[str] | None, typer.Option("--ref", help="references to validate (default: all named)")] = None,
+    samples: Annotated[int | None, typer.Option(help="number of signals (overrides the recipe)")] = None,
+    device: DeviceOpt = None,
+    store: StoreOpt = None,
+    quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+):
+    """Chain every stage (cache hits where nothing changed) and print the validation metrics."""
+
+    def body():
+        from .pipeline.run import run_all
+
+        ov: dict = {}
+        if samples is not None:
+            ov["excitation"] = {"samples": samples}
+        if device is not None:
+            ov["solver"] = {"device": device}
+        rec, sc = _recipe(plant, recipe, scale, ov)
+        results = run_all(rec, _store(store), scale=sc, refs=ref, progress=RichProgress(quiet),
+                          device=device or "cpu", on_stage=lambda name, r: _summary(name, r))
+        out.print(_metrics_table([dict(r.summary, key=r.artifact.key) for r in results]))
+
+    _guard(body)
+
+
 # ------------------------------------------------------------------------------------ inspection
 @app.command("ls", epilog="Example: harmonicff ls --stage simulate")
 def ls_(

@@ -195,7 +195,7 @@ class Solver(Schema):
 class Network(Schema):
     """A multilayer perceptron and how to train it."""
 
-    hidden: list[int] = Field(description="widths of the hidden layers [-]")
+    hidden: list[int] = Field(description="widths of the hidden layers ([] = linear) [-]")
     activation: Literal["relu", "tanh", "gelu", "silu"] = "relu"
     epochs: int = Field(100, ge=1, description="maximum number of epochs [-]")
     batch_size: int = Field(1024, ge=1, description="minibatch size [-]")
@@ -212,8 +212,8 @@ class Network(Schema):
     @field_validator("hidden")
     @classmethod
     def _hidden(cls, v: list[int]) -> list[int]:
-        if not v or any(w < 1 for w in v):
-            raise ValueError(f"hidden must be a non-empty list of positive widths, got {v}")
+        if any(w < 1 for w in v):
+            raise ValueError(f"hidden must list positive layer widths ([] for a linear map), got {v}")
         return v
 
 

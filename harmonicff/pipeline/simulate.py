@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from functools import partial
 
 import numpy as np
 import torch
@@ -73,8 +74,9 @@ def run_simulate(recipe: Recipe, store: Store, *, scale: str = "", progress: Pro
                  chunk_runner=None) -> StageResult:
     """Simulate the recipe's excitation design; a cache hit if the same artifact exists.
 
-    `chunk_runner`, if given, is called as chunk_runner(pending_chunk_indices, run_one) and may run
-    chunks elsewhere (dask); each call of run_one(i) writes chunk i into the temporary artifact.
+    `chunk_runner`, if given, is called as chunk_runner(pending_chunk_indices, task, on_done) and may run
+    chunks elsewhere (dask): task(i) writes chunk i into the temporary artifact and is picklable;
+    on_done(i) must be called on the driver as each chunk finishes.
     """
     progress = progress or NullProgress()
     t0 = time.perf_counter()
@@ -107,17 +109,22 @@ def run_simulate(recipe: Recipe, store: Store, *, scale: str = "", progress: Pro
         progress.start(des.size, f"simulate {recipe.name}")
         progress.advance(sum(min(chunk, des.size - i * chunk) for i in done))
 
-        def run_one(i: int) -> None:
-            write_chunk(zpath, recipe, des, features, i, on_period=progress.advance)
+        task = partial(write_chunk, zpath, recipe, des, features)
+
+        def on_done(i: int) -> None:
+            done.add(i)
+            _write_done(done_path, done)
 
         if chunk_runner is None:
             for i in pending:
-                run_one(i)
-                done.add(i)
-                _write_done(done_path, done)
+                task(i, on_period=progress.advance)
+                on_done(i)
         else:
-            chunk_runner(pending, run_one)
-            done.update(pending)
+            def on_remote_done(i: int) -> None:
+                on_done(i)
+                progress.advance(min(chunk, des.size - i * chunk))
+
+            chunk_runner(pending, task, on_remote_done)
         progress.stop()
         done_path.unlink(missing_ok=True)
         g = zarr.open_group(zpath, mode="r+")

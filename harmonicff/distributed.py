@@ -1,0 +1,53 @@
+"""Simulation beyond one process: chunks as dask.distributed tasks writing their own zarr regions.
+
+Each task integrates one chunk and writes its chunk-aligned rows of the one zarr artifact in the
+store's temporary folder (which every worker must see: a shared filesystem on a cluster); the driver
+records progress, then writes metadata, digests and renames. The result is byte-identical to a serial
+run because each chunk is computed and encoded the same way wherever it runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from .errors import UserError
+
+
+def _run_task(task: Callable[[int], None], i: int) -> int:
+    import torch
+
+    torch.set_num_threads(1)
+    task(i)
+    return i
+
+
+def dask_chunk_runner(workers: int | None = None, scheduler: str | None = None):
+    """A chunk runner for run_simulate: a LocalCluster of `workers` processes, or an existing scheduler."""
+    try:
+        from dask.distributed import Client, LocalCluster, as_completed
+    except ImportError:  # pragma: no cover - depends on the environment
+        raise UserError("--workers/--scheduler need dask.distributed: pip install 'harmonicff[dist]'") from None
+    if workers is not None and workers < 1:
+        raise UserError(f"--workers must be at least 1, got {workers}")
+
+    def runner(pending: list[int], task: Callable[[int], None], on_done: Callable[[int], None]) -> None:
+        cluster = None
+        if scheduler:
+            try:
+                client = Client(scheduler, timeout="10s")
+            except OSError as exc:
+                raise UserError(f"cannot reach dask scheduler {scheduler}: {exc}") from None
+        else:
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                   dashboard_address=None, host="127.0.0.1")
+            client = Client(cluster)
+        try:
+            futures = [client.submit(_run_task, task, i, pure=False) for i in pending]
+            for fut in as_completed(futures):
+                on_done(fut.result())
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+
+    return runner

@@ -1,0 +1,56 @@
+"""Saving and loading models: `{"format", "kind", "config", "state_dict", ...}` read with weights_only=True,
+so an artifact from someone else can never run code when it is loaded."""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import torch
+
+from .errors import UserError
+from .nets import ConstraintLayer, Generator, Surrogate
+
+FORMAT = 1
+
+
+def save_model(path: Path, kind: str, config: dict, module: torch.nn.Module, **extra) -> None:
+    state = {k: v.detach().cpu() for k, v in module.state_dict().items()}
+    torch.save({"format": FORMAT, "kind": kind, "config": config, "state_dict": state, **extra}, path)
+
+
+def load_payload(path: Path, kind: str) -> dict:
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UserError(
+            f"refused to load {path}: it is not a plain-weights model file ({first}). harmonicff loads "
+            f"models with weights_only=True only; rebuild the artifact from its parent"
+        ) from None
+    if not isinstance(payload, dict) or payload.get("kind") != kind or payload.get("format") != FORMAT:
+        raise UserError(f"{path} is not a harmonicff {kind} model (format {FORMAT}); rebuild it")
+    return payload
+
+
+def load_surrogate(path: Path) -> tuple[Surrogate, dict]:
+    p = load_payload(path, "surrogate")
+    c = p["config"]
+    m = Surrogate(c["n_features"], c["hidden"], c["activation"]).double()
+    m.load_state_dict(p["state_dict"])
+    m.eval()
+    return m, p
+
+
+def build_generator(c: dict) -> Generator:
+    cl = ConstraintLayer(c["harmonics"], c["max_components"], c["allowed_bins"], c["amp_max"], c["dc_range"],
+                         c.get("peak_limit"))
+    return Generator(c["n_features"], c["hidden"], c["activation"], cl)
+
+
+def load_generator(path: Path) -> tuple[Generator, dict]:
+    p = load_payload(path, "generator")
+    m = build_generator(p["config"]).double()
+    m.load_state_dict(p["state_dict"])
+    m.eval()
+    return m, p

@@ -1,0 +1,112 @@
+"""fit-generator: an MLP G: Y_r -> U trained through the frozen surrogate F on the weighted loss J_FF,
+ending in the constraint layer (at most N components, the reference's own always kept, amplitudes
+inside the surrogate's training envelope, optional actuator limit)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from ..modelio import build_generator, load_surrogate, save_model
+from ..references import reference_class_features
+from ..schemas import FrequencyGrid
+from ..schemas import Generator as GeneratorCfg
+from ..store import Store, artifact_key
+from ..training import train
+from .common import NullProgress, Progress, StageResult, parent_artifact, recipe_of
+
+STAGE = "generator"
+FORMAT = 1
+
+
+def feature_weights(harmonics: int, bin_weights: dict[int, float]) -> torch.Tensor:
+    """Per-feature weights of J_FF: w_0 on DC, w_k on Re and Im of bin k (default 1)."""
+    w = [bin_weights.get(0, 1.0)]
+    for k in range(1, harmonics + 1):
+        w += [bin_weights.get(k, 1.0)] * 2
+    return torch.tensor(w, dtype=torch.float64)
+
+
+def j_ff(y_ref: torch.Tensor, y: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """J_FF (paper eq. cost_function), averaged over the batch: sum_k w_k |Yr_k - Y_k|^2 / (2 n_f + 1)."""
+    return torch.mean(torch.sum(weights.to(y) * (y_ref - y) ** 2, dim=-1) / y.shape[-1])
+
+
+def generator_model_config(grid: FrequencyGrid, cfg: GeneratorCfg, envelope: dict) -> dict:
+    return {
+        "n_features": grid.n_features, "hidden": cfg.network.hidden, "activation": cfg.network.activation,
+        "harmonics": grid.harmonics, "max_components": cfg.max_components, "allowed_bins": grid.bins,
+        "amp_max": envelope["amp_max"], "dc_range": envelope["dc_range"], "peak_limit": cfg.peak_input_limit,
+    }
+
+
+def fit_generator(surrogate, grid: FrequencyGrid, cfg: GeneratorCfg, envelope: dict, display_scale: float,
+                  progress: Progress, device: str = "cpu"):
+    """Train G through the frozen F; returns (G, train result, train refs, val refs)."""
+    net = cfg.network
+    refs = reference_class_features(grid, cfg.references)
+    n_val = max(10, int(round(len(refs) * net.val_fraction)))
+    val_refs = reference_class_features(grid, cfg.references, n_val, seed=cfg.references.seed + 1000)
+    allr = torch.as_tensor(np.concatenate([refs, val_refs]))
+    gen = build_generator(generator_model_config(grid, cfg, envelope))
+    gen.r_std.fit(allr[: len(refs)])
+    gen.u_std.mean.copy_(surrogate.x_std.mean)
+    gen.u_std.std.copy_(surrogate.x_std.std)
+    surrogate = surrogate.to(device=device, dtype=torch.float32)
+    for p in surrogate.parameters():
+        p.requires_grad_(False)
+    gen = gen.to(device=device, dtype=torch.float32)
+    w = feature_weights(grid.harmonics, cfg.bin_weights).to(device=device, dtype=torch.float32)
+    r = allr.to(device=device, dtype=torch.float32)
+    s = float(display_scale)
+
+    def loss(rows):
+        yr = r[rows]
+        return j_ff(yr * s, surrogate(gen(yr)) * s, w)
+
+    progress.start(net.epochs, "fit-generator", unit="epoch")
+    res = train(gen, loss, torch.arange(len(refs), device=device), torch.arange(len(refs), len(allr), device=device),
+                net, on_epoch=lambda rec: progress.advance(1, train=rec["train"], val=rec["val"]))
+    progress.stop()
+    return gen.double().cpu(), surrogate.double().cpu(), res, refs, val_refs
+
+
+def run_fit_generator(store: Store, *, from_key: str | None = None, plant: str | None = None, recipe=None,
+                      progress: Progress | None = None, device: str = "cpu") -> StageResult:
+    progress = progress or NullProgress()
+    t0 = time.perf_counter()
+    parent = parent_artifact(store, "surrogate", from_key, plant)
+    recipe = recipe or recipe_of(parent)
+    cfg = recipe.generator
+    config = {"generator": cfg.model_dump(mode="json"), "grid": recipe.grid.model_dump(mode="json")}
+    key = artifact_key(STAGE, FORMAT, config, {"surrogate": parent.key})
+    with store.lock(STAGE, key):
+        hit = store.get(STAGE, key)
+        if hit is not None:
+            return StageResult(hit, True, time.perf_counter() - t0, hit.manifest.get("metrics", {}))
+        surrogate, payload = load_surrogate(parent.file("model.pt"))
+        env = payload["envelope"]
+        scale = float(payload["display_scale"])
+        unit = payload["display_unit"]
+        gen, surrogate, res, refs, val_refs = fit_generator(surrogate, recipe.grid, cfg, env, scale, progress,
+                                                            device)
+        with torch.no_grad():
+            def mse(x):
+                x = torch.as_tensor(x)
+                return float(torch.mean(((surrogate(gen(x)) - x) * scale) ** 2))
+
+            metrics = {f"train_mse_{unit}2": mse(refs), f"val_mse_{unit}2": mse(val_refs),
+                       "references": len(refs), "val_references": len(val_refs), "epochs_run": res.epochs_run,
+                       "best_epoch": res.best_epoch, "train_seconds": res.seconds}
+        tmp = store.temp_folder(STAGE, key)
+        store.discard(tmp)
+        tmp.mkdir(parents=True)
+        save_model(tmp / "model.pt", "generator", generator_model_config(recipe.grid, cfg, env), gen,
+                   display_unit=unit, display_scale=scale, history=res.history)
+        manifest = {"plant": parent.plant, "scale": parent.manifest.get("scale", ""), "config": config,
+                    "parents": {"surrogate": parent.key}, "recipe": recipe.model_dump(mode="json"),
+                    "metrics": metrics}
+        art = store.commit(STAGE, key, tmp, manifest)
+    return StageResult(art, False, time.perf_counter() - t0, metrics)

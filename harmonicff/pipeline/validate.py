@@ -1,0 +1,234 @@
+"""validate: play G's input on the physics plant from rest, measure tracking after steady state.
+
+Reports max |e| and RMS e in display units against the reference's grid part (and the full reference
+beside it), |E_k| per grid bin, the surrogate's prediction beside the plant, the time-domain MSE over
+validation references of the training class, and, for the friction plant and a pure sine, the same
+numbers for the analytic regulator-equation input c(v) truncated to the grid.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import zarr
+
+from ..errors import UserError
+from ..integrate import MultisineInput, simulate_periods
+from ..modelio import load_generator, load_surrogate
+from ..plants import build_plant
+from ..references import Reference, named_reference, reference_class_features, reference_from_file
+from ..schemas import Recipe
+from ..spectral import analyse, bin_amplitudes, synthesis_matrix
+from ..store import Store, artifact_key, file_digest
+from .common import NullProgress, Progress, StageResult, parent_artifact, recipe_of
+
+STAGE = "validate"
+FORMAT = 1
+
+
+@dataclass
+class Played:
+    """One input played on the plant: full trace and steady-state measures (SI)."""
+
+    u_features: np.ndarray
+    t: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    faults: dict
+
+
+def play(recipe: Recipe, u_features: np.ndarray, periods: int, samples_per_period: int) -> Played:
+    """Simulate packed input features (B, F) from rest for `periods` periods."""
+    plant = build_plant(recipe.plant)
+    dt = recipe.validation.dt_s or recipe.solver.dt_s
+    n = round(recipe.grid.period_s / dt)
+    u_features = np.atleast_2d(u_features)
+    inp = MultisineInput(u_features, recipe.grid.harmonics, n, torch.float64, "cpu")
+    with torch.no_grad():
+        y, _, faults = simulate_periods(plant, inp, dt_s=dt, steps_per_period=n, periods=periods,
+                                        samples_per_period=samples_per_period)
+    t = np.arange(periods * samples_per_period) * recipe.grid.period_s / samples_per_period
+    u = u_features @ synthesis_matrix(recipe.grid.harmonics, 2 * np.pi * recipe.grid.f0_hz * t).T
+    return Played(u_features, t, y, u, faults)
+
+
+def tracking_metrics(recipe: Recipe, ref: Reference, played: Played, row: int, spp: int, scale: float) -> dict:
+    v = recipe.validation
+    m = v.measure_periods * spp
+    t = played.t[-m:]
+    y = played.y[row, -m:]
+    yr_grid = ref.on_grid(recipe.grid, t)
+    yr_full = ref.waveform(t)
+    e = y - yr_grid
+    h = recipe.grid.harmonics
+    fy = analyse(y[None, :], h, v.measure_periods)[0]
+    e_bins = bin_amplitudes(fy - ref.features)
+    return {
+        "max_abs_error": float(np.max(np.abs(e)) * scale),
+        "rms_error": float(np.sqrt(np.mean(e**2)) * scale),
+        "max_abs_error_full_reference": float(np.max(np.abs(y - yr_full)) * scale),
+        "error_per_bin": [float(x * scale) for x in e_bins],
+        "y_features": fy.tolist(),
+        "input_components": int(np.sum(bin_amplitudes(played.u_features[row]) > 1e-12)),
+        "input_amplitude_per_bin": bin_amplitudes(played.u_features[row]).tolist(),
+        "peak_input": float(np.max(np.abs(played.u[row]))),
+        "faults": {k: int(c[row]) for k, c in played.faults.items()},
+    }
+
+
+def analytic_truncated(recipe: Recipe, ref: Reference) -> np.ndarray | None:
+    """Grid features of c(v) for a pure sine reference on the friction plant (None otherwise)."""
+    if recipe.plant.kind != "friction":
+        return None
+    amps = bin_amplitudes(ref.features)
+    k = int(np.argmax(amps))
+    if k == 0 or np.sum(amps > 1e-9 * amps.max()) != 1:
+        return None
+    a = float(amps[k])
+    phase = math.atan2(ref.features[2 * k - 1], -ref.features[2 * k])
+    plant = build_plant(recipe.plant)
+    n = 8192
+    t = np.arange(n) / (n * recipe.grid.f0_hz)
+    c = plant.analytic_feedforward(t, a, 2 * math.pi * k * recipe.grid.f0_hz, phase)
+    return analyse(c[None, :], recipe.grid.harmonics, 1)[0]
+
+
+def envelope_check(recipe: Recipe, ref: Reference) -> list[str]:
+    """Warnings where the reference lies outside the generator's training class."""
+    rc = recipe.generator.references
+    amps = bin_amplitudes(ref.features)
+    warn = []
+    a1 = amps[rc.fundamental]
+    lo, hi = rc.amplitude
+    if not lo <= a1 <= hi:
+        warn.append(f"fundamental amplitude {a1:.4g} is outside the trained range [{lo:.4g}, {hi:.4g}] (SI)")
+    allowed = {0 if rc.dc_amplitude != (0.0, 0.0) else -1, rc.fundamental, *rc.extra_harmonics}
+    others = [k for k in range(len(amps)) if amps[k] > 1e-9 * amps.max() and k not in allowed]
+    if others:
+        warn.append(f"reference has content at harmonic(s) {others}, which the training class never had")
+    extra = [k for k in range(len(amps)) if amps[k] > 1e-9 * amps.max() and k != rc.fundamental]
+    if len(extra) > rc.max_extra:
+        warn.append(f"reference has {len(extra)} extra harmonics; the class has at most {rc.max_extra}")
+    for k in extra:
+        if k > 0 and amps[k] > rc.extra_decay * a1 * rc.fundamental / k * (1 + 1e-9):
+            warn.append(f"harmonic {k} amplitude {amps[k]:.4g} exceeds the class bound {rc.extra_decay * a1 / k:.4g}")
+    return warn
+
+
+def run_validate(store: Store, *, ref_name: str | None = None, ref_file: Path | None = None,
+                 from_key: str | None = None, plant: str | None = None, progress: Progress | None = None,
+                 figures: bool = True) -> StageResult:
+    progress = progress or NullProgress()
+    t0 = time.perf_counter()
+    if (ref_name is None) == (ref_file is None):
+        raise UserError("give exactly one of --ref NAME or --ref-file FILE")
+    parent = parent_artifact(store, "generator", from_key, plant)
+    recipe = recipe_of(parent)
+    ref = named_reference(recipe.plant.kind, ref_name, recipe.grid) if ref_name else \
+        reference_from_file(ref_file, recipe.grid)
+    sur_art = store.resolve(parent.manifest["parents"]["surrogate"], "surrogate")
+    store.require_intact(sur_art)
+    config = {"reference": ref.name, "reference_features": [round(x, 15) for x in ref.features.tolist()],
+              "validation": recipe.validation.model_dump(mode="json")}
+    if ref_file is not None:
+        config["reference_file_sha256"] = file_digest(Path(ref_file))
+    key = artifact_key(STAGE, FORMAT, config, {"generator": parent.key})
+    with store.lock(STAGE, key):
+        hit = store.get(STAGE, key)
+        if hit is not None:
+            return StageResult(hit, True, time.perf_counter() - t0, hit.manifest.get("metrics", {}))
+        warnings = envelope_check(recipe, ref)
+        for w in warnings:
+            progress.log(f"[yellow]warning:[/] reference {ref.name}: {w}")
+        gen, gp = load_generator(parent.file("model.pt"))
+        sur, sp = load_surrogate(sur_art.file("model.pt"))
+        scale = float(sp["display_scale"])
+        unit = sp["display_unit"]
+        v = recipe.validation
+        spp = recipe.solver.record_samples_per_period
+        periods = v.settle_periods + v.measure_periods
+        with torch.no_grad():
+            u_dd = gen(torch.as_tensor(ref.features[None, :])).numpy()[0]
+        rows = {"data_driven": u_dd}
+        u_an = analytic_truncated(recipe, ref)
+        if u_an is not None:
+            rows["analytic_truncated"] = u_an
+        names = list(rows)
+        played = play(recipe, np.stack([rows[n] for n in names]), periods, spp)
+        results = {}
+        for i, n in enumerate(names):
+            r = tracking_metrics(recipe, ref, played, i, spp, scale)
+            with torch.no_grad():
+                r["surrogate_y_features"] = sur(torch.as_tensor(rows[n][None, :])).numpy()[0].tolist()
+            results[n] = r
+        # validation references of the training class, played on the plant
+        class_mse = None
+        if v.validation_references:
+            vr = reference_class_features(recipe.grid, recipe.generator.references, v.validation_references,
+                                          seed=recipe.generator.references.seed + 2000)
+            with torch.no_grad():
+                uv = gen(torch.as_tensor(vr)).numpy()
+            pv = play(recipe, uv, periods, spp)
+            m = v.measure_periods * spp
+            th = 2 * np.pi * recipe.grid.f0_hz * pv.t[-m:]
+            yr = vr @ synthesis_matrix(recipe.grid.harmonics, th).T
+            ev = (pv.y[:, -m:] - yr) * scale
+            fe = (analyse(pv.y[:, -m:], recipe.grid.harmonics, v.measure_periods) - vr) * scale
+            class_mse = {f"time_mse_{unit}2": float(np.mean(ev**2)), f"freq_mse_{unit}2": float(np.mean(fe**2)),
+                         "references": int(len(vr))}
+        dd = results["data_driven"]
+        metrics = {
+            "reference": ref.name, "unit": unit, "max_abs_error": dd["max_abs_error"], "rms_error": dd["rms_error"],
+            "max_abs_error_full_reference": dd["max_abs_error_full_reference"],
+            "max_error_at_input_bins": max(e for e, a in zip(dd["error_per_bin"], dd["input_amplitude_per_bin"],
+                                                             strict=True) if a > 1e-12),
+            "input_components": dd["input_components"], "warnings": warnings,
+            "outside_training_class": bool(warnings),
+        }
+        if "analytic_truncated" in results:
+            metrics["analytic_max_abs_error"] = results["analytic_truncated"]["max_abs_error"]
+            metrics["analytic_rms_error"] = results["analytic_truncated"]["rms_error"]
+        if class_mse:
+            metrics["validation_references"] = class_mse
+        tmp = store.temp_folder(STAGE, key)
+        store.discard(tmp)
+        (tmp / "figures").mkdir(parents=True)
+        report = {"reference": {"name": ref.name, "description": ref.description, "features": ref.features.tolist()},
+                  "unit": unit, "grid": recipe.grid.model_dump(mode="json"), "results": results, "metrics": metrics,
+                  "generator": parent.key, "surrogate": sur_art.key}
+        (tmp / "report.json").write_text(json.dumps(report, indent=2))
+        _write_signals(tmp, recipe, played, names, ref)
+        if figures:
+            from ..report import write_figures, write_markdown
+
+            write_figures(tmp / "figures", recipe, ref, played, names, rows, results, sur, scale, unit, v, spp)
+            write_markdown(tmp / "report.md", report)
+        manifest = {"plant": parent.plant, "scale": parent.manifest.get("scale", ""), "config": config,
+                    "parents": {"generator": parent.key}, "recipe": recipe.model_dump(mode="json"), "metrics": metrics}
+        art = store.commit(STAGE, key, tmp, manifest)
+    return StageResult(art, False, time.perf_counter() - t0, metrics)
+
+
+def _write_signals(tmp: Path, recipe: Recipe, played: Played, names: list[str], ref: Reference) -> None:
+    spp = recipe.solver.record_samples_per_period
+    t1 = played.t[:spp]
+    with open(tmp / "u.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t_s", "u"])
+        for t, u in zip(t1, played.u[0, :spp], strict=True):
+            w.writerow([f"{t:.9g}", f"{u:.12g}"])
+    g = zarr.open_group(str(tmp / "signals.zarr"), mode="w")
+    g.create_array("t_s", data=played.t, dimension_names=("time",))
+    g.create_array("u", data=played.u, dimension_names=("input", "time"))
+    g.create_array("y", data=played.y, dimension_names=("input", "time"))
+    g.create_array("y_ref", data=ref.on_grid(recipe.grid, played.t), dimension_names=("time",))
+    g.create_array("u_features", data=played.u_features, dimension_names=("input", "feature"))
+    g.attrs.update(inputs=names, units={"t_s": "s", "u": build_plant(recipe.plant).input_unit,
+                                        "y": build_plant(recipe.plant).output_unit})

@@ -1,0 +1,129 @@
+"""The learning stages learn what they should: an inverse, a constraint, a weighted trade-off."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from harmonicff.errors import UserError
+from harmonicff.nets import ConstraintLayer, Surrogate
+from harmonicff.pipeline.common import NullProgress
+from harmonicff.pipeline.generator import fit_generator
+from harmonicff.schemas import FrequencyGrid, Generator, Network, ReferenceClass
+from harmonicff.spectral import bin_amplitudes
+from harmonicff.training import train
+
+GRID = FrequencyGrid(f0_hz=1.0, harmonics=2)
+
+
+def linear_surrogate(A: np.ndarray, b: np.ndarray) -> Surrogate:
+    s = Surrogate(A.shape[0], [], "relu").double()
+    with torch.no_grad():
+        s.net[0].weight.copy_(torch.as_tensor(A))
+        s.net[0].bias.copy_(torch.as_tensor(b))
+    return s
+
+
+def gen_cfg(weights=None, n_refs=2000, epochs=300, lr=1e-2):
+    return Generator(
+        network=Network(hidden=[], activation="relu", epochs=epochs, batch_size=128, lr=lr, lr_schedule="onecycle",
+                        patience=epochs, val_fraction=0.1),
+        references=ReferenceClass(fundamental=1, amplitude=(0.5, 1.5), extra_harmonics=[0, 2], max_extra=2,
+                                  dc_amplitude=(-0.5, 0.5), samples=n_refs),
+        max_components=3, bin_weights=weights or {},
+    )
+
+
+OPEN_ENVELOPE = {"amp_max": [1e6] * 3, "dc_range": [-1e6, 1e6]}
+
+
+def test_generator_recovers_inverse_of_linear_surrogate():
+    rng = np.random.default_rng(0)
+    A = np.eye(5) + 0.3 * rng.normal(size=(5, 5))
+    b = 0.1 * rng.normal(size=5)
+    sur = linear_surrogate(A, b)
+    gen, sur, res, refs, val = fit_generator(sur, GRID, gen_cfg(), OPEN_ENVELOPE, 1.0, NullProgress())
+    r = torch.as_tensor(val)
+    with torch.no_grad():
+        u = gen(r).numpy()
+    u_true = np.linalg.solve(A, (val - b).T).T
+    rel = np.max(np.abs(u - u_true)) / np.max(np.abs(u_true))
+    assert rel < 1e-3, rel
+
+
+def test_jff_weights_change_which_bin_error_is_smallest():
+    """One input coefficient drives both output bins, so the error must be shared; weights decide how."""
+    A = np.zeros((5, 5))
+    A[0, 0] = 1
+    A[1, 1] = A[2, 2] = 1  # bin 1 follows u_1
+    A[3, 1] = A[4, 2] = 1  # bin 2 follows u_1 as well
+    sur = linear_surrogate(A, np.zeros(5))
+    errs = {}
+    for favour in (1, 2):
+        w = {favour: 10.0}
+        gen, sur2, _, _, val = fit_generator(sur, GRID, gen_cfg(w, epochs=150), OPEN_ENVELOPE, 1.0, NullProgress())
+        with torch.no_grad():
+            y = sur2(gen(torch.as_tensor(val))).numpy()
+        e = bin_amplitudes(y - val)
+        errs[favour] = e.mean(axis=0)
+        # the weighted optimum u = (w1 r1 + w2 r2) / (w1 + w2): bin errors in ratio w_other / w_favoured
+        assert errs[favour][favour] < errs[favour][3 - favour] / 5
+    assert np.argmin(errs[1][1:]) != np.argmin(errs[2][1:])
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_constraint_layer_components_reference_envelope(n):
+    h = 5
+    amp_max = np.array([0.0, 0.3, 0.2, 0.1, 0.3, 0.05])
+    layer = ConstraintLayer(h, n, list(range(h + 1)), amp_max, [-0.1, 0.2]).double()
+    rng = np.random.default_rng(n)
+    u = torch.as_tensor(rng.normal(size=(500, 2 * h + 1)))
+    ref = np.zeros((500, 2 * h + 1))
+    ref_bins = []
+    for i in range(500):
+        ks = rng.choice(np.arange(1, h + 1), size=rng.integers(1, n + 1), replace=False)
+        ref_bins.append(set(ks.tolist()))
+        for k in ks:
+            ref[i, 2 * k - 1], ref[i, 2 * k] = rng.normal(size=2)
+    with torch.no_grad():
+        out = layer(u, torch.as_tensor(ref)).numpy()
+    amps = bin_amplitudes(out)
+    active = amps > 0
+    assert active.sum(axis=1).max() <= n
+    for i in range(500):
+        assert ref_bins[i] <= set(np.flatnonzero(active[i]).tolist())  # the reference's bins are kept
+    assert np.all(amps[:, 1:] <= amp_max[1:] * (1 + 1e-12))
+    assert np.all(out[:, 0] >= -0.1) and np.all(out[:, 0] <= 0.2)
+    # clipping keeps the phase of each kept component
+    ui = u.numpy()
+    kept = active[:, 1:]
+    ph_in = np.arctan2(ui[:, 2::2], ui[:, 1::2])[kept]
+    ph_out = np.arctan2(out[:, 2::2], out[:, 1::2])[kept]
+    assert np.allclose(np.angle(np.exp(1j * (ph_in - ph_out))), 0, atol=1e-9)
+    # the extra slots go to the largest remaining components
+    i = 0
+    others = [k for k in np.argsort(-bin_amplitudes(ui[i])) if k not in ref_bins[i]]
+    want = ref_bins[i] | set(int(k) for k in others[: n - len(ref_bins[i])])
+    assert set(np.flatnonzero(active[i]).tolist()) == want
+
+
+def test_peak_input_limit():
+    layer = ConstraintLayer(3, 4, [0, 1, 2, 3], [0, 10, 10, 10], [-10, 10], peak_limit=0.5).double()
+    u = torch.as_tensor([[0.2, 1.0, 0.0, 0.0, 0.5, 0.3, 0.0]])
+    with torch.no_grad():
+        out = layer(u, torch.as_tensor([[0, 1.0, 0, 0, 0, 0, 0]]))
+    th = torch.linspace(0, 2 * math.pi, 4097, dtype=torch.float64)
+    x = out[0, 0] + sum(out[0, 2 * k - 1] * torch.cos(k * th) - out[0, 2 * k] * torch.sin(k * th) for k in (1, 2, 3))
+    assert float(x.abs().max()) == pytest.approx(0.5, rel=2e-3)
+
+
+def test_nan_loss_stops_training_with_clear_error():
+    model = torch.nn.Linear(2, 2)
+    cfg = Network(hidden=[], epochs=3, batch_size=4, patience=3)
+
+    def loss(rows):
+        return (model(torch.ones(len(rows), 2)) * float("nan")).sum()
+
+    with pytest.raises(UserError, match="loss became nan at epoch 1"):
+        train(model, loss, torch.arange(8), torch.arange(8, 10), cfg)
