@@ -37,8 +37,8 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-err = Console(stderr=True)
-out = Console()
+err = Console(stderr=True, soft_wrap=True)
+out = Console(soft_wrap=True)
 
 PlantOpt = Annotated[str | None, typer.Option("--plant", "-p", help="case study: friction or eha")]
 RecipeOpt = Annotated[Path | None, typer.Option("--recipe", help="recipe TOML file (instead of --plant)")]
@@ -61,9 +61,16 @@ class RichProgress(ProgressSink):
         if self.quiet:
             return
         self._p = Progress(
-            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-            TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-            TextColumn("{task.fields[info]}"), console=err, transient=False,
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[rate]}"),
+            TimeElapsedColumn(),
+            TextColumn("ETA"),
+            TimeRemainingColumn(),
+            TextColumn("{task.fields[info]}"),
+            console=err,
+            transient=False,
         )
         self._p.start()
         self._task = self._p.add_task(label, total=total, rate="", info="")
@@ -198,8 +205,14 @@ def fit_surrogate(
     def body():
         from .pipeline.surrogate import run_fit_surrogate
 
-        res = run_fit_surrogate(_store(store), from_key=from_, plant=plant, recipe=_maybe_recipe(plant, recipe, scale),
-                                progress=RichProgress(quiet), device=device or "cpu")
+        res = run_fit_surrogate(
+            _store(store),
+            from_key=from_,
+            plant=plant,
+            recipe=_maybe_recipe(plant, recipe, scale),
+            progress=RichProgress(quiet),
+            device=device or "cpu",
+        )
         m = res.summary
         mse = ", ".join(f"{k}={v:.3g}" for k, v in m.items() if "mse" in k and v is not None)
         _summary("fit-surrogate", res, f"{mse}; {m.get('signals_used')} signals")
@@ -222,8 +235,14 @@ def fit_generator(
     def body():
         from .pipeline.generator import run_fit_generator
 
-        res = run_fit_generator(_store(store), from_key=from_, plant=plant, recipe=_maybe_recipe(plant, recipe, scale),
-                                progress=RichProgress(quiet), device=device or "cpu")
+        res = run_fit_generator(
+            _store(store),
+            from_key=from_,
+            plant=plant,
+            recipe=_maybe_recipe(plant, recipe, scale),
+            progress=RichProgress(quiet),
+            device=device or "cpu",
+        )
         m = res.summary
         mse = ", ".join(f"{k}={v:.3g}" for k, v in m.items() if "mse" in k)
         _summary("fit-generator", res, f"{mse}; {m.get('references')} references")
@@ -232,16 +251,31 @@ def fit_generator(
 
 
 def _metrics_table(rows: list[dict]) -> Table:
-    t = Table("reference", "max |e|", "RMS e", "max |e| at input bins", "analytic c(v) max |e|", "components",
-              "class time MSE", "artifact")
+    t = Table(
+        "reference",
+        "max |e|",
+        "RMS e",
+        "max |e| at input bins",
+        "analytic c(v) max |e|",
+        "components",
+        "class time MSE",
+        "artifact",
+    )
     for m in rows:
         u = m["unit"]
         vr = m.get("validation_references") or {}
         cls = next((f"{v:.4g} {u}²" for k, v in vr.items() if k.startswith("time_mse")), "")
         an = f"{m['analytic_max_abs_error']:.4g} {u}" if "analytic_max_abs_error" in m else ""
-        t.add_row(m["reference"] + (" (!)" if m.get("outside_training_class") else ""),
-                  f"{m['max_abs_error']:.4g} {u}", f"{m['rms_error']:.4g} {u}", f"{m['max_error_at_input_bins']:.4g} {u}",
-                  an, str(m["input_components"]), cls, m.get("key", "")[:16])
+        t.add_row(
+            m["reference"] + (" (!)" if m.get("outside_training_class") else ""),
+            f"{m['max_abs_error']:.4g} {u}",
+            f"{m['rms_error']:.4g} {u}",
+            f"{m['max_error_at_input_bins']:.4g} {u}",
+            an,
+            str(m["input_components"]),
+            cls,
+            m.get("key", "")[:16],
+        )
     return t
 
 
@@ -260,8 +294,9 @@ def validate(
     def body():
         from .pipeline.validate import run_validate
 
-        res = run_validate(_store(store), ref_name=ref, ref_file=ref_file, from_key=from_, plant=plant,
-                           progress=RichProgress(quiet))
+        res = run_validate(
+            _store(store), ref_name=ref, ref_file=ref_file, from_key=from_, plant=plant, progress=RichProgress(quiet)
+        )
         m = dict(res.summary, key=res.artifact.key)
         if json_:
             out.print_json(json.dumps(m))
@@ -298,8 +333,15 @@ def run(
         if device is not None:
             ov["solver"] = {"device": device}
         rec, sc = _recipe(plant, recipe, scale, ov)
-        results = run_all(rec, _store(store), scale=sc, refs=ref, progress=RichProgress(quiet),
-                          device=device or "cpu", on_stage=lambda name, r: _summary(name, r))
+        results = run_all(
+            rec,
+            _store(store),
+            scale=sc,
+            refs=ref,
+            progress=RichProgress(quiet),
+            device=device or "cpu",
+            on_stage=lambda name, r: _summary(name, r),
+        )
         out.print(_metrics_table([dict(r.summary, key=r.artifact.key) for r in results]))
 
     _guard(body)
@@ -319,8 +361,7 @@ def ls_(
         for a in st.artifacts(stage):
             m = a.manifest.get("metrics", {})
             summ = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in list(m.items())[:4])
-            t.add_row(a.stage, a.short, a.plant, a.manifest.get("scale", ""), a.manifest.get("created", "")[:19],
-                      summ)
+            t.add_row(a.stage, a.short, a.plant, a.manifest.get("scale", ""), a.manifest.get("created", "")[:19], summ)
         out.print(t)
 
     _guard(body)
@@ -353,6 +394,28 @@ def verify(
                 out.print(f"ok {a.stage}/{a.short} ({len(a.manifest.get('files', {}))} files)", highlight=False)
         if bad:
             raise UserError(f"{bad} of {len(arts)} artifact(s) failed verification")
+
+    _guard(body)
+
+
+@app.command(epilog="Example: harmonicff gc --unreferenced --keep-days 30 --dry-run")
+def gc(
+    unreferenced: Annotated[
+        bool, typer.Option(help="also remove artifacts no other artifact refers to (older than --keep-days)")
+    ] = False,
+    keep_days: Annotated[float, typer.Option(help="artifacts newer than this are always kept [days]")] = 7.0,
+    dry_run: Annotated[bool, typer.Option(help="only print what would be removed")] = False,
+    store: StoreOpt = None,
+):
+    """Remove abandoned temporary folders (and, with a flag, unreferenced old artifacts)."""
+
+    def body():
+        freed = _store(store).gc(unreferenced=unreferenced, keep_days=keep_days, dry_run=dry_run)
+        verb = "would remove" if dry_run else "removed"
+        for p, n in freed:
+            out.print(f"{verb} {p} ({n / 1e6:.2f} MB)", highlight=False)
+        total = sum(n for _, n in freed)
+        err.print(f"gc: {verb} {len(freed)} item(s), {total / 1e6:.2f} MB", highlight=False)
 
     _guard(body)
 

@@ -38,8 +38,9 @@ def dask_chunk_runner(workers: int | None = None, scheduler: str | None = None):
             except OSError as exc:
                 raise UserError(f"cannot reach dask scheduler {scheduler}: {exc}") from None
         else:
-            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, host="127.0.0.1")
+            cluster = LocalCluster(
+                n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None, host="127.0.0.1"
+            )
             client = Client(cluster)
         try:
             futures = [client.submit(_run_task, task, i, pure=False) for i in pending]

@@ -87,5 +87,4 @@ def design(grid: FrequencyGrid, exc: Excitation) -> Design:
                 phase[rows, j] = plo + (phi - plo) * u01[:, d]
                 d += 1
         row += n
-    return Design(bins=bins, combination=combination, combinations=combos, active=active, amplitude=amp,
-                  phase=phase)
+    return Design(bins=bins, combination=combination, combinations=combos, active=active, amplitude=amp, phase=phase)

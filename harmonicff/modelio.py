@@ -43,8 +43,9 @@ def load_surrogate(path: Path) -> tuple[Surrogate, dict]:
 
 
 def build_generator(c: dict) -> Generator:
-    cl = ConstraintLayer(c["harmonics"], c["max_components"], c["allowed_bins"], c["amp_max"], c["dc_range"],
-                         c.get("peak_limit"))
+    cl = ConstraintLayer(
+        c["harmonics"], c["max_components"], c["allowed_bins"], c["amp_max"], c["dc_range"], c.get("peak_limit")
+    )
     return Generator(c["n_features"], c["hidden"], c["activation"], cl)
 
 

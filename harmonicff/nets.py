@@ -43,36 +43,151 @@ class Standardiser(nn.Module):
         return z * self.std.to(z) + self.mean.to(z)
 
 
+def rotate(features: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """Time shift by theta / w0: c_k -> c_k exp(j k theta); DC unchanged. theta: (B,) rad of the fundamental."""
+    h = (features.shape[-1] - 1) // 2
+    k = torch.arange(1, h + 1, dtype=features.dtype, device=features.device)
+    ang = theta[:, None] * k[None, :]
+    c, s = torch.cos(ang), torch.sin(ang)
+    re, im = features[..., 1::2], features[..., 2::2]
+    out = torch.empty_like(features)
+    out[..., 0] = features[..., 0]
+    out[..., 1::2] = re * c - im * s
+    out[..., 2::2] = re * s + im * c
+    return out
+
+
+class BestLinearApproximation(nn.Module):
+    """The best linear time-invariant approximation of a plant on data: y0 = a + b u0, Y_k = G_k U_k.
+
+    Fitted by least squares per harmonic (complex G_k), it is what classical system identification calls
+    the BLA; the networks learn only what it leaves over.
+    """
+
+    def __init__(self, harmonics: int):
+        super().__init__()
+        self.register_buffer("dc", torch.tensor([0.0, 1.0], dtype=torch.float64))  # a, b
+        self.register_buffer("gain", torch.zeros(harmonics, 2, dtype=torch.float64))  # Re G_k, Im G_k
+
+    def fit(self, u: torch.Tensor, y: torch.Tensor) -> BestLinearApproximation:
+        u, y = u.double(), y.double()
+        A = torch.stack([torch.ones_like(u[:, 0]), u[:, 0]], dim=1)
+        sol = torch.linalg.lstsq(A, y[:, :1]).solution[:, 0]
+        if float(u[:, 0].std()) < 1e-12:  # no DC excitation: offset only
+            sol = torch.tensor([float(y[:, 0].mean()), 0.0], dtype=torch.float64)
+        self.dc.copy_(sol)
+        uc = torch.complex(u[:, 1::2], u[:, 2::2])
+        yc = torch.complex(y[:, 1::2], y[:, 2::2])
+        den = (uc.abs() ** 2).sum(0)
+        g = (yc * uc.conj()).sum(0) / torch.where(den > 0, den, torch.ones_like(den))
+        self.gain.copy_(torch.stack([g.real, g.imag], dim=1))
+        return self
+
+    def forward(self, u):
+        a, b = self.dc.to(u)
+        gr, gi = self.gain[:, 0].to(u), self.gain[:, 1].to(u)
+        re, im = u[..., 1::2], u[..., 2::2]
+        out = torch.empty_like(u)
+        out[..., 0] = a + b * u[..., 0]
+        out[..., 1::2] = gr * re - gi * im
+        out[..., 2::2] = gr * im + gi * re
+        return out
+
+    def inverse(self, y):
+        """u with forward(u) = y (bins with zero gain get zero input)."""
+        a, b = self.dc.to(y)
+        gr, gi = self.gain[:, 0].to(y), self.gain[:, 1].to(y)
+        mag2 = gr**2 + gi**2
+        ir = torch.where(mag2 > 0, gr / mag2.clamp(min=1e-300), torch.zeros_like(gr))
+        ii = torch.where(mag2 > 0, -gi / mag2.clamp(min=1e-300), torch.zeros_like(gi))
+        re, im = y[..., 1::2], y[..., 2::2]
+        out = torch.empty_like(y)
+        out[..., 0] = torch.where(
+            b != 0, (y[..., 0] - a) / torch.where(b != 0, b, torch.ones_like(b)), torch.zeros_like(y[..., 0])
+        )
+        out[..., 1::2] = ir * re - ii * im
+        out[..., 2::2] = ir * im + ii * re
+        return out
+
+
+def rotation_invariant_scale(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and std per feature that commute with time shifts: AC mean 0, Re/Im of a bin share one std."""
+    h = (x.shape[1] - 1) // 2
+    mean = torch.zeros(x.shape[1], dtype=torch.float64)
+    mean[0] = x[:, 0].mean()
+    std = torch.empty(x.shape[1], dtype=torch.float64)
+    std[0] = x[:, 0].std()
+    ac = torch.sqrt(0.5 * (x[:, 1::2] ** 2 + x[:, 2::2] ** 2).mean(0))
+    std[1::2] = ac
+    std[2::2] = ac
+    floor = 1e-12 * float(std.max().clamp(min=1e-30))
+    std = torch.where(std > floor, std, torch.ones_like(std))
+    del h
+    return mean, std
+
+
 class Surrogate(nn.Module):
-    """F: input spectrum U (SI) -> output spectrum Y (SI)."""
+    """F: input spectrum U (SI) -> output spectrum Y (SI) = BLA(U) + MLP residual.
+
+    The residual is scaled by one common factor (so the training loss is the plain MSE of Y) and the
+    inputs by rotation-invariant scales (so time-shift augmentation sees a consistent standardisation).
+    """
 
     def __init__(self, n_features: int, hidden: list[int], activation: str):
         super().__init__()
+        self.bla = BestLinearApproximation((n_features - 1) // 2)
         self.x_std = Standardiser(n_features)
         self.y_std = Standardiser(n_features)
         self.net = mlp(n_features, n_features, hidden, activation)
+
+    def fit_scales(self, u: torch.Tensor, y: torch.Tensor, linear: bool = True) -> None:
+        if linear:
+            self.bla.fit(u, y)
+        else:
+            self.bla.dc.copy_(torch.tensor([0.0, 0.0]))
+        m, s = rotation_invariant_scale(u.double())
+        self.x_std.mean.copy_(m)
+        self.x_std.std.copy_(s)
+        r = y.double() - self.bla(u.double())
+        self.y_std.mean.zero_()
+        self.y_std.mean[0] = r[:, 0].mean()
+        self.y_std.std.fill_(float(torch.sqrt(((r - self.y_std.mean) ** 2).mean()).clamp(min=1e-30)))
+
+    def residual_target(self, u, y):
+        """What the MLP must output (standardised) for input u and output y."""
+        return self.y_std(y - self.bla(u))
 
     def forward_standardised(self, u):
         return self.net(self.x_std(u))
 
     def forward(self, u):
-        return self.y_std.inverse(self.forward_standardised(u))
+        return self.bla(u) + self.y_std.inverse(self.forward_standardised(u))
 
 
 class ConstraintLayer(nn.Module):
     """At most N active input components, always the reference's own; amplitudes inside the envelope.
 
     - selection: the reference's active bins are kept; the remaining N - n_ref slots go to the other bins
-      with the largest amplitude; all others are zeroed. The selection is a hard mask, gradients flow
+      with the largest amplitude; all others are zeroed (a reference with more than N components keeps
+      exactly its own, and validate warns). The selection is a hard mask, gradients flow
       through the kept values.
-    - envelope: each kept AC component's amplitude is clipped to [0, amp_max[k]] keeping its phase, the DC
-      value to [dc_min, dc_max] (the surrogate's training envelope).
+    - envelope (applied first, so a component clipped to nothing never takes a slot): each AC
+      component's amplitude is clipped to [0, amp_max[k]] keeping its phase, the DC value to
+      [dc_min, dc_max] (the surrogate's training envelope).
     - actuator limit (optional): if the peak |u(t)| over a period exceeds it, the whole signal is scaled
       down to it.
     """
 
-    def __init__(self, harmonics: int, max_components: int, allowed_bins: list[int], amp_max, dc_range,
-                 peak_limit: float | None = None, ref_threshold: float = 1e-9):
+    def __init__(
+        self,
+        harmonics: int,
+        max_components: int,
+        allowed_bins: list[int],
+        amp_max,
+        dc_range,
+        peak_limit: float | None = None,
+        ref_threshold: float = 1e-9,
+    ):
         super().__init__()
         self.h = harmonics
         self.n = max_components
@@ -107,15 +222,19 @@ class ConstraintLayer(nn.Module):
         keep = keep & (score > -1.0)
         return keep | ref_on
 
-    def forward(self, u, ref):
-        keep = self.selection(u, ref)
-        fmask = torch.cat([keep[..., :1], keep[..., 1:].repeat_interleave(2, dim=-1)], dim=-1).to(u)
-        u = u * fmask
-        dc = torch.clamp(u[..., :1], self.dc_range[0].to(u), self.dc_range[1].to(u)) * fmask[..., :1]
+    def clip(self, u):
+        """Amplitudes into the envelope, phases kept."""
+        dc = torch.clamp(u[..., :1], self.dc_range[0].to(u), self.dc_range[1].to(u))
         amp = self.bin_amplitudes(u)[..., 1:]
         scale = torch.clamp(self.amp_max[1:].to(u) / amp, max=1.0)
-        ac = u[..., 1:] * scale.repeat_interleave(2, dim=-1)
-        out = torch.cat([dc, ac], dim=-1)
+        return torch.cat([dc, u[..., 1:] * scale.repeat_interleave(2, dim=-1)], dim=-1)
+
+    def forward(self, u, ref, select: bool = True):
+        out = self.clip(u)
+        if select:
+            keep = self.selection(out, ref)
+            fmask = torch.cat([keep[..., :1], keep[..., 1:].repeat_interleave(2, dim=-1)], dim=-1).to(out)
+            out = out * fmask
         if self.peak_limit is not None:
             peak = (out @ self.synth.to(out).T).abs().amax(-1, keepdim=True)
             out = out * torch.clamp(self.peak_limit / peak.clamp(min=1e-30), max=1.0)
@@ -123,18 +242,27 @@ class ConstraintLayer(nn.Module):
 
 
 class Generator(nn.Module):
-    """G: reference spectrum Yr (SI) -> input spectrum U (SI), ending in the constraint layer."""
+    """G: reference spectrum Yr (SI) -> input spectrum U (SI) = BLA^-1(Yr) + MLP correction, then constraints.
+
+    The inverse of the surrogate's linear part is the classical linear feedforward; the MLP (whose last
+    layer starts at zero) learns the nonlinear correction through the frozen surrogate.
+    """
 
     def __init__(self, n_features: int, hidden: list[int], activation: str, constraint: ConstraintLayer):
         super().__init__()
+        self.bla = BestLinearApproximation((n_features - 1) // 2)
         self.r_std = Standardiser(n_features)
         self.u_std = Standardiser(n_features)
         self.net = mlp(n_features, n_features, hidden, activation)
         self.constraint = constraint
+        with torch.no_grad():
+            self.net[-1].weight.zero_()
+            self.net[-1].bias.zero_()
 
     def raw(self, ref):
-        return self.u_std.inverse(self.net(self.r_std(ref)))
+        return self.bla.inverse(ref) + self.u_std.inverse(self.net(self.r_std(ref)))
 
-    def forward(self, ref, constrained: bool = True):
+    def forward(self, ref, constrained: bool = True, select: bool = True):
+        """u for references ref; `constrained=False` skips the layer, `select=False` only clips."""
         u = self.raw(ref)
-        return self.constraint(u, ref) if constrained else u
+        return self.constraint(u, ref, select=select) if constrained else u

@@ -67,8 +67,7 @@ def recipe_source(plant_or_path: str) -> Path:
     cand = stages_dir() / f"{plant_or_path}.toml"
     if not cand.is_file():
         raise UserError(
-            f"unknown plant {plant_or_path!r}: valid plants are {', '.join(builtin_recipes())}, "
-            f"or give --recipe FILE"
+            f"unknown plant {plant_or_path!r}: valid plants are {', '.join(builtin_recipes())}, or give --recipe FILE"
         )
     return cand
 
@@ -79,18 +78,14 @@ def resolve_raw(raw: dict, scale: str | None, overrides: dict | None, source: st
     scale = scale or default
     if scale != PAPER_SCALE:
         if scale not in scales:
-            raise UserError(
-                f"{source}: unknown scale {scale!r}; valid scales: {', '.join([PAPER_SCALE, *scales])}"
-            )
+            raise UserError(f"{source}: unknown scale {scale!r}; valid scales: {', '.join([PAPER_SCALE, *scales])}")
         raw = deep_merge(raw, scales[scale])
     if overrides:
         raw = deep_merge(raw, overrides)
     return raw, scale
 
 
-def load_recipe(
-    plant_or_path: str, scale: str | None = None, overrides: dict | None = None
-) -> tuple[Recipe, str]:
+def load_recipe(plant_or_path: str, scale: str | None = None, overrides: dict | None = None) -> tuple[Recipe, str]:
     """Validated recipe and the scale applied. Refuses bad input with a UserError naming the field."""
     path = recipe_source(plant_or_path)
     raw, scale = resolve_raw(read_toml(path), scale, overrides, str(path))

@@ -54,20 +54,38 @@ def _square(grid, name, amp_mm, f_hz, phase):
     def wave(t):
         return amp_mm * MM * np.sign(np.sin(2 * np.pi * f_hz * t + phase))
 
-    return Reference(name, analyse(wave(t)[None, :], grid.harmonics, 1)[0], wave,
-                     f"{amp_mm:g} sgn(sin(2 pi {f_hz:g} t + {phase / math.pi:g} pi)) mm")
+    return Reference(
+        name,
+        analyse(wave(t)[None, :], grid.harmonics, 1)[0],
+        wave,
+        f"{amp_mm:g} sgn(sin(2 pi {f_hz:g} t + {phase / math.pi:g} pi)) mm",
+    )
 
 
 NAMED = {
     "friction": {
-        "sin7deg": lambda g: _sines(g, "sin7deg", [(7.0, 1.0, 0.25 * math.pi)], DEG, "deg", "7 sin(2 pi t + 0.25 pi) deg"),
+        "sin7deg": lambda g: _sines(
+            g, "sin7deg", [(7.0, 1.0, 0.25 * math.pi)], DEG, "deg", "7 sin(2 pi t + 0.25 pi) deg"
+        ),
         "sin10deg": lambda g: _sines(g, "sin10deg", [(10.0, 1.0, 0.0)], DEG, "deg", "10 sin(2 pi t) deg"),
     },
     "eha": {
-        "twoharm": lambda g: _sines(g, "twoharm", [(50.0, 5.0, 0.5 * math.pi), (20.0, 10.0, math.pi)], MM, "mm",
-                                    "50 sin(10 pi t + 0.5 pi) + 20 sin(20 pi t + pi) mm"),
-        "threeharm": lambda g: _sines(g, "threeharm", [(40.0, 5.0, 0.0), (20.0, 10.0, 0.0), (10.0, 20.0, 0.0)], MM,
-                                      "mm", "40 sin(10 pi t) + 20 sin(20 pi t) + 10 sin(40 pi t) mm"),
+        "twoharm": lambda g: _sines(
+            g,
+            "twoharm",
+            [(50.0, 5.0, 0.5 * math.pi), (20.0, 10.0, math.pi)],
+            MM,
+            "mm",
+            "50 sin(10 pi t + 0.5 pi) + 20 sin(20 pi t + pi) mm",
+        ),
+        "threeharm": lambda g: _sines(
+            g,
+            "threeharm",
+            [(40.0, 5.0, 0.0), (20.0, 10.0, 0.0), (10.0, 20.0, 0.0)],
+            MM,
+            "mm",
+            "40 sin(10 pi t) + 20 sin(20 pi t) + 10 sin(40 pi t) mm",
+        ),
         "square45mm": lambda g: _square(g, "square45mm", 45.0, 5.0, 1.2 * math.pi),
     },
 }
@@ -76,8 +94,9 @@ NAMED = {
 def named_reference(plant_kind: str, name: str, grid: FrequencyGrid) -> Reference:
     refs = NAMED.get(plant_kind, {})
     if name not in refs:
-        raise UserError(f"unknown reference {name!r} for plant {plant_kind!r}; valid: {', '.join(refs)} "
-                        f"(or --ref-file FILE)")
+        raise UserError(
+            f"unknown reference {name!r} for plant {plant_kind!r}; valid: {', '.join(refs)} (or --ref-file FILE)"
+        )
     return refs[name](grid)
 
 
@@ -100,11 +119,13 @@ def reference_from_file(path: Path, grid: FrequencyGrid) -> Reference:
                 a, f, ph = float(c["amplitude"]), float(c["frequency_hz"]), float(c.get("phase_rad", 0.0))
                 unit = c.get("unit", "rad")
             except (KeyError, TypeError, ValueError) as exc:
-                raise UserError(f"{path}: component {i} needs amplitude, unit, frequency_hz, phase_rad ({exc})") \
-                    from None
+                raise UserError(
+                    f"{path}: component {i} needs amplitude, unit, frequency_hz, phase_rad ({exc})"
+                ) from None
             if not all(map(math.isfinite, (a, f, ph))):
-                raise UserError(f"{path}: component {i} has a non-finite value (amplitude {a}, frequency {f}, "
-                                f"phase {ph})")
+                raise UserError(
+                    f"{path}: component {i} has a non-finite value (amplitude {a}, frequency {f}, phase {ph})"
+                )
             if unit not in UNITS:
                 raise UserError(f"{path}: component {i} unit {unit!r} unknown; use one of {', '.join(UNITS)}")
             try:
@@ -122,8 +143,10 @@ def reference_from_file(path: Path, grid: FrequencyGrid) -> Reference:
         if unit not in UNITS:
             raise UserError(f"{path}: samples unit {unit!r} unknown; use one of {', '.join(UNITS)}")
         if vals.size < 2 * grid.harmonics + 2:
-            raise UserError(f"{path}: one period needs at least {2 * grid.harmonics + 2} samples to resolve "
-                            f"{grid.harmonics} harmonics; got {vals.size}")
+            raise UserError(
+                f"{path}: one period needs at least {2 * grid.harmonics + 2} samples to resolve "
+                f"{grid.harmonics} harmonics; got {vals.size}"
+            )
         if not np.isfinite(vals).all():
             raise UserError(f"{path}: samples contain NaN or inf at index {int(np.flatnonzero(~np.isfinite(vals))[0])}")
         vals = vals * UNITS[unit]
@@ -138,8 +161,9 @@ def reference_from_file(path: Path, grid: FrequencyGrid) -> Reference:
     raise UserError(f"{path}: give [[component]] entries or a [samples] table")
 
 
-def reference_class_features(grid: FrequencyGrid, rc: ReferenceClass, n: int | None = None,
-                             seed: int | None = None) -> np.ndarray:
+def reference_class_features(
+    grid: FrequencyGrid, rc: ReferenceClass, n: int | None = None, seed: int | None = None
+) -> np.ndarray:
     """Latin Hypercube draw of the reference class: (n, 2H+1) SI features.
 
     References are spread evenly over every subset of at most `max_extra` extra harmonics; within a

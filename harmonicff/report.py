@@ -35,8 +35,9 @@ def write_figures(folder, recipe, ref, played, names, rows, results, surrogate, 
     # 1. frequency-domain input: analytic vs data-driven
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for i, n in enumerate(names):
-        ax.bar(freqs + (i - (len(names) - 1) / 2) * width, bin_amplitudes(rows[n]), width, label=LABELS[n],
-               color=COLORS[n])
+        ax.bar(
+            freqs + (i - (len(names) - 1) / 2) * width, bin_amplitudes(rows[n]), width, label=LABELS[n], color=COLORS[n]
+        )
     ax.set(xlabel="frequency [Hz]", ylabel=f"|U| [{in_unit}]", title=f"Feedforward input spectrum: {ref.name}")
     ax.set_xticks(freqs)
     ax.legend()
@@ -65,13 +66,24 @@ def write_figures(folder, recipe, ref, played, names, rows, results, surrogate, 
     wb = 0.8 * grid.f0_hz / (1 + 2 * len(names))
     a1.bar(freqs - len(names) * wb, bin_amplitudes(ref.features) * scale, wb, color="k", label="reference")
     for i, n in enumerate(names):
-        a1.bar(freqs + (2 * i - len(names) + 1) * wb, bin_amplitudes(np.asarray(results[n]["y_features"])) * scale,
-               wb, color=COLORS[n], label=f"plant, {LABELS[n]}")
-        a1.bar(freqs + (2 * i - len(names) + 2) * wb,
-               bin_amplitudes(np.asarray(results[n]["surrogate_y_features"])) * scale, wb, color=COLORS[n],
-               alpha=0.4, label=f"surrogate, {LABELS[n]}")
-        a2.bar(freqs + (i - (len(names) - 1) / 2) * width, bin_amplitudes(rows[n]), width, color=COLORS[n],
-               label=LABELS[n])
+        a1.bar(
+            freqs + (2 * i - len(names) + 1) * wb,
+            bin_amplitudes(np.asarray(results[n]["y_features"])) * scale,
+            wb,
+            color=COLORS[n],
+            label=f"plant, {LABELS[n]}",
+        )
+        a1.bar(
+            freqs + (2 * i - len(names) + 2) * wb,
+            bin_amplitudes(np.asarray(results[n]["surrogate_y_features"])) * scale,
+            wb,
+            color=COLORS[n],
+            alpha=0.4,
+            label=f"surrogate, {LABELS[n]}",
+        )
+        a2.bar(
+            freqs + (i - (len(names) - 1) / 2) * width, bin_amplitudes(rows[n]), width, color=COLORS[n], label=LABELS[n]
+        )
     a1.set(ylabel=f"|Y| [{unit}]", title=f"Frequency-domain tracking: {ref.name}")
     a1.legend(fontsize=8)
     a2.set(xlabel="frequency [Hz]", ylabel=f"|U| [{in_unit}]")
@@ -86,12 +98,22 @@ def write_figures(folder, recipe, ref, played, names, rows, results, surrogate, 
     yr_all = ref.on_grid(grid, played.t) * scale
     hx = min(3 * h, spp // 2 - 1)
     for i, n in enumerate(names):
-        a1.plot(played.t, played.y[i] * scale - yr_all, color=COLORS[n], lw=0.8,
-                label=f"{LABELS[n]}: max|e| = {results[n]['max_abs_error']:.3g} {unit} (steady)")
-        e_ss = (played.y[i, -m:] * scale - yr)
+        a1.plot(
+            played.t,
+            played.y[i] * scale - yr_all,
+            color=COLORS[n],
+            lw=0.8,
+            label=f"{LABELS[n]}: max|e| = {results[n]['max_abs_error']:.3g} {unit} (steady)",
+        )
+        e_ss = played.y[i, -m:] * scale - yr
         fe = bin_amplitudes(analyse(e_ss[None, :], hx, v.measure_periods)[0])
-        a2.bar(np.arange(hx + 1) * grid.f0_hz + (i - (len(names) - 1) / 2) * width, fe, width, color=COLORS[n],
-               label=LABELS[n])
+        a2.bar(
+            np.arange(hx + 1) * grid.f0_hz + (i - (len(names) - 1) / 2) * width,
+            fe,
+            width,
+            color=COLORS[n],
+            label=LABELS[n],
+        )
     a1.axvspan(played.t[-m], played.t[-1], color="0.9", label="measured window")
     a1.set(xlabel="t [s]", ylabel=f"e [{unit}]", title=f"Tracking error: {ref.name}")
     a1.legend(fontsize=8)
@@ -106,8 +128,9 @@ def write_figures(folder, recipe, ref, played, names, rows, results, surrogate, 
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 5))
     for i, n in enumerate(names):
         a1.plot(t_ss, played.u[i, -m:], color=COLORS[n], label=LABELS[n])
-        a2.bar(freqs + (i - (len(names) - 1) / 2) * width, bin_amplitudes(rows[n]), width, color=COLORS[n],
-               label=LABELS[n])
+        a2.bar(
+            freqs + (i - (len(names) - 1) / 2) * width, bin_amplitudes(rows[n]), width, color=COLORS[n], label=LABELS[n]
+        )
     a1.set(xlabel="t [s]", ylabel=f"u [{in_unit}]", title=f"Control input: {ref.name}")
     a2.set(xlabel="frequency [Hz]", ylabel=f"|U| [{in_unit}]")
     a2.set_xticks(freqs)
@@ -120,20 +143,37 @@ def write_figures(folder, recipe, ref, played, names, rows, results, surrogate, 
 def write_markdown(path, report: dict) -> None:
     m = report["metrics"]
     u = report["unit"]
-    lines = [f"# Validation: {report['reference']['name']}", "", report["reference"]["description"], "",
-             "| input | max abs e | RMS e | max abs e vs full reference | components |", "|---|---|---|---|---|"]
+    lines = [
+        f"# Validation: {report['reference']['name']}",
+        "",
+        report["reference"]["description"],
+        "",
+        "| input | max abs e | RMS e | max abs e vs full reference | components |",
+        "|---|---|---|---|---|",
+    ]
     for n, r in report["results"].items():
-        lines.append(f"| {n} | {r['max_abs_error']:.4g} {u} | {r['rms_error']:.4g} {u} | "
-                     f"{r['max_abs_error_full_reference']:.4g} {u} | {r['input_components']} |")
+        lines.append(
+            f"| {n} | {r['max_abs_error']:.4g} {u} | {r['rms_error']:.4g} {u} | "
+            f"{r['max_abs_error_full_reference']:.4g} {u} | {r['input_components']} |"
+        )
     lines += ["", "Error per grid bin |E_k| (" + u + "):", ""]
     for n, r in report["results"].items():
         lines.append(f"- {n}: " + ", ".join(f"{x:.3g}" for x in r["error_per_bin"]))
     if m.get("validation_references"):
         vr = m["validation_references"]
-        lines += ["", f"Validation references ({vr['references']}): " +
-                  ", ".join(f"{k} = {v:.4g}" for k, v in vr.items() if k != "references")]
+        lines += [
+            "",
+            f"Validation references ({vr['references']}): "
+            + ", ".join(f"{k} = {v:.4g}" for k, v in vr.items() if k != "references"),
+        ]
     if m.get("warnings"):
         lines += ["", "**Outside the training class:**"] + [f"- {w}" for w in m["warnings"]]
-    lines += ["", "![input spectrum](figures/input_spectrum.png)", "![time](figures/tracking_time.png)",
-              "![freq](figures/tracking_freq.png)", "![error](figures/error.png)", "![input](figures/input.png)"]
+    lines += [
+        "",
+        "![input spectrum](figures/input_spectrum.png)",
+        "![time](figures/tracking_time.png)",
+        "![freq](figures/tracking_freq.png)",
+        "![error](figures/error.png)",
+        "![input](figures/input.png)",
+    ]
     path.write_text("\n".join(lines) + "\n")

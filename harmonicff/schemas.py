@@ -111,9 +111,7 @@ class EHAPlant(Schema):
     @model_validator(mode="after")
     def _pressures(self) -> EHAPlant:
         if self.P_s <= self.P_r:
-            raise ValueError(
-                f"P_s ({self.P_s:g} Pa) must exceed P_r ({self.P_r:g} Pa): raise P_s or lower P_r"
-            )
+            raise ValueError(f"P_s ({self.P_s:g} Pa) must exceed P_r ({self.P_r:g} Pa): raise P_s or lower P_r")
         return self
 
     @property
@@ -155,9 +153,7 @@ class Excitation(Schema):
     @model_validator(mode="after")
     def _counts(self) -> Excitation:
         if self.min_components > self.max_components:
-            raise ValueError(
-                f"min_components ({self.min_components}) exceeds max_components ({self.max_components})"
-            )
+            raise ValueError(f"min_components ({self.min_components}) exceeds max_components ({self.max_components})")
         return self
 
 
@@ -206,6 +202,12 @@ class Network(Schema):
     weight_decay: float = Field(0.0, ge=0, description="Adam(W) weight decay [-]")
     patience: int = Field(30, ge=1, description="epochs without validation improvement before stopping [-]")
     val_fraction: float = Field(0.1, gt=0, lt=0.5, description="held-out validation share [-]")
+    linear_part: bool = Field(
+        True, description="surrogate only: fit the best linear approximation first, the MLP learns the rest"
+    )
+    augment_time_shift: bool = Field(
+        True, description="surrogate only: random time shifts of each batch (exact for time-invariant plants)"
+    )
     test_fraction: float = Field(0.1, ge=0, lt=0.5, description="held-out test share [-]")
     seed: int = Field(0, ge=0)
 
@@ -255,6 +257,13 @@ class Generator(Schema):
         default_factory=dict, description="J_FF weight per harmonic index (default 1) [-]"
     )
     peak_input_limit: float | None = Field(None, gt=0, description="actuator limit on peak |u| [input unit]")
+    free_epochs_fraction: float = Field(
+        0.5,
+        ge=0,
+        lt=1,
+        description="share of epochs trained with envelope clipping only, before the component "
+        "selection is switched on (so G first finds every bin it needs, then learns to do with N) [-]",
+    )
 
 
 class Validation(Schema):

@@ -225,3 +225,77 @@ class Store:
 
     def discard(self, tmp: Path) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
+
+    @contextlib.contextmanager
+    def guard_disk(self, tmp: Path, keep: bool) -> Iterator[None]:
+        """Turn a full disk (ENOSPC, EDQUOT) while building into a UserError; keep or drop the partial build."""
+        try:
+            yield
+        except OSError as exc:
+            if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+                raise
+            if keep:
+                hint = f"finished chunks are kept in {tmp}: free space and rerun the same command to resume"
+            else:
+                self.discard(tmp)
+                hint = "the partial artifact was removed: free space and rerun"
+            raise UserError(f"the disk holding store {self.root} is full; nothing was committed; {hint}") from None
+
+    # ------------------------------------------------------------------------------------ housekeeping
+    def _lock_free(self, stage: str, key16: str) -> bool:
+        path = self.root / stage / f".lock-{key16}"
+        if not path.exists():
+            return True
+        with open(path, "a+") as fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return False
+            fcntl.flock(fh, fcntl.LOCK_UN)
+            return True
+
+    def gc(self, unreferenced: bool = False, keep_days: float = 7.0, dry_run: bool = False) -> list[tuple[Path, int]]:
+        """Remove abandoned temporary folders (no process holds their lock) and, with `unreferenced`,
+        artifacts older than `keep_days` that no remaining artifact names as a parent (repeated until
+        nothing more goes). Returns what was (or would be) removed with its size in bytes."""
+        freed: list[tuple[Path, int]] = []
+
+        def size(p: Path) -> int:
+            return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+
+        for st in STAGES:
+            d = self.root / st
+            if not d.is_dir():
+                continue
+            for sub in d.iterdir():
+                if sub.name.startswith(".tmp-") and self._lock_free(st, sub.name[5:]):
+                    freed.append((sub, size(sub)))
+                elif (
+                    sub.name.startswith(".lock-")
+                    and not (d / sub.name[6:]).exists()
+                    and self._lock_free(st, sub.name[6:])
+                ):
+                    freed.append((sub, 0))
+        if unreferenced:
+            cutoff = _dt.datetime.now(_dt.UTC) - _dt.timedelta(days=keep_days)
+            alive = self.artifacts()
+            while True:
+                referenced = {k for a in alive for k in a.manifest.get("parents", {}).values()}
+                gone = [
+                    a
+                    for a in alive
+                    if a.key not in referenced
+                    and _dt.datetime.fromisoformat(a.manifest.get("created", "1970-01-01T00:00:00+00:00")) < cutoff
+                ]
+                if not gone:
+                    break
+                for a in gone:
+                    freed.append((a.path, size(a.path)))
+                alive = [a for a in alive if a not in gone]
+        if not dry_run:
+            for p, _ in freed:
+                if p.is_dir():
+                    shutil.rmtree(p, ignore_errors=True)
+                else:
+                    p.unlink(missing_ok=True)
+        return freed

@@ -27,8 +27,9 @@ class TrainResult:
 def _scheduler(opt, cfg: Network, steps_per_epoch: int):
     total = cfg.epochs * steps_per_epoch
     if cfg.lr_schedule == "onecycle":
-        return torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=total, pct_start=0.15,
-                                                   div_factor=10.0, final_div_factor=100.0)
+        return torch.optim.lr_scheduler.OneCycleLR(
+            opt, max_lr=cfg.lr, total_steps=total, pct_start=0.15, div_factor=10.0, final_div_factor=100.0
+        )
     if cfg.lr_schedule == "cosine":
         return torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total, eta_min=cfg.lr * 1e-3)
     if cfg.lr_schedule == "step":  # the paper's EHA surrogate: lr for the first half, lr/2 after
@@ -53,8 +54,11 @@ def train(
     """
     torch.manual_seed(cfg.seed)
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay) if cfg.weight_decay else \
-        torch.optim.Adam(params, lr=cfg.lr)
+    opt = (
+        torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        if cfg.weight_decay
+        else torch.optim.Adam(params, lr=cfg.lr)
+    )
     n = train_x.numel()
     bs = min(cfg.batch_size, n)
     steps = max(1, n // bs)
@@ -69,7 +73,7 @@ def train(
         perm = train_x[torch.randperm(n, generator=gen)]
         tot = 0.0
         for s in range(steps):
-            rows = perm[s * bs:(s + 1) * bs]
+            rows = perm[s * bs : (s + 1) * bs]
             loss = loss_fn(rows)
             if not torch.isfinite(loss):
                 raise UserError(
@@ -87,8 +91,13 @@ def train(
             val = float(loss_fn(val_x))
         if not math.isfinite(val):
             raise UserError(f"validation loss became {val} at epoch {epoch}: no model was written; lower lr")
-        rec = {"epoch": epoch, "train": tot / steps, "val": val, "lr": opt.param_groups[0]["lr"],
-               "seconds": time.perf_counter() - t0}
+        rec = {
+            "epoch": epoch,
+            "train": tot / steps,
+            "val": val,
+            "lr": opt.param_groups[0]["lr"],
+            "seconds": time.perf_counter() - t0,
+        }
         hist.append(rec)
         if on_epoch is not None:
             on_epoch(rec)

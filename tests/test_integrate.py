@@ -14,8 +14,14 @@ from harmonicff.spectral import sine_features, synthesis_matrix
 
 CASES = {
     # plant, f0, H, dt for the agreement test, inputs (k, A, phi) per trajectory, settle tol
-    "friction": (FrictionPlant(), 1.0, 5, 2.5e-4,
-                 [[(1, 0.3, 0.4), (3, 0.1, 1.0), (0, 0.05, 0)], [(2, 0.25, 2.0), (5, 0.2, 0.3)]], 1e-7),
+    "friction": (
+        FrictionPlant(),
+        1.0,
+        5,
+        2.5e-4,
+        [[(1, 0.3, 0.4), (3, 0.1, 1.0), (0, 0.05, 0)], [(2, 0.25, 2.0), (5, 0.2, 0.3)]],
+        1e-7,
+    ),
     # non-saturating EHA inputs (pressures stay inside [P_r, P_s]) so the sqrt stays smooth
     "eha": (EHAPlant(), 5.0, 6, 5e-5, [[(1, 0.08, 0.3), (3, 0.03, 1.2)], [(2, 0.06, 0.0), (1, 0.05, 2.0)]], 1e-5),
 }
@@ -24,9 +30,13 @@ CASES = {
 def numpy_rhs(p, u_of_t):
     """Independent numpy transcription of the paper's equations (DC1-DC2 / EH1-spool2)."""
     if p.kind == "friction":
+
         def fric(v):
-            return p.alpha1 * np.tanh(p.beta1 * v) + p.alpha2 * (np.tanh(p.beta2 * v) - np.tanh(p.beta3 * v)) \
+            return (
+                p.alpha1 * np.tanh(p.beta1 * v)
+                + p.alpha2 * (np.tanh(p.beta2 * v) - np.tanh(p.beta3 * v))
                 + p.alpha3 * v
+            )
 
         return lambda t, x: [x[1], p.a1 * u_of_t(t) - p.a1 * fric(x[1]) - p.a2 * x[0]]
     co = p.C_d * p.W / math.sqrt(p.rho)
@@ -38,10 +48,14 @@ def numpy_rhs(p, u_of_t):
         else:
             q1, q2 = co * xs * math.sqrt(max(2 * (p1 - p.P_r), 0)), co * xs * math.sqrt(max(2 * (p.P_s - p2), 0))
         v1, v2 = p.V0 + p.A_p * x, p.V0 - p.A_p * x
-        return [v, (-p.b_p * v - p.k_p * x + p.A_p * (p1 - p2)) / p.m_p,
-                p.beta / v1 * (q1 - p.A_p * v - p.C_i * (p1 - p2) - p.C_e * p1),
-                p.beta / v2 * (-q2 + p.A_p * v + p.C_i * (p1 - p2) - p.C_e * p2),
-                vs, -2 * p.zeta * p.omega_n * vs - p.omega_n**2 * xs + p.k_b * p.omega_n**2 * u_of_t(t)]
+        return [
+            v,
+            (-p.b_p * v - p.k_p * x + p.A_p * (p1 - p2)) / p.m_p,
+            p.beta / v1 * (q1 - p.A_p * v - p.C_i * (p1 - p2) - p.C_e * p1),
+            p.beta / v2 * (-q2 + p.A_p * v + p.C_i * (p1 - p2) - p.C_e * p2),
+            vs,
+            -2 * p.zeta * p.omega_n * vs - p.omega_n**2 * xs + p.k_b * p.omega_n**2 * u_of_t(t),
+        ]
 
     return eha
 
@@ -53,8 +67,17 @@ def test_steady_state_matches_solve_ivp(kind):
     feats = np.stack([sine_features(h, c) for c in comps])
     n = round(1 / f0 / dt)
     inp = MultisineInput(feats, h, n, torch.float64, "cpu")
-    res = settle_chunk(plant, inp, dt_s=dt, steps_per_period=n, settle_tol=tol, min_settle_periods=2,
-                       max_settle_periods=60, record_periods=1, record_samples_per_period=100)
+    res = settle_chunk(
+        plant,
+        inp,
+        dt_s=dt,
+        steps_per_period=n,
+        settle_tol=tol,
+        min_settle_periods=2,
+        max_settle_periods=60,
+        record_periods=1,
+        record_samples_per_period=100,
+    )
     assert res.converged.all()
     w0 = 2 * math.pi * f0
     for i in range(len(comps)):
@@ -63,8 +86,9 @@ def test_steady_state_matches_solve_ivp(kind):
 
         rhs = numpy_rhs(params, lambda t, i=i: synthesis_matrix(h, np.array([w0 * t]))[0] @ feats[i])
         x0 = plant.rest_state(1, torch.float64, "cpu")[0].numpy()
-        sol = solve_ivp(rhs, (0, t_end), x0, method="LSODA", rtol=1e-10, atol=1e-12 * np.maximum(1, np.abs(x0)),
-                        t_eval=t_rec)
+        sol = solve_ivp(
+            rhs, (0, t_end), x0, method="LSODA", rtol=1e-10, atol=1e-12 * np.maximum(1, np.abs(x0)), t_eval=t_rec
+        )
         assert sol.success
         y_ref = sol.y[0]
         rel = np.max(np.abs(res.y[i] - y_ref)) / np.max(np.abs(y_ref))
@@ -78,17 +102,26 @@ def test_full_analytic_feedforward_tracks_10deg_sine():
     dt, n = 1e-3, 1000
     t_half = np.arange(2 * n) * dt / 2
     table = plant.analytic_feedforward(t_half, amp, w)[None, :]
-    res = settle_chunk(plant, SampledInput(table, torch.float64, "cpu"), dt_s=dt, steps_per_period=n,
-                       settle_tol=1e-8, min_settle_periods=2, max_settle_periods=40, record_periods=1,
-                       record_samples_per_period=1000)
+    res = settle_chunk(
+        plant,
+        SampledInput(table, torch.float64, "cpu"),
+        dt_s=dt,
+        steps_per_period=n,
+        settle_tol=1e-8,
+        min_settle_periods=2,
+        max_settle_periods=40,
+        record_periods=1,
+        record_samples_per_period=1000,
+    )
     assert res.converged.all()
     t = np.arange(1000) * dt
     err_deg = np.degrees(np.max(np.abs(res.y[0] - amp * np.sin(w * t))))
     assert err_deg <= 1e-3, err_deg
     # and it is not trivially small because the input is wrong: drop the friction term and it fails
     lin = ((plant.p.a2 - w**2) / plant.p.a1 * amp * np.sin(w * t_half))[None, :]
-    y_lin, _, _ = simulate_periods(plant, SampledInput(lin, torch.float64, "cpu"), dt_s=dt, steps_per_period=n,
-                                   periods=10, samples_per_period=1000)
+    y_lin, _, _ = simulate_periods(
+        plant, SampledInput(lin, torch.float64, "cpu"), dt_s=dt, steps_per_period=n, periods=10, samples_per_period=1000
+    )
     assert np.degrees(np.max(np.abs(y_lin[0, -1000:] - amp * np.sin(w * t)))) > 0.5
 
 

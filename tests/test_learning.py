@@ -20,6 +20,7 @@ GRID = FrequencyGrid(f0_hz=1.0, harmonics=2)
 def linear_surrogate(A: np.ndarray, b: np.ndarray) -> Surrogate:
     s = Surrogate(A.shape[0], [], "relu").double()
     with torch.no_grad():
+        s.bla.dc.zero_()  # no linear part: the map is exactly A u + b
         s.net[0].weight.copy_(torch.as_tensor(A))
         s.net[0].bias.copy_(torch.as_tensor(b))
     return s
@@ -27,11 +28,26 @@ def linear_surrogate(A: np.ndarray, b: np.ndarray) -> Surrogate:
 
 def gen_cfg(weights=None, n_refs=2000, epochs=300, lr=1e-2):
     return Generator(
-        network=Network(hidden=[], activation="relu", epochs=epochs, batch_size=128, lr=lr, lr_schedule="onecycle",
-                        patience=epochs, val_fraction=0.1),
-        references=ReferenceClass(fundamental=1, amplitude=(0.5, 1.5), extra_harmonics=[0, 2], max_extra=2,
-                                  dc_amplitude=(-0.5, 0.5), samples=n_refs),
-        max_components=3, bin_weights=weights or {},
+        network=Network(
+            hidden=[],
+            activation="relu",
+            epochs=epochs,
+            batch_size=128,
+            lr=lr,
+            lr_schedule="onecycle",
+            patience=epochs,
+            val_fraction=0.1,
+        ),
+        references=ReferenceClass(
+            fundamental=1,
+            amplitude=(0.5, 1.5),
+            extra_harmonics=[0, 2],
+            max_extra=2,
+            dc_amplitude=(-0.5, 0.5),
+            samples=n_refs,
+        ),
+        max_components=3,
+        bin_weights=weights or {},
     )
 
 
@@ -101,9 +117,11 @@ def test_constraint_layer_components_reference_envelope(n):
     ph_in = np.arctan2(ui[:, 2::2], ui[:, 1::2])[kept]
     ph_out = np.arctan2(out[:, 2::2], out[:, 1::2])[kept]
     assert np.allclose(np.angle(np.exp(1j * (ph_in - ph_out))), 0, atol=1e-9)
-    # the extra slots go to the largest remaining components
+    # the extra slots go to the largest remaining components, judged after clipping to the envelope
     i = 0
-    others = [k for k in np.argsort(-bin_amplitudes(ui[i])) if k not in ref_bins[i]]
+    with torch.no_grad():
+        clipped = layer.clip(u).numpy()
+    others = [k for k in np.argsort(-bin_amplitudes(clipped[i])) if k not in ref_bins[i]]
     want = ref_bins[i] | set(int(k) for k in others[: n - len(ref_bins[i])])
     assert set(np.flatnonzero(active[i]).tolist()) == want
 

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from ..modelio import build_generator, load_surrogate, save_model
+from ..nets import rotation_invariant_scale
 from ..references import reference_class_features
 from ..schemas import FrequencyGrid
 from ..schemas import Generator as GeneratorCfg
@@ -18,7 +19,7 @@ from ..training import train
 from .common import NullProgress, Progress, StageResult, parent_artifact, recipe_of
 
 STAGE = "generator"
-FORMAT = 1
+FORMAT = 2
 
 
 def feature_weights(harmonics: int, bin_weights: dict[int, float]) -> torch.Tensor:
@@ -36,14 +37,27 @@ def j_ff(y_ref: torch.Tensor, y: torch.Tensor, weights: torch.Tensor) -> torch.T
 
 def generator_model_config(grid: FrequencyGrid, cfg: GeneratorCfg, envelope: dict) -> dict:
     return {
-        "n_features": grid.n_features, "hidden": cfg.network.hidden, "activation": cfg.network.activation,
-        "harmonics": grid.harmonics, "max_components": cfg.max_components, "allowed_bins": grid.bins,
-        "amp_max": envelope["amp_max"], "dc_range": envelope["dc_range"], "peak_limit": cfg.peak_input_limit,
+        "n_features": grid.n_features,
+        "hidden": cfg.network.hidden,
+        "activation": cfg.network.activation,
+        "harmonics": grid.harmonics,
+        "max_components": cfg.max_components,
+        "allowed_bins": grid.bins,
+        "amp_max": envelope["amp_max"],
+        "dc_range": envelope["dc_range"],
+        "peak_limit": cfg.peak_input_limit,
     }
 
 
-def fit_generator(surrogate, grid: FrequencyGrid, cfg: GeneratorCfg, envelope: dict, display_scale: float,
-                  progress: Progress, device: str = "cpu"):
+def fit_generator(
+    surrogate,
+    grid: FrequencyGrid,
+    cfg: GeneratorCfg,
+    envelope: dict,
+    display_scale: float,
+    progress: Progress,
+    device: str = "cpu",
+):
     """Train G through the frozen F; returns (G, train result, train refs, val refs)."""
     net = cfg.network
     refs = reference_class_features(grid, cfg.references)
@@ -51,8 +65,11 @@ def fit_generator(surrogate, grid: FrequencyGrid, cfg: GeneratorCfg, envelope: d
     val_refs = reference_class_features(grid, cfg.references, n_val, seed=cfg.references.seed + 1000)
     allr = torch.as_tensor(np.concatenate([refs, val_refs]))
     gen = build_generator(generator_model_config(grid, cfg, envelope))
-    gen.r_std.fit(allr[: len(refs)])
-    gen.u_std.mean.copy_(surrogate.x_std.mean)
+    gen.bla.load_state_dict(surrogate.bla.state_dict())
+    m, s_ = rotation_invariant_scale(allr[: len(refs)])
+    gen.r_std.mean.copy_(m)
+    gen.r_std.std.copy_(s_)
+    gen.u_std.mean.zero_()
     gen.u_std.std.copy_(surrogate.x_std.std)
     surrogate = surrogate.to(device=device, dtype=torch.float32)
     for p in surrogate.parameters():
@@ -62,19 +79,51 @@ def fit_generator(surrogate, grid: FrequencyGrid, cfg: GeneratorCfg, envelope: d
     r = allr.to(device=device, dtype=torch.float32)
     s = float(display_scale)
 
+    phase = {"select": False}
+
     def loss(rows):
         yr = r[rows]
-        return j_ff(yr * s, surrogate(gen(yr)) * s, w)
+        return j_ff(yr * s, surrogate(gen(yr, select=phase["select"])) * s, w)
 
+    tr_rows = torch.arange(len(refs), device=device)
+    va_rows = torch.arange(len(refs), len(allr), device=device)
+    free = int(round(net.epochs * cfg.free_epochs_fraction))
     progress.start(net.epochs, "fit-generator", unit="epoch")
-    res = train(gen, loss, torch.arange(len(refs), device=device), torch.arange(len(refs), len(allr), device=device),
-                net, on_epoch=lambda rec: progress.advance(1, train=rec["train"], val=rec["val"]))
+    hist: list[dict] = []
+    if free:
+        r1 = train(
+            gen,
+            loss,
+            tr_rows,
+            va_rows,
+            net.model_copy(update={"epochs": free}),
+            on_epoch=lambda rec: progress.advance(1, phase="free", train=rec["train"], val=rec["val"]),
+        )
+        hist = [dict(h, phase="free") for h in r1.history]
+    phase["select"] = True
+    res = train(
+        gen,
+        loss,
+        tr_rows,
+        va_rows,
+        net.model_copy(update={"epochs": net.epochs - free}),
+        on_epoch=lambda rec: progress.advance(1, phase="constrained", train=rec["train"], val=rec["val"]),
+    )
     progress.stop()
+    res.history = hist + [dict(h, phase="constrained", epoch=h["epoch"] + free) for h in res.history]
+    res.epochs_run += free
     return gen.double().cpu(), surrogate.double().cpu(), res, refs, val_refs
 
 
-def run_fit_generator(store: Store, *, from_key: str | None = None, plant: str | None = None, recipe=None,
-                      progress: Progress | None = None, device: str = "cpu") -> StageResult:
+def run_fit_generator(
+    store: Store,
+    *,
+    from_key: str | None = None,
+    plant: str | None = None,
+    recipe=None,
+    progress: Progress | None = None,
+    device: str = "cpu",
+) -> StageResult:
     progress = progress or NullProgress()
     t0 = time.perf_counter()
     parent = parent_artifact(store, "surrogate", from_key, plant)
@@ -90,23 +139,42 @@ def run_fit_generator(store: Store, *, from_key: str | None = None, plant: str |
         env = payload["envelope"]
         scale = float(payload["display_scale"])
         unit = payload["display_unit"]
-        gen, surrogate, res, refs, val_refs = fit_generator(surrogate, recipe.grid, cfg, env, scale, progress,
-                                                            device)
+        gen, surrogate, res, refs, val_refs = fit_generator(surrogate, recipe.grid, cfg, env, scale, progress, device)
         with torch.no_grad():
+
             def mse(x):
                 x = torch.as_tensor(x)
                 return float(torch.mean(((surrogate(gen(x)) - x) * scale) ** 2))
 
-            metrics = {f"train_mse_{unit}2": mse(refs), f"val_mse_{unit}2": mse(val_refs),
-                       "references": len(refs), "val_references": len(val_refs), "epochs_run": res.epochs_run,
-                       "best_epoch": res.best_epoch, "train_seconds": res.seconds}
+            metrics = {
+                f"train_mse_{unit}2": mse(refs),
+                f"val_mse_{unit}2": mse(val_refs),
+                "references": len(refs),
+                "val_references": len(val_refs),
+                "epochs_run": res.epochs_run,
+                "best_epoch": res.best_epoch,
+                "train_seconds": res.seconds,
+            }
         tmp = store.temp_folder(STAGE, key)
         store.discard(tmp)
-        tmp.mkdir(parents=True)
-        save_model(tmp / "model.pt", "generator", generator_model_config(recipe.grid, cfg, env), gen,
-                   display_unit=unit, display_scale=scale, history=res.history)
-        manifest = {"plant": parent.plant, "scale": parent.manifest.get("scale", ""), "config": config,
-                    "parents": {"surrogate": parent.key}, "recipe": recipe.model_dump(mode="json"),
-                    "metrics": metrics}
-        art = store.commit(STAGE, key, tmp, manifest)
+        with store.guard_disk(tmp, keep=False):
+            tmp.mkdir(parents=True)
+            save_model(
+                tmp / "model.pt",
+                "generator",
+                generator_model_config(recipe.grid, cfg, env),
+                gen,
+                display_unit=unit,
+                display_scale=scale,
+                history=res.history,
+            )
+            manifest = {
+                "plant": parent.plant,
+                "scale": parent.manifest.get("scale", ""),
+                "config": config,
+                "parents": {"surrogate": parent.key},
+                "recipe": recipe.model_dump(mode="json"),
+                "metrics": metrics,
+            }
+            art = store.commit(STAGE, key, tmp, manifest)
     return StageResult(art, False, time.perf_counter() - t0, metrics)

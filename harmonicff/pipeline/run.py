@@ -13,9 +13,18 @@ from .surrogate import run_fit_surrogate
 from .validate import run_validate
 
 
-def run_all(recipe: Recipe, store: Store, *, scale: str = "", refs: list[str] | None = None,
-            progress: Progress | None = None, device: str = "cpu", on_stage=None) -> list[StageResult]:
+def run_all(
+    recipe: Recipe,
+    store: Store,
+    *,
+    scale: str = "",
+    refs: list[str] | None = None,
+    progress: Progress | None = None,
+    device: str = "cpu",
+    on_stage=None,
+) -> list[StageResult]:
     """Simulate -> spectra -> fit-surrogate -> fit-generator -> validate (each named reference)."""
+
     def note(name, r):
         if on_stage:
             on_stage(name, r)
@@ -23,10 +32,15 @@ def run_all(recipe: Recipe, store: Store, *, scale: str = "", refs: list[str] | 
 
     sim = note("simulate", run_simulate(recipe, store, scale=scale, progress=progress))
     spec = note("spectra", run_spectra(store, from_key=sim.artifact.key, progress=progress))
-    sur = note("fit-surrogate", run_fit_surrogate(store, from_key=spec.artifact.key, recipe=recipe, progress=progress,
-                                                  device=device))
-    gen = note("fit-generator", run_fit_generator(store, from_key=sur.artifact.key, recipe=recipe, progress=progress,
-                                                  device=device))
+    sur = note(
+        "fit-surrogate",
+        run_fit_surrogate(store, from_key=spec.artifact.key, recipe=recipe, progress=progress, device=device),
+    )
+    gen = note(
+        "fit-generator",
+        run_fit_generator(store, from_key=sur.artifact.key, recipe=recipe, progress=progress, device=device),
+    )
     names = refs or list(NAMED.get(recipe.plant.kind, {}))
-    return [note("validate", run_validate(store, ref_name=n, from_key=gen.artifact.key, progress=progress))
-            for n in names]
+    return [
+        note("validate", run_validate(store, ref_name=n, from_key=gen.artifact.key, progress=progress)) for n in names
+    ]

@@ -46,8 +46,7 @@ def _create_arrays(path: str, recipe: Recipe, design, n_rec: int, plant) -> zarr
     nb = len(design.bins)
 
     def arr(name, shape, dtype, dims, chunks=None, **attrs):
-        a = g.create_array(name, shape=shape, dtype=dtype, chunks=chunks or shape, dimension_names=dims,
-                           fill_value=0)
+        a = g.create_array(name, shape=shape, dtype=dtype, chunks=chunks or shape, dimension_names=dims, fill_value=0)
         a.attrs.update(attrs)
         return a
 
@@ -56,22 +55,37 @@ def _create_arrays(path: str, recipe: Recipe, design, n_rec: int, plant) -> zarr
     arr("y", (s, n_rec), "float64", ("sample", "time"), (ch, n_rec), unit=plant.output_unit)
     arr("bins", (nb,), "int64", ("bin",), note="harmonic index of each design column (0 = DC)")
     arr("active", (s, nb), "bool", ("sample", "bin"), (ch, nb))
-    arr("amplitude", (s, nb), "float64", ("sample", "bin"), (ch, nb), unit=plant.input_unit,
-        note="sine amplitude; the DC column holds the DC value")
+    arr(
+        "amplitude",
+        (s, nb),
+        "float64",
+        ("sample", "bin"),
+        (ch, nb),
+        unit=plant.input_unit,
+        note="sine amplitude; the DC column holds the DC value",
+    )
     arr("phase", (s, nb), "float64", ("sample", "bin"), (ch, nb), unit="rad", note="A sin(k w0 t + phase)")
     arr("combination", (s,), "int64", ("sample",), (ch,))
     arr("converged", (s,), "bool", ("sample",), (ch,))
     arr("diverged", (s,), "bool", ("sample",), (ch,))
     arr("settle_periods", (s,), "int64", ("sample",), (ch,), note="periods run before the recorded window")
-    arr("settle_change", (s,), "float64", ("sample",), (ch,), unit=plant.output_unit,
-        note="max period-to-period change of y at the settling check")
+    arr(
+        "settle_change",
+        (s,),
+        "float64",
+        ("sample",),
+        (ch,),
+        unit=plant.output_unit,
+        note="max period-to-period change of y at the settling check",
+    )
     for name in plant.fault_names:
         arr(f"fault_{name}", (s,), "int32", ("sample",), (ch,), unit="steps")
     return g
 
 
-def run_simulate(recipe: Recipe, store: Store, *, scale: str = "", progress: Progress | None = None,
-                 chunk_runner=None) -> StageResult:
+def run_simulate(
+    recipe: Recipe, store: Store, *, scale: str = "", progress: Progress | None = None, chunk_runner=None
+) -> StageResult:
     """Simulate the recipe's excitation design; a cache hit if the same artifact exists.
 
     `chunk_runner`, if given, is called as chunk_runner(pending_chunk_indices, task, on_done) and may run
@@ -99,9 +113,10 @@ def run_simulate(recipe: Recipe, store: Store, *, scale: str = "", progress: Pro
             done = set(json.loads(done_path.read_text())["done"])
             progress.log(f"resuming {STAGE} {key[:16]}: {len(done)} chunk(s) already done")
         else:
-            g = _create_arrays(zpath, recipe, des, n_rec, plant)
-            g["t_s"][:] = np.arange(n_rec) * recipe.grid.period_s / sol.record_samples_per_period
-            g["bins"][:] = des.bins
+            with store.guard_disk(tmp, keep=False):
+                g = _create_arrays(zpath, recipe, des, n_rec, plant)
+                g["t_s"][:] = np.arange(n_rec) * recipe.grid.period_s / sol.record_samples_per_period
+                g["bins"][:] = des.bins
         features = des.features(recipe.grid.harmonics)
         chunk = sol.chunk_size
         n_chunks = -(-des.size // chunk)
@@ -115,31 +130,51 @@ def run_simulate(recipe: Recipe, store: Store, *, scale: str = "", progress: Pro
             done.add(i)
             _write_done(done_path, done)
 
-        if chunk_runner is None:
-            for i in pending:
-                task(i, on_period=progress.advance)
-                on_done(i)
-        else:
-            def on_remote_done(i: int) -> None:
-                on_done(i)
-                progress.advance(min(chunk, des.size - i * chunk))
+        def on_remote_done(i: int) -> None:
+            on_done(i)
+            progress.advance(min(chunk, des.size - i * chunk))
 
-            chunk_runner(pending, task, on_remote_done)
-        progress.stop()
+        try:
+            with store.guard_disk(tmp, keep=True):
+                if chunk_runner is None:
+                    for i in pending:
+                        task(i, on_period=progress.advance)
+                        on_done(i)
+                else:
+                    chunk_runner(pending, task, on_remote_done)
+        finally:
+            progress.stop()
         done_path.unlink(missing_ok=True)
         g = zarr.open_group(zpath, mode="r+")
         metrics = _metrics(g, plant, recipe.grid.period_s)
-        g.attrs.update(
-            stage=STAGE, plant=recipe.plant.model_dump(mode="json"), grid=recipe.grid.model_dump(mode="json"),
-            solver=recipe.solver.model_dump(mode="json"), input_unit=plant.input_unit,
-            output_unit=plant.output_unit, display_unit=plant.display_unit, display_scale=plant.display_scale,
-            combinations=[list(c) for c in des.combinations], metrics=metrics,
-        )
-        manifest = {"plant": recipe.name, "scale": scale, "config": config, "parents": {},
-                    "recipe": recipe.model_dump(mode="json"), "metrics": metrics}
+        with store.guard_disk(tmp, keep=True):
+            _finish_attrs(g, recipe, plant, des, metrics)
+        manifest = {
+            "plant": recipe.name,
+            "scale": scale,
+            "config": config,
+            "parents": {},
+            "recipe": recipe.model_dump(mode="json"),
+            "metrics": metrics,
+        }
         art = store.commit(STAGE, key, tmp, manifest)
     metrics["seconds"] = time.perf_counter() - t0
     return StageResult(art, False, metrics["seconds"], metrics)
+
+
+def _finish_attrs(g, recipe, plant, des, metrics) -> None:
+    g.attrs.update(
+        stage=STAGE,
+        plant=recipe.plant.model_dump(mode="json"),
+        grid=recipe.grid.model_dump(mode="json"),
+        solver=recipe.solver.model_dump(mode="json"),
+        input_unit=plant.input_unit,
+        output_unit=plant.output_unit,
+        display_unit=plant.display_unit,
+        display_scale=plant.display_scale,
+        combinations=[list(c) for c in des.combinations],
+        metrics=metrics,
+    )
 
 
 def write_chunk(zpath: str, recipe: Recipe, des, features: np.ndarray, i: int, on_period=None) -> None:
@@ -151,10 +186,18 @@ def write_chunk(zpath: str, recipe: Recipe, des, features: np.ndarray, i: int, o
     inp = MultisineInput(features[lo:hi], recipe.grid.harmonics, recipe.steps_per_period, dtype, sol.device)
     with torch.no_grad():
         res = settle_chunk(
-            plant, inp, dt_s=sol.dt_s, steps_per_period=recipe.steps_per_period, settle_tol=sol.settle_tol,
-            min_settle_periods=sol.min_settle_periods, max_settle_periods=sol.max_settle_periods,
-            record_periods=sol.record_periods, record_samples_per_period=sol.record_samples_per_period,
-            dtype=dtype, device=sol.device, on_period=on_period,
+            plant,
+            inp,
+            dt_s=sol.dt_s,
+            steps_per_period=recipe.steps_per_period,
+            settle_tol=sol.settle_tol,
+            min_settle_periods=sol.min_settle_periods,
+            max_settle_periods=sol.max_settle_periods,
+            record_periods=sol.record_periods,
+            record_samples_per_period=sol.record_samples_per_period,
+            dtype=dtype,
+            device=sol.device,
+            on_period=on_period,
         )
     g = zarr.open_group(zpath, mode="r+")
     u = synthesise(features[lo:hi], recipe.grid.harmonics, sol.record_samples_per_period, sol.record_periods)

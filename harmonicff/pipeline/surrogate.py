@@ -13,25 +13,32 @@ import numpy as np
 import torch
 
 from ..modelio import save_model
-from ..nets import Surrogate
+from ..nets import Surrogate, rotate
 from ..spectral import bin_amplitudes
 from ..store import Store, artifact_key
 from ..training import train
 from .common import NullProgress, Progress, StageResult, open_zarr, parent_artifact, recipe_of
 
 STAGE = "surrogate"
-FORMAT = 1
+FORMAT = 2
 
 
 def split_indices(n: int, val_fraction: float, test_fraction: float, seed: int):
     perm = np.random.default_rng(seed).permutation(n)
     n_val = max(1, int(round(n * val_fraction)))
     n_test = int(round(n * test_fraction))
-    return perm[n_val + n_test:], perm[:n_val], perm[n_val:n_val + n_test]
+    return perm[n_val + n_test :], perm[:n_val], perm[n_val : n_val + n_test]
 
 
-def run_fit_surrogate(store: Store, *, from_key: str | None = None, plant: str | None = None, recipe=None,
-                      progress: Progress | None = None, device: str = "cpu") -> StageResult:
+def run_fit_surrogate(
+    store: Store,
+    *,
+    from_key: str | None = None,
+    plant: str | None = None,
+    recipe=None,
+    progress: Progress | None = None,
+    device: str = "cpu",
+) -> StageResult:
     progress = progress or NullProgress()
     t0 = time.perf_counter()
     parent = parent_artifact(store, "spectra", from_key, plant)
@@ -60,22 +67,33 @@ def run_fit_surrogate(store: Store, *, from_key: str | None = None, plant: str |
         model = Surrogate(nf, cfg.hidden, cfg.activation)
         Ut = torch.as_tensor(U)
         Yt = torch.as_tensor(Y)
-        model.x_std.fit(Ut[tr])
-        model.y_std.fit(Yt[tr])
+        model.fit_scales(Ut[tr], Yt[tr], linear=cfg.linear_part)
         model = model.to(device=device, dtype=torch.float32)
-        Xs = model.x_std(Ut.to(device)).float()
-        Ys = model.y_std(Yt.to(device)).float()
+        Uf = Ut.to(device=device, dtype=torch.float32)
+        Yf = Yt.to(device=device, dtype=torch.float32)
+        gen = torch.Generator(device=device).manual_seed(cfg.seed + 1)
 
         def loss(rows):
-            return torch.mean((model.net(Xs[rows]) - Ys[rows]) ** 2)
+            u, y = Uf[rows], Yf[rows]
+            if model.training and cfg.augment_time_shift:
+                theta = torch.rand(len(rows), generator=gen, device=device) * (2 * torch.pi)
+                u, y = rotate(u, theta), rotate(y, theta)
+            return torch.mean((model.forward_standardised(u) - model.residual_target(u, y)) ** 2)
 
         progress.start(cfg.epochs, "fit-surrogate", unit="epoch")
-        res = train(model, loss, torch.as_tensor(tr, device=device), torch.as_tensor(va, device=device), cfg,
-                    on_epoch=lambda r: progress.advance(1, train=r["train"], val=r["val"]))
+        res = train(
+            model,
+            loss,
+            torch.as_tensor(tr, device=device),
+            torch.as_tensor(va, device=device),
+            cfg,
+            on_epoch=lambda r: progress.advance(1, train=r["train"], val=r["val"]),
+        )
         progress.stop()
         model = model.double().cpu()
         with torch.no_grad():
             pred = model(Ut).numpy()
+            lin = model.bla(Ut).numpy()
 
         def mse(rows):
             return float(np.mean(((pred[rows] - Y[rows]) * scale) ** 2)) if len(rows) else None
@@ -84,18 +102,42 @@ def run_fit_surrogate(store: Store, *, from_key: str | None = None, plant: str |
         envelope = {"amp_max": amps.max(axis=0).tolist(), "dc_range": [float(U[tr, 0].min()), float(U[tr, 0].max())]}
         unit = g.attrs["display_unit"]
         metrics = {
-            f"train_mse_{unit}2": mse(tr), f"val_mse_{unit}2": mse(va), f"test_mse_{unit}2": mse(te),
-            "signals_used": int(U.shape[0]), "excluded": excluded, "train": len(tr), "val": len(va),
-            "test": len(te), "epochs_run": res.epochs_run, "best_epoch": res.best_epoch,
+            f"train_mse_{unit}2": mse(tr),
+            f"val_mse_{unit}2": mse(va),
+            f"test_mse_{unit}2": mse(te),
+            "signals_used": int(U.shape[0]),
+            "excluded": excluded,
+            "train": len(tr),
+            "val": len(va),
+            "test": len(te),
+            "epochs_run": res.epochs_run,
+            "best_epoch": res.best_epoch,
             "train_seconds": res.seconds,
+            f"linear_only_test_mse_{unit}2": float(np.mean(((lin[te] - Y[te]) * scale) ** 2)) if len(te) else None,
         }
         tmp = store.temp_folder(STAGE, key)
         store.discard(tmp)
-        tmp.mkdir(parents=True)
-        mconf = {"n_features": nf, "hidden": cfg.hidden, "activation": cfg.activation}
-        save_model(tmp / "model.pt", "surrogate", mconf, model, envelope=envelope, display_unit=unit,
-                   display_scale=scale, grid=dict(g.attrs["grid"]), history=res.history)
-        manifest = {"plant": parent.plant, "scale": parent.manifest.get("scale", ""), "config": config,
-                    "parents": {"spectra": parent.key}, "recipe": recipe.model_dump(mode="json"), "metrics": metrics}
-        art = store.commit(STAGE, key, tmp, manifest)
+        with store.guard_disk(tmp, keep=False):
+            tmp.mkdir(parents=True)
+            mconf = {"n_features": nf, "hidden": cfg.hidden, "activation": cfg.activation}
+            save_model(
+                tmp / "model.pt",
+                "surrogate",
+                mconf,
+                model,
+                envelope=envelope,
+                display_unit=unit,
+                display_scale=scale,
+                grid=dict(g.attrs["grid"]),
+                history=res.history,
+            )
+            manifest = {
+                "plant": parent.plant,
+                "scale": parent.manifest.get("scale", ""),
+                "config": config,
+                "parents": {"spectra": parent.key},
+                "recipe": recipe.model_dump(mode="json"),
+                "metrics": metrics,
+            }
+            art = store.commit(STAGE, key, tmp, manifest)
     return StageResult(art, False, time.perf_counter() - t0, metrics)

@@ -52,8 +52,9 @@ def play(recipe: Recipe, u_features: np.ndarray, periods: int, samples_per_perio
     u_features = np.atleast_2d(u_features)
     inp = MultisineInput(u_features, recipe.grid.harmonics, n, torch.float64, "cpu")
     with torch.no_grad():
-        y, _, faults = simulate_periods(plant, inp, dt_s=dt, steps_per_period=n, periods=periods,
-                                        samples_per_period=samples_per_period)
+        y, _, faults = simulate_periods(
+            plant, inp, dt_s=dt, steps_per_period=n, periods=periods, samples_per_period=samples_per_period
+        )
     t = np.arange(periods * samples_per_period) * recipe.grid.period_s / samples_per_period
     u = u_features @ synthesis_matrix(recipe.grid.harmonics, 2 * np.pi * recipe.grid.f0_hz * t).T
     return Played(u_features, t, y, u, faults)
@@ -119,24 +120,43 @@ def envelope_check(recipe: Recipe, ref: Reference) -> list[str]:
     for k in extra:
         if k > 0 and amps[k] > rc.extra_decay * a1 * rc.fundamental / k * (1 + 1e-9):
             warn.append(f"harmonic {k} amplitude {amps[k]:.4g} exceeds the class bound {rc.extra_decay * a1 / k:.4g}")
+    n_ref = int(np.sum(amps > 1e-9 * amps.max()))
+    if n_ref > recipe.generator.max_components:
+        warn.append(
+            f"reference has {n_ref} components but generator.max_components = "
+            f"{recipe.generator.max_components}: all {n_ref} of the reference's are kept, no extra ones"
+        )
     return warn
 
 
-def run_validate(store: Store, *, ref_name: str | None = None, ref_file: Path | None = None,
-                 from_key: str | None = None, plant: str | None = None, progress: Progress | None = None,
-                 figures: bool = True) -> StageResult:
+def run_validate(
+    store: Store,
+    *,
+    ref_name: str | None = None,
+    ref_file: Path | None = None,
+    from_key: str | None = None,
+    plant: str | None = None,
+    progress: Progress | None = None,
+    figures: bool = True,
+) -> StageResult:
     progress = progress or NullProgress()
     t0 = time.perf_counter()
     if (ref_name is None) == (ref_file is None):
         raise UserError("give exactly one of --ref NAME or --ref-file FILE")
     parent = parent_artifact(store, "generator", from_key, plant)
     recipe = recipe_of(parent)
-    ref = named_reference(recipe.plant.kind, ref_name, recipe.grid) if ref_name else \
-        reference_from_file(ref_file, recipe.grid)
+    ref = (
+        named_reference(recipe.plant.kind, ref_name, recipe.grid)
+        if ref_name
+        else reference_from_file(ref_file, recipe.grid)
+    )
     sur_art = store.resolve(parent.manifest["parents"]["surrogate"], "surrogate")
     store.require_intact(sur_art)
-    config = {"reference": ref.name, "reference_features": [round(x, 15) for x in ref.features.tolist()],
-              "validation": recipe.validation.model_dump(mode="json")}
+    config = {
+        "reference": ref.name,
+        "reference_features": [round(x, 15) for x in ref.features.tolist()],
+        "validation": recipe.validation.model_dump(mode="json"),
+    }
     if ref_file is not None:
         config["reference_file_sha256"] = file_digest(Path(ref_file))
     key = artifact_key(STAGE, FORMAT, config, {"generator": parent.key})
@@ -171,8 +191,12 @@ def run_validate(store: Store, *, ref_name: str | None = None, ref_file: Path | 
         # validation references of the training class, played on the plant
         class_mse = None
         if v.validation_references:
-            vr = reference_class_features(recipe.grid, recipe.generator.references, v.validation_references,
-                                          seed=recipe.generator.references.seed + 2000)
+            vr = reference_class_features(
+                recipe.grid,
+                recipe.generator.references,
+                v.validation_references,
+                seed=recipe.generator.references.seed + 2000,
+            )
             with torch.no_grad():
                 uv = gen(torch.as_tensor(vr)).numpy()
             pv = play(recipe, uv, periods, spp)
@@ -181,15 +205,23 @@ def run_validate(store: Store, *, ref_name: str | None = None, ref_file: Path | 
             yr = vr @ synthesis_matrix(recipe.grid.harmonics, th).T
             ev = (pv.y[:, -m:] - yr) * scale
             fe = (analyse(pv.y[:, -m:], recipe.grid.harmonics, v.measure_periods) - vr) * scale
-            class_mse = {f"time_mse_{unit}2": float(np.mean(ev**2)), f"freq_mse_{unit}2": float(np.mean(fe**2)),
-                         "references": int(len(vr))}
+            class_mse = {
+                f"time_mse_{unit}2": float(np.mean(ev**2)),
+                f"freq_mse_{unit}2": float(np.mean(fe**2)),
+                "references": int(len(vr)),
+            }
         dd = results["data_driven"]
         metrics = {
-            "reference": ref.name, "unit": unit, "max_abs_error": dd["max_abs_error"], "rms_error": dd["rms_error"],
+            "reference": ref.name,
+            "unit": unit,
+            "max_abs_error": dd["max_abs_error"],
+            "rms_error": dd["rms_error"],
             "max_abs_error_full_reference": dd["max_abs_error_full_reference"],
-            "max_error_at_input_bins": max(e for e, a in zip(dd["error_per_bin"], dd["input_amplitude_per_bin"],
-                                                             strict=True) if a > 1e-12),
-            "input_components": dd["input_components"], "warnings": warnings,
+            "max_error_at_input_bins": max(
+                e for e, a in zip(dd["error_per_bin"], dd["input_amplitude_per_bin"], strict=True) if a > 1e-12
+            ),
+            "input_components": dd["input_components"],
+            "warnings": warnings,
             "outside_training_class": bool(warnings),
         }
         if "analytic_truncated" in results:
@@ -199,20 +231,33 @@ def run_validate(store: Store, *, ref_name: str | None = None, ref_file: Path | 
             metrics["validation_references"] = class_mse
         tmp = store.temp_folder(STAGE, key)
         store.discard(tmp)
-        (tmp / "figures").mkdir(parents=True)
-        report = {"reference": {"name": ref.name, "description": ref.description, "features": ref.features.tolist()},
-                  "unit": unit, "grid": recipe.grid.model_dump(mode="json"), "results": results, "metrics": metrics,
-                  "generator": parent.key, "surrogate": sur_art.key}
-        (tmp / "report.json").write_text(json.dumps(report, indent=2))
-        _write_signals(tmp, recipe, played, names, ref)
-        if figures:
-            from ..report import write_figures, write_markdown
+        with store.guard_disk(tmp, keep=False):
+            (tmp / "figures").mkdir(parents=True)
+            report = {
+                "reference": {"name": ref.name, "description": ref.description, "features": ref.features.tolist()},
+                "unit": unit,
+                "grid": recipe.grid.model_dump(mode="json"),
+                "results": results,
+                "metrics": metrics,
+                "generator": parent.key,
+                "surrogate": sur_art.key,
+            }
+            (tmp / "report.json").write_text(json.dumps(report, indent=2))
+            _write_signals(tmp, recipe, played, names, ref)
+            if figures:
+                from ..report import write_figures, write_markdown
 
-            write_figures(tmp / "figures", recipe, ref, played, names, rows, results, sur, scale, unit, v, spp)
-            write_markdown(tmp / "report.md", report)
-        manifest = {"plant": parent.plant, "scale": parent.manifest.get("scale", ""), "config": config,
-                    "parents": {"generator": parent.key}, "recipe": recipe.model_dump(mode="json"), "metrics": metrics}
-        art = store.commit(STAGE, key, tmp, manifest)
+                write_figures(tmp / "figures", recipe, ref, played, names, rows, results, sur, scale, unit, v, spp)
+                write_markdown(tmp / "report.md", report)
+            manifest = {
+                "plant": parent.plant,
+                "scale": parent.manifest.get("scale", ""),
+                "config": config,
+                "parents": {"generator": parent.key},
+                "recipe": recipe.model_dump(mode="json"),
+                "metrics": metrics,
+            }
+            art = store.commit(STAGE, key, tmp, manifest)
     return StageResult(art, False, time.perf_counter() - t0, metrics)
 
 
@@ -230,5 +275,7 @@ def _write_signals(tmp: Path, recipe: Recipe, played: Played, names: list[str], 
     g.create_array("y", data=played.y, dimension_names=("input", "time"))
     g.create_array("y_ref", data=ref.on_grid(recipe.grid, played.t), dimension_names=("time",))
     g.create_array("u_features", data=played.u_features, dimension_names=("input", "feature"))
-    g.attrs.update(inputs=names, units={"t_s": "s", "u": build_plant(recipe.plant).input_unit,
-                                        "y": build_plant(recipe.plant).output_unit})
+    g.attrs.update(
+        inputs=names,
+        units={"t_s": "s", "u": build_plant(recipe.plant).input_unit, "y": build_plant(recipe.plant).output_unit},
+    )

@@ -1,0 +1,220 @@
+"""Interruption, corruption, concurrency, untrusted models, a full disk: finished work is never lost and
+a half-written or tampered artifact is never read."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+from .conftest import PLANTS, REPO, cli, tree_snapshot
+
+
+def chunked_recipe(tmp_path: Path, chunk: int = 300) -> Path:
+    txt = (REPO / "stages" / "friction.toml").read_text()
+    txt = txt.replace("solver = { chunk_size = 1024 }", f"solver = {{ chunk_size = {chunk} }}")
+    p = tmp_path / "friction_chunked.toml"
+    p.write_text(txt)
+    return p
+
+
+def _spawn(args, store):
+    return subprocess.Popen(
+        [sys.executable, "-m", "harmonicff", *map(str, args), "--store", str(store)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
+
+
+def _wait_for_chunks(store: Path, n: int, proc, timeout=120):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        for f in store.glob("simulate/.tmp-*/chunks_done.json"):
+            try:
+                if len(json.loads(f.read_text())["done"]) >= n:
+                    return
+            except (json.JSONDecodeError, OSError):
+                pass
+        if proc.poll() is not None:
+            pytest.fail(f"process ended before {n} chunks were done: {proc.stderr.read()}")
+        time.sleep(0.05)
+    pytest.fail("no chunk finished in time")
+
+
+SIM = ["simulate", "--scale", "quick", "--samples", "3000", "--quiet"]
+
+
+def test_sigkill_then_resume_is_bit_identical(tmp_path):
+    rec = chunked_recipe(tmp_path)
+    a, b = tmp_path / "a", tmp_path / "b"
+    p = _spawn([*SIM, "--recipe", rec], a)
+    _wait_for_chunks(a, 2, p)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert not list(a.glob("simulate/*/manifest.json"))  # nothing half-written is visible
+    r = cli(*SIM, "--recipe", rec, store=a, check=0)
+    assert "resuming" in r.stderr
+    cli(*SIM, "--recipe", rec, store=b, check=0)
+    ma = json.loads(next(a.glob("simulate/*/manifest.json")).read_text())
+    mb = json.loads(next(b.glob("simulate/*/manifest.json")).read_text())
+    assert ma["key"] == mb["key"] and ma["files"] == mb["files"]  # same key, same array bytes
+    assert not list(a.glob("simulate/.tmp-*"))  # no second half-run remains
+
+
+def test_sigint_stops_cleanly_and_says_how_to_resume(tmp_path):
+    rec = chunked_recipe(tmp_path)
+    st = tmp_path / "s"
+    p = _spawn([*SIM, "--recipe", rec], st)
+    _wait_for_chunks(st, 1, p)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130 and "rerun the same command to resume" in err
+    assert "resuming" in cli(*SIM, "--recipe", rec, store=st, check=0).stderr
+
+
+def _flip_byte(path: Path, offset: int = -1):
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def test_corrupt_chunk_and_model_are_refused(tmp_path):
+    st = tmp_path / "s"
+    cli("simulate", "--plant", "friction", "--scale", "quick", "--samples", "200", "--quiet", store=st, check=0)
+    cli("spectra", "--quiet", store=st, check=0)
+    cli("fit-surrogate", "--quiet", store=st, check=0)
+    sim = next(st.glob("simulate/*/"))
+    chunk = next(sim.glob("data.zarr/y/c/*/*"))
+    _flip_byte(chunk)
+    v = cli("verify", "--all", store=st)
+    assert v.returncode == 2 and f"simulate/{sim.name}" in v.stderr and "data.zarr/y/c/" in v.stderr
+    s = cli("spectra", "--from", sim.name, store=st)
+    assert s.returncode == 2 and "failed verification" in s.stderr
+    model = next(st.glob("surrogate/*/model.pt"))
+    _flip_byte(model, 100)
+    v2 = cli("verify", "--all", store=st)
+    assert "model.pt: sha256 mismatch" in v2.stderr
+    g = cli("fit-generator", "--quiet", store=st)
+    assert g.returncode == 2 and "failed verification" in g.stderr
+    assert not list(st.glob("generator/*/manifest.json"))
+
+
+class _Exploit:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_model_that_runs_code_on_unpickling_is_refused(tmp_path):
+    import torch
+
+    from harmonicff.store import digest_tree
+
+    st = tmp_path / "s"
+    cli("simulate", "--plant", "friction", "--scale", "quick", "--samples", "200", "--quiet", store=st, check=0)
+    cli("spectra", "--quiet", store=st, check=0)
+    cli("fit-surrogate", "--quiet", store=st, check=0)
+    art = next(st.glob("surrogate/*/"))
+    marker = tmp_path / f"pwned-{uuid.uuid4().hex}"
+    torch.save({"format": 1, "kind": "surrogate", "payload": _Exploit(marker)}, art / "model.pt", pickle_protocol=2)
+    man = json.loads((art / "manifest.json").read_text())
+    man["files"] = digest_tree(art)  # a matching manifest digest: verification alone would not catch it
+    (art / "manifest.json").write_text(json.dumps(man))
+    assert cli("verify", "--all", store=st).returncode == 0
+    g = cli("fit-generator", "--quiet", store=st)
+    assert g.returncode == 2 and "weights_only" in g.stderr
+    assert not marker.exists()
+
+
+def test_two_processes_same_key_one_artifact(tmp_path):
+    st = tmp_path / "s"
+    args = ["simulate", "--plant", "friction", "--scale", "quick", "--samples", "1500", "--quiet"]
+    procs = [_spawn(args, st) for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    keys = {o[0].strip().splitlines()[-1] for o in outs}
+    assert len(keys) == 1
+    assert len(list(st.glob("simulate/*/manifest.json"))) == 1
+    assert sum("cache hit" in o[1] for o in outs) == 1
+    # different keys at once never interfere
+    p1 = _spawn(
+        ["simulate", "--plant", "friction", "--scale", "quick", "--samples", "300", "--seed", "1", "--quiet"], st
+    )
+    p2 = _spawn(
+        ["simulate", "--plant", "friction", "--scale", "quick", "--samples", "300", "--seed", "2", "--quiet"], st
+    )
+    assert p1.wait(300) == 0 and p2.wait(300) == 0
+    assert cli("verify", "--all", store=st).returncode == 0
+    assert len(list(st.glob("simulate/*/manifest.json"))) == 3
+
+
+@pytest.fixture
+def tiny_fs(tmp_path):
+    mnt = tmp_path / "tiny"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1500k", "tmpfs", str(mnt)], capture_output=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {r.stderr.decode().strip()}")
+    yield mnt
+    subprocess.run(["umount", str(mnt)], check=False)
+
+
+def test_disk_full_during_simulate(tiny_fs):
+    st = tiny_fs / "store"
+    p = cli("simulate", "--plant", "friction", "--scale", "quick", "--samples", "3000", "--quiet", store=st)
+    assert p.returncode == 2 and "is full" in p.stderr and "resume" in p.stderr
+    assert not list(st.glob("*/*/manifest.json"))  # nothing half-written is visible as an artifact
+    assert "simulate" not in cli("ls", store=st, check=0).stdout.split("key")[-1]
+
+
+def test_store_not_writable(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    p = cli(
+        "simulate", "--plant", "friction", "--scale", "quick", "--samples", "10", "--quiet", store=blocker / "store"
+    )
+    assert p.returncode == 2 and "is not writable" in p.stderr and "--store" in p.stderr
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_flagged_trajectories_are_excluded_and_counted(tmp_path, plant):
+    st = tmp_path / "s"
+    extra = ["--samples", "60"]
+    cli("simulate", "--plant", plant, "--scale", "quick", *extra, "--quiet", store=st, check=0)
+    sp = cli("spectra", "--quiet", store=st, check=0)
+    man = json.loads(cli("show", sp.stdout.strip().splitlines()[-1], store=st, check=0).stdout)
+    sim = json.loads(cli("show", man["parents"]["simulate"], store=st, check=0).stdout)
+    assert man["metrics"]["excluded"] == sim["metrics"]["flagged"]
+    fs = cli("fit-surrogate", "--quiet", store=st, check=0)
+    if sim["metrics"]["flagged"]:
+        assert f"{sim['metrics']['flagged']} flagged sample(s)" in fs.stderr
+    sur = json.loads(cli("show", fs.stdout.strip().splitlines()[-1], store=st, check=0).stdout)
+    assert sur["metrics"]["signals_used"] == 60 - sim["metrics"]["flagged"]
+
+
+def test_gc_removes_abandoned_temp_and_unreferenced(tmp_path):
+    st = tmp_path / "s"
+    cli("simulate", "--plant", "friction", "--scale", "quick", "--samples", "20", "--quiet", store=st, check=0)
+    cli("spectra", "--quiet", store=st, check=0)
+    junk = st / "simulate" / ".tmp-0123456789abcdef"
+    junk.mkdir()
+    (junk / "x").write_bytes(b"0" * 1000)
+    before = tree_snapshot(st)
+    g = cli("gc", store=st, check=0)
+    assert str(junk) in g.stdout and not junk.exists()
+    assert len(list(st.glob("*/*/manifest.json"))) == 2  # artifacts untouched without the flag
+    dry = cli("gc", "--unreferenced", "--keep-days", "0", "--dry-run", store=st, check=0)
+    assert dry.stdout.count("would remove") == 2  # spectra (a leaf), then simulate (only spectra used it)
+    assert len(list(st.glob("*/*/manifest.json"))) == 2
+    cli("gc", "--unreferenced", "--keep-days", "0", store=st, check=0)
+    assert not list(st.glob("*/*/manifest.json"))
+    assert before  # the store existed

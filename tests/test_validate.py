@@ -1,0 +1,118 @@
+"""validate on the quick scale: the report's numbers, files and figures, for both plants."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import zarr
+
+from harmonicff.pipeline.run import run_all
+from harmonicff.recipes import load_recipe
+from harmonicff.references import named_reference, reference_from_file
+from harmonicff.store import Store
+
+from .conftest import PLANTS, cli
+
+
+@pytest.fixture(scope="module")
+def quick_runs(tmp_path_factory):
+    out = {}
+    for plant in PLANTS:
+        st = Store(tmp_path_factory.mktemp(plant))
+        rec, _ = load_recipe(plant, "quick")
+        out[plant] = (st, rec, run_all(rec, st, scale="quick"))
+    return out
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_validate_report_files_and_numbers(quick_runs, plant):
+    st, rec, results = quick_runs[plant]
+    names = {"friction": ["sin7deg", "sin10deg"], "eha": ["twoharm", "threeharm", "square45mm"]}[plant]
+    assert [r.summary["reference"] for r in results] == names
+    for r in results:
+        a = r.artifact
+        for f in ["report.json", "report.md", "u.csv", "signals.zarr/zarr.json"] + [
+            f"figures/{n}.png" for n in ("input_spectrum", "tracking_time", "tracking_freq", "error", "input")
+        ]:
+            assert a.file(f).is_file(), f
+        rep = json.loads(a.file("report.json").read_text())
+        dd = rep["results"]["data_driven"]
+        m = r.summary
+        # the constraint layer held on the plant input: at most N components, the reference's own among them
+        ref = named_reference(plant, m["reference"], rec.grid)
+        ref_bins = np.flatnonzero(np.hypot(ref.features[1::2], ref.features[2::2]) > 1e-9) + 1
+        assert dd["input_components"] <= max(rec.generator.max_components, len(ref_bins))
+        if len(ref_bins) > rec.generator.max_components:
+            assert any("all 3 of the reference's are kept" in w for w in m["warnings"])
+        amps = np.asarray(dd["input_amplitude_per_bin"])
+        assert np.all(amps[ref_bins] > 0)
+        # the time-domain error is consistent with the stored signals
+        g = zarr.open_group(str(a.file("signals.zarr")), mode="r")
+        spp = rec.solver.record_samples_per_period
+        e = (g["y"][0, -spp:] - g["y_ref"][-spp:]) * (180 / np.pi if plant == "friction" else 1e3)
+        assert np.max(np.abs(e)) == pytest.approx(m["max_abs_error"], rel=1e-9)
+        # u.csv is one period of the played input at the recorded rate
+        rows = list(csv.reader(a.file("u.csv").open()))
+        assert rows[0] == ["t_s", "u"] and len(rows) == spp + 1
+        assert float(rows[1][1]) == pytest.approx(g["u"][0, 0], rel=1e-9)
+
+
+def test_friction_truncated_analytic_benchmark(quick_runs):
+    """The truncated c(v) is independent of the learning: 0.354 deg on sin10deg, 0.262 on sin7deg."""
+    _, _, results = quick_runs["friction"]
+    by = {r.summary["reference"]: r.summary for r in results}
+    assert by["sin10deg"]["analytic_max_abs_error"] == pytest.approx(0.354, abs=0.004)
+    assert by["sin7deg"]["analytic_max_abs_error"] == pytest.approx(0.262, abs=0.004)
+
+
+def test_square_wave_errors_against_grid_part_and_full(quick_runs):
+    _, _, results = quick_runs["eha"]
+    sq = next(r.summary for r in results if r.summary["reference"] == "square45mm")
+    assert sq["max_abs_error_full_reference"] > 40  # the jump dominates against the full square wave
+    assert sq["max_abs_error"] < sq["max_abs_error_full_reference"]
+
+
+def test_validate_cli_json_and_ref_file(quick_runs, tmp_path):
+    st, rec, results = quick_runs["friction"]
+    p = cli("validate", "--ref", "sin10deg", "--json", "--quiet", store=st.root, check=0)
+    m = json.loads(p.stdout)
+    assert m["reference"] == "sin10deg" and "cache hit" in p.stderr
+    f = tmp_path / "r.toml"
+    f.write_text('name = "mine"\n[[component]]\namplitude = 10.0\nunit = "deg"\nfrequency_hz = 1.0\nphase_rad = 0.0\n')
+    p2 = cli("validate", "--ref-file", f, "--json", "--quiet", store=st.root, check=0)
+    m2 = json.loads(p2.stdout)
+    # the same reference as sin10deg, given by file: the same numbers
+    assert m2["max_abs_error"] == pytest.approx(m["max_abs_error"], rel=1e-9)
+    bad = cli("validate", "--ref", "sin99deg", store=st.root)
+    assert bad.returncode == 2 and "valid: sin7deg, sin10deg" in bad.stderr
+
+
+@pytest.mark.parametrize(
+    "body,needle",
+    [
+        ('[[component]]\namplitude = nan\nunit = "deg"\nfrequency_hz = 1.0\n', "non-finite"),
+        ('[[component]]\namplitude = 1.0\nunit = "deg"\nfrequency_hz = 1.5\n', "k = 1.5"),
+        ('[samples]\nunit = "deg"\nvalues = []\n', "at least 12 samples"),
+        ('[samples]\nunit = "deg"\nvalues = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, inf]\n', "NaN or inf"),
+    ],
+)
+def test_bad_reference_files_are_refused(tmp_path, body, needle):
+    from harmonicff.errors import UserError
+
+    rec, _ = load_recipe("friction", "quick")
+    f = tmp_path / "r.toml"
+    f.write_text(body)
+    with pytest.raises(UserError, match=needle):
+        reference_from_file(f, rec.grid)
+
+
+def test_sampled_reference_file_matches_components(tmp_path):
+    rec, _ = load_recipe("friction", "quick")
+    t = np.arange(64) / 64
+    vals = 10 * np.sin(2 * np.pi * t) + 2 * np.sin(2 * np.pi * 3 * t + 0.5)
+    f = tmp_path / "s.toml"
+    f.write_text('[samples]\nunit = "deg"\nvalues = [' + ", ".join(f"{v:.17g}" for v in vals) + "]\n")
+    r = reference_from_file(f, rec.grid)
+    assert np.hypot(r.features[1], r.features[2]) == pytest.approx(np.radians(10), rel=1e-12)
+    assert np.hypot(r.features[5], r.features[6]) == pytest.approx(np.radians(2), rel=1e-12)
