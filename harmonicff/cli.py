@@ -398,6 +398,50 @@ def verify(
     _guard(body)
 
 
+@app.command(epilog="Example: harmonicff bench --plant friction --batch 10000 --batch 100000")
+def bench(
+    plant: Annotated[list[str] | None, typer.Option("--plant", "-p", help="friction and/or eha")] = None,
+    scale: ScaleOpt = "paper",
+    batch: Annotated[list[int] | None, typer.Option(help="batch sizes for the one-period kernel timing")] = None,
+    settle_batch: Annotated[int, typer.Option(help="trajectories run to steady state for traj/s")] = 4096,
+    ivp_samples: Annotated[int, typer.Option(help="trajectories integrated by solve_ivp")] = 10,
+    numpy_batch: Annotated[int, typer.Option(help="batch for the plain numpy RK4 timing")] = 10000,
+    dtype: Annotated[str | None, typer.Option(help="float32 or float64 (default: the recipe's)")] = None,
+    device: DeviceOpt = None,
+    out_file: Annotated[Path | None, typer.Option("--out", help="also write the markdown table here")] = None,
+):
+    """Simulation throughput side by side with numpy RK4 and solve_ivp; projected paper data-set times."""
+
+    def body():
+        from .bench import bench_plant, format_report
+
+        rows, sums = [], []
+        for p in plant or ["friction", "eha"]:
+            ov: dict = {"solver": {}}
+            if dtype:
+                ov["solver"]["dtype"] = dtype
+            if device:
+                ov["solver"]["device"] = device
+            rec, _ = load_recipe(p, scale, ov)
+            err.print(f"[bold]bench[/] {p} ({scale})")
+            r, s = bench_plant(
+                rec,
+                batch or [10_000, 100_000],
+                settle_batch,
+                ivp_samples,
+                numpy_batch,
+                log=lambda m: err.print(m, highlight=False),
+            )
+            rows += r
+            sums.append(s)
+        text = format_report(rows, sums)
+        out.print(text, highlight=False)
+        if out_file:
+            out_file.write_text(text + "\n")
+
+    _guard(body)
+
+
 @app.command(epilog="Example: harmonicff gc --unreferenced --keep-days 30 --dry-run")
 def gc(
     unreferenced: Annotated[

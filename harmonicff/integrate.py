@@ -45,7 +45,13 @@ class MultisineInput(PeriodicInput):
         self.basis = torch.as_tensor(synthesis_matrix(harmonics, th), dtype=dtype, device=device)
 
     def half_step_table(self, idx):
-        return self.basis @ self.features[idx].T
+        # elementwise sum, not a matmul: each trajectory's table is then bitwise independent of the
+        # batch it is computed in (BLAS kernels may block differently for different batch shapes)
+        f = self.features[idx]
+        out = self.basis[:, :1] * f[None, :, 0]
+        for j in range(1, f.shape[1]):
+            out = out + self.basis[:, j : j + 1] * f[None, :, j]
+        return out
 
 
 class SampledInput(PeriodicInput):
@@ -72,6 +78,46 @@ class ChunkResult:
     final_state: np.ndarray | None = None  # (B, n_states)
 
 
+def make_step(plant: BatchedPlant, dt: float):
+    """One RK4 step with the plant's fault masks accumulated into `counts` (a tuple of int tensors)."""
+    f = plant.derivative
+    half = 0.5 * dt
+    sixth = dt / 6.0
+    names = plant.fault_names
+
+    def step(x, u0, uh, u1, counts):
+        k1 = f(x, u0)
+        k2 = f(x + half * k1, uh)
+        k3 = f(x + half * k2, uh)
+        k4 = f(x + dt * k3, u1)
+        x = x + sixth * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        if counts:  # empty when the caller does not count faults
+            masks = plant.fault_masks(x)
+            counts = tuple(c + masks[n].to(c.dtype) for c, n in zip(counts, names, strict=True))
+        return x, counts
+
+    return step
+
+
+_COMPILED: dict = {}
+
+
+def step_function(plant: BatchedPlant, dt: float, backend: str = "eager"):
+    """The RK4 step for a backend: 'eager' torch, or 'compile' (torch.compile, dynamic batch size).
+
+    Compiled steps are cached per plant parameters and step, so a process compiles once (10-20 s)
+    and then runs every batch size without recompiling.
+    """
+    if backend == "eager":
+        return make_step(plant, dt)
+    if backend != "compile":
+        raise ValueError(f"unknown solver backend {backend!r}; use 'eager' or 'compile'")
+    key = (plant.kind, repr(getattr(plant, "p", None)), float(dt))
+    if key not in _COMPILED:
+        _COMPILED[key] = torch.compile(make_step(plant, dt), dynamic=True)
+    return _COMPILED[key]
+
+
 def rk4_period(
     plant: BatchedPlant,
     x: torch.Tensor,
@@ -79,28 +125,23 @@ def rk4_period(
     dt: float,
     stride: int,
     faults: dict[str, torch.Tensor] | None = None,
+    backend: str = "eager",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Integrate one period; return the final state and y sampled every `stride` steps (B, N/stride).
 
     `faults`, when given, accumulates per-trajectory step counts of each plant fault mask.
     """
     n = table.shape[0] // 2
-    f = plant.derivative
-    half = 0.5 * dt
-    sixth = dt / 6.0
+    step = step_function(plant, dt, backend)
+    names = plant.fault_names if faults is not None else ()
+    counts = tuple(faults[nm] for nm in names)
     ys = []
     for s in range(n):
         if s % stride == 0:
             ys.append(plant.output(x))
-        u0, uh, u1 = table[2 * s], table[2 * s + 1], table[(2 * s + 2) % (2 * n)]
-        k1 = f(x, u0)
-        k2 = f(x + half * k1, uh)
-        k3 = f(x + half * k2, uh)
-        k4 = f(x + dt * k3, u1)
-        x = x + sixth * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        if faults is not None:
-            for name, mask in plant.fault_masks(x).items():
-                faults[name] += mask
+        x, counts = step(x, table[2 * s], table[2 * s + 1], table[(2 * s + 2) % (2 * n)], counts)
+    for nm, c in zip(names, counts, strict=True):
+        faults[nm].copy_(c)
     return x, torch.stack(ys, dim=1)
 
 
@@ -119,8 +160,13 @@ def settle_chunk(
     device: str = "cpu",
     x0: torch.Tensor | None = None,
     on_period: Callable[[int], None] | None = None,
+    backend: str = "eager",
+    pool: int | None = None,
 ) -> ChunkResult:
     """Run every trajectory of `inp` to periodic steady state and record whole periods.
+
+    At most `pool` trajectories are integrated at once; as they finish (at period boundaries) the next
+    ones in order take their places, so slow-settling trajectories do not leave the batch nearly empty.
 
     Parameters
     ----------
@@ -130,29 +176,54 @@ def settle_chunk(
     settle_tol : period-to-period max |change| of y [SI] below which a trajectory counts as settled
     min_settle_periods, max_settle_periods : bounds on periods run before recording
     record_periods, record_samples_per_period : what is kept after settling
+    x0 : initial states (B, n_states); default the plant's rest state
     on_period : called after every period with the number of trajectories that finished in it
+    backend : 'eager' or 'compile' (see `step_function`)
+    pool : most trajectories integrated together (default: all)
     """
     b = inp.rows
+    pool = min(pool or b, b)
     stride = steps_per_period // record_samples_per_period
     nrec = record_samples_per_period
-    x = plant.rest_state(b, dtype, device) if x0 is None else x0.to(dtype=dtype, device=device)
-    active = torch.arange(b, device=device)
+    full_x0 = None if x0 is None else x0.to(dtype=dtype, device=device)
     prev = torch.full((b, nrec), float("nan"), dtype=dtype, device=device)
     y_out = torch.full((b, record_periods * nrec), float("nan"), dtype=dtype, device=device)
     rec_count = torch.zeros(b, dtype=torch.long, device=device)
+    periods_run = torch.zeros(b, dtype=torch.long, device=device)
     settle_periods = torch.zeros(b, dtype=torch.long, device=device)
     converged = torch.zeros(b, dtype=torch.bool, device=device)
     diverged = torch.zeros(b, dtype=torch.bool, device=device)
     change_at = torch.full((b,), float("nan"), dtype=dtype, device=device)
     final = torch.full((b, plant.n_states), float("nan"), dtype=dtype, device=device)
     faults = {n: torch.zeros(b, dtype=torch.int32, device=device) for n in plant.fault_names}
-    table = inp.half_step_table(active)
+    ar = torch.arange(nrec, device=device)
 
-    for period in range(1, max_settle_periods + record_periods):
+    active = torch.zeros(0, dtype=torch.long, device=device)
+    x = torch.zeros(0, plant.n_states, dtype=dtype, device=device)
+    table = torch.zeros(2 * steps_per_period, 0, dtype=dtype, device=device)
+    queued = 0
+
+    def admit(active, x, table, queued):
+        k = min(pool - active.numel(), b - queued)
+        if k <= 0:
+            return active, x, table, queued
+        new = torch.arange(queued, queued + k, device=device)
+        x_new = plant.rest_state(k, dtype, device) if full_x0 is None else full_x0[new]
+        return (
+            torch.cat([active, new]),
+            torch.cat([x, x_new]),
+            torch.cat([table, inp.half_step_table(new)], dim=1),
+            queued + k,
+        )
+
+    active, x, table, queued = admit(active, x, table, queued)
+    while active.numel():
         f_act = {n: torch.zeros(active.numel(), dtype=torch.int32, device=device) for n in plant.fault_names}
-        x, yp = rk4_period(plant, x, table, dt_s, stride, f_act if f_act else None)
+        x, yp = rk4_period(plant, x, table, dt_s, stride, f_act if f_act else None, backend)
         for n, c in f_act.items():
             faults[n].index_add_(0, active, c)
+        periods_run[active] += 1
+        period = periods_run[active]
         bad = ~(torch.isfinite(x).all(dim=1) & torch.isfinite(yp).all(dim=1))
         recording = rec_count[active] > 0
         change = (yp - prev[active]).abs().amax(dim=1)
@@ -160,13 +231,12 @@ def settle_chunk(
         forced = ~recording & ~bad & ~settled & (period >= max_settle_periods)
         start = settled | forced
         rows = active[start]
-        settle_periods[rows] = period - 1
+        settle_periods[rows] = period[start] - 1
         converged[rows] = settled[start]
         change_at[rows] = change[start]
         take = (start | recording) & ~bad
         t_rows = active[take]
-        slot = rec_count[t_rows]
-        cols = slot[:, None] * nrec + torch.arange(nrec, device=device)[None, :]
+        cols = rec_count[t_rows][:, None] * nrec + ar[None, :]
         y_out[t_rows[:, None], cols] = yp[take]
         rec_count[t_rows] += 1
         diverged[active[bad]] = True
@@ -178,10 +248,8 @@ def settle_chunk(
             on_period(n_fin)
         if n_fin:
             keep = ~finished
-            active, x = active[keep], x[keep]
-            if active.numel() == 0:
-                break
-            table = inp.half_step_table(active)
+            active, x, table = active[keep], x[keep], table[:, keep]
+            active, x, table, queued = admit(active, x, table, queued)
 
     return ChunkResult(
         y=y_out.cpu().numpy().astype(np.float64),
@@ -205,6 +273,7 @@ def simulate_periods(
     dtype: torch.dtype = torch.float64,
     device: str = "cpu",
     x0: torch.Tensor | None = None,
+    backend: str = "eager",
 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
     """Simulate a fixed number of periods from rest (or x0), recording everything.
 
@@ -217,7 +286,7 @@ def simulate_periods(
     faults = {n: torch.zeros(inp.rows, dtype=torch.int32, device=device) for n in plant.fault_names}
     ys = []
     for _ in range(periods):
-        x, yp = rk4_period(plant, x, table, dt_s, stride, faults if faults else None)
+        x, yp = rk4_period(plant, x, table, dt_s, stride, faults if faults else None, backend)
         ys.append(yp)
     y = torch.cat(ys, dim=1).cpu().numpy().astype(np.float64)
     return y, x.cpu().numpy().astype(np.float64), {n: c.cpu().numpy() for n, c in faults.items()}

@@ -170,8 +170,21 @@ class Solver(Schema):
     record_samples_per_period: int = Field(
         200, ge=4, description="samples stored per period; must divide the steps per period [-]"
     )
-    chunk_size: int = Field(4096, ge=1, description="trajectories integrated together (memory bound) [-]")
+    chunk_size: int = Field(
+        4096, ge=1, description="trajectories integrated together (the refilled pool) and rows per zarr chunk [-]"
+    )
+    block_chunks: int = Field(
+        8,
+        ge=1,
+        description="zarr chunks one pool works through before it drains: the unit of resume and of "
+        "dask tasks; larger blocks waste less time on slow-settling stragglers [-]",
+    )
     device: str = Field("cpu", description="torch device: 'cpu' or 'cuda[:n]'")
+    backend: Literal["eager", "compile"] = Field(
+        "eager",
+        description="'compile': torch.compile of the fused RK4 step (one 10-20 s compile per process; "
+        "~6x faster for the EHA, no gain for the friction plant on a 2-core CPU)",
+    )
 
     @field_validator("device")
     @classmethod

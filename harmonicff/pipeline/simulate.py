@@ -1,8 +1,10 @@
 """simulate: excite the plant with the recipe's multisine design and record its periodic steady state.
 
 Writes data.zarr with u(t), y(t), t, the design table, and per-trajectory convergence and fault flags.
-Chunks of `solver.chunk_size` trajectories are integrated and written one by one into the artifact's
-temporary folder, with a record of which are done, so an interrupted run resumes where it stopped.
+Blocks of `solver.block_chunks` zarr chunks are integrated (each by one refilled pool of
+`solver.chunk_size` trajectories) and written one by one into the artifact's temporary folder, with a
+record of which chunks are done, so an interrupted run resumes where it stopped. Each trajectory's
+numbers depend only on its block, so serial, resumed and dask runs give identical bytes.
 """
 
 from __future__ import annotations
@@ -88,9 +90,9 @@ def run_simulate(
 ) -> StageResult:
     """Simulate the recipe's excitation design; a cache hit if the same artifact exists.
 
-    `chunk_runner`, if given, is called as chunk_runner(pending_chunk_indices, task, on_done) and may run
-    chunks elsewhere (dask): task(i) writes chunk i into the temporary artifact and is picklable;
-    on_done(i) must be called on the driver as each chunk finishes.
+    `chunk_runner`, if given, is called as chunk_runner(pending_block_indices, task, on_done) and may run
+    blocks elsewhere (dask): task(i) writes block i into the temporary artifact and is picklable;
+    on_done(i) must be called on the driver as each block finishes.
     """
     progress = progress or NullProgress()
     t0 = time.perf_counter()
@@ -119,27 +121,27 @@ def run_simulate(
                 g["bins"][:] = des.bins
         features = des.features(recipe.grid.harmonics)
         chunk = sol.chunk_size
-        n_chunks = -(-des.size // chunk)
-        pending = [i for i in range(n_chunks) if i not in done]
+        blocks = block_layout(des.size, chunk, sol.block_chunks)
+        pending = [bi for bi, chunks in enumerate(blocks) if not set(chunks) <= done]
         progress.start(des.size, f"simulate {recipe.name}")
-        progress.advance(sum(min(chunk, des.size - i * chunk) for i in done))
+        progress.advance(sum(block_rows(blocks[bi], chunk, des.size) for bi in range(len(blocks)) if bi not in pending))
 
-        task = partial(write_chunk, zpath, recipe, des, features)
+        task = partial(write_block, zpath, recipe, des, features, blocks)
 
-        def on_done(i: int) -> None:
-            done.add(i)
+        def on_done(bi: int) -> None:
+            done.update(blocks[bi])
             _write_done(done_path, done)
 
-        def on_remote_done(i: int) -> None:
-            on_done(i)
-            progress.advance(min(chunk, des.size - i * chunk))
+        def on_remote_done(bi: int) -> None:
+            on_done(bi)
+            progress.advance(block_rows(blocks[bi], chunk, des.size))
 
         try:
             with store.guard_disk(tmp, keep=True):
                 if chunk_runner is None:
-                    for i in pending:
-                        task(i, on_period=progress.advance)
-                        on_done(i)
+                    for bi in pending:
+                        task(bi, on_period=progress.advance)
+                        on_done(bi)
                 else:
                     chunk_runner(pending, task, on_remote_done)
         finally:
@@ -177,11 +179,22 @@ def _finish_attrs(g, recipe, plant, des, metrics) -> None:
     )
 
 
-def write_chunk(zpath: str, recipe: Recipe, des, features: np.ndarray, i: int, on_period=None) -> None:
-    """Integrate chunk i of the design and write its rows (a whole zarr chunk) into the artifact."""
+def block_layout(n_rows: int, chunk: int, block_chunks: int) -> list[list[int]]:
+    """Chunk indices of each block (consecutive chunks, the last block possibly shorter)."""
+    n_chunks = -(-n_rows // chunk)
+    return [list(range(b, min(b + block_chunks, n_chunks))) for b in range(0, n_chunks, block_chunks)]
+
+
+def block_rows(chunks: list[int], chunk: int, n_rows: int) -> int:
+    return min((chunks[-1] + 1) * chunk, n_rows) - chunks[0] * chunk
+
+
+def write_block(zpath: str, recipe: Recipe, des, features: np.ndarray, blocks, bi: int, on_period=None) -> None:
+    """Integrate block bi of the design (a refilled pool over its rows) and write its whole zarr chunks."""
     sol = recipe.solver
     plant = build_plant(recipe.plant)
-    lo, hi = i * sol.chunk_size, min((i + 1) * sol.chunk_size, des.size)
+    lo = blocks[bi][0] * sol.chunk_size
+    hi = min((blocks[bi][-1] + 1) * sol.chunk_size, des.size)
     dtype = DTYPES[sol.dtype]
     inp = MultisineInput(features[lo:hi], recipe.grid.harmonics, recipe.steps_per_period, dtype, sol.device)
     with torch.no_grad():
@@ -198,6 +211,8 @@ def write_chunk(zpath: str, recipe: Recipe, des, features: np.ndarray, i: int, o
             dtype=dtype,
             device=sol.device,
             on_period=on_period,
+            backend=sol.backend,
+            pool=sol.chunk_size,
         )
     g = zarr.open_group(zpath, mode="r+")
     u = synthesise(features[lo:hi], recipe.grid.harmonics, sol.record_samples_per_period, sol.record_periods)

@@ -1,0 +1,234 @@
+"""Simulation benchmark: our batched kernel vs a plain numpy RK4 vs scipy's solve_ivp, side by side.
+
+Everything is measured in one process on the same inputs (the recipe's excitation design), so the ratios
+hold even on a noisy machine. Throughput is reported two ways:
+
+- trajectory-steps/s over one period at each batch size (the kernel's raw speed), and
+- trajectories/s to periodic steady state at the recipe's settling rule (what a data set costs),
+
+and the projected time for the paper's data sets (1.28 M friction, 4.54 M EHA signals) follows from the
+latter. solve_ivp (LSODA, rtol 1e-8) integrates a sample of the same inputs over the same time span
+(settling periods + recorded ones) that our kernel needed for them.
+"""
+
+from __future__ import annotations
+
+import math
+import resource
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.integrate import solve_ivp
+
+from .excitation import design
+from .integrate import DTYPES, MultisineInput, rk4_period, settle_chunk
+from .plants import build_plant
+from .schemas import Recipe
+from .spectral import synthesis_matrix
+
+PAPER_SIGNALS = {"friction": 1_280_000, "eha": 4_540_000}
+
+
+def numpy_derivative(p):
+    """Vectorised numpy right-hand side (an independent transcription of the paper's equations)."""
+    if p.kind == "friction":
+
+        def f(x, u):
+            v = x[:, 1]
+            fr = p.alpha1 * np.tanh(p.beta1 * v) + p.alpha2 * (np.tanh(p.beta2 * v) - np.tanh(p.beta3 * v))
+            return np.stack([v, p.a1 * u - p.a1 * (fr + p.alpha3 * v) - p.a2 * x[:, 0]], axis=1)
+
+        return f
+    co = p.C_d * p.W / math.sqrt(p.rho)
+
+    def g(s, u):
+        x, v, p1, p2, xs, vs = s.T
+        pos = xs >= 0
+        a1 = np.where(pos, p.P_s - p1, p1 - p.P_r)
+        a2 = np.where(pos, p2 - p.P_r, p.P_s - p2)
+        q1 = co * xs * np.sqrt(np.maximum(2 * a1, 0))
+        q2 = co * xs * np.sqrt(np.maximum(2 * a2, 0))
+        leak = p.C_i * (p1 - p2)
+        return np.stack(
+            [
+                v,
+                (-p.b_p * v - p.k_p * x + p.A_p * (p1 - p2)) / p.m_p,
+                p.beta / (p.V0 + p.A_p * x) * (q1 - p.A_p * v - leak - p.C_e * p1),
+                p.beta / (p.V0 - p.A_p * x) * (-q2 + p.A_p * v + leak - p.C_e * p2),
+                vs,
+                -2 * p.zeta * p.omega_n * vs - p.omega_n**2 * xs + p.k_b * p.omega_n**2 * u,
+            ],
+            axis=1,
+        )
+
+    return g
+
+
+def numpy_rk4_period(f, x, table, dt):
+    n = table.shape[0] // 2
+    for s in range(n):
+        u0, uh, u1 = table[2 * s], table[2 * s + 1], table[(2 * s + 2) % (2 * n)]
+        k1 = f(x, u0)
+        k2 = f(x + 0.5 * dt * k1, uh)
+        k3 = f(x + 0.5 * dt * k2, uh)
+        k4 = f(x + dt * k3, u1)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+@dataclass
+class BenchRow:
+    plant: str
+    method: str
+    batch: int
+    traj_steps_per_s: float | None
+    traj_per_s: float | None
+    note: str = ""
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def bench_plant(
+    recipe: Recipe, batches: list[int], settle_batch: int, ivp_samples: int, numpy_batch: int, log=print
+) -> tuple[list[BenchRow], dict]:
+    """Benchmark one plant; returns the rows and a summary with ratios and projections."""
+    plant = build_plant(recipe.plant)
+    sol = recipe.solver
+    n = recipe.steps_per_period
+    h = recipe.grid.harmonics
+    dtype = DTYPES[sol.dtype]
+    big = max(batches + [settle_batch, numpy_batch, ivp_samples])
+    feats = design(recipe.grid, recipe.excitation.model_copy(update={"samples": big})).features(h)
+    rows: list[BenchRow] = []
+    with torch.no_grad():
+        for b in batches:
+            inp = MultisineInput(feats[:b], h, n, dtype, sol.device)
+            x = plant.rest_state(b, dtype, sol.device)
+            table = inp.half_step_table(torch.arange(b, device=sol.device))
+            rk4_period(plant, x, table[: 2 * min(n, 50)], sol.dt_s, 1, backend=sol.backend)  # warm-up / compile
+            t0 = time.perf_counter()
+            rk4_period(plant, x, table, sol.dt_s, n // sol.record_samples_per_period, backend=sol.backend)
+            dt = time.perf_counter() - t0
+            rows.append(
+                BenchRow(
+                    recipe.name,
+                    f"harmonicff ({sol.dtype}, {sol.backend}, {sol.device})",
+                    b,
+                    b * n / dt,
+                    None,
+                    "one period",
+                )
+            )
+            log(f"  {recipe.name}: kernel batch {b}: {b * n / dt:.3g} traj-steps/s")
+        inp = MultisineInput(feats[:settle_batch], h, n, dtype, sol.device)
+        t0 = time.perf_counter()
+        res = settle_chunk(
+            plant,
+            inp,
+            dt_s=sol.dt_s,
+            steps_per_period=n,
+            settle_tol=sol.settle_tol,
+            min_settle_periods=sol.min_settle_periods,
+            max_settle_periods=sol.max_settle_periods,
+            record_periods=sol.record_periods,
+            record_samples_per_period=sol.record_samples_per_period,
+            dtype=dtype,
+            device=sol.device,
+            backend=sol.backend,
+            pool=sol.chunk_size,
+        )
+        t_settle = time.perf_counter() - t0
+    periods = res.settle_periods + sol.record_periods
+    tps = settle_batch / t_settle
+    rows.append(
+        BenchRow(
+            recipe.name,
+            f"harmonicff ({sol.dtype}, {sol.backend}, {sol.device})",
+            settle_batch,
+            float(periods.sum() * n / t_settle),
+            tps,
+            f"to steady state (pool {min(sol.chunk_size, settle_batch)}), median {np.median(periods):.0f} periods",
+        )
+    )
+    log(f"  {recipe.name}: to steady state: {tps:.3g} traj/s")
+    # plain numpy RK4, same inputs, one period
+    f = numpy_derivative(recipe.plant)
+    th = 2 * np.pi * np.arange(2 * n) / (2 * n)
+    table = synthesis_matrix(h, th) @ feats[:numpy_batch].T
+    x0 = plant.rest_state(numpy_batch, torch.float64, "cpu").numpy()
+    t0 = time.perf_counter()
+    numpy_rk4_period(f, x0, table, sol.dt_s)
+    t_np = time.perf_counter() - t0
+    np_steps = numpy_batch * n / t_np
+    rows.append(
+        BenchRow(
+            recipe.name,
+            "numpy RK4 (float64)",
+            numpy_batch,
+            np_steps,
+            np_steps / (periods.mean() * n),
+            "one period; traj/s projected at the same settling",
+        )
+    )
+    log(f"  {recipe.name}: numpy RK4: {np_steps:.3g} traj-steps/s")
+    # solve_ivp on a sample of the same inputs over the same time span
+    w0 = 2 * math.pi * recipe.grid.f0_hz
+    t0 = time.perf_counter()
+    for i in range(ivp_samples):
+        fi = feats[i]
+
+        def rhs(t, x, fi=fi):
+            u = float(synthesis_matrix(h, np.array([w0 * t]))[0] @ fi)
+            return f(x[None, :], np.array([u]))[0]
+
+        t_end = periods[i] * recipe.grid.period_s
+        x0i = plant.rest_state(1, torch.float64, "cpu")[0].numpy()
+        solve_ivp(rhs, (0, t_end), x0i, method="LSODA", rtol=1e-8, atol=1e-10 * np.maximum(1, np.abs(x0i)))
+    t_ivp = (time.perf_counter() - t0) / ivp_samples
+    rows.append(
+        BenchRow(
+            recipe.name,
+            "scipy solve_ivp (LSODA, rtol 1e-8)",
+            1,
+            None,
+            1 / t_ivp,
+            f"{ivp_samples} trajectories, {t_ivp:.3g} s each",
+        )
+    )
+    log(f"  {recipe.name}: solve_ivp: {t_ivp:.3g} s per trajectory")
+    paper = PAPER_SIGNALS.get(recipe.plant.kind)
+    summary = {
+        "plant": recipe.name,
+        "speedup_vs_solve_ivp": tps * t_ivp,
+        "speedup_vs_numpy": rows[-3].traj_steps_per_s / np_steps,
+        "traj_per_s": tps,
+        "projected_paper_dataset_s": paper / tps if paper else None,
+        "paper_signals": paper,
+        "median_periods": float(np.median(periods)),
+        "peak_rss_mb": peak_rss_mb(),
+    }
+    return rows, summary
+
+
+def format_report(rows: list[BenchRow], summaries: list[dict]) -> str:
+    lines = ["| plant | method | batch | traj-steps/s | traj/s | note |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        tss = f"{r.traj_steps_per_s:.3g}" if r.traj_steps_per_s else ""
+        tps = f"{r.traj_per_s:.3g}" if r.traj_per_s else ""
+        lines.append(f"| {r.plant} | {r.method} | {r.batch} | {tss} | {tps} | {r.note} |")
+    lines += [
+        "",
+        "| plant | × solve_ivp per trajectory | × numpy RK4 | projected paper data set | peak RSS |",
+        "|---|---|---|---|---|",
+    ]
+    for s in summaries:
+        proj = s["projected_paper_dataset_s"]
+        lines.append(
+            f"| {s['plant']} | {s['speedup_vs_solve_ivp']:.0f}× | {s['speedup_vs_numpy']:.1f}× | "
+            f"{s['paper_signals']:,} signals in {proj / 60:.1f} min | {s['peak_rss_mb']:.0f} MB |"
+        )
+    return "\n".join(lines)
