@@ -6,8 +6,12 @@ import numpy as np
 
 from .spectral import analyse, bin_amplitudes, synthesis_matrix
 
-COLORS = {"data_driven": "tab:blue", "analytic_truncated": "tab:red"}
-LABELS = {"data_driven": "data-driven", "analytic_truncated": "analytic c(v), truncated"}
+COLORS = {"data_driven": "tab:blue", "data_driven_polished": "tab:green", "analytic_truncated": "tab:red"}
+LABELS = {
+    "data_driven": "data-driven (G)",
+    "data_driven_polished": "data-driven (G, polished through F)",
+    "analytic_truncated": "analytic c(v), truncated",
+}
 
 
 def _plt():

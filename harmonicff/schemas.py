@@ -288,6 +288,12 @@ class Validation(Schema):
     validation_references: int = Field(
         200, ge=0, description="references from the class played on the plant for the MSE [-]"
     )
+    polish: bool = Field(
+        True,
+        description="choose the component set and its coefficients by J_FF through the surrogate "
+        "(Levenberg-Marquardt from G's output); the report shows G alone beside it",
+    )
+    polish_iterations: int = Field(25, ge=1, description="Levenberg-Marquardt iterations of the polish [-]")
 
 
 # ------------------------------------------------------------------------------------------- recipe

@@ -151,3 +151,60 @@ def test_eha_faults_are_counted_not_hidden():
     _, _, faults = simulate_periods(plant, inp, dt_s=5e-5, steps_per_period=4000, periods=3, samples_per_period=100)
     assert faults["pressure_out_of_range"][0] > 0 and faults["sqrt_negative"][0] > 0
     assert faults["pressure_out_of_range"][1] == 0 and faults["sqrt_negative"][1] == 0
+
+
+def test_diverging_trajectory_is_flagged_and_others_unaffected():
+    plant = Friction(FrictionPlant())
+    n = 200
+    t_half = np.arange(2 * n) / (2 * n)
+    table = np.stack([0.1 * np.sin(2 * np.pi * t_half), 0.1 * np.sin(2 * np.pi * t_half)])
+    table[1, 37] = np.inf
+    res = settle_chunk(
+        plant,
+        SampledInput(table, torch.float64, "cpu"),
+        dt_s=1 / n,
+        steps_per_period=n,
+        settle_tol=1e-6,
+        min_settle_periods=1,
+        max_settle_periods=30,
+        record_periods=1,
+        record_samples_per_period=50,
+    )
+    assert res.diverged.tolist() == [False, True]
+    assert res.converged.tolist() == [True, False]
+    assert np.isfinite(res.y[0]).all() and np.isnan(res.y[1]).all()
+    alone = settle_chunk(
+        plant,
+        SampledInput(table[:1], torch.float64, "cpu"),
+        dt_s=1 / n,
+        steps_per_period=n,
+        settle_tol=1e-6,
+        min_settle_periods=1,
+        max_settle_periods=30,
+        record_periods=1,
+        record_samples_per_period=50,
+    )
+    assert np.array_equal(alone.y[0], res.y[0])  # a trajectory's numbers do not depend on its batch
+
+
+def test_pool_refill_gives_identical_results():
+    """Integrating 40 trajectories in a refilled pool of 7 gives the same bytes as all at once."""
+    from harmonicff.excitation import design
+    from harmonicff.schemas import Excitation, FrequencyGrid
+
+    grid = FrequencyGrid(f0_hz=1.0, harmonics=5)
+    feats = design(grid, Excitation(samples=40, min_components=1, max_components=3)).features(5)
+    plant = Friction(FrictionPlant())
+    kw = dict(
+        dt_s=1e-3,
+        steps_per_period=1000,
+        settle_tol=1e-5,
+        min_settle_periods=1,
+        max_settle_periods=20,
+        record_periods=1,
+        record_samples_per_period=100,
+    )
+    a = settle_chunk(plant, MultisineInput(feats, 5, 1000, torch.float64, "cpu"), **kw)
+    b = settle_chunk(plant, MultisineInput(feats, 5, 1000, torch.float64, "cpu"), pool=7, **kw)
+    assert np.array_equal(a.y, b.y) and np.array_equal(a.settle_periods, b.settle_periods)
+    assert len(set(a.settle_periods.tolist())) > 1  # trajectories really finished at different times

@@ -116,3 +116,15 @@ def test_sampled_reference_file_matches_components(tmp_path):
     r = reference_from_file(f, rec.grid)
     assert np.hypot(r.features[1], r.features[2]) == pytest.approx(np.radians(10), rel=1e-12)
     assert np.hypot(r.features[5], r.features[6]) == pytest.approx(np.radians(2), rel=1e-12)
+
+
+def test_reference_outside_training_class_is_warned_and_marked(quick_runs, tmp_path):
+    st, rec, _ = quick_runs["friction"]
+    f = tmp_path / "big.toml"
+    f.write_text('name = "big"\n[[component]]\namplitude = 20.0\nunit = "deg"\nfrequency_hz = 1.0\n')
+    p = cli("validate", "--ref-file", f, "--json", store=st.root, check=0)
+    m = json.loads(p.stdout)
+    assert "warning" in p.stderr and "outside the trained range" in p.stderr and "0.349" in p.stderr
+    assert m["outside_training_class"] is True and any("0.349" in w for w in m["warnings"])
+    inside = json.loads(cli("validate", "--ref", "sin10deg", "--json", "--quiet", store=st.root, check=0).stdout)
+    assert inside["outside_training_class"] is False

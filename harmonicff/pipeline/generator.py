@@ -11,6 +11,7 @@ import torch
 
 from ..modelio import build_generator, load_surrogate, save_model
 from ..nets import rotation_invariant_scale
+from ..objective import feature_weights, j_ff
 from ..references import reference_class_features
 from ..schemas import FrequencyGrid
 from ..schemas import Generator as GeneratorCfg
@@ -20,19 +21,6 @@ from .common import NullProgress, Progress, StageResult, parent_artifact, recipe
 
 STAGE = "generator"
 FORMAT = 2
-
-
-def feature_weights(harmonics: int, bin_weights: dict[int, float]) -> torch.Tensor:
-    """Per-feature weights of J_FF: w_0 on DC, w_k on Re and Im of bin k (default 1)."""
-    w = [bin_weights.get(0, 1.0)]
-    for k in range(1, harmonics + 1):
-        w += [bin_weights.get(k, 1.0)] * 2
-    return torch.tensor(w, dtype=torch.float64)
-
-
-def j_ff(y_ref: torch.Tensor, y: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """J_FF (paper eq. cost_function), averaged over the batch: sum_k w_k |Yr_k - Y_k|^2 / (2 n_f + 1)."""
-    return torch.mean(torch.sum(weights.to(y) * (y_ref - y) ** 2, dim=-1) / y.shape[-1])
 
 
 def generator_model_config(grid: FrequencyGrid, cfg: GeneratorCfg, envelope: dict) -> dict:

@@ -22,7 +22,9 @@ import zarr
 from ..errors import UserError
 from ..integrate import MultisineInput, simulate_periods
 from ..modelio import load_generator, load_surrogate
+from ..objective import feature_weights
 from ..plants import build_plant
+from ..polish import polish
 from ..references import Reference, named_reference, reference_class_features, reference_from_file
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes, synthesis_matrix
@@ -118,8 +120,9 @@ def envelope_check(recipe: Recipe, ref: Reference) -> list[str]:
     if len(extra) > rc.max_extra:
         warn.append(f"reference has {len(extra)} extra harmonics; the class has at most {rc.max_extra}")
     for k in extra:
-        if k > 0 and amps[k] > rc.extra_decay * a1 * rc.fundamental / k * (1 + 1e-9):
-            warn.append(f"harmonic {k} amplitude {amps[k]:.4g} exceeds the class bound {rc.extra_decay * a1 / k:.4g}")
+        bound = rc.extra_decay * a1 * rc.fundamental / k if k > 0 else None
+        if bound is not None and amps[k] > bound * 1.01:  # a square wave sits on the 1/n bound itself
+            warn.append(f"harmonic {k} amplitude {amps[k]:.5g} exceeds the class bound {bound:.5g} (SI)")
     n_ref = int(np.sum(amps > 1e-9 * amps.max()))
     if n_ref > recipe.generator.max_components:
         warn.append(
@@ -174,9 +177,15 @@ def run_validate(
         v = recipe.validation
         spp = recipe.solver.record_samples_per_period
         periods = v.settle_periods + v.measure_periods
+        weights = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
         with torch.no_grad():
             u_dd = gen(torch.as_tensor(ref.features[None, :])).numpy()[0]
         rows = {"data_driven": u_dd}
+        polish_info = {}
+        if v.polish:
+            up, jp, sp_ = polish(sur, gen, ref.features[None, :], weights, scale, v.polish_iterations)
+            rows["data_driven_polished"] = up[0]
+            polish_info = {"bins": list(sp_[0]), f"jff_{unit}2": float(jp[0])}
         u_an = analytic_truncated(recipe, ref)
         if u_an is not None:
             rows["analytic_truncated"] = u_an
@@ -199,6 +208,8 @@ def run_validate(
             )
             with torch.no_grad():
                 uv = gen(torch.as_tensor(vr)).numpy()
+            if v.polish:
+                uv = polish(sur, gen, vr, weights, scale, v.polish_iterations)[0]
             pv = play(recipe, uv, periods, spp)
             m = v.measure_periods * spp
             th = 2 * np.pi * recipe.grid.f0_hz * pv.t[-m:]
@@ -210,16 +221,19 @@ def run_validate(
                 f"freq_mse_{unit}2": float(np.mean(fe**2)),
                 "references": int(len(vr)),
             }
-        dd = results["data_driven"]
+        primary = "data_driven_polished" if v.polish else "data_driven"
+        dd = results[primary]
         metrics = {
             "reference": ref.name,
+            "input": primary,
+            "network_max_abs_error": results["data_driven"]["max_abs_error"],
+            "network_max_error_at_input_bins": _max_at_input_bins(results["data_driven"]),
+            "polish": polish_info,
             "unit": unit,
             "max_abs_error": dd["max_abs_error"],
             "rms_error": dd["rms_error"],
             "max_abs_error_full_reference": dd["max_abs_error_full_reference"],
-            "max_error_at_input_bins": max(
-                e for e, a in zip(dd["error_per_bin"], dd["input_amplitude_per_bin"], strict=True) if a > 1e-12
-            ),
+            "max_error_at_input_bins": _max_at_input_bins(dd),
             "input_components": dd["input_components"],
             "warnings": warnings,
             "outside_training_class": bool(warnings),
@@ -259,6 +273,10 @@ def run_validate(
             }
             art = store.commit(STAGE, key, tmp, manifest)
     return StageResult(art, False, time.perf_counter() - t0, metrics)
+
+
+def _max_at_input_bins(r: dict) -> float:
+    return max(e for e, a in zip(r["error_per_bin"], r["input_amplitude_per_bin"], strict=True) if a > 1e-12)
 
 
 def _write_signals(tmp: Path, recipe: Recipe, played: Played, names: list[str], ref: Reference) -> None:

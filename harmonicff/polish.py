@@ -1,0 +1,106 @@
+"""Polish G's input through the frozen surrogate: choose the component set and its coefficients by J_FF.
+
+For every candidate set of input bins (the reference's own plus any N - n_ref others), a damped
+Gauss-Newton (Levenberg-Marquardt) iteration on the coefficients of that set minimises the weighted
+J_FF between the reference and F(u), starting from G's output masked to the set, with amplitudes
+projected into the surrogate's training envelope after every step. The set with the lowest J_FF wins.
+This uses only the learned surrogate, never the plant: it is the data-driven counterpart of solving
+the regulator equations numerically, with G's answer as the starting point.
+
+Everything is batched over (reference x candidate set) with torch.func (vmap of jacrev).
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import torch
+from torch.func import jacrev, vmap
+
+from .nets import ConstraintLayer, Generator, Surrogate
+
+
+def candidate_sets(ref_bins: set[int], allowed: list[int], n: int) -> list[tuple[int, ...]]:
+    """Every set of max(n, |ref|) allowed bins that contains the reference's bins."""
+    ref = sorted(ref_bins & set(allowed))
+    others = [k for k in allowed if k not in ref]
+    extra = max(0, n - len(ref))
+    extra = min(extra, len(others))
+    return [tuple(sorted(ref + list(c))) for c in itertools.combinations(others, extra)]
+
+
+def feature_mask(bins: tuple[int, ...], harmonics: int) -> torch.Tensor:
+    m = torch.zeros(2 * harmonics + 1, dtype=torch.bool)
+    for k in bins:
+        if k == 0:
+            m[0] = True
+        else:
+            m[2 * k - 1] = m[2 * k] = True
+    return m
+
+
+def polish(
+    surrogate: Surrogate,
+    generator: Generator,
+    refs: np.ndarray,
+    weights: torch.Tensor,
+    display_scale: float,
+    iterations: int = 25,
+) -> tuple[np.ndarray, np.ndarray, list[tuple[int, ...]]]:
+    """Best input per reference: (U (R, F) SI, J_FF (R,) in display units^2, chosen bin sets)."""
+    layer: ConstraintLayer = generator.constraint
+    h = layer.h
+    allowed = [k for k in range(h + 1) if bool(layer.allowed[k])]
+    r = torch.as_tensor(refs, dtype=torch.float64)
+    with torch.no_grad():
+        u_free = generator(r, select=False)
+        ref_on = layer.bin_amplitudes(r) > layer.ref_threshold * layer.bin_amplitudes(r).amax(-1, keepdim=True)
+    w = weights.to(torch.float64)
+    sw = torch.sqrt(w) * display_scale / np.sqrt(2 * h + 1)
+    rows, masks, sets = [], [], []
+    for i in range(len(refs)):
+        rb = {k for k in range(h + 1) if bool(ref_on[i, k])}
+        for s in candidate_sets(rb, allowed, layer.n):
+            rows.append(i)
+            masks.append(feature_mask(s, h))
+            sets.append(s)
+    idx = torch.as_tensor(rows)
+    mask = torch.stack(masks).to(torch.float64)  # (C, F)
+    target = r[idx]
+    u = layer.clip(u_free[idx] * mask)
+
+    def residual(u1, m1, t1):
+        return sw * (surrogate(layer.clip((u1 * m1)[None, :]))[0] - t1)
+
+    jac = vmap(jacrev(residual), in_dims=(0, 0, 0))
+    res = vmap(residual, in_dims=(0, 0, 0))
+    lam = torch.full((len(idx),), 1e-2, dtype=torch.float64)
+    with torch.no_grad():
+        cost = (res(u, mask, target) ** 2).sum(-1)
+    eye = torch.eye(u.shape[1], dtype=torch.float64)
+    for _ in range(iterations):
+        J = jac(u, mask, target) * mask[:, None, :]  # (C, F_out, F_in), only the set's coefficients move
+        e = res(u, mask, target)
+        JtJ = J.transpose(1, 2) @ J
+        g = (J.transpose(1, 2) @ e[..., None])[..., 0]
+        diag = torch.diagonal(JtJ, dim1=1, dim2=2)
+        A = JtJ + lam[:, None, None] * (torch.diag_embed(diag) + 1e-12 * eye) + (1 - mask)[:, :, None] * eye
+        step = -torch.linalg.solve(A, g[..., None])[..., 0] * mask
+        with torch.no_grad():
+            trial = layer.clip(u + step)
+            c_new = (res(trial, mask, target) ** 2).sum(-1)
+        better = c_new < cost
+        u = torch.where(better[:, None], trial, u)
+        cost = torch.where(better, c_new, cost)
+        lam = torch.where(better, lam * 0.3, lam * 10.0).clamp(1e-9, 1e9)
+    best_u = np.zeros_like(refs, dtype=np.float64)
+    best_j = np.full(len(refs), np.inf)
+    best_s: list[tuple[int, ...]] = [()] * len(refs)
+    u_np = (u * mask).detach().numpy()
+    for c, i in enumerate(rows):
+        if float(cost[c]) < best_j[i]:
+            best_j[i] = float(cost[c])
+            best_u[i] = u_np[c]
+            best_s[i] = sets[c]
+    return best_u, best_j, best_s
