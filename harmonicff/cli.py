@@ -347,6 +347,101 @@ def run(
     _guard(body)
 
 
+@app.command(epilog="Example: harmonicff refine --plant eha --ref twoharm --trials 5 --plant-param P_s=8e6")
+def refine(
+    ref: Annotated[str | None, typer.Option("--ref", help="named reference")] = None,
+    ref_file: Annotated[Path | None, typer.Option("--ref-file", help="reference TOML file")] = None,
+    trials: Annotated[int, typer.Option(help="plant trials after the first")] = 5,
+    damping: Annotated[float, typer.Option(help="Levenberg-Marquardt damping (relative)")] = 1e-3,
+    plant_param: Annotated[
+        list[str] | None, typer.Option(help="NAME=VALUE: the plant played differs from the recipe's (repeatable)")
+    ] = None,
+    from_: FromOpt = None,
+    plant: PlantOpt = None,
+    store: StoreOpt = None,
+    json_: Annotated[bool, typer.Option("--json", help="print the metrics as JSON on stdout")] = False,
+    quiet: Annotated[bool, typer.Option(help="no progress output")] = False,
+):
+    """Iterative learning on the plant: correct the input with the surrogate's Jacobian, trial by trial."""
+
+    def body():
+        from .pipeline.refine import run_refine
+
+        ov = {}
+        for item in plant_param or []:
+            name, sep, val = item.partition("=")
+            try:
+                ov[name.strip()] = float(val)
+            except ValueError:
+                raise UserError(f"--plant-param {item!r}: give NAME=NUMBER, e.g. P_s=8e6") from None
+            if not sep:
+                raise UserError(f"--plant-param {item!r}: give NAME=NUMBER")
+        res = run_refine(
+            _store(store),
+            ref_name=ref,
+            ref_file=ref_file,
+            from_key=from_,
+            plant=plant,
+            trials=trials,
+            damping=damping,
+            plant_overrides=ov,
+            progress=RichProgress(quiet),
+        )
+        m = res.summary
+        if json_:
+            out.print_json(json.dumps(dict(m, key=res.artifact.key)))
+        else:
+            u = m["unit"]
+            err.print(
+                f"refine {m['reference']}: max |e| {m['initial_max_abs_error']:.4g} -> {m['max_abs_error']:.4g} {u}, "
+                f"at the input bins {m['initial_max_error_at_input_bins']:.4g} -> {m['max_error_at_input_bins']:.4g} "
+                f"{u} in {m['trials']} trials",
+                highlight=False,
+            )
+        status = "cache hit" if res.cached else "built"
+        err.print(f"[bold]refine[/] {res.artifact.short} ({status}) in {res.seconds:.1f} s", highlight=False)
+        if not json_:
+            out.print(res.artifact.key, highlight=False)
+
+    _guard(body)
+
+
+@app.command(epilog="Example: harmonicff export --plant friction --ref sin10deg --rate 1000 --out ff/sin10deg.csv")
+def export(
+    out_file: Annotated[Path, typer.Option("--out", help="waveform CSV path (a .h C header is written beside it)")],
+    rate: Annotated[float, typer.Option("--rate", help="sample rate of the waveform [Hz]")] = 1000.0,
+    ref: Annotated[str | None, typer.Option("--ref", help="named reference")] = None,
+    ref_file: Annotated[Path | None, typer.Option("--ref-file", help="reference TOML file")] = None,
+    generator: Annotated[Path | None, typer.Option("--generator", help="also write G as TorchScript here")] = None,
+    from_: FromOpt = None,
+    plant: PlantOpt = None,
+    store: StoreOpt = None,
+):
+    """Write the feedforward waveform (CSV, C lookup table) and optionally G as TorchScript."""
+
+    def body():
+        from .pipeline.export import run_export
+
+        r = run_export(
+            _store(store),
+            out=out_file,
+            rate_hz=rate,
+            ref_name=ref,
+            ref_file=ref_file,
+            from_key=from_,
+            plant=plant,
+            generator_out=generator,
+        )
+        err.print(
+            f"export: {r.samples} samples from {r.source} -> {r.waveform_csv}, {r.header}"
+            + (f", generator -> {r.generator}" if r.generator else ""),
+            highlight=False,
+        )
+        out.print(str(r.waveform_csv), highlight=False)
+
+    _guard(body)
+
+
 # ------------------------------------------------------------------------------------ inspection
 @app.command("ls", epilog="Example: harmonicff ls --stage simulate")
 def ls_(

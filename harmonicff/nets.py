@@ -218,7 +218,7 @@ class ConstraintLayer(nn.Module):
         k = min(self.n, int(self.allowed.sum()))
         top = torch.topk(score, k, dim=-1).indices
         keep = torch.zeros_like(ref_on)
-        keep.scatter_(-1, top, True)
+        keep.scatter_(-1, top, torch.ones_like(top, dtype=torch.bool))
         keep = keep & (score > -1.0)
         return keep | ref_on
 

@@ -6,11 +6,17 @@ import numpy as np
 
 from .spectral import analyse, bin_amplitudes, synthesis_matrix
 
-COLORS = {"data_driven": "tab:blue", "data_driven_polished": "tab:green", "analytic_truncated": "tab:red"}
+COLORS = {
+    "data_driven": "tab:blue",
+    "data_driven_polished": "tab:green",
+    "analytic_truncated": "tab:red",
+    "refined": "tab:purple",
+}
 LABELS = {
     "data_driven": "data-driven (G)",
     "data_driven_polished": "data-driven (G, polished through F)",
     "analytic_truncated": "analytic c(v), truncated",
+    "refined": "refined on the plant",
 }
 
 

@@ -33,3 +33,18 @@ def tree_snapshot(path: Path) -> dict:
     if not path.exists():
         return {}
     return {str(p.relative_to(path)): p.stat().st_size for p in sorted(path.rglob("*"))}
+
+
+@pytest.fixture(scope="session")
+def quick_runs(tmp_path_factory):
+    """The whole pipeline on the quick scale, once per test session, for both plants."""
+    from harmonicff.pipeline.run import run_all
+    from harmonicff.recipes import load_recipe
+    from harmonicff.store import Store
+
+    out = {}
+    for plant in PLANTS:
+        st = Store(tmp_path_factory.mktemp(plant))
+        rec, _ = load_recipe(plant, "quick")
+        out[plant] = (st, rec, run_all(rec, st, scale="quick"))
+    return out

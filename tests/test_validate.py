@@ -7,22 +7,10 @@ import numpy as np
 import pytest
 import zarr
 
-from harmonicff.pipeline.run import run_all
 from harmonicff.recipes import load_recipe
 from harmonicff.references import named_reference, reference_from_file
-from harmonicff.store import Store
 
 from .conftest import PLANTS, cli
-
-
-@pytest.fixture(scope="module")
-def quick_runs(tmp_path_factory):
-    out = {}
-    for plant in PLANTS:
-        st = Store(tmp_path_factory.mktemp(plant))
-        rec, _ = load_recipe(plant, "quick")
-        out[plant] = (st, rec, run_all(rec, st, scale="quick"))
-    return out
 
 
 @pytest.mark.parametrize("plant", PLANTS)
@@ -37,8 +25,8 @@ def test_validate_report_files_and_numbers(quick_runs, plant):
         ]:
             assert a.file(f).is_file(), f
         rep = json.loads(a.file("report.json").read_text())
-        dd = rep["results"]["data_driven"]
         m = r.summary
+        dd = rep["results"][m["input"]]
         # the constraint layer held on the plant input: at most N components, the reference's own among them
         ref = named_reference(plant, m["reference"], rec.grid)
         ref_bins = np.flatnonzero(np.hypot(ref.features[1::2], ref.features[2::2]) > 1e-9) + 1
@@ -50,12 +38,14 @@ def test_validate_report_files_and_numbers(quick_runs, plant):
         # the time-domain error is consistent with the stored signals
         g = zarr.open_group(str(a.file("signals.zarr")), mode="r")
         spp = rec.solver.record_samples_per_period
-        e = (g["y"][0, -spp:] - g["y_ref"][-spp:]) * (180 / np.pi if plant == "friction" else 1e3)
+        row = g.attrs["inputs"].index(m["input"])
+        assert g.attrs["headline"] == m["input"] == "data_driven_polished"
+        e = (g["y"][row, -spp:] - g["y_ref"][-spp:]) * (180 / np.pi if plant == "friction" else 1e3)
         assert np.max(np.abs(e)) == pytest.approx(m["max_abs_error"], rel=1e-9)
         # u.csv is one period of the played input at the recorded rate
         rows = list(csv.reader(a.file("u.csv").open()))
         assert rows[0] == ["t_s", "u"] and len(rows) == spp + 1
-        assert float(rows[1][1]) == pytest.approx(g["u"][0, 0], rel=1e-9)
+        assert float(rows[1][1]) == pytest.approx(g["u"][row, 0], rel=1e-9)
 
 
 def test_friction_truncated_analytic_benchmark(quick_runs):

@@ -12,7 +12,6 @@ import csv
 import json
 import math
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,10 +19,10 @@ import torch
 import zarr
 
 from ..errors import UserError
-from ..integrate import MultisineInput, simulate_periods
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
 from ..plants import build_plant
+from ..playback import Played, play
 from ..polish import polish
 from ..references import Reference, named_reference, reference_class_features, reference_from_file
 from ..schemas import Recipe
@@ -33,33 +32,6 @@ from .common import NullProgress, Progress, StageResult, parent_artifact, recipe
 
 STAGE = "validate"
 FORMAT = 1
-
-
-@dataclass
-class Played:
-    """One input played on the plant: full trace and steady-state measures (SI)."""
-
-    u_features: np.ndarray
-    t: np.ndarray
-    y: np.ndarray
-    u: np.ndarray
-    faults: dict
-
-
-def play(recipe: Recipe, u_features: np.ndarray, periods: int, samples_per_period: int) -> Played:
-    """Simulate packed input features (B, F) from rest for `periods` periods."""
-    plant = build_plant(recipe.plant)
-    dt = recipe.validation.dt_s or recipe.solver.dt_s
-    n = round(recipe.grid.period_s / dt)
-    u_features = np.atleast_2d(u_features)
-    inp = MultisineInput(u_features, recipe.grid.harmonics, n, torch.float64, "cpu")
-    with torch.no_grad():
-        y, _, faults = simulate_periods(
-            plant, inp, dt_s=dt, steps_per_period=n, periods=periods, samples_per_period=samples_per_period
-        )
-    t = np.arange(periods * samples_per_period) * recipe.grid.period_s / samples_per_period
-    u = u_features @ synthesis_matrix(recipe.grid.harmonics, 2 * np.pi * recipe.grid.f0_hz * t).T
-    return Played(u_features, t, y, u, faults)
 
 
 def tracking_metrics(recipe: Recipe, ref: Reference, played: Played, row: int, spp: int, scale: float) -> dict:
@@ -146,6 +118,10 @@ def run_validate(
     t0 = time.perf_counter()
     if (ref_name is None) == (ref_file is None):
         raise UserError("give exactly one of --ref NAME or --ref-file FILE")
+    refined = None
+    if from_key and store.resolve(from_key).stage == "refine":
+        refined = parent_artifact(store, "refine", from_key, plant)
+        from_key = refined.manifest["parents"]["generator"]
     parent = parent_artifact(store, "generator", from_key, plant)
     recipe = recipe_of(parent)
     ref = (
@@ -162,7 +138,15 @@ def run_validate(
     }
     if ref_file is not None:
         config["reference_file_sha256"] = file_digest(Path(ref_file))
-    key = artifact_key(STAGE, FORMAT, config, {"generator": parent.key})
+    parents = {"generator": parent.key}
+    if refined is not None:
+        if refined.manifest["config"]["reference_features"] != config["reference_features"]:
+            raise UserError(
+                f"refine artifact {refined.short} was made for reference "
+                f"{refined.manifest['config']['reference']!r}, not {ref.name!r}"
+            )
+        parents["refine"] = refined.key
+    key = artifact_key(STAGE, FORMAT, config, parents)
     with store.lock(STAGE, key):
         hit = store.get(STAGE, key)
         if hit is not None:
@@ -186,6 +170,8 @@ def run_validate(
             up, jp, sp_ = polish(sur, gen, ref.features[None, :], weights, scale, v.polish_iterations)
             rows["data_driven_polished"] = up[0]
             polish_info = {"bins": list(sp_[0]), f"jff_{unit}2": float(jp[0])}
+        if refined is not None:
+            rows["refined"] = np.asarray(json.loads(refined.file("report.json").read_text())["u_features"])
         u_an = analytic_truncated(recipe, ref)
         if u_an is not None:
             rows["analytic_truncated"] = u_an
@@ -221,7 +207,7 @@ def run_validate(
                 f"freq_mse_{unit}2": float(np.mean(fe**2)),
                 "references": int(len(vr)),
             }
-        primary = "data_driven_polished" if v.polish else "data_driven"
+        primary = "refined" if refined is not None else ("data_driven_polished" if v.polish else "data_driven")
         dd = results[primary]
         metrics = {
             "reference": ref.name,
@@ -257,7 +243,7 @@ def run_validate(
                 "surrogate": sur_art.key,
             }
             (tmp / "report.json").write_text(json.dumps(report, indent=2))
-            _write_signals(tmp, recipe, played, names, ref)
+            _write_signals(tmp, recipe, played, names, ref, names.index(primary))
             if figures:
                 from ..report import write_figures, write_markdown
 
@@ -267,7 +253,7 @@ def run_validate(
                 "plant": parent.plant,
                 "scale": parent.manifest.get("scale", ""),
                 "config": config,
-                "parents": {"generator": parent.key},
+                "parents": parents,
                 "recipe": recipe.model_dump(mode="json"),
                 "metrics": metrics,
             }
@@ -279,13 +265,14 @@ def _max_at_input_bins(r: dict) -> float:
     return max(e for e, a in zip(r["error_per_bin"], r["input_amplitude_per_bin"], strict=True) if a > 1e-12)
 
 
-def _write_signals(tmp: Path, recipe: Recipe, played: Played, names: list[str], ref: Reference) -> None:
+def _write_signals(tmp: Path, recipe: Recipe, played: Played, names: list[str], ref: Reference, row: int) -> None:
+    """u.csv: one period of the headline input (the one the metrics describe); signals.zarr: every input played."""
     spp = recipe.solver.record_samples_per_period
     t1 = played.t[:spp]
     with open(tmp / "u.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["t_s", "u"])
-        for t, u in zip(t1, played.u[0, :spp], strict=True):
+        for t, u in zip(t1, played.u[row, :spp], strict=True):
             w.writerow([f"{t:.9g}", f"{u:.12g}"])
     g = zarr.open_group(str(tmp / "signals.zarr"), mode="w")
     g.create_array("t_s", data=played.t, dimension_names=("time",))
@@ -294,6 +281,7 @@ def _write_signals(tmp: Path, recipe: Recipe, played: Played, names: list[str], 
     g.create_array("y_ref", data=ref.on_grid(recipe.grid, played.t), dimension_names=("time",))
     g.create_array("u_features", data=played.u_features, dimension_names=("input", "feature"))
     g.attrs.update(
+        headline=names[row],
         inputs=names,
         units={"t_s": "s", "u": build_plant(recipe.plant).input_unit, "y": build_plant(recipe.plant).output_unit},
     )

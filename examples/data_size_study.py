@@ -1,0 +1,100 @@
+"""Data-size study: tracking on the physics plant against the number of simulated signals.
+
+Runs every stage, chained by key, at several data sizes with the same recipe otherwise, then
+tabulates and plots the validation metrics, so you can see how much data your own plant will need.
+
+    python examples/data_size_study.py --plant eha --scale laptop --sizes 7500 15000 30000 60000 120000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+REFS = {"friction": ["sin7deg", "sin10deg"], "eha": ["twoharm", "threeharm", "square45mm"]}
+
+
+def cli(*args: str) -> str:
+    return subprocess.run(["harmonicff", *args], check=True, capture_output=True, text=True).stdout
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--plant", default="eha")
+    ap.add_argument("--scale", default="laptop")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[7500, 15000, 30000, 60000, 120000])
+    ap.add_argument("--store", default=".harmonicff")
+    ap.add_argument("--out", default="docs/results")
+    a = ap.parse_args()
+    rows = []
+    for n in a.sizes:
+        print(f"== {n} signals", file=sys.stderr, flush=True)
+        st = ["--store", a.store, "--quiet"]
+        sim = _key(cli("simulate", "--plant", a.plant, "--scale", a.scale, "--samples", str(n), *st))
+        spec = _key(cli("spectra", "--from", sim, *st))
+        sur = _key(cli("fit-surrogate", "--from", spec, *st))  # the parent's recorded recipe
+        gen = _key(cli("fit-generator", "--from", sur, *st))
+        row = {"signals": n, "surrogate": json.loads(cli("show", sur, "--store", a.store))["metrics"]}
+        for ref in REFS[a.plant]:
+            m = json.loads(cli("validate", "--from", gen, "--ref", ref, *st, "--json"))
+            row[ref] = {
+                "max_abs_error": m["max_abs_error"],
+                "max_error_at_input_bins": m["max_error_at_input_bins"],
+                "unit": m["unit"],
+            }
+            row["class"] = m.get("validation_references", {})
+        rows.append(row)
+    out = Path(a.out) / a.plant
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "data_size.json").write_text(json.dumps(rows, indent=2))
+    unit = rows[0][REFS[a.plant][0]]["unit"]
+    head = ["signals", "surrogate val MSE", *[f"{r} max abs e" for r in REFS[a.plant]], "class time MSE"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        val = next((v for k, v in r["surrogate"].items() if k.startswith("val_mse")), float("nan"))
+        cls = next((v for k, v in r["class"].items() if k.startswith("time_mse")), float("nan"))
+        lines.append(
+            f"| {r['signals']:,} | {val:.3g} {unit}² | "
+            + " | ".join(f"{r[ref]['max_abs_error']:.3g} {unit}" for ref in REFS[a.plant])
+            + f" | {cls:.3g} {unit}² |"
+        )
+    (out / "data_size.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ns = [r["signals"] for r in rows]
+    for ref in REFS[a.plant]:
+        ax.plot(ns, [r[ref]["max_abs_error"] for r in rows], "o-", label=f"{ref}: max |e|")
+    ax.plot(
+        ns,
+        [next((v for k, v in r["class"].items() if k.startswith("time_mse")), float("nan")) for r in rows],
+        "k--s",
+        label=f"class time MSE [{unit}²]",
+    )
+    ax.set(
+        xscale="log",
+        yscale="log",
+        xlabel="simulated signals",
+        ylabel=f"[{unit}] / [{unit}²]",
+        title=f"{a.plant}: tracking on the plant vs data size ({a.scale} scale)",
+    )
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "data_size.png", dpi=120)
+
+
+def _key(stdout: str) -> str:
+    """The artifact key a stage prints as its last line."""
+    return stdout.strip().splitlines()[-1]
+
+
+if __name__ == "__main__":
+    main()

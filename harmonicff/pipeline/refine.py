@@ -1,0 +1,227 @@
+"""refine: frequency-domain iterative learning control with the learned surrogate's Jacobian.
+
+Start from the validated input for a reference (G, polished through F), then per trial: play the input on
+the plant to steady state, measure the output spectrum at the grid bins, and correct the input's
+coefficients (on its own bins, inside the envelope) with a damped Gauss-Newton step
+
+    dU = (J^T J + lam diag(J^T J))^-1 J^T (Y_r - Y_measured)     J = dF/dU at the current input,
+
+restricted to the residuals at the input's bins (as many equations as unknowns, so their error can go
+to zero). J starts as the surrogate's Jacobian and is corrected after every trial by Broyden's secant
+update with the measured change (dU -> dY), so an inexact surrogate slows the first steps only. A trial that makes the error worse is not kept: the next one halves the step from the best
+input so far. The plant can differ from the one the surrogate was trained on (`plant_overrides`):
+that is what the method must survive on a real rig.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+
+import numpy as np
+import torch
+import zarr
+from torch.func import jacrev
+
+from ..errors import UserError
+from ..modelio import load_generator, load_surrogate
+from ..objective import feature_weights
+from ..plants import build_plant
+from ..playback import play
+from ..polish import feature_mask, polish
+from ..references import named_reference, reference_from_file
+from ..schemas import Recipe
+from ..spectral import analyse, bin_amplitudes
+from ..store import Store, artifact_key, file_digest
+from .common import NullProgress, Progress, StageResult, parent_artifact, recipe_of
+
+STAGE = "refine"
+FORMAT = 2
+
+
+def with_plant_overrides(recipe: Recipe, overrides: dict[str, float]) -> Recipe:
+    """The recipe with some plant parameters changed (refused if a name is not a plant parameter)."""
+    if not overrides:
+        return recipe
+    fields = set(type(recipe.plant).model_fields) - {"kind"}
+    bad = sorted(set(overrides) - fields)
+    if bad:
+        raise UserError(f"unknown plant parameter(s) {bad} for plant {recipe.plant.kind!r}; valid: {sorted(fields)}")
+    from ..recipes import validate_recipe
+
+    raw = recipe.model_dump(mode="json")
+    raw["plant"].update(overrides)
+    return validate_recipe(raw, "refine --plant-param")
+
+
+def measure(recipe: Recipe, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Play inputs (B, F) to steady state; return measured output features (B, F), y over the measured window."""
+    v = recipe.validation
+    spp = recipe.solver.record_samples_per_period
+    p = play(recipe, u, v.settle_periods + v.measure_periods, spp)
+    m = v.measure_periods * spp
+    y = p.y[:, -m:]
+    return analyse(y, recipe.grid.harmonics, v.measure_periods), y, p.faults
+
+
+def run_refine(
+    store: Store,
+    *,
+    ref_name: str | None = None,
+    ref_file=None,
+    from_key: str | None = None,
+    plant: str | None = None,
+    trials: int = 5,
+    damping: float = 1e-3,
+    plant_overrides: dict[str, float] | None = None,
+    progress: Progress | None = None,
+) -> StageResult:
+    progress = progress or NullProgress()
+    t0 = time.perf_counter()
+    if (ref_name is None) == (ref_file is None):
+        raise UserError("give exactly one of --ref NAME or --ref-file FILE")
+    if trials < 1:
+        raise UserError(f"--trials must be at least 1, got {trials}")
+    parent = parent_artifact(store, "generator", from_key, plant)
+    recipe = recipe_of(parent)
+    ref = (
+        named_reference(recipe.plant.kind, ref_name, recipe.grid)
+        if ref_name
+        else reference_from_file(ref_file, recipe.grid)
+    )
+    rig = with_plant_overrides(recipe, plant_overrides or {})
+    sur_art = store.resolve(parent.manifest["parents"]["surrogate"], "surrogate")
+    store.require_intact(sur_art)
+    config = {
+        "reference": ref.name,
+        "reference_features": [round(x, 15) for x in ref.features.tolist()],
+        "trials": trials,
+        "damping": damping,
+        "plant": rig.plant.model_dump(mode="json"),
+        "validation": recipe.validation.model_dump(mode="json"),
+    }
+    if ref_file is not None:
+        config["reference_file_sha256"] = file_digest(ref_file)
+    key = artifact_key(STAGE, FORMAT, config, {"generator": parent.key})
+    with store.lock(STAGE, key):
+        hit = store.get(STAGE, key)
+        if hit is not None:
+            return StageResult(hit, True, time.perf_counter() - t0, hit.manifest.get("metrics", {}))
+        gen, _ = load_generator(parent.file("model.pt"))
+        sur, sp = load_surrogate(sur_art.file("model.pt"))
+        scale = float(sp["display_scale"])
+        unit = sp["display_unit"]
+        h = recipe.grid.harmonics
+        weights = feature_weights(h, recipe.generator.bin_weights)
+        u0, _, sets = polish(sur, gen, ref.features[None, :], weights, scale, recipe.validation.polish_iterations)
+        u = u0[0]
+        bins = sets[0]
+        mask = feature_mask(bins, h).numpy()
+        layer = gen.constraint
+        spp = recipe.solver.record_samples_per_period
+        t = np.arange(recipe.validation.measure_periods * spp) / (spp * recipe.grid.f0_hz)
+        yr = ref.on_grid(recipe.grid, t)
+
+        def record(u):
+            fy, y, faults = measure(rig, u[None, :])
+            e_bins = bin_amplitudes(fy[0] - ref.features) * scale
+            return fy[0], {
+                "max_abs_error": float(np.max(np.abs(y[0] - yr)) * scale),
+                "rms_error": float(np.sqrt(np.mean((y[0] - yr) ** 2)) * scale),
+                "max_error_at_input_bins": float(max(e_bins[k] for k in bins)),
+                "error_per_bin": e_bins.tolist(),
+                "faults": {k: int(c[0]) for k, c in faults.items()},
+            }
+
+        def jac(u):
+            return jacrev(lambda x: sur(x[None, :])[0])(torch.as_tensor(u)).detach().numpy()
+
+        progress.start(trials + 1, f"refine {ref.name}", unit="trial")
+        fy, rec = record(u)
+        history = [dict(rec, trial=0, u_features=u.tolist(), step=0.0)]
+        progress.advance(1, max_e=rec["max_abs_error"])
+        best_u, best_fy, best = u, fy, rec
+        step_scale = 1.0
+        J = jac(best_u)[np.ix_(mask, mask)]  # the surrogate's Jacobian at the start ...
+        for trial in range(1, trials + 1):
+            e = (ref.features - best_fy)[mask]
+            JtJ = J.T @ J
+            d = np.linalg.solve(JtJ + damping * np.diag(np.diag(JtJ)) + 1e-15 * np.eye(len(e)), J.T @ e)
+            cand = best_u.copy()
+            cand[mask] += step_scale * d
+            with torch.no_grad():
+                cand = layer.clip(torch.as_tensor(cand[None, :]))[0].numpy() * feature_mask(bins, h).numpy()
+            fy, rec = record(cand)
+            du, dy = (cand - best_u)[mask], (fy - best_fy)[mask]
+            if float(du @ du) > 0:  # ... corrected by what the plant did (Broyden's secant update)
+                J = J + np.outer(dy - J @ du, du) / float(du @ du)
+            improved = rec["max_error_at_input_bins"] < best["max_error_at_input_bins"]
+            history.append(dict(rec, trial=trial, u_features=cand.tolist(), step=step_scale, kept=improved))
+            progress.advance(1, max_e=rec["max_abs_error"])
+            if improved:
+                best_u, best_fy, best = cand, fy, rec
+                step_scale = min(1.0, step_scale * 2)
+            else:
+                step_scale *= 0.5
+        progress.stop()
+        metrics = {
+            "reference": ref.name,
+            "unit": unit,
+            "trials": trials,
+            "input_bins": list(bins),
+            "initial_max_abs_error": history[0]["max_abs_error"],
+            "initial_max_error_at_input_bins": history[0]["max_error_at_input_bins"],
+            "max_abs_error": best["max_abs_error"],
+            "rms_error": best["rms_error"],
+            "max_error_at_input_bins": best["max_error_at_input_bins"],
+            "plant_overrides": plant_overrides or {},
+        }
+        tmp = store.temp_folder(STAGE, key)
+        store.discard(tmp)
+        with store.guard_disk(tmp, keep=False):
+            (tmp / "figures").mkdir(parents=True)
+            (tmp / "report.json").write_text(
+                json.dumps({"metrics": metrics, "history": history, "u_features": best_u.tolist()}, indent=2)
+            )
+            _write_outputs(tmp, rig, best_u, history, unit, ref.name)
+            manifest = {
+                "plant": parent.plant,
+                "scale": parent.manifest.get("scale", ""),
+                "config": config,
+                "parents": {"generator": parent.key},
+                "recipe": recipe.model_dump(mode="json"),
+                "metrics": metrics,
+            }
+            art = store.commit(STAGE, key, tmp, manifest)
+    return StageResult(art, False, time.perf_counter() - t0, metrics)
+
+
+def _write_outputs(tmp, recipe: Recipe, u: np.ndarray, history: list[dict], unit: str, name: str) -> None:
+    from ..spectral import synthesise
+
+    spp = recipe.solver.record_samples_per_period
+    wave = synthesise(u[None, :], recipe.grid.harmonics, spp)[0]
+    with open(tmp / "u.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t_s", "u"])
+        for i, x in enumerate(wave):
+            w.writerow([f"{i * recipe.grid.period_s / spp:.9g}", f"{x:.12g}"])
+    g = zarr.open_group(str(tmp / "input.zarr"), mode="w")
+    g.create_array("u_features", data=u, dimension_names=("feature",))
+    g.attrs.update(unit=build_plant(recipe.plant).input_unit, packing="[DC, Re1, Im1, ..., ReH, ImH]")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    tr = [h["trial"] for h in history]
+    ax.semilogy(tr, [h["max_abs_error"] for h in history], "o-", label="max |e| (time domain)")
+    ax.semilogy(tr, [h["max_error_at_input_bins"] for h in history], "s-", label="max |E_k| at the input's bins")
+    ax.set(xlabel="trial", ylabel=f"error [{unit}]", title=f"refine: {name}")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(tmp / "figures" / "refine.png", dpi=120)
+    plt.close(fig)

@@ -1,0 +1,40 @@
+"""Play inputs on the physics plant: from rest, a fixed number of periods, everything recorded."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .integrate import MultisineInput, simulate_periods
+from .plants import build_plant
+from .schemas import Recipe
+from .spectral import synthesis_matrix
+
+
+@dataclass
+class Played:
+    """One input played on the plant: full trace and steady-state measures (SI)."""
+
+    u_features: np.ndarray
+    t: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    faults: dict
+
+
+def play(recipe: Recipe, u_features: np.ndarray, periods: int, samples_per_period: int) -> Played:
+    """Simulate packed input features (B, F) from rest for `periods` periods."""
+    plant = build_plant(recipe.plant)
+    dt = recipe.validation.dt_s or recipe.solver.dt_s
+    n = round(recipe.grid.period_s / dt)
+    u_features = np.atleast_2d(u_features)
+    inp = MultisineInput(u_features, recipe.grid.harmonics, n, torch.float64, "cpu")
+    with torch.no_grad():
+        y, _, faults = simulate_periods(
+            plant, inp, dt_s=dt, steps_per_period=n, periods=periods, samples_per_period=samples_per_period
+        )
+    t = np.arange(periods * samples_per_period) * recipe.grid.period_s / samples_per_period
+    u = u_features @ synthesis_matrix(recipe.grid.harmonics, 2 * np.pi * recipe.grid.f0_hz * t).T
+    return Played(u_features, t, y, u, faults)

@@ -1,0 +1,107 @@
+"""refine (iterative learning on the plant) and export (waveform, C table, TorchScript generator)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from harmonicff.errors import UserError
+from harmonicff.integrate import SampledInput, simulate_periods
+from harmonicff.modelio import load_generator
+from harmonicff.pipeline.export import run_export
+from harmonicff.pipeline.refine import run_refine
+from harmonicff.plants import build_plant
+
+from .conftest import cli
+
+# the paper's per-component error figures: 1 % of them is what refine must reach within 5 trials
+PAPER = {"sin10deg": 0.55, "twoharm": 1.0}
+
+
+@pytest.mark.parametrize("plant,ref", [("friction", "sin10deg"), ("eha", "twoharm")])
+def test_refine_drives_input_bin_error_below_one_percent_of_paper(quick_runs, plant, ref):
+    st, rec, _ = quick_runs[plant]
+    r = run_refine(st, ref_name=ref, trials=5)
+    m = r.summary
+    assert m["max_error_at_input_bins"] < 0.01 * PAPER[ref]
+    assert m["max_error_at_input_bins"] < m["initial_max_error_at_input_bins"] / 10
+    assert m["max_abs_error"] < m["initial_max_abs_error"]
+    hist = json.loads(r.artifact.file("report.json").read_text())["history"]
+    assert len(hist) == 6 and r.artifact.file("figures/refine.png").is_file()
+
+
+@pytest.mark.parametrize(
+    "plant,ref,params",
+    [
+        ("friction", "sin10deg", {"alpha1": 0.048, "a1": 320.0}),  # +20 % Coulomb, -20 % gain
+        ("eha", "twoharm", {"P_s": 12e6}),  # +20 % supply pressure (at -20 % the actuator saturates)
+    ],
+)
+def test_refine_is_stable_on_a_perturbed_plant(quick_runs, plant, ref, params):
+    st, _, _ = quick_runs[plant]
+    m = run_refine(st, ref_name=ref, trials=5, plant_overrides=params).summary
+    assert m["plant_overrides"] == params
+    assert m["max_error_at_input_bins"] < 0.1 * m["initial_max_error_at_input_bins"]
+    assert m["max_error_at_input_bins"] < 0.02 * PAPER[ref]
+
+
+def test_refine_refuses_unknown_plant_parameter(quick_runs):
+    st, _, _ = quick_runs["friction"]
+    with pytest.raises(UserError, match="unknown plant parameter"):
+        run_refine(st, ref_name="sin10deg", trials=1, plant_overrides={"P_s": 1.0})
+
+
+def test_validate_accepts_a_refined_input(quick_runs):
+    st, _, _ = quick_runs["friction"]
+    r = run_refine(st, ref_name="sin10deg", trials=5)
+    p = cli("validate", "--ref", "sin10deg", "--from", r.artifact.key[:12], "--json", "--quiet", store=st.root, check=0)
+    m = json.loads(p.stdout)
+    assert m["input"] == "refined"
+    assert m["max_abs_error"] == pytest.approx(r.summary["max_abs_error"], rel=1e-9)
+    wrong = cli("validate", "--ref", "sin7deg", "--from", r.artifact.key[:12], store=st.root)
+    assert wrong.returncode == 2 and "was made for reference 'sin10deg'" in wrong.stderr
+
+
+@pytest.mark.parametrize("plant,ref", [("friction", "sin10deg"), ("eha", "threeharm")])
+def test_exported_waveform_tracks_like_validate(quick_runs, tmp_path, plant, ref):
+    st, rec, results = quick_runs[plant]
+    val = next(r.summary for r in results if r.summary["reference"] == ref)
+    rate = 2 / rec.solver.dt_s  # the integrator's half-step grid: the CSV samples are exactly what RK4 uses
+    ex = run_export(st, out=tmp_path / "ff.csv", rate_hz=rate, ref_name=ref)
+    data = np.loadtxt(ex.waveform_csv, delimiter=",", skiprows=1)
+    assert data.shape == (round(rate * rec.grid.period_s), 2)
+    assert f"#define HARMONICFF_U_LEN {data.shape[0]}" in ex.header.read_text()
+    plant_m = build_plant(rec.plant)
+    v = rec.validation
+    spp = rec.solver.record_samples_per_period
+    y, _, _ = simulate_periods(
+        plant_m,
+        SampledInput(data[None, :, 1], torch.float64, "cpu"),
+        dt_s=rec.solver.dt_s,
+        steps_per_period=rec.steps_per_period,
+        periods=v.settle_periods + v.measure_periods,
+        samples_per_period=spp,
+    )
+    from harmonicff.references import named_reference
+
+    t = np.arange(spp) / (spp * rec.grid.f0_hz)
+    e = (y[0, -spp:] - named_reference(plant, ref, rec.grid).on_grid(rec.grid, t)) * plant_m.display_scale
+    assert np.max(np.abs(e)) == pytest.approx(val["max_abs_error"], rel=1e-6)
+
+
+def test_exported_generator_matches_artifact(quick_runs, tmp_path):
+    st, rec, _ = quick_runs["eha"]
+    ex = run_export(st, out=tmp_path / "ff.csv", rate_hz=1000, ref_name="twoharm", generator_out=tmp_path / "g.pt")
+    g, _ = load_generator(st.latest("generator").file("model.pt"))
+    ts = torch.jit.load(str(ex.generator))
+    rng = np.random.default_rng(0)
+    r = torch.as_tensor(rng.normal(scale=0.02, size=(9, rec.grid.n_features)))
+    with torch.no_grad():
+        assert torch.equal(g(r), ts(r))
+
+
+def test_export_refuses_a_rate_that_does_not_fit_the_period(quick_runs, tmp_path):
+    st, _, _ = quick_runs["friction"]
+    with pytest.raises(UserError, match="whole number of samples per period"):
+        run_export(st, out=tmp_path / "x.csv", rate_hz=1234.5, ref_name="sin10deg")
