@@ -120,7 +120,29 @@ class EHAPlant(Schema):
         return self.V0 / self.A_p
 
 
-Plant = Annotated[FrictionPlant | EHAPlant, Field(discriminator="kind")]
+class PythonPlant(Schema):
+    """Your own simulator: a class implementing the batched plant protocol (harmonicff.plants.BatchedPlant).
+
+    `target` is "package.module:ClassName", importable where harmonicff runs (and on dask workers); the
+    class is called with `params` as keyword arguments. harmonicff cannot hash your code: bump `version`
+    when the class changes, so cached artifacts are not reused for a different plant.
+    """
+
+    kind: Literal["python"] = "python"
+    target: str = Field(description="'package.module:ClassName' of the plant class")
+    params: dict[str, float | int | str | bool] = Field(default_factory=dict, description="constructor arguments")
+    version: str = Field("1", description="bump when the plant's code changes (part of every artifact key)")
+
+    @field_validator("target")
+    @classmethod
+    def _target(cls, v: str) -> str:
+        mod, sep, name = v.partition(":")
+        if not sep or not mod or not name.isidentifier():
+            raise ValueError(f"target must look like 'package.module:ClassName', got {v!r}")
+        return v
+
+
+Plant = Annotated[FrictionPlant | EHAPlant | PythonPlant, Field(discriminator="kind")]
 
 
 # --------------------------------------------------------------------------------------- excitation
@@ -365,6 +387,7 @@ SCHEMAS: dict[str, type[BaseModel]] = {
     "grid": FrequencyGrid,
     "friction": FrictionPlant,
     "eha": EHAPlant,
+    "python-plant": PythonPlant,
     "excitation": Excitation,
     "solver": Solver,
     "network": Network,

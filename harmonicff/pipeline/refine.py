@@ -8,9 +8,11 @@ coefficients (on its own bins, inside the envelope) with a damped Gauss-Newton s
 
 restricted to the residuals at the input's bins (as many equations as unknowns, so their error can go
 to zero). J starts as the surrogate's Jacobian and is corrected after every trial by Broyden's secant
-update with the measured change (dU -> dY), so an inexact surrogate slows the first steps only. A trial that makes the error worse is not kept: the next one halves the step from the best
-input so far. The plant can differ from the one the surrogate was trained on (`plant_overrides`):
-that is what the method must survive on a real rig.
+update with the measured change (dU -> dY), so an inexact surrogate slows the first steps only. A trial
+that makes the error worse is not kept: the next one halves the step from the best input so far.
+
+The plant can differ from the one the surrogate was trained on (`plant_overrides`): that is what the
+method must survive on a real rig.
 """
 
 from __future__ import annotations

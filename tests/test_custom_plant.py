@@ -1,0 +1,68 @@
+"""Your own plant through every stage: examples/custom_plant.py (a Duffing oscillator) on the quick scale."""
+
+import os
+
+import pytest
+
+from harmonicff.pipeline.refine import run_refine
+from harmonicff.pipeline.run import run_all
+from harmonicff.pipeline.validate import run_validate
+from harmonicff.recipes import load_recipe
+from harmonicff.store import Store
+
+from .conftest import REPO, cli
+
+RECIPE = REPO / "examples" / "duffing.toml"
+REF = 'name = "sine30mm"\n[[component]]\namplitude = 30.0\nunit = "mm"\nfrequency_hz = 1.0\nphase_rad = 0.4\n'
+
+
+@pytest.fixture(autouse=True)
+def examples_on_path(monkeypatch):
+    monkeypatch.syspath_prepend(str(REPO / "examples"))
+    monkeypatch.setenv("PYTHONPATH", str(REPO / "examples") + os.pathsep + os.environ.get("PYTHONPATH", ""))
+
+
+def test_linear_custom_plant_is_tracked_exactly(tmp_path):
+    """With k3 = 0 the plant is linear: its best linear approximation is the plant, G's start is exact."""
+    rec, _ = load_recipe(str(RECIPE), "quick", {"plant": {"params": {"k3": 0.0}}})
+    st = Store(tmp_path / "s")
+    run_all(rec, st, scale="quick")
+    ref = tmp_path / "r.toml"
+    ref.write_text(REF)
+    m = run_validate(st, ref_file=ref).summary
+    assert m["unit"] == "mm"
+    assert m["max_abs_error"] < 0.01 * 30.0  # < 1 % of the amplitude
+
+
+def test_nonlinear_custom_plant_pipeline_and_refine(tmp_path):
+    st = tmp_path / "s"
+    p = cli("run", "--recipe", RECIPE, "--scale", "quick", "--quiet", store=st, check=0)
+    assert "fit-generator" in p.stderr
+    ref = tmp_path / "r.toml"
+    # 20 mm needs ~10 N on this hardening spring, inside the 20 N the excitation covered (30 mm would need 21.5 N)
+    ref.write_text(REF.replace("30.0", "20.0"))
+    m0 = run_validate(Store(st), ref_file=ref).summary
+    r = run_refine(Store(st), ref_file=ref, trials=5).summary
+    assert r["max_error_at_input_bins"] < 0.01 * 20.0  # < 1 % of the amplitude at the input bins in 5 trials
+    assert r["max_error_at_input_bins"] < r["initial_max_error_at_input_bins"] / 20
+    assert r["max_abs_error"] < m0["max_abs_error"]
+
+
+@pytest.mark.parametrize(
+    "target,needle",
+    [
+        ("no_such_module_xyz:Plant", "cannot import module 'no_such_module_xyz'"),
+        ("custom_plant:Nope", "has no 'Nope'"),
+        ("json:JSONDecoder", "lacks part of the plant protocol: state_names"),
+        ("nonsense", "must look like 'package.module:ClassName'"),
+    ],
+)
+def test_bad_targets_are_refused_at_recipe_load(tmp_path, target, needle):
+    txt = RECIPE.read_text().replace('target = "custom_plant:Duffing"', f'target = "{target}"')
+    txt = txt.replace("params = { w0 = 18.85, zeta = 0.1, k3 = 4e5, b = 1.0 }", "params = {}")
+    bad = tmp_path / "bad.toml"
+    bad.write_text(txt)
+    st = tmp_path / "s"
+    p = cli("simulate", "--recipe", bad, "--quiet", store=st)
+    assert p.returncode == 2 and needle in " ".join(p.stderr.split()), p.stderr
+    assert not st.exists() or not list(st.glob("*/*/manifest.json"))
