@@ -1,4 +1,4 @@
-"""Your own plant: a Duffing oscillator (mass on a hardening spring) driven by a force.
+"""Your own plant: a Duffing oscillator (mass on a hardening spring) driven by a force, resonance 7.3 Hz.
 
     x'' + 2 zeta w0 x' + w0^2 x + k3 x^3 = b u,      y = x [m],  u [N]
 
@@ -8,7 +8,7 @@ RK4 step limit and the rest state for free. Name it in a recipe (see duffing.tom
     [plant]
     kind = "python"
     target = "custom_plant:Duffing"       # importable: run with PYTHONPATH=examples
-    params = { w0 = 18.85, zeta = 0.1, k3 = 4e5, b = 1.0 }
+    params = { w0 = 45.9, zeta = 0.1, k3 = 1.5e6, b = 100.0 }
 
 then every stage works on it:  PYTHONPATH=examples harmonicff run --recipe examples/duffing.toml --scale quick
 """
@@ -30,7 +30,7 @@ class Duffing(BatchedPlant):
     display_scale = 1e3  # y[mm] = y[m] * 1e3
     fault_names = ()  # names of boolean masks fault_masks(x) returns, counted per trajectory
 
-    def __init__(self, w0: float = 18.85, zeta: float = 0.1, k3: float = 4e5, b: float = 1.0):
+    def __init__(self, w0: float = 45.9, zeta: float = 0.1, k3: float = 1.5e6, b: float = 100.0):
         self.w0, self.zeta, self.k3, self.b = float(w0), float(zeta), float(k3), float(b)
 
     def derivative(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:

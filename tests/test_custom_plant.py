@@ -39,8 +39,7 @@ def test_nonlinear_custom_plant_pipeline_and_refine(tmp_path):
     p = cli("run", "--recipe", RECIPE, "--scale", "quick", "--quiet", store=st, check=0)
     assert "fit-generator" in p.stderr
     ref = tmp_path / "r.toml"
-    # 20 mm needs ~10 N on this hardening spring, inside the 20 N the excitation covered (30 mm would need 21.5 N)
-    ref.write_text(REF.replace("30.0", "20.0"))
+    ref.write_text(REF.replace("30.0", "20.0"))  # 20 mm needs ~0.5 N, inside the 0.8 N the excitation covered
     m0 = run_validate(Store(st), ref_file=ref).summary
     r = run_refine(Store(st), ref_file=ref, trials=5).summary
     assert r["max_error_at_input_bins"] < 0.01 * 20.0  # < 1 % of the amplitude at the input bins in 5 trials
@@ -59,7 +58,7 @@ def test_nonlinear_custom_plant_pipeline_and_refine(tmp_path):
 )
 def test_bad_targets_are_refused_at_recipe_load(tmp_path, target, needle):
     txt = RECIPE.read_text().replace('target = "custom_plant:Duffing"', f'target = "{target}"')
-    txt = txt.replace("params = { w0 = 18.85, zeta = 0.1, k3 = 4e5, b = 1.0 }", "params = {}")
+    txt = txt.replace("params = { w0 = 45.9, zeta = 0.1, k3 = 1.5e6, b = 100.0 }", "params = {}")
     bad = tmp_path / "bad.toml"
     bad.write_text(txt)
     st = tmp_path / "s"

@@ -52,6 +52,7 @@ def fit_generator(
     n_val = max(10, int(round(len(refs) * net.val_fraction)))
     val_refs = reference_class_features(grid, cfg.references, n_val, seed=cfg.references.seed + 1000)
     allr = torch.as_tensor(np.concatenate([refs, val_refs]))
+    torch.manual_seed(net.seed)  # the initial weights too: same key, same model
     gen = build_generator(generator_model_config(grid, cfg, envelope))
     gen.bla.load_state_dict(surrogate.bla.state_dict())
     m, s_ = rotation_invariant_scale(allr[: len(refs)])

@@ -9,7 +9,8 @@ coefficients (on its own bins, inside the envelope) with a damped Gauss-Newton s
 restricted to the residuals at the input's bins (as many equations as unknowns, so their error can go
 to zero). J starts as the surrogate's Jacobian and is corrected after every trial by Broyden's secant
 update with the measured change (dU -> dY), so an inexact surrogate slows the first steps only. A trial
-that makes the error worse is not kept: the next one halves the step from the best input so far.
+that makes the error worse is not kept: the next one halves the step from the best input so far and
+restarts J from the surrogate there. No step is longer than half the current input (a trust region).
 
 The plant can differ from the one the surrogate was trained on (`plant_overrides`): that is what the
 method must survive on a real rig.
@@ -150,6 +151,9 @@ def run_refine(
             e = (ref.features - best_fy)[mask]
             JtJ = J.T @ J
             d = np.linalg.solve(JtJ + damping * np.diag(np.diag(JtJ)) + 1e-15 * np.eye(len(e)), J.T @ e)
+            radius = 0.5 * max(float(np.linalg.norm(best_u[mask])), 1e-12)  # trust region: half the input
+            if np.linalg.norm(d) > radius:
+                d *= radius / np.linalg.norm(d)
             cand = best_u.copy()
             cand[mask] += step_scale * d
             with torch.no_grad():
@@ -164,8 +168,9 @@ def run_refine(
             if improved:
                 best_u, best_fy, best = cand, fy, rec
                 step_scale = min(1.0, step_scale * 2)
-            else:
+            else:  # a worse trial: shorter step, and start the Jacobian afresh from the surrogate
                 step_scale *= 0.5
+                J = jac(best_u)[np.ix_(mask, mask)]
         progress.stop()
         metrics = {
             "reference": ref.name,

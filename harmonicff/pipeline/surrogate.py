@@ -64,6 +64,7 @@ def run_fit_surrogate(
         scale = float(g.attrs["display_scale"])
         tr, va, te = split_indices(U.shape[0], cfg.val_fraction, cfg.test_fraction, cfg.seed)
         nf = U.shape[1]
+        torch.manual_seed(cfg.seed)  # the initial weights too: same key, same model
         model = Surrogate(nf, cfg.hidden, cfg.activation)
         Ut = torch.as_tensor(U)
         Yt = torch.as_tensor(Y)
