@@ -3,7 +3,7 @@
 Runs every stage, chained by key, at several data sizes with the same recipe otherwise, then
 tabulates and plots the validation metrics, so you can see how much data your own plant will need.
 
-    python examples/data_size_study.py --plant eha --scale laptop --sizes 7500 15000 30000 60000 120000
+    python examples/data_size_study.py --plant eha --scale laptop --sizes 7500 15000 30000 120000
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--plant", default="eha")
     ap.add_argument("--scale", default="laptop")
-    ap.add_argument("--sizes", type=int, nargs="+", default=[7500, 15000, 30000, 60000, 120000])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[7500, 15000, 30000, 120000])
     ap.add_argument("--store", default=".harmonicff")
     ap.add_argument("--out", default="docs/results")
     a = ap.parse_args()
