@@ -4,6 +4,7 @@ Runs every stage, chained by key, at several data sizes with the same recipe oth
 tabulates and plots the validation metrics, so you can see how much data your own plant will need.
 
     python examples/data_size_study.py --plant eha --scale laptop --sizes 7500 15000 30000 120000
+    python examples/data_size_study.py --plant eha --recipe examples/eha_data_size.toml   # what the README shows
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--plant", default="eha")
     ap.add_argument("--scale", default="laptop")
+    ap.add_argument("--recipe", default=None, help="a recipe file instead of the built-in one for --plant")
     ap.add_argument("--sizes", type=int, nargs="+", default=[7500, 15000, 30000, 120000])
     ap.add_argument("--store", default=".harmonicff")
     ap.add_argument("--out", default="docs/results")
@@ -33,10 +35,12 @@ def main() -> None:
     for n in a.sizes:
         print(f"== {n} signals", file=sys.stderr, flush=True)
         st = ["--store", a.store, "--quiet"]
-        sim = _key(cli("simulate", "--plant", a.plant, "--scale", a.scale, "--samples", str(n), *st))
+        src = ["--recipe", a.recipe] if a.recipe else ["--plant", a.plant]
+        sim = _key(cli("simulate", *src, "--scale", a.scale, "--samples", str(n), *st))
         spec = _key(cli("spectra", "--from", sim, *st))
-        sur = _key(cli("fit-surrogate", "--from", spec, *st))  # the parent's recorded recipe
-        gen = _key(cli("fit-generator", "--from", sur, *st))
+        # the learning stages get the recipe explicitly: a cached parent may record another recipe's settings
+        sur = _key(cli("fit-surrogate", "--from", spec, *src, "--scale", a.scale, *st))
+        gen = _key(cli("fit-generator", "--from", sur, *src, "--scale", a.scale, *st))
         row = {"signals": n, "surrogate": json.loads(cli("show", sur, "--store", a.store))["metrics"]}
         for ref in REFS[a.plant]:
             m = json.loads(cli("validate", "--from", gen, "--ref", ref, *st, "--json"))

@@ -1,0 +1,39 @@
+"""Simulation beyond one process: dask tasks write their own zarr regions; same key, same bytes as serial."""
+
+import json
+
+import pytest
+
+from .conftest import PLANTS, cli
+
+pytest.importorskip("dask.distributed")
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_local_cluster_of_two_workers_matches_serial(tmp_path, plant):
+    samples = "2000" if plant == "friction" else "600"  # two blocks or more: two tasks
+    args = ["simulate", "--plant", plant, "--scale", "quick", "--samples", samples, "--quiet"]
+    serial = cli(*args, store=tmp_path / "serial", check=0).stdout.strip().splitlines()[-1]
+    dist = cli(*args, "--workers", "2", store=tmp_path / "dask", check=0).stdout.strip().splitlines()[-1]
+    assert serial == dist
+    ms = json.loads((tmp_path / "serial" / "simulate" / serial[:16] / "manifest.json").read_text())
+    md = json.loads((tmp_path / "dask" / "simulate" / dist[:16] / "manifest.json").read_text())
+    assert ms["files"] == md["files"]  # identical array bytes
+    assert ms["metrics"]["signals"] == int(samples)
+
+
+def test_unreachable_scheduler_is_a_clear_error(tmp_path):
+    p = cli(
+        "simulate",
+        "--plant",
+        "friction",
+        "--scale",
+        "quick",
+        "--samples",
+        "10",
+        "--scheduler",
+        "tcp://127.0.0.1:9",
+        "--quiet",
+        store=tmp_path / "s",
+    )
+    assert p.returncode == 2 and "cannot reach dask scheduler" in p.stderr
