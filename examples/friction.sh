@@ -6,3 +6,8 @@ SCALE=${SCALE:-laptop}
 STORE=${STORE:-.harmonicff}
 harmonicff simulate --plant friction --scale "$SCALE" --store "$STORE"
 harmonicff spectra --plant friction --store "$STORE"
+harmonicff fit-surrogate --plant friction --store "$STORE"
+harmonicff fit-generator --plant friction --store "$STORE"
+for ref in sin7deg sin10deg; do
+  harmonicff validate --plant friction --ref "$ref" --store "$STORE"
+done

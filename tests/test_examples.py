@@ -5,7 +5,7 @@ import subprocess
 
 import pytest
 
-from .conftest import PLANTS, REPO, cli
+from .conftest import PLANTS, REPO
 
 
 @pytest.mark.parametrize("plant", PLANTS)
@@ -15,5 +15,11 @@ def test_example_script_quick(tmp_path, plant):
         ["bash", str(REPO / "examples" / f"{plant}.sh")], env=env, capture_output=True, text=True, cwd=tmp_path
     )
     assert p.returncode == 0, p.stderr
-    ls = cli("ls", store=tmp_path / "st", check=0).stdout
-    assert ls.count(plant) >= 2  # every stage's artifact is there, for this plant
+    from harmonicff.store import Store
+
+    st = Store(tmp_path / "st")
+    for stage in ("simulate", "spectra", "surrogate", "generator"):
+        assert st.latest(stage, plant).plant == plant  # every stage's artifact is there
+    refs = {a.manifest["config"]["reference"] for a in st.artifacts("validate")}
+    assert refs == ({"sin7deg", "sin10deg"} if plant == "friction" else {"twoharm", "threeharm", "square45mm"})
+    assert "max |e|" in p.stderr  # the validation table reached the user
