@@ -23,7 +23,7 @@ import torch
 from scipy.integrate import solve_ivp
 
 from .excitation import design
-from .integrate import DTYPES, MultisineInput, rk4_period, settle_chunk
+from .integrate import DTYPES, MultisineInput, rk4_period, settle_with
 from .plants import build_plant
 from .schemas import Recipe
 from .spectral import synthesis_matrix
@@ -126,21 +126,7 @@ def bench_plant(
             log(f"  {recipe.name}: kernel batch {b}: {b * n / dt:.3g} traj-steps/s")
         inp = MultisineInput(feats[:settle_batch], h, n, dtype, sol.device)
         t0 = time.perf_counter()
-        res = settle_chunk(
-            plant,
-            inp,
-            dt_s=sol.dt_s,
-            steps_per_period=n,
-            settle_tol=sol.settle_tol,
-            min_settle_periods=sol.min_settle_periods,
-            max_settle_periods=sol.max_settle_periods,
-            record_periods=sol.record_periods,
-            record_samples_per_period=sol.record_samples_per_period,
-            dtype=dtype,
-            device=sol.device,
-            backend=sol.backend,
-            pool=sol.chunk_size,
-        )
+        res = settle_with(plant, inp, sol, n)
         t_settle = time.perf_counter() - t0
     periods = res.settle_periods + sol.record_periods
     tps = settle_batch / t_settle

@@ -262,6 +262,26 @@ def settle_chunk(
     )
 
 
+def settle_with(plant: BatchedPlant, inp: PeriodicInput, solver, steps_per_period: int, on_period=None) -> ChunkResult:
+    """settle_chunk with every setting taken from a validated Solver (one pool of solver.chunk_size)."""
+    return settle_chunk(
+        plant,
+        inp,
+        dt_s=solver.dt_s,
+        steps_per_period=steps_per_period,
+        settle_tol=solver.settle_tol,
+        min_settle_periods=solver.min_settle_periods,
+        max_settle_periods=solver.max_settle_periods,
+        record_periods=solver.record_periods,
+        record_samples_per_period=solver.record_samples_per_period,
+        dtype=DTYPES[solver.dtype],
+        device=solver.device,
+        on_period=on_period,
+        backend=solver.backend,
+        pool=solver.chunk_size,
+    )
+
+
 def simulate_periods(
     plant: BatchedPlant,
     inp: PeriodicInput,

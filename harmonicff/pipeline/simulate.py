@@ -19,7 +19,7 @@ import torch
 import zarr
 
 from .. import excitation as excitation_mod
-from ..integrate import DTYPES, MultisineInput, settle_chunk
+from ..integrate import DTYPES, MultisineInput, settle_with
 from ..plants import build_plant
 from ..schemas import Recipe
 from ..spectral import synthesise
@@ -198,22 +198,7 @@ def write_block(zpath: str, recipe: Recipe, des, features: np.ndarray, blocks, b
     dtype = DTYPES[sol.dtype]
     inp = MultisineInput(features[lo:hi], recipe.grid.harmonics, recipe.steps_per_period, dtype, sol.device)
     with torch.no_grad():
-        res = settle_chunk(
-            plant,
-            inp,
-            dt_s=sol.dt_s,
-            steps_per_period=recipe.steps_per_period,
-            settle_tol=sol.settle_tol,
-            min_settle_periods=sol.min_settle_periods,
-            max_settle_periods=sol.max_settle_periods,
-            record_periods=sol.record_periods,
-            record_samples_per_period=sol.record_samples_per_period,
-            dtype=dtype,
-            device=sol.device,
-            on_period=on_period,
-            backend=sol.backend,
-            pool=sol.chunk_size,
-        )
+        res = settle_with(plant, inp, sol, recipe.steps_per_period, on_period=on_period)
     g = zarr.open_group(zpath, mode="r+")
     u = synthesise(features[lo:hi], recipe.grid.harmonics, sol.record_samples_per_period, sol.record_periods)
     g["u"][lo:hi] = u
