@@ -24,7 +24,7 @@ from scipy.integrate import solve_ivp
 
 from .excitation import design
 from .integrate import DTYPES, MultisineInput, rk4_period, settle_with
-from .plants import build_plant
+from .plants import build_plant, require_simulator
 from .schemas import Recipe
 from .spectral import synthesis_matrix
 
@@ -96,6 +96,7 @@ def bench_plant(
     recipe: Recipe, batches: list[int], settle_batch: int, ivp_samples: int, numpy_batch: int, log=print
 ) -> tuple[list[BenchRow], dict]:
     """Benchmark one plant; returns the rows and a summary with ratios and projections."""
+    require_simulator(recipe.plant, "bench")
     plant = build_plant(recipe.plant)
     sol = recipe.solver
     n = recipe.steps_per_period

@@ -181,6 +181,75 @@ def spectra(
     _guard(body)
 
 
+SpecOpt = Annotated[
+    Path | None, typer.Option("--plant-spec", help="recipe TOML describing the plant (or rig), grid and excitation")
+]
+
+
+@app.command(epilog="Example: harmonicff excite --plant-spec my_rig.toml --export rig_run/ --rate 1000")
+def excite(
+    export: Annotated[Path, typer.Option("--export", help="folder to write the signal files into")],
+    plant_spec: SpecOpt = None,
+    plant: PlantOpt = None,
+    scale: ScaleOpt = None,
+    rate: Annotated[float | None, typer.Option(help="the rig's sample rate [Hz]; default: the recipe's")] = None,
+    fmt: Annotated[str, typer.Option("--format", help="csv (one file per signal) or zarr (one table)")] = "csv",
+    samples: Annotated[int | None, typer.Option(help="number of signals (overrides the recipe)")] = None,
+    force: Annotated[bool, typer.Option(help="overwrite a non-empty export folder")] = False,
+):
+    """Write the excitation design as signal files a test rig can play, with the settling time."""
+
+    def body():
+        ov = {"excitation": {"samples": samples}} if samples is not None else {}
+        rec, sc = _recipe(plant, plant_spec, scale, ov)
+        from .pipeline.excite import run_excite
+
+        res = run_excite(rec, export, scale=sc, rate_hz=rate, fmt=fmt, force=force)
+        err.print(
+            f"[bold]excite[/] {res.signals} signals at {res.rate_hz:g} Hz ({res.samples_per_period} samples per "
+            f"period) -> {res.folder}: play each for {res.play_periods} periods, record after "
+            f"{res.settle_s:g} s settling",
+            highlight=False,
+        )
+        out.print(str(res.folder), highlight=False)
+
+    _guard(body)
+
+
+@app.command("import", epilog="Example: harmonicff import rig_run/ && harmonicff spectra")
+def import_(
+    folder: Annotated[Path, typer.Argument(help="folder with recording.json and recordings/ (or recordings.zarr)")],
+    plant_spec: SpecOpt = None,
+    plant: PlantOpt = None,
+    scale: ScaleOpt = None,
+    periods: Annotated[int | None, typer.Option(help="whole periods analysed (the last ones of each record)")] = None,
+    max_gap: Annotated[
+        int | None, typer.Option(help="longest run of missing samples filled [samples]; default 1 % of a period")
+    ] = None,
+    store: StoreOpt = None,
+    quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+):
+    """Read measured u(t), y(t) into an artifact that spectra accepts like a simulate artifact."""
+
+    def body():
+        from .pipeline.importing import run_import
+
+        rec = _recipe(plant, plant_spec, scale, {}) if (plant or plant_spec) else None
+        res = run_import(
+            folder,
+            _store(store),
+            recipe=rec[0] if rec else None,
+            scale=rec[1] if rec else "",
+            periods=periods,
+            max_gap=max_gap,
+            progress=RichProgress(quiet),
+        )
+        m = res.summary
+        _summary("import", res, f"{m.get('usable')} usable / {m.get('signals')} recordings")
+
+    _guard(body)
+
+
 def _maybe_recipe(plant, recipe, scale):
     """A recipe only when the user names one; otherwise the stage takes its parent's recipe."""
     if recipe is None and scale is None:

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from .integrate import MultisineInput, simulate_periods
-from .plants import build_plant
+from .plants import build_plant, require_simulator
 from .schemas import Recipe
 from .spectral import synthesis_matrix
 
@@ -26,6 +26,7 @@ class Played:
 
 def play(recipe: Recipe, u_features: np.ndarray, periods: int, samples_per_period: int) -> Played:
     """Simulate packed input features (B, F) from rest for `periods` periods."""
+    require_simulator(recipe.plant, "playing an input on the plant")
     plant = build_plant(recipe.plant)
     dt = recipe.validation.dt_s or recipe.solver.dt_s
     n = round(recipe.grid.period_s / dt)

@@ -150,6 +150,40 @@ def write_figures(folder, recipe, ref, played, names, rows, results, surrogate, 
     plt.close(fig)
 
 
+def data_line(d: dict) -> str:
+    """One sentence on the training data: simulated, or imported with its estimated SNR and defects."""
+    if not d:
+        return "Training data: unknown (the data artifact is no longer in the store)."
+    if d["source"] == "simulate":
+        return (
+            f"Training data: simulated ({d.get('signals')} signals, {d.get('flagged', 0)} flagged), "
+            f"artifact {d['key'][:16]}."
+        )
+    snr = d.get("snr_db_y_median")
+    snr_text = (
+        f"estimated SNR of y {snr:.1f} dB (median; 5 % of recordings below {d.get('snr_db_y_p05'):.1f} dB)"
+        if snr is not None
+        else "SNR not estimated (one period per recording)"
+    )
+    defects = [
+        f"{d[k]} {label}"
+        for k, label in (
+            ("rejected_clipped", "clipped"),
+            ("rejected_missing", "with long gaps"),
+            ("rejected_short", "too short"),
+            ("drifting", "drifting"),
+        )
+        if d.get(k)
+    ]
+    return (
+        f"Training data: imported recordings ({d.get('usable')} usable of {d.get('signals')}; "
+        + (", ".join(defects) + " excluded; " if defects else "")
+        + (f"{d['filled_samples']} missing samples filled; " if d.get("filled_samples") else "")
+        + ("resampled onto whole periods; " if d.get("resampled") else "")
+        + f"{snr_text}), artifact {d['key'][:16]}."
+    )
+
+
 def write_markdown(path, report: dict) -> None:
     m = report["metrics"]
     u = report["unit"]
@@ -178,6 +212,7 @@ def write_markdown(path, report: dict) -> None:
         ]
     if m.get("warnings"):
         lines += ["", "**Outside the training class:**"] + [f"- {w}" for w in m["warnings"]]
+    lines += ["", data_line(m.get("data") or {})]
     lines += [
         "",
         "![input spectrum](figures/input_spectrum.png)",

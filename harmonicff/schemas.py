@@ -142,7 +142,24 @@ class PythonPlant(Schema):
         return v
 
 
-Plant = Annotated[FrictionPlant | EHAPlant | PythonPlant, Field(discriminator="kind")]
+class RigPlant(Schema):
+    """A physical test rig: no simulator. Its data come in through `harmonicff import`.
+
+    simulate, validate and refine need a simulator and refuse this kind; excite, import, spectra,
+    fit-surrogate, fit-generator and export work on it. The units are those the learning stages and
+    reports use (recordings in other units are converted at import, e.g. deg -> rad, mm -> m).
+    """
+
+    kind: Literal["rig"] = "rig"
+    label: str = Field("rig", description="what the rig is, for reports")
+    input_unit: str = Field(description="unit of the rig's input u, e.g. 'V' or 'A'")
+    output_unit: str = Field(description="SI unit of the measured output y, e.g. 'rad' or 'm'")
+    display_unit: str = Field("", description="unit of reports, e.g. 'deg' or 'mm' [default: output_unit]")
+    display_scale: float = Field(1.0, gt=0, description="y[display] = y[SI] * display_scale")
+    settle_s: float = Field(gt=0, description="time to wait after the input starts before recording [s]")
+
+
+Plant = Annotated[FrictionPlant | EHAPlant | PythonPlant | RigPlant, Field(discriminator="kind")]
 
 
 # --------------------------------------------------------------------------------------- excitation
@@ -388,6 +405,7 @@ SCHEMAS: dict[str, type[BaseModel]] = {
     "friction": FrictionPlant,
     "eha": EHAPlant,
     "python-plant": PythonPlant,
+    "rig": RigPlant,
     "excitation": Excitation,
     "solver": Solver,
     "network": Network,

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from .errors import IntegrityError, UserError
 
-STAGES = ("simulate", "spectra", "surrogate", "generator", "validate", "refine")
+STAGES = ("simulate", "import", "spectra", "surrogate", "generator", "validate", "refine")
 MANIFEST = "manifest.json"
 
 

@@ -9,7 +9,8 @@ from .conftest import PLANTS, cli
 pytest.importorskip("dask.distributed")
 
 
-@pytest.mark.parametrize("plant", PLANTS)
+# the EHA run costs ~40 s of worker start-up and eager integration: slow; the friction one shows the same
+@pytest.mark.parametrize("plant", [PLANTS[0], pytest.param(PLANTS[1], marks=pytest.mark.slow)])
 def test_local_cluster_of_two_workers_matches_serial(tmp_path, plant):
     samples = "2000" if plant == "friction" else "600"  # two blocks or more: two tasks
     args = ["simulate", "--plant", plant, "--scale", "quick", "--samples", samples, "--quiet"]

@@ -23,3 +23,23 @@ def test_example_script_quick(tmp_path, plant):
     refs = {a.manifest["config"]["reference"] for a in st.artifacts("validate")}
     assert refs == ({"sin7deg", "sin10deg"} if plant == "friction" else {"twoharm", "threeharm", "square45mm"})
     assert "max |e|" in p.stderr  # the validation table reached the user
+
+
+def test_rig_workflow_script_quick(tmp_path):
+    """examples/rig.sh: excite -> virtual rig (30 dB, 333.3 Hz) -> import -> ... -> validate -> export."""
+    env = dict(os.environ, SCALE="quick", STORE=str(tmp_path / "st"), RUN=str(tmp_path / "run"))
+    p = subprocess.run(
+        ["bash", str(REPO / "examples" / "rig.sh")], env=env, capture_output=True, text=True, cwd=tmp_path
+    )
+    assert p.returncode == 0, p.stderr
+    from harmonicff.store import Store
+
+    st = Store(tmp_path / "st")
+    assert not st.artifacts("simulate")  # nothing was simulated by the pipeline: the data came in by import
+    imp = st.latest("import", "friction").manifest["metrics"]
+    assert imp["resampled"] and imp["periods"] == 4
+    assert abs(imp["snr_db_y_median"] - 30.0) < 1.0  # the spline resampling shaves a little noise off
+    val = st.latest("validate", "friction")
+    assert val.manifest["metrics"]["data"]["source"] == "import"
+    assert "estimated SNR of y" in val.file("report.md").read_text()
+    assert (tmp_path / "run" / "feedforward" / "sin10deg.csv").is_file()

@@ -208,3 +208,39 @@ def test_pool_refill_gives_identical_results():
     b = settle_chunk(plant, MultisineInput(feats, 5, 1000, torch.float64, "cpu"), pool=7, **kw)
     assert np.array_equal(a.y, b.y) and np.array_equal(a.settle_periods, b.settle_periods)
     assert len(set(a.settle_periods.tolist())) > 1  # trajectories really finished at different times
+
+
+@pytest.mark.parametrize(
+    "plant",
+    [
+        "friction",
+        # the EHA's 6-state stiff pressure dynamics need ~1 min eager at its recipe's step: slow
+        pytest.param("eha", marks=pytest.mark.slow),
+    ],
+)
+def test_recipe_precision_is_the_measured_choice(plant):
+    """float32 where it stays well inside the settling tolerance of float64, float64 where it does not.
+
+    The paper-scale recipe of each plant names a dtype; run the same design rows to steady state in both
+    precisions and check the recipe's choice: float32 only if its steady state is within settle_tol / 10.
+    """
+    from harmonicff import excitation
+    from harmonicff.integrate import DTYPES, settle_with
+    from harmonicff.recipes import load_recipe
+
+    rec, _ = load_recipe(plant, "paper", {"excitation": {"samples": 1000}})
+    des = excitation.design(rec.grid, rec.excitation)
+    rows = np.random.default_rng(0).choice(des.size, 48, replace=False)
+    feats = des.features(rec.grid.harmonics)[rows]
+    n = rec.steps_per_period
+    out = {}
+    for dt in ("float64", "float32"):
+        sol = rec.solver.model_copy(update={"dtype": dt, "backend": "eager", "chunk_size": 48})
+        with torch.no_grad():
+            out[dt] = settle_with(
+                build_plant(rec.plant), MultisineInput(feats, rec.grid.harmonics, n, DTYPES[dt], "cpu"), sol, n
+            )
+    ok = out["float64"].converged & out["float32"].converged
+    err = np.abs(out["float32"].y[ok] - out["float64"].y[ok]).max()
+    fits = err < 0.1 * rec.solver.settle_tol
+    assert (rec.solver.dtype == "float32") == fits, f"float32 error {err:.3g} vs settle_tol {rec.solver.settle_tol:g}"

@@ -37,7 +37,8 @@ def test_refine_drives_input_bin_error_below_one_percent_of_paper(quick_runs, pl
     "plant,ref,params",
     [
         ("friction", "sin10deg", {"alpha1": 0.048, "a1": 320.0}),  # +20 % Coulomb, -20 % gain
-        ("eha", "twoharm", {"P_s": 12e6}),  # +20 % supply pressure (at -20 % the actuator saturates)
+        # +20 % supply pressure (at -20 % the actuator saturates); 40 s of eager EHA play-back: slow
+        pytest.param("eha", "twoharm", {"P_s": 12e6}, marks=pytest.mark.slow),
     ],
 )
 def test_refine_is_stable_on_a_perturbed_plant(quick_runs, plant, ref, params):

@@ -53,3 +53,45 @@ def recipe_of(art: Artifact) -> Recipe:
 
 def open_zarr(art: Artifact) -> zarr.Group:
     return zarr.open_group(str(art.file("data.zarr")), mode="r")
+
+
+DATA_KEYS = (
+    "signals",
+    "usable",
+    "flagged",
+    "periods",
+    "resampled",
+    "filled_samples",
+    "rejected_missing",
+    "rejected_clipped",
+    "rejected_short",
+    "drifting",
+    "snr_db_y_median",
+    "snr_db_y_p05",
+    "snr_db_u_median",
+)
+
+
+def data_lineage(store: Store, art: Artifact) -> dict:
+    """Where an artifact's training data came from: the simulate or import artifact at the root of its
+    ancestry, with its data-quality figures (for an import: estimated SNR, rejected, filled, drifting)."""
+    seen = art
+    while True:
+        parents = seen.manifest.get("parents", {})
+        for stage in ("refine", "generator", "surrogate", "spectra", "simulate", "import"):
+            if stage in parents:
+                nxt = store.get(stage, parents[stage])
+                break
+        else:
+            nxt = None
+        if nxt is None:
+            break
+        seen = nxt
+    if seen.stage not in ("simulate", "import"):
+        return {}
+    m = seen.manifest.get("metrics", {})
+    out = {"source": seen.stage, "key": seen.key}
+    out.update({k: m[k] for k in DATA_KEYS if k in m})
+    if seen.stage == "import":
+        out["recordings"] = m.get("source", "")
+    return out

@@ -30,7 +30,7 @@ from torch.func import jacrev
 from ..errors import UserError
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
-from ..plants import build_plant
+from ..plants import build_plant, require_simulator
 from ..playback import play
 from ..polish import feature_mask, polish
 from ..references import named_reference, reference_from_file
@@ -88,6 +88,7 @@ def run_refine(
         raise UserError(f"--trials must be at least 1, got {trials}")
     parent = parent_artifact(store, "generator", from_key, plant)
     recipe = recipe_of(parent)
+    require_simulator(recipe.plant, "refine")
     ref = (
         named_reference(recipe.plant.kind, ref_name, recipe.grid)
         if ref_name

@@ -20,7 +20,7 @@ import zarr
 
 from .. import excitation as excitation_mod
 from ..integrate import DTYPES, MultisineInput, settle_with
-from ..plants import build_plant
+from ..plants import build_plant, require_simulator
 from ..schemas import Recipe
 from ..spectral import synthesise
 from ..store import Store, artifact_key
@@ -95,6 +95,7 @@ def run_simulate(
     on_done(i) must be called on the driver as each block finishes.
     """
     progress = progress or NullProgress()
+    require_simulator(recipe.plant, "simulate")
     t0 = time.perf_counter()
     config = simulate_config(recipe)
     key = artifact_key(STAGE, FORMAT, config, {})

@@ -12,9 +12,12 @@ import time
 import numpy as np
 import zarr
 
+from ..errors import UserError
 from ..spectral import analyse, offgrid_energy_fraction
-from ..store import Store, artifact_key
-from .common import NullProgress, Progress, StageResult, open_zarr, parent_artifact
+from ..store import Artifact, Store, artifact_key
+from .common import NullProgress, Progress, StageResult, open_zarr
+
+PARENT_STAGES = ("simulate", "import")
 
 STAGE = "spectra"
 FORMAT = 1
@@ -28,19 +31,37 @@ def feature_names(harmonics: int, f0_hz: float) -> list[str]:
     return names
 
 
+def data_parent(store: Store, from_key: str | None, plant: str | None) -> Artifact:
+    """The simulate or import artifact named by --from, else the newest of either (for the plant)."""
+    if from_key:
+        art = store.resolve(from_key)
+        if art.stage not in PARENT_STAGES:
+            raise UserError(
+                f"artifact {art.short} is a {art.stage!r} artifact, but spectra reads a simulate or import artifact"
+            )
+    else:
+        found = [a for a in store.artifacts() if a.stage in PARENT_STAGES and (plant is None or a.plant == plant)]
+        if not found:
+            what = "simulate or import artifact" + (f" for plant {plant!r}" if plant else "")
+            raise UserError(f"no {what} in store {store.root}: run simulate (or import) first, or pass --from KEY")
+        art = found[0]
+    store.require_intact(art)
+    return art
+
+
 def run_spectra(
     store: Store, *, from_key: str | None = None, plant: str | None = None, progress: Progress | None = None
 ) -> StageResult:
     progress = progress or NullProgress()
     t0 = time.perf_counter()
-    parent = parent_artifact(store, "simulate", from_key, plant)
+    parent = data_parent(store, from_key, plant)
     src = open_zarr(parent)
     grid = src.attrs["grid"]
     solver = src.attrs["solver"]
     h = int(grid["harmonics"])
     periods = int(solver["record_periods"])
     config = {"harmonics": h, "record_periods": periods}
-    key = artifact_key(STAGE, FORMAT, config, {"simulate": parent.key})
+    key = artifact_key(STAGE, FORMAT, config, {parent.stage: parent.key})
     with store.lock(STAGE, key):
         hit = store.get(STAGE, key)
         if hit is not None:
@@ -76,6 +97,8 @@ def run_spectra(
                 fu = analyse(u, h, periods)
                 fy = analyse(y, h, periods)
                 ok = src["converged"][lo:hi] & ~src["diverged"][lo:hi] & np.isfinite(fy).all(axis=1)
+                if "rejected" in src:  # imported recordings: clipped, long gaps, too short
+                    ok &= ~src["rejected"][lo:hi]
                 a_u[lo:hi] = fu
                 a_y[lo:hi] = np.where(np.isfinite(fy), fy, 0.0)
                 a_off[lo:hi] = np.where(ok, offgrid_energy_fraction(np.nan_to_num(y), np.nan_to_num(fy)), np.nan)
@@ -109,7 +132,7 @@ def run_spectra(
                 "plant": parent.plant,
                 "scale": parent.manifest.get("scale", ""),
                 "config": config,
-                "parents": {"simulate": parent.key},
+                "parents": {parent.stage: parent.key},
                 "recipe": parent.manifest.get("recipe"),
                 "metrics": metrics,
             }

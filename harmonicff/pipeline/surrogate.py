@@ -92,8 +92,8 @@ def run_fit_surrogate(
         )
         progress.stop()
         model = model.double().cpu()
-        with torch.no_grad():
-            pred = model(Ut).numpy()
+        with torch.no_grad():  # in blocks: a 5 x 256 net on 1.28 M rows at once would hold GBs of activations
+            pred = np.concatenate([model(Ut[i : i + 65536]).numpy() for i in range(0, len(Ut), 65536)])
             lin = model.bla(Ut).numpy()
 
         def mse(rows):

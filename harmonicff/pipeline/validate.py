@@ -21,14 +21,14 @@ import zarr
 from ..errors import UserError
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
-from ..plants import build_plant
+from ..plants import build_plant, require_simulator
 from ..playback import Played, play
 from ..polish import polish
 from ..references import Reference, named_reference, reference_class_features, reference_from_file
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes, synthesis_matrix
 from ..store import Store, artifact_key, file_digest
-from .common import NullProgress, Progress, StageResult, parent_artifact, recipe_of
+from .common import NullProgress, Progress, StageResult, data_lineage, parent_artifact, recipe_of
 
 STAGE = "validate"
 FORMAT = 1
@@ -124,6 +124,7 @@ def run_validate(
         from_key = refined.manifest["parents"]["generator"]
     parent = parent_artifact(store, "generator", from_key, plant)
     recipe = recipe_of(parent)
+    require_simulator(recipe.plant, "validate")
     ref = (
         named_reference(recipe.plant.kind, ref_name, recipe.grid)
         if ref_name
@@ -229,6 +230,7 @@ def run_validate(
             metrics["analytic_rms_error"] = results["analytic_truncated"]["rms_error"]
         if class_mse:
             metrics["validation_references"] = class_mse
+        metrics["data"] = data_lineage(store, parent)
         tmp = store.temp_folder(STAGE, key)
         store.discard(tmp)
         with store.guard_disk(tmp, keep=False):

@@ -7,8 +7,9 @@ import importlib
 from .base import BatchedPlant
 from .eha import EHA
 from .friction import Friction
+from .rig import Rig, require_simulator
 
-__all__ = ["BatchedPlant", "EHA", "Friction", "build_plant"]
+__all__ = ["BatchedPlant", "EHA", "Friction", "Rig", "build_plant", "require_simulator"]
 
 
 PROTOCOL = {
@@ -58,4 +59,6 @@ def build_plant(params) -> BatchedPlant:
         return EHA(params)
     if params.kind == "python":
         return load_python_plant(params)
-    raise ValueError(f"unknown plant kind {params.kind!r}; valid kinds: friction, eha, python")
+    if params.kind == "rig":
+        return Rig(params)
+    raise ValueError(f"unknown plant kind {params.kind!r}; valid kinds: friction, eha, python, rig")

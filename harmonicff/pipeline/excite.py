@@ -1,0 +1,121 @@
+"""excite: write the recipe's excitation design as files a test rig can play (no simulator needed).
+
+The signals are the same multisines `simulate` integrates (the same design table, bit for bit), one
+period each at the rig's sample rate; excitation.json says how long to play them, how long to wait
+before recording, and how many periods to record. The folder is outside the store: it goes to a rig.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from .. import excitation as excitation_mod
+from ..errors import UserError
+from ..plants import build_plant
+from ..rigfiles import EXCITATION_FORMAT, write_excitation
+from ..schemas import Recipe
+from ..spectral import synthesise
+
+
+@dataclass
+class ExciteResult:
+    folder: Path
+    signals: int
+    rate_hz: float
+    samples_per_period: int
+    settle_s: float
+    play_periods: int
+    record_periods: int
+    files: int
+
+
+def settle_time_s(recipe: Recipe, plant) -> float:
+    """How long the rig should play before recording: the rig's own figure, or for a simulated plant
+    the longest settling simulate allows (solver.max_settle_periods periods)."""
+    if recipe.plant.kind == "rig":
+        return float(plant.settle_s)
+    return recipe.solver.max_settle_periods * recipe.grid.period_s
+
+
+def design_table(des, bins) -> dict[str, np.ndarray]:
+    cols: dict[str, np.ndarray] = {"signal": np.arange(des.size), "combination": des.combination}
+    for j, k in enumerate(bins):
+        cols[f"active_{k}"] = des.active[:, j].astype(np.int64)
+        cols[f"amplitude_{k}"] = des.amplitude[:, j]
+        cols[f"phase_rad_{k}"] = des.phase[:, j]
+    return cols
+
+
+def run_excite(
+    recipe: Recipe,
+    folder: Path,
+    *,
+    scale: str = "",
+    rate_hz: float | None = None,
+    fmt: str = "csv",
+    force: bool = False,
+) -> ExciteResult:
+    """Write the excitation files into `folder`; refuses a non-empty folder unless `force`."""
+    folder = Path(folder)
+    if fmt not in ("csv", "zarr"):
+        raise UserError(f"unknown --format {fmt!r}: use csv (one file per signal) or zarr (one table)")
+    grid, sol = recipe.grid, recipe.solver
+    rate = float(rate_hz) if rate_hz is not None else sol.record_samples_per_period * grid.f0_hz
+    n = rate * grid.period_s
+    if not math.isfinite(n) or abs(n - round(n)) > 1e-9 * max(n, 1.0):
+        lo = max(1, math.floor(n))
+        raise UserError(
+            f"--rate {rate:g} Hz gives {n:.6g} samples per period of {grid.period_s:g} s; a rig plays a "
+            f"period on whole samples: use a multiple of f0 = {grid.f0_hz:g} Hz, e.g. {lo * grid.f0_hz:g} or "
+            f"{(lo + 1) * grid.f0_hz:g} Hz"
+        )
+    n = round(n)
+    if n < 2 * grid.harmonics + 2:
+        raise UserError(
+            f"--rate {rate:g} Hz gives {n} samples per period: too few for {grid.harmonics} harmonics "
+            f"(Nyquist); use at least {(2 * grid.harmonics + 2) * grid.f0_hz:g} Hz"
+        )
+    if folder.exists() and any(folder.iterdir()) and not force:
+        raise UserError(f"{folder} is not empty: choose a new folder for the export, or pass --force to overwrite")
+    plant = build_plant(recipe.plant)
+    des = excitation_mod.design(grid, recipe.excitation)
+    features = des.features(grid.harmonics)
+    u = synthesise(features, grid.harmonics, n)
+    settle = settle_time_s(recipe, plant)
+    settle_periods = math.ceil(settle / grid.period_s - 1e-9)
+    table = design_table(des, grid.bins)
+    meta = {
+        "format": EXCITATION_FORMAT,
+        "harmonicff_version": __version__,
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "plant": recipe.name,
+        "scale": scale,
+        "signals": des.size,
+        "sample_rate_hz": rate,
+        "samples_per_period": n,
+        "period_s": grid.period_s,
+        "settle_s": settle,
+        "record_periods": sol.record_periods,
+        "play_periods": settle_periods + sol.record_periods,
+        "play_s": (settle_periods + sol.record_periods) * grid.period_s,
+        "input_unit": plant.input_unit,
+        "output_unit": plant.output_unit,
+        "files": "signals/signal_NNNNNN.csv (t_s,u)" if fmt == "csv" else "inputs.zarr (u: signals x samples)",
+        "how_to_play": (
+            "play each signal's period repeatedly for play_periods periods from t = 0; record u and y at "
+            "any rate from t >= settle_s to the end (at least record_periods whole periods, more for the "
+            "noise estimate); write recording.json and recordings/ as the README says, then "
+            "`harmonicff import DIR`"
+        ),
+        "design_sha256": hashlib.sha256(np.ascontiguousarray(features).tobytes()).hexdigest(),
+        "recipe": recipe.model_dump(mode="json"),
+    }
+    files = write_excitation(folder, meta=meta, design_table=table, u_period=u, rate_hz=rate, fmt=fmt)
+    return ExciteResult(folder, des.size, rate, n, settle, meta["play_periods"], sol.record_periods, len(files))

@@ -1,0 +1,300 @@
+"""import: measured u(t), y(t) from a rig into an artifact that `spectra` reads like a simulate artifact.
+
+Every recording is conditioned (harmonicff.recording): resampled onto whole periods when the sample rate
+does not divide the period, short gaps filled, clipping / long gaps / too-short records rejected, drift
+between the analysed periods checked against the noise, and the SNR estimated from the period-to-period
+spread. Rejected and drifting recordings stay in the artifact, flagged and counted, and spectra excludes
+them. The key is the hash of the recording files, the recipe and the options: same files, cache hit.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from ..errors import UserError
+from ..plants import build_plant
+from ..recipes import validate_recipe
+from ..recording import condition, lattice
+from ..rigfiles import read_design, read_excitation, read_recordings
+from ..schemas import Recipe
+from ..spectral import analyse, bin_amplitudes
+from ..store import Store, artifact_key
+from .common import NullProgress, Progress, StageResult
+
+STAGE = "import"
+FORMAT = 1
+
+
+def import_recipe(folder: Path, recipe: Recipe | None) -> tuple[Recipe, dict | None]:
+    """The recipe given on the command line, else the one the excitation export recorded."""
+    meta = read_excitation(folder)
+    if recipe is not None:
+        return recipe, meta
+    if meta is None:
+        raise UserError(
+            f"{folder} has no excitation.json (written by `harmonicff excite --export`): name the plant "
+            f"spec with --plant-spec FILE (or --plant NAME)"
+        )
+    return validate_recipe(meta["recipe"], f"recipe recorded in {folder}/excitation.json"), meta
+
+
+def _design_rows(design: dict | None, ids: list[int], bins: list[int]):
+    """(active, amplitude, phase, combination) rows of the design for the recorded ids, or None."""
+    if design is None:
+        return None
+    sig = design["signal"].astype(np.int64)
+    pos = {int(s): i for i, s in enumerate(sig)}
+    missing = [i for i in ids if i not in pos]
+    if missing:
+        raise UserError(f"recordings name signal(s) {missing[:5]} that design.csv does not hold: wrong folder?")
+    rows = np.array([pos[i] for i in ids], dtype=np.int64)
+    act = np.stack([design[f"active_{k}"][rows] > 0 for k in bins], axis=1)
+    amp = np.stack([design[f"amplitude_{k}"][rows] for k in bins], axis=1)
+    ph = np.stack([design[f"phase_rad_{k}"][rows] for k in bins], axis=1)
+    return act, amp, ph, design["combination"][rows].astype(np.int64)
+
+
+def _measured_design(fu: np.ndarray, bins: list[int]):
+    """Active bins and sine amplitudes/phases read off the measured input spectra (no design.csv)."""
+    amps = bin_amplitudes(fu)[:, bins]
+    act = amps > 1e-6 * np.maximum(amps.max(axis=1, keepdims=True), 1e-300)
+    ph = np.zeros_like(amps)
+    for j, k in enumerate(bins):
+        if k:
+            ph[:, j] = np.arctan2(fu[:, 2 * k - 1], -fu[:, 2 * k])
+    amp = np.where(np.array(bins) == 0, fu[:, :1], amps)
+    return act, amp, ph, np.full(len(fu), -1, dtype=np.int64)
+
+
+def run_import(
+    folder: Path,
+    store: Store,
+    *,
+    recipe: Recipe | None = None,
+    scale: str = "",
+    periods: int | None = None,
+    max_gap: int | None = None,
+    progress: Progress | None = None,
+) -> StageResult:
+    """Import a recording folder; a cache hit if the same files were imported with the same settings."""
+    progress = progress or NullProgress()
+    t0 = time.perf_counter()
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise UserError(f"{folder} is not a folder of recordings")
+    recipe, meta = import_recipe(folder, recipe)
+    plant = build_plant(recipe.plant)
+    grid, sol = recipe.grid, recipe.solver
+    h, period = grid.harmonics, grid.period_s
+    recs = read_recordings(folder, input_unit=plant.input_unit, output_unit=plant.output_unit)
+    rate = recs.rate_hz
+    n_native = rate * period
+    integer = abs(n_native - round(n_native)) < 1e-9 * n_native
+    n_out = round(n_native) if integer else sol.record_samples_per_period
+    if n_out < 2 * h + 2:
+        raise UserError(
+            f"{n_out} samples per period cannot resolve {h} harmonics (Nyquist): record faster than "
+            f"{(2 * h + 2) * grid.f0_hz:g} Hz"
+        )
+    gap = max_gap if max_gap is not None else max(1, int(0.01 * n_native))
+    idx = []
+    for i, t, u in zip(recs.ids, recs.t_s, recs.u, strict=True):
+        try:
+            idx.append(lattice(t, len(u), rate))
+        except ValueError as exc:
+            raise UserError(f"recording of signal {i}: {exc}") from None
+    whole = [int(np.floor((ix[-1] + 1) / n_native + 1e-9)) - int(np.ceil(ix[0] / n_native - 1e-9)) for ix in idx]
+    # default: the typical record length; shorter recordings are rejected as 'short' (and counted)
+    p = periods if periods is not None else max(1, int(np.median(whole)))
+    if p < 1:
+        raise UserError(f"--periods must be at least 1, got {p}")
+    if p > max(whole):
+        raise UserError(f"--periods {p}: no recording holds more than {max(whole)} whole periods")
+    config = {
+        "recipe": recipe.model_dump(mode="json"),
+        "files": recs.digests,
+        "options": {"periods": p, "max_gap": gap, "plateau_fraction": 0.01},
+    }
+    key = artifact_key(STAGE, FORMAT, config, {})
+    with store.lock(STAGE, key):
+        hit = store.get(STAGE, key)
+        if hit is not None:
+            return StageResult(hit, True, time.perf_counter() - t0, hit.manifest.get("metrics", {}))
+        s = len(recs.ids)
+        m = p * n_out
+        u_out, y_out = np.zeros((s, m)), np.zeros((s, m))
+        res = []
+        progress.start(s, f"import {recipe.name}", unit="rec")
+        for j in range(s):
+            c = condition(
+                idx[j],
+                recs.u[j],
+                recs.y[j],
+                rate_hz=rate,
+                period_s=period,
+                harmonics=h,
+                periods=p,
+                samples_per_period=n_out,
+                settle_tol=sol.settle_tol,
+                max_gap=gap,
+                u_range=recs.u_range,
+                y_range=recs.y_range,
+            )
+            if not c.rejected:
+                u_out[j], y_out[j] = c.u, c.y
+            res.append(c)
+            progress.advance(1)
+        progress.stop()
+        rejected = np.array([c.rejected != "" for c in res])
+        settled = np.array([c.settled for c in res]) & ~rejected
+        fu = analyse(u_out, h, p)
+        rows = _design_rows(read_design(folder), recs.ids, grid.bins) or _measured_design(fu, grid.bins)
+        start_s = np.array([(ix[-1] + 1) / rate - p * period for ix in idx])
+        settle_s = float(meta["settle_s"]) if meta else getattr(plant, "settle_s", 0.0)
+        metrics = _metrics(res, rejected, settled, p, n_native, n_out, integer, start_s, settle_s, recs)
+        for line in _messages(metrics, rate):
+            progress.log(line)
+        tmp = store.temp_folder(STAGE, key)
+        store.discard(tmp)
+        with store.guard_disk(tmp, keep=False):
+            tmp.mkdir(parents=True)
+            _write(
+                tmp / "data.zarr", recipe, plant, p, n_out, u_out, y_out, rows, res, rejected, settled, recs, metrics
+            )
+            manifest = {
+                "plant": recipe.name,
+                "scale": scale,
+                "config": config,
+                "parents": {},
+                "recipe": recipe.model_dump(mode="json"),
+                "metrics": metrics,
+                "source": str(folder.resolve()),
+            }
+            art = store.commit(STAGE, key, tmp, manifest)
+    metrics["seconds"] = time.perf_counter() - t0
+    return StageResult(art, False, metrics["seconds"], metrics)
+
+
+def _q(x: np.ndarray, q: float):
+    x = x[np.isfinite(x)]
+    return float(np.quantile(x, q)) if x.size else None
+
+
+def _metrics(res, rejected, settled, p, n_native, n_out, integer, start_s, settle_s, recs) -> dict:
+    why = [c.rejected for c in res]
+    snr_y = np.array([c.snr_db_y for c in res])[~rejected]
+    snr_u = np.array([c.snr_db_u for c in res])[~rejected]
+    bins = np.array([c.snr_db_bin_y for c in res])[~rejected] if (~rejected).any() else np.zeros((0, 1))
+    drift = np.array([c.drift for c in res])[~rejected]
+    return {
+        "signals": len(res),
+        "usable": int(settled.sum()),
+        "periods": p,
+        "sample_rate_hz": recs.rate_hz,
+        "native_samples_per_period": n_native,
+        "samples_per_period": n_out,
+        "resampled": not integer,
+        "filled_samples": int(sum(c.filled for c in res if not c.rejected)),
+        "recordings_with_filled_samples": int(sum(1 for c in res if c.filled and not c.rejected)),
+        "rejected_missing": why.count("missing"),
+        "rejected_clipped": why.count("clipped"),
+        "rejected_short": why.count("short"),
+        "clipped_u": int(sum(c.clipped_u for c in res)),
+        "clipped_y": int(sum(c.clipped_y for c in res)),
+        "drifting": int((~settled & ~rejected).sum()),
+        "drift_max": _q(drift, 1.0),
+        "drift_median": _q(drift, 0.5),
+        "recorded_before_settle_s": int((start_s < settle_s - 1e-9).sum()),
+        "snr_db_y_median": _q(snr_y, 0.5),
+        "snr_db_y_p05": _q(snr_y, 0.05),
+        "snr_db_u_median": _q(snr_u, 0.5),
+        "snr_db_bin_y_median": [_q(bins[:, k], 0.5) for k in range(bins.shape[1])] if len(bins) else [],
+        "units": recs.units,
+        "source": recs.source,
+    }
+
+
+def _messages(m: dict, rate: float) -> list[str]:
+    out = []
+    if m["resampled"]:
+        out.append(
+            f"resampled: {rate:g} Hz gives {m['native_samples_per_period']:.6g} samples per period (not a whole "
+            f"number); cubic-spline interpolated onto {m['samples_per_period']} samples per period"
+        )
+    if m["filled_samples"]:
+        out.append(
+            f"filled {m['filled_samples']} missing sample(s) in {m['recordings_with_filled_samples']} recording(s)"
+        )
+    for what in ("missing", "clipped", "short"):
+        if m[f"rejected_{what}"]:
+            out.append(f"rejected {m[f'rejected_{what}']} recording(s): {what}")
+    if m["drifting"]:
+        out.append(
+            f"{m['drifting']} recording(s) still drift between the first and last period (max {m['drift_max']:.3g}):"
+            f" excluded; wait longer before recording"
+        )
+    if m["recorded_before_settle_s"]:
+        out.append(f"{m['recorded_before_settle_s']} recording(s) analysed from before settle_s")
+    if m["snr_db_y_median"] is not None:
+        out.append(f"estimated SNR of y: median {m['snr_db_y_median']:.1f} dB (5 % below {m['snr_db_y_p05']:.1f} dB)")
+    elif m["periods"] < 2:
+        out.append("one period per recording: drift and SNR cannot be estimated (record two or more periods)")
+    return out
+
+
+def _write(path, recipe, plant, p, n_out, u, y, rows, res, rejected, settled, recs, metrics) -> None:
+    s, m = u.shape
+    ch = min(recipe.solver.chunk_size, max(s, 1))
+    g = zarr.open_group(str(path), mode="w")
+    act, amp, ph, comb = rows
+
+    def arr(name, data, dims, chunked=True, **attrs):
+        data = np.asarray(data)
+        chunks = (ch,) + data.shape[1:] if chunked else data.shape
+        a = g.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunks, dimension_names=dims)
+        a[:] = data
+        a.attrs.update(attrs)
+
+    arr("t_s", np.arange(m) * recipe.grid.period_s / n_out, ("time",), False, unit="s")
+    arr("u", u, ("sample", "time"), unit=plant.input_unit)
+    arr("y", y, ("sample", "time"), unit=plant.output_unit)
+    arr("bins", np.array(recipe.grid.bins), ("bin",), False)
+    arr("active", act, ("sample", "bin"))
+    arr("amplitude", amp, ("sample", "bin"), unit=plant.input_unit)
+    arr("phase", ph, ("sample", "bin"), unit="rad")
+    arr("combination", comb, ("sample",), note="-1: no design.csv, read off the measured input")
+    arr("signal_id", np.array(recs.ids, dtype=np.int64), ("sample",))
+    arr("converged", settled, ("sample",), note="not rejected, no drift beyond tolerance + noise")
+    arr("diverged", np.zeros(s, dtype=bool), ("sample",))
+    arr("rejected", rejected, ("sample",), note="clipped, long gap of missing values, or too short")
+    arr("settle_change", np.nan_to_num([c.drift for c in res], nan=0.0), ("sample",), unit=plant.output_unit)
+    arr("drift_floor", np.nan_to_num([c.drift_floor for c in res], nan=0.0), ("sample",), unit=plant.output_unit)
+    arr("filled", np.array([c.filled for c in res], dtype=np.int64), ("sample",), unit="samples")
+    arr("clipped_u", np.array([c.clipped_u for c in res]), ("sample",))
+    arr("clipped_y", np.array([c.clipped_y for c in res]), ("sample",))
+    arr("snr_db_y", np.array([c.snr_db_y for c in res]), ("sample",), unit="dB")
+    arr("snr_db_u", np.array([c.snr_db_u for c in res]), ("sample",), unit="dB")
+    arr(
+        "snr_db_bin_y",
+        np.array([c.snr_db_bin_y for c in res]),
+        ("sample", "bin"),
+        unit="dB",
+        note="SNR of the period-averaged coefficient of each harmonic 0..H",
+    )
+    solver = recipe.solver.model_dump(mode="json")
+    solver.update(record_periods=p, record_samples_per_period=n_out)
+    g.attrs.update(
+        stage=STAGE,
+        plant=recipe.plant.model_dump(mode="json"),
+        grid=recipe.grid.model_dump(mode="json"),
+        solver=solver,
+        input_unit=plant.input_unit,
+        output_unit=plant.output_unit,
+        display_unit=plant.display_unit,
+        display_scale=plant.display_scale,
+        metrics=metrics,
+    )

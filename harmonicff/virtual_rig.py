@@ -1,0 +1,161 @@
+"""A virtual test rig: plays an excitation export on the physics model and records like a data logger.
+
+It is the stand-in for a real rig in tests and examples: the logger's sample rate need not divide the
+period, white noise can be added to y at a chosen SNR, the converter can clip, and rows can go missing.
+Each recording starts once the trajectory has settled (as a rig waits settle_s) and carries t_s from the
+start of the excitation, so `harmonicff import` sees what it would see from a rig.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.interpolate import CubicSpline
+
+from .integrate import DTYPES, MultisineInput, settle_with
+from .plants import build_plant, require_simulator
+from .schemas import Recipe
+from .spectral import synthesis_matrix
+
+
+@dataclass
+class VirtualRecording:
+    t_s: list[np.ndarray]
+    u: list[np.ndarray]
+    y: list[np.ndarray]
+    noise_std: np.ndarray  # (S,) std of the white noise added to y [SI]
+    settle_periods: np.ndarray  # (S,) periods played before the first recorded sample
+
+
+@dataclass
+class SteadyState:
+    """One settled period of y per input, sampled at every solver step, and when it was reached."""
+
+    u_features: np.ndarray  # (S, 2H+1)
+    y_period: np.ndarray  # (S, steps_per_period) [SI]
+    settle_periods: np.ndarray  # (S,)
+
+
+def fine_samples(recipe: Recipe, at_least: int = 1000) -> int:
+    """Samples per period kept of the settled y: every step, or the fewest dividing the steps that reach
+    `at_least` (the logger interpolates this periodic spline; 1000 per period is far below its noise)."""
+    n = recipe.steps_per_period
+    return min(d for d in range(1, n + 1) if n % d == 0 and (d >= at_least or d == n))
+
+
+def steady_state(recipe: Recipe, u_features: np.ndarray, samples_per_period: int | None = None) -> SteadyState:
+    """Run every input to periodic steady state on the physics model (the expensive part of a recording)."""
+    require_simulator(recipe.plant, "the virtual rig")
+    plant = build_plant(recipe.plant)
+    n = recipe.steps_per_period
+    m = samples_per_period or n
+    sol = recipe.solver.model_copy(update={"record_periods": 1, "record_samples_per_period": m})
+    inp = MultisineInput(u_features, recipe.grid.harmonics, n, DTYPES[sol.dtype], sol.device)
+    with torch.no_grad():
+        res = settle_with(plant, inp, sol, n)
+    return SteadyState(np.asarray(u_features), res.y, res.settle_periods)
+
+
+def log(
+    recipe: Recipe,
+    steady: SteadyState,
+    *,
+    rate_hz: float,
+    periods: int,
+    snr_db: float | None = None,
+    clip_y: tuple[float, float] | None = None,
+    drop_fraction: float = 0.0,
+    seed: int = 0,
+    start_s: float | None = None,
+) -> VirtualRecording:
+    """What a data logger at `rate_hz` records of the settled plant over `periods` periods.
+
+    Parameters
+    ----------
+    snr_db : white noise on y with variance var(y) / 10**(snr_db / 10); None = no noise.
+    clip_y : the logger's range for y [SI]; values outside are saturated to it.
+    drop_fraction : share of rows removed at random (isolated missing samples).
+    start_s : when every logger starts (as a rig waits settle_s); default: as each trajectory settles.
+    """
+    h, period = recipe.grid.harmonics, recipe.grid.period_s
+    n = steady.y_period.shape[1]
+    rng = np.random.default_rng(seed)
+    t_fine = np.arange(n + 1) * period / n
+    s = len(steady.u_features)
+    ts, us, ys, noise = [], [], [], np.zeros(s)
+    for i in range(s):
+        t0 = steady.settle_periods[i] * period if start_s is None else start_s
+        spline = CubicSpline(t_fine, np.append(steady.y_period[i], steady.y_period[i, 0]), bc_type="periodic")
+        # a logger does not start on a period boundary: a few samples either side of the periods asked for
+        j = np.arange(int(np.floor(t0 * rate_hz)) - 3, int(np.ceil((t0 + periods * period) * rate_hz)) + 3)
+        t = j / rate_hz
+        y = spline(np.mod(t, period))  # y is periodic from the settling time on, in phase with u
+        u = steady.u_features[i] @ synthesis_matrix(h, 2 * np.pi * t / period).T
+        if snr_db is not None:
+            noise[i] = np.sqrt(np.var(y) / 10 ** (snr_db / 10))
+            y = y + noise[i] * rng.standard_normal(y.shape)
+        if clip_y is not None:
+            y = np.clip(y, *clip_y)
+        if drop_fraction:
+            keep = rng.random(t.size) >= drop_fraction
+            t, u, y = t[keep], u[keep], y[keep]
+        ts.append(t)
+        us.append(u)
+        ys.append(y)
+    return VirtualRecording(ts, us, ys, noise, steady.settle_periods)
+
+
+def record(recipe: Recipe, u_features: np.ndarray, **logger) -> VirtualRecording:
+    """Play packed input features (S, 2H+1) to steady state and log them (keywords of `log`)."""
+    return log(recipe, steady_state(recipe, u_features), **logger)
+
+
+def record_to_zarr(
+    folder,
+    recipe: Recipe,
+    u_features: np.ndarray,
+    *,
+    rate_hz: float,
+    periods: int,
+    start_s: float,
+    snr_db: float | None = None,
+    seed: int = 0,
+    chunk: int = 8192,
+    on_chunk=None,
+) -> np.ndarray:
+    """Record every input into folder/recordings.zarr (one time base from start_s), chunk by chunk so
+    memory stays bounded; returns the noise std per signal [SI]."""
+    import json
+    from pathlib import Path
+
+    import zarr
+
+    from .rigfiles import RECORDING_JSON
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    plant = build_plant(recipe.plant)
+    s = len(u_features)
+    g = None
+    noise = np.zeros(s)
+    fine = fine_samples(recipe)
+    for lo in range(0, s, chunk):
+        hi = min(s, lo + chunk)
+        steady = steady_state(recipe, u_features[lo:hi], fine)
+        vr = log(recipe, steady, rate_hz=rate_hz, periods=periods, snr_db=snr_db, seed=seed + lo, start_s=start_s)
+        if g is None:
+            m = len(vr.t_s[0])
+            g = zarr.open_group(str(folder / "recordings.zarr"), mode="w")
+            for name in ("u", "y"):
+                g.create_array(name, shape=(s, m), dtype="float64", chunks=(chunk, m))
+            g.create_array("t_s", shape=(m,), dtype="float64")[:] = vr.t_s[0]
+        g["u"][lo:hi] = np.stack(vr.u)
+        g["y"][lo:hi] = np.stack(vr.y)
+        noise[lo:hi] = vr.noise_std
+        if on_chunk is not None:
+            on_chunk(hi - lo)
+    meta = {"sample_rate_hz": rate_hz, "input_unit": plant.input_unit, "output_unit": plant.output_unit}
+    (folder / RECORDING_JSON).write_text(json.dumps(meta, indent=2))
+    return noise
