@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from scipy.integrate import solve_ivp
 
+from .devices import require_device
 from .excitation import design
 from .integrate import DTYPES, MultisineInput, rk4_period, settle_with
 from .plants import build_plant, require_simulator
@@ -97,6 +98,7 @@ def bench_plant(
 ) -> tuple[list[BenchRow], dict]:
     """Benchmark one plant; returns the rows and a summary with ratios and projections."""
     require_simulator(recipe.plant, "bench")
+    require_device(recipe.solver.device)
     plant = build_plant(recipe.plant)
     sol = recipe.solver
     n = recipe.steps_per_period

@@ -8,7 +8,9 @@ import pytest
 from .conftest import PLANTS, REPO
 
 
-@pytest.mark.parametrize("plant", PLANTS)
+# the EHA script costs ~1 min (eager EHA play-back in every validate): slow; the friction one and the rig
+# workflow below run in the default suite
+@pytest.mark.parametrize("plant", [PLANTS[0], pytest.param(PLANTS[1], marks=pytest.mark.slow)])
 def test_example_script_quick(tmp_path, plant):
     env = dict(os.environ, SCALE="quick", STORE=str(tmp_path / "st"))
     p = subprocess.run(

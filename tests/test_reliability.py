@@ -17,9 +17,9 @@ from .conftest import PLANTS, REPO, cli, tree_snapshot
 
 def chunked_recipe(tmp_path: Path, chunk: int = 300) -> Path:
     txt = (REPO / "stages" / "friction.toml").read_text()
-    old = "solver = { chunk_size = 1024, block_chunks = 1 }"
-    assert old in txt
-    txt = txt.replace(old, f"solver = {{ chunk_size = {chunk}, block_chunks = 2 }}")
+    old = 'solver = { dtype = "float64", chunk_size = 1024, block_chunks = 1 }'
+    assert old in txt  # the quick scale's solver line
+    txt = txt.replace(old, f'solver = {{ dtype = "float64", chunk_size = {chunk}, block_chunks = 2 }}')
     p = tmp_path / "friction_chunked.toml"
     p.write_text(txt)
     return p

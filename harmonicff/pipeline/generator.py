@@ -9,6 +9,7 @@ import time
 import numpy as np
 import torch
 
+from ..devices import require_device
 from ..modelio import build_generator, load_surrogate, save_model
 from ..nets import rotation_invariant_scale
 from ..objective import feature_weights, j_ff
@@ -113,6 +114,7 @@ def run_fit_generator(
     progress: Progress | None = None,
     device: str = "cpu",
 ) -> StageResult:
+    require_device(device)
     progress = progress or NullProgress()
     t0 = time.perf_counter()
     parent = parent_artifact(store, "surrogate", from_key, plant)

@@ -19,6 +19,7 @@ import torch
 import zarr
 
 from .. import excitation as excitation_mod
+from ..devices import require_device
 from ..integrate import DTYPES, MultisineInput, settle_with
 from ..plants import build_plant, require_simulator
 from ..schemas import Recipe
@@ -96,6 +97,7 @@ def run_simulate(
     """
     progress = progress or NullProgress()
     require_simulator(recipe.plant, "simulate")
+    require_device(recipe.solver.device)
     t0 = time.perf_counter()
     config = simulate_config(recipe)
     key = artifact_key(STAGE, FORMAT, config, {})

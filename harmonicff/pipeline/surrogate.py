@@ -12,6 +12,7 @@ import time
 import numpy as np
 import torch
 
+from ..devices import require_device
 from ..modelio import save_model
 from ..nets import Surrogate, rotate
 from ..spectral import bin_amplitudes
@@ -39,6 +40,7 @@ def run_fit_surrogate(
     progress: Progress | None = None,
     device: str = "cpu",
 ) -> StageResult:
+    require_device(device)
     progress = progress or NullProgress()
     t0 = time.perf_counter()
     parent = parent_artifact(store, "spectra", from_key, plant)

@@ -1,0 +1,72 @@
+"""Device-agnostic numerics, checked on a CPU-only machine.
+
+torch's default device is set to 'meta' while the kernel runs on 'cpu': any tensor the code creates
+without naming its device lands on meta and fails against the CPU tensors. Code that passes this runs
+on whichever device it is given, cuda included. Asking for CUDA where there is none is a clear error.
+"""
+
+import numpy as np
+import pytest
+import torch
+
+from harmonicff import excitation
+from harmonicff.integrate import DTYPES, MultisineInput, settle_with, simulate_periods
+from harmonicff.nets import Surrogate
+from harmonicff.plants import build_plant
+from harmonicff.recipes import load_recipe
+
+from .conftest import PLANTS, cli, tree_snapshot
+
+
+def _quick(plant, n=6):
+    # a pool of 4 over 6 trajectories (so the refill path runs), one settling period each: seconds, not minutes
+    ov = {"excitation": {"samples": n}, "solver": {"chunk_size": 4, "min_settle_periods": 1, "max_settle_periods": 1}}
+    rec, _ = load_recipe(plant, "quick", ov)
+    des = excitation.design(rec.grid, rec.excitation)
+    return rec, des.features(rec.grid.harmonics)
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_kernel_names_its_device_for_every_tensor(plant):
+    rec, feats = _quick(plant)
+    p = build_plant(rec.plant)
+    n = rec.steps_per_period
+    dt = DTYPES[rec.solver.dtype]
+    with torch.no_grad():
+        ref = settle_with(p, MultisineInput(feats, rec.grid.harmonics, n, dt, "cpu"), rec.solver, n)
+        with torch.device("meta"):
+            got = settle_with(p, MultisineInput(feats, rec.grid.harmonics, n, dt, "cpu"), rec.solver, n)
+            y, _, _ = simulate_periods(
+                p,
+                MultisineInput(feats[:2], rec.grid.harmonics, n, dt, "cpu"),
+                dt_s=rec.solver.dt_s,
+                steps_per_period=n,
+                periods=1,
+                samples_per_period=rec.solver.record_samples_per_period,
+            )
+    np.testing.assert_array_equal(got.y, ref.y)  # the refilled pool, too
+    np.testing.assert_array_equal(got.settle_periods, ref.settle_periods)
+    assert np.isfinite(y).all()
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_networks_follow_their_inputs_device(plant):
+    rec, feats = _quick(plant)
+    torch.manual_seed(0)
+    f = Surrogate(feats.shape[1], [16, 16], "silu").double()
+    x = torch.as_tensor(feats)
+    f.fit_scales(x, x, linear=True)
+    ref = f(x)
+    with torch.device("meta"):
+        got = f(x)
+    assert got.device.type == "cpu"
+    torch.testing.assert_close(got, ref, rtol=0, atol=0)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+@pytest.mark.parametrize("plant", PLANTS)
+def test_cuda_asked_without_cuda_is_a_clear_error(plant, tmp_path):
+    store = tmp_path / "s"
+    p = cli("simulate", "--plant", plant, "--scale", "quick", "--samples", "4", "--device", "cuda", store=store)
+    assert p.returncode == 2 and "no CUDA device" in p.stderr and "drop --device" in p.stderr
+    assert tree_snapshot(store) == {}
