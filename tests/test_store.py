@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import zarr
 
-from harmonicff.pipeline.simulate import run_simulate
+from harmonicff.pipeline.simulate import FORMAT as SIM_FORMAT
+from harmonicff.pipeline.simulate import run_simulate, simulate_config
 from harmonicff.pipeline.spectra import run_spectra
 from harmonicff.recipes import load_recipe
 from harmonicff.store import Store, artifact_key
@@ -46,7 +47,8 @@ def test_same_recipe_same_key_and_cache_hit(tmp_path, plant):
         changed = rec.model_copy(update={"plant": rec.plant.model_copy(update={"alpha1": 0.05})})
     else:
         changed = rec.model_copy(update={"plant": rec.plant.model_copy(update={"P_s": 11e6})})
-    assert run_simulate(changed, st).artifact.key != r1.artifact.key
+    # (the key is computed before anything runs: compare keys, no third simulation needed)
+    assert artifact_key("simulate", SIM_FORMAT, simulate_config(changed), {}) != r1.artifact.key
     s1 = run_spectra(st, from_key=r1.artifact.key)
     s2 = run_spectra(st, from_key=r1.artifact.key)
     assert s2.cached and s1.artifact.key == s2.artifact.key
