@@ -117,8 +117,9 @@ class Store:
         out.sort(key=lambda a: a.manifest.get("created", ""), reverse=True)
         return out
 
-    def resolve(self, ref: str, stage: str | None = None) -> Artifact:
-        """Artifact from a full key or a unique prefix (>= 4 hex digits), optionally of one stage."""
+    def resolve(self, ref: str, stage: str | tuple[str, ...] | None = None) -> Artifact:
+        """Artifact from a full key or a unique prefix (>= 4 hex digits), optionally of one stage (or of
+        one of several stages)."""
         ref = ref.strip().lower()
         if len(ref) < 4:
             raise UserError(f"key {ref!r} is too short: give at least 4 hex digits (see `harmonicff ls`)")
@@ -128,18 +129,24 @@ class Store:
         if len(hits) > 1:
             raise UserError(f"key prefix {ref!r} is ambiguous ({len(hits)} artifacts): give more digits")
         art = hits[0]
-        if stage and art.stage != stage:
+        stages = (stage,) if isinstance(stage, str) else stage
+        if stages and art.stage not in stages:
             raise UserError(
-                f"artifact {art.short} is a {art.stage!r} artifact, but this stage reads a {stage!r} artifact"
+                f"artifact {art.short} is a {art.stage!r} artifact, but this stage reads a "
+                + " or ".join(repr(s) for s in stages)
+                + " artifact"
             )
         return art
 
-    def latest(self, stage: str, plant: str | None = None) -> Artifact:
-        """Newest artifact of a stage (for the plant, if given)."""
-        for a in self.artifacts(stage):
+    def latest(self, stage: str | tuple[str, ...], plant: str | None = None) -> Artifact:
+        """Newest artifact of a stage, or of any of several stages (for the plant, if given)."""
+        stages = (stage,) if isinstance(stage, str) else stage
+        found = [a for st in stages for a in self.artifacts(st)]
+        found.sort(key=lambda a: a.manifest.get("created", ""), reverse=True)
+        for a in found:
             if plant is None or a.plant == plant:
                 return a
-        what = f"{stage} artifact" + (f" for plant {plant!r}" if plant else "")
+        what = " or ".join(stages) + " artifact" + (f" for plant {plant!r}" if plant else "")
         raise UserError(f"no {what} in store {self.root}: run the stage that makes it first, or pass --from KEY")
 
     def verify(self, art: Artifact) -> list[str]:

@@ -36,8 +36,8 @@ class StageResult:
     summary: dict = field(default_factory=dict)
 
 
-def parent_artifact(store: Store, stage: str, from_key: str | None, plant: str | None) -> Artifact:
-    """The parent named by --from, else the newest of its stage (for the plant); verified intact."""
+def parent_artifact(store: Store, stage: str | tuple[str, ...], from_key: str | None, plant: str | None) -> Artifact:
+    """The parent named by --from, else the newest of its stage(s) (for the plant); verified intact."""
     art = store.resolve(from_key, stage) if from_key else store.latest(stage, plant)
     store.require_intact(art)
     return art

@@ -12,12 +12,11 @@ import time
 import numpy as np
 import zarr
 
-from ..errors import UserError
 from ..spectral import analyse, offgrid_energy_fraction
-from ..store import Artifact, Store, artifact_key
-from .common import NullProgress, Progress, StageResult, open_zarr
+from ..store import Store, artifact_key
+from .common import NullProgress, Progress, StageResult, open_zarr, parent_artifact
 
-PARENT_STAGES = ("simulate", "import")
+PARENT_STAGES = ("simulate", "import")  # spectra reads simulated or imported recordings alike
 
 STAGE = "spectra"
 FORMAT = 1
@@ -31,30 +30,12 @@ def feature_names(harmonics: int, f0_hz: float) -> list[str]:
     return names
 
 
-def data_parent(store: Store, from_key: str | None, plant: str | None) -> Artifact:
-    """The simulate or import artifact named by --from, else the newest of either (for the plant)."""
-    if from_key:
-        art = store.resolve(from_key)
-        if art.stage not in PARENT_STAGES:
-            raise UserError(
-                f"artifact {art.short} is a {art.stage!r} artifact, but spectra reads a simulate or import artifact"
-            )
-    else:
-        found = [a for a in store.artifacts() if a.stage in PARENT_STAGES and (plant is None or a.plant == plant)]
-        if not found:
-            what = "simulate or import artifact" + (f" for plant {plant!r}" if plant else "")
-            raise UserError(f"no {what} in store {store.root}: run simulate (or import) first, or pass --from KEY")
-        art = found[0]
-    store.require_intact(art)
-    return art
-
-
 def run_spectra(
     store: Store, *, from_key: str | None = None, plant: str | None = None, progress: Progress | None = None
 ) -> StageResult:
     progress = progress or NullProgress()
     t0 = time.perf_counter()
-    parent = data_parent(store, from_key, plant)
+    parent = parent_artifact(store, PARENT_STAGES, from_key, plant)
     src = open_zarr(parent)
     grid = src.attrs["grid"]
     solver = src.attrs["solver"]
