@@ -142,6 +142,7 @@ def condition(
     settle_tol: float,
     max_gap: int,
     plateau_fraction: float = 0.01,
+    drift_sigma: float = 5.0,
     u_range: tuple[float, float] | None = None,
     y_range: tuple[float, float] | None = None,
 ) -> Conditioned:
@@ -155,6 +156,8 @@ def condition(
         the recording's own samples are kept and N = rate * period.
     settle_tol : the drift tolerance (the recipe's solver.settle_tol) [SI of y].
     max_gap : longest run of missing samples that is filled; longer gaps reject the recording.
+    drift_sigma : how many standard deviations of the noise a change between periods must exceed
+        (on top of settle_tol) to count as drift.
     """
     n_native = rate_hz * period_s
     integer = abs(n_native - round(n_native)) < 1e-9 * n_native
@@ -197,7 +200,7 @@ def condition(
         on_grid = synthesise(per[[0, -1]], harmonics, n_out)
         drift = float(np.max(np.abs(on_grid[1] - on_grid[0])))
         # each period's on-grid signal carries noise of variance sigma^2 (2H+1)/N; the difference twice that
-        floor = 5.0 * np.sqrt(2.0 * nv_y * (2 * harmonics + 1) / n_out)
+        floor = drift_sigma * np.sqrt(2.0 * nv_y * (2 * harmonics + 1) / n_out)
         mean = per.mean(axis=0)
         spread = per.var(axis=0, ddof=1) / periods  # variance of the averaged coefficient
         sig = np.concatenate([[mean[0] ** 2], mean[1::2] ** 2 + mean[2::2] ** 2])

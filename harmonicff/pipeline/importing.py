@@ -27,6 +27,8 @@ from .common import NullProgress, Progress, StageResult
 
 STAGE = "import"
 FORMAT = 1
+DRIFT_SIGMA = 5.0  # noise standard deviations a period-to-period change must exceed to count as drift
+PLATEAU_FRACTION = 0.01  # a flat top this long (share of a period) at the extreme is clipping
 
 
 def import_recipe(folder: Path, recipe: Recipe | None) -> tuple[Recipe, dict | None]:
@@ -117,7 +119,8 @@ def run_import(
     config = {
         "recipe": recipe.model_dump(mode="json"),
         "files": recs.digests,
-        "options": {"periods": p, "max_gap": gap, "plateau_fraction": 0.01},
+        # every setting that changes what import writes is in the key (a changed threshold is a new artifact)
+        "options": {"periods": p, "max_gap": gap, "plateau_fraction": PLATEAU_FRACTION, "drift_sigma": DRIFT_SIGMA},
     }
     key = artifact_key(STAGE, FORMAT, config, {})
     with store.lock(STAGE, key):
@@ -141,6 +144,8 @@ def run_import(
                 samples_per_period=n_out,
                 settle_tol=sol.settle_tol,
                 max_gap=gap,
+                plateau_fraction=PLATEAU_FRACTION,
+                drift_sigma=DRIFT_SIGMA,
                 u_range=recs.u_range,
                 y_range=recs.y_range,
             )
