@@ -246,11 +246,6 @@ def write_recordings(
 ) -> None:
     """Write recordings in the import format (what a rig's logger, or the virtual rig, produces)."""
     folder.mkdir(parents=True, exist_ok=True)
-    meta = {"sample_rate_hz": rate_hz, "input_unit": input_unit, "output_unit": output_unit}
-    if u_range is not None:
-        meta["u_range"] = list(u_range)
-    if y_range is not None:
-        meta["y_range"] = list(y_range)
     if fmt == "csv":
         d = folder / "recordings"
         d.mkdir(exist_ok=True)
@@ -266,4 +261,14 @@ def write_recordings(
         g.create_array("y", shape=y.shape, dtype="float64", chunks=(min(4096, len(y)), y.shape[1]))[:] = y
         if t_s is not None and t_s[0] is not None:
             g.create_array("t_s", shape=(u.shape[1],), dtype="float64")[:] = np.asarray(t_s[0])
+    write_recording_meta(folder, rate_hz, input_unit, output_unit, u_range, y_range)
+
+
+def write_recording_meta(folder: Path, rate_hz: float, input_unit: str, output_unit: str, u_range=None, y_range=None):
+    """recording.json: the sample rate, the units, and the converter ranges when known."""
+    meta = {"sample_rate_hz": rate_hz, "input_unit": input_unit, "output_unit": output_unit}
+    if u_range is not None:
+        meta["u_range"] = list(u_range)
+    if y_range is not None:
+        meta["y_range"] = list(y_range)
     (folder / RECORDING_JSON).write_text(json.dumps(meta, indent=2))

@@ -9,13 +9,16 @@ start of the excitation, so `harmonicff import` sees what it would see from a ri
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
+import zarr
 from scipy.interpolate import CubicSpline
 
 from .integrate import DTYPES, MultisineInput, settle_with
 from .plants import build_plant, require_simulator
+from .rigfiles import write_recording_meta
 from .schemas import Recipe
 from .spectral import synthesis_matrix
 
@@ -127,13 +130,6 @@ def record_to_zarr(
 ) -> np.ndarray:
     """Record every input into folder/recordings.zarr (one time base from start_s), chunk by chunk so
     memory stays bounded; returns the noise std per signal [SI]."""
-    import json
-    from pathlib import Path
-
-    import zarr
-
-    from .rigfiles import RECORDING_JSON
-
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     plant = build_plant(recipe.plant)
@@ -156,6 +152,5 @@ def record_to_zarr(
         noise[lo:hi] = vr.noise_std
         if on_chunk is not None:
             on_chunk(hi - lo)
-    meta = {"sample_rate_hz": rate_hz, "input_unit": plant.input_unit, "output_unit": plant.output_unit}
-    (folder / RECORDING_JSON).write_text(json.dumps(meta, indent=2))
+    write_recording_meta(folder, rate_hz, plant.input_unit, plant.output_unit)
     return noise

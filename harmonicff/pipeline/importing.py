@@ -156,8 +156,9 @@ def run_import(
         progress.stop()
         rejected = np.array([c.rejected != "" for c in res])
         settled = np.array([c.settled for c in res]) & ~rejected
-        fu = analyse(u_out, h, p)
-        rows = _design_rows(read_design(folder), recs.ids, grid.bins) or _measured_design(fu, grid.bins)
+        rows = _design_rows(read_design(folder), recs.ids, grid.bins)
+        if rows is None:  # no design.csv: read the design off the measured input (spectra redoes this DFT)
+            rows = _measured_design(analyse(u_out, h, p), grid.bins)
         start_s = np.array([(ix[-1] + 1) / rate - p * period for ix in idx])
         settle_s = float(meta["settle_s"]) if meta else getattr(plant, "settle_s", 0.0)
         metrics = _metrics(res, rejected, settled, p, n_native, n_out, integer, start_s, settle_s, recs)
