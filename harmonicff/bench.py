@@ -111,10 +111,19 @@ def bench_plant(
         for b in batches:
             inp = MultisineInput(feats[:b], h, n, dtype, sol.device)
             x = plant.rest_state(b, dtype, sol.device)
-            table = inp.half_step_table(torch.arange(b, device=sol.device))
-            rk4_period(plant, x, table[: 2 * min(n, 50)], sol.dt_s, 1, backend=sol.backend)  # warm-up / compile
+            stride = n // sol.record_samples_per_period
+            faults = {nm: torch.zeros(b, dtype=torch.int32, device=sol.device) for nm in plant.fault_names}
+            faults = faults or None
+            # the kernel simulate runs: compiled, it synthesises the input from the features; eager, a table
+            if sol.backend == "compile":
+                data, basis = inp.features, inp.basis_closed
+                warm = (data, basis[: 2 * stride + 1])
+            else:
+                data, basis = inp.half_step_table(torch.arange(b, device=sol.device)), None
+                warm = (data[: 2 * stride], None)
+            rk4_period(plant, x, warm[0], sol.dt_s, stride, faults, sol.backend, warm[1])  # warm-up / compile
             t0 = time.perf_counter()
-            rk4_period(plant, x, table, sol.dt_s, n // sol.record_samples_per_period, backend=sol.backend)
+            rk4_period(plant, x, data, sol.dt_s, stride, faults, sol.backend, basis)
             dt = time.perf_counter() - t0
             rows.append(
                 BenchRow(

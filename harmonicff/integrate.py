@@ -43,6 +43,8 @@ class MultisineInput(PeriodicInput):
         self.rows = self.features.shape[0]
         th = 2 * math.pi * np.arange(2 * steps_per_period) / (2 * steps_per_period)
         self.basis = torch.as_tensor(synthesis_matrix(harmonics, th), dtype=dtype, device=device)
+        # (2N+1, F): the half-step basis with t = T0 appended, what a compiled kernel synthesises u from
+        self.basis_closed = torch.cat([self.basis, self.basis[:1]]).contiguous()
 
     def half_step_table(self, idx):
         # elementwise sum, not a matmul: each trajectory's table is then bitwise independent of the
@@ -99,22 +101,71 @@ def make_step(plant: BatchedPlant, dt: float):
     return step
 
 
+STEPS_PER_CALL = 5  # RK4 steps fused into one compiled call: +50 % at a pool of 4096 (measured, EHA)
+
+
+def steps_per_call(stride: int, backend: str) -> int:
+    """Steps one call of the step function advances: 1 for eager, else the largest divisor of the
+    output stride up to STEPS_PER_CALL, so every output sample falls on a call boundary."""
+    if backend == "eager":
+        return 1
+    return max(k for k in range(1, STEPS_PER_CALL + 1) if stride % k == 0)
+
+
+def make_multistep(plant: BatchedPlant, dt: float, k: int):
+    """k RK4 steps in one function of (x, rows, counts): rows (2k+1, B) are the input at the k steps'
+    half-step times, counts the fault counters. Compiled, the k steps fuse into one loop over the batch:
+    the state stays in registers between steps and the per-call overhead is paid once per k steps."""
+    step = make_step(plant, dt)
+
+    def multistep(x, rows, counts):
+        for j in range(k):
+            x, counts = step(x, rows[2 * j], rows[2 * j + 1], rows[2 * j + 2], counts)
+        return x, counts
+
+    return multistep
+
+
+def make_multistep_synth(plant: BatchedPlant, dt: float, k: int):
+    """k RK4 steps in one function of (x, feats, basis_rows, counts) that synthesises its own input,
+    u_h = sum_j basis_rows[h, j] feats[:, j] in a fixed order (bitwise the same as
+    MultisineInput.half_step_table), so no (2N, B) input table is built, copied or held in memory."""
+    step = make_step(plant, dt)
+
+    def multistep(x, feats, basis_rows, counts):
+        us = []
+        for h in range(2 * k + 1):
+            u = basis_rows[h, 0] * feats[:, 0]
+            for j in range(1, feats.shape[1]):
+                u = u + basis_rows[h, j] * feats[:, j]
+            us.append(u)
+        for j in range(k):
+            x, counts = step(x, us[2 * j], us[2 * j + 1], us[2 * j + 2], counts)
+        return x, counts
+
+    return multistep
+
+
 _COMPILED: dict = {}
 
 
-def step_function(plant: BatchedPlant, dt: float, backend: str = "eager"):
-    """The RK4 step for a backend: 'eager' torch, or 'compile' (torch.compile, dynamic batch size).
+def step_function(plant: BatchedPlant, dt: float, backend: str = "eager", k: int = 1, synth: bool = False):
+    """The k-step RK4 function for a backend: 'eager' torch, or 'compile' (torch.compile, dynamic batch size).
 
-    Compiled steps are cached per plant parameters and step, so a process compiles once (10-20 s)
-    and then runs every batch size without recompiling.
+    Compiled functions are cached per plant parameters, step and k, so a process compiles once (5-30 s,
+    less when inductor's on-disk cache has it) and then runs every batch size without recompiling.
     """
+    make = make_multistep_synth if synth else make_multistep
     if backend == "eager":
-        return make_step(plant, dt)
+        return make(plant, dt, k)
     if backend != "compile":
         raise ValueError(f"unknown solver backend {backend!r}; use 'eager' or 'compile'")
-    key = (plant.kind, repr(getattr(plant, "p", None)), float(dt))
+    key = (plant.kind, repr(getattr(plant, "p", None)), float(dt), k, synth)
     if key not in _COMPILED:
-        _COMPILED[key] = torch.compile(make_step(plant, dt), dynamic=True)
+        # dynamic_threads: a parallel loop whatever batch the first call has. Without it inductor decides
+        # from the first call's size, and its on-disk cache hands a kernel first compiled for a small
+        # batch, single-threaded, to every later process (measured: 1.2e7 instead of 2.0e7 traj-steps/s)
+        _COMPILED[key] = torch.compile(make(plant, dt, k), dynamic=True, options={"cpp.dynamic_threads": True})
     return _COMPILED[key]
 
 
@@ -126,23 +177,42 @@ def rk4_period(
     stride: int,
     faults: dict[str, torch.Tensor] | None = None,
     backend: str = "eager",
+    basis: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Integrate one period; return the final state and y sampled every `stride` steps (B, N/stride).
 
-    `faults`, when given, accumulates per-trajectory step counts of each plant fault mask.
+    `table` is the input at the 2N half steps (2N, B); or, when `basis` (2N+1, F) is given, the
+    features (B, F) the kernel synthesises the input from. `faults`, when given, accumulates
+    per-trajectory step counts of each plant fault mask.
     """
-    n = table.shape[0] // 2
-    step = step_function(plant, dt, backend)
+    synth = basis is not None
+    n = (basis.shape[0] - 1 if synth else table.shape[0]) // 2
+    k = steps_per_call(stride, backend)
+    advance = step_function(plant, dt, backend, k, synth)
     names = plant.fault_names if faults is not None else ()
     counts = tuple(faults[nm] for nm in names)
+    single = backend == "compile" and x.shape[0] == 1
+    if single:  # dynamo specialises a batch of 1 and would compile the kernel again: run it as 2
+        x, counts = x.expand(2, -1).contiguous(), tuple(c.expand(2).contiguous() for c in counts)
+        table = table.expand(2, -1).contiguous() if synth else table.expand(-1, 2).contiguous()
     ys = []
-    for s in range(n):
+    for s in range(0, n, k):
         if s % stride == 0:
             ys.append(plant.output(x))
-        x, counts = step(x, table[2 * s], table[2 * s + 1], table[(2 * s + 2) % (2 * n)], counts)
+        if synth:
+            x, counts = advance(x, table, basis[2 * s : 2 * s + 2 * k + 1], counts)
+            continue
+        if s + k < n:
+            rows = table[2 * s : 2 * s + 2 * k + 1]
+        else:  # the period's last call ends where the table starts again
+            rows = torch.cat([table[2 * s :], table[:1]])
+        x, counts = advance(x, rows, counts)
+    y = torch.stack(ys, dim=1)
+    if single:
+        x, y, counts = x[:1], y[:1], tuple(c[:1] for c in counts)
     for nm, c in zip(names, counts, strict=True):
         faults[nm].copy_(c)
-    return x, torch.stack(ys, dim=1)
+    return x, y
 
 
 def settle_chunk(
@@ -186,7 +256,6 @@ def settle_chunk(
     stride = steps_per_period // record_samples_per_period
     nrec = record_samples_per_period
     full_x0 = None if x0 is None else x0.to(dtype=dtype, device=device)
-    prev = torch.full((b, nrec), float("nan"), dtype=dtype, device=device)
     y_out = torch.full((b, record_periods * nrec), float("nan"), dtype=dtype, device=device)
     rec_count = torch.zeros(b, dtype=torch.long, device=device)
     periods_run = torch.zeros(b, dtype=torch.long, device=device)
@@ -198,35 +267,46 @@ def settle_chunk(
     faults = {n: torch.zeros(b, dtype=torch.int32, device=device) for n in plant.fault_names}
     ar = torch.arange(nrec, device=device)
 
+    # a compiled kernel synthesises a multisine itself from the features (B, F); otherwise the pool
+    # carries its input table (2N, B). `tdim` is the trajectory axis of whichever it is.
+    synth = backend == "compile" and isinstance(inp, MultisineInput)
+    basis = inp.basis_closed if synth else None
+    tdim = 0 if synth else 1
     active = torch.zeros(0, dtype=torch.long, device=device)
     x = torch.zeros(0, plant.n_states, dtype=dtype, device=device)
-    table = torch.zeros(2 * steps_per_period, 0, dtype=dtype, device=device)
+    if synth:
+        table = torch.zeros(0, inp.features.shape[1], dtype=dtype, device=device)
+    else:
+        table = torch.zeros(2 * steps_per_period, 0, dtype=dtype, device=device)
+    prev = torch.zeros(0, nrec, dtype=dtype, device=device)  # the pool's previous period (NaN: none yet)
     queued = 0
 
-    def admit(active, x, table, queued):
+    def admit(active, x, table, prev, queued):
         k = min(pool - active.numel(), b - queued)
         if k <= 0:
-            return active, x, table, queued
+            return active, x, table, prev, queued
         new = torch.arange(queued, queued + k, device=device)
         x_new = plant.rest_state(k, dtype, device) if full_x0 is None else full_x0[new]
+        rows = inp.features[new] if synth else inp.half_step_table(new)
         return (
             torch.cat([active, new]),
             torch.cat([x, x_new]),
-            torch.cat([table, inp.half_step_table(new)], dim=1),
+            torch.cat([table, rows], dim=tdim),
+            torch.cat([prev, torch.full((k, nrec), float("nan"), dtype=dtype, device=device)]),
             queued + k,
         )
 
-    active, x, table, queued = admit(active, x, table, queued)
+    active, x, table, prev, queued = admit(active, x, table, prev, queued)
     while active.numel():
         f_act = {n: torch.zeros(active.numel(), dtype=torch.int32, device=device) for n in plant.fault_names}
-        x, yp = rk4_period(plant, x, table, dt_s, stride, f_act if f_act else None, backend)
+        x, yp = rk4_period(plant, x, table, dt_s, stride, f_act if f_act else None, backend, basis)
         for n, c in f_act.items():
             faults[n].index_add_(0, active, c)
         periods_run[active] += 1
         period = periods_run[active]
         bad = ~(torch.isfinite(x).all(dim=1) & torch.isfinite(yp).all(dim=1))
         recording = rec_count[active] > 0
-        change = (yp - prev[active]).abs().amax(dim=1)
+        change = (yp - prev).abs().amax(dim=1)
         settled = ~recording & ~bad & (period >= min_settle_periods) & (change < settle_tol)
         forced = ~recording & ~bad & ~settled & (period >= max_settle_periods)
         start = settled | forced
@@ -240,7 +320,7 @@ def settle_chunk(
         y_out[t_rows[:, None], cols] = yp[take]
         rec_count[t_rows] += 1
         diverged[active[bad]] = True
-        prev[active] = yp
+        prev = yp
         finished = bad | (rec_count[active] >= record_periods)
         final[active[finished]] = x[finished]
         n_fin = int(finished.sum())
@@ -248,8 +328,9 @@ def settle_chunk(
             on_period(n_fin)
         if n_fin:
             keep = ~finished
-            active, x, table = active[keep], x[keep], table[:, keep]
-            active, x, table, queued = admit(active, x, table, queued)
+            active, x, prev = active[keep], x[keep], prev[keep]
+            table = table.index_select(tdim, keep.nonzero()[:, 0])
+            active, x, table, prev, queued = admit(active, x, table, prev, queued)
 
     return ChunkResult(
         y=y_out.cpu().numpy().astype(np.float64),

@@ -221,8 +221,9 @@ class Solver(Schema):
     device: str = Field("cpu", description="torch device: 'cpu' or 'cuda[:n]'")
     backend: Literal["eager", "compile"] = Field(
         "eager",
-        description="'compile': torch.compile of the fused RK4 step (one 10-20 s compile per process; "
-        "~6x faster for the EHA, no gain for the friction plant on a 2-core CPU)",
+        description="'compile': torch.compile of 5 fused RK4 steps that synthesise a multisine input in the "
+        "kernel (one 5-35 s compile per process; ~6x eager for the EHA, no gain for the friction plant on a "
+        "2-core CPU)",
     )
 
     @field_validator("device")

@@ -4,10 +4,11 @@ import json
 
 import pytest
 
-from .conftest import PLANTS, cli, tree_snapshot
+from .conftest import cli, tree_snapshot
 
 
-@pytest.mark.parametrize("plant", PLANTS)
+# the EHA twin (eager EHA, ~17 s) covers no CLI path the friction one does not: slow
+@pytest.mark.parametrize("plant", ["friction", pytest.param("eha", marks=pytest.mark.slow)])
 def test_simulate_then_spectra_quick(store, plant):
     p = cli("simulate", "--plant", plant, "--scale", "quick", "--samples", "60", "--quiet", store=store, check=0)
     key = p.stdout.strip().splitlines()[-1]

@@ -21,7 +21,13 @@ PAPER = {"sin10deg": 0.55, "twoharm": 1.0}
 QUICK_TRIALS = 8
 
 
-@pytest.mark.parametrize("plant,ref", [("friction", "sin10deg"), ("eha", "twoharm")])
+@pytest.mark.parametrize(
+    "plant,ref",
+    [
+        ("friction", "sin10deg"),
+        pytest.param("eha", "twoharm", marks=pytest.mark.slow),  # 9 eager EHA play-backs, ~50 s: slow
+    ],
+)
 def test_refine_drives_input_bin_error_below_one_percent_of_paper(quick_runs, plant, ref):
     st, rec, _ = quick_runs[plant]
     r = run_refine(st, ref_name=ref, trials=QUICK_TRIALS)

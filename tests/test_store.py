@@ -29,7 +29,8 @@ def test_key_is_canonical():
     assert artifact_key("simulate", 2, {"b": 1, "a": [1, 2]}, {}) != a
 
 
-@pytest.mark.parametrize("plant", PLANTS)
+# the EHA twin simulates twice (~13 s) for the same store logic: slow; its artifact contents stay below
+@pytest.mark.parametrize("plant", ["friction", pytest.param("eha", marks=pytest.mark.slow)])
 def test_same_recipe_same_key_and_cache_hit(tmp_path, plant):
     st = Store(tmp_path)
     rec = small(plant)
