@@ -7,6 +7,7 @@ Every command parses its options, builds validated config and calls a library fu
 from __future__ import annotations
 
 import json
+import signal
 import sys
 import time
 from pathlib import Path
@@ -48,6 +49,18 @@ FromOpt = Annotated[str | None, typer.Option("--from", help="parent artifact key
 DeviceOpt = Annotated[str | None, typer.Option("--device", help="torch device: cpu or cuda")]
 
 
+_interrupted = False  # set by the first Ctrl-C of this process
+
+
+def _on_sigint(signum, frame) -> None:
+    """Ctrl-C: raise KeyboardInterrupt now, and remember it. Python drops an exception raised while a
+    finaliser (__del__, a weakref callback) runs, so a Ctrl-C that lands there would be lost and the run
+    would go on to exit 0; the next progress report raises it again."""
+    global _interrupted
+    _interrupted = True
+    raise KeyboardInterrupt
+
+
 class RichProgress(ProgressSink):
     """Progress bar on stderr: items done, rate, ETA."""
 
@@ -78,6 +91,8 @@ class RichProgress(ProgressSink):
         self._t0 = time.perf_counter()
 
     def advance(self, n: int = 1, **info) -> None:
+        if _interrupted:
+            raise KeyboardInterrupt
         if self._p is None:
             return
         self._p.advance(self._task, n)
@@ -97,6 +112,7 @@ class RichProgress(ProgressSink):
 
 def _guard(fn):
     """Run a command body: UserError -> message + exit 2; Ctrl-C -> message + exit 130."""
+    signal.signal(signal.SIGINT, _on_sigint)
     try:
         return fn()
     except UserError as exc:

@@ -81,6 +81,26 @@ def test_sigint_stops_cleanly_and_says_how_to_resume(tmp_path):
     assert "resuming" in cli(*SIM, "--recipe", rec, store=st, check=0).stderr
 
 
+def test_a_ctrl_c_swallowed_by_a_finaliser_is_raised_at_the_next_progress_report(monkeypatch):
+    """Python ignores an exception raised inside __del__; the CLI's SIGINT handler remembers the
+    interrupt, so the run still stops (exit 130) instead of finishing with exit 0."""
+    import gc
+
+    from harmonicff import cli as cli_mod
+
+    monkeypatch.setattr(cli_mod, "_interrupted", False)
+
+    class Finalised:
+        def __del__(self):
+            cli_mod._on_sigint(signal.SIGINT, None)  # the handler running inside a finaliser
+
+    Finalised()
+    gc.collect()
+    assert cli_mod._interrupted  # the KeyboardInterrupt itself was dropped by Python ...
+    with pytest.raises(KeyboardInterrupt):  # ... and the next progress report raises it again
+        cli_mod.RichProgress(quiet=True).advance(1)
+
+
 def _flip_byte(path: Path, offset: int = -1):
     data = bytearray(path.read_bytes())
     data[offset] ^= 0xFF
