@@ -223,30 +223,26 @@ def test_compiled_multistep_kernel_matches_eager(plant, tol):
     """The compiled kernel (5 fused steps per call, input synthesised in the kernel from the features,
     a batch of 1 run as 2) settles every trajectory like eager RK4 on the half-step table."""
     from harmonicff.excitation import design
-    from harmonicff.integrate import steps_per_call
+    from harmonicff.integrate import settle_with, steps_per_call
     from harmonicff.recipes import load_recipe
 
     rec, _ = load_recipe(plant, "quick")
     n, h = rec.steps_per_period, rec.grid.harmonics
     feats = design(rec.grid, rec.excitation.model_copy(update={"samples": 9})).features(h)
     m = build_plant(rec.plant)
-    sol = rec.solver
-    kw = dict(
-        dt_s=sol.dt_s,
-        steps_per_period=n,
-        settle_tol=sol.settle_tol,
-        min_settle_periods=sol.min_settle_periods,
-        max_settle_periods=sol.max_settle_periods,
-        record_periods=sol.record_periods,
-        record_samples_per_period=sol.record_samples_per_period,
-    )
-    assert steps_per_call(n // sol.record_samples_per_period, "compile") == 5
-    eager = settle_chunk(m, MultisineInput(feats, h, n, torch.float64, "cpu"), backend="eager", **kw)
-    comp = settle_chunk(m, MultisineInput(feats, h, n, torch.float64, "cpu"), backend="compile", pool=4, **kw)
+    assert steps_per_call(n // rec.solver.record_samples_per_period, "compile") == 5
+
+    def run(feats, **update):
+        return settle_with(
+            m, MultisineInput(feats, h, n, torch.float64, "cpu"), rec.solver.model_copy(update=update), n
+        )
+
+    eager = run(feats, backend="eager")
+    comp = run(feats, backend="compile", chunk_size=4)
     assert np.max(np.abs(comp.y - eager.y)) < tol
     assert np.array_equal(comp.settle_periods, eager.settle_periods)
     assert len(set(eager.settle_periods.tolist())) > 1  # the pool was refilled and drained
-    one = settle_chunk(m, MultisineInput(feats[-1:], h, n, torch.float64, "cpu"), backend="compile", **kw)
+    one = run(feats[-1:], backend="compile")
     assert np.max(np.abs(one.y[0] - eager.y[-1])) < tol  # a batch of one
     for name, counts in eager.faults.items():  # the fault counters are carried through the fused steps
         assert np.abs(comp.faults[name] - counts).max() <= 0.01 * max(1, counts.max())
