@@ -47,17 +47,13 @@ class MultisineInput(PeriodicInput):
         self.basis_closed = torch.cat([self.basis, self.basis[:1]]).contiguous()
 
     def half_step_table(self, idx):
-        return synthesise_rows(self.basis, self.features[idx])
-
-
-def synthesise_rows(basis: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
-    """Input values (R, B) = basis (R, F) @ feats (B, F).T as an elementwise sum in a fixed order, not a
-    matmul: each trajectory's values are then bitwise independent of the batch they are computed in
-    (BLAS kernels may block differently for different batch shapes), eager or inside a compiled kernel."""
-    out = basis[:, :1] * feats[None, :, 0]
-    for j in range(1, feats.shape[1]):
-        out = out + basis[:, j : j + 1] * feats[None, :, j]
-    return out
+        # elementwise sum, not a matmul: each trajectory's table is then bitwise independent of the
+        # batch it is computed in (BLAS kernels may block differently for different batch shapes)
+        f = self.features[idx]
+        out = self.basis[:, :1] * f[None, :, 0]
+        for j in range(1, f.shape[1]):
+            out = out + self.basis[:, j : j + 1] * f[None, :, j]
+        return out
 
 
 class SampledInput(PeriodicInput):
@@ -116,14 +112,10 @@ def steps_per_call(stride: int, backend: str) -> int:
     return max(k for k in range(1, STEPS_PER_CALL + 1) if stride % k == 0)
 
 
-def make_multistep(plant: BatchedPlant, dt: float, k: int, synth: bool = False):
+def make_multistep(plant: BatchedPlant, dt: float, k: int):
     """k RK4 steps in one function of (x, rows, counts): rows (2k+1, B) are the input at the k steps'
     half-step times, counts the fault counters. Compiled, the k steps fuse into one loop over the batch:
-    the state stays in registers between steps and the per-call overhead is paid once per k steps.
-
-    With `synth`, the function is (x, feats, basis_rows, counts) and synthesises the rows itself from the
-    features (B, F) and the basis rows (2k+1, F), so no (2N, B) input table is built, copied or held.
-    """
+    the state stays in registers between steps and the per-call overhead is paid once per k steps."""
     step = make_step(plant, dt)
 
     def multistep(x, rows, counts):
@@ -131,13 +123,29 @@ def make_multistep(plant: BatchedPlant, dt: float, k: int, synth: bool = False):
             x, counts = step(x, rows[2 * j], rows[2 * j + 1], rows[2 * j + 2], counts)
         return x, counts
 
-    if not synth:
-        return multistep
+    return multistep
 
-    def multistep_synth(x, feats, basis_rows, counts):
-        return multistep(x, synthesise_rows(basis_rows, feats), counts)
 
-    return multistep_synth
+def make_multistep_synth(plant: BatchedPlant, dt: float, k: int):
+    """k RK4 steps in one function of (x, feats, basis_rows, counts) that synthesises its own input,
+    u_h = sum_j basis_rows[h, j] feats[:, j] in a fixed order (bitwise the same as
+    MultisineInput.half_step_table), so no (2N, B) input table is built, copied or held in memory."""
+    step = make_step(plant, dt)
+
+    def multistep(x, feats, basis_rows, counts):
+        # row by row into registers; a version through one (2k+1, B) tensor (shared with half_step_table)
+        # ran at 1.55e7 instead of 2.3e7 traj-steps/s at a batch of 100 000 in one bench run
+        us = []
+        for h in range(2 * k + 1):
+            u = basis_rows[h, 0] * feats[:, 0]
+            for j in range(1, feats.shape[1]):
+                u = u + basis_rows[h, j] * feats[:, j]
+            us.append(u)
+        for j in range(k):
+            x, counts = step(x, us[2 * j], us[2 * j + 1], us[2 * j + 2], counts)
+        return x, counts
+
+    return multistep
 
 
 _COMPILED: dict = {}
@@ -149,8 +157,9 @@ def step_function(plant: BatchedPlant, dt: float, backend: str = "eager", k: int
     Compiled functions are cached per plant parameters, step and k, so a process compiles once (5-30 s,
     less when inductor's on-disk cache has it) and then runs every batch size without recompiling.
     """
+    make = make_multistep_synth if synth else make_multistep
     if backend == "eager":
-        return make_multistep(plant, dt, k, synth)
+        return make(plant, dt, k)
     if backend != "compile":
         raise ValueError(f"unknown solver backend {backend!r}; use 'eager' or 'compile'")
     key = (plant.kind, repr(getattr(plant, "p", None)), float(dt), k, synth)
@@ -158,9 +167,7 @@ def step_function(plant: BatchedPlant, dt: float, backend: str = "eager", k: int
         # dynamic_threads: a parallel loop whatever batch the first call has. Without it inductor decides
         # from the first call's size, and its on-disk cache hands a kernel first compiled for a small
         # batch, single-threaded, to every later process (measured: 1.2e7 instead of 2.0e7 traj-steps/s)
-        _COMPILED[key] = torch.compile(
-            make_multistep(plant, dt, k, synth), dynamic=True, options={"cpp.dynamic_threads": True}
-        )
+        _COMPILED[key] = torch.compile(make(plant, dt, k), dynamic=True, options={"cpp.dynamic_threads": True})
     return _COMPILED[key]
 
 
