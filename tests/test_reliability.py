@@ -50,7 +50,7 @@ def _wait_for_chunks(store: Path, n: int, proc, timeout=120):
     pytest.fail("no chunk finished in time")
 
 
-SIM = ["simulate", "--scale", "quick", "--samples", "3000", "--quiet"]
+SIM = ["simulate", "--scale", "quick", "--samples", "1800", "--quiet"]  # 3 blocks of 600: killed after the first
 
 
 def test_sigkill_then_resume_is_bit_identical(tmp_path):
