@@ -26,7 +26,8 @@ def _quick(plant, n=6):
     return rec, des.features(rec.grid.harmonics)
 
 
-@pytest.mark.parametrize("plant", PLANTS)
+# the EHA twin runs eager EHA periods (~8 s) through the same device-agnostic code: slow
+@pytest.mark.parametrize("plant", ["friction", pytest.param("eha", marks=pytest.mark.slow)])
 def test_kernel_names_its_device_for_every_tensor(plant):
     rec, feats = _quick(plant)
     p = build_plant(rec.plant)

@@ -12,8 +12,6 @@ from harmonicff.pipeline.spectra import run_spectra
 from harmonicff.recipes import load_recipe
 from harmonicff.store import Store, artifact_key
 
-from .conftest import PLANTS
-
 
 def small(plant):
     ov = {"excitation": {"samples": 24}, "solver": {"chunk_size": 16}}
@@ -56,7 +54,8 @@ def test_same_recipe_same_key_and_cache_hit(tmp_path, plant):
     assert s1.artifact.manifest["parents"] == {"simulate": r1.artifact.key}
 
 
-@pytest.mark.parametrize("plant", PLANTS)
+# the EHA twin (~6 s eager EHA) checks the same artifact layout: slow
+@pytest.mark.parametrize("plant", ["friction", pytest.param("eha", marks=pytest.mark.slow)])
 def test_simulate_artifact_contents(tmp_path, plant):
     st = Store(tmp_path)
     rec = small(plant)
