@@ -24,7 +24,7 @@ from scipy.integrate import solve_ivp
 
 from .devices import require_device
 from .excitation import design
-from .integrate import DTYPES, MultisineInput, rk4_period, settle_with
+from .integrate import DTYPES, MultisineInput, rk4_period, settle_with, synthesises_input
 from .plants import build_plant, require_simulator
 from .schemas import Recipe
 from .spectral import synthesis_matrix
@@ -112,10 +112,9 @@ def bench_plant(
             inp = MultisineInput(feats[:b], h, n, dtype, sol.device)
             x = plant.rest_state(b, dtype, sol.device)
             stride = n // sol.record_samples_per_period
-            faults = {nm: torch.zeros(b, dtype=torch.int32, device=sol.device) for nm in plant.fault_names}
-            faults = faults or None
+            faults = {nm: torch.zeros(b, dtype=torch.int32, device=sol.device) for nm in plant.fault_names} or None
             # the kernel simulate runs: compiled, it synthesises the input from the features; eager, a table
-            if sol.backend == "compile":
+            if synthesises_input(inp, sol.backend):
                 data, basis = inp.features, inp.basis_closed
                 warm = (data, basis[: 2 * stride + 1])
             else:

@@ -130,7 +130,7 @@ def make_multistep_synth(plant: BatchedPlant, dt: float, k: int):
     """k RK4 steps in one function of (x, feats, basis_rows, counts) that synthesises its own input,
     u_h = sum_j basis_rows[h, j] feats[:, j] in a fixed order (bitwise the same as
     MultisineInput.half_step_table), so no (2N, B) input table is built, copied or held in memory."""
-    step = make_step(plant, dt)
+    advance = make_multistep(plant, dt, k)
 
     def multistep(x, feats, basis_rows, counts):
         # row by row into registers; a version through one (2k+1, B) tensor (shared with half_step_table)
@@ -141,9 +141,7 @@ def make_multistep_synth(plant: BatchedPlant, dt: float, k: int):
             for j in range(1, feats.shape[1]):
                 u = u + basis_rows[h, j] * feats[:, j]
             us.append(u)
-        for j in range(k):
-            x, counts = step(x, us[2 * j], us[2 * j + 1], us[2 * j + 2], counts)
-        return x, counts
+        return advance(x, us, counts)
 
     return multistep
 
@@ -169,6 +167,12 @@ def step_function(plant: BatchedPlant, dt: float, backend: str = "eager", k: int
         # batch, single-threaded, to every later process (measured: 1.2e7 instead of 2.0e7 traj-steps/s)
         _COMPILED[key] = torch.compile(make(plant, dt, k), dynamic=True, options={"cpp.dynamic_threads": True})
     return _COMPILED[key]
+
+
+def synthesises_input(inp: PeriodicInput, backend: str) -> bool:
+    """Whether the kernel for `backend` computes `inp` itself from its features (a compiled kernel and a
+    multisine) rather than reading a (2N, B) half-step table."""
+    return backend == "compile" and isinstance(inp, MultisineInput)
 
 
 def rk4_period(
@@ -271,7 +275,7 @@ def settle_chunk(
 
     # a compiled kernel synthesises a multisine itself from the features (B, F); otherwise the pool
     # carries its input table (2N, B). `tdim` is the trajectory axis of whichever it is.
-    synth = backend == "compile" and isinstance(inp, MultisineInput)
+    synth = synthesises_input(inp, backend)
     basis = inp.basis_closed if synth else None
     tdim = 0 if synth else 1
     active = torch.zeros(0, dtype=torch.long, device=device)
