@@ -115,7 +115,7 @@ def bench_plant(
             faults = {nm: torch.zeros(b, dtype=torch.int32, device=sol.device) for nm in plant.fault_names} or None
             # the kernel simulate runs: compiled, it synthesises the input from the features; eager, a table
             if synthesises_input(inp, sol.backend):
-                data, basis = inp.features, inp.basis_closed
+                data, basis = inp.features.T.contiguous(), inp.basis_closed
                 warm = (data, basis[: 2 * stride + 1])
             else:
                 data, basis = inp.half_step_table(torch.arange(b, device=sol.device)), None

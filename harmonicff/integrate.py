@@ -80,28 +80,54 @@ class ChunkResult:
     final_state: np.ndarray | None = None  # (B, n_states)
 
 
+def derivative_of_parts(plant) -> Callable:
+    """dx/dt on the state's components (a tuple of (B,) tensors): the plant's own `derivative_parts`, or
+    its `derivative` on the stacked (B, n) state for a plant (e.g. a user's class) that has only that."""
+    parts = getattr(plant, "derivative_parts", None)
+    if parts is not None:
+        return parts
+    return lambda s, u: tuple(plant.derivative(torch.stack(s, dim=1), u).unbind(dim=1))
+
+
+def fault_masks_of_parts(plant) -> Callable:
+    """The plant's fault masks on the state's components, as a tuple in `plant.fault_names` order."""
+    names = plant.fault_names
+    parts = getattr(plant, "fault_masks_parts", None)
+    if parts is None:
+        return lambda s: tuple(plant.fault_masks(torch.stack(s, dim=1))[n] for n in names)
+    return lambda s: tuple(parts(s)[n] for n in names)
+
+
 def make_step(plant: BatchedPlant, dt: float):
-    """One RK4 step with the plant's fault masks accumulated into `counts` (a tuple of int tensors)."""
-    f = plant.derivative
+    """One RK4 step on the state's components (a tuple of (B,) tensors), with the plant's fault masks
+    accumulated into `counts` (a tuple of int tensors). Component-wise, every array a compiled kernel reads
+    or writes is contiguous, so inductor vectorises it (on the strided columns of a (B, n) state it does
+    not: 2.3e7 instead of 7e7 EHA traj-steps/s, measured)."""
+    f = derivative_of_parts(plant)
+    masks_of = fault_masks_of_parts(plant)
     half = 0.5 * dt
     sixth = dt / 6.0
-    names = plant.fault_names
 
-    def step(x, u0, uh, u1, counts):
-        k1 = f(x, u0)
-        k2 = f(x + half * k1, uh)
-        k3 = f(x + half * k2, uh)
-        k4 = f(x + dt * k3, u1)
-        x = x + sixth * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    def step(s, u0, uh, u1, counts):
+        k1 = f(s, u0)
+        k2 = f(tuple(a + half * b for a, b in zip(s, k1, strict=True)), uh)
+        k3 = f(tuple(a + half * b for a, b in zip(s, k2, strict=True)), uh)
+        k4 = f(tuple(a + dt * b for a, b in zip(s, k3, strict=True)), u1)
+        s = tuple(
+            a + sixth * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4, strict=True)
+        )
         if counts:  # empty when the caller does not count faults
-            masks = plant.fault_masks(x)
-            counts = tuple(c + masks[n].to(c.dtype) for c, n in zip(counts, names, strict=True))
-        return x, counts
+            counts = tuple(c + m.to(c.dtype) for c, m in zip(counts, masks_of(s), strict=True))
+        return s, counts
 
     return step
 
 
-STEPS_PER_CALL = 5  # RK4 steps fused into one compiled call: +50 % at a pool of 4096 (measured, EHA)
+# RK4 steps fused into one compiled call. Two: the per-call overhead is paid half as often as with one, and
+# the vectorised loop body still fits the registers and L1; from three on, gcc spills the temporaries of the
+# fused steps to hundreds of kB of stack and the kernel falls to a third of its speed (EHA, measured:
+# 7.2e7, 7.5e7 and 2.1e7 traj-steps/s for k = 1, 2, 3 at a batch of 100 000).
+STEPS_PER_CALL = 2
 
 
 def steps_per_call(stride: int, backend: str) -> int:
@@ -113,22 +139,24 @@ def steps_per_call(stride: int, backend: str) -> int:
 
 
 def make_multistep(plant: BatchedPlant, dt: float, k: int):
-    """k RK4 steps in one function of (x, rows, counts): rows (2k+1, B) are the input at the k steps'
-    half-step times, counts the fault counters. Compiled, the k steps fuse into one loop over the batch:
-    the state stays in registers between steps and the per-call overhead is paid once per k steps."""
+    """k RK4 steps in one function of (x, rows, counts): x is the state (n, B), one row per component,
+    rows (2k+1, B) the input at the k steps' half-step times, counts the fault counters. Compiled, the k
+    steps fuse into one vectorised loop over the batch: the state stays in registers between steps and
+    the per-call overhead is paid once per k steps."""
     step = make_step(plant, dt)
 
     def multistep(x, rows, counts):
+        s = tuple(x.unbind(dim=0))
         for j in range(k):
-            x, counts = step(x, rows[2 * j], rows[2 * j + 1], rows[2 * j + 2], counts)
-        return x, counts
+            s, counts = step(s, rows[2 * j], rows[2 * j + 1], rows[2 * j + 2], counts)
+        return torch.stack(s, dim=0), counts
 
     return multistep
 
 
 def make_multistep_synth(plant: BatchedPlant, dt: float, k: int):
-    """k RK4 steps in one function of (x, feats, basis_rows, counts) that synthesises its own input,
-    u_h = sum_j basis_rows[h, j] feats[:, j] in a fixed order (bitwise the same as
+    """k RK4 steps in one function of (x, feats, basis_rows, counts) that synthesises its own input from
+    the features (F, B), u_h = sum_j basis_rows[h, j] feats[j] in a fixed order (bitwise the same as
     MultisineInput.half_step_table), so no (2N, B) input table is built, copied or held in memory."""
     advance = make_multistep(plant, dt, k)
 
@@ -137,9 +165,9 @@ def make_multistep_synth(plant: BatchedPlant, dt: float, k: int):
         # ran at 1.55e7 instead of 2.3e7 traj-steps/s at a batch of 100 000 in one bench run
         us = []
         for h in range(2 * k + 1):
-            u = basis_rows[h, 0] * feats[:, 0]
-            for j in range(1, feats.shape[1]):
-                u = u + basis_rows[h, j] * feats[:, j]
+            u = basis_rows[h, 0] * feats[0]
+            for j in range(1, feats.shape[0]):
+                u = u + basis_rows[h, j] * feats[j]
             us.append(u)
         return advance(x, us, counts)
 
@@ -185,10 +213,10 @@ def rk4_period(
     backend: str = "eager",
     basis: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Integrate one period; return the final state and y sampled every `stride` steps (B, N/stride).
+    """Integrate one period; return the final state (B, n) and y sampled every `stride` steps (B, N/stride).
 
     `table` is the input at the 2N half steps (2N, B); or, when `basis` (2N+1, F) is given, the
-    features (B, F) the kernel synthesises the input from. `faults`, when given, accumulates
+    features (F, B) the kernel synthesises the input from. `faults`, when given, accumulates
     per-trajectory step counts of each plant fault mask.
     """
     synth = basis is not None
@@ -197,23 +225,25 @@ def rk4_period(
     advance = step_function(plant, dt, backend, k, synth)
     names = plant.fault_names if faults is not None else ()
     counts = tuple(faults[nm] for nm in names)
-    single = backend == "compile" and x.shape[0] == 1
+    xs = x.T.contiguous()  # (n, B): one contiguous row per state component, what the kernel reads
+    single = backend == "compile" and xs.shape[1] == 1
     if single:  # dynamo specialises a batch of 1 and would compile the kernel again: run it as 2
-        x, counts = x.expand(2, -1).contiguous(), tuple(c.expand(2).contiguous() for c in counts)
-        table = table.expand(2, -1).contiguous() if synth else table.expand(-1, 2).contiguous()
+        xs, table = xs.expand(-1, 2).contiguous(), table.expand(-1, 2).contiguous()
+        counts = tuple(c.expand(2).contiguous() for c in counts)
     ys = []
     for s in range(0, n, k):
         if s % stride == 0:
-            ys.append(plant.output(x))
+            ys.append(plant.output(xs.T))
         if synth:
-            x, counts = advance(x, table, basis[2 * s : 2 * s + 2 * k + 1], counts)
+            xs, counts = advance(xs, table, basis[2 * s : 2 * s + 2 * k + 1], counts)
             continue
         if s + k < n:
             rows = table[2 * s : 2 * s + 2 * k + 1]
         else:  # the period's last call ends where the table starts again
             rows = torch.cat([table[2 * s :], table[:1]])
-        x, counts = advance(x, rows, counts)
+        xs, counts = advance(xs, rows, counts)
     y = torch.stack(ys, dim=1)
+    x = xs.T.contiguous()
     if single:
         x, y, counts = x[:1], y[:1], tuple(c[:1] for c in counts)
     for nm, c in zip(names, counts, strict=True):
@@ -273,17 +303,14 @@ def settle_chunk(
     faults = {n: torch.zeros(b, dtype=torch.int32, device=device) for n in plant.fault_names}
     ar = torch.arange(nrec, device=device)
 
-    # a compiled kernel synthesises a multisine itself from the features (B, F); otherwise the pool
-    # carries its input table (2N, B). `tdim` is the trajectory axis of whichever it is.
+    # a compiled kernel synthesises a multisine itself from the features (F, B); otherwise the pool
+    # carries its input table (2N, B). Either way the trajectory axis is the second.
     synth = synthesises_input(inp, backend)
     basis = inp.basis_closed if synth else None
-    tdim = 0 if synth else 1
     active = torch.zeros(0, dtype=torch.long, device=device)
     x = torch.zeros(0, plant.n_states, dtype=dtype, device=device)
-    if synth:
-        table = torch.zeros(0, inp.features.shape[1], dtype=dtype, device=device)
-    else:
-        table = torch.zeros(2 * steps_per_period, 0, dtype=dtype, device=device)
+    rows_per_trajectory = inp.features.shape[1] if synth else 2 * steps_per_period
+    table = torch.zeros(rows_per_trajectory, 0, dtype=dtype, device=device)
     prev = torch.zeros(0, nrec, dtype=dtype, device=device)  # the pool's previous period (NaN: none yet)
     queued = 0
 
@@ -293,11 +320,11 @@ def settle_chunk(
             return active, x, table, prev, queued
         new = torch.arange(queued, queued + k, device=device)
         x_new = plant.rest_state(k, dtype, device) if full_x0 is None else full_x0[new]
-        rows = inp.features[new] if synth else inp.half_step_table(new)
+        rows = inp.features[new].T if synth else inp.half_step_table(new)
         return (
             torch.cat([active, new]),
             torch.cat([x, x_new]),
-            torch.cat([table, rows], dim=tdim),
+            torch.cat([table, rows], dim=1),
             torch.cat([prev, torch.full((k, nrec), float("nan"), dtype=dtype, device=device)]),
             queued + k,
         )
@@ -335,7 +362,7 @@ def settle_chunk(
         if n_fin:
             keep = ~finished
             active, x, prev = active[keep], x[keep], prev[keep]
-            table = table.index_select(tdim, keep.nonzero()[:, 0])
+            table = table.index_select(1, keep.nonzero()[:, 0])
             active, x, table, prev, queued = admit(active, x, table, prev, queued)
 
     return ChunkResult(

@@ -210,6 +210,76 @@ def test_pool_refill_gives_identical_results():
     assert len(set(a.settle_periods.tolist())) > 1  # trajectories really finished at different times
 
 
+def settled_states(kind: str, samples: int = 24):
+    """Plant, recipe, steady states (B, n), their period-start inputs (B,) and the features (B, F) that
+    drove them: realistic points to evaluate a plant at."""
+    from harmonicff.excitation import design
+    from harmonicff.integrate import settle_with
+    from harmonicff.recipes import load_recipe
+
+    rec, _ = load_recipe(kind, "quick")
+    n, h = rec.steps_per_period, rec.grid.harmonics
+    feats = design(rec.grid, rec.excitation.model_copy(update={"samples": samples})).features(h)
+    m = build_plant(rec.plant)
+    res = settle_with(
+        m, MultisineInput(feats, h, n, torch.float64, "cpu"), rec.solver.model_copy(update={"max_settle_periods": 3}), n
+    )
+    return m, rec, torch.as_tensor(res.final_state), torch.as_tensor(feats[:, 0]), feats
+
+
+@pytest.mark.parametrize("kind", ["friction", "eha"])
+def test_component_derivative_matches_the_independent_numpy_model(kind):
+    """derivative_parts (what the kernel integrates, one division per EHA evaluation) and derivative agree
+    with the bench's independent numpy transcription of the paper's equations, and the fault masks on
+    components with those on the stacked state."""
+    from harmonicff.bench import numpy_derivative
+
+    m, rec, x, u, _ = settled_states(kind)
+    parts = torch.stack(m.derivative_parts(x.unbind(dim=1), u), dim=1)
+    ref = numpy_derivative(rec.plant)(x.numpy(), u.numpy())
+    scale = np.abs(ref).max(axis=0) + 1e-30  # per state component: pressures' rates ~1e9, positions' ~1e-1
+    assert np.max(np.abs(parts.numpy() - ref) / scale) < 1e-12
+    assert torch.equal(m.derivative(x, u), parts)
+    for name, mask in m.fault_masks(x).items():
+        assert torch.equal(m.fault_masks_parts(x.unbind(dim=1))[name], mask)
+
+
+class OnlyStackedDerivative:
+    """A user's plant as the protocol describes it: derivative(x (B, n), u), no component methods."""
+
+    def __init__(self, plant):
+        self.inner, self.kind, self.fault_names = plant, "python", plant.fault_names
+        self.state_names, self.n_states = plant.state_names, plant.n_states
+
+    def derivative(self, x, u):
+        return self.inner.derivative(x, u)
+
+    def fault_masks(self, x):
+        return self.inner.fault_masks(x)
+
+    def output(self, x):
+        return x[:, 0]
+
+
+@pytest.mark.parametrize("kind", ["friction", "eha"])
+def test_a_plant_with_only_a_stacked_derivative_integrates_bitwise_the_same(kind):
+    """The integrator's component form falls back to derivative(x, u) on the stacked state for a plant
+    without derivative_parts, through the same floating-point operations: identical bytes, faults too."""
+    from harmonicff.integrate import rk4_period
+
+    m, rec, x, _, feats = settled_states(kind, samples=6)
+    n, h = rec.steps_per_period, rec.grid.harmonics
+    table = MultisineInput(feats, h, n, torch.float64, "cpu").half_step_table(torch.arange(6))
+    out = []
+    for plant in (m, OnlyStackedDerivative(m)):
+        faults = {nm: torch.zeros(6, dtype=torch.int32) for nm in m.fault_names}
+        xe, y = rk4_period(plant, x, table, rec.solver.dt_s, 10, faults)
+        out.append((xe, y, faults))
+    assert torch.equal(out[0][0], out[1][0]) and torch.equal(out[0][1], out[1][1])
+    assert all(torch.equal(out[0][2][nm], out[1][2][nm]) for nm in m.fault_names)
+    assert not torch.equal(out[0][0], x)  # it moved
+
+
 @pytest.mark.parametrize(
     "plant,tol",
     [
@@ -220,7 +290,7 @@ def test_pool_refill_gives_identical_results():
     ],
 )
 def test_compiled_multistep_kernel_matches_eager(plant, tol):
-    """The compiled kernel (5 fused steps per call, input synthesised in the kernel from the features,
+    """The compiled kernel (2 fused steps per call, input synthesised in the kernel from the features,
     a batch of 1 run as 2) settles every trajectory like eager RK4 on the half-step table."""
     from harmonicff.excitation import design
     from harmonicff.integrate import settle_with, steps_per_call
@@ -230,12 +300,12 @@ def test_compiled_multistep_kernel_matches_eager(plant, tol):
     n, h = rec.steps_per_period, rec.grid.harmonics
     feats = design(rec.grid, rec.excitation.model_copy(update={"samples": 9})).features(h)
     m = build_plant(rec.plant)
-    assert steps_per_call(n // rec.solver.record_samples_per_period, "compile") == 5
+    samples = 100 if plant == "friction" else rec.solver.record_samples_per_period  # an even output stride
+    assert steps_per_call(n // samples, "compile") == 2  # so the calls really fuse steps
 
     def run(feats, **update):
-        return settle_with(
-            m, MultisineInput(feats, h, n, torch.float64, "cpu"), rec.solver.model_copy(update=update), n
-        )
+        sol = rec.solver.model_copy(update={"record_samples_per_period": samples, **update})
+        return settle_with(m, MultisineInput(feats, h, n, torch.float64, "cpu"), sol, n)
 
     eager = run(feats, backend="eager")
     comp = run(feats, backend="compile", chunk_size=4)

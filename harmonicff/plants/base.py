@@ -15,7 +15,12 @@ import torch
 
 
 class BatchedPlant:
-    """Base class: subclasses set the class attributes and implement `derivative` and `output`."""
+    """Base class: subclasses set the class attributes and implement `derivative` and `output`.
+
+    A plant may also implement `derivative_parts` / `fault_masks_parts` on the state's components (a tuple
+    of (B,) tensors). The integrator uses those when present: each component is then a contiguous array,
+    which a compiled kernel vectorises, where the columns of a (B, n) state are strided and it does not.
+    """
 
     kind: str = ""
     state_names: tuple[str, ...] = ()
@@ -37,7 +42,12 @@ class BatchedPlant:
         return torch.zeros(batch, self.n_states, dtype=dtype, device=device)
 
     def derivative(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
+        """dx/dt (B, n) for the state x (B, n) and the input u (B,), SI."""
         raise NotImplementedError
+
+    def derivative_parts(self, s: tuple[torch.Tensor, ...], u: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """dx/dt as components: the same as `derivative`, for the state given as n tensors (B,)."""
+        return tuple(self.derivative(torch.stack(s, dim=1), u).unbind(dim=1))
 
     def output(self, x: torch.Tensor) -> torch.Tensor:
         """Measured output y (B,): the first state unless a plant says otherwise."""
@@ -46,6 +56,10 @@ class BatchedPlant:
     def fault_masks(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         """Per-trajectory boolean masks of physically impossible states (empty for plants with none)."""
         return {}
+
+    def fault_masks_parts(self, s: tuple[torch.Tensor, ...]) -> dict[str, torch.Tensor]:
+        """`fault_masks` for the state given as n tensors (B,)."""
+        return self.fault_masks(torch.stack(s, dim=1))
 
     # ------------------------------------------------------------------ linearisation and step limits
     def jacobian_at_rest(self) -> np.ndarray:

@@ -40,10 +40,12 @@ class Friction(BatchedPlant):
         return p.alpha1 * tanh(p.beta1 * v) + p.alpha2 * (tanh(p.beta2 * v) - tanh(p.beta3 * v)) + p.alpha3 * v
 
     def derivative(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return torch.stack(self.derivative_parts(x.unbind(dim=1), u), dim=1)
+
+    def derivative_parts(self, s: tuple[torch.Tensor, ...], u: torch.Tensor) -> tuple[torch.Tensor, ...]:
         p = self.p
-        x1, x2 = x[:, 0], x[:, 1]
-        acc = p.a1 * (u - self.friction(x2)) - p.a2 * x1
-        return torch.stack((x2, acc), dim=1)
+        x1, x2 = s
+        return x2, p.a1 * (u - self.friction(x2)) - p.a2 * x1
 
     def analytic_feedforward(
         self, t_s: np.ndarray, amplitude_rad: float, omega_rad_s: float, phase_rad: float = 0.0
