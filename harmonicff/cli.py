@@ -151,6 +151,9 @@ def simulate(
     store: StoreOpt = None,
     workers: Annotated[int | None, typer.Option(help="run chunks on a local dask cluster of N workers")] = None,
     scheduler: Annotated[str | None, typer.Option(help="address of a dask.distributed scheduler")] = None,
+    scheduler_timeout: Annotated[
+        float, typer.Option(help="seconds to wait for the --scheduler before giving up", min=0.1)
+    ] = 10.0,
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
 ):
     """Excite the plant with multisines and record its periodic steady state."""
@@ -170,7 +173,7 @@ def simulate(
         if workers or scheduler:
             from .distributed import dask_chunk_runner
 
-            runner = dask_chunk_runner(workers=workers, scheduler=scheduler)
+            runner = dask_chunk_runner(workers=workers, scheduler=scheduler, connect_timeout_s=scheduler_timeout)
         res = run_simulate(rec, _store(store), scale=sc, progress=RichProgress(quiet), chunk_runner=runner)
         m = res.summary
         _summary("simulate", res, f"({rec.name}, {sc}) {m.get('signals')} signals, {m.get('flagged')} flagged")

@@ -21,8 +21,9 @@ def _run_task(task: Callable[[int], None], i: int) -> int:
     return i
 
 
-def dask_chunk_runner(workers: int | None = None, scheduler: str | None = None):
-    """A chunk runner for run_simulate: a LocalCluster of `workers` processes, or an existing scheduler."""
+def dask_chunk_runner(workers: int | None = None, scheduler: str | None = None, connect_timeout_s: float = 10.0):
+    """A chunk runner for run_simulate: a LocalCluster of `workers` processes, or an existing scheduler
+    (given up on, with a UserError, after `connect_timeout_s` seconds without an answer)."""
     try:
         from dask.distributed import Client, LocalCluster, as_completed
     except ImportError:  # pragma: no cover - depends on the environment
@@ -30,13 +31,20 @@ def dask_chunk_runner(workers: int | None = None, scheduler: str | None = None):
     if workers is not None and workers < 1:
         raise UserError(f"--workers must be at least 1, got {workers}")
 
+    remote = None
+    if scheduler:  # connect now, before the stage writes anything: a wrong address is refused up front
+        try:
+            remote = Client(scheduler, timeout=f"{connect_timeout_s}s")
+        except OSError as exc:
+            raise UserError(
+                f"cannot reach dask scheduler {scheduler} within {connect_timeout_s:g} s: {exc}; check the "
+                "address (dask-scheduler prints it) or wait longer with --scheduler-timeout"
+            ) from None
+
     def runner(pending: list[int], task: Callable[[int], None], on_done: Callable[[int], None]) -> None:
         cluster = None
-        if scheduler:
-            try:
-                client = Client(scheduler, timeout="10s")
-            except OSError as exc:
-                raise UserError(f"cannot reach dask scheduler {scheduler}: {exc}") from None
+        if remote is not None:
+            client = remote
         else:
             cluster = LocalCluster(
                 n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None, host="127.0.0.1"

@@ -34,7 +34,28 @@ def test_unreachable_scheduler_is_a_clear_error(tmp_path):
         "10",
         "--scheduler",
         "tcp://127.0.0.1:9",
+        "--scheduler-timeout",
+        "1.5",
         "--quiet",
         store=tmp_path / "s",
     )
-    assert p.returncode == 2 and "cannot reach dask scheduler" in p.stderr
+    assert p.returncode == 2 and "cannot reach dask scheduler tcp://127.0.0.1:9 within 1.5 s" in p.stderr
+    assert not (tmp_path / "s" / "simulate").exists() or not any((tmp_path / "s" / "simulate").iterdir())
+
+
+@pytest.mark.slow  # ~20 s: a scheduler and two worker processes start
+def test_existing_scheduler_matches_serial(tmp_path):
+    """--scheduler ADDRESS sends the chunks to a running dask scheduler: same key, same bytes as serial."""
+    from dask.distributed import LocalCluster
+
+    args = ["simulate", "--plant", "friction", "--scale", "quick", "--samples", "2000", "--quiet"]
+    serial = cli(*args, store=tmp_path / "serial", check=0).stdout.strip().splitlines()[-1]
+    with LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, host="127.0.0.1"
+    ) as cluster:
+        remote = cli(*args, "--scheduler", cluster.scheduler_address, store=tmp_path / "remote", check=0)
+    key = remote.stdout.strip().splitlines()[-1]
+    assert key == serial
+    ms = json.loads((tmp_path / "serial" / "simulate" / key[:16] / "manifest.json").read_text())
+    mr = json.loads((tmp_path / "remote" / "simulate" / key[:16] / "manifest.json").read_text())
+    assert ms["files"] == mr["files"]

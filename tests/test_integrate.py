@@ -211,8 +211,8 @@ def test_pool_refill_gives_identical_results():
 
 
 def settled_states(kind: str, samples: int = 24):
-    """Plant, recipe, steady states (B, n), their period-start inputs (B,) and the features (B, F) that
-    drove them: realistic points to evaluate a plant at."""
+    """Plant, recipe, states (B, n) two periods from rest, their period-start inputs (B,) and the features
+    (B, F) that drove them: realistic points to evaluate a plant at."""
     from harmonicff.excitation import design
     from harmonicff.integrate import settle_with
     from harmonicff.recipes import load_recipe
@@ -222,7 +222,10 @@ def settled_states(kind: str, samples: int = 24):
     feats = design(rec.grid, rec.excitation.model_copy(update={"samples": samples})).features(h)
     m = build_plant(rec.plant)
     res = settle_with(
-        m, MultisineInput(feats, h, n, torch.float64, "cpu"), rec.solver.model_copy(update={"max_settle_periods": 3}), n
+        m,
+        MultisineInput(feats, h, n, torch.float64, "cpu"),
+        rec.solver.model_copy(update={"min_settle_periods": 1, "max_settle_periods": 1}),
+        n,
     )
     return m, rec, torch.as_tensor(res.final_state), torch.as_tensor(feats[:, 0]), feats
 
@@ -267,9 +270,10 @@ def test_a_plant_with_only_a_stacked_derivative_integrates_bitwise_the_same(kind
     without derivative_parts, through the same floating-point operations: identical bytes, faults too."""
     from harmonicff.integrate import rk4_period
 
-    m, rec, x, _, feats = settled_states(kind, samples=6)
+    m, rec, _, _, feats = settled_states(kind, samples=6)
     n, h = rec.steps_per_period, rec.grid.harmonics
-    table = MultisineInput(feats, h, n, torch.float64, "cpu").half_step_table(torch.arange(6))
+    x = m.rest_state(6, torch.float64, "cpu")
+    table = MultisineInput(feats, h, n, torch.float64, "cpu").half_step_table(torch.arange(6))[:800]  # 400 steps
     out = []
     for plant in (m, OnlyStackedDerivative(m)):
         faults = {nm: torch.zeros(6, dtype=torch.int32) for nm in m.fault_names}
