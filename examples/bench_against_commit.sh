@@ -2,11 +2,11 @@
 # The simulation benchmark of this checkout and of an earlier commit, one after the other on this machine,
 # each with a fresh torch.compile cache (a cache filled by other runs can hand over kernels compiled for
 # another batch size). Usage: examples/bench_against_commit.sh [COMMIT] [bench options...]
-# Default: the EHA at the paper's settings against 9e0b7ec (the kernel before 5-step fusion and in-kernel
-# input synthesis). Takes ~10 min on 2 cores; run it on a quiet machine.
+# Default: the EHA at the paper's settings against d9f6eb4 (the kernel before it worked on the state's
+# components, i.e. before inductor vectorised it). Takes ~5 min on 2 cores; run it on a quiet machine.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-old=${1:-9e0b7ec}
+old=${1:-d9f6eb4}
 shift || true
 args=("$@")
 if [ ${#args[@]} -eq 0 ]; then
