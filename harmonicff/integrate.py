@@ -162,7 +162,7 @@ def make_multistep_synth(plant: BatchedPlant, dt: float, k: int):
 
     def multistep(x, feats, basis_rows, counts):
         # row by row into registers; a version through one (2k+1, B) tensor (shared with half_step_table)
-        # ran at 1.55e7 instead of 2.3e7 traj-steps/s at a batch of 100 000 in one bench run
+        # ran at 1.55e7 instead of 2.3e7 traj-steps/s at a batch of 100 000 (the scalar kernel, one bench run)
         us = []
         for h in range(2 * k + 1):
             u = basis_rows[h, 0] * feats[0]
