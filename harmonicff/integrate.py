@@ -98,27 +98,45 @@ def fault_masks_of_parts(plant) -> Callable:
     return lambda s: tuple(parts(s)[n] for n in names)
 
 
-def make_step(plant: BatchedPlant, dt: float):
-    """One RK4 step on the state's components (a tuple of (B,) tensors), with the plant's fault masks
-    accumulated into `counts` (a tuple of int tensors). Component-wise, every array a compiled kernel reads
-    or writes is contiguous, so inductor vectorises it (on the strided columns of a (B, n) state it does
-    not: 2.3e7 instead of 7e7 EHA traj-steps/s, measured)."""
+def make_step(plant: BatchedPlant, dt: float, components: bool):
+    """One RK4 step, with the plant's fault masks accumulated into `counts` (a tuple of int tensors).
+
+    The plant always sees its state as components. `components=True`: the state is a tuple of (B,) rows
+    and the RK4 combinations run per row, so every array a compiled kernel reads or writes is contiguous
+    and inductor vectorises it (on the strided columns of a (B, n) state it emits a scalar loop: 2.3e7
+    instead of 7e7 EHA traj-steps/s, measured; stacking the rows for the combinations keeps it at 3.2e7).
+    `components=False`: the state is one (n, B) tensor and each combination is one operation, which is
+    what eager wants (per row, small eager batches ran 33 % slower).
+    """
     f = derivative_of_parts(plant)
     masks_of = fault_masks_of_parts(plant)
     half = 0.5 * dt
     sixth = dt / 6.0
+    if components:
+        rate, rows_of = f, tuple
 
-    def step(s, u0, uh, u1, counts):
-        k1 = f(s, u0)
-        k2 = f(tuple(a + half * b for a, b in zip(s, k1, strict=True)), uh)
-        k3 = f(tuple(a + half * b for a, b in zip(s, k2, strict=True)), uh)
-        k4 = f(tuple(a + dt * b for a, b in zip(s, k3, strict=True)), u1)
-        s = tuple(
-            a + sixth * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4, strict=True)
-        )
+        def each(fn, *xs):
+            return tuple(map(fn, *xs))
+    else:
+
+        def rate(x, u):
+            return torch.stack(f(x.unbind(dim=0), u), dim=0)
+
+        def rows_of(x):
+            return x.unbind(dim=0)
+
+        def each(fn, *xs):
+            return fn(*xs)
+
+    def step(x, u0, uh, u1, counts):
+        k1 = rate(x, u0)
+        k2 = rate(each(lambda a, b: a + half * b, x, k1), uh)
+        k3 = rate(each(lambda a, b: a + half * b, x, k2), uh)
+        k4 = rate(each(lambda a, b: a + dt * b, x, k3), u1)
+        x = each(lambda a, b1, b2, b3, b4: a + sixth * (b1 + 2.0 * b2 + 2.0 * b3 + b4), x, k1, k2, k3, k4)
         if counts:  # empty when the caller does not count faults
-            counts = tuple(c + m.to(c.dtype) for c, m in zip(counts, masks_of(s), strict=True))
-        return s, counts
+            counts = tuple(c + m.to(c.dtype) for c, m in zip(counts, masks_of(rows_of(x)), strict=True))
+        return x, counts
 
     return step
 
@@ -138,27 +156,27 @@ def steps_per_call(stride: int, backend: str) -> int:
     return max(k for k in range(1, STEPS_PER_CALL + 1) if stride % k == 0)
 
 
-def make_multistep(plant: BatchedPlant, dt: float, k: int):
+def make_multistep(plant: BatchedPlant, dt: float, k: int, components: bool = False):
     """k RK4 steps in one function of (x, rows, counts): x is the state (n, B), one row per component,
-    rows (2k+1, B) the input at the k steps' half-step times, counts the fault counters. Compiled, the k
-    steps fuse into one vectorised loop over the batch: the state stays in registers between steps and
-    the per-call overhead is paid once per k steps."""
-    step = make_step(plant, dt)
+    rows (2k+1, B) the input at the k steps' half-step times, counts the fault counters. Compiled (with
+    `components`, see make_step), the k steps fuse into one vectorised loop over the batch: the state
+    stays in registers between steps and the per-call overhead is paid once per k steps."""
+    step = make_step(plant, dt, components)
 
     def multistep(x, rows, counts):
-        s = tuple(x.unbind(dim=0))
+        s = tuple(x.unbind(dim=0)) if components else x
         for j in range(k):
             s, counts = step(s, rows[2 * j], rows[2 * j + 1], rows[2 * j + 2], counts)
-        return torch.stack(s, dim=0), counts
+        return (torch.stack(s, dim=0) if components else s), counts
 
     return multistep
 
 
-def make_multistep_synth(plant: BatchedPlant, dt: float, k: int):
+def make_multistep_synth(plant: BatchedPlant, dt: float, k: int, components: bool = False):
     """k RK4 steps in one function of (x, feats, basis_rows, counts) that synthesises its own input from
     the features (F, B), u_h = sum_j basis_rows[h, j] feats[j] in a fixed order (bitwise the same as
     MultisineInput.half_step_table), so no (2N, B) input table is built, copied or held in memory."""
-    advance = make_multistep(plant, dt, k)
+    advance = make_multistep(plant, dt, k, components)
 
     def multistep(x, feats, basis_rows, counts):
         # row by row into registers; a version through one (2k+1, B) tensor (shared with half_step_table)
@@ -193,7 +211,9 @@ def step_function(plant: BatchedPlant, dt: float, backend: str = "eager", k: int
         # dynamic_threads: a parallel loop whatever batch the first call has. Without it inductor decides
         # from the first call's size, and its on-disk cache hands a kernel first compiled for a small
         # batch, single-threaded, to every later process (measured: 1.2e7 instead of 2.0e7 traj-steps/s)
-        _COMPILED[key] = torch.compile(make(plant, dt, k), dynamic=True, options={"cpp.dynamic_threads": True})
+        _COMPILED[key] = torch.compile(
+            make(plant, dt, k, components=True), dynamic=True, options={"cpp.dynamic_threads": True}
+        )
     return _COMPILED[key]
 
 
