@@ -207,18 +207,32 @@ def test_store_not_writable(tmp_path):
     assert p.returncode == 2 and "is not writable" in p.stderr and "--store" in p.stderr
 
 
-@pytest.mark.parametrize("plant", PLANTS)
+# the EHA's quick simulate runs its unsettled trajectories to 10 periods of eager RK4 (~28 s): slow
+@pytest.mark.parametrize("plant", [PLANTS[0], pytest.param(PLANTS[1], marks=pytest.mark.slow)])
 def test_flagged_trajectories_are_excluded_and_counted(tmp_path, plant):
+    import tomllib
+
+    from harmonicff.recipes import stages_dir
+
+    from .test_cli import _dump_toml
+
     st = tmp_path / "s"
     extra = ["--samples", "60"]
-    cli("simulate", "--plant", plant, "--scale", "quick", *extra, "--quiet", store=st, check=0)
+    if plant == "friction":  # at most 3 periods, so some of its 60 trajectories really are flagged
+        raw = tomllib.loads((stages_dir() / "friction.toml").read_text())
+        raw["scales"]["quick"]["solver"]["max_settle_periods"] = 3
+        (tmp_path / "friction.toml").write_text(_dump_toml(raw))
+        source = ["--recipe", tmp_path / "friction.toml"]
+    else:
+        source = ["--plant", plant]
+    cli("simulate", *source, "--scale", "quick", *extra, "--quiet", store=st, check=0)
     sp = cli("spectra", "--quiet", store=st, check=0)
     man = json.loads(cli("show", sp.stdout.strip().splitlines()[-1], store=st, check=0).stdout)
     sim = json.loads(cli("show", man["parents"]["simulate"], store=st, check=0).stdout)
+    assert sim["metrics"]["flagged"] > 0
     assert man["metrics"]["excluded"] == sim["metrics"]["flagged"]
     fs = cli("fit-surrogate", "--quiet", store=st, check=0)
-    if sim["metrics"]["flagged"]:
-        assert f"{sim['metrics']['flagged']} flagged sample(s)" in fs.stderr
+    assert f"{sim['metrics']['flagged']} flagged sample(s)" in fs.stderr
     sur = json.loads(cli("show", fs.stdout.strip().splitlines()[-1], store=st, check=0).stdout)
     assert sur["metrics"]["signals_used"] == 60 - sim["metrics"]["flagged"]
 
