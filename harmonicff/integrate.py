@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 import torch
@@ -81,20 +82,15 @@ class ChunkResult:
 
 
 def derivative_of_parts(plant) -> Callable:
-    """dx/dt on the state's components (a tuple of (B,) tensors): the plant's own `derivative_parts`, or
-    its `derivative` on the stacked (B, n) state for a plant (e.g. a user's class) that has only that."""
-    parts = getattr(plant, "derivative_parts", None)
-    if parts is not None:
-        return parts
-    return lambda s, u: tuple(plant.derivative(torch.stack(s, dim=1), u).unbind(dim=1))
+    """dx/dt on the state's components (a tuple of (B,) tensors): the plant's own `derivative_parts`, or,
+    for a plant (e.g. a user's class) with only `derivative`, BatchedPlant's, which stacks the state."""
+    return getattr(plant, "derivative_parts", None) or partial(BatchedPlant.derivative_parts, plant)
 
 
 def fault_masks_of_parts(plant) -> Callable:
     """The plant's fault masks on the state's components, as a tuple in `plant.fault_names` order."""
     names = plant.fault_names
-    parts = getattr(plant, "fault_masks_parts", None)
-    if parts is None:
-        return lambda s: tuple(plant.fault_masks(torch.stack(s, dim=1))[n] for n in names)
+    parts = getattr(plant, "fault_masks_parts", None) or partial(BatchedPlant.fault_masks_parts, plant)
     return lambda s: tuple(parts(s)[n] for n in names)
 
 
