@@ -1,3 +1,4 @@
+import json
 import os
 import shutil
 import subprocess
@@ -47,4 +48,19 @@ def quick_runs(tmp_path_factory):
         st = Store(tmp_path_factory.mktemp(plant))
         rec, _ = load_recipe(plant, "quick")
         out[plant] = (st, rec, run_all(rec, st, scale="quick"))
+    return out
+
+
+def dump_toml(d: dict, prefix: str = "") -> str:
+    """TOML text of a recipe dict (tables after keys), for tests that write an edited recipe."""
+    lines, tables = [], []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        else:
+            lines.append(f"{k} = {json.dumps(v)}")
+    out = "\n".join(lines) + "\n"
+    for k, v in tables:
+        name = f"{prefix}{k}"
+        out += f"\n[{name}]\n" + dump_toml(v, name + ".")
     return out

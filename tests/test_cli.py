@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from .conftest import cli, tree_snapshot
+from .conftest import cli, dump_toml, tree_snapshot
 
 
 # the EHA twin (eager EHA, ~17 s) covers no CLI path the friction one does not: slow
@@ -64,7 +64,7 @@ def test_bad_input_exit_2_store_untouched(tmp_path, store, args, toml_edit, need
                     raw["plant"] = vals
                 else:
                     raw[sect].update(vals)
-            rec.write_text(_dump_toml(raw))
+            rec.write_text(dump_toml(raw))
         cmd += ["--recipe", rec]
     else:
         cmd += ["--plant", "friction"] if "--plant" not in args else []
@@ -73,20 +73,6 @@ def test_bad_input_exit_2_store_untouched(tmp_path, store, args, toml_edit, need
     assert p.returncode == 2, p.stderr
     assert needle in " ".join(p.stderr.split()), p.stderr
     assert tree_snapshot(store) == before
-
-
-def _dump_toml(d, prefix=""):
-    lines, tables = [], []
-    for k, v in d.items():
-        if isinstance(v, dict):
-            tables.append((k, v))
-        else:
-            lines.append(f"{k} = {json.dumps(v)}")
-    out = "\n".join(lines) + "\n"
-    for k, v in tables:
-        name = f"{prefix}{k}"
-        out += f"\n[{name}]\n" + _dump_toml(v, name + ".")
-    return out
 
 
 def test_from_key_of_wrong_stage_or_missing(store):

@@ -210,24 +210,30 @@ def test_pool_refill_gives_identical_results():
     assert len(set(a.settle_periods.tolist())) > 1  # trajectories really finished at different times
 
 
-def settled_states(kind: str, samples: int = 24):
-    """Plant, recipe, states (B, n) two periods from rest, their period-start inputs (B,) and the features
-    (B, F) that drove them: realistic points to evaluate a plant at."""
+def quick_case(kind: str, samples: int):
+    """The plant, its quick recipe and `samples` design features (B, F) of that recipe."""
     from harmonicff.excitation import design
-    from harmonicff.integrate import settle_with
     from harmonicff.recipes import load_recipe
 
     rec, _ = load_recipe(kind, "quick")
+    feats = design(rec.grid, rec.excitation.model_copy(update={"samples": samples})).features(rec.grid.harmonics)
+    return build_plant(rec.plant), rec, feats
+
+
+def settled_states(kind: str, samples: int = 24):
+    """Plant, recipe, states (B, n) two periods from rest and their period-start inputs (B,): realistic
+    points to evaluate a plant at."""
+    from harmonicff.integrate import settle_with
+
+    m, rec, feats = quick_case(kind, samples)
     n, h = rec.steps_per_period, rec.grid.harmonics
-    feats = design(rec.grid, rec.excitation.model_copy(update={"samples": samples})).features(h)
-    m = build_plant(rec.plant)
     res = settle_with(
         m,
         MultisineInput(feats, h, n, torch.float64, "cpu"),
         rec.solver.model_copy(update={"min_settle_periods": 1, "max_settle_periods": 1}),
         n,
     )
-    return m, rec, torch.as_tensor(res.final_state), torch.as_tensor(feats[:, 0]), feats
+    return m, rec, torch.as_tensor(res.final_state), torch.as_tensor(feats[:, 0])
 
 
 @pytest.mark.parametrize("kind", ["friction", "eha"])
@@ -237,7 +243,7 @@ def test_component_derivative_matches_the_independent_numpy_model(kind):
     components with those on the stacked state."""
     from harmonicff.bench import numpy_derivative
 
-    m, rec, x, u, _ = settled_states(kind)
+    m, rec, x, u = settled_states(kind)
     parts = torch.stack(m.derivative_parts(x.unbind(dim=1), u), dim=1)
     ref = numpy_derivative(rec.plant)(x.numpy(), u.numpy())
     scale = np.abs(ref).max(axis=0) + 1e-30  # per state component: pressures' rates ~1e9, positions' ~1e-1
@@ -270,7 +276,7 @@ def test_a_plant_with_only_a_stacked_derivative_integrates_bitwise_the_same(kind
     without derivative_parts, through the same floating-point operations: identical bytes, faults too."""
     from harmonicff.integrate import rk4_period
 
-    m, rec, _, _, feats = settled_states(kind, samples=6)
+    m, rec, feats = quick_case(kind, samples=6)
     n, h = rec.steps_per_period, rec.grid.harmonics
     x = m.rest_state(6, torch.float64, "cpu")
     table = MultisineInput(feats, h, n, torch.float64, "cpu").half_step_table(torch.arange(6))[:800]  # 400 steps
@@ -296,14 +302,10 @@ def test_a_plant_with_only_a_stacked_derivative_integrates_bitwise_the_same(kind
 def test_compiled_multistep_kernel_matches_eager(plant, tol):
     """The compiled kernel (2 fused steps per call, input synthesised in the kernel from the features,
     a batch of 1 run as 2) settles every trajectory like eager RK4 on the half-step table."""
-    from harmonicff.excitation import design
     from harmonicff.integrate import settle_with, steps_per_call
-    from harmonicff.recipes import load_recipe
 
-    rec, _ = load_recipe(plant, "quick")
+    m, rec, feats = quick_case(plant, samples=9)
     n, h = rec.steps_per_period, rec.grid.harmonics
-    feats = design(rec.grid, rec.excitation.model_copy(update={"samples": 9})).features(h)
-    m = build_plant(rec.plant)
     samples = 100 if plant == "friction" else rec.solver.record_samples_per_period  # an even output stride
     assert steps_per_call(n // samples, "compile") == 2  # so the calls really fuse steps
 

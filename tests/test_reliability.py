@@ -7,22 +7,26 @@ import signal
 import subprocess
 import sys
 import time
+import tomllib
 import uuid
 from pathlib import Path
 
 import pytest
 
-from .conftest import PLANTS, REPO, cli, tree_snapshot
+from .conftest import PLANTS, REPO, cli, dump_toml, tree_snapshot
+
+
+def friction_quick_recipe(tmp_path: Path, **solver) -> Path:
+    """The friction recipe with these settings in its quick scale's solver, written to tmp_path."""
+    raw = tomllib.loads((REPO / "stages" / "friction.toml").read_text())
+    raw["scales"]["quick"]["solver"].update(solver)
+    p = tmp_path / "friction_edited.toml"
+    p.write_text(dump_toml(raw))
+    return p
 
 
 def chunked_recipe(tmp_path: Path, chunk: int = 300) -> Path:
-    txt = (REPO / "stages" / "friction.toml").read_text()
-    old = 'solver = { dtype = "float64", chunk_size = 1024, block_chunks = 1 }'
-    assert old in txt  # the quick scale's solver line
-    txt = txt.replace(old, f'solver = {{ dtype = "float64", chunk_size = {chunk}, block_chunks = 2 }}')
-    p = tmp_path / "friction_chunked.toml"
-    p.write_text(txt)
-    return p
+    return friction_quick_recipe(tmp_path, chunk_size=chunk, block_chunks=2)
 
 
 def _spawn(args, store):
@@ -210,19 +214,10 @@ def test_store_not_writable(tmp_path):
 # the EHA's quick simulate runs its unsettled trajectories to 10 periods of eager RK4 (~28 s): slow
 @pytest.mark.parametrize("plant", [PLANTS[0], pytest.param(PLANTS[1], marks=pytest.mark.slow)])
 def test_flagged_trajectories_are_excluded_and_counted(tmp_path, plant):
-    import tomllib
-
-    from harmonicff.recipes import stages_dir
-
-    from .test_cli import _dump_toml
-
     st = tmp_path / "s"
     extra = ["--samples", "60"]
     if plant == "friction":  # at most 3 periods, so some of its 60 trajectories really are flagged
-        raw = tomllib.loads((stages_dir() / "friction.toml").read_text())
-        raw["scales"]["quick"]["solver"]["max_settle_periods"] = 3
-        (tmp_path / "friction.toml").write_text(_dump_toml(raw))
-        source = ["--recipe", tmp_path / "friction.toml"]
+        source = ["--recipe", friction_quick_recipe(tmp_path, max_settle_periods=3)]
     else:
         source = ["--plant", plant]
     cli("simulate", *source, "--scale", "quick", *extra, "--quiet", store=st, check=0)
