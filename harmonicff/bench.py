@@ -7,8 +7,11 @@ hold even on a noisy machine. Throughput is reported two ways:
 - trajectories/s to periodic steady state at the recipe's settling rule (what a data set costs),
 
 and the projected time for the paper's data sets (1.28 M friction, 4.54 M EHA signals) follows from the
-latter. solve_ivp (LSODA, rtol 1e-8) integrates a sample of the same inputs over the same time span
-(settling periods + recorded ones) that our kernel needed for them.
+latter. solve_ivp (LSODA, rtol 1e-8) runs a sample of the same inputs to steady state the way a user of
+it would: period by period from rest until the recipe's own period-to-period rule holds (settle_tol on y at
+the recorded sample times, min/max_settle_periods), plus the recorded periods. Its cost per trajectory is
+what our trajectories/s is compared with. (Our kernel may presettle at a coarser step, which changes the
+physical time it integrates, so "the same time span" is no longer the same work.)
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.integrate import solve_ivp
+from scipy.integrate import LSODA
 
 from .devices import require_device
 from .excitation import design
@@ -93,6 +96,59 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def solve_ivp_to_steady_state(recipe: Recipe, plant, f, features: np.ndarray) -> tuple[int, np.ndarray]:
+    """Integrate one input from rest with scipy's LSODA (rtol 1e-8), the solver solve_ivp(method="LSODA")
+    runs, stepped in one continuous run so its step size carries over from period to period. y is read
+    from its dense output at the recorded sample times, and the run stops when the recipe's settling rule
+    holds, after the rest of the recorded periods. Returns the periods integrated and y of the period
+    that passed the rule [SI]."""
+    sol = recipe.solver
+    h = recipe.grid.harmonics
+    w0 = 2 * math.pi * recipe.grid.f0_hz
+    period = recipe.grid.period_s
+    spp = sol.record_samples_per_period
+    t_rec = np.arange(spp) * period / spp
+
+    def rhs(t, x):
+        u = float(synthesis_matrix(h, np.array([w0 * t]))[0] @ features)
+        return f(x[None, :], np.array([u]))[0]
+
+    x0 = plant.rest_state(1, torch.float64, "cpu")[0].numpy()
+    t_end = (sol.max_settle_periods + sol.record_periods) * period
+    ode = LSODA(rhs, 0.0, x0, t_end, rtol=1e-8, atol=1e-10 * np.maximum(1, np.abs(x0)))
+    prev, periods, states, settled_at = None, 0, [], None
+    while True:
+        # step until the end of the current period, sampling the states at its sample times
+        t0_period = periods * period
+        samples = t0_period + t_rec
+        j = 0
+        while j < spp:
+            while ode.t < samples[j]:
+                if ode.step() is not None:
+                    raise RuntimeError(f"LSODA failed at t = {ode.t:g} s")
+            if ode.t_old is None:  # t = 0, before the first step
+                states.append(ode.y.copy())
+                j += 1
+                continue
+            dense = ode.dense_output()
+            k = np.searchsorted(samples, ode.t, side="right")
+            states.extend(dense(samples[j:k]).T)
+            j = k
+        while ode.t < t0_period + period:
+            if ode.step() is not None:
+                raise RuntimeError(f"LSODA failed at t = {ode.t:g} s")
+        periods += 1
+        y = plant.output(torch.as_tensor(np.array(states))).numpy()
+        states = []
+        if settled_at is None:
+            rule = prev is not None and periods >= sol.min_settle_periods and np.abs(y - prev).max() < sol.settle_tol
+            if rule or periods >= sol.max_settle_periods:
+                settled_at, y_settled = periods, y
+        if settled_at is not None and periods >= settled_at + sol.record_periods - 1:
+            return periods, y_settled
+        prev = y
+
+
 def bench_plant(
     recipe: Recipe, batches: list[int], settle_batch: int, ivp_samples: int, numpy_batch: int, log=print
 ) -> tuple[list[BenchRow], dict]:
@@ -106,6 +162,7 @@ def bench_plant(
     dtype = DTYPES[sol.dtype]
     big = max(batches + [settle_batch, numpy_batch, ivp_samples])
     feats = design(recipe.grid, recipe.excitation.model_copy(update={"samples": big})).features(h)
+    stride = n // sol.record_samples_per_period
     rows: list[BenchRow] = []
     with torch.no_grad():
         for b in batches:
@@ -136,11 +193,22 @@ def bench_plant(
             )
             log(f"  {recipe.name}: kernel batch {b}: {b * n / dt:.3g} traj-steps/s")
         inp = MultisineInput(feats[:settle_batch], h, n, dtype, sol.device)
+        c = sol.presettle_factor
+        if c > 1:  # compile the coarse step's kernel (no fault counts) before the clock starts
+            x = plant.rest_state(2, dtype, sol.device)
+            if synthesises_input(inp, sol.backend):
+                warm = (inp.features[:2].T.contiguous(), inp.basis_closed[::c].contiguous()[: 2 * stride // c + 1])
+            else:
+                warm = (inp.half_step_table(torch.arange(2, device=sol.device))[::c][: 2 * stride // c], None)
+            rk4_period(plant, x, warm[0], c * sol.dt_s, stride // c, None, sol.backend, warm[1])
         t0 = time.perf_counter()
         res = settle_with(plant, inp, sol, n)
         t_settle = time.perf_counter() - t0
-    periods = res.settle_periods + sol.record_periods
+    fine_periods = res.settle_periods + sol.record_periods
+    # the cost of a trajectory in periods of dt-steps: the coarse periods cost 1/c each
+    periods = fine_periods + res.presettle_periods / c
     tps = settle_batch / t_settle
+    pre = f", {np.mean(res.presettle_periods):.1f} periods at {c} x dt first" if c > 1 else ""
     rows.append(
         BenchRow(
             recipe.name,
@@ -148,7 +216,8 @@ def bench_plant(
             settle_batch,
             float(periods.sum() * n / t_settle),
             tps,
-            f"to steady state (pool {min(sol.chunk_size, settle_batch)}), median {np.median(periods):.0f} periods",
+            f"to steady state (pool {min(sol.chunk_size, settle_batch)}), "
+            f"{np.mean(fine_periods):.2f} periods at dt{pre}",
         )
     )
     log(f"  {recipe.name}: to steady state: {tps:.3g} traj/s")
@@ -168,32 +237,26 @@ def bench_plant(
             numpy_batch,
             np_steps,
             np_steps / (periods.mean() * n),
-            "one period; traj/s projected at the same settling",
+            "one period; traj/s projected at the same cost in periods",
         )
     )
     log(f"  {recipe.name}: numpy RK4: {np_steps:.3g} traj-steps/s")
-    # solve_ivp on a sample of the same inputs over the same time span
-    w0 = 2 * math.pi * recipe.grid.f0_hz
+    # solve_ivp on a sample of the same inputs, each to its own steady state by the recipe's rule
     t0 = time.perf_counter()
-    for i in range(ivp_samples):
-        fi = feats[i]
-
-        def rhs(t, x, fi=fi):
-            u = float(synthesis_matrix(h, np.array([w0 * t]))[0] @ fi)
-            return f(x[None, :], np.array([u]))[0]
-
-        t_end = periods[i] * recipe.grid.period_s
-        x0i = plant.rest_state(1, torch.float64, "cpu")[0].numpy()
-        solve_ivp(rhs, (0, t_end), x0i, method="LSODA", rtol=1e-8, atol=1e-10 * np.maximum(1, np.abs(x0i)))
+    # spread over the whole design: its rows are ordered by combination, and the first ones (a single
+    # component) settle slower than the average
+    ivp_rows = np.unique(np.linspace(0, settle_batch - 1, ivp_samples).round().astype(int))
+    ivp_periods = [solve_ivp_to_steady_state(recipe, plant, f, feats[i])[0] for i in ivp_rows]
+    ivp_samples = len(ivp_rows)
     t_ivp = (time.perf_counter() - t0) / ivp_samples
     rows.append(
         BenchRow(
             recipe.name,
-            "scipy solve_ivp (LSODA, rtol 1e-8)",
+            "scipy LSODA (solve_ivp's, rtol 1e-8)",
             1,
             None,
             1 / t_ivp,
-            f"{ivp_samples} trajectories, {t_ivp:.3g} s each",
+            f"{ivp_samples} trajectories to steady state, {t_ivp:.3g} s and {np.mean(ivp_periods):.1f} periods each",
         )
     )
     log(f"  {recipe.name}: solve_ivp: {t_ivp:.3g} s per trajectory")
@@ -206,6 +269,7 @@ def bench_plant(
         "projected_paper_dataset_s": paper / tps if paper else None,
         "paper_signals": paper,
         "median_periods": float(np.median(periods)),
+        "ivp_periods_mean": float(np.mean(ivp_periods)),
         "peak_rss_mb": peak_rss_mb(),
     }
     return rows, summary

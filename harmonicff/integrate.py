@@ -8,6 +8,9 @@ period-to-period change of its output falls below `settle_tol` (after `min_settl
 settled after `max_settle_periods` is recorded anyway and flagged `converged = False`; one whose state
 becomes non-finite is stopped and flagged `diverged`. Finished trajectories leave the batch, so a chunk
 costs what its slowest trajectory needs, not chunk size x worst case.
+
+Presettling (`presettle_factor` c > 1) first settles each trajectory at the step c dt, whose half-step
+grid is every c-th point of the fine one, then continues at dt; see `settle_chunk`.
 """
 
 from __future__ import annotations
@@ -79,6 +82,8 @@ class ChunkResult:
     change: np.ndarray  # (B,) period-to-period change at the settling check, SI
     faults: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (B,) int32 step counts
     final_state: np.ndarray | None = None  # (B, n_states)
+    presettle_periods: np.ndarray | None = None  # (B,) coarse-step periods run before the fine ones
+    presettle_rejected: np.ndarray | None = None  # (B,) bool: coarse run diverged or ended on a fault; rerun at dt
 
 
 def derivative_of_parts(plant) -> Callable:
@@ -284,11 +289,21 @@ def settle_chunk(
     on_period: Callable[[int], None] | None = None,
     backend: str = "eager",
     pool: int | None = None,
+    presettle_factor: int = 1,
+    presettle_tol: float | None = None,
 ) -> ChunkResult:
     """Run every trajectory of `inp` to periodic steady state and record whole periods.
 
     At most `pool` trajectories are integrated at once; as they finish (at period boundaries) the next
     ones in order take their places, so slow-settling trajectories do not leave the batch nearly empty.
+
+    With `presettle_factor` c > 1 a trajectory first runs periods at the step c dt (c times cheaper)
+    until its own period-to-period change falls below `presettle_tol` (or `max_settle_periods` such
+    periods have run). It then continues at dt, and its first fine period is already checked against the
+    last coarse one: when they agree within `settle_tol` that fine period is recorded. Only the fine
+    steps count faults. A trajectory whose coarse run diverges, or ends in a state one of the plant's fault
+    masks flags, starts again from rest at dt (counted in `presettle_rejected`). The recorded periods are
+    always integrated at dt.
 
     Parameters
     ----------
@@ -296,21 +311,36 @@ def settle_chunk(
     inp : the periodic inputs, one per trajectory
     dt_s, steps_per_period : RK4 step [s] and steps per period (dt_s * steps_per_period = T0)
     settle_tol : period-to-period max |change| of y [SI] below which a trajectory counts as settled
-    min_settle_periods, max_settle_periods : bounds on periods run before recording
+    min_settle_periods, max_settle_periods : bounds on periods run before recording (coarse periods count
+        towards the minimum; the maximum bounds the coarse and the fine periods each)
     record_periods, record_samples_per_period : what is kept after settling
     x0 : initial states (B, n_states); default the plant's rest state
     on_period : called after every period with the number of trajectories that finished in it
     backend : 'eager' or 'compile' (see `step_function`)
     pool : most trajectories integrated together (default: all)
+    presettle_factor : c, the coarse step's multiple of dt; 1 = no presettling. Must divide the output
+        stride steps_per_period / record_samples_per_period, so coarse and fine periods are sampled at
+        the same times.
+    presettle_tol : the coarse phase's settling tolerance [SI] (default settle_tol)
     """
     b = inp.rows
     pool = min(pool or b, b)
     stride = steps_per_period // record_samples_per_period
+    c = int(presettle_factor)
+    if c < 1 or stride % c:
+        raise ValueError(
+            f"presettle_factor {c} must be a divisor of the output stride {stride} "
+            f"(steps_per_period / record_samples_per_period) so coarse periods are sampled like fine ones"
+        )
+    coarse_tol = settle_tol if presettle_tol is None else presettle_tol
     nrec = record_samples_per_period
     full_x0 = None if x0 is None else x0.to(dtype=dtype, device=device)
     y_out = torch.full((b, record_periods * nrec), float("nan"), dtype=dtype, device=device)
     rec_count = torch.zeros(b, dtype=torch.long, device=device)
     periods_run = torch.zeros(b, dtype=torch.long, device=device)
+    presettle_periods = torch.zeros(b, dtype=torch.long, device=device)
+    presettle_rejected = torch.zeros(b, dtype=torch.bool, device=device)
+    masks_of = fault_masks_of_parts(plant) if c > 1 and plant.fault_names else None
     settle_periods = torch.zeros(b, dtype=torch.long, device=device)
     converged = torch.zeros(b, dtype=torch.bool, device=device)
     diverged = torch.zeros(b, dtype=torch.bool, device=device)
@@ -320,66 +350,121 @@ def settle_chunk(
     ar = torch.arange(nrec, device=device)
 
     # a compiled kernel synthesises a multisine itself from the features (F, B); otherwise the pool
-    # carries its input table (2N, B). Either way the trajectory axis is the second.
+    # carries its input table (2N, B). Either way the trajectory axis is the second. The coarse step
+    # reads every c-th half-step row: the coarse half-step grid is a subset of the fine one.
     synth = synthesises_input(inp, backend)
     basis = inp.basis_closed if synth else None
+    basis_c = basis[::c].contiguous() if synth and c > 1 else None
     active = torch.zeros(0, dtype=torch.long, device=device)
     x = torch.zeros(0, plant.n_states, dtype=dtype, device=device)
     rows_per_trajectory = inp.features.shape[1] if synth else 2 * steps_per_period
     table = torch.zeros(rows_per_trajectory, 0, dtype=dtype, device=device)
     prev = torch.zeros(0, nrec, dtype=dtype, device=device)  # the pool's previous period (NaN: none yet)
+    nc = 0  # the pool's first nc rows are presettling at the coarse step, the rest run at dt
     queued = 0
 
-    def admit(active, x, table, prev, queued):
-        k = min(pool - active.numel(), b - queued)
-        if k <= 0:
-            return active, x, table, prev, queued
+    def regroup(active, x, table, prev, queued, nc, order, n_coarse):
+        """The pool's rows `order` (the first n_coarse of them still presettling), plus as many newcomers
+        as fit, in one new copy of each pool tensor. Newcomers presettle in front when c > 1, else they go
+        at the end."""
+        k = min(pool - order.numel(), b - queued)
         new = torch.arange(queued, queued + k, device=device)
         x_new = plant.rest_state(k, dtype, device) if full_x0 is None else full_x0[new]
         rows = inp.features[new].T if synth else inp.half_step_table(new)
+        front = c > 1
+        m = order.numel()
+
+        def along0(t, fresh):
+            out = torch.empty((m + k, *t.shape[1:]), dtype=t.dtype, device=device)
+            torch.index_select(t, 0, order, out=out[k:] if front else out[:m])
+            (out[:k] if front else out[m:]).copy_(fresh)
+            return out
+
+        kept = table.index_select(1, order)
+        table = torch.cat([rows, kept] if front else [kept, rows], dim=1) if k else kept
+        nan = torch.full((k, nrec), float("nan"), dtype=dtype, device=device)
         return (
-            torch.cat([active, new]),
-            torch.cat([x, x_new]),
-            torch.cat([table, rows], dim=1),
-            torch.cat([prev, torch.full((k, nrec), float("nan"), dtype=dtype, device=device)]),
+            along0(active, new),
+            along0(x, x_new),
+            table,
+            along0(prev, nan),
             queued + k,
+            n_coarse + (k if front else 0),
         )
 
-    active, x, table, prev, queued = admit(active, x, table, prev, queued)
+    def columns(t, lo, hi):
+        t = t[:, lo:hi]
+        return t.contiguous() if synth else t  # a compiled kernel gets contiguous features
+
+    active, x, table, prev, queued, nc = regroup(active, x, table, prev, queued, nc, active, 0)
     while active.numel():
-        f_act = {n: torch.zeros(active.numel(), dtype=torch.int32, device=device) for n in plant.fault_names}
-        x, yp = rk4_period(plant, x, table, dt_s, stride, f_act if f_act else None, backend, basis)
-        for n, c in f_act.items():
-            faults[n].index_add_(0, active, c)
-        periods_run[active] += 1
-        period = periods_run[active]
-        bad = ~(torch.isfinite(x).all(dim=1) & torch.isfinite(yp).all(dim=1))
-        recording = rec_count[active] > 0
-        change = (yp - prev).abs().amax(dim=1)
-        settled = ~recording & ~bad & (period >= min_settle_periods) & (change < settle_tol)
-        forced = ~recording & ~bad & ~settled & (period >= max_settle_periods)
-        start = settled | forced
-        rows = active[start]
-        settle_periods[rows] = period[start] - 1
-        converged[rows] = settled[start]
-        change_at[rows] = change[start]
-        take = (start | recording) & ~bad
-        t_rows = active[take]
-        cols = rec_count[t_rows][:, None] * nrec + ar[None, :]
-        y_out[t_rows[:, None], cols] = yp[take]
-        rec_count[t_rows] += 1
-        diverged[active[bad]] = True
-        prev = yp
-        finished = bad | (rec_count[active] >= record_periods)
-        final[active[finished]] = x[finished]
+        p_all = active.numel()
+        keep_coarse = torch.zeros(0, dtype=torch.bool, device=device)
+        if nc:
+            coarse_rows = table[::c, :nc] if not synth else columns(table, 0, nc)
+            xc, yc = rk4_period(plant, x[:nc], coarse_rows, c * dt_s, stride // c, None, backend, basis_c)
+            ac = active[:nc]
+            presettle_periods[ac] += 1
+            pc = presettle_periods[ac]
+            bad_c = ~(torch.isfinite(xc).all(dim=1) & torch.isfinite(yc).all(dim=1))
+            change_c = (yc - prev[:nc]).abs().amax(dim=1)
+            if masks_of is not None:  # a coarse state the plant flags (a fault) is no start for the fine run
+                bad_c |= torch.stack(masks_of(xc.unbind(dim=1)), dim=0).any(dim=0)
+            keep_coarse = ~bad_c & ~((pc >= 2) & (change_c < coarse_tol)) & (pc < max_settle_periods)
+            if bad_c.any():  # start again from rest (or x0) at the fine step, with no previous period
+                presettle_rejected[ac[bad_c]] = True
+                rest = plant.rest_state(int(bad_c.sum()), dtype, device) if full_x0 is None else full_x0[ac[bad_c]]
+                xc[bad_c] = rest
+                yc[bad_c] = float("nan")
+            x[:nc] = xc  # in place: a copy of the pool's (P, samples) prev costs ~0.1 s at 65 536 rows
+            prev[:nc] = yc
+        finished = torch.zeros(p_all - nc, dtype=torch.bool, device=device)
+        # A period of dt-steps costs ~2 000 kernel calls whatever its batch, so while trajectories are still
+        # presettling, the fine ones wait until they fill half the pool: run a few at a time, the fine
+        # periods were overhead-bound (a mean fine batch of 3 600 of a pool of 65 536, 2.9e7 instead of
+        # 4.4e7 traj-steps/s, EHA, measured). Waiting changes nothing for them: their inputs are periodic.
+        fine_waits = nc > 0 and p_all - nc < pool // 2
+        if not fine_waits and p_all > nc:
+            af = active[nc:]
+            f_act = {n: torch.zeros(af.numel(), dtype=torch.int32, device=device) for n in plant.fault_names}
+            xf, yp = rk4_period(
+                plant, x[nc:], columns(table, nc, p_all), dt_s, stride, f_act if f_act else None, backend, basis
+            )
+            for n, cnt in f_act.items():
+                faults[n].index_add_(0, af, cnt)
+            periods_run[af] += 1
+            period = periods_run[af]
+            bad = ~(torch.isfinite(xf).all(dim=1) & torch.isfinite(yp).all(dim=1))
+            recording = rec_count[af] > 0
+            change = (yp - prev[nc:]).abs().amax(dim=1)
+            checked = (period + presettle_periods[af]) >= min_settle_periods
+            settled = ~recording & ~bad & checked & (change < settle_tol)
+            forced = ~recording & ~bad & ~settled & (period >= max_settle_periods)
+            start = settled | forced
+            rows = af[start]
+            settle_periods[rows] = period[start] - 1
+            converged[rows] = settled[start]
+            change_at[rows] = change[start]
+            take = (start | recording) & ~bad
+            t_rows = af[take]
+            cols = rec_count[t_rows][:, None] * nrec + ar[None, :]
+            y_out[t_rows[:, None], cols] = yp[take]
+            rec_count[t_rows] += 1
+            diverged[af[bad]] = True
+            finished = bad | (rec_count[af] >= record_periods)
+            final[af[finished]] = xf[finished]
+            x[nc:] = xf
+            prev[nc:] = yp
         n_fin = int(finished.sum())
         if on_period is not None and n_fin:
             on_period(n_fin)
-        if n_fin:
-            keep = ~finished
-            active, x, prev = active[keep], x[keep], prev[keep]
-            table = table.index_select(1, keep.nonzero()[:, 0])
-            active, x, table, prev, queued = admit(active, x, table, prev, queued)
+        n_keep = int(keep_coarse.sum())
+        if n_fin or n_keep < nc:
+            # the new layout: still-coarse rows, then the rows that just left the coarse step, then the fine
+            # rows still running
+            idx = torch.arange(p_all, device=device)
+            order = torch.cat([idx[:nc][keep_coarse], idx[:nc][~keep_coarse], idx[nc:][~finished]])
+            active, x, table, prev, queued, nc = regroup(active, x, table, prev, queued, nc, order, n_keep)
 
     return ChunkResult(
         y=y_out.cpu().numpy().astype(np.float64),
@@ -387,8 +472,10 @@ def settle_chunk(
         converged=converged.cpu().numpy(),
         diverged=diverged.cpu().numpy(),
         change=change_at.cpu().numpy().astype(np.float64),
-        faults={n: c.cpu().numpy() for n, c in faults.items()},
+        faults={n: cnt.cpu().numpy() for n, cnt in faults.items()},
         final_state=final.cpu().numpy().astype(np.float64),
+        presettle_periods=presettle_periods.cpu().numpy(),
+        presettle_rejected=presettle_rejected.cpu().numpy(),
     )
 
 
@@ -409,6 +496,8 @@ def settle_with(plant: BatchedPlant, inp: PeriodicInput, solver, steps_per_perio
         on_period=on_period,
         backend=solver.backend,
         pool=solver.chunk_size,
+        presettle_factor=solver.presettle_factor,
+        presettle_tol=solver.presettle_tol,
     )
 
 

@@ -221,9 +221,18 @@ class Solver(Schema):
     device: str = Field("cpu", description="torch device: 'cpu' or 'cuda[:n]'")
     backend: Literal["eager", "compile"] = Field(
         "eager",
-        description="'compile': torch.compile of 5 fused RK4 steps that synthesise a multisine input in the "
-        "kernel (one 5-35 s compile per process; ~6x eager for the EHA, no gain for the friction plant on a "
-        "2-core CPU)",
+        description="'compile': torch.compile of 2 fused RK4 steps on the state's components that synthesise a "
+        "multisine input in the kernel (one 10-85 s compile per process; ~6x eager for the EHA)",
+    )
+    presettle_factor: int = Field(
+        1,
+        ge=1,
+        description="run each trajectory first at the step presettle_factor * dt_s until it settles to "
+        "presettle_tol, then at dt_s (what is recorded); 1 = off. Must divide the output stride and keep "
+        "the coarse step RK4-stable [-]",
+    )
+    presettle_tol: float | None = Field(
+        None, gt=0, description="the coarse phase's period-to-period tolerance [SI]; default settle_tol"
     )
 
     @field_validator("device")
@@ -380,6 +389,19 @@ class Recipe(Schema):
             raise ValueError(
                 f"solver.record_samples_per_period ({self.solver.record_samples_per_period}) must divide the "
                 f"{steps} steps per period"
+            )
+        c = self.solver.presettle_factor
+        stride = steps // self.solver.record_samples_per_period
+        if stride % c:
+            ok = [d for d in range(1, stride + 1) if stride % d == 0]
+            raise ValueError(
+                f"solver.presettle_factor ({c}) must divide the output stride of {stride} steps (steps per "
+                f"period / record_samples_per_period) so coarse periods are sampled like fine ones; use one of {ok}"
+            )
+        if c * self.solver.dt_s > dt_max:
+            raise ValueError(
+                f"solver.presettle_factor ({c}) makes the coarse step {c * self.solver.dt_s:g} s, too large for "
+                f"RK4 on this plant (dt < {dt_max:.3g} s); lower presettle_factor"
             )
         if self.solver.record_samples_per_period < 2 * self.grid.harmonics + 2:
             raise ValueError(

@@ -58,7 +58,8 @@ def steady_state(recipe: Recipe, u_features: np.ndarray, samples_per_period: int
     inp = MultisineInput(u_features, recipe.grid.harmonics, n, DTYPES[sol.dtype], sol.device)
     with torch.no_grad():
         res = settle_with(plant, inp, sol, n)
-    return SteadyState(np.asarray(u_features), res.y, res.settle_periods)
+    # the time played before the recorded period: the coarse presettling periods are periods of the rig too
+    return SteadyState(np.asarray(u_features), res.y, res.settle_periods + res.presettle_periods)
 
 
 def log(

@@ -34,6 +34,8 @@ BAD = [
     ([], "[excitation]\nac_amplitude = [0.3, 0.1]\n", "ac_amplitude is inverted"),
     ([], "[excitation]\nmax_components = 9\n", "excitation.max_components"),
     ([], "[solver]\ndt_s = 0.01\n", "too large for RK4"),
+    ([], "[solver]\npresettle_factor = 3\n", "presettle_factor (3) must divide the output stride of 5 steps"),
+    ([], "[solver]\npresettle_factor = 10\nrecord_samples_per_period = 100\n", "coarse step 0.01 s, too large"),
     ([], "[plant]\nkind = 'bogus'\n", "plant"),
     ([], "[[[not toml", "malformed TOML"),
     (["--scale", "huge"], None, "unknown scale 'huge'"),

@@ -358,3 +358,119 @@ def test_recipe_precision_is_the_measured_choice(plant):
     err = np.abs(out["float32"].y[ok] - out["float64"].y[ok]).max()
     fits = err < 0.1 * rec.solver.settle_tol
     assert (rec.solver.dtype == "float32") == fits, f"float32 error {err:.3g} vs settle_tol {rec.solver.settle_tol:g}"
+
+
+# (plant, share recorded on the first fine period at least, cost against plain settling at most): the EHA's
+# coarse and fine steady states agree within its tolerance, so it saves; the friction plant's Coulomb
+# kink makes its coarse steady state differ by more than its tolerance, so it saves nothing (and its
+# recipes leave presettling off)
+PRESETTLE_GAIN = {"friction": (0.1, 1.1), "eha": (0.9, 0.5)}
+
+
+@pytest.mark.parametrize("kind", ["friction", "eha"])
+def test_presettling_records_the_same_steady_state_at_dt(kind):
+    """Presettling at 5 x dt then recording at dt ends where plain settling ends (within the settling
+    tolerance of each other). For the EHA nearly every trajectory passes the check of its first fine
+    period against its last coarse one, at under half the dt-steps; had the coarse step read the wrong
+    input rows, that check would fail and nothing would be saved."""
+    from harmonicff.integrate import settle_with
+
+    m, rec, feats = quick_case(kind, 32)
+    # eight inputs that settle in 3-8 periods from rest (the slowest of the 32 need up to 39; eager EHA
+    # steps cost ~0.6 ms at small batches, and this test has to stay short)
+    feats = feats[[2, 4, 6, 7, 8, 9, 10, 12]]
+    n, h = rec.steps_per_period, rec.grid.harmonics
+    sol = rec.solver.model_copy(update={"presettle_factor": 1, "presettle_tol": None, "max_settle_periods": 40})
+    inp = MultisineInput(feats, h, n, torch.float64, "cpu")
+    base = settle_with(m, inp, sol, n)
+    pre = settle_with(m, inp, sol.model_copy(update={"presettle_factor": 5}), n)
+    assert base.converged.all() and pre.converged.all()
+    assert (pre.presettle_periods >= 2).all() and (base.presettle_periods == 0).all()
+    # each within about the tolerance of the steady state (the rule sees slow modes only by their change)
+    assert np.abs(pre.y - base.y).max() < 2 * sol.settle_tol
+    first, gain = PRESETTLE_GAIN[kind]
+    assert np.mean(pre.settle_periods == 0) >= first  # recorded on the first fine period
+    cost = pre.settle_periods + 1 + pre.presettle_periods / 5
+    assert cost.mean() < gain * (base.settle_periods + 1).mean()
+
+
+def test_presettling_pool_refill_and_rejected_coarse_states_are_bitwise_exact():
+    """A pool smaller than the chunk gives bitwise the same presettled results; a plant whose every state is
+    a fault rejects every coarse end state, so every trajectory is run again from rest at dt: bitwise what
+    plain settling gives, each counted in presettle_rejected after one coarse period."""
+    from harmonicff.excitation import design
+    from harmonicff.schemas import Excitation, FrequencyGrid
+
+    class AlwaysFaulty(Friction):
+        fault_names = (*Friction.fault_names, "always")
+
+        def fault_masks_parts(self, s):
+            return {**super().fault_masks_parts(s), "always": torch.ones_like(s[0], dtype=torch.bool)}
+
+    grid = FrequencyGrid(f0_hz=2.0, harmonics=5)
+    feats = design(grid, Excitation(samples=16, min_components=1, max_components=3)).features(5)
+    kw = dict(
+        dt_s=1e-3,
+        steps_per_period=500,
+        settle_tol=1e-5,
+        min_settle_periods=1,
+        max_settle_periods=20,
+        record_periods=1,
+        record_samples_per_period=100,
+        presettle_factor=5,
+    )
+    plant = Friction(FrictionPlant())
+    a = settle_chunk(plant, MultisineInput(feats, 5, 500, torch.float64, "cpu"), **kw)
+    b = settle_chunk(plant, MultisineInput(feats, 5, 500, torch.float64, "cpu"), pool=5, **kw)
+    for name in ("y", "settle_periods", "presettle_periods", "final_state"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert len(set(a.presettle_periods.tolist())) > 1 and len(set(a.settle_periods.tolist())) > 1
+
+    faulty = AlwaysFaulty(FrictionPlant())
+    plain = settle_chunk(faulty, MultisineInput(feats, 5, 500, torch.float64, "cpu"), **{**kw, "presettle_factor": 1})
+    rejected = settle_chunk(faulty, MultisineInput(feats, 5, 500, torch.float64, "cpu"), pool=5, **kw)
+    assert rejected.presettle_rejected.all() and (rejected.presettle_periods == 1).all()
+    for name in ("y", "settle_periods", "final_state"):
+        assert np.array_equal(getattr(plain, name), getattr(rejected, name)), name
+    # only the fine steps count faults: the always-on mask counts every one of them
+    assert np.array_equal(rejected.faults["always"], 500 * (rejected.settle_periods + 1))
+
+
+@pytest.mark.slow
+def test_presettled_eha_paper_data_is_no_farther_from_steady_state():
+    """At the paper recipe (compiled, presettling at 10 x dt to 1e-6 m) on 1 024 of its inputs: against a
+    reference run on for up to 150 more periods to 1e-10 m, the presettled records are no farther from the
+    steady state than plain settling's (share beyond settle_tol, 99th percentile), for at most 3/4 of its
+    dt-steps."""
+    from harmonicff.excitation import design
+    from harmonicff.integrate import settle_with
+    from harmonicff.recipes import load_recipe
+
+    rec, _ = load_recipe("eha", "paper")
+    sol, n, h = rec.solver, rec.steps_per_period, rec.grid.harmonics
+    feats = design(rec.grid, rec.excitation.model_copy(update={"samples": 1024})).features(h)
+    plant = build_plant(rec.plant)
+    inp = MultisineInput(feats, h, n, torch.float64, "cpu")
+    with torch.no_grad():
+        pre = settle_with(plant, inp, sol, n)
+        base = settle_with(plant, inp, sol.model_copy(update={"presettle_factor": 1}), n)
+        ref = settle_chunk(
+            plant,
+            inp,
+            dt_s=sol.dt_s,
+            steps_per_period=n,
+            settle_tol=1e-10,
+            min_settle_periods=2,
+            max_settle_periods=150,
+            record_periods=1,
+            record_samples_per_period=sol.record_samples_per_period,
+            x0=torch.as_tensor(base.final_state),
+            backend=sol.backend,
+        )
+    d_pre = np.abs(pre.y - ref.y).max(axis=1)
+    d_base = np.abs(base.y - ref.y).max(axis=1)
+    tol = sol.settle_tol
+    assert np.mean(d_pre > tol) <= np.mean(d_base > tol)
+    assert np.quantile(d_pre, 0.99) <= np.quantile(d_base, 0.99)
+    cost = pre.settle_periods + 1 + pre.presettle_periods / sol.presettle_factor
+    assert cost.mean() <= 0.75 * (base.settle_periods + 1).mean()

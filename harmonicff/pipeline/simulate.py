@@ -38,8 +38,17 @@ def simulate_config(recipe: Recipe) -> dict:
         "plant": recipe.plant.model_dump(mode="json"),
         "grid": recipe.grid.model_dump(mode="json"),
         "excitation": recipe.excitation.model_dump(mode="json"),
-        "solver": recipe.solver.model_dump(mode="json", exclude={"device"}),
+        "solver": solver_config(recipe.solver),
     }
+
+
+def solver_config(solver) -> dict:
+    """The solver settings in the key. Presettling off leaves its fields out, so recipes that do not use it
+    keep the keys (and cached artifacts) they had before it existed."""
+    cfg = solver.model_dump(mode="json", exclude={"device"})
+    if cfg["presettle_factor"] == 1:
+        del cfg["presettle_factor"], cfg["presettle_tol"]
+    return cfg
 
 
 def _create_arrays(path: str, recipe: Recipe, design, n_rec: int, plant) -> zarr.Group:
@@ -72,6 +81,23 @@ def _create_arrays(path: str, recipe: Recipe, design, n_rec: int, plant) -> zarr
     arr("converged", (s,), "bool", ("sample",), (ch,))
     arr("diverged", (s,), "bool", ("sample",), (ch,))
     arr("settle_periods", (s,), "int64", ("sample",), (ch,), note="periods run before the recorded window")
+    if recipe.solver.presettle_factor > 1:
+        arr(
+            "presettle_periods",
+            (s,),
+            "int64",
+            ("sample",),
+            (ch,),
+            note=f"periods run at {recipe.solver.presettle_factor} x dt_s before settle_periods at dt_s",
+        )
+        arr(
+            "presettle_rejected",
+            (s,),
+            "bool",
+            ("sample",),
+            (ch,),
+            note="coarse run diverged or ended on a plant fault; run again from rest at dt_s",
+        )
     arr(
         "settle_change",
         (s,),
@@ -214,6 +240,9 @@ def write_block(zpath: str, recipe: Recipe, des, features: np.ndarray, blocks, b
     g["diverged"][lo:hi] = res.diverged
     g["settle_periods"][lo:hi] = res.settle_periods
     g["settle_change"][lo:hi] = np.nan_to_num(res.change, nan=np.inf)
+    if sol.presettle_factor > 1:
+        g["presettle_periods"][lo:hi] = res.presettle_periods
+        g["presettle_rejected"][lo:hi] = res.presettle_rejected
     for name, counts in res.faults.items():
         g[f"fault_{name}"][lo:hi] = counts
 
@@ -237,6 +266,11 @@ def _metrics(g: zarr.Group, plant, period_s: float) -> dict:
         "settle_periods_max": int(settle.max()) if settle.size else 0,
     }
     m["settle_s_median"] = m["settle_periods_median"] * period_s
+    if "presettle_periods" in g:
+        pre = g["presettle_periods"][:]
+        m["presettle_periods_median"] = float(np.median(pre))
+        m["presettle_periods_max"] = int(pre.max()) if pre.size else 0
+        m["presettle_rejected"] = int(g["presettle_rejected"][:].sum())
     for name in plant.fault_names:
         m[f"trajectories_with_{name}"] = int((g[f"fault_{name}"][:] > 0).sum())
     m["flagged"] = int((~conv | div).sum())

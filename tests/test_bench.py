@@ -1,0 +1,30 @@
+"""The benchmark's solve_ivp baseline runs to steady state by the recipe's own rule."""
+
+import numpy as np
+import pytest
+import torch
+
+from harmonicff.bench import numpy_derivative, solve_ivp_to_steady_state
+from harmonicff.integrate import MultisineInput, settle_with
+from harmonicff.plants import build_plant
+from harmonicff.recipes import load_recipe
+
+
+@pytest.mark.parametrize("kind", ["friction", "eha"])
+def test_solve_ivp_baseline_settles_where_our_kernel_does(kind):
+    """Same rule, independent integrator: solve_ivp stops within a period of where our RK4 (without
+    presettling) stops, and the period it stops on is our recorded one to within the RK4 error."""
+    from harmonicff.excitation import design
+
+    rec, _ = load_recipe(kind, "quick")
+    rec = rec.model_copy(update={"solver": rec.solver.model_copy(update={"presettle_factor": 1})})
+    h, n = rec.grid.harmonics, rec.steps_per_period
+    feats = design(rec.grid, rec.excitation.model_copy(update={"samples": 2})).features(h)
+    plant = build_plant(rec.plant)
+    ours = settle_with(plant, MultisineInput(feats, h, n, torch.float64, "cpu"), rec.solver, n)
+    f = numpy_derivative(rec.plant)
+    for i in range(len(feats)):
+        periods, y = solve_ivp_to_steady_state(rec, plant, f, feats[i])
+        assert abs(periods - (ours.settle_periods[i] + rec.solver.record_periods)) <= 1
+        # RK4 at the quick step against LSODA at rtol 1e-8: well inside the settling tolerance
+        assert np.abs(y - ours.y[i]).max() < 0.5 * rec.solver.settle_tol
