@@ -196,11 +196,12 @@ def bench_plant(
         c = sol.presettle_factor
         if c > 1:  # compile the coarse step's kernel (no fault counts) before the clock starts
             x = plant.rest_state(2, dtype, sol.device)
+            sc = math.lcm(stride, c) // c  # the coarse steps between the samples settle_chunk checks
             if synthesises_input(inp, sol.backend):
-                warm = (inp.features[:2].T.contiguous(), inp.basis_closed[::c].contiguous()[: 2 * stride // c + 1])
+                warm = (inp.features[:2].T.contiguous(), inp.basis_closed[::c].contiguous()[: 2 * sc + 1])
             else:
-                warm = (inp.half_step_table(torch.arange(2, device=sol.device))[::c][: 2 * stride // c], None)
-            rk4_period(plant, x, warm[0], c * sol.dt_s, stride // c, None, sol.backend, warm[1])
+                warm = (inp.half_step_table(torch.arange(2, device=sol.device))[::c][: 2 * sc], None)
+            rk4_period(plant, x, warm[0], c * sol.dt_s, sc, None, sol.backend, warm[1])
         t0 = time.perf_counter()
         res = settle_with(plant, inp, sol, n)
         t_settle = time.perf_counter() - t0

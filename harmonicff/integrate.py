@@ -291,6 +291,7 @@ def settle_chunk(
     pool: int | None = None,
     presettle_factor: int = 1,
     presettle_tol: float | None = None,
+    check_every: int | None = None,
 ) -> ChunkResult:
     """Run every trajectory of `inp` to periodic steady state and record whole periods.
 
@@ -318,20 +319,29 @@ def settle_chunk(
     on_period : called after every period with the number of trajectories that finished in it
     backend : 'eager' or 'compile' (see `step_function`)
     pool : most trajectories integrated together (default: all)
-    presettle_factor : c, the coarse step's multiple of dt; 1 = no presettling. Must divide the output
-        stride steps_per_period / record_samples_per_period, so coarse and fine periods are sampled at
-        the same times.
+    presettle_factor : c, the coarse step's multiple of dt; 1 = no presettling. Must divide
+        steps_per_period. Coarse periods are compared with each other and with the first fine one at the
+        times both step grids sample (every lcm(stride, c) fine steps).
     presettle_tol : the coarse phase's settling tolerance [SI] (default settle_tol)
+    check_every : dt-steps between the samples the settling checks compare (a multiple of the output
+        stride; default the stride, i.e. every recorded sample). The virtual rig records every step but
+        checks at the recipe's samples, so it settles exactly where simulate does.
     """
     b = inp.rows
     pool = min(pool or b, b)
     stride = steps_per_period // record_samples_per_period
     c = int(presettle_factor)
-    if c < 1 or stride % c:
-        raise ValueError(
-            f"presettle_factor {c} must be a divisor of the output stride {stride} "
-            f"(steps_per_period / record_samples_per_period) so coarse periods are sampled like fine ones"
-        )
+    if c < 1 or steps_per_period % c:
+        raise ValueError(f"presettle_factor {c} must divide the {steps_per_period} steps per period")
+    # coarse periods are checked at the times both grids sample: every `check` fine steps, i.e. every
+    # check // stride-th recorded sample and every check // c-th coarse step (all of them when c | stride)
+    check_every = stride if check_every is None else int(check_every)
+    if check_every % stride:
+        raise ValueError(f"check_every ({check_every} steps) must be a multiple of the output stride {stride}")
+    sub = check_every // stride  # recorded samples per fine check sample
+    check = math.lcm(check_every, c)
+    every = check // stride
+    n_check = steps_per_period // check
     coarse_tol = settle_tol if presettle_tol is None else presettle_tol
     nrec = record_samples_per_period
     full_x0 = None if x0 is None else x0.to(dtype=dtype, device=device)
@@ -402,12 +412,12 @@ def settle_chunk(
         keep_coarse = torch.zeros(0, dtype=torch.bool, device=device)
         if nc:
             coarse_rows = table[::c, :nc] if not synth else columns(table, 0, nc)
-            xc, yc = rk4_period(plant, x[:nc], coarse_rows, c * dt_s, stride // c, None, backend, basis_c)
+            xc, yc = rk4_period(plant, x[:nc], coarse_rows, c * dt_s, check // c, None, backend, basis_c)
             ac = active[:nc]
             presettle_periods[ac] += 1
             pc = presettle_periods[ac]
             bad_c = ~(torch.isfinite(xc).all(dim=1) & torch.isfinite(yc).all(dim=1))
-            change_c = (yc - prev[:nc]).abs().amax(dim=1)
+            change_c = (yc - prev[:nc, :n_check]).abs().amax(dim=1)
             if masks_of is not None:  # a coarse state the plant flags (a fault) is no start for the fine run
                 bad_c |= torch.stack(masks_of(xc.unbind(dim=1)), dim=0).any(dim=0)
             keep_coarse = ~bad_c & ~((pc >= 2) & (change_c < coarse_tol)) & (pc < max_settle_periods)
@@ -417,7 +427,7 @@ def settle_chunk(
                 xc[bad_c] = rest
                 yc[bad_c] = float("nan")
             x[:nc] = xc  # in place: a copy of the pool's (P, samples) prev costs ~0.1 s at 65 536 rows
-            prev[:nc] = yc
+            prev[:nc, :n_check] = yc  # a coarse row's prev holds its check samples first
         finished = torch.zeros(p_all - nc, dtype=torch.bool, device=device)
         # A period of dt-steps costs ~2 000 kernel calls whatever its batch, so while trajectories are still
         # presettling, the fine ones wait until they fill half the pool: run a few at a time, the fine
@@ -436,7 +446,14 @@ def settle_chunk(
             period = periods_run[af]
             bad = ~(torch.isfinite(xf).all(dim=1) & torch.isfinite(yp).all(dim=1))
             recording = rec_count[af] > 0
-            change = (yp - prev[nc:]).abs().amax(dim=1)
+            if sub > 1:
+                change = (yp[:, ::sub] - prev[nc:, ::sub]).abs().amax(dim=1)
+            else:
+                change = (yp - prev[nc:]).abs().amax(dim=1)
+            if every > 1:  # a first fine period is checked against its coarse one at the common times
+                first = (period == 1) & (presettle_periods[af] > 0)
+                vs_coarse = (yp[:, ::every] - prev[nc:, :n_check]).abs().amax(dim=1)
+                change = torch.where(first, vs_coarse, change)
             checked = (period + presettle_periods[af]) >= min_settle_periods
             settled = ~recording & ~bad & checked & (change < settle_tol)
             forced = ~recording & ~bad & ~settled & (period >= max_settle_periods)
@@ -479,7 +496,9 @@ def settle_chunk(
     )
 
 
-def settle_with(plant: BatchedPlant, inp: PeriodicInput, solver, steps_per_period: int, on_period=None) -> ChunkResult:
+def settle_with(
+    plant: BatchedPlant, inp: PeriodicInput, solver, steps_per_period: int, on_period=None, check_every=None
+) -> ChunkResult:
     """settle_chunk with every setting taken from a validated Solver (one pool of solver.chunk_size)."""
     return settle_chunk(
         plant,
@@ -498,6 +517,7 @@ def settle_with(plant: BatchedPlant, inp: PeriodicInput, solver, steps_per_perio
         pool=solver.chunk_size,
         presettle_factor=solver.presettle_factor,
         presettle_tol=solver.presettle_tol,
+        check_every=check_every,
     )
 
 

@@ -228,7 +228,7 @@ class Solver(Schema):
         1,
         ge=1,
         description="run each trajectory first at the step presettle_factor * dt_s until it settles to "
-        "presettle_tol, then at dt_s (what is recorded); 1 = off. Must divide the output stride and keep "
+        "presettle_tol, then at dt_s (what is recorded); 1 = off. Must divide the steps per period and keep "
         "the coarse step RK4-stable [-]",
     )
     presettle_tol: float | None = Field(
@@ -391,12 +391,11 @@ class Recipe(Schema):
                 f"{steps} steps per period"
             )
         c = self.solver.presettle_factor
-        stride = steps // self.solver.record_samples_per_period
-        if stride % c:
-            ok = [d for d in range(1, stride + 1) if stride % d == 0]
+        if steps % c:
+            ok = [d for d in range(2, min(steps, 50) + 1) if steps % d == 0]
             raise ValueError(
-                f"solver.presettle_factor ({c}) must divide the output stride of {stride} steps (steps per "
-                f"period / record_samples_per_period) so coarse periods are sampled like fine ones; use one of {ok}"
+                f"solver.presettle_factor ({c}) must divide the {steps} steps per period so a coarse period "
+                f"has whole steps; use 1 (off) or one of {ok}"
             )
         if c * self.solver.dt_s > dt_max:
             raise ValueError(

@@ -56,8 +56,11 @@ def steady_state(recipe: Recipe, u_features: np.ndarray, samples_per_period: int
     m = samples_per_period or n
     sol = recipe.solver.model_copy(update={"record_periods": 1, "record_samples_per_period": m})
     inp = MultisineInput(u_features, recipe.grid.harmonics, n, DTYPES[sol.dtype], sol.device)
+    # settle by the checks simulate makes (on the recipe's recorded samples), so the rig's steady state is
+    # the one simulate records, not one a tolerance away
+    every = n // recipe.solver.record_samples_per_period
     with torch.no_grad():
-        res = settle_with(plant, inp, sol, n)
+        res = settle_with(plant, inp, sol, n, check_every=every if every % (n // m) == 0 else None)
     # the time played before the recorded period: the coarse presettling periods are periods of the rig too
     return SteadyState(np.asarray(u_features), res.y, res.settle_periods + res.presettle_periods)
 

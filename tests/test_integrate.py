@@ -425,6 +425,14 @@ def test_presettling_pool_refill_and_rejected_coarse_states_are_bitwise_exact():
     for name in ("y", "settle_periods", "presettle_periods", "final_state"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
     assert len(set(a.presettle_periods.tolist())) > 1 and len(set(a.settle_periods.tolist())) > 1
+    # recorded at every step (stride 1, which 5 does not divide), the checks compare the same samples
+    # (every 5th step), so the same periods are run and the common samples agree bitwise
+    dense = settle_chunk(
+        plant, MultisineInput(feats, 5, 500, torch.float64, "cpu"), **{**kw, "record_samples_per_period": 500}
+    )
+    assert np.array_equal(dense.settle_periods, a.settle_periods)
+    assert np.array_equal(dense.presettle_periods, a.presettle_periods)
+    assert np.array_equal(dense.y[:, ::5], a.y)
 
     faulty = AlwaysFaulty(FrictionPlant())
     plain = settle_chunk(faulty, MultisineInput(feats, 5, 500, torch.float64, "cpu"), **{**kw, "presettle_factor": 1})

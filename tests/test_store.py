@@ -89,3 +89,45 @@ def test_latest_parent_of_same_plant(tmp_path):
     assert st.latest("simulate", "friction").key == f.key
     assert st.latest("simulate").key == e.key
     assert run_spectra(st, plant="friction").artifact.manifest["parents"]["simulate"] == f.key
+
+
+@pytest.mark.parametrize("plant", ["friction", "eha"])
+def test_presettled_simulate_stores_its_counts_and_keeps_other_keys(tmp_path, plant):
+    """Presettling is in the simulate key only when on: the builtin recipes with it off keep their keys
+    (their solver config carries no presettle fields). When on, simulate stores the coarse periods and
+    the rejected runs per signal, the ones `settle_with` gives for the same inputs, and their summary."""
+    from harmonicff.integrate import DTYPES, MultisineInput, settle_with
+    from harmonicff.plants import build_plant
+
+    rec = small(plant)
+    assert "presettle_factor" not in simulate_config(rec)["solver"]
+    on = rec.model_copy(update={"solver": rec.solver.model_copy(update={"presettle_factor": 5})})
+    assert simulate_config(on)["solver"]["presettle_factor"] == 5
+    if plant == "eha":  # the EHA's eager steps are slow: check its key only; the friction plant runs
+        paper, _ = load_recipe("eha", "paper")
+        assert simulate_config(paper)["solver"]["presettle_factor"] == 10
+        return
+    art = run_simulate(on, Store(tmp_path)).artifact
+    g = zarr.open_group(str(art.file("data.zarr")), mode="r")
+    feats = design_features(on)
+    res = settle_with(
+        build_plant(on.plant),
+        MultisineInput(feats, on.grid.harmonics, on.steps_per_period, DTYPES[on.solver.dtype], "cpu"),
+        on.solver,
+        on.steps_per_period,
+    )
+    assert np.array_equal(g["presettle_periods"][:], res.presettle_periods)
+    assert np.array_equal(g["presettle_rejected"][:], res.presettle_rejected)
+    assert np.array_equal(g["y"][:], res.y)
+    m = art.manifest["metrics"]
+    assert m["presettle_periods_median"] == float(np.median(res.presettle_periods)) >= 2
+    assert m["presettle_rejected"] == int(res.presettle_rejected.sum())
+    assert "presettle_periods" not in zarr.open_group(
+        str(run_simulate(rec, Store(tmp_path / "off")).artifact.file("data.zarr")), mode="r"
+    )
+
+
+def design_features(rec):
+    from harmonicff.excitation import design
+
+    return design(rec.grid, rec.excitation).features(rec.grid.harmonics)
