@@ -19,7 +19,9 @@ def test_solve_ivp_baseline_settles_where_our_kernel_does(kind):
     rec, _ = load_recipe(kind, "quick")
     rec = rec.model_copy(update={"solver": rec.solver.model_copy(update={"presettle_factor": 1})})
     h, n = rec.grid.harmonics, rec.steps_per_period
-    feats = design(rec.grid, rec.excitation.model_copy(update={"samples": 2})).features(h)
+    # inputs that settle in 3-5 periods (LSODA costs ~1 s per EHA period here): two, the EHA one
+    feats = design(rec.grid, rec.excitation.model_copy(update={"samples": 32})).features(h)
+    feats = feats[[8, 19] if kind == "friction" else [8]]
     plant = build_plant(rec.plant)
     ours = settle_with(plant, MultisineInput(feats, h, n, torch.float64, "cpu"), rec.solver, n)
     f = numpy_derivative(rec.plant)

@@ -376,9 +376,9 @@ def test_presettling_records_the_same_steady_state_at_dt(kind):
     from harmonicff.integrate import settle_with
 
     m, rec, feats = quick_case(kind, 32)
-    # eight inputs that settle in 3-8 periods from rest (the slowest of the 32 need up to 39; eager EHA
+    # eight inputs that settle in 3-6 periods from rest (the slowest of the 32 need up to 39; eager EHA
     # steps cost ~0.6 ms at small batches, and this test has to stay short)
-    feats = feats[[2, 4, 6, 7, 8, 9, 10, 12]]
+    feats = feats[[2, 4, 7, 8, 19, 23, 24, 28]]
     n, h = rec.steps_per_period, rec.grid.harmonics
     sol = rec.solver.model_copy(update={"presettle_factor": 1, "presettle_tol": None, "max_settle_periods": 40})
     inp = MultisineInput(feats, h, n, torch.float64, "cpu")
