@@ -450,11 +450,13 @@ def settle_chunk(
                 change = (yp[:, ::sub] - prev[nc:, ::sub]).abs().amax(dim=1)
             else:
                 change = (yp - prev[nc:]).abs().amax(dim=1)
+            # the coarse periods count towards the minimum, unless the run was rejected and restarted from rest
+            presettled = torch.where(presettle_rejected[af], 0, presettle_periods[af])
             if every > 1:  # a first fine period is checked against its coarse one at the common times
-                first = (period == 1) & (presettle_periods[af] > 0)
+                first = (period == 1) & (presettled > 0)
                 vs_coarse = (yp[:, ::every] - prev[nc:, :n_check]).abs().amax(dim=1)
                 change = torch.where(first, vs_coarse, change)
-            checked = (period + presettle_periods[af]) >= min_settle_periods
+            checked = (period + presettled) >= min_settle_periods
             settled = ~recording & ~bad & checked & (change < settle_tol)
             forced = ~recording & ~bad & ~settled & (period >= max_settle_periods)
             start = settled | forced

@@ -435,6 +435,9 @@ def test_presettling_pool_refill_and_rejected_coarse_states_are_bitwise_exact():
     assert np.array_equal(dense.y[:, ::5], a.y)
 
     faulty = AlwaysFaulty(FrictionPlant())
+    # at least 4 periods before a check passes: a rejected run gets no credit for its coarse period (with
+    # it, a run settled in 3 fine periods would pass where plain settling may not)
+    kw["min_settle_periods"] = 4
     plain = settle_chunk(faulty, MultisineInput(feats, 5, 500, torch.float64, "cpu"), **{**kw, "presettle_factor": 1})
     rejected = settle_chunk(faulty, MultisineInput(feats, 5, 500, torch.float64, "cpu"), pool=5, **kw)
     assert rejected.presettle_rejected.all() and (rejected.presettle_periods == 1).all()
