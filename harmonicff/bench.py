@@ -7,9 +7,10 @@ hold even on a noisy machine. Throughput is reported two ways:
 - trajectories/s to periodic steady state at the recipe's settling rule (what a data set costs),
 
 and the projected time for the paper's data sets (1.28 M friction, 4.54 M EHA signals) follows from the
-latter. solve_ivp (LSODA, rtol 1e-8) runs a sample of the same inputs to steady state the way a user of
-it would: period by period from rest until the recipe's own period-to-period rule holds (settle_tol on y at
-the recorded sample times, min/max_settle_periods), plus the recorded periods. Its cost per trajectory is
+latter. scipy's LSODA (what solve_ivp(method="LSODA") runs, rtol 1e-8) runs a sample of the inputs,
+spread over the design, to steady state the way a user of it would: from rest, in one continuous run,
+until the recipe's own period-to-period rule holds (settle_tol on y at the recorded sample times,
+min/max_settle_periods), plus the recorded periods. Its cost per trajectory is
 what our trajectories/s is compared with. (Our kernel may presettle at a coarser step, which changes the
 physical time it integrates, so "the same time span" is no longer the same work.)
 """
@@ -116,6 +117,12 @@ def solve_ivp_to_steady_state(recipe: Recipe, plant, f, features: np.ndarray) ->
     x0 = plant.rest_state(1, torch.float64, "cpu")[0].numpy()
     t_end = (sol.max_settle_periods + sol.record_periods) * period
     ode = LSODA(rhs, 0.0, x0, t_end, rtol=1e-8, atol=1e-10 * np.maximum(1, np.abs(x0)))
+
+    def step_past(t):
+        while ode.t < t:
+            if ode.step() is not None:
+                raise RuntimeError(f"LSODA failed at t = {ode.t:g} s")
+
     prev, periods, states, settled_at = None, 0, [], None
     while True:
         # step until the end of the current period, sampling the states at its sample times
@@ -123,9 +130,7 @@ def solve_ivp_to_steady_state(recipe: Recipe, plant, f, features: np.ndarray) ->
         samples = t0_period + t_rec
         j = 0
         while j < spp:
-            while ode.t < samples[j]:
-                if ode.step() is not None:
-                    raise RuntimeError(f"LSODA failed at t = {ode.t:g} s")
+            step_past(samples[j])
             if ode.t_old is None:  # t = 0, before the first step
                 states.append(ode.y.copy())
                 j += 1
@@ -134,9 +139,7 @@ def solve_ivp_to_steady_state(recipe: Recipe, plant, f, features: np.ndarray) ->
             k = np.searchsorted(samples, ode.t, side="right")
             states.extend(dense(samples[j:k]).T)
             j = k
-        while ode.t < t0_period + period:
-            if ode.step() is not None:
-                raise RuntimeError(f"LSODA failed at t = {ode.t:g} s")
+        step_past(t0_period + period)
         periods += 1
         y = plant.output(torch.as_tensor(np.array(states))).numpy()
         states = []
@@ -168,7 +171,6 @@ def bench_plant(
         for b in batches:
             inp = MultisineInput(feats[:b], h, n, dtype, sol.device)
             x = plant.rest_state(b, dtype, sol.device)
-            stride = n // sol.record_samples_per_period
             faults = {nm: torch.zeros(b, dtype=torch.int32, device=sol.device) for nm in plant.fault_names} or None
             # the kernel simulate runs: compiled, it synthesises the input from the features; eager, a table
             if synthesises_input(inp, sol.backend):
@@ -194,14 +196,8 @@ def bench_plant(
             log(f"  {recipe.name}: kernel batch {b}: {b * n / dt:.3g} traj-steps/s")
         inp = MultisineInput(feats[:settle_batch], h, n, dtype, sol.device)
         c = sol.presettle_factor
-        if c > 1:  # compile the coarse step's kernel (no fault counts) before the clock starts
-            x = plant.rest_state(2, dtype, sol.device)
-            sc = math.lcm(stride, c) // c  # the coarse steps between the samples settle_chunk checks
-            if synthesises_input(inp, sol.backend):
-                warm = (inp.features[:2].T.contiguous(), inp.basis_closed[::c].contiguous()[: 2 * sc + 1])
-            else:
-                warm = (inp.half_step_table(torch.arange(2, device=sol.device))[::c][: 2 * sc], None)
-            rk4_period(plant, x, warm[0], c * sol.dt_s, sc, None, sol.backend, warm[1])
+        if c > 1:  # compile the coarse step's kernel before the clock starts: settle 2 trajectories
+            settle_with(plant, MultisineInput(feats[:2], h, n, dtype, sol.device), sol, n)
         t0 = time.perf_counter()
         res = settle_with(plant, inp, sol, n)
         t_settle = time.perf_counter() - t0

@@ -373,7 +373,7 @@ def settle_chunk(
     nc = 0  # the pool's first nc rows are presettling at the coarse step, the rest run at dt
     queued = 0
 
-    def regroup(active, x, table, prev, queued, nc, order, n_coarse):
+    def regroup(active, x, table, prev, queued, order, n_coarse):
         """The pool's rows `order` (the first n_coarse of them still presettling), plus as many newcomers
         as fit, in one new copy of each pool tensor. Newcomers presettle in front when c > 1, else they go
         at the end."""
@@ -406,7 +406,7 @@ def settle_chunk(
         t = t[:, lo:hi]
         return t.contiguous() if synth else t  # a compiled kernel gets contiguous features
 
-    active, x, table, prev, queued, nc = regroup(active, x, table, prev, queued, nc, active, 0)
+    active, x, table, prev, queued, nc = regroup(active, x, table, prev, queued, active, 0)
     while active.numel():
         p_all = active.numel()
         keep_coarse = torch.zeros(0, dtype=torch.bool, device=device)
@@ -426,7 +426,8 @@ def settle_chunk(
                 rest = plant.rest_state(int(bad_c.sum()), dtype, device) if full_x0 is None else full_x0[ac[bad_c]]
                 xc[bad_c] = rest
                 yc[bad_c] = float("nan")
-            x[:nc] = xc  # in place: a copy of the pool's (P, samples) prev costs ~0.1 s at 65 536 rows
+            # in place, not a concatenation: a copy of prev (P x samples) costs ~0.1 s at 65 536 rows
+            x[:nc] = xc
             prev[:nc, :n_check] = yc  # a coarse row's prev holds its check samples first
         finished = torch.zeros(p_all - nc, dtype=torch.bool, device=device)
         # A period of dt-steps costs ~2 000 kernel calls whatever its batch, so while trajectories are still
@@ -446,10 +447,7 @@ def settle_chunk(
             period = periods_run[af]
             bad = ~(torch.isfinite(xf).all(dim=1) & torch.isfinite(yp).all(dim=1))
             recording = rec_count[af] > 0
-            if sub > 1:
-                change = (yp[:, ::sub] - prev[nc:, ::sub]).abs().amax(dim=1)
-            else:
-                change = (yp - prev[nc:]).abs().amax(dim=1)
+            change = (yp[:, ::sub] - prev[nc:, ::sub]).abs().amax(dim=1)
             # the coarse periods count towards the minimum, unless the run was rejected and restarted from rest
             presettled = torch.where(presettle_rejected[af], 0, presettle_periods[af])
             if every > 1:  # a first fine period is checked against its coarse one at the common times
@@ -483,7 +481,7 @@ def settle_chunk(
             # rows still running
             idx = torch.arange(p_all, device=device)
             order = torch.cat([idx[:nc][keep_coarse], idx[:nc][~keep_coarse], idx[nc:][~finished]])
-            active, x, table, prev, queued, nc = regroup(active, x, table, prev, queued, nc, order, n_keep)
+            active, x, table, prev, queued, nc = regroup(active, x, table, prev, queued, order, n_keep)
 
     return ChunkResult(
         y=y_out.cpu().numpy().astype(np.float64),

@@ -187,6 +187,17 @@ def test_diverging_trajectory_is_flagged_and_others_unaffected():
     assert np.array_equal(alone.y[0], res.y[0])  # a trajectory's numbers do not depend on its batch
 
 
+# the friction settings the pool tests share (dt 1 ms, 100 samples per period)
+FRICTION_POOL_KW = dict(
+    dt_s=1e-3,
+    settle_tol=1e-5,
+    min_settle_periods=1,
+    max_settle_periods=20,
+    record_periods=1,
+    record_samples_per_period=100,
+)
+
+
 def test_pool_refill_gives_identical_results():
     """Integrating 40 trajectories in a refilled pool of 7 gives the same bytes as all at once."""
     from harmonicff.excitation import design
@@ -195,15 +206,7 @@ def test_pool_refill_gives_identical_results():
     grid = FrequencyGrid(f0_hz=1.0, harmonics=5)
     feats = design(grid, Excitation(samples=40, min_components=1, max_components=3)).features(5)
     plant = Friction(FrictionPlant())
-    kw = dict(
-        dt_s=1e-3,
-        steps_per_period=1000,
-        settle_tol=1e-5,
-        min_settle_periods=1,
-        max_settle_periods=20,
-        record_periods=1,
-        record_samples_per_period=100,
-    )
+    kw = dict(FRICTION_POOL_KW, steps_per_period=1000)
     a = settle_chunk(plant, MultisineInput(feats, 5, 1000, torch.float64, "cpu"), **kw)
     b = settle_chunk(plant, MultisineInput(feats, 5, 1000, torch.float64, "cpu"), pool=7, **kw)
     assert np.array_equal(a.y, b.y) and np.array_equal(a.settle_periods, b.settle_periods)
@@ -409,16 +412,7 @@ def test_presettling_pool_refill_and_rejected_coarse_states_are_bitwise_exact():
 
     grid = FrequencyGrid(f0_hz=2.0, harmonics=5)
     feats = design(grid, Excitation(samples=16, min_components=1, max_components=3)).features(5)
-    kw = dict(
-        dt_s=1e-3,
-        steps_per_period=500,
-        settle_tol=1e-5,
-        min_settle_periods=1,
-        max_settle_periods=20,
-        record_periods=1,
-        record_samples_per_period=100,
-        presettle_factor=5,
-    )
+    kw = dict(FRICTION_POOL_KW, steps_per_period=500, presettle_factor=5)
     plant = Friction(FrictionPlant())
     a = settle_chunk(plant, MultisineInput(feats, 5, 500, torch.float64, "cpu"), **kw)
     b = settle_chunk(plant, MultisineInput(feats, 5, 500, torch.float64, "cpu"), pool=5, **kw)

@@ -109,7 +109,9 @@ def test_presettled_simulate_stores_its_counts_and_keeps_other_keys(tmp_path, pl
         return
     art = run_simulate(on, Store(tmp_path)).artifact
     g = zarr.open_group(str(art.file("data.zarr")), mode="r")
-    feats = design_features(on)
+    from harmonicff.excitation import design
+
+    feats = design(on.grid, on.excitation).features(on.grid.harmonics)
     res = settle_with(
         build_plant(on.plant),
         MultisineInput(feats, on.grid.harmonics, on.steps_per_period, DTYPES[on.solver.dtype], "cpu"),
@@ -125,9 +127,3 @@ def test_presettled_simulate_stores_its_counts_and_keeps_other_keys(tmp_path, pl
     assert "presettle_periods" not in zarr.open_group(
         str(run_simulate(rec, Store(tmp_path / "off")).artifact.file("data.zarr")), mode="r"
     )
-
-
-def design_features(rec):
-    from harmonicff.excitation import design
-
-    return design(rec.grid, rec.excitation).features(rec.grid.harmonics)
