@@ -7,6 +7,7 @@ Every command parses its options, builds validated config and calls a library fu
 from __future__ import annotations
 
 import json
+import math
 import signal
 import sys
 import time
@@ -46,6 +47,14 @@ RecipeOpt = Annotated[Path | None, typer.Option("--recipe", help="recipe TOML fi
 ScaleOpt = Annotated[str | None, typer.Option("--scale", "-s", help="recipe scale: quick, laptop, paper")]
 StoreOpt = Annotated[Path | None, typer.Option("--store", help="artifact store folder [default: ./.harmonicff]")]
 FromOpt = Annotated[str | None, typer.Option("--from", help="parent artifact key (prefix); default: newest")]
+PlantRecipeOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--recipe",
+        help='the recipe file of a python plant (kind = "python"): harmonicff imports a plant\'s code only from '
+        "a recipe you name, never from the store; its plant must equal the one the artifact was made for",
+    ),
+]
 DeviceOpt = Annotated[str | None, typer.Option("--device", help="torch device: cpu or cuda")]
 
 
@@ -269,6 +278,11 @@ def import_(
     _guard(body)
 
 
+def _named_recipe(recipe: Path | None):
+    """The recipe a user names to authorise a python plant recorded in the store (None if not given)."""
+    return load_recipe(str(recipe))[0] if recipe is not None else None
+
+
 def _maybe_recipe(plant, recipe, scale):
     """A recipe only when the user names one; otherwise the stage takes its parent's recipe."""
     if recipe is None and scale is None:
@@ -373,6 +387,7 @@ def validate(
     ref_file: Annotated[Path | None, typer.Option("--ref-file", help="reference TOML file")] = None,
     from_: FromOpt = None,
     plant: PlantOpt = None,
+    recipe: PlantRecipeOpt = None,
     store: StoreOpt = None,
     json_: Annotated[bool, typer.Option("--json", help="print the metrics as JSON on stdout")] = False,
     quiet: Annotated[bool, typer.Option(help="no progress output")] = False,
@@ -383,7 +398,13 @@ def validate(
         from .pipeline.validate import run_validate
 
         res = run_validate(
-            _store(store), ref_name=ref, ref_file=ref_file, from_key=from_, plant=plant, progress=RichProgress(quiet)
+            _store(store),
+            recipe=_named_recipe(recipe),
+            ref_name=ref,
+            ref_file=ref_file,
+            from_key=from_,
+            plant=plant,
+            progress=RichProgress(quiet),
         )
         m = dict(res.summary, key=res.artifact.key)
         if json_:
@@ -446,6 +467,7 @@ def refine(
     ] = None,
     from_: FromOpt = None,
     plant: PlantOpt = None,
+    recipe: PlantRecipeOpt = None,
     store: StoreOpt = None,
     json_: Annotated[bool, typer.Option("--json", help="print the metrics as JSON on stdout")] = False,
     quiet: Annotated[bool, typer.Option(help="no progress output")] = False,
@@ -462,10 +484,11 @@ def refine(
                 ov[name.strip()] = float(val)
             except ValueError:
                 raise UserError(f"--plant-param {item!r}: give NAME=NUMBER, e.g. P_s=8e6") from None
-            if not sep:
-                raise UserError(f"--plant-param {item!r}: give NAME=NUMBER")
+            if not sep or not math.isfinite(ov[name.strip()]):
+                raise UserError(f"--plant-param {item!r}: give NAME=NUMBER with a finite number")
         res = run_refine(
             _store(store),
+            recipe=_named_recipe(recipe),
             ref_name=ref,
             ref_file=ref_file,
             from_key=from_,
@@ -539,6 +562,10 @@ def ls_(
     """List the artifacts in the store, newest first."""
 
     def body():
+        from .store import STAGES
+
+        if stage is not None and stage not in STAGES:
+            raise UserError(f"--stage {stage!r} is not a stage; valid: {', '.join(STAGES)}")
         st = _store(store)
         t = Table("stage", "key", "plant", "scale", "created", "summary")
         for a in st.artifacts(stage):
@@ -546,6 +573,8 @@ def ls_(
             summ = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in list(m.items())[:4])
             t.add_row(a.stage, a.short, a.plant, a.manifest.get("scale", ""), a.manifest.get("created", "")[:19], summ)
         out.print(t)
+        for path, why in st.broken(stage):
+            err.print(f"[red]CORRUPT[/] {path}: {why} (`harmonicff verify --all`)", highlight=False, markup=True)
 
     _guard(body)
 
@@ -566,8 +595,12 @@ def verify(
 
     def body():
         st = _store(store)
-        arts = st.artifacts() if all_ or key is None else [st.resolve(key)]
-        bad = 0
+        whole = all_ or key is None
+        arts = st.artifacts() if whole else [st.resolve(key)]
+        broken = st.broken() if whole else []
+        for path, why in broken:
+            err.print(f"[red]CORRUPT[/] {path.parent.name}/{path.name}: {why}", highlight=False)
+        bad = len(broken)
         for a in arts:
             problems = st.verify(a)
             if problems:
@@ -576,7 +609,7 @@ def verify(
             else:
                 out.print(f"ok {a.stage}/{a.short} ({len(a.manifest.get('files', {}))} files)", highlight=False)
         if bad:
-            raise UserError(f"{bad} of {len(arts)} artifact(s) failed verification")
+            raise UserError(f"{bad} of {len(arts) + len(broken)} artifact(s) failed verification")
 
     _guard(body)
 

@@ -22,6 +22,8 @@ class Played:
     y: np.ndarray
     u: np.ndarray
     faults: dict
+    input_unit: str = ""
+    output_unit: str = ""
 
 
 def play(recipe: Recipe, u_features: np.ndarray, periods: int, samples_per_period: int) -> Played:
@@ -38,4 +40,4 @@ def play(recipe: Recipe, u_features: np.ndarray, periods: int, samples_per_perio
         )
     t = np.arange(periods * samples_per_period) * recipe.grid.period_s / samples_per_period
     u = u_features @ synthesis_matrix(recipe.grid.harmonics, 2 * np.pi * recipe.grid.f0_hz * t).T
-    return Played(u_features, t, y, u, faults)
+    return Played(u_features, t, y, u, faults, plant.input_unit, plant.output_unit)

@@ -49,18 +49,34 @@ def format_validation_error(exc: ValidationError, source: str) -> str:
     return "\n".join(lines)
 
 
-def read_toml(path: Path) -> dict:
+MAX_FILE_BYTES = 16 * 2**20  # a recipe or reference is a few kB; a larger "file" is not one
+
+
+def read_toml(path: Path, what: str = "recipe", max_bytes: int = MAX_FILE_BYTES) -> dict:
+    """A user's TOML file as a dict; UserError naming the file for anything unreadable."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{what} {path} is a directory, not a TOML file: give the file's path")
     try:
-        return tomllib.loads(path.read_text())
+        if not path.is_file():
+            raise UserError(f"{what} {path} does not exist or is not a regular file")
+        if path.stat().st_size > max_bytes:
+            raise UserError(f"{what} {path} is larger than {max_bytes >> 20} MiB: not a {what}")
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"{path}: malformed TOML ({exc}); fix the file and rerun") from None
+    except UnicodeDecodeError as exc:
+        raise UserError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}); save it as UTF-8") from None
     except OSError as exc:
-        raise UserError(f"cannot read recipe {path}: {exc.strerror}") from None
+        raise UserError(f"cannot read {what} {path}: {exc.strerror}") from None
 
 
 def recipe_source(plant_or_path: str) -> Path:
     p = Path(plant_or_path)
-    if p.suffix == ".toml" or p.exists():
+    if p.suffix == ".toml" or p.exists() or "/" in plant_or_path:
+        if p.is_dir():
+            raise UserError(f"recipe {p} is a directory, not a TOML file: give the file's path")
         if not p.is_file():
             raise UserError(f"recipe file {p} does not exist")
         return p
@@ -73,8 +89,13 @@ def recipe_source(plant_or_path: str) -> Path:
 
 
 def resolve_raw(raw: dict, scale: str | None, overrides: dict | None, source: str) -> tuple[dict, str]:
+    raw = dict(raw)
     scales = raw.pop("scales", {})
     default = raw.pop("default_scale", PAPER_SCALE)
+    if not isinstance(scales, dict) or not all(isinstance(v, dict) for v in scales.values()):
+        raise UserError(f"{source}: scales must be a table of tables ([scales.NAME] sections), got {scales!r:.80}")
+    if not isinstance(default, str):
+        raise UserError(f"{source}: default_scale must be the name of a scale (a string), got {default!r:.80}")
     scale = scale or default
     if scale != PAPER_SCALE:
         if scale not in scales:
@@ -86,10 +107,81 @@ def resolve_raw(raw: dict, scale: str | None, overrides: dict | None, source: st
 
 
 def load_recipe(plant_or_path: str, scale: str | None = None, overrides: dict | None = None) -> tuple[Recipe, str]:
-    """Validated recipe and the scale applied. Refuses bad input with a UserError naming the field."""
+    """Validated recipe and the scale applied. Refuses bad input with a UserError naming the field.
+
+    This is the one place a recipe comes from a file the user names, so it is the one place whose
+    python plant (`kind = "python"`) may be imported: it is marked as user-named, built once to check
+    the plant protocol and the RK4 step limits, and stages build it again only from this object.
+    """
     path = recipe_source(plant_or_path)
     raw, scale = resolve_raw(read_toml(path), scale, overrides, str(path))
-    return validate_recipe(raw, str(path)), scale
+    try:
+        recipe = validate_recipe(raw, str(path))
+    except UserError:
+        _step_limit_first(raw, str(path))  # a step beyond RK4's limit is the cause of the other errors: say it
+        raise
+    if recipe.plant.kind == "python":
+        recipe.plant._user_named = True
+    check_step_limits(recipe, str(path))
+    return recipe, scale
+
+
+def _step_limit_first(raw: dict, source: str) -> None:
+    """Raise the RK4 step-limit error for a raw recipe whose built-in plant and solver.dt_s parse."""
+    from pydantic import TypeAdapter
+
+    from .plants import build_plant
+    from .schemas import Plant
+
+    try:
+        plant = TypeAdapter(Plant).validate_python(raw["plant"])
+        dt = float(raw["solver"]["dt_s"])
+    except (KeyError, TypeError, ValueError):
+        return
+    if plant.kind not in ("friction", "eha"):
+        return
+    dt_max = build_plant(plant).rk4_stable_dt()
+    if dt > dt_max:
+        raise UserError(
+            f"{source}: invalid recipe:\n  - solver.dt_s makes the step {dt:g} s, too large for RK4 on this plant: "
+            f"its fastest linearised mode needs dt < {dt_max:.3g} s; lower dt_s"
+        )
+
+
+def check_step_limits(recipe: Recipe, source: str = "recipe") -> None:
+    """Refuse RK4 steps (solver, presettling, validation) beyond the plant's stability limit at rest.
+
+    Builds the plant (a user's python plant only when it is user-named), so it runs where a recipe is
+    loaded, not inside the schema.
+    """
+    if recipe.plant.kind == "rig":
+        return
+    from .plants import build_plant
+
+    try:
+        dt_max = build_plant(recipe.plant).rk4_stable_dt()
+    except UserError as exc:
+        raise UserError(f"{source}: plant: {exc}") from None
+    except Exception as exc:  # the plant's own derivative failed under autograd at rest
+        raise UserError(f"{source}: plant: linearising at rest (for the RK4 step limit) raised {exc!r}") from None
+    sol = recipe.solver
+    steps = [("solver.dt_s", sol.dt_s, "lower dt_s")]
+    if sol.presettle_factor > 1:
+        steps.append(
+            (
+                f"solver.presettle_factor ({sol.presettle_factor})",
+                sol.presettle_factor * sol.dt_s,
+                "lower presettle_factor",
+            )
+        )
+    if recipe.validation.dt_s is not None:
+        steps.append(("validation.dt_s", recipe.validation.dt_s, "lower validation.dt_s"))
+    for name, dt, fix in steps:
+        if dt > dt_max:
+            raise UserError(
+                f"{source}: invalid recipe:\n  - {name} makes the step {dt:g} s, too large for RK4 on this plant: "
+                f"its fastest linearised mode needs dt < {dt_max:.3g} s; {fix}"
+            )
 
 
 def validate_recipe(raw: dict, source: str = "recipe") -> Recipe:

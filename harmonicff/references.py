@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,8 +15,10 @@ import numpy as np
 from scipy.stats import qmc
 
 from .errors import UserError
+from .recipes import read_toml
 from .schemas import FrequencyGrid, ReferenceClass
 from .spectral import analyse, sine_features
+from .units import factor
 
 DEG = math.pi / 180.0
 MM = 1e-3
@@ -100,48 +101,83 @@ def named_reference(plant_kind: str, name: str, grid: FrequencyGrid) -> Referenc
     return refs[name](grid)
 
 
-UNITS = {"rad": 1.0, "deg": DEG, "m": 1.0, "mm": MM}
+MAX_AMPLITUDE_SI = 1e6  # rad or m: beyond this a "reference" is a typo, and its squares overflow
+MAX_REFERENCE_BYTES = 64 * 2**20
+MAX_NAME = 200
 
 
-def reference_from_file(path: Path, grid: FrequencyGrid) -> Reference:
-    """A TOML reference: `[[component]] amplitude, unit, frequency_hz, phase_rad` or `[samples] unit, values`."""
-    try:
-        raw = tomllib.loads(Path(path).read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{path}: malformed TOML ({exc})") from None
-    except OSError as exc:
-        raise UserError(f"cannot read reference file {path}: {exc.strerror}") from None
+def _number(v, what: str) -> float:
+    """A finite number from a TOML value (bool and text refused); UserError naming `what`."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise UserError(f"{what} must be a number, got {v!r:.60}")
+    v = float(v)
+    if not math.isfinite(v):
+        raise UserError(f"{what} must be finite, got {v}")
+    return v
+
+
+def reference_name(raw: dict, path: Path) -> str:
+    """The reference's name: plain text (no control characters), at most MAX_NAME characters."""
     name = raw.get("name", Path(path).stem)
+    if not isinstance(name, str) or not name.strip():
+        raise UserError(f"{path}: name must be a non-empty string, got {name!r:.60}")
+    if len(name) > MAX_NAME or any(not c.isprintable() for c in name):
+        raise UserError(f"{path}: name must be printable text of at most {MAX_NAME} characters")
+    return name
+
+
+def reference_from_file(path: Path, grid: FrequencyGrid, output_unit: str) -> Reference:
+    """A TOML reference: `[[component]] amplitude, unit, frequency_hz, phase_rad` or `[samples] unit, values`.
+
+    Amplitudes and samples are converted from their unit to the plant's `output_unit` (same dimension
+    only). Every malformed value is refused with a UserError naming the file and the field.
+    """
+    raw = read_toml(Path(path), "reference file", MAX_REFERENCE_BYTES)
+    name = reference_name(raw, path)
+    unknown = set(raw) - {"name", "component", "samples", "description"}
+    if unknown:
+        raise UserError(f"{path}: unknown key(s) {sorted(unknown)}; a reference has name, [[component]] or [samples]")
+    if "component" in raw and "samples" in raw:
+        raise UserError(f"{path}: give [[component]] entries or a [samples] table, not both")
     if "component" in raw:
+        comps_raw = raw["component"]
+        if not isinstance(comps_raw, list) or not all(isinstance(c, dict) for c in comps_raw):
+            raise UserError(f"{path}: component must be an array of tables ([[component]] entries)")
         comps = []
-        for i, c in enumerate(raw["component"]):
-            try:
-                a, f, ph = float(c["amplitude"]), float(c["frequency_hz"]), float(c.get("phase_rad", 0.0))
-                unit = c.get("unit", "rad")
-            except (KeyError, TypeError, ValueError) as exc:
+        for i, c in enumerate(comps_raw):
+            where = f"{path}: component {i}"
+            extra = set(c) - {"amplitude", "unit", "frequency_hz", "phase_rad"}
+            if extra or "amplitude" not in c or "frequency_hz" not in c:
                 raise UserError(
-                    f"{path}: component {i} needs amplitude, unit, frequency_hz, phase_rad ({exc})"
-                ) from None
-            if not all(map(math.isfinite, (a, f, ph))):
-                raise UserError(
-                    f"{path}: component {i} has a non-finite value (amplitude {a}, frequency {f}, phase {ph})"
+                    f"{where} needs amplitude, unit, frequency_hz, phase_rad"
+                    + (f" (unknown: {sorted(extra)})" if extra else "")
                 )
-            if unit not in UNITS:
-                raise UserError(f"{path}: component {i} unit {unit!r} unknown; use one of {', '.join(UNITS)}")
+            a = _number(c["amplitude"], f"{where}: amplitude")
+            f = _number(c["frequency_hz"], f"{where}: frequency_hz")
+            ph = _number(c.get("phase_rad", 0.0), f"{where}: phase_rad")
+            k = factor(c.get("unit", output_unit), output_unit, f"{where}: unit")
+            if abs(a * k) > MAX_AMPLITUDE_SI:
+                raise UserError(f"{where}: amplitude {a:g} is beyond {MAX_AMPLITUDE_SI:g} {output_unit}")
             try:
                 grid.bin_of(f)
             except ValueError as exc:
-                raise UserError(f"{path}: component {i}: {exc}") from None
-            comps.append((a * UNITS[unit], f, ph))
+                raise UserError(f"{where}: {exc}") from None
+            comps.append((a * k, f, ph))
         if not comps:
             raise UserError(f"{path}: no components given")
         return _sines(grid, name, comps, 1.0, "SI", f"{len(comps)} components from {path}")
     if "samples" in raw:
         s = raw["samples"]
-        vals = np.asarray(s.get("values", []), dtype=float)
-        unit = s.get("unit", "rad")
-        if unit not in UNITS:
-            raise UserError(f"{path}: samples unit {unit!r} unknown; use one of {', '.join(UNITS)}")
+        if not isinstance(s, dict):
+            raise UserError(f'{path}: samples must be a table: [samples] unit = "mm", values = [...]')
+        extra = set(s) - {"unit", "values"}
+        if extra:
+            raise UserError(f"{path}: [samples] has unknown key(s) {sorted(extra)}; give unit and values")
+        values = s.get("values")
+        if not isinstance(values, list) or any(isinstance(v, bool) or not isinstance(v, int | float) for v in values):
+            raise UserError(f"{path}: samples.values must be a flat list of numbers (one period, evenly sampled)")
+        vals = np.asarray(values, dtype=float)
+        k = factor(s.get("unit", output_unit), output_unit, f"{path}: samples.unit")
         if vals.size < 2 * grid.harmonics + 2:
             raise UserError(
                 f"{path}: one period needs at least {2 * grid.harmonics + 2} samples to resolve "
@@ -149,7 +185,11 @@ def reference_from_file(path: Path, grid: FrequencyGrid) -> Reference:
             )
         if not np.isfinite(vals).all():
             raise UserError(f"{path}: samples contain NaN or inf at index {int(np.flatnonzero(~np.isfinite(vals))[0])}")
-        vals = vals * UNITS[unit]
+        if np.max(np.abs(vals)) * k > MAX_AMPLITUDE_SI:
+            raise UserError(
+                f"{path}: samples.values reach {np.max(np.abs(vals)):g}, beyond {MAX_AMPLITUDE_SI:g} {output_unit}"
+            )
+        vals = vals * k
         feats = analyse(vals[None, :], grid.harmonics, 1)[0]
         n = vals.size
 

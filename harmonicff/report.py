@@ -20,17 +20,19 @@ LABELS = {
 }
 
 
-def _plt():
+def plain_pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    # names (references, recipes) are the user's text, never markup: "$\\x{y}$" is drawn as typed
+    plt.rcParams["text.parse_math"] = False
     return plt
 
 
 def write_figures(folder, recipe, ref, played, names, rows, results, surrogate, scale, unit, v, spp):
-    plt = _plt()
+    plt = plain_pyplot()
     grid = recipe.grid
     h = grid.harmonics
     freqs = np.arange(h + 1) * grid.f0_hz

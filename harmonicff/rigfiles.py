@@ -31,38 +31,51 @@ import zarr
 
 from .errors import UserError
 from .store import file_digest
+from .units import factor
 
 EXCITATION_FORMAT = "harmonicff-excitation/1"
 RECORDING_JSON = "recording.json"
 EXCITATION_JSON = "excitation.json"
-NAME = re.compile(r"signal_(\d+)\.csv$")
+NAME = re.compile(r"signal_(\d+)\.csv")  # the whole file name (fullmatch)
 
-# unit -> (SI unit, factor to SI); a recording in a unit of the same SI unit is converted at import
-UNITS = {
-    "rad": ("rad", 1.0),
-    "deg": ("rad", math.pi / 180),
-    "mrad": ("rad", 1e-3),
-    "m": ("m", 1.0),
-    "mm": ("m", 1e-3),
-    "um": ("m", 1e-6),
-    "V": ("V", 1.0),
-    "mV": ("V", 1e-3),
-    "A": ("A", 1.0),
-    "mA": ("A", 1e-3),
-}
+MAX_RECORDING_BYTES = 256 * 2**20  # one signal's CSV; a larger "recording" is not one
+MAX_JSON_BYTES = 64 * 2**20
 
 
-def to_si_factor(unit: str, want: str, what: str) -> float:
-    """Factor that turns values in `unit` into the plant's `want` unit; UserError if they do not match."""
-    if unit == want:
-        return 1.0
-    a, b = UNITS.get(unit), UNITS.get(want)
-    if a is None or b is None or a[0] != b[0]:
-        raise UserError(
-            f"{what} is recorded in {unit!r} but the plant spec uses {want!r}: record in {want!r} or a unit "
-            f"harmonicff converts to it ({sorted(k for k, v in UNITS.items() if b and v[0] == b[0])})"
-        )
-    return a[1] / b[1]
+def to_si_factor(unit, want: str, what: str) -> float:
+    """Factor that turns values in `unit` into the plant's `want` unit; UserError if their dimensions differ."""
+    return factor(unit, want, what)
+
+
+def regular_file(path: Path, folder: Path) -> Path:
+    """`path` if it is a regular file inside `folder` (a link only to a file inside it); UserError otherwise.
+    A recording folder is data: no link is followed out of it, and no device, pipe or directory is read."""
+    try:
+        real = path.resolve(strict=True)
+        inside = real.is_relative_to(folder.resolve(strict=True))
+    except (OSError, RuntimeError):  # a dangling link or a link loop
+        raise UserError(f"{path}: a broken or looping link, not a file: remove it from the folder") from None
+    if not inside:
+        raise UserError(f"{path}: a link to {real}, outside {folder}: harmonicff reads only files inside the folder")
+    if not real.is_file():
+        raise UserError(f"{path}: not a regular file (a directory, device or pipe): remove it from the folder")
+    return path
+
+
+def read_json_object(path: Path, what: str) -> dict:
+    """A JSON object from a user's file; UserError for anything else (list, non-UTF-8, truncated, huge)."""
+    regular_file(path, path.parent)
+    if path.stat().st_size > MAX_JSON_BYTES:
+        raise UserError(f"{path}: larger than {MAX_JSON_BYTES >> 20} MiB: not a {what}")
+    try:
+        meta = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise UserError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except ValueError as exc:
+        raise UserError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise UserError(f"{path}: must be a JSON object {{...}} ({what}), got a {type(meta).__name__}")
+    return meta
 
 
 # -------------------------------------------------------------------------------------- excitation
@@ -113,20 +126,27 @@ def write_excitation(
 
 def read_excitation(folder: Path) -> dict | None:
     p = folder / EXCITATION_JSON
-    if not p.is_file():
+    if not p.exists() and not p.is_symlink():
         return None
-    meta = json.loads(p.read_text())
+    meta = read_json_object(p, "excitation file")
     if meta.get("format") != EXCITATION_FORMAT:
-        raise UserError(f"{p} is not a harmonicff excitation file (format {meta.get('format')!r})")
+        raise UserError(f"{p} is not a harmonicff excitation file (format {meta.get('format')!r:.40})")
+    if not isinstance(meta.get("recipe"), dict):
+        raise UserError(f"{p}: recipe must be a JSON object (the recipe excite wrote)")
+    settle = meta.get("settle_s")
+    if isinstance(settle, bool) or not isinstance(settle, int | float) or not (math.isfinite(settle) and settle >= 0):
+        raise UserError(f"{p}: settle_s must be a finite number >= 0 [s], got {settle!r:.40}")
     return meta
 
 
 def read_design(folder: Path) -> dict[str, np.ndarray] | None:
     p = folder / "design.csv"
-    if not p.is_file():
+    if not p.exists() and not p.is_symlink():
         return None
-    arr = np.genfromtxt(p, delimiter=",", names=True)
-    return {name: np.atleast_1d(arr[name]) for name in arr.dtype.names}
+    cols = read_numeric_csv(regular_file(p, folder), allow_missing=False)
+    if "signal" not in cols or "combination" not in cols:
+        raise UserError(f"{p}: needs columns signal and combination (the table excite writes); found {list(cols)}")
+    return cols
 
 
 # -------------------------------------------------------------------------------------- recordings
@@ -144,70 +164,127 @@ class Recordings:
     units: dict
     source: str
     digests: dict[str, str] = field(default_factory=dict)
+    ignored: list[str] = field(default_factory=list)  # files in recordings/ not named signal_NNNNNN.csv
 
 
-def _read_csv(path: Path) -> np.ndarray:
-    """Columns of a numeric CSV with a header; empty cells and 'nan' become NaN."""
+def read_numeric_csv(path: Path, *, allow_missing: bool) -> dict[str, np.ndarray]:
+    """Columns of a numeric CSV with a header row, by name.
+
+    An empty cell or "nan" is a missing sample (NaN) when `allow_missing`; text, "inf", a short row or
+    an empty table is invalid data and refused naming the row and column, never read as a gap.
+    """
+    if path.stat().st_size > MAX_RECORDING_BYTES:
+        raise UserError(f"{path}: larger than {MAX_RECORDING_BYTES >> 20} MiB: not one recording")
     try:
-        arr = np.genfromtxt(path, delimiter=",", names=True, dtype=np.float64, missing_values="", filling_values=np.nan)
-    except ValueError as exc:
-        raise UserError(f"{path}: not a numeric CSV with a header row ({exc})") from None
-    return np.atleast_1d(arr)
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise UserError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    lines = text.splitlines()
+    if not lines or not lines[0].strip():
+        raise UserError(f"{path}: empty: a header row (e.g. t_s,u,y) and one row per sample are needed")
+    names = [c.strip() for c in lines[0].split(",")]
+    if len(set(names)) != len(names) or not all(names):
+        raise UserError(f"{path}: header {lines[0][:80]!r} has empty or repeated column names")
+    rows = [ln for ln in lines[1:] if ln.strip()]
+    if not rows:
+        raise UserError(f"{path}: has a header but no samples")
+    data = np.empty((len(rows), len(names)))
+    for r, ln in enumerate(rows):
+        cells = ln.split(",")
+        if len(cells) != len(names):
+            raise UserError(f"{path}: row {r + 2} has {len(cells)} cells, the header {len(names)}")
+        for c, cell in enumerate(cells):
+            cell = cell.strip()
+            if cell == "" or cell.lower() == "nan":
+                if not allow_missing:
+                    raise UserError(f"{path}: row {r + 2}, column {names[c]}: a value is required")
+                data[r, c] = np.nan
+                continue
+            try:
+                v = float(cell)
+            except ValueError:
+                raise UserError(
+                    f"{path}: row {r + 2}, column {names[c]}: {cell[:30]!r} is not a number (invalid data, "
+                    f"not a gap: leave the cell empty for a missing sample)"
+                ) from None
+            if not math.isfinite(v):
+                raise UserError(f"{path}: row {r + 2}, column {names[c]}: {cell!r} is not a finite number")
+            data[r, c] = v
+    return {n: data[:, i] for i, n in enumerate(names)}
+
+
+def _read_csv(path: Path) -> dict[str, np.ndarray]:
+    """A recording CSV: the fast path for plain numbers, the checking reader for anything else."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.readline().decode("utf-8")
+            arr = np.loadtxt(fh, delimiter=",", ndmin=2)
+        names = [c.strip() for c in head.split(",")]
+        if arr.shape[0] and arr.shape[1] == len(names) and len(set(names)) == len(names) and np.isfinite(arr).all():
+            return {n: arr[:, i] for i, n in enumerate(names)}
+    except (ValueError, UnicodeDecodeError):
+        pass
+    return read_numeric_csv(path, allow_missing=True)
+
+
+def _range(meta: dict, name: str, k: float, where: Path):
+    r = meta.get(name)
+    if r is None:
+        return None
+    ok = isinstance(r, list) and len(r) == 2 and all(not isinstance(x, bool) and isinstance(x, int | float) for x in r)
+    if not ok or not all(map(math.isfinite, r)) or not r[0] < r[1]:
+        raise UserError(f"{where}: {name} must be [low, high], two finite numbers with low < high, got {r!r:.60}")
+    return (r[0] * k, r[1] * k)
 
 
 def read_recordings(folder: Path, *, input_unit: str, output_unit: str) -> Recordings:
     """Read recording.json and the recordings (CSV folder or zarr), converted to the plant's units."""
     meta_path = folder / RECORDING_JSON
-    if not meta_path.is_file():
+    if not meta_path.exists() and not meta_path.is_symlink():
         raise UserError(
             f"{folder} has no {RECORDING_JSON}: write one with the sample rate and units, e.g. "
             '{"sample_rate_hz": 1000, "input_unit": "V", "output_unit": "rad"}'
         )
-    try:
-        meta = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{meta_path}: not valid JSON ({exc})") from None
+    meta = read_json_object(meta_path, "recording description")
     unknown = set(meta) - {"sample_rate_hz", "input_unit", "output_unit", "u_range", "y_range", "note"}
     if unknown:
         raise UserError(f"{meta_path}: unknown key(s) {sorted(unknown)}")
     rate = meta.get("sample_rate_hz")
-    if not isinstance(rate, int | float) or not rate > 0 or not math.isfinite(rate):
-        raise UserError(f"{meta_path}: sample_rate_hz must be a positive number, got {rate!r}")
-    ku = to_si_factor(meta.get("input_unit", input_unit), input_unit, "u")
-    ky = to_si_factor(meta.get("output_unit", output_unit), output_unit, "y")
-
-    def rng(name, k):
-        r = meta.get(name)
-        if r is None:
-            return None
-        if len(r) != 2 or not r[0] < r[1]:
-            raise UserError(f"{meta_path}: {name} must be [low, high] with low < high, got {r!r}")
-        return (r[0] * k, r[1] * k)
+    if isinstance(rate, bool) or not isinstance(rate, int | float) or not rate > 0 or not math.isfinite(rate):
+        raise UserError(f"{meta_path}: sample_rate_hz must be a positive number, got {rate!r:.40}")
+    ku = to_si_factor(meta.get("input_unit", input_unit), input_unit, f"{meta_path}: input_unit")
+    ky = to_si_factor(meta.get("output_unit", output_unit), output_unit, f"{meta_path}: output_unit")
+    u_range, y_range = _range(meta, "u_range", ku, meta_path), _range(meta, "y_range", ky, meta_path)
 
     digests = {RECORDING_JSON: file_digest(meta_path)}
     ids, ts, us, ys = [], [], [], []
     csv_dir, zpath = folder / "recordings", folder / "recordings.zarr"
-    if csv_dir.is_dir():
-        files = sorted(p for p in csv_dir.iterdir() if NAME.search(p.name))
+    ignored: list[str] = []
+    if csv_dir.is_dir() and not csv_dir.is_symlink():
+        files = sorted(p for p in csv_dir.iterdir() if NAME.fullmatch(p.name))
+        ignored = sorted(p.name for p in csv_dir.iterdir() if not NAME.fullmatch(p.name))
         if not files:
             raise UserError(f"{csv_dir} holds no signal_NNNNNN.csv files")
+        seen: dict[int, str] = {}
         for p in files:
-            arr = _read_csv(p)
-            names = arr.dtype.names or ()
-            if "u" not in names or "y" not in names:
-                raise UserError(f"{p}: needs columns u and y (and optionally t_s); found {list(names)}")
-            ids.append(int(NAME.search(p.name).group(1)))
-            ts.append(arr["t_s"].copy() if "t_s" in names else None)
+            i = int(NAME.fullmatch(p.name).group(1))
+            if i in seen:
+                raise UserError(f"{csv_dir}: {seen[i]} and {p.name} both record signal {i}: keep one")
+            seen[i] = p.name
+            arr = _read_csv(regular_file(p, folder))
+            if "u" not in arr or "y" not in arr or set(arr) - {"t_s", "u", "y"}:
+                raise UserError(f"{p}: needs columns u and y (and optionally t_s), nothing else; found {list(arr)}")
+            ids.append(i)
+            ts.append(arr["t_s"].copy() if "t_s" in arr else None)
+            if ts[-1] is not None and not np.isfinite(ts[-1]).all():
+                raise UserError(f"{p}: t_s has an empty cell: every row needs its time stamp (or drop the column)")
             us.append(arr["u"] * ku)
             ys.append(arr["y"] * ky)
             digests[f"recordings/{p.name}"] = file_digest(p)
         source = f"{len(files)} CSV files in {csv_dir}"
-    elif zpath.is_dir():
-        g = zarr.open_group(str(zpath), mode="r")
-        if "u" not in g or "y" not in g or g["u"].shape != g["y"].shape or g["u"].ndim != 2:
-            raise UserError(f"{zpath}: needs arrays u and y of the same shape (signals, samples)")
-        u, y = g["u"][:] * ku, g["y"][:] * ky
-        t = g["t_s"][:] if "t_s" in g else None
+    elif zpath.is_dir() and not zpath.is_symlink():
+        u, y, t = _read_zarr(zpath)
+        u, y = u * ku, y * ky
         ids = list(range(u.shape[0]))
         ts, us, ys = [t] * len(ids), list(u), list(y)
         for p in sorted(zpath.rglob("*")):
@@ -222,12 +299,50 @@ def read_recordings(folder: Path, *, input_unit: str, output_unit: str) -> Recor
         t_s=ts,
         u=us,
         y=ys,
-        u_range=rng("u_range", ku),
-        y_range=rng("y_range", ky),
+        u_range=u_range,
+        y_range=y_range,
         units={"u": meta.get("input_unit", input_unit), "y": meta.get("output_unit", output_unit)},
         source=source,
         digests=digests,
+        ignored=ignored,
     )
+
+
+def _read_zarr(zpath: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """u, y (signals, samples) and t_s (samples,) or None from recordings.zarr; NaN = missing, inf refused."""
+    for p in zpath.rglob("*"):
+        regular = p.is_dir() and not p.is_symlink()
+        if not regular:
+            regular_file(p, zpath)
+    try:
+        g = zarr.open_group(str(zpath), mode="r")
+        arrays = {k: g[k] for k in ("u", "y", "t_s") if k in g}
+    except Exception as exc:  # zarr raises many types for a malformed store
+        raise UserError(f"{zpath}: not a readable zarr group ({type(exc).__name__}: {exc})") from None
+    if "u" not in arrays or "y" not in arrays:
+        raise UserError(f"{zpath}: needs arrays u and y (signals, samples)")
+    for k, a in arrays.items():
+        if not isinstance(a, zarr.Array) or a.dtype.kind not in "fiu":
+            raise UserError(f"{zpath}/{k}: must be a numeric array, got {getattr(a, 'dtype', type(a).__name__)}")
+    u, y = arrays["u"], arrays["y"]
+    if u.ndim != 2 or u.shape != y.shape or 0 in u.shape:
+        raise UserError(
+            f"{zpath}: u and y must be non-empty arrays of one shape (signals, samples), got {u.shape}, {y.shape}"
+        )
+    t = arrays.get("t_s")
+    if t is not None and (t.ndim != 1 or t.shape[0] != u.shape[1]):
+        raise UserError(f"{zpath}/t_s: must have one time per sample ({u.shape[1]},), got {t.shape}")
+    try:
+        uv, yv = np.asarray(u[:], dtype=np.float64), np.asarray(y[:], dtype=np.float64)
+        tv = np.asarray(t[:], dtype=np.float64) if t is not None else None
+    except Exception as exc:
+        raise UserError(f"{zpath}: cannot read the arrays ({type(exc).__name__}: {exc})") from None
+    for k, v in (("u", uv), ("y", yv)):
+        if np.isinf(v).any():
+            raise UserError(f"{zpath}/{k}: holds inf, which is invalid data (NaN marks a missing sample)")
+    if tv is not None and not np.isfinite(tv).all():
+        raise UserError(f"{zpath}/t_s: holds NaN or inf: every sample needs its time stamp")
+    return uv, yv, tv
 
 
 def write_recordings(

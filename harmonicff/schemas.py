@@ -9,15 +9,23 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, Strict, field_validator, model_validator
+
+from .units import UNITS, known
 
 TWO_PI = 2.0 * math.pi
 
+# Strict scalars: a recipe's `samples = true` or `samples = "800"` is refused, not read as 1 or 800
+# (an int is still accepted where a float is asked for).
+Float = Annotated[float, Strict()]
+Int = Annotated[int, Strict()]
+Bool = Annotated[bool, Strict()]
+
 
 class Schema(BaseModel):
-    """Base of every schema: immutable, no unknown keys."""
+    """Base of every schema: immutable, no unknown keys, no inf or NaN in any number."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 def _check_range(name: str, value: tuple[float, float], nonneg: bool = False) -> tuple[float, float]:
@@ -31,13 +39,38 @@ def _check_range(name: str, value: tuple[float, float], nonneg: bool = False) ->
     return (float(lo), float(hi))
 
 
+MAX_STEPS_PER_PERIOD = 10_000_000  # beyond this one trajectory's period alone takes minutes
+
+
+def whole_steps(period_s: float, dt_s: float, samples_per_period: int, name: str) -> int:
+    """Steps of dt_s in one period [-]; ValueError unless they are whole and the recorded samples divide them."""
+    steps = period_s / dt_s
+    if not math.isfinite(steps) or steps < 1 or abs(steps - round(steps)) > 1e-6 * steps:
+        hint = f"; try {name} = {period_s / max(1, round(steps)):.6g}" if math.isfinite(steps) else ""
+        raise ValueError(
+            f"{name} ({dt_s:g} s) must divide the period 1/f0 = {period_s:g} s into whole steps (got {steps:.6g}){hint}"
+        )
+    steps = round(steps)
+    if steps > MAX_STEPS_PER_PERIOD:
+        raise ValueError(
+            f"{name} ({dt_s:g} s) gives {steps} steps per period of {period_s:g} s, more than "
+            f"{MAX_STEPS_PER_PERIOD:.0e}: raise the step or grid.f0_hz"
+        )
+    if steps % samples_per_period:
+        raise ValueError(
+            f"solver.record_samples_per_period ({samples_per_period}) must divide the {steps} steps per period "
+            f"of {name} ({dt_s:g} s): choose a step that gives a multiple of {samples_per_period} steps per period"
+        )
+    return steps
+
+
 # --------------------------------------------------------------------------------------------- grid
 class FrequencyGrid(Schema):
     """The harmonic grid {0, f0, 2 f0, ..., H f0} shared by excitation, spectra and references."""
 
-    f0_hz: float = Field(gt=0, description="base frequency f0 [Hz]; every signal is periodic in 1/f0")
-    harmonics: int = Field(ge=1, le=200, description="number of harmonics H above DC [-]")
-    include_dc: bool = Field(True, description="whether the DC bin may carry an input component")
+    f0_hz: Float = Field(gt=0, description="base frequency f0 [Hz]; every signal is periodic in 1/f0")
+    harmonics: Int = Field(ge=1, le=200, description="number of harmonics H above DC [-]")
+    include_dc: Bool = Field(True, description="whether the DC bin may carry an input component")
 
     @property
     def period_s(self) -> float:
@@ -72,36 +105,36 @@ class FrictionPlant(Schema):
     """DC-motor load with Coulomb + Stribeck + viscous friction (paper eqs. DC1-DC2, Table 1)."""
 
     kind: Literal["friction"] = "friction"
-    a1: float = Field(400.0, gt=0, description="input gain a1 [rad/(V s^2)]")
-    a2: float = Field(355.0, gt=0, description="position stiffness a2 [1/s^2]")
-    alpha1: float = Field(0.04, ge=0, description="Coulomb friction level alpha1 [V]")
-    alpha2: float = Field(0.01, ge=0, description="Stribeck friction level alpha2 [V]")
-    alpha3: float = Field(0.05, ge=0, description="viscous friction alpha3 [V s/rad]")
-    beta1: float = Field(15.0, gt=0, description="Coulomb tanh slope beta1 [s/rad]")
-    beta2: float = Field(15.0, gt=0, description="Stribeck tanh slope beta2 [s/rad]")
-    beta3: float = Field(1.5, gt=0, description="Stribeck tanh slope beta3 [s/rad]")
+    a1: Float = Field(400.0, gt=0, description="input gain a1 [rad/(V s^2)]")
+    a2: Float = Field(355.0, gt=0, description="position stiffness a2 [1/s^2]")
+    alpha1: Float = Field(0.04, ge=0, description="Coulomb friction level alpha1 [V]")
+    alpha2: Float = Field(0.01, ge=0, description="Stribeck friction level alpha2 [V]")
+    alpha3: Float = Field(0.05, ge=0, description="viscous friction alpha3 [V s/rad]")
+    beta1: Float = Field(15.0, gt=0, description="Coulomb tanh slope beta1 [s/rad]")
+    beta2: Float = Field(15.0, gt=0, description="Stribeck tanh slope beta2 [s/rad]")
+    beta3: Float = Field(1.5, gt=0, description="Stribeck tanh slope beta3 [s/rad]")
 
 
 class EHAPlant(Schema):
     """Electrohydraulic actuator (paper eqs. EH1-spool2, Table 2)."""
 
     kind: Literal["eha"] = "eha"
-    m_p: float = Field(10.0, gt=0, description="piston mass m_p [kg]")
-    b_p: float = Field(500.0, ge=0, description="piston damping b_p [N s/m]")
-    k_p: float = Field(2e5, gt=0, description="spring stiffness k_p [N/m]")
-    A_p: float = Field(1.5e-3, gt=0, description="piston area A_p [m^2]")
-    beta: float = Field(7e8, gt=0, description="bulk modulus beta [Pa]")
-    V0: float = Field(2.945e-4, gt=0, description="chamber volume at x=0, V0 [m^3]")
-    C_i: float = Field(2e-12, ge=0, description="internal leakage C_i [m^3/(s Pa)]")
-    C_e: float = Field(1e-12, ge=0, description="external leakage C_e [m^3/(s Pa)]")
-    C_d: float = Field(0.61, gt=0, description="discharge coefficient C_d [-]")
-    zeta: float = Field(0.707, gt=0, description="spool damping ratio zeta [-]")
-    omega_n: float = Field(125.66, gt=0, description="spool natural frequency omega_n [rad/s]")
-    k_b: float = Field(0.004, gt=0, description="voice-coil gain k_b [m/A]")
-    W: float = Field(0.0785, gt=0, description="orifice area gradient W [m]")
-    rho: float = Field(870.0, gt=0, description="oil density rho [kg/m^3]")
-    P_s: float = Field(10e6, gt=0, description="supply pressure P_s [Pa]")
-    P_r: float = Field(1e6, ge=0, description="return pressure P_r [Pa]")
+    m_p: Float = Field(10.0, gt=0, description="piston mass m_p [kg]")
+    b_p: Float = Field(500.0, ge=0, description="piston damping b_p [N s/m]")
+    k_p: Float = Field(2e5, gt=0, description="spring stiffness k_p [N/m]")
+    A_p: Float = Field(1.5e-3, gt=0, description="piston area A_p [m^2]")
+    beta: Float = Field(7e8, gt=0, description="bulk modulus beta [Pa]")
+    V0: Float = Field(2.945e-4, gt=0, description="chamber volume at x=0, V0 [m^3]")
+    C_i: Float = Field(2e-12, ge=0, description="internal leakage C_i [m^3/(s Pa)]")
+    C_e: Float = Field(1e-12, ge=0, description="external leakage C_e [m^3/(s Pa)]")
+    C_d: Float = Field(0.61, gt=0, description="discharge coefficient C_d [-]")
+    zeta: Float = Field(0.707, gt=0, description="spool damping ratio zeta [-]")
+    omega_n: Float = Field(125.66, gt=0, description="spool natural frequency omega_n [rad/s]")
+    k_b: Float = Field(0.004, gt=0, description="voice-coil gain k_b [m/A]")
+    W: Float = Field(0.0785, gt=0, description="orifice area gradient W [m]")
+    rho: Float = Field(870.0, gt=0, description="oil density rho [kg/m^3]")
+    P_s: Float = Field(10e6, gt=0, description="supply pressure P_s [Pa]")
+    P_r: Float = Field(1e6, ge=0, description="return pressure P_r [Pa]")
     orifice_law: Literal["clipped", "signed"] = Field(
         "clipped",
         description="'clipped': the paper's law, sqrt of max(arg, 0); "
@@ -130,8 +163,11 @@ class PythonPlant(Schema):
 
     kind: Literal["python"] = "python"
     target: str = Field(description="'package.module:ClassName' of the plant class")
-    params: dict[str, float | int | str | bool] = Field(default_factory=dict, description="constructor arguments")
+    params: dict[str, Bool | Int | Float | str] = Field(default_factory=dict, description="constructor arguments")
     version: str = Field("1", description="bump when the plant's code changes (part of every artifact key)")
+    # True only for a plant read from a recipe file the user named (recipes.load_recipe): harmonicff
+    # imports `target` only then, never for a plant recorded in a store manifest or a rig folder.
+    _user_named: bool = PrivateAttr(False)
 
     @field_validator("target")
     @classmethod
@@ -155,8 +191,17 @@ class RigPlant(Schema):
     input_unit: str = Field(description="unit of the rig's input u, e.g. 'V' or 'A'")
     output_unit: str = Field(description="SI unit of the measured output y, e.g. 'rad' or 'm'")
     display_unit: str = Field("", description="unit of reports, e.g. 'deg' or 'mm' [default: output_unit]")
-    display_scale: float = Field(1.0, gt=0, description="y[display] = y[SI] * display_scale")
-    settle_s: float = Field(gt=0, description="time to wait after the input starts before recording [s]")
+    display_scale: Float = Field(1.0, gt=0, description="y[display] = y[SI] * display_scale")
+    settle_s: Float = Field(gt=0, description="time to wait after the input starts before recording [s]")
+
+    @field_validator("input_unit", "output_unit")
+    @classmethod
+    def _unit(cls, v: str, info) -> str:
+        if v not in UNITS:
+            raise ValueError(f"{info.field_name} {v!r:.40} is not a unit harmonicff knows; use one of {known()}")
+        if info.field_name == "output_unit" and UNITS[v].to_si != 1.0:
+            raise ValueError(f"output_unit must be an SI unit (rad, m, ...), got {v!r}; set display_unit for reports")
+        return v
 
 
 Plant = Annotated[FrictionPlant | EHAPlant | PythonPlant | RigPlant, Field(discriminator="kind")]
@@ -166,13 +211,13 @@ Plant = Annotated[FrictionPlant | EHAPlant | PythonPlant | RigPlant, Field(discr
 class Excitation(Schema):
     """Multisine design: every combination of active grid components, each filled by Latin Hypercube."""
 
-    min_components: int = Field(1, ge=1, description="fewest active components per signal [-]")
-    max_components: int = Field(3, ge=1, description="most active components per signal [-]")
-    dc_amplitude: tuple[float, float] = Field((0.0, 0.1), description="DC value range [input unit]")
-    ac_amplitude: tuple[float, float] = Field((0.0, 0.35), description="sine amplitude range [input unit]")
-    phase: tuple[float, float] = Field((0.0, TWO_PI), description="phase range [rad]")
-    samples: int = Field(1000, ge=1, description="total number of signals, spread evenly over combinations")
-    seed: int = Field(0, ge=0, description="seed of the Latin Hypercube; same seed, same design")
+    min_components: Int = Field(1, ge=1, description="fewest active components per signal [-]")
+    max_components: Int = Field(3, ge=1, description="most active components per signal [-]")
+    dc_amplitude: tuple[Float, Float] = Field((0.0, 0.1), description="DC value range [input unit]")
+    ac_amplitude: tuple[Float, Float] = Field((0.0, 0.35), description="sine amplitude range [input unit]")
+    phase: tuple[Float, Float] = Field((0.0, TWO_PI), description="phase range [rad]")
+    samples: Int = Field(1000, ge=1, description="total number of signals, spread evenly over combinations")
+    seed: Int = Field(0, ge=0, description="seed of the Latin Hypercube; same seed, same design")
 
     @field_validator("dc_amplitude")
     @classmethod
@@ -200,19 +245,19 @@ class Excitation(Schema):
 class Solver(Schema):
     """Fixed-step RK4 to periodic steady state, then whole periods recorded."""
 
-    dt_s: float = Field(gt=0, description="integration step [s]; must divide the period 1/f0")
+    dt_s: Float = Field(gt=0, description="integration step [s]; must divide the period 1/f0")
     dtype: Literal["float64", "float32"] = Field("float64", description="floating-point precision")
-    settle_tol: float = Field(gt=0, description="max period-to-period change of y to call it settled [SI]")
-    min_settle_periods: int = Field(1, ge=1, description="periods always run before checking [-]")
-    max_settle_periods: int = Field(20, ge=1, description="periods after which a trajectory is flagged [-]")
-    record_periods: int = Field(1, ge=1, description="whole periods recorded after settling [-]")
-    record_samples_per_period: int = Field(
+    settle_tol: Float = Field(gt=0, description="max period-to-period change of y to call it settled [SI]")
+    min_settle_periods: Int = Field(1, ge=1, description="periods always run before checking [-]")
+    max_settle_periods: Int = Field(20, ge=1, description="periods after which a trajectory is flagged [-]")
+    record_periods: Int = Field(1, ge=1, description="whole periods recorded after settling [-]")
+    record_samples_per_period: Int = Field(
         200, ge=4, description="samples stored per period; must divide the steps per period [-]"
     )
-    chunk_size: int = Field(
+    chunk_size: Int = Field(
         4096, ge=1, description="trajectories integrated together (the refilled pool) and rows per zarr chunk [-]"
     )
-    block_chunks: int = Field(
+    block_chunks: Int = Field(
         8,
         ge=1,
         description="zarr chunks one pool works through before it drains: the unit of resume and of "
@@ -224,14 +269,14 @@ class Solver(Schema):
         description="'compile': torch.compile of 2 fused RK4 steps on the state's components that synthesise a "
         "multisine input in the kernel (one 10-85 s compile per process; ~6x eager for the EHA)",
     )
-    presettle_factor: int = Field(
+    presettle_factor: Int = Field(
         1,
         ge=1,
         description="run each trajectory first at the step presettle_factor * dt_s until it settles to "
         "presettle_tol, then at dt_s (what is recorded); 1 = off. Must divide the steps per period and keep "
         "the coarse step RK4-stable [-]",
     )
-    presettle_tol: float | None = Field(
+    presettle_tol: Float | None = Field(
         None, gt=0, description="the coarse phase's period-to-period tolerance [SI]; default settle_tol"
     )
 
@@ -253,25 +298,25 @@ class Solver(Schema):
 class Network(Schema):
     """A multilayer perceptron and how to train it."""
 
-    hidden: list[int] = Field(description="widths of the hidden layers ([] = linear) [-]")
+    hidden: list[Int] = Field(description="widths of the hidden layers ([] = linear) [-]")
     activation: Literal["relu", "tanh", "gelu", "silu"] = "relu"
-    epochs: int = Field(100, ge=1, description="maximum number of epochs [-]")
-    batch_size: int = Field(1024, ge=1, description="minibatch size [-]")
-    lr: float = Field(1e-3, gt=0, description="peak learning rate [-]")
+    epochs: Int = Field(100, ge=1, description="maximum number of epochs [-]")
+    batch_size: Int = Field(1024, ge=1, description="minibatch size [-]")
+    lr: Float = Field(1e-3, gt=0, description="peak learning rate [-]")
     lr_schedule: Literal["constant", "step", "onecycle", "cosine"] = Field(
         "onecycle", description="'step' halves at the midpoint (paper's EHA surrogate)"
     )
-    weight_decay: float = Field(0.0, ge=0, description="Adam(W) weight decay [-]")
-    patience: int = Field(30, ge=1, description="epochs without validation improvement before stopping [-]")
-    val_fraction: float = Field(0.1, gt=0, lt=0.5, description="held-out validation share [-]")
-    linear_part: bool = Field(
+    weight_decay: Float = Field(0.0, ge=0, description="Adam(W) weight decay [-]")
+    patience: Int = Field(30, ge=1, description="epochs without validation improvement before stopping [-]")
+    val_fraction: Float = Field(0.1, gt=0, lt=0.5, description="held-out validation share [-]")
+    linear_part: Bool = Field(
         True, description="surrogate only: fit the best linear approximation first, the MLP learns the rest"
     )
-    augment_time_shift: bool = Field(
+    augment_time_shift: Bool = Field(
         True, description="surrogate only: random time shifts of each batch (exact for time-invariant plants)"
     )
-    test_fraction: float = Field(0.1, ge=0, lt=0.5, description="held-out test share [-]")
-    seed: int = Field(0, ge=0)
+    test_fraction: Float = Field(0.1, ge=0, lt=0.5, description="held-out test share [-]")
+    seed: Int = Field(0, ge=0)
 
     @field_validator("hidden")
     @classmethod
@@ -284,19 +329,19 @@ class Network(Schema):
 class ReferenceClass(Schema):
     """The class of references the generator is trained on (Latin Hypercube over it)."""
 
-    fundamental: int = Field(1, ge=1, description="harmonic index of the fundamental [-]")
-    amplitude: tuple[float, float] = Field(description="fundamental amplitude range [output unit, SI]")
-    phase: tuple[float, float] = Field((0.0, TWO_PI), description="phase range [rad]")
-    extra_harmonics: list[int] = Field(
+    fundamental: Int = Field(1, ge=1, description="harmonic index of the fundamental [-]")
+    amplitude: tuple[Float, Float] = Field(description="fundamental amplitude range [output unit, SI]")
+    phase: tuple[Float, Float] = Field((0.0, TWO_PI), description="phase range [rad]")
+    extra_harmonics: list[Int] = Field(
         default_factory=list, description="harmonic indices (0 = DC) that may join the fundamental"
     )
-    max_extra: int = Field(0, ge=0, description="most extra harmonics per reference [-]")
-    extra_decay: float = Field(
+    max_extra: Int = Field(0, ge=0, description="most extra harmonics per reference [-]")
+    extra_decay: Float = Field(
         1.0, gt=0, le=1.0, description="extra harmonic n has amplitude U(0, extra_decay * A1 * f1 / f_n)"
     )
-    dc_amplitude: tuple[float, float] = Field((0.0, 0.0), description="DC range if 0 is an extra [SI]")
-    samples: int = Field(10000, ge=10, description="number of training references [-]")
-    seed: int = Field(1, ge=0)
+    dc_amplitude: tuple[Float, Float] = Field((0.0, 0.0), description="DC range if 0 is an extra [SI]")
+    samples: Int = Field(10000, ge=10, description="number of training references [-]")
+    seed: Int = Field(1, ge=0)
 
     @field_validator("amplitude")
     @classmethod
@@ -314,12 +359,21 @@ class Generator(Schema):
 
     network: Network
     references: ReferenceClass
-    max_components: int = Field(3, ge=1, description="N: most active input components [-]")
-    bin_weights: dict[int, float] = Field(
+    max_components: Int = Field(3, ge=1, description="N: most active input components [-]")
+    bin_weights: dict[int, Float] = Field(
         default_factory=dict, description="J_FF weight per harmonic index (default 1) [-]"
     )
-    peak_input_limit: float | None = Field(None, gt=0, description="actuator limit on peak |u| [input unit]")
-    free_epochs_fraction: float = Field(
+    peak_input_limit: Float | None = Field(None, gt=0, description="actuator limit on peak |u| [input unit]")
+
+    @field_validator("bin_weights")
+    @classmethod
+    def _weights(cls, v: dict[int, float]) -> dict[int, float]:
+        bad = {k: w for k, w in v.items() if not (math.isfinite(w) and w >= 0)}
+        if bad:
+            raise ValueError(f"bin_weights must be finite and >= 0 (a weight per harmonic), got {bad}")
+        return v
+
+    free_epochs_fraction: Float = Field(
         0.5,
         ge=0,
         lt=1,
@@ -331,18 +385,18 @@ class Generator(Schema):
 class Validation(Schema):
     """How validate plays an input on the physics plant."""
 
-    settle_periods: int = Field(10, ge=1, description="periods simulated before measuring [-]")
-    measure_periods: int = Field(1, ge=1, description="periods over which errors are measured [-]")
-    dt_s: float | None = Field(None, gt=0, description="step for validation (default: the solver's) [s]")
-    validation_references: int = Field(
+    settle_periods: Int = Field(10, ge=1, description="periods simulated before measuring [-]")
+    measure_periods: Int = Field(1, ge=1, description="periods over which errors are measured [-]")
+    dt_s: Float | None = Field(None, gt=0, description="step for validation (default: the solver's) [s]")
+    validation_references: Int = Field(
         200, ge=0, description="references from the class played on the plant for the MSE [-]"
     )
-    polish: bool = Field(
+    polish: Bool = Field(
         True,
         description="choose the component set and its coefficients by J_FF through the surrogate "
         "(Levenberg-Marquardt from G's output); the report shows G alone beside it",
     )
-    polish_iterations: int = Field(25, ge=1, description="Levenberg-Marquardt iterations of the polish [-]")
+    polish_iterations: Int = Field(25, ge=1, description="Levenberg-Marquardt iterations of the polish [-]")
 
 
 # ------------------------------------------------------------------------------------------- recipe
@@ -360,8 +414,9 @@ class Recipe(Schema):
 
     @model_validator(mode="after")
     def _cross(self) -> Recipe:
-        from .plants import build_plant  # local import: plants depend on schemas
-
+        # Only checks that need no plant: the RK4 step limits need the plant's linearisation and are
+        # checked where a recipe is loaded from the user's file (recipes.check_step_limits), so
+        # validating a stored recipe never builds (or imports) a plant.
         n_bins = len(self.grid.bins)
         if self.excitation.max_components > n_bins:
             raise ValueError(
@@ -372,40 +427,21 @@ class Recipe(Schema):
             raise ValueError(
                 f"generator.max_components ({self.generator.max_components}) exceeds the {n_bins} grid bins"
             )
-        dt_max = build_plant(self.plant).rk4_stable_dt()
-        if self.solver.dt_s > dt_max:
+        spp = self.solver.record_samples_per_period
+        steps = whole_steps(self.grid.period_s, self.solver.dt_s, spp, "solver.dt_s")
+        if spp < 2 * self.grid.harmonics + 2:
             raise ValueError(
-                f"solver.dt_s ({self.solver.dt_s:g} s) is too large for RK4 on this plant: its fastest "
-                f"linearised mode needs dt_s < {dt_max:.3g} s; lower dt_s"
+                "solver.record_samples_per_period must exceed twice grid.harmonics (Nyquist) so every "
+                "grid bin is resolved"
             )
-        steps = self.grid.period_s / self.solver.dt_s
-        if abs(steps - round(steps)) > 1e-6 * steps:
-            raise ValueError(
-                f"solver.dt_s ({self.solver.dt_s:g} s) must divide the period 1/f0 = {self.grid.period_s:g} s "
-                f"into whole steps (got {steps:.6g}); try dt_s = {self.grid.period_s / max(1, round(steps)):.6g}"
-            )
-        steps = round(steps)
-        if steps % self.solver.record_samples_per_period:
-            raise ValueError(
-                f"solver.record_samples_per_period ({self.solver.record_samples_per_period}) must divide the "
-                f"{steps} steps per period"
-            )
+        if self.validation.dt_s is not None:
+            whole_steps(self.grid.period_s, self.validation.dt_s, spp, "validation.dt_s")
         c = self.solver.presettle_factor
         if steps % c:
             ok = [d for d in range(2, min(steps, 50) + 1) if steps % d == 0]
             raise ValueError(
                 f"solver.presettle_factor ({c}) must divide the {steps} steps per period so a coarse period "
                 f"has whole steps; use 1 (off) or one of {ok}"
-            )
-        if c * self.solver.dt_s > dt_max:
-            raise ValueError(
-                f"solver.presettle_factor ({c}) makes the coarse step {c * self.solver.dt_s:g} s, too large for "
-                f"RK4 on this plant (dt < {dt_max:.3g} s); lower presettle_factor"
-            )
-        if self.solver.record_samples_per_period < 2 * self.grid.harmonics + 2:
-            raise ValueError(
-                "solver.record_samples_per_period must exceed twice grid.harmonics (Nyquist) so every "
-                "grid bin is resolved"
             )
         for k in self.generator.bin_weights:
             if not 0 <= k <= self.grid.harmonics:

@@ -17,6 +17,7 @@ import errno
 import fcntl
 import hashlib
 import json
+import math
 import os
 import shutil
 from collections.abc import Iterator
@@ -25,8 +26,21 @@ from pathlib import Path
 
 from .errors import IntegrityError, UserError
 
-STAGES = ("simulate", "import", "spectra", "surrogate", "generator", "validate", "refine")
+# Each stage's format version is part of its keys: bumping it makes every old artifact of that stage
+# (and everything built on it) a cache miss. Version 2+ manifests carry `manifest_sha256`.
+STAGE_FORMATS = {
+    "simulate": 2,
+    "import": 2,
+    "spectra": 2,
+    "surrogate": 3,
+    "generator": 3,
+    "validate": 2,
+    "refine": 3,
+}
+STAGES = tuple(STAGE_FORMATS)
 MANIFEST = "manifest.json"
+STORE_LOCK = ".store-lock"
+MAX_MANIFEST_BYTES = 64 * 2**20
 
 
 def canonical_json(obj) -> str:
@@ -37,6 +51,49 @@ def artifact_key(stage: str, fmt: int, config: dict, parents: dict[str, str]) ->
     """sha256 of the canonical JSON of what determines the artifact's content."""
     payload = {"stage": stage, "format": fmt, "config": config, "parents": parents}
     return hashlib.sha256(canonical_json(payload).encode()).hexdigest()
+
+
+def manifest_digest(manifest: dict) -> str:
+    """sha256 of the canonical JSON of a manifest without its own digest field."""
+    body = {k: v for k, v in manifest.items() if k != "manifest_sha256"}
+    return hashlib.sha256(canonical_json(body).encode()).hexdigest()
+
+
+def manifest_problems(stage: str, folder_name: str, manifest) -> list[str]:
+    """What is wrong with a manifest on its own (no file digests): its key must be the content address of
+    the config and parents it records, its folder the key's prefix, and its digest must match."""
+    if not isinstance(manifest, dict):
+        return [f"{MANIFEST}: not a JSON object"]
+    key = manifest.get("key")
+    if not isinstance(key, str) or len(key) != 64:
+        return [f"{MANIFEST}: no key"]
+    problems = []
+    if folder_name != key[:16]:
+        problems.append(f"folder {folder_name} does not hold key {key[:16]}")
+    config, parents = manifest.get("config"), manifest.get("parents")
+    if manifest.get("stage") != stage or not isinstance(config, dict) or not isinstance(parents, dict):
+        problems.append(f"{MANIFEST}: stage, config or parents missing")
+    elif artifact_key(stage, STAGE_FORMATS[stage], config, parents) != key:
+        problems.append(
+            "key mismatch: the recorded config or parents do not hash to the key (edited manifest, or made by "
+            "another format version)"
+        )
+    if manifest.get("manifest_sha256") != manifest_digest(manifest):
+        problems.append(f"{MANIFEST}: digest mismatch (edited metrics, files or recipe) or no digest")
+    return problems
+
+
+def read_manifest(path: Path) -> dict:
+    """A manifest file as a dict; IntegrityError if it is unreadable, truncated or not an object."""
+    try:
+        if path.stat().st_size > MAX_MANIFEST_BYTES:
+            raise IntegrityError(f"{path}: larger than {MAX_MANIFEST_BYTES >> 20} MiB: not a manifest")
+        m = json.loads(path.read_bytes())
+    except (OSError, ValueError) as exc:
+        raise IntegrityError(f"{path}: unreadable or truncated manifest ({exc}); remove {path.parent}") from None
+    if not isinstance(m, dict):
+        raise IntegrityError(f"{path}: not a JSON object; remove {path.parent}")
+    return m
 
 
 def file_digest(path: Path) -> str:
@@ -75,6 +132,9 @@ class Artifact:
         return self.path / name
 
 
+_IN_USE: dict[str, int] = {}  # store root -> depth of in_use() in this process
+
+
 class Store:
     """A local folder of artifacts (default ./.harmonicff, or $HARMONICFF_STORE)."""
 
@@ -90,32 +150,53 @@ class Store:
         man = path / MANIFEST
         if not man.is_file():
             return None
-        manifest = json.loads(man.read_text())
+        manifest = read_manifest(man)
         if manifest.get("key") != key:
             raise IntegrityError(
                 f"{path} holds key {manifest.get('key')}, not {key}: the store is corrupt; "
                 f"remove that folder (or run `harmonicff gc`)"
             )
+        problems = manifest_problems(stage, path.name, manifest)
+        if problems:
+            raise IntegrityError(
+                f"artifact {stage}/{key[:16]} failed verification ({'; '.join(problems)}); remove {path} and "
+                f"rerun the stage that made it"
+            )
         return Artifact(stage, key, path, manifest)
 
-    def artifacts(self, stage: str | None = None) -> list[Artifact]:
-        """Complete artifacts, newest first."""
-        out = []
+    def _scan(self, stage: str | None) -> tuple[list[Artifact], list[tuple[Path, str]]]:
+        good, broken = [], []
         for st in [stage] if stage else STAGES:
             d = self.root / st
             if not d.is_dir():
                 continue
-            for sub in d.iterdir():
+            for sub in sorted(d.iterdir()):
+                if sub.name.startswith(".") or not sub.is_dir():
+                    continue
                 man = sub / MANIFEST
-                if sub.name.startswith(".") or not man.is_file():
+                if not man.is_file():
+                    broken.append((sub, f"no {MANIFEST}"))
                     continue
                 try:
-                    m = json.loads(man.read_text())
-                except (OSError, json.JSONDecodeError):
+                    m = read_manifest(man)
+                except IntegrityError as exc:
+                    broken.append((sub, str(exc)))
                     continue
-                out.append(Artifact(st, m["key"], sub, m))
-        out.sort(key=lambda a: a.manifest.get("created", ""), reverse=True)
-        return out
+                problems = manifest_problems(st, sub.name, m)
+                if problems:
+                    broken.append((sub, "; ".join(problems)))
+                    continue
+                good.append(Artifact(st, m["key"], sub, m))
+        good.sort(key=lambda a: str(a.manifest.get("created", "")), reverse=True)
+        return good, broken
+
+    def artifacts(self, stage: str | None = None) -> list[Artifact]:
+        """Complete artifacts whose manifests are intact, newest first (see `broken` for the others)."""
+        return self._scan(stage)[0]
+
+    def broken(self, stage: str | None = None) -> list[tuple[Path, str]]:
+        """Artifact folders whose manifest is missing, unreadable, keyless or fails its key or digest."""
+        return self._scan(stage)[1]
 
     def resolve(self, ref: str, stage: str | tuple[str, ...] | None = None) -> Artifact:
         """Artifact from a full key or a unique prefix (>= 4 hex digits), optionally of one stage (or of
@@ -124,6 +205,12 @@ class Store:
         if len(ref) < 4:
             raise UserError(f"key {ref!r} is too short: give at least 4 hex digits (see `harmonicff ls`)")
         hits = [a for a in self.artifacts() if a.key.startswith(ref)]
+        bad = [(p, why) for p, why in self.broken() if p.name.startswith(ref[:16])]
+        if not hits and bad:
+            raise IntegrityError(
+                f"artifact {bad[0][0].parent.name}/{bad[0][0].name} failed verification ({bad[0][1]}); remove "
+                f"{bad[0][0]} and rerun the stage that made it"
+            )
         if not hits:
             raise UserError(f"no artifact with key {ref!r} in store {self.root}; `harmonicff ls` lists them")
         if len(hits) > 1:
@@ -151,8 +238,10 @@ class Store:
 
     def verify(self, art: Artifact) -> list[str]:
         """Problems found when recomputing every digest of the manifest (empty list = intact)."""
-        problems = []
+        problems = manifest_problems(art.stage, art.path.name, art.manifest)
         want = art.manifest.get("files", {})
+        if not isinstance(want, dict):
+            return [*problems, f"{MANIFEST}: files is not a table"]
         have = digest_tree(art.path)
         for name, digest in want.items():
             if name not in have:
@@ -190,11 +279,38 @@ class Store:
         self._check_writable()
         d = self.root / stage
         d.mkdir(parents=True, exist_ok=True)
-        with open(d / f".lock-{key[:16]}", "a+") as fh:
+        with self.in_use(), open(d / f".lock-{key[:16]}", "a+") as fh:  # in_use: the root exists by now
             fcntl.flock(fh, fcntl.LOCK_EX)
             try:
                 yield
             finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+
+    @contextlib.contextmanager
+    def in_use(self) -> Iterator[None]:
+        """Shared store lock, held by every stage while it reads its parents and builds: `gc --unreferenced`
+        takes it exclusively, so it never removes a parent a running stage is about to reference.
+        Re-entrant within a process."""
+        root = os.path.abspath(self.root)
+        depth = _IN_USE.get(root, 0)
+        if depth:
+            _IN_USE[root] = depth + 1
+            try:
+                yield
+            finally:
+                _IN_USE[root] -= 1
+            return
+        if not self.root.is_dir():  # nothing to protect yet, and a refused stage leaves no store behind
+            yield
+            return
+        self._check_writable()
+        with open(self.root / STORE_LOCK, "a+") as fh:
+            fcntl.flock(fh, fcntl.LOCK_SH)
+            _IN_USE[root] = 1
+            try:
+                yield
+            finally:
+                _IN_USE[root] = 0
                 fcntl.flock(fh, fcntl.LOCK_UN)
 
     def temp_folder(self, stage: str, key: str) -> Path:
@@ -203,7 +319,7 @@ class Store:
 
     def commit(self, stage: str, key: str, tmp: Path, manifest: dict) -> Artifact:
         """Digest the files in tmp, write the manifest and rename tmp into place atomically."""
-        manifest = dict(manifest)
+        manifest = json.loads(json.dumps(manifest))  # a copy: the caller may go on changing its metrics
         manifest.update(
             stage=stage,
             key=key,
@@ -213,6 +329,7 @@ class Store:
         from . import __version__
 
         manifest.setdefault("harmonicff_version", __version__)
+        manifest["manifest_sha256"] = manifest_digest(manifest)
         try:
             man = tmp / MANIFEST
             with open(man, "w") as fh:
@@ -264,45 +381,96 @@ class Store:
     def gc(self, unreferenced: bool = False, keep_days: float = 7.0, dry_run: bool = False) -> list[tuple[Path, int]]:
         """Remove abandoned temporary folders (no process holds their lock) and, with `unreferenced`,
         artifacts older than `keep_days` that no remaining artifact names as a parent (repeated until
-        nothing more goes). Returns what was (or would be) removed with its size in bytes."""
+        nothing more goes). Returns what was (or would be) removed with its size in bytes.
+
+        `unreferenced` takes the store lock exclusively: while any stage runs (it holds the lock shared
+        from before it reads its parents until it commits) it refuses rather than remove a parent in use.
+        A symbolic link is removed as a link, never followed. UserError lists what could not be removed.
+        """
+        if not math.isfinite(keep_days) or keep_days < 0:
+            raise UserError(f"--keep-days must be a finite number >= 0, got {keep_days}")
+        if not self.root.is_dir():
+            return []
+        if not unreferenced:
+            return self._gc_temps(dry_run)
+        self._check_writable()
+        with open(self.root / STORE_LOCK, "a+") as fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise UserError(
+                    f"a harmonicff stage is running on store {self.root}: gc --unreferenced could remove a parent it "
+                    f"is using, so it did nothing; rerun it when no stage is running"
+                ) from None
+            try:
+                broken = self.broken()
+                if broken:
+                    raise UserError(
+                        f"{len(broken)} artifact(s) in {self.root} have a missing or corrupt manifest (e.g. "
+                        f"{broken[0][0]}: {broken[0][1]}), so which parents they need is unknown: gc "
+                        f"--unreferenced did nothing; `harmonicff verify --all` lists them, remove or repair them"
+                    )
+                freed = self._gc_temps(dry_run)
+                freed += self._gc_unreferenced(keep_days, dry_run)
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+        return freed
+
+    def _gc_temps(self, dry_run: bool) -> list[tuple[Path, int]]:
         freed: list[tuple[Path, int]] = []
-
-        def size(p: Path) -> int:
-            return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
-
         for st in STAGES:
             d = self.root / st
             if not d.is_dir():
                 continue
             for sub in d.iterdir():
                 if sub.name.startswith(".tmp-") and self._lock_free(st, sub.name[5:]):
-                    freed.append((sub, size(sub)))
+                    freed.append((sub, _size(sub)))
                 elif (
                     sub.name.startswith(".lock-")
                     and not (d / sub.name[6:]).exists()
                     and self._lock_free(st, sub.name[6:])
                 ):
                     freed.append((sub, 0))
-        if unreferenced:
-            cutoff = _dt.datetime.now(_dt.UTC) - _dt.timedelta(days=keep_days)
-            alive = self.artifacts()
-            while True:
-                referenced = {k for a in alive for k in a.manifest.get("parents", {}).values()}
-                gone = [
-                    a
-                    for a in alive
-                    if a.key not in referenced
-                    and _dt.datetime.fromisoformat(a.manifest.get("created", "1970-01-01T00:00:00+00:00")) < cutoff
-                ]
-                if not gone:
-                    break
-                for a in gone:
-                    freed.append((a.path, size(a.path)))
-                alive = [a for a in alive if a not in gone]
-        if not dry_run:
-            for p, _ in freed:
-                if p.is_dir():
-                    shutil.rmtree(p, ignore_errors=True)
-                else:
-                    p.unlink(missing_ok=True)
-        return freed
+        return freed if dry_run else _remove(freed)
+
+    def _gc_unreferenced(self, keep_days: float, dry_run: bool) -> list[tuple[Path, int]]:
+        cutoff = _dt.datetime.now(_dt.UTC) - _dt.timedelta(days=keep_days)
+        alive = self.artifacts()
+        gone_all: list[tuple[Path, int]] = []
+
+        def created(a: Artifact) -> _dt.datetime:
+            try:
+                return _dt.datetime.fromisoformat(str(a.manifest.get("created")))
+            except ValueError:  # no readable creation time: never old enough to remove
+                return _dt.datetime.max.replace(tzinfo=_dt.UTC)
+
+        while True:
+            referenced = {k for a in alive for k in a.manifest.get("parents", {}).values()}
+            gone = [a for a in alive if a.key not in referenced and created(a) < cutoff]
+            if not gone:
+                break
+            gone_all += [(a.path, _size(a.path)) for a in gone]
+            alive = [a for a in alive if a not in gone]
+        return gone_all if dry_run else _remove(gone_all)
+
+
+def _size(p: Path) -> int:
+    if p.is_symlink():
+        return 0
+    return sum(f.stat().st_size for f in p.rglob("*") if f.is_file() and not f.is_symlink())
+
+
+def _remove(items: list[tuple[Path, int]]) -> list[tuple[Path, int]]:
+    """Remove each path (a link as a link); UserError naming those that could not be removed."""
+    failed = []
+    for p, _ in items:
+        try:
+            if p.is_symlink() or not p.is_dir():
+                p.unlink(missing_ok=True)
+            else:
+                shutil.rmtree(p)
+        except OSError as exc:
+            failed.append(f"{p} ({exc.strerror})")
+    if failed:
+        raise UserError(f"gc could not remove {len(failed)} item(s): {', '.join(failed[:5])}")
+    return items

@@ -29,7 +29,7 @@ def test_linear_custom_plant_is_tracked_exactly(tmp_path):
     run_all(rec, st, scale="quick")
     ref = tmp_path / "r.toml"
     ref.write_text(REF)
-    m = run_validate(st, ref_file=ref).summary
+    m = run_validate(st, recipe=rec, ref_file=ref).summary
     assert m["unit"] == "mm"
     assert m["max_abs_error"] < 0.01 * 30.0  # < 1 % of the amplitude
 
@@ -40,8 +40,9 @@ def test_nonlinear_custom_plant_pipeline_and_refine(tmp_path):
     assert "fit-generator" in p.stderr
     ref = tmp_path / "r.toml"
     ref.write_text(REF.replace("30.0", "20.0"))  # 20 mm needs ~0.5 N, inside the 0.8 N the excitation covered
-    m0 = run_validate(Store(st), ref_file=ref).summary
-    r = run_refine(Store(st), ref_file=ref, trials=5).summary
+    rec, _ = load_recipe(str(RECIPE), "quick")  # a python plant is built only from a recipe the user names
+    m0 = run_validate(Store(st), recipe=rec, ref_file=ref).summary
+    r = run_refine(Store(st), recipe=rec, ref_file=ref, trials=5).summary
     assert r["max_error_at_input_bins"] < 0.01 * 20.0  # < 1 % of the amplitude at the input bins in 5 trials
     assert r["max_error_at_input_bins"] < r["initial_max_error_at_input_bins"] / 20
     assert r["max_abs_error"] < m0["max_abs_error"]

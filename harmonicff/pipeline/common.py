@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import zarr
 
-from ..errors import UserError
+from ..errors import IntegrityError, UserError
 from ..recipes import validate_recipe
 from ..schemas import Recipe
 from ..store import Artifact, Store
@@ -43,12 +44,121 @@ def parent_artifact(store: Store, stage: str | tuple[str, ...], from_key: str | 
     return art
 
 
-def recipe_of(art: Artifact) -> Recipe:
-    """The resolved recipe recorded in an artifact's manifest."""
+def holds_store(fn):
+    """A stage entry point holds its store shared (Store.in_use) from reading its parents to committing."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        store = kwargs.get("store") or next((a for a in args if isinstance(a, Store)), None)
+        if store is None:
+            return fn(*args, **kwargs)
+        with store.in_use():
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+DATA_SECTIONS = ("plant", "grid", "excitation", "solver")  # what the recorded data depend on
+# sections a learning stage takes from the user's recipe; every other section must agree with the parent's
+OWN_SECTIONS = {
+    "surrogate": ("name", "surrogate", "generator", "validation"),
+    "generator": ("name", "generator", "validation"),
+}
+MUST_AGREE = ("plant", "grid")  # a recipe for another plant or grid than the data's is refused
+
+
+def solver_config(solver) -> dict:
+    """The solver settings in simulate's key. Presettling off leaves its fields out, so recipes that do
+    not use it keep the keys they had before it existed."""
+    cfg = solver.model_dump(mode="json", exclude={"device"})
+    if cfg["presettle_factor"] == 1:
+        del cfg["presettle_factor"], cfg["presettle_tol"]
+    return cfg
+
+
+def differences(a, b, prefix: str = "") -> list[str]:
+    """Dotted paths where two JSON-like values differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b)) for d in differences(a.get(k), b.get(k), f"{prefix}{k}.")]
+    return [] if a == b else [prefix.rstrip(".") or "(value)"]
+
+
+def recipe_of(art: Artifact, user_recipe: Recipe | None = None) -> Recipe:
+    """The resolved recipe recorded in an artifact's manifest, validated as data (no plant is built).
+
+    Given `user_recipe` (loaded from a file the user named), its plant must equal the recorded one and
+    is used in its place: that is how a python plant recorded in a store gets built, and the only way.
+    """
     raw = art.manifest.get("recipe")
-    if raw is None:
+    if not isinstance(raw, dict):
         raise UserError(f"artifact {art.short} records no recipe; rebuild it with this version")
-    return validate_recipe(raw, f"recipe of artifact {art.short}")
+    recipe = validate_recipe(raw, f"recipe of artifact {art.stage}/{art.short}")
+    if user_recipe is None:
+        return recipe
+    diff = differences(user_recipe.plant.model_dump(mode="json"), recipe.plant.model_dump(mode="json"), "plant.")
+    if diff:
+        raise UserError(
+            f"the recipe given differs from the plant artifact {art.stage}/{art.short} was made for, at "
+            f"{', '.join(diff[:6])}: give the recipe the data were made with"
+        )
+    return recipe.model_copy(update={"plant": user_recipe.plant})
+
+
+def learning_recipe(stage: str, parent: Artifact, user_recipe: Recipe | None, log=None) -> Recipe:
+    """The recipe a learning stage trains with: the parent's, with the stage's own sections from the
+    user's recipe when one is given, so an artifact's key (own sections + parent key) covers it all.
+
+    A user's recipe whose plant or grid differs from the data's is refused with the fields named; other
+    sections that differ (excitation, solver, an upstream network) are not used, and `log` says so.
+    """
+    recipe = recipe_of(parent)
+    if user_recipe is None:
+        return recipe
+    own = OWN_SECTIONS[stage]
+    mine = user_recipe.model_dump(mode="json", exclude={"solver": {"device"}})
+    theirs = recipe.model_dump(mode="json", exclude={"solver": {"device"}})
+    diff = [d for d in differences(mine, theirs) if d.split(".")[0] not in own]
+    refused = [d for d in diff if d.split(".")[0] in MUST_AGREE]
+    if user_recipe.plant.kind != recipe.plant.kind:
+        raise UserError(
+            f"the recipe given is for a {user_recipe.plant.kind!r} plant (plant.kind) but the data of "
+            f"{parent.stage}/{parent.short} are of a {recipe.plant.kind!r} plant: give the recipe they were made with"
+        )
+    if refused:
+        raise UserError(
+            f"the recipe given contradicts the data of {parent.stage}/{parent.short} at {', '.join(refused[:6])}: "
+            f"the data were made for another plant or grid; give the recipe they were made with, or drop "
+            f"--recipe to use the parent's"
+        )
+    if diff and log is not None:
+        log(f"{stage}: the parent's values are kept (the data were made with them) at {', '.join(diff[:6])}")
+    return recipe.model_copy(update={k: getattr(user_recipe, k) for k in own})
+
+
+def check_lineage(store: Store, art: Artifact, recipe: Recipe) -> None:
+    """Refuse a recorded recipe whose data sections are not those the lineage root's key covers."""
+    root = lineage_root(store, art)
+    if root is None:
+        return
+    cfg = root.manifest.get("config", {})
+    if root.stage == "simulate":
+        want = {
+            "plant": recipe.plant.model_dump(mode="json"),
+            "grid": recipe.grid.model_dump(mode="json"),
+            "excitation": recipe.excitation.model_dump(mode="json"),
+            "solver": solver_config(recipe.solver),
+        }
+        have = {k: cfg.get(k) for k in want}
+    else:
+        rec = cfg.get("recipe") or {}
+        want = {k: recipe.model_dump(mode="json")[k] for k in ("plant", "grid")}
+        have = {k: rec.get(k) for k in want}
+    diff = differences(want, have)
+    if diff:
+        raise IntegrityError(
+            f"artifact {art.stage}/{art.short} records a recipe that differs from the data of {root.stage}/"
+            f"{root.short} at {', '.join(diff[:6])}: the store was edited; remove {art.path}"
+        )
 
 
 def open_zarr(art: Artifact) -> zarr.Group:
@@ -72,9 +182,8 @@ DATA_KEYS = (
 )
 
 
-def data_lineage(store: Store, art: Artifact) -> dict:
-    """Where an artifact's training data came from: the simulate or import artifact at the root of its
-    ancestry, with its data-quality figures (for an import: estimated SNR, rejected, filled, drifting)."""
+def lineage_root(store: Store, art: Artifact) -> Artifact | None:
+    """The simulate or import artifact at the root of an artifact's ancestry (None if it is gone)."""
     seen = art
     while True:
         parents = seen.manifest.get("parents", {})
@@ -87,7 +196,23 @@ def data_lineage(store: Store, art: Artifact) -> dict:
         if nxt is None:
             break
         seen = nxt
-    if seen.stage not in ("simulate", "import"):
+    return seen if seen.stage in ("simulate", "import") else None
+
+
+def data_units(store: Store, art: Artifact) -> tuple[str, str]:
+    """(input unit, output SI unit) of the data under an artifact, as its lineage root recorded them."""
+    root = lineage_root(store, art)
+    if root is None:
+        raise UserError(f"the data artifact under {art.stage}/{art.short} is gone: rerun simulate (or import)")
+    attrs = open_zarr(root).attrs
+    return str(attrs["input_unit"]), str(attrs["output_unit"])
+
+
+def data_lineage(store: Store, art: Artifact) -> dict:
+    """Where an artifact's training data came from: the simulate or import artifact at the root of its
+    ancestry, with its data-quality figures (for an import: estimated SNR, rejected, filled, drifting)."""
+    seen = lineage_root(store, art)
+    if seen is None:
         return {}
     m = seen.manifest.get("metrics", {})
     out = {"source": seen.stage, "key": seen.key}

@@ -10,6 +10,7 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import math
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from .. import __version__
 from .. import excitation as excitation_mod
 from ..errors import UserError
 from ..plants import build_plant
+from ..resources import require_resources, simulate_needs
 from ..rigfiles import EXCITATION_FORMAT, write_excitation
 from ..schemas import Recipe
 from ..spectral import synthesise
@@ -53,6 +55,25 @@ def design_table(des, bins) -> dict[str, np.ndarray]:
     return cols
 
 
+EXPORT_FILES = ("signals", "inputs.zarr", "design.csv", "excitation.json")
+
+
+def remove_previous_export(folder: Path) -> list[Path]:
+    """Remove what an earlier excite wrote into `folder` (so no stale signal of a larger design is left);
+    other files are kept. Returns what was removed."""
+    gone = []
+    for name in EXPORT_FILES:
+        p = folder / name
+        if p.is_symlink() or p.is_file():
+            p.unlink()
+        elif p.is_dir():
+            shutil.rmtree(p)
+        else:
+            continue
+        gone.append(p)
+    return gone
+
+
 def run_excite(
     recipe: Recipe,
     folder: Path,
@@ -82,8 +103,12 @@ def run_excite(
             f"--rate {rate:g} Hz gives {n} samples per period: too few for {grid.harmonics} harmonics "
             f"(Nyquist); use at least {(2 * grid.harmonics + 2) * grid.f0_hz:g} Hz"
         )
+    if folder.exists() and not folder.is_dir():
+        raise UserError(f"--export {folder} is a file: give a folder to write the signals into")
     if folder.exists() and any(folder.iterdir()) and not force:
         raise UserError(f"{folder} is not empty: choose a new folder for the export, or pass --force to overwrite")
+    mem, disk = simulate_needs(recipe.excitation.samples, grid.n_features, len(grid.bins), n, 0, 0)
+    require_resources(mem + recipe.excitation.samples * n * 8, disk * 3, folder, "excite")  # CSV text ~3x binary
     plant = build_plant(recipe.plant)
     des = excitation_mod.design(grid, recipe.excitation)
     features = des.features(grid.harmonics)
@@ -117,5 +142,7 @@ def run_excite(
         "design_sha256": hashlib.sha256(np.ascontiguousarray(features).tobytes()).hexdigest(),
         "recipe": recipe.model_dump(mode="json"),
     }
+    if force:
+        remove_previous_export(folder)
     files = write_excitation(folder, meta=meta, design_table=table, u_period=u, rate_hz=rate, fmt=fmt)
     return ExciteResult(folder, des.size, rate, n, settle, meta["play_periods"], sol.record_periods, len(files))

@@ -5,6 +5,9 @@ input coefficients out), for use without harmonicff."""
 from __future__ import annotations
 
 import json
+import math
+import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,12 +17,12 @@ import torch
 from ..errors import UserError
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
-from ..plants import build_plant
 from ..polish import polish
 from ..references import named_reference, reference_from_file
 from ..spectral import synthesis_matrix
 from ..store import Store
-from .common import parent_artifact, recipe_of
+from .common import check_lineage, data_units, holds_store, parent_artifact, recipe_of
+from .validate import check_reference, split_refine
 
 
 @dataclass
@@ -32,27 +35,63 @@ class Exported:
     u_features: np.ndarray
 
 
+MAX_SAMPLES = 1_000_000  # one period; a controller's table is kB, and 1e6 rows is already a 40 MB CSV
+SAFE = re.compile(r"[^A-Za-z0-9 _.,:+=()/-]")
+
+
+def c_comment_text(text: str, limit: int = 120) -> str:
+    """Text that is safe inside a C block comment: a fixed alphabet, so no `*/`, no newline, no trigraph."""
+    return SAFE.sub("_", str(text))[:limit].replace("/*", "_").replace("*/", "_")
+
+
 def headline_input(store: Store, from_key: str | None, plant: str | None, ref):
-    """The input validate reports for a reference: a refine artifact's, else G polished through F."""
-    if from_key and store.resolve(from_key).stage == "refine":
-        art = parent_artifact(store, "refine", from_key, plant)
-        gen_art = parent_artifact(store, "generator", art.manifest["parents"]["generator"], plant)
-        return np.asarray(json.loads(art.file("report.json").read_text())["u_features"]), art, gen_art
+    """The input validate reports for a reference: a refine artifact's (refused for another reference),
+    else G polished through F."""
+    refined, gen_key = split_refine(store, from_key, plant)
+    if refined is not None:
+        gen_art = parent_artifact(store, "generator", gen_key, plant)
+        recipe = recipe_of(gen_art)
+        check_reference(refined, ref(recipe, gen_art))
+        return np.asarray(json.loads(refined.file("report.json").read_text())["u_features"]), refined, gen_art
     gen_art = parent_artifact(store, "generator", from_key, plant)
     recipe = recipe_of(gen_art)
     gen, _ = load_generator(gen_art.file("model.pt"))
     with torch.no_grad():
-        u = gen(torch.as_tensor(ref(recipe).features[None, :])).numpy()[0]
+        u = gen(torch.as_tensor(ref(recipe, gen_art).features[None, :])).numpy()[0]
     if recipe.validation.polish:
         sur_art = parent_artifact(store, "surrogate", gen_art.manifest["parents"]["surrogate"], plant)
         sur, sp = load_surrogate(sur_art.file("model.pt"))
         w = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
         u = polish(
-            sur, gen, ref(recipe).features[None, :], w, float(sp["display_scale"]), recipe.validation.polish_iterations
+            sur,
+            gen,
+            ref(recipe, gen_art).features[None, :],
+            w,
+            float(sp["display_scale"]),
+            recipe.validation.polish_iterations,
         )[0][0]
     return u, gen_art, gen_art
 
 
+def check_out_path(out: Path) -> Path:
+    """The CSV path to write; UserError for a directory or a folder that cannot be written."""
+    out = Path(out)
+    if out.is_dir() or str(out).endswith(os.sep):
+        raise UserError(f"--out {out} is a directory: give a file name, e.g. {out / 'u.csv'}")
+    csv_path = out if out.suffix == ".csv" else out.with_suffix(".csv")
+    for p in (csv_path, csv_path.with_suffix(".h")):
+        if p.is_dir():
+            raise UserError(f"--out: {p} is a directory: give another file name")
+    try:
+        csv_path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"--out {out}: cannot create folder {csv_path.parent} ({exc.strerror})") from None
+    if not os.access(csv_path.parent, os.W_OK):
+        raise UserError(f"--out {out}: folder {csv_path.parent} is not writable")
+    return csv_path
+
+
+@holds_store
 def run_export(
     store: Store,
     *,
@@ -64,19 +103,28 @@ def run_export(
     plant: str | None = None,
     generator_out: Path | None = None,
 ) -> Exported:
-    if (ref_name is None) == (ref_file is None) and generator_out is None:
-        raise UserError("give --ref NAME or --ref-file FILE (and/or --generator FILE)")
+    if (ref_name is None) == (ref_file is None):
+        raise UserError("give exactly one of --ref NAME or --ref-file FILE (the task whose waveform is exported)")
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise UserError(f"--rate must be a finite sample rate > 0 [Hz], got {rate_hz}")
+    csv_path = check_out_path(out)
 
-    def ref(recipe):
+    def ref(recipe, gen_art):
         return (
             named_reference(recipe.plant.kind, ref_name, recipe.grid)
             if ref_name
-            else reference_from_file(ref_file, recipe.grid)
+            else reference_from_file(ref_file, recipe.grid, data_units(store, gen_art)[1])
         )
 
     u, src, gen_art = headline_input(store, from_key, plant, ref)
     recipe = recipe_of(gen_art)
+    check_lineage(store, gen_art, recipe)
     n = rate_hz * recipe.grid.period_s
+    if n > MAX_SAMPLES:
+        raise UserError(
+            f"--rate {rate_hz:g} Hz gives {n:.6g} samples per period, more than {MAX_SAMPLES:,}: a controller "
+            f"plays one period from a table; use a lower rate"
+        )
     if rate_hz <= 0 or abs(n - round(n)) > 1e-9 * max(n, 1):
         raise UserError(
             f"--rate {rate_hz:g} Hz does not give a whole number of samples per period "
@@ -91,25 +139,26 @@ def run_export(
         )
     t = np.arange(n) / rate_hz
     wave = synthesis_matrix(recipe.grid.harmonics, 2 * np.pi * recipe.grid.f0_hz * t) @ u
-    unit = build_plant(recipe.plant).input_unit
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    csv_path = out if out.suffix == ".csv" else out.with_suffix(".csv")
-    with open(csv_path, "w") as fh:
-        fh.write("t_s,u\n")
-        for ti, x in zip(t, wave, strict=True):
-            fh.write(f"{ti:.12g},{x:.17g}\n")
-    hdr = csv_path.with_suffix(".h")
-    name = "harmonicff_u"
-    body = ",\n  ".join(", ".join(f"{x:.9e}f" for x in wave[i : i + 6]) for i in range(0, n, 6))
-    hdr.write_text(
-        f"/* Feedforward input from harmonicff ({src.stage} {src.short}), plant {recipe.name}.\n"
-        f" * One period of u(t) [{unit}], {n} samples at {rate_hz:g} Hz (period {recipe.grid.period_s:g} s).\n"
-        f" * Play it cyclically, sample k at t = k / {rate_hz:g} s. */\n"
-        f"#ifndef HARMONICFF_U_H\n#define HARMONICFF_U_H\n"
-        f"#define HARMONICFF_U_LEN {n}\n#define HARMONICFF_SAMPLE_RATE_HZ {rate_hz:.17g}\n"
-        f"static const float {name}[HARMONICFF_U_LEN] = {{\n  {body}\n}};\n#endif\n"
-    )
+    unit = data_units(store, gen_art)[0]
+    try:
+        with open(csv_path, "w") as fh:
+            fh.write("t_s,u\n")
+            for ti, x in zip(t, wave, strict=True):
+                fh.write(f"{ti:.12g},{x:.17g}\n")
+        hdr = csv_path.with_suffix(".h")
+        name = "harmonicff_u"
+        body = ",\n  ".join(", ".join(f"{x:.9e}f" for x in wave[i : i + 6]) for i in range(0, n, 6))
+        hdr.write_text(
+            f"/* Feedforward input from harmonicff ({src.stage} {src.short}), plant {c_comment_text(recipe.name)}.\n"
+            f" * One period of u(t) [{c_comment_text(unit, 20)}], {n} samples at {rate_hz:g} Hz "
+            f"(period {recipe.grid.period_s:g} s).\n"
+            f" * Play it cyclically, sample k at t = k / {rate_hz:g} s. */\n"
+            f"#ifndef HARMONICFF_U_H\n#define HARMONICFF_U_H\n"
+            f"#define HARMONICFF_U_LEN {n}\n#define HARMONICFF_SAMPLE_RATE_HZ {rate_hz:.17g}\n"
+            f"static const float {name}[HARMONICFF_U_LEN] = {{\n  {body}\n}};\n#endif\n"
+        )
+    except OSError as exc:
+        raise UserError(f"--out {out}: cannot write {exc.filename} ({exc.strerror})") from None
     gpath = None
     if generator_out is not None:
         gpath = export_generator(gen_art, Path(generator_out))

@@ -16,12 +16,12 @@ from ..objective import feature_weights, j_ff
 from ..references import reference_class_features
 from ..schemas import FrequencyGrid
 from ..schemas import Generator as GeneratorCfg
-from ..store import Store, artifact_key
+from ..store import STAGE_FORMATS, Store, artifact_key
 from ..training import train
-from .common import NullProgress, Progress, StageResult, parent_artifact, recipe_of
+from .common import NullProgress, Progress, StageResult, check_lineage, holds_store, learning_recipe, parent_artifact
 
 STAGE = "generator"
-FORMAT = 2
+FORMAT = STAGE_FORMATS[STAGE]
 
 
 def generator_model_config(grid: FrequencyGrid, cfg: GeneratorCfg, envelope: dict) -> dict:
@@ -105,6 +105,7 @@ def fit_generator(
     return gen.double().cpu(), surrogate.double().cpu(), res, refs, val_refs
 
 
+@holds_store
 def run_fit_generator(
     store: Store,
     *,
@@ -118,7 +119,8 @@ def run_fit_generator(
     progress = progress or NullProgress()
     t0 = time.perf_counter()
     parent = parent_artifact(store, "surrogate", from_key, plant)
-    recipe = recipe or recipe_of(parent)
+    recipe = learning_recipe(STAGE, parent, recipe, progress.log)
+    check_lineage(store, parent, recipe)
     cfg = recipe.generator
     config = {"generator": cfg.model_dump(mode="json"), "grid": recipe.grid.model_dump(mode="json")}
     key = artifact_key(STAGE, FORMAT, config, {"surrogate": parent.key})

@@ -22,11 +22,11 @@ from ..recording import condition, lattice
 from ..rigfiles import read_design, read_excitation, read_recordings
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes
-from ..store import Store, artifact_key
-from .common import NullProgress, Progress, StageResult
+from ..store import STAGE_FORMATS, Store, artifact_key
+from .common import NullProgress, Progress, StageResult, holds_store
 
 STAGE = "import"
-FORMAT = 1
+FORMAT = STAGE_FORMATS[STAGE]
 DRIFT_SIGMA = 5.0  # noise standard deviations a period-to-period change must exceed to count as drift
 PLATEAU_FRACTION = 0.01  # a flat top this long (share of a period) at the extreme is clipping
 
@@ -48,7 +48,13 @@ def _design_rows(design: dict | None, ids: list[int], bins: list[int]):
     """(active, amplitude, phase, combination) rows of the design for the recorded ids, or None."""
     if design is None:
         return None
+    need = [f"{c}_{k}" for k in bins for c in ("active", "amplitude", "phase_rad")]
+    missing_cols = [c for c in need if c not in design]
+    if missing_cols:
+        raise UserError(f"design.csv lacks column(s) {missing_cols[:6]} for the grid's bins: wrong folder or recipe?")
     sig = design["signal"].astype(np.int64)
+    if len(set(sig.tolist())) != len(sig):
+        raise UserError("design.csv names a signal twice: it is not the table excite wrote")
     pos = {int(s): i for i, s in enumerate(sig)}
     missing = [i for i in ids if i not in pos]
     if missing:
@@ -72,6 +78,7 @@ def _measured_design(fu: np.ndarray, bins: list[int]):
     return act, amp, ph, np.full(len(fu), -1, dtype=np.int64)
 
 
+@holds_store
 def run_import(
     folder: Path,
     store: Store,
@@ -88,11 +95,20 @@ def run_import(
     folder = Path(folder)
     if not folder.is_dir():
         raise UserError(f"{folder} is not a folder of recordings")
+    if max_gap is not None and max_gap < 0:
+        raise UserError(f"--max-gap must be >= 0 samples (0: fill nothing), got {max_gap}")
+    if periods is not None and periods < 1:
+        raise UserError(f"--periods must be at least 1, got {periods}")
     recipe, meta = import_recipe(folder, recipe)
     plant = build_plant(recipe.plant)
     grid, sol = recipe.grid, recipe.solver
     h, period = grid.harmonics, grid.period_s
     recs = read_recordings(folder, input_unit=plant.input_unit, output_unit=plant.output_unit)
+    if recs.ignored:
+        progress.log(
+            f"ignored {len(recs.ignored)} file(s) in recordings/ not named signal_NNNNNN.csv: "
+            + ", ".join(recs.ignored[:5])
+        )
     rate = recs.rate_hz
     n_native = rate * period
     integer = abs(n_native - round(n_native)) < 1e-9 * n_native
@@ -220,6 +236,7 @@ def _metrics(res, rejected, settled, p, n_native, n_out, integer, start_s, settl
         "snr_db_u_median": _q(snr_u, 0.5),
         "snr_db_bin_y_median": [_q(bins[:, k], 0.5) for k in range(bins.shape[1])] if len(bins) else [],
         "units": recs.units,
+        "ignored_files": len(recs.ignored),
         "source": recs.source,
     }
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import time
 
 import numpy as np
@@ -36,11 +37,21 @@ from ..polish import feature_mask, polish
 from ..references import named_reference, reference_from_file
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes
-from ..store import Store, artifact_key, file_digest
-from .common import NullProgress, Progress, StageResult, parent_artifact, recipe_of
+from ..store import STAGE_FORMATS, Store, artifact_key, file_digest
+from .common import (
+    NullProgress,
+    Progress,
+    StageResult,
+    check_lineage,
+    data_units,
+    holds_store,
+    parent_artifact,
+    recipe_of,
+)
 
+MAX_TRIALS = 1000
 STAGE = "refine"
-FORMAT = 2
+FORMAT = STAGE_FORMATS[STAGE]
 
 
 def with_plant_overrides(recipe: Recipe, overrides: dict[str, float]) -> Recipe:
@@ -51,11 +62,15 @@ def with_plant_overrides(recipe: Recipe, overrides: dict[str, float]) -> Recipe:
     bad = sorted(set(overrides) - fields)
     if bad:
         raise UserError(f"unknown plant parameter(s) {bad} for plant {recipe.plant.kind!r}; valid: {sorted(fields)}")
-    from ..recipes import validate_recipe
+    from ..recipes import check_step_limits, validate_recipe
 
     raw = recipe.model_dump(mode="json")
     raw["plant"].update(overrides)
-    return validate_recipe(raw, "refine --plant-param")
+    out = validate_recipe(raw, "refine --plant-param")
+    if getattr(recipe.plant, "_user_named", False):
+        out.plant._user_named = True
+    check_step_limits(out, "refine --plant-param")
+    return out
 
 
 def measure(recipe: Recipe, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -68,9 +83,11 @@ def measure(recipe: Recipe, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict
     return analyse(y, recipe.grid.harmonics, v.measure_periods), y, p.faults
 
 
+@holds_store
 def run_refine(
     store: Store,
     *,
+    recipe: Recipe | None = None,
     ref_name: str | None = None,
     ref_file=None,
     from_key: str | None = None,
@@ -86,13 +103,20 @@ def run_refine(
         raise UserError("give exactly one of --ref NAME or --ref-file FILE")
     if trials < 1:
         raise UserError(f"--trials must be at least 1, got {trials}")
+    if trials > MAX_TRIALS:
+        raise UserError(f"--trials {trials}: at most {MAX_TRIALS} trials per run (refine again from the result)")
+    if not (math.isfinite(damping) and damping >= 0):
+        raise UserError(
+            f"--damping must be a finite number >= 0 (a relative Levenberg-Marquardt damping), got {damping}"
+        )
     parent = parent_artifact(store, "generator", from_key, plant)
-    recipe = recipe_of(parent)
+    recipe = recipe_of(parent, recipe)
+    check_lineage(store, parent, recipe)
     require_simulator(recipe.plant, "refine")
     ref = (
         named_reference(recipe.plant.kind, ref_name, recipe.grid)
         if ref_name
-        else reference_from_file(ref_file, recipe.grid)
+        else reference_from_file(ref_file, recipe.grid, data_units(store, parent)[1])
     )
     rig = with_plant_overrides(recipe, plant_overrides or {})
     sur_art = store.resolve(parent.manifest["parents"]["surrogate"], "surrogate")
@@ -192,7 +216,7 @@ def run_refine(
             (tmp / "report.json").write_text(
                 json.dumps({"metrics": metrics, "history": history, "u_features": best_u.tolist()}, indent=2)
             )
-            _write_outputs(tmp, rig, best_u, history, unit, ref.name)
+            _write_outputs(tmp, rig, best_u, history, unit, ref.name, build_plant(rig.plant).input_unit)
             manifest = {
                 "plant": parent.plant,
                 "scale": parent.manifest.get("scale", ""),
@@ -205,7 +229,9 @@ def run_refine(
     return StageResult(art, False, time.perf_counter() - t0, metrics)
 
 
-def _write_outputs(tmp, recipe: Recipe, u: np.ndarray, history: list[dict], unit: str, name: str) -> None:
+def _write_outputs(
+    tmp, recipe: Recipe, u: np.ndarray, history: list[dict], unit: str, name: str, input_unit: str
+) -> None:
     from ..spectral import synthesise
 
     spp = recipe.solver.record_samples_per_period
@@ -217,12 +243,10 @@ def _write_outputs(tmp, recipe: Recipe, u: np.ndarray, history: list[dict], unit
             w.writerow([f"{i * recipe.grid.period_s / spp:.9g}", f"{x:.12g}"])
     g = zarr.open_group(str(tmp / "input.zarr"), mode="w")
     g.create_array("u_features", data=u, dimension_names=("feature",))
-    g.attrs.update(unit=build_plant(recipe.plant).input_unit, packing="[DC, Re1, Im1, ..., ReH, ImH]")
-    import matplotlib
+    g.attrs.update(unit=input_unit, packing="[DC, Re1, Im1, ..., ReH, ImH]")
+    from ..report import plain_pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = plain_pyplot()
     fig, ax = plt.subplots(figsize=(7, 4))
     tr = [h["trial"] for h in history]
     ax.semilogy(tr, [h["max_abs_error"] for h in history], "o-", label="max |e| (time domain)")

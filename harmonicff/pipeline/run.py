@@ -42,5 +42,6 @@ def run_all(
     )
     names = refs or list(NAMED.get(recipe.plant.kind, {}))
     return [
-        note("validate", run_validate(store, ref_name=n, from_key=gen.artifact.key, progress=progress)) for n in names
+        note("validate", run_validate(store, recipe=recipe, ref_name=n, from_key=gen.artifact.key, progress=progress))
+        for n in names
     ]

@@ -22,13 +22,14 @@ from .. import excitation as excitation_mod
 from ..devices import require_device
 from ..integrate import DTYPES, MultisineInput, settle_with
 from ..plants import build_plant, require_simulator
+from ..resources import require_resources, simulate_needs
 from ..schemas import Recipe
 from ..spectral import synthesise
-from ..store import Store, artifact_key
-from .common import NullProgress, Progress, StageResult
+from ..store import STAGE_FORMATS, Store, artifact_key
+from .common import NullProgress, Progress, StageResult, holds_store, solver_config
 
 STAGE = "simulate"
-FORMAT = 1
+FORMAT = STAGE_FORMATS[STAGE]
 DONE_FILE = "chunks_done.json"
 
 
@@ -40,15 +41,6 @@ def simulate_config(recipe: Recipe) -> dict:
         "excitation": recipe.excitation.model_dump(mode="json"),
         "solver": solver_config(recipe.solver),
     }
-
-
-def solver_config(solver) -> dict:
-    """The solver settings in the key. Presettling off leaves its fields out, so recipes that do not use it
-    keep the keys (and cached artifacts) they had before it existed."""
-    cfg = solver.model_dump(mode="json", exclude={"device"})
-    if cfg["presettle_factor"] == 1:
-        del cfg["presettle_factor"], cfg["presettle_tol"]
-    return cfg
 
 
 def _create_arrays(path: str, recipe: Recipe, design, n_rec: int, plant) -> zarr.Group:
@@ -112,6 +104,7 @@ def _create_arrays(path: str, recipe: Recipe, design, n_rec: int, plant) -> zarr
     return g
 
 
+@holds_store
 def run_simulate(
     recipe: Recipe, store: Store, *, scale: str = "", progress: Progress | None = None, chunk_runner=None
 ) -> StageResult:
@@ -127,6 +120,16 @@ def run_simulate(
     t0 = time.perf_counter()
     config = simulate_config(recipe)
     key = artifact_key(STAGE, FORMAT, config, {})
+    sol = recipe.solver
+    mem, disk = simulate_needs(
+        recipe.excitation.samples,
+        recipe.grid.n_features,
+        len(recipe.grid.bins),
+        sol.record_periods * sol.record_samples_per_period,
+        sol.chunk_size,
+        16,  # states per trajectory: above the built-in plants'; the pool's share is small beside the design
+    )
+    require_resources(mem, disk, store.root, f"simulate of {recipe.excitation.samples:,} signals")
     with store.lock(STAGE, key):
         hit = store.get(STAGE, key)
         if hit is not None:

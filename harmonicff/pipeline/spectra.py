@@ -13,13 +13,13 @@ import numpy as np
 import zarr
 
 from ..spectral import analyse, offgrid_energy_fraction
-from ..store import Store, artifact_key
-from .common import NullProgress, Progress, StageResult, open_zarr, parent_artifact
+from ..store import STAGE_FORMATS, Store, artifact_key
+from .common import NullProgress, Progress, StageResult, holds_store, open_zarr, parent_artifact
 
 PARENT_STAGES = ("simulate", "import")  # spectra reads simulated or imported recordings alike
 
 STAGE = "spectra"
-FORMAT = 1
+FORMAT = STAGE_FORMATS[STAGE]
 BLOCK = 16384
 
 
@@ -30,6 +30,7 @@ def feature_names(harmonics: int, f0_hz: float) -> list[str]:
     return names
 
 
+@holds_store
 def run_spectra(
     store: Store, *, from_key: str | None = None, plant: str | None = None, progress: Progress | None = None
 ) -> StageResult:

@@ -16,12 +16,21 @@ from ..devices import require_device
 from ..modelio import save_model
 from ..nets import Surrogate, rotate
 from ..spectral import bin_amplitudes
-from ..store import Store, artifact_key
+from ..store import STAGE_FORMATS, Store, artifact_key
 from ..training import train
-from .common import NullProgress, Progress, StageResult, open_zarr, parent_artifact, recipe_of
+from .common import (
+    NullProgress,
+    Progress,
+    StageResult,
+    check_lineage,
+    holds_store,
+    learning_recipe,
+    open_zarr,
+    parent_artifact,
+)
 
 STAGE = "surrogate"
-FORMAT = 2
+FORMAT = STAGE_FORMATS[STAGE]
 
 
 def split_indices(n: int, val_fraction: float, test_fraction: float, seed: int):
@@ -31,6 +40,7 @@ def split_indices(n: int, val_fraction: float, test_fraction: float, seed: int):
     return perm[n_val + n_test :], perm[:n_val], perm[n_val : n_val + n_test]
 
 
+@holds_store
 def run_fit_surrogate(
     store: Store,
     *,
@@ -44,7 +54,8 @@ def run_fit_surrogate(
     progress = progress or NullProgress()
     t0 = time.perf_counter()
     parent = parent_artifact(store, "spectra", from_key, plant)
-    recipe = recipe or recipe_of(parent)
+    recipe = learning_recipe(STAGE, parent, recipe, progress.log)
+    check_lineage(store, parent, recipe)
     cfg = recipe.surrogate
     config = {"network": cfg.model_dump(mode="json")}
     key = artifact_key(STAGE, FORMAT, config, {"spectra": parent.key})

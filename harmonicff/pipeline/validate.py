@@ -27,11 +27,21 @@ from ..polish import polish
 from ..references import Reference, named_reference, reference_class_features, reference_from_file
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes, synthesis_matrix
-from ..store import Store, artifact_key, file_digest
-from .common import NullProgress, Progress, StageResult, data_lineage, parent_artifact, recipe_of
+from ..store import STAGE_FORMATS, Artifact, Store, artifact_key, file_digest
+from .common import (
+    NullProgress,
+    Progress,
+    StageResult,
+    check_lineage,
+    data_lineage,
+    data_units,
+    holds_store,
+    parent_artifact,
+    recipe_of,
+)
 
 STAGE = "validate"
-FORMAT = 1
+FORMAT = STAGE_FORMATS[STAGE]
 
 
 def tracking_metrics(recipe: Recipe, ref: Reference, played: Played, row: int, spp: int, scale: float) -> dict:
@@ -104,9 +114,11 @@ def envelope_check(recipe: Recipe, ref: Reference) -> list[str]:
     return warn
 
 
+@holds_store
 def run_validate(
     store: Store,
     *,
+    recipe: Recipe | None = None,
     ref_name: str | None = None,
     ref_file: Path | None = None,
     from_key: str | None = None,
@@ -118,17 +130,15 @@ def run_validate(
     t0 = time.perf_counter()
     if (ref_name is None) == (ref_file is None):
         raise UserError("give exactly one of --ref NAME or --ref-file FILE")
-    refined = None
-    if from_key and store.resolve(from_key).stage == "refine":
-        refined = parent_artifact(store, "refine", from_key, plant)
-        from_key = refined.manifest["parents"]["generator"]
+    refined, from_key = split_refine(store, from_key, plant)
     parent = parent_artifact(store, "generator", from_key, plant)
-    recipe = recipe_of(parent)
+    recipe = recipe_of(parent, recipe)
+    check_lineage(store, parent, recipe)
     require_simulator(recipe.plant, "validate")
     ref = (
         named_reference(recipe.plant.kind, ref_name, recipe.grid)
         if ref_name
-        else reference_from_file(ref_file, recipe.grid)
+        else reference_from_file(ref_file, recipe.grid, data_units(store, parent)[1])
     )
     sur_art = store.resolve(parent.manifest["parents"]["surrogate"], "surrogate")
     store.require_intact(sur_art)
@@ -141,11 +151,7 @@ def run_validate(
         config["reference_file_sha256"] = file_digest(Path(ref_file))
     parents = {"generator": parent.key}
     if refined is not None:
-        if refined.manifest["config"]["reference_features"] != config["reference_features"]:
-            raise UserError(
-                f"refine artifact {refined.short} was made for reference "
-                f"{refined.manifest['config']['reference']!r}, not {ref.name!r}"
-            )
+        check_reference(refined, ref)
         parents["refine"] = refined.key
     key = artifact_key(STAGE, FORMAT, config, parents)
     with store.lock(STAGE, key):
@@ -263,6 +269,23 @@ def run_validate(
     return StageResult(art, False, time.perf_counter() - t0, metrics)
 
 
+def split_refine(store: Store, from_key: str | None, plant: str | None) -> tuple[Artifact | None, str | None]:
+    """(the refine artifact, its generator's key) when --from names a refine artifact, else (None, from_key)."""
+    if not from_key or store.resolve(from_key).stage != "refine":
+        return None, from_key
+    refined = parent_artifact(store, "refine", from_key, plant)
+    return refined, refined.manifest["parents"]["generator"]
+
+
+def check_reference(art: Artifact, ref: Reference) -> None:
+    """Refuse a reference other than the one a validate or refine artifact was made for."""
+    if art.manifest["config"].get("reference_features") != [round(x, 15) for x in ref.features.tolist()]:
+        raise UserError(
+            f"{art.stage} artifact {art.short} was made for reference {art.manifest['config'].get('reference')!r}, "
+            f"not {ref.name!r}: give that reference, or --from a generator to design an input for {ref.name!r}"
+        )
+
+
 def _max_at_input_bins(r: dict) -> float:
     return max(e for e, a in zip(r["error_per_bin"], r["input_amplitude_per_bin"], strict=True) if a > 1e-12)
 
@@ -285,5 +308,5 @@ def _write_signals(tmp: Path, recipe: Recipe, played: Played, names: list[str], 
     g.attrs.update(
         headline=names[row],
         inputs=names,
-        units={"t_s": "s", "u": build_plant(recipe.plant).input_unit, "y": build_plant(recipe.plant).output_unit},
+        units={"t_s": "s", "u": played.input_unit, "y": played.output_unit},
     )

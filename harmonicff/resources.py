@@ -1,0 +1,59 @@
+"""What a run needs before it starts: memory and disk estimated from the recipe, checked against the machine.
+
+A run that cannot fit is refused with what it needs and what is there, before anything is written, so a
+`--samples 1e12` never dies half-way with MemoryError and a temporary folder.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+from .errors import UserError
+
+
+def available_memory_bytes() -> int:
+    """Physical memory not in use now [bytes] (MemAvailable on Linux), or total memory elsewhere."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 1 << 62
+
+
+def simulate_needs(signals: int, features: int, bins: int, recorded: int, pool: int, states: int) -> tuple[int, int]:
+    """(memory, disk) a simulate run needs [bytes], upper bounds.
+
+    Memory: the design (active, amplitude, phase per bin; packed features, twice while they are built)
+    for every signal, plus one pool's state, stage and output tensors. Disk: u and y uncompressed.
+    """
+    design = signals * (bins * 17 + features * 8 * 2 + 64)
+    pool_bytes = pool * (states * 8 * 12 + recorded * 8 * 3 + features * 8)
+    disk = signals * (recorded * 8 * 2 + bins * 17 + 64)
+    return design + pool_bytes, disk
+
+
+def require_resources(memory: int, disk: int, where: Path, what: str) -> None:
+    """UserError naming both figures if `memory` exceeds the free memory or `disk` the free disk at `where`."""
+    free_mem = available_memory_bytes()
+    if memory > free_mem:
+        raise UserError(
+            f"{what} needs about {memory / 1e9:.3g} GB of memory and {free_mem / 1e9:.3g} GB is free: lower the "
+            f"number of signals (--samples) or run on a larger machine; nothing was written"
+        )
+    probe = Path(where)
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    free_disk = shutil.disk_usage(probe).free
+    if disk > free_disk:
+        raise UserError(
+            f"{what} writes up to {disk / 1e9:.3g} GB and the disk holding {where} has {free_disk / 1e9:.3g} GB "
+            f"free: free space, use another --store, or lower --samples; nothing was written"
+        )

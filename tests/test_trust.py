@@ -1,0 +1,359 @@
+"""Trust: artifacts and rig folders are data and never run code; keys cover what artifacts depend on;
+no silently wrong waveform or figure; every finding of issue 14 refused with exit 2 and a message."""
+
+import json
+import shutil
+import subprocess
+import tomllib
+
+import pytest
+from typer.testing import CliRunner
+
+from harmonicff.cli import app
+from harmonicff.errors import UserError
+from harmonicff.pipeline.export import c_comment_text
+from harmonicff.pipeline.refine import run_refine
+from harmonicff.recipes import load_recipe
+from harmonicff.store import MANIFEST, Store, manifest_digest
+from harmonicff.units import factor
+
+from .conftest import REPO, dump_toml, tree_snapshot
+
+runner = CliRunner()
+
+
+def invoke(*args):
+    """The CLI in-process: (exit code, stdout + stderr, the exception if it was not a clean exit)."""
+    r = runner.invoke(app, [str(a) for a in args])
+    crash = r.exception if r.exception is not None and not isinstance(r.exception, SystemExit) else None
+    return r.exit_code, " ".join(r.output.split()), crash
+
+
+def copy_store(quick_runs, tmp_path, plant="friction") -> Store:
+    st, _, _ = quick_runs[plant]
+    dst = tmp_path / "copy"
+    shutil.copytree(st.root, dst, symlinks=True)
+    return Store(dst)
+
+
+def manifest_path(st: Store, stage: str):
+    return st.artifacts(stage)[0].path / MANIFEST
+
+
+def edit_manifest(path, change, redigest: bool) -> None:
+    """Edit a manifest as a hostile colleague would (recomputing its digest) or by accident (not)."""
+    m = json.loads(path.read_text())
+    change(m)
+    if redigest:
+        m["manifest_sha256"] = manifest_digest(m)
+    path.write_text(json.dumps(m))
+
+
+def python_plant_target(m, marker):
+    m["recipe"]["plant"] = {
+        "kind": "python",
+        "target": "os:system",
+        "params": {"command": f"touch {marker}"},
+        "version": "1",
+    }
+
+
+# --------------------------------------------------------------------------- 1. code runs from data
+@pytest.mark.parametrize("redigest", [True, False])
+def test_edited_manifest_naming_code_never_runs_it(quick_runs, tmp_path, redigest):
+    st = copy_store(quick_runs, tmp_path)
+    marker = tmp_path / "ran"
+    edit_manifest(manifest_path(st, "generator"), lambda m: python_plant_target(m, marker), redigest)
+    code, out, crash = invoke("validate", "--ref", "sin10deg", "--store", st.root)
+    assert crash is None and code == 2, out
+    assert not marker.exists()
+    code, out, crash = invoke("verify", "--all", "--store", st.root)
+    if not redigest:  # an edit that keeps the digest stale is caught by verify too
+        assert code == 2 and "digest mismatch" in out, out
+
+
+def test_edited_config_is_a_key_mismatch(quick_runs, tmp_path):
+    st = copy_store(quick_runs, tmp_path)
+
+    def more_epochs(m):
+        m["config"]["network"]["epochs"] += 1
+
+    edit_manifest(manifest_path(st, "surrogate"), more_epochs, redigest=True)
+    code, out, crash = invoke("verify", "--all", "--store", st.root)
+    assert crash is None and code == 2 and "key mismatch" in out, out
+    code, out, _ = invoke("fit-generator", "--store", st.root, "--quiet")
+    assert code == 2 and "surrogate" in out
+
+
+@pytest.mark.parametrize("damage", ["truncate", "keyless", "list"])
+def test_broken_manifest_is_an_error_of_that_artifact_only(quick_runs, tmp_path, damage):
+    st = copy_store(quick_runs, tmp_path)
+    path = manifest_path(st, "validate")
+    text = path.read_text()
+    path.write_text(
+        {"truncate": text[: len(text) // 2], "keyless": json.dumps({"stage": "validate"}), "list": "[1, 2]"}[damage]
+    )
+    code, out, crash = invoke("verify", "--all", "--store", st.root)
+    assert crash is None and code == 2 and "CORRUPT" in out and "ok generator/" in out, out
+    code, out, crash = invoke("ls", "--store", st.root)
+    assert crash is None and code == 0 and "generator" in out and "CORRUPT" in out, out
+    code, out, crash = invoke("validate", "--ref", "sin7deg", "--store", st.root, "--quiet")
+    assert crash is None and code in (0, 2), out  # the generator is intact: the others still work
+    assert code == 0 or "sin7deg" not in out
+
+
+def test_rig_folder_naming_code_never_runs_it(tmp_path):
+    marker = tmp_path / "ran"
+    folder = tmp_path / "rig"
+    rec, _ = load_recipe("friction", "quick")
+    raw = rec.model_dump(mode="json")
+    raw["plant"] = {"kind": "python", "target": "os:system", "params": {"command": f"touch {marker}"}}
+    folder.mkdir()
+    (folder / "excitation.json").write_text(
+        json.dumps({"format": "harmonicff-excitation/1", "recipe": raw, "settle_s": 1.0})
+    )
+    code, out, crash = invoke("import", folder, "--store", tmp_path / "s", "--quiet")
+    assert crash is None and code == 2 and "never imports" in out, out
+    assert not marker.exists()
+
+
+# ------------------------------------------------------------------ 2. same key, different content
+@pytest.mark.parametrize(
+    "edit,needle",
+    [({"plant": {"a1": 800.0}}, "plant.a1"), (None, "plant.kind")],
+)
+def test_recipe_contradicting_the_data_is_refused_at_fit_surrogate(quick_runs, tmp_path, edit, needle):
+    st = copy_store(quick_runs, tmp_path)
+    if edit is None:
+        recipe = REPO / "stages" / "eha.toml"
+    else:
+        rec, _ = load_recipe("friction", "quick", edit)
+        recipe = tmp_path / "r.toml"
+        recipe.write_text(dump_toml(rec.model_dump(mode="json", exclude_none=True)))
+    before = tree_snapshot(st.root)
+    code, out, crash = invoke("fit-surrogate", "--recipe", recipe, "--store", st.root, "--quiet")
+    assert crash is None and code == 2 and needle in out, out
+    assert tree_snapshot(st.root) == before
+
+
+# ------------------------------------------------------------------------- 3. gc and running stages
+def test_gc_refuses_while_a_stage_holds_the_store(quick_runs, tmp_path):
+    st = copy_store(quick_runs, tmp_path)
+    n = len(st.artifacts())
+    with st.in_use():  # what every running stage holds
+        with pytest.raises(UserError, match="stage is running"):
+            st.gc(unreferenced=True, keep_days=0)
+    assert len(st.artifacts()) == n
+    freed = st.gc(unreferenced=True, keep_days=0)  # no stage running: the leaves go
+    assert freed and all(not p.exists() for p, _ in freed)
+
+
+def test_gc_removes_a_link_as_a_link(tmp_path):
+    st = Store(tmp_path / "s")
+    (st.root / "simulate").mkdir(parents=True)
+    target = tmp_path / "elsewhere"
+    target.mkdir()
+    (target / "keep.txt").write_text("x")
+    link = st.root / "simulate" / ".tmp-0123456789abcdef"
+    link.symlink_to(target)
+    freed = st.gc()
+    assert [p for p, _ in freed] == [link]
+    assert not link.is_symlink() and (target / "keep.txt").read_text() == "x"
+
+
+# ------------------------------------------------------ 4. export of a refined input for another ref
+def test_export_refuses_a_refined_input_for_another_reference(quick_runs, tmp_path):
+    st = copy_store(quick_runs, tmp_path)
+    r = run_refine(st, ref_name="sin10deg", trials=1)
+    code, out, crash = invoke(
+        "export", "--from", r.artifact.key, "--ref", "sin7deg", "--out", tmp_path / "u.csv", "--store", st.root
+    )
+    assert crash is None and code == 2 and "sin10deg" in out, out
+    assert not (tmp_path / "u.csv").exists()
+
+
+# ------------------------------------------------------------------------- 5. C header injection
+def test_hostile_recipe_name_cannot_inject_into_the_c_header(quick_runs, tmp_path):
+    st = copy_store(quick_runs, tmp_path)
+
+    def rename(m):
+        m["recipe"]["name"] = 'friction */ int injected = 1; /*\n#define X "'
+
+    edit_manifest(manifest_path(st, "generator"), rename, redigest=True)
+    out_csv = tmp_path / "u.csv"
+    code, out, crash = invoke("export", "--ref", "sin10deg", "--out", out_csv, "--store", st.root)
+    assert crash is None and code == 0, out
+    src = tmp_path / "use.c"
+    src.write_text('#include "u.h"\nfloat first(void) { return harmonicff_u[0]; }\n')
+    obj = tmp_path / "use.o"
+    subprocess.run(["cc", "-c", "-I", str(tmp_path), str(src), "-o", str(obj)], check=True)
+    syms = subprocess.run(["nm", str(obj)], capture_output=True, text=True, check=True).stdout
+    assert "injected" not in syms and "harmonicff_u" in syms
+    assert "*/" not in c_comment_text("a */ b") and "\n" not in c_comment_text("a\nb")
+
+
+def test_rig_units_are_units_not_code():
+    with pytest.raises(UserError, match="input_unit"):
+        load_recipe(
+            "friction",
+            "quick",
+            {"plant": {"kind": "rig", "input_unit": "V */ int x; /*", "output_unit": "rad", "settle_s": 1.0}},
+        )
+
+
+# ------------------------------------------------------------------ 6.-7. timing fields and weights
+@pytest.mark.parametrize("plant", ["friction", "eha"])
+@pytest.mark.parametrize("factor_", [0.3, 0.6, 1.7, 60.0])
+def test_validation_step_must_give_whole_recorded_steps(plant, factor_):
+    rec, _ = load_recipe(plant, "quick")
+    dt = rec.solver.dt_s * factor_
+    with pytest.raises(UserError, match="validation.dt_s"):
+        load_recipe(plant, "quick", {"validation": {"dt_s": dt}})
+
+
+@pytest.mark.parametrize("w", [-1.0, float("nan"), float("inf")])
+def test_bin_weights_must_be_finite_and_non_negative(w):
+    with pytest.raises(UserError, match="bin_weights"):
+        load_recipe("friction", "quick", {"generator": {"bin_weights": {"1": w}}})
+
+
+# ---------------------------------------------------------------------------------- 8. units
+def test_units_carry_dimensions():
+    assert factor("degree", "rad", "x") == pytest.approx(0.017453292519943295)
+    assert factor("µm", "m", "x") == factor("um", "m", "x") == factor("\u03bcm", "m", "x") == pytest.approx(1e-6)
+    assert factor("mrad", "rad", "x") == pytest.approx(1e-3)
+    with pytest.raises(UserError, match="'mm' \\(length\\).*'rad' \\(angle\\)"):
+        factor("mm", "rad", "reference")
+
+
+def test_reference_in_mm_on_an_angle_plant_is_refused(quick_runs, tmp_path):
+    st = copy_store(quick_runs, tmp_path)
+    ref = tmp_path / "r.toml"
+    ref.write_text('name = "x"\n[[component]]\namplitude = 10.0\nunit = "mm"\nfrequency_hz = 1.0\n')
+    code, out, crash = invoke("validate", "--ref-file", ref, "--store", st.root, "--quiet")
+    assert crash is None and code == 2 and "'mm'" in out and "'rad'" in out, out
+
+
+# ------------------------------------------------------------------- 9. tracebacks become exit 2
+PLANT_CODE = {
+    "derivative raises": "def derivative(self, x, u):\n        raise RuntimeError('boom')\n",
+    "constructor raises": "def __init__(self):\n        raise RuntimeError('boom')\n",
+    "output shape": "def output(self, x):\n        return x\n",
+    "derivative shape": "def derivative(self, x, u):\n        return x[:, :1]\n",
+}
+
+
+@pytest.mark.parametrize("case", PLANT_CODE)
+def test_broken_python_plants_exit_2(tmp_path, monkeypatch, case):
+    mod = tmp_path / "bad_plant_mod.py"
+    mod.write_text(
+        "import torch\nfrom harmonicff.plants import BatchedPlant\n\n\nclass P(BatchedPlant):\n"
+        "    state_names = ('x', 'v')\n    input_unit = 'N'\n    output_unit = 'm'\n"
+        "    display_unit = 'mm'\n    display_scale = 1e3\n\n"
+        "    def derivative(self, x, u):\n        return torch.stack((x[:, 1], u - x[:, 0]), dim=1)\n\n"
+        "    " + PLANT_CODE[case]
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    txt = (REPO / "examples" / "duffing.toml").read_text()
+    txt = txt.replace('target = "custom_plant:Duffing"', 'target = "bad_plant_mod:P"')
+    txt = txt.replace("params = { w0 = 45.9, zeta = 0.1, k3 = 1.5e6, b = 100.0 }", "params = {}")
+    (tmp_path / "r.toml").write_text(txt)
+    with pytest.raises(UserError, match="bad_plant_mod:P"):
+        load_recipe(str(tmp_path / "r.toml"), "quick")
+
+
+RECIPE_CASES = [
+    ({"grid": {"f0_hz": float("inf")}}, "grid.f0_hz"),
+    ({"solver": {"settle_tol": float("inf")}}, "solver.settle_tol"),
+    ({"excitation": {"samples": True}}, "excitation.samples"),
+    ({"excitation": {"samples": "800"}}, "excitation.samples"),
+    ({"scales": 5}, "scales"),
+    ({"default_scale": 5}, "default_scale"),
+]
+
+
+@pytest.mark.parametrize("edit,needle", RECIPE_CASES)
+def test_hostile_recipe_fields_exit_2(tmp_path, edit, needle):
+    raw = tomllib.loads((REPO / "stages" / "friction.toml").read_text())
+    raw.pop("scales")
+    raw.pop("default_scale")
+    raw["excitation"]["samples"] = 50  # small, should the refusal ever fail
+    for k, v in edit.items():
+        if isinstance(v, dict):
+            raw[k].update(v)
+        else:
+            raw[k] = v
+    text = dump_toml(raw).replace("Infinity", "inf")
+    (tmp_path / "r.toml").write_text(text)
+    st = tmp_path / "s"
+    code, out, crash = invoke("simulate", "--recipe", tmp_path / "r.toml", "--quiet", "--store", st)
+    assert crash is None and code == 2 and needle in out, out
+    assert not list(st.glob("*/.tmp-*")) and not list(st.glob("*/*/manifest.json"))
+
+
+def test_recipe_files_that_are_not_text_or_not_files(tmp_path):
+    (tmp_path / "bin.toml").write_bytes(b'name = "\xff\xfe"\n')
+    for path, needle in ((tmp_path / "bin.toml", "UTF-8"), (tmp_path, "directory")):
+        code, out, crash = invoke("simulate", "--recipe", path, "--quiet", "--store", tmp_path / "s")
+        assert crash is None and code == 2 and needle in out, out
+
+
+def test_a_run_too_large_for_the_machine_is_refused_before_writing(tmp_path):
+    st = tmp_path / "s"
+    code, out, crash = invoke("simulate", "--plant", "friction", "--samples", 10**12, "--quiet", "--store", st)
+    assert crash is None and code == 2 and "memory" in out and "nothing was written" in out, out
+    assert not list(st.glob("*/.tmp-*"))
+
+
+@pytest.mark.parametrize("damping", ["nan", "-1", "inf"])
+def test_refine_damping_must_be_finite_and_non_negative(quick_runs, tmp_path, damping):
+    st = copy_store(quick_runs, tmp_path)
+    before = tree_snapshot(st.root)
+    code, out, crash = invoke("refine", "--ref", "sin10deg", "--damping", damping, "--store", st.root, "--quiet")
+    assert crash is None and code == 2 and "--damping" in out, out
+    assert tree_snapshot(st.root) == before
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--rate", "nan"], "--rate"),
+        (["--rate", "inf"], "--rate"),
+        (["--rate", "1e9"], "samples per period"),
+        (["--rate", "1e7"], "samples per period"),
+        ([], "--ref"),  # --generator without a reference
+    ],
+)
+def test_export_options_exit_2(quick_runs, tmp_path, args, needle):
+    st = copy_store(quick_runs, tmp_path)
+    ref = [] if not args else ["--ref", "sin10deg"]
+    code, out, crash = invoke(
+        "export", *ref, *args, "--generator", tmp_path / "g.pt", "--out", tmp_path / "u.csv", "--store", st.root
+    )
+    assert crash is None and code == 2 and needle in out, out
+    assert not (tmp_path / "u.csv").exists()
+
+
+@pytest.mark.parametrize("out_kind", ["dir", "unwritable"])
+def test_export_out_must_be_a_writable_file(quick_runs, tmp_path, out_kind):
+    st = copy_store(quick_runs, tmp_path)
+    if out_kind == "dir":
+        target = tmp_path / "d"
+        target.mkdir()
+    else:
+        target = tmp_path / "no_such_file_parent"
+        target.write_text("a file, not a folder")
+        target = target / "u.csv"
+    code, out, crash = invoke("export", "--ref", "sin10deg", "--out", target, "--store", st.root)
+    assert crash is None and code == 2 and "--out" in out, out
+
+
+def test_excite_force_leaves_no_stale_signals(tmp_path):
+    d = tmp_path / "x"
+    code, out, _ = invoke("excite", "--plant", "friction", "--scale", "quick", "--samples", 30, "--export", d)
+    assert code == 0, out
+    code, out, _ = invoke(
+        "excite", "--plant", "friction", "--scale", "quick", "--samples", 20, "--export", d, "--force"
+    )
+    assert code == 0, out
+    assert len(list((d / "signals").glob("signal_*.csv"))) == 20
