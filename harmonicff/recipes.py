@@ -165,21 +165,21 @@ def check_step_limits(recipe: Recipe, source: str = "recipe") -> None:
     except Exception as exc:  # the plant's own derivative failed under autograd at rest
         raise UserError(f"{source}: plant: linearising at rest (for the RK4 step limit) raised {exc!r}") from None
     sol = recipe.solver
-    steps = [("solver.dt_s", sol.dt_s, "lower dt_s")]
+    steps = [("solver.dt_s makes the step", sol.dt_s, "lower dt_s")]
     if sol.presettle_factor > 1:
         steps.append(
             (
-                f"solver.presettle_factor ({sol.presettle_factor})",
+                f"solver.presettle_factor ({sol.presettle_factor}) makes the coarse step",
                 sol.presettle_factor * sol.dt_s,
                 "lower presettle_factor",
             )
         )
     if recipe.validation.dt_s is not None:
-        steps.append(("validation.dt_s", recipe.validation.dt_s, "lower validation.dt_s"))
+        steps.append(("validation.dt_s makes the step", recipe.validation.dt_s, "lower validation.dt_s"))
     for name, dt, fix in steps:
         if dt > dt_max:
             raise UserError(
-                f"{source}: invalid recipe:\n  - {name} makes the step {dt:g} s, too large for RK4 on this plant: "
+                f"{source}: invalid recipe:\n  - {name} {dt:g} s, too large for RK4 on this plant: "
                 f"its fastest linearised mode needs dt < {dt_max:.3g} s; {fix}"
             )
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -218,7 +219,9 @@ def _read_csv(path: Path) -> dict[str, np.ndarray]:
     try:
         with open(path, "rb") as fh:
             head = fh.readline().decode("utf-8")
-            arr = np.loadtxt(fh, delimiter=",", ndmin=2)
+            with warnings.catch_warnings():  # an empty table is refused below, by the checking reader
+                warnings.simplefilter("ignore", UserWarning)
+                arr = np.loadtxt(fh, delimiter=",", ndmin=2)
         names = [c.strip() for c in head.split(",")]
         if arr.shape[0] and arr.shape[1] == len(names) and len(set(names)) == len(names) and np.isfinite(arr).all():
             return {n: arr[:, i] for i, n in enumerate(names)}

@@ -1,0 +1,303 @@
+"""Property-based hostile inputs (hypothesis) for every parser a user's file or option reaches.
+
+Each property generates hostile values and shapes and asserts: exit 2 (or a clean success where the
+value happens to be valid), a message naming the field or file, no traceback, and the store unchanged.
+The default profile keeps CI short; `HYPOTHESIS_PROFILE=long pytest tests/test_hostile_inputs.py` runs
+300 examples per property.
+"""
+
+import json
+import os
+import shutil
+import tempfile
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from typer.testing import CliRunner
+
+from harmonicff.cli import app
+from harmonicff.errors import UserError
+from harmonicff.recipes import load_recipe
+from harmonicff.references import reference_from_file
+
+from .conftest import REPO, dump_toml, tree_snapshot
+
+settings.register_profile(
+    "ci", max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True
+)
+settings.register_profile("long", max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+runner = CliRunner()
+
+HOSTILE = st.one_of(
+    st.sampled_from([float("inf"), float("-inf"), float("nan"), -1, 0, -1e308, 1e308, 2**63, True, False]),
+    st.text(max_size=12),
+    st.lists(st.integers(), max_size=3),
+    st.dictionaries(st.text(max_size=4), st.integers(), max_size=2),
+    st.floats(),
+    st.integers(),
+)
+
+
+def invoke(*args):
+    r = runner.invoke(app, [str(a) for a in args])
+    crash = r.exception if r.exception is not None and not isinstance(r.exception, SystemExit) else None
+    return r.exit_code, " ".join(r.output.split()), crash
+
+
+def toml_value(v) -> str:
+    if isinstance(v, float) and not np.isfinite(v):
+        return "nan" if np.isnan(v) else ("inf" if v > 0 else "-inf")
+    if isinstance(v, int) and not isinstance(v, bool) and abs(v) >= 2**63:
+        return json.dumps(str(v))
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{json.dumps(k)} = {toml_value(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, list):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    return json.dumps(v)
+
+
+# ------------------------------------------------------------------------------------ recipe TOML
+FRICTION = tomllib.loads((REPO / "stages" / "friction.toml").read_text())
+FIELDS = [
+    (s, k)
+    for s, sect in FRICTION.items()
+    if isinstance(sect, dict) and s != "scales"
+    for k in sect
+    if not isinstance(sect[k], dict)
+]
+
+
+@given(field=st.sampled_from(FIELDS), value=HOSTILE)
+def test_recipe_fields(field, value):
+    sect, key = field
+    with tempfile.TemporaryDirectory() as d:
+        raw = json.loads(json.dumps(FRICTION))
+        raw.pop("scales")
+        raw.pop("default_scale")
+        raw["excitation"]["samples"] = 20
+        body = dump_toml({k: v for k, v in raw.items() if k != sect})
+        sect_raw = dict(raw[sect])
+        sect_raw.pop(key)
+        text = body + f"\n[{sect}]\n{key} = {toml_value(value)}\n" + dump_toml(sect_raw, sect + ".").split("\n", 1)[-1]
+        path = Path(d) / "r.toml"
+        path.write_text(text)
+        try:
+            load_recipe(str(path))
+            return  # a valid value: nothing to refuse
+        except UserError:
+            pass
+        store = Path(d) / "s"
+        code, out, crash = invoke("simulate", "--recipe", path, "--quiet", "--store", store)
+        assert crash is None and code == 2, out
+        assert "r.toml" in out
+        assert not store.exists() or not list(store.rglob("manifest.json"))
+
+
+# ---------------------------------------------------------------------------------- reference TOML
+REF_SHAPES = st.one_of(
+    st.fixed_dictionaries({"name": HOSTILE}),
+    st.fixed_dictionaries({"component": HOSTILE}),
+    st.fixed_dictionaries(
+        {
+            "component": st.lists(
+                st.dictionaries(
+                    st.sampled_from(["amplitude", "unit", "frequency_hz", "phase_rad", "x"]), HOSTILE, max_size=5
+                ),
+                max_size=3,
+            )
+        }
+    ),
+    st.fixed_dictionaries({"samples": HOSTILE}),
+    st.fixed_dictionaries({"samples": st.fixed_dictionaries({"unit": HOSTILE, "values": HOSTILE})}),
+    st.fixed_dictionaries(
+        {"samples": st.fixed_dictionaries({"unit": st.just("deg"), "values": st.lists(HOSTILE, max_size=30)})}
+    ),
+)
+
+
+def toml_doc(d: dict) -> str:
+    lines = []
+    for k, v in d.items():
+        if isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            for x in v:
+                lines.append(f"[[{k}]]")
+                lines += [f"{json.dumps(a)} = {toml_value(b)}" for a, b in x.items()]
+        else:
+            lines.insert(0, f"{json.dumps(k)} = {toml_value(v)}")
+    return "\n".join(lines) + "\n"
+
+
+@settings(suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(doc=REF_SHAPES)
+def test_reference_files(quick_runs, doc):
+    st_, rec, _ = quick_runs["friction"]
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "ref.toml"
+        path.write_text(toml_doc(doc))
+        try:
+            reference_from_file(path, rec.grid, "rad")
+            return
+        except UserError:
+            pass
+        before = tree_snapshot(st_.root)
+        code, out, crash = invoke("validate", "--ref-file", path, "--store", st_.root, "--quiet")
+        assert crash is None and code == 2 and "ref.toml" in out, out
+        assert tree_snapshot(st_.root) == before
+
+
+# ----------------------------------------------------------------- recording folder and excitation.json
+def rig_folder(d: Path) -> Path:
+    """A small, valid recording folder of the friction quick recipe (3 signals, 2 periods at 200 Hz)."""
+    f = d / "rig"
+    (f / "recordings").mkdir(parents=True)
+    t = np.arange(400) / 200.0
+    for i in range(3):
+        u = 0.2 * np.sin(2 * np.pi * t + i)
+        y = 0.05 * np.sin(2 * np.pi * t + i - 0.3)
+        np.savetxt(
+            f / "recordings" / f"signal_{i:06d}.csv",
+            np.column_stack([t, u, y]),
+            delimiter=",",
+            header="t_s,u,y",
+            comments="",
+        )
+    (f / "recording.json").write_text(json.dumps({"sample_rate_hz": 200.0, "input_unit": "V", "output_unit": "rad"}))
+    return f
+
+
+CELL = st.sampled_from(["abc", "inf", "-inf", "1e999", "", "nan", "0x10", "1,2", "\u00ff", " "])
+META_KEY = st.sampled_from(["sample_rate_hz", "input_unit", "output_unit", "u_range", "y_range", "bogus"])
+
+
+@st.composite
+def damaged_folder(draw):
+    kind = draw(st.sampled_from(["cell", "meta", "meta_shape", "header", "name", "bytes", "link", "zarr"]))
+    return kind, draw(CELL), draw(META_KEY), draw(HOSTILE), draw(st.integers(0, 2))
+
+
+@settings(suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(case=damaged_folder())
+def test_recording_folders(case):
+    kind, cell, meta_key, value, row = case
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        f = rig_folder(d)
+        rec_file = f / "recordings" / "signal_000001.csv"
+        if kind == "cell":
+            lines = rec_file.read_text().splitlines()
+            parts = lines[row + 1].split(",")
+            parts[1] = cell
+            lines[row + 1] = ",".join(parts)
+            rec_file.write_text("\n".join(lines) + "\n")
+        elif kind == "meta":
+            m = json.loads((f / "recording.json").read_text())
+            m[meta_key] = value
+            (f / "recording.json").write_text(json.dumps(m))
+        elif kind == "meta_shape":
+            (f / "recording.json").write_bytes([b"[1, 2]", b"\xff\xfe{", b"{", b"null"][row % 4])
+        elif kind == "header":
+            rec_file.write_text("t_s,u,y\n")
+        elif kind == "name":
+            shutil.copy(rec_file, f / "recordings" / ["signal_1.csv", "signal_000001.csv.bak", "signal_1.csv"][row])
+        elif kind == "bytes":
+            rec_file.write_bytes(b"t_s,u,y\n\xff\xfe,1,2\n")
+        elif kind == "link":
+            rec_file.unlink()
+            rec_file.symlink_to(["/dev/zero", str(f / "recordings"), str(rec_file)][row])
+        else:
+            shutil.rmtree(f / "recordings")
+            import zarr
+
+            g = zarr.open_group(str(f / "recordings.zarr"), mode="w")
+            shape = [(0, 400), (3, 0), (3, 400)][row]
+            data = np.zeros(shape)
+            if row == 2:
+                data[1, 7] = np.inf
+            g.create_array("u", data=data)
+            g.create_array("y", data=np.zeros(shape))
+        store = d / "s"
+        spec = REPO / "stages" / "friction.toml"
+        code, out, crash = invoke("import", f, "--plant-spec", spec, "--scale", "quick", "--store", store, "--quiet")
+        assert crash is None and code in (0, 2), out
+        if code == 2:
+            assert str(f) in out or "recording" in out or "--" in out, out
+            assert not store.exists() or not list(store.rglob("manifest.json"))
+
+
+@settings(suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(key=st.sampled_from(["format", "recipe", "settle_s"]), value=HOSTILE)
+def test_excitation_json(key, value):
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        f = rig_folder(d)
+        rec, _ = load_recipe("friction", "quick")
+        meta = {"format": "harmonicff-excitation/1", "recipe": rec.model_dump(mode="json"), "settle_s": 1.0}
+        meta[key] = value
+        (f / "excitation.json").write_text(json.dumps(meta))
+        store = d / "s"
+        code, out, crash = invoke("import", f, "--store", store, "--quiet")
+        assert crash is None and code in (0, 2), out
+        if code == 2:
+            assert "excitation.json" in out, out
+            assert not store.exists() or not list(store.rglob("manifest.json"))
+
+
+# ---------------------------------------------------------------------------------- CLI numeric options
+BAD_NUMBERS = st.one_of(
+    st.sampled_from(["nan", "inf", "-inf", "-1", "1e400", "abc", ""]),
+    st.floats(max_value=-1e-9).map(repr),
+)
+
+
+@settings(suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(
+    option=st.sampled_from(
+        [
+            "export --rate",
+            "refine --damping",
+            "refine --trials",
+            "gc --keep-days",
+            "import --max-gap",
+            "import --periods",
+            "simulate --samples",
+        ]
+    ),
+    value=BAD_NUMBERS,
+)
+def test_numeric_options(quick_runs, option, value):
+    st_, _, _ = quick_runs["friction"]
+    cmd, opt = option.split()
+    with tempfile.TemporaryDirectory() as d:
+        extra = {
+            "export": ["--ref", "sin10deg", "--out", Path(d) / "u.csv"],
+            "refine": ["--ref", "sin10deg", "--quiet"],
+            "gc": ["--unreferenced", "--dry-run"],
+            "import": [rig_folder(Path(d)), "--plant-spec", REPO / "stages" / "friction.toml", "--quiet"],
+            "simulate": ["--plant", "friction", "--quiet"],
+        }[cmd]
+        before = tree_snapshot(st_.root)
+        code, out, crash = invoke(cmd, *extra, opt, value, "--store", st_.root)
+        assert crash is None and code == 2, out
+        assert opt in out or "Invalid value" in out, out
+        assert tree_snapshot(st_.root) == before
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n", [1_000_000])
+def test_a_long_sampled_reference_is_inside_its_class(quick_runs, tmp_path, n):
+    """One period of a 10 deg sine in 1e6 samples: the grid part alone, not content at other harmonics."""
+    from harmonicff.pipeline.validate import envelope_check
+
+    _, rec, _ = quick_runs["friction"]
+    vals = 10.0 * np.sin(2 * np.pi * np.arange(n) / n)
+    path = tmp_path / "r.toml"
+    path.write_text('name = "long"\n[samples]\nunit = "deg"\nvalues = [' + ",".join(f"{v:.17g}" for v in vals) + "]\n")
+    ref = reference_from_file(path, rec.grid, "rad")
+    assert ref.features[2] == pytest.approx(-np.deg2rad(10.0), rel=1e-9)
+    assert envelope_check(rec, ref) == []
