@@ -143,7 +143,7 @@ class _Exploit:
 def test_model_that_runs_code_on_unpickling_is_refused(tmp_path):
     import torch
 
-    from harmonicff.store import digest_tree
+    from harmonicff.store import digest_tree, manifest_digest
 
     st = tmp_path / "s"
     cli("simulate", "--plant", "friction", "--scale", "quick", "--samples", "200", "--quiet", store=st, check=0)
@@ -154,6 +154,7 @@ def test_model_that_runs_code_on_unpickling_is_refused(tmp_path):
     torch.save({"format": 1, "kind": "surrogate", "payload": _Exploit(marker)}, art / "model.pt", pickle_protocol=2)
     man = json.loads((art / "manifest.json").read_text())
     man["files"] = digest_tree(art)  # a matching manifest digest: verification alone would not catch it
+    man["manifest_sha256"] = manifest_digest(man)
     (art / "manifest.json").write_text(json.dumps(man))
     assert cli("verify", "--all", store=st).returncode == 0
     g = cli("fit-generator", "--quiet", store=st)
