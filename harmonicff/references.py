@@ -126,7 +126,7 @@ def reference_name(raw: dict, path: Path) -> str:
     return name
 
 
-def reference_from_file(path: Path, grid: FrequencyGrid, output_unit: str) -> Reference:
+def reference_from_file(path: Path, grid: FrequencyGrid, output_unit: str = "rad") -> Reference:
     """A TOML reference: `[[component]] amplitude, unit, frequency_hz, phase_rad` or `[samples] unit, values`.
 
     Amplitudes and samples are converted from their unit to the plant's `output_unit` (same dimension
