@@ -278,9 +278,18 @@ def import_(
     _guard(body)
 
 
-def _named_recipe(recipe: Path | None):
-    """The recipe a user names to authorise a python plant recorded in the store (None if not given)."""
-    return load_recipe(str(recipe))[0] if recipe is not None else None
+def _task_args(store, recipe: Path | None, ref, ref_file, from_, plant, quiet) -> dict:
+    """The arguments validate and refine share: the store, the recipe a user names to authorise a python
+    plant recorded in the store (None if not given), the reference, the parent and the progress sink."""
+    return {
+        "store": _store(store),
+        "recipe": load_recipe(str(recipe))[0] if recipe is not None else None,
+        "ref_name": ref,
+        "ref_file": ref_file,
+        "from_key": from_,
+        "plant": plant,
+        "progress": RichProgress(quiet),
+    }
 
 
 def _maybe_recipe(plant, recipe, scale):
@@ -397,15 +406,7 @@ def validate(
     def body():
         from .pipeline.validate import run_validate
 
-        res = run_validate(
-            _store(store),
-            recipe=_named_recipe(recipe),
-            ref_name=ref,
-            ref_file=ref_file,
-            from_key=from_,
-            plant=plant,
-            progress=RichProgress(quiet),
-        )
+        res = run_validate(**_task_args(store, recipe, ref, ref_file, from_, plant, quiet))
         m = dict(res.summary, key=res.artifact.key)
         if json_:
             out.print_json(json.dumps(m))
@@ -487,16 +488,10 @@ def refine(
             if not sep or not math.isfinite(ov[name.strip()]):
                 raise UserError(f"--plant-param {item!r}: give NAME=NUMBER with a finite number")
         res = run_refine(
-            _store(store),
-            recipe=_named_recipe(recipe),
-            ref_name=ref,
-            ref_file=ref_file,
-            from_key=from_,
-            plant=plant,
+            **_task_args(store, recipe, ref, ref_file, from_, plant, quiet),
             trials=trials,
             damping=damping,
             plant_overrides=ov,
-            progress=RichProgress(quiet),
         )
         m = res.summary
         if json_:

@@ -75,11 +75,9 @@ def read_toml(path: Path, what: str = "recipe", max_bytes: int = MAX_FILE_BYTES)
 def recipe_source(plant_or_path: str) -> Path:
     p = Path(plant_or_path)
     if p.suffix == ".toml" or p.exists() or "/" in plant_or_path:
-        if p.is_dir():
-            raise UserError(f"recipe {p} is a directory, not a TOML file: give the file's path")
-        if not p.is_file():
+        if not p.exists():
             raise UserError(f"recipe file {p} does not exist")
-        return p
+        return p  # read_toml refuses a directory or anything else that is not a regular file
     cand = stages_dir() / f"{plant_or_path}.toml"
     if not cand.is_file():
         raise UserError(
@@ -130,7 +128,6 @@ def _step_limit_first(raw: dict, source: str) -> None:
     """Raise the RK4 step-limit error for a raw recipe whose built-in plant and solver.dt_s parse."""
     from pydantic import TypeAdapter
 
-    from .plants import build_plant
     from .schemas import Plant
 
     try:
@@ -138,14 +135,30 @@ def _step_limit_first(raw: dict, source: str) -> None:
         dt = float(raw["solver"]["dt_s"])
     except (KeyError, TypeError, ValueError):
         return
-    if plant.kind not in ("friction", "eha"):
-        return
-    dt_max = build_plant(plant).rk4_stable_dt()
-    if dt > dt_max:
-        raise UserError(
-            f"{source}: invalid recipe:\n  - solver.dt_s makes the step {dt:g} s, too large for RK4 on this plant: "
-            f"its fastest linearised mode needs dt < {dt_max:.3g} s; lower dt_s"
-        )
+    if plant.kind in ("friction", "eha"):
+        refuse_unstable_steps(source, _rk4_limit(plant, source), [("solver.dt_s makes the step", dt, "lower dt_s")])
+
+
+def _rk4_limit(plant, source: str) -> float:
+    """The plant's largest RK4-stable step at rest [s] (builds the plant: a python one only if user-named)."""
+    from .plants import build_plant
+
+    try:
+        return build_plant(plant).rk4_stable_dt()
+    except UserError as exc:
+        raise UserError(f"{source}: plant: {exc}") from None
+    except Exception as exc:  # the plant's own derivative failed under autograd at rest
+        raise UserError(f"{source}: plant: linearising at rest (for the RK4 step limit) raised {exc!r}") from None
+
+
+def refuse_unstable_steps(source: str, dt_max: float, steps: list[tuple[str, float, str]]) -> None:
+    """UserError for the first (what, step [s], fix) whose step exceeds dt_max."""
+    for name, dt, fix in steps:
+        if dt > dt_max:
+            raise UserError(
+                f"{source}: invalid recipe:\n  - {name} {dt:g} s, too large for RK4 on this plant: "
+                f"its fastest linearised mode needs dt < {dt_max:.3g} s; {fix}"
+            )
 
 
 def check_step_limits(recipe: Recipe, source: str = "recipe") -> None:
@@ -156,32 +169,14 @@ def check_step_limits(recipe: Recipe, source: str = "recipe") -> None:
     """
     if recipe.plant.kind == "rig":
         return
-    from .plants import build_plant
-
-    try:
-        dt_max = build_plant(recipe.plant).rk4_stable_dt()
-    except UserError as exc:
-        raise UserError(f"{source}: plant: {exc}") from None
-    except Exception as exc:  # the plant's own derivative failed under autograd at rest
-        raise UserError(f"{source}: plant: linearising at rest (for the RK4 step limit) raised {exc!r}") from None
     sol = recipe.solver
     steps = [("solver.dt_s makes the step", sol.dt_s, "lower dt_s")]
     if sol.presettle_factor > 1:
-        steps.append(
-            (
-                f"solver.presettle_factor ({sol.presettle_factor}) makes the coarse step",
-                sol.presettle_factor * sol.dt_s,
-                "lower presettle_factor",
-            )
-        )
+        c = sol.presettle_factor
+        steps.append((f"solver.presettle_factor ({c}) makes the coarse step", c * sol.dt_s, "lower presettle_factor"))
     if recipe.validation.dt_s is not None:
         steps.append(("validation.dt_s makes the step", recipe.validation.dt_s, "lower validation.dt_s"))
-    for name, dt, fix in steps:
-        if dt > dt_max:
-            raise UserError(
-                f"{source}: invalid recipe:\n  - {name} {dt:g} s, too large for RK4 on this plant: "
-                f"its fastest linearised mode needs dt < {dt_max:.3g} s; {fix}"
-            )
+    refuse_unstable_steps(source, _rk4_limit(recipe.plant, source), steps)
 
 
 def validate_recipe(raw: dict, source: str = "recipe") -> Recipe:

@@ -101,6 +101,13 @@ def named_reference(plant_kind: str, name: str, grid: FrequencyGrid) -> Referenc
     return refs[name](grid)
 
 
+def task_reference(plant_kind: str, grid: FrequencyGrid, output_unit: str, ref_name: str | None, ref_file) -> Reference:
+    """The reference a stage designs for: a named one of the plant kind, else the user's TOML file."""
+    if ref_name is not None:
+        return named_reference(plant_kind, ref_name, grid)
+    return reference_from_file(ref_file, grid, output_unit)
+
+
 MAX_AMPLITUDE_SI = 1e6  # rad or m: beyond this a "reference" is a typo, and its squares overflow
 MAX_REFERENCE_BYTES = 64 * 2**20
 MAX_NAME = 200

@@ -40,6 +40,13 @@ def simulate_needs(signals: int, features: int, bins: int, recorded: int, pool: 
     return design + pool_bytes, disk
 
 
+def excite_needs(signals: int, features: int, bins: int, samples_per_period: int) -> tuple[int, int]:
+    """(memory, disk) an excite export needs [bytes], upper bounds: the design and one period of u per
+    signal in memory; the CSV text of (t, u) per sample, at most 50 characters a row, and design.csv."""
+    design = signals * (bins * 17 + features * 8 * 2 + 64)
+    return design + signals * samples_per_period * 8, signals * (samples_per_period * 50 + bins * 80)
+
+
 def require_resources(memory: int, disk: int, where: Path, what: str) -> None:
     """UserError naming both figures if `memory` exceeds the free memory or `disk` the free disk at `where`."""
     free_mem = available_memory_bytes()

@@ -43,14 +43,10 @@ MAX_RECORDING_BYTES = 256 * 2**20  # one signal's CSV; a larger "recording" is n
 MAX_JSON_BYTES = 64 * 2**20
 
 
-def to_si_factor(unit, want: str, what: str) -> float:
-    """Factor that turns values in `unit` into the plant's `want` unit; UserError if their dimensions differ."""
-    return factor(unit, want, what)
-
-
-def regular_file(path: Path, folder: Path) -> Path:
-    """`path` if it is a regular file inside `folder` (a link only to a file inside it); UserError otherwise.
-    A recording folder is data: no link is followed out of it, and no device, pipe or directory is read."""
+def regular_file(path: Path, folder: Path, max_bytes: int = MAX_RECORDING_BYTES) -> Path:
+    """`path` if it is a regular file inside `folder` (a link only to a file inside it) of at most
+    `max_bytes`; UserError otherwise. A recording folder is data: no link is followed out of it, and no
+    device, pipe, directory or file too large to be one recording is read."""
     try:
         real = path.resolve(strict=True)
         inside = real.is_relative_to(folder.resolve(strict=True))
@@ -60,14 +56,14 @@ def regular_file(path: Path, folder: Path) -> Path:
         raise UserError(f"{path}: a link to {real}, outside {folder}: harmonicff reads only files inside the folder")
     if not real.is_file():
         raise UserError(f"{path}: not a regular file (a directory, device or pipe): remove it from the folder")
+    if real.stat().st_size > max_bytes:
+        raise UserError(f"{path}: larger than {max_bytes >> 20} MiB: not a file harmonicff reads")
     return path
 
 
 def read_json_object(path: Path, what: str) -> dict:
     """A JSON object from a user's file; UserError for anything else (list, non-UTF-8, truncated, huge)."""
-    regular_file(path, path.parent)
-    if path.stat().st_size > MAX_JSON_BYTES:
-        raise UserError(f"{path}: larger than {MAX_JSON_BYTES >> 20} MiB: not a {what}")
+    regular_file(path, path.parent, MAX_JSON_BYTES)
     try:
         meta = json.loads(path.read_bytes().decode("utf-8"))
     except UnicodeDecodeError as exc:
@@ -174,8 +170,6 @@ def read_numeric_csv(path: Path, *, allow_missing: bool) -> dict[str, np.ndarray
     An empty cell or "nan" is a missing sample (NaN) when `allow_missing`; text, "inf", a short row or
     an empty table is invalid data and refused naming the row and column, never read as a gap.
     """
-    if path.stat().st_size > MAX_RECORDING_BYTES:
-        raise UserError(f"{path}: larger than {MAX_RECORDING_BYTES >> 20} MiB: not one recording")
     try:
         text = path.read_bytes().decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -255,8 +249,8 @@ def read_recordings(folder: Path, *, input_unit: str, output_unit: str) -> Recor
     rate = meta.get("sample_rate_hz")
     if isinstance(rate, bool) or not isinstance(rate, int | float) or not rate > 0 or not math.isfinite(rate):
         raise UserError(f"{meta_path}: sample_rate_hz must be a positive number, got {rate!r:.40}")
-    ku = to_si_factor(meta.get("input_unit", input_unit), input_unit, f"{meta_path}: input_unit")
-    ky = to_si_factor(meta.get("output_unit", output_unit), output_unit, f"{meta_path}: output_unit")
+    ku = factor(meta.get("input_unit", input_unit), input_unit, f"{meta_path}: input_unit")
+    ky = factor(meta.get("output_unit", output_unit), output_unit, f"{meta_path}: output_unit")
     u_range, y_range = _range(meta, "u_range", ku, meta_path), _range(meta, "y_range", ky, meta_path)
 
     digests = {RECORDING_JSON: file_digest(meta_path)}
@@ -264,8 +258,9 @@ def read_recordings(folder: Path, *, input_unit: str, output_unit: str) -> Recor
     csv_dir, zpath = folder / "recordings", folder / "recordings.zarr"
     ignored: list[str] = []
     if csv_dir.is_dir() and not csv_dir.is_symlink():
-        files = sorted(p for p in csv_dir.iterdir() if NAME.fullmatch(p.name))
-        ignored = sorted(p.name for p in csv_dir.iterdir() if not NAME.fullmatch(p.name))
+        entries = sorted(csv_dir.iterdir())
+        files = [p for p in entries if NAME.fullmatch(p.name)]
+        ignored = [p.name for p in entries if not NAME.fullmatch(p.name)]
         if not files:
             raise UserError(f"{csv_dir} holds no signal_NNNNNN.csv files")
         seen: dict[int, str] = {}
@@ -314,9 +309,8 @@ def read_recordings(folder: Path, *, input_unit: str, output_unit: str) -> Recor
 def _read_zarr(zpath: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """u, y (signals, samples) and t_s (samples,) or None from recordings.zarr; NaN = missing, inf refused."""
     for p in zpath.rglob("*"):
-        regular = p.is_dir() and not p.is_symlink()
-        if not regular:
-            regular_file(p, zpath)
+        if p.is_symlink() or not p.is_dir():
+            regular_file(p, zpath, 1 << 62)  # chunks may be large: the arrays' shapes are checked below
     try:
         g = zarr.open_group(str(zpath), mode="r")
         arrays = {k: g[k] for k in ("u", "y", "t_s") if k in g}

@@ -360,19 +360,10 @@ class Generator(Schema):
     network: Network
     references: ReferenceClass
     max_components: Int = Field(3, ge=1, description="N: most active input components [-]")
-    bin_weights: dict[int, Float] = Field(
+    bin_weights: dict[int, Annotated[Float, Field(ge=0)]] = Field(
         default_factory=dict, description="J_FF weight per harmonic index (default 1) [-]"
     )
     peak_input_limit: Float | None = Field(None, gt=0, description="actuator limit on peak |u| [input unit]")
-
-    @field_validator("bin_weights")
-    @classmethod
-    def _weights(cls, v: dict[int, float]) -> dict[int, float]:
-        bad = {k: w for k, w in v.items() if not (math.isfinite(w) and w >= 0)}
-        if bad:
-            raise ValueError(f"bin_weights must be finite and >= 0 (a weight per harmonic), got {bad}")
-        return v
-
     free_epochs_fraction: Float = Field(
         0.5,
         ge=0,

@@ -204,8 +204,9 @@ class Store:
         ref = ref.strip().lower()
         if len(ref) < 4:
             raise UserError(f"key {ref!r} is too short: give at least 4 hex digits (see `harmonicff ls`)")
-        hits = [a for a in self.artifacts() if a.key.startswith(ref)]
-        bad = [(p, why) for p, why in self.broken() if p.name.startswith(ref[:16])]
+        good, broken = self._scan(None)
+        hits = [a for a in good if a.key.startswith(ref)]
+        bad = [(p, why) for p, why in broken if p.name.startswith(ref[:16])]
         if not hits and bad:
             raise IntegrityError(
                 f"artifact {bad[0][0].parent.name}/{bad[0][0].name} failed verification ({bad[0][1]}); remove "
@@ -403,7 +404,7 @@ class Store:
                     f"is using, so it did nothing; rerun it when no stage is running"
                 ) from None
             try:
-                broken = self.broken()
+                alive, broken = self._scan(None)
                 if broken:
                     raise UserError(
                         f"{len(broken)} artifact(s) in {self.root} have a missing or corrupt manifest (e.g. "
@@ -411,7 +412,7 @@ class Store:
                         f"--unreferenced did nothing; `harmonicff verify --all` lists them, remove or repair them"
                     )
                 freed = self._gc_temps(dry_run)
-                freed += self._gc_unreferenced(keep_days, dry_run)
+                freed += self._gc_unreferenced(alive, keep_days, dry_run)
             finally:
                 fcntl.flock(fh, fcntl.LOCK_UN)
         return freed
@@ -433,9 +434,8 @@ class Store:
                     freed.append((sub, 0))
         return freed if dry_run else _remove(freed)
 
-    def _gc_unreferenced(self, keep_days: float, dry_run: bool) -> list[tuple[Path, int]]:
+    def _gc_unreferenced(self, alive: list[Artifact], keep_days: float, dry_run: bool) -> list[tuple[Path, int]]:
         cutoff = _dt.datetime.now(_dt.UTC) - _dt.timedelta(days=keep_days)
-        alive = self.artifacts()
         gone_all: list[tuple[Path, int]] = []
 
         def created(a: Artifact) -> _dt.datetime:

@@ -22,21 +22,6 @@ class Unit:
     dimension: str
     to_si: float  # value [SI] = value [unit] * to_si
 
-    @property
-    def si(self) -> str:
-        return SI[self.dimension]
-
-
-SI = {
-    "angle": "rad",
-    "length": "m",
-    "voltage": "V",
-    "current": "A",
-    "force": "N",
-    "torque": "N m",
-    "pressure": "Pa",
-    "time": "s",
-}
 
 _TABLE: dict[str, tuple[str, float]] = {
     "rad": ("angle", 1.0),
@@ -91,7 +76,10 @@ def unit(name, what: str) -> Unit:
 
 
 def factor(from_unit, to_unit, what: str) -> float:
-    """Multiplier that turns values in `from_unit` into `to_unit`; UserError if the dimensions differ."""
+    """Multiplier that turns values in `from_unit` into `to_unit`; UserError if the dimensions differ.
+    The same spelling on both sides is 1 even for a unit the table lacks (a python plant's own)."""
+    if isinstance(from_unit, str) and from_unit == to_unit:
+        return 1.0
     a, b = unit(from_unit, what), unit(to_unit, f"{what} (the plant's unit)")
     if a.dimension != b.dimension:
         raise UserError(

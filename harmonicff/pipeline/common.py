@@ -58,7 +58,6 @@ def holds_store(fn):
     return wrapper
 
 
-DATA_SECTIONS = ("plant", "grid", "excitation", "solver")  # what the recorded data depend on
 # sections a learning stage takes from the user's recipe; every other section must agree with the parent's
 OWN_SECTIONS = {
     "surrogate": ("name", "surrogate", "generator", "validation"),
@@ -74,6 +73,17 @@ def solver_config(solver) -> dict:
     if cfg["presettle_factor"] == 1:
         del cfg["presettle_factor"], cfg["presettle_tol"]
     return cfg
+
+
+def simulate_config(recipe: Recipe) -> dict:
+    """What determines the simulated data, simulate's key config (the device does not: results agree
+    to rounding)."""
+    return {
+        "plant": recipe.plant.model_dump(mode="json"),
+        "grid": recipe.grid.model_dump(mode="json"),
+        "excitation": recipe.excitation.model_dump(mode="json"),
+        "solver": solver_config(recipe.solver),
+    }
 
 
 def differences(a, b, prefix: str = "") -> list[str]:
@@ -114,16 +124,16 @@ def learning_recipe(stage: str, parent: Artifact, user_recipe: Recipe | None, lo
     recipe = recipe_of(parent)
     if user_recipe is None:
         return recipe
-    own = OWN_SECTIONS[stage]
-    mine = user_recipe.model_dump(mode="json", exclude={"solver": {"device"}})
-    theirs = recipe.model_dump(mode="json", exclude={"solver": {"device"}})
-    diff = [d for d in differences(mine, theirs) if d.split(".")[0] not in own]
-    refused = [d for d in diff if d.split(".")[0] in MUST_AGREE]
     if user_recipe.plant.kind != recipe.plant.kind:
         raise UserError(
             f"the recipe given is for a {user_recipe.plant.kind!r} plant (plant.kind) but the data of "
             f"{parent.stage}/{parent.short} are of a {recipe.plant.kind!r} plant: give the recipe they were made with"
         )
+    own = OWN_SECTIONS[stage]
+    mine = user_recipe.model_dump(mode="json", exclude={"solver": {"device"}})
+    theirs = recipe.model_dump(mode="json", exclude={"solver": {"device"}})
+    diff = [d for d in differences(mine, theirs) if d.split(".")[0] not in own]
+    refused = [d for d in diff if d.split(".")[0] in MUST_AGREE]
     if refused:
         raise UserError(
             f"the recipe given contradicts the data of {parent.stage}/{parent.short} at {', '.join(refused[:6])}: "
@@ -135,30 +145,25 @@ def learning_recipe(stage: str, parent: Artifact, user_recipe: Recipe | None, lo
     return recipe.model_copy(update={k: getattr(user_recipe, k) for k in own})
 
 
-def check_lineage(store: Store, art: Artifact, recipe: Recipe) -> None:
-    """Refuse a recorded recipe whose data sections are not those the lineage root's key covers."""
+def check_lineage(store: Store, art: Artifact, recipe: Recipe) -> Artifact | None:
+    """The data artifact at the root of `art`'s lineage (None if it is gone), after refusing a recorded
+    recipe whose data sections are not those the root's key covers."""
     root = lineage_root(store, art)
     if root is None:
-        return
-    cfg = root.manifest.get("config", {})
+        return None
+    cfg = root.manifest["config"]
     if root.stage == "simulate":
-        want = {
-            "plant": recipe.plant.model_dump(mode="json"),
-            "grid": recipe.grid.model_dump(mode="json"),
-            "excitation": recipe.excitation.model_dump(mode="json"),
-            "solver": solver_config(recipe.solver),
-        }
-        have = {k: cfg.get(k) for k in want}
+        want, have = simulate_config(recipe), {k: cfg.get(k) for k in ("plant", "grid", "excitation", "solver")}
     else:
-        rec = cfg.get("recipe") or {}
-        want = {k: recipe.model_dump(mode="json")[k] for k in ("plant", "grid")}
-        have = {k: rec.get(k) for k in want}
+        want = {k: recipe.model_dump(mode="json")[k] for k in MUST_AGREE}
+        have = {k: cfg["recipe"].get(k) for k in MUST_AGREE}
     diff = differences(want, have)
     if diff:
         raise IntegrityError(
             f"artifact {art.stage}/{art.short} records a recipe that differs from the data of {root.stage}/"
             f"{root.short} at {', '.join(diff[:6])}: the store was edited; remove {art.path}"
         )
+    return root
 
 
 def open_zarr(art: Artifact) -> zarr.Group:
@@ -199,19 +204,22 @@ def lineage_root(store: Store, art: Artifact) -> Artifact | None:
     return seen if seen.stage in ("simulate", "import") else None
 
 
-def data_units(store: Store, art: Artifact) -> tuple[str, str]:
-    """(input unit, output SI unit) of the data under an artifact, as its lineage root recorded them."""
-    root = lineage_root(store, art)
+def data_units(root: Artifact | None) -> tuple[str, str]:
+    """(input unit, output SI unit) of a lineage root's data, as its arrays record them."""
     if root is None:
-        raise UserError(f"the data artifact under {art.stage}/{art.short} is gone: rerun simulate (or import)")
+        raise UserError("the data artifact under this artifact is gone: rerun simulate (or import)")
     attrs = open_zarr(root).attrs
     return str(attrs["input_unit"]), str(attrs["output_unit"])
 
 
-def data_lineage(store: Store, art: Artifact) -> dict:
-    """Where an artifact's training data came from: the simulate or import artifact at the root of its
-    ancestry, with its data-quality figures (for an import: estimated SNR, rejected, filled, drifting)."""
-    seen = lineage_root(store, art)
+def reference_unit(root: Artifact | None, ref_file) -> str:
+    """The unit a reference file's values are converted to: the data's output unit ("" for a named one)."""
+    return data_units(root)[1] if ref_file is not None else ""
+
+
+def data_lineage(seen: Artifact | None) -> dict:
+    """Where training data came from: a lineage root (check_lineage), with its data-quality figures (for
+    an import: estimated SNR, rejected, filled, drifting); empty if the root is gone."""
     if seen is None:
         return {}
     m = seen.manifest.get("metrics", {})

@@ -20,7 +20,7 @@ from .. import __version__
 from .. import excitation as excitation_mod
 from ..errors import UserError
 from ..plants import build_plant
-from ..resources import require_resources, simulate_needs
+from ..resources import excite_needs, require_resources
 from ..rigfiles import EXCITATION_FORMAT, write_excitation
 from ..schemas import Recipe
 from ..spectral import synthesise
@@ -58,20 +58,15 @@ def design_table(des, bins) -> dict[str, np.ndarray]:
 EXPORT_FILES = ("signals", "inputs.zarr", "design.csv", "excitation.json")
 
 
-def remove_previous_export(folder: Path) -> list[Path]:
+def remove_previous_export(folder: Path) -> None:
     """Remove what an earlier excite wrote into `folder` (so no stale signal of a larger design is left);
-    other files are kept. Returns what was removed."""
-    gone = []
+    other files are kept."""
     for name in EXPORT_FILES:
         p = folder / name
         if p.is_symlink() or p.is_file():
             p.unlink()
         elif p.is_dir():
             shutil.rmtree(p)
-        else:
-            continue
-        gone.append(p)
-    return gone
 
 
 def run_excite(
@@ -107,8 +102,8 @@ def run_excite(
         raise UserError(f"--export {folder} is a file: give a folder to write the signals into")
     if folder.exists() and any(folder.iterdir()) and not force:
         raise UserError(f"{folder} is not empty: choose a new folder for the export, or pass --force to overwrite")
-    mem, disk = simulate_needs(recipe.excitation.samples, grid.n_features, len(grid.bins), n, 0, 0)
-    require_resources(mem + recipe.excitation.samples * n * 8, disk * 3, folder, "excite")  # CSV text ~3x binary
+    mem, disk = excite_needs(recipe.excitation.samples, grid.n_features, len(grid.bins), n)
+    require_resources(mem, disk, folder, "excite")
     plant = build_plant(recipe.plant)
     des = excitation_mod.design(grid, recipe.excitation)
     features = des.features(grid.harmonics)

@@ -18,7 +18,7 @@ from ..errors import UserError
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
 from ..polish import polish
-from ..references import named_reference, reference_from_file
+from ..references import task_reference
 from ..spectral import synthesis_matrix
 from ..store import Store
 from .common import check_lineage, data_units, holds_store, parent_artifact, recipe_of
@@ -40,37 +40,27 @@ SAFE = re.compile(r"[^A-Za-z0-9 _.,:+=()/-]")
 
 
 def c_comment_text(text: str, limit: int = 120) -> str:
-    """Text that is safe inside a C block comment: a fixed alphabet, so no `*/`, no newline, no trigraph."""
-    return SAFE.sub("_", str(text))[:limit].replace("/*", "_").replace("*/", "_")
+    """Text that is safe inside a C block comment: a fixed alphabet without `*`, newline or `?`, so it
+    cannot close the comment, start a directive or form a trigraph."""
+    return SAFE.sub("_", str(text))[:limit]
 
 
-def headline_input(store: Store, from_key: str | None, plant: str | None, ref):
+def headline_input(store: Store, gen_art, recipe, ref, refined, plant: str | None) -> np.ndarray:
     """The input validate reports for a reference: a refine artifact's (refused for another reference),
     else G polished through F."""
-    refined, gen_key = split_refine(store, from_key, plant)
     if refined is not None:
-        gen_art = parent_artifact(store, "generator", gen_key, plant)
-        recipe = recipe_of(gen_art)
-        check_reference(refined, ref(recipe, gen_art))
-        return np.asarray(json.loads(refined.file("report.json").read_text())["u_features"]), refined, gen_art
-    gen_art = parent_artifact(store, "generator", from_key, plant)
-    recipe = recipe_of(gen_art)
+        check_reference(refined, ref)
+        return np.asarray(json.loads(refined.file("report.json").read_text())["u_features"])
     gen, _ = load_generator(gen_art.file("model.pt"))
     with torch.no_grad():
-        u = gen(torch.as_tensor(ref(recipe, gen_art).features[None, :])).numpy()[0]
+        u = gen(torch.as_tensor(ref.features[None, :])).numpy()[0]
     if recipe.validation.polish:
         sur_art = parent_artifact(store, "surrogate", gen_art.manifest["parents"]["surrogate"], plant)
         sur, sp = load_surrogate(sur_art.file("model.pt"))
         w = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
-        u = polish(
-            sur,
-            gen,
-            ref(recipe, gen_art).features[None, :],
-            w,
-            float(sp["display_scale"]),
-            recipe.validation.polish_iterations,
-        )[0][0]
-    return u, gen_art, gen_art
+        scale = float(sp["display_scale"])
+        u = polish(sur, gen, ref.features[None, :], w, scale, recipe.validation.polish_iterations)[0][0]
+    return u
 
 
 def check_out_path(out: Path) -> Path:
@@ -109,23 +99,20 @@ def run_export(
         raise UserError(f"--rate must be a finite sample rate > 0 [Hz], got {rate_hz}")
     csv_path = check_out_path(out)
 
-    def ref(recipe, gen_art):
-        return (
-            named_reference(recipe.plant.kind, ref_name, recipe.grid)
-            if ref_name
-            else reference_from_file(ref_file, recipe.grid, data_units(store, gen_art)[1])
-        )
-
-    u, src, gen_art = headline_input(store, from_key, plant, ref)
+    refined, gen_key = split_refine(store, from_key, plant)
+    gen_art = parent_artifact(store, "generator", gen_key, plant)
     recipe = recipe_of(gen_art)
-    check_lineage(store, gen_art, recipe)
+    input_unit, output_unit = data_units(check_lineage(store, gen_art, recipe))
+    ref = task_reference(recipe.plant.kind, recipe.grid, output_unit, ref_name, ref_file)
+    u = headline_input(store, gen_art, recipe, ref, refined, plant)
+    src = refined or gen_art
     n = rate_hz * recipe.grid.period_s
     if n > MAX_SAMPLES:
         raise UserError(
             f"--rate {rate_hz:g} Hz gives {n:.6g} samples per period, more than {MAX_SAMPLES:,}: a controller "
             f"plays one period from a table; use a lower rate"
         )
-    if rate_hz <= 0 or abs(n - round(n)) > 1e-9 * max(n, 1):
+    if abs(n - round(n)) > 1e-9 * max(n, 1):
         raise UserError(
             f"--rate {rate_hz:g} Hz does not give a whole number of samples per period "
             f"({recipe.grid.period_s:g} s): use a multiple of f0 = {recipe.grid.f0_hz:g} Hz, "
@@ -139,7 +126,6 @@ def run_export(
         )
     t = np.arange(n) / rate_hz
     wave = synthesis_matrix(recipe.grid.harmonics, 2 * np.pi * recipe.grid.f0_hz * t) @ u
-    unit = data_units(store, gen_art)[0]
     try:
         with open(csv_path, "w") as fh:
             fh.write("t_s,u\n")
@@ -150,7 +136,7 @@ def run_export(
         body = ",\n  ".join(", ".join(f"{x:.9e}f" for x in wave[i : i + 6]) for i in range(0, n, 6))
         hdr.write_text(
             f"/* Feedforward input from harmonicff ({src.stage} {src.short}), plant {c_comment_text(recipe.name)}.\n"
-            f" * One period of u(t) [{c_comment_text(unit, 20)}], {n} samples at {rate_hz:g} Hz "
+            f" * One period of u(t) [{c_comment_text(input_unit, 20)}], {n} samples at {rate_hz:g} Hz "
             f"(period {recipe.grid.period_s:g} s).\n"
             f" * Play it cyclically, sample k at t = k / {rate_hz:g} s. */\n"
             f"#ifndef HARMONICFF_U_H\n#define HARMONICFF_U_H\n"

@@ -34,7 +34,7 @@ from ..objective import feature_weights
 from ..plants import build_plant, require_simulator
 from ..playback import play
 from ..polish import feature_mask, polish
-from ..references import named_reference, reference_from_file
+from ..references import task_reference
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes
 from ..store import STAGE_FORMATS, Store, artifact_key, file_digest
@@ -43,10 +43,10 @@ from .common import (
     Progress,
     StageResult,
     check_lineage,
-    data_units,
     holds_store,
     parent_artifact,
     recipe_of,
+    reference_unit,
 )
 
 MAX_TRIALS = 1000
@@ -111,13 +111,9 @@ def run_refine(
         )
     parent = parent_artifact(store, "generator", from_key, plant)
     recipe = recipe_of(parent, recipe)
-    check_lineage(store, parent, recipe)
+    root = check_lineage(store, parent, recipe)
     require_simulator(recipe.plant, "refine")
-    ref = (
-        named_reference(recipe.plant.kind, ref_name, recipe.grid)
-        if ref_name
-        else reference_from_file(ref_file, recipe.grid, data_units(store, parent)[1])
-    )
+    ref = task_reference(recipe.plant.kind, recipe.grid, reference_unit(root, ref_file), ref_name, ref_file)
     rig = with_plant_overrides(recipe, plant_overrides or {})
     sur_art = store.resolve(parent.manifest["parents"]["surrogate"], "surrogate")
     store.require_intact(sur_art)

@@ -26,21 +26,11 @@ from ..resources import require_resources, simulate_needs
 from ..schemas import Recipe
 from ..spectral import synthesise
 from ..store import STAGE_FORMATS, Store, artifact_key
-from .common import NullProgress, Progress, StageResult, holds_store, solver_config
+from .common import NullProgress, Progress, StageResult, holds_store, simulate_config
 
 STAGE = "simulate"
 FORMAT = STAGE_FORMATS[STAGE]
 DONE_FILE = "chunks_done.json"
-
-
-def simulate_config(recipe: Recipe) -> dict:
-    """What determines the simulated data (the device does not: results agree to rounding)."""
-    return {
-        "plant": recipe.plant.model_dump(mode="json"),
-        "grid": recipe.grid.model_dump(mode="json"),
-        "excitation": recipe.excitation.model_dump(mode="json"),
-        "solver": solver_config(recipe.solver),
-    }
 
 
 def _create_arrays(path: str, recipe: Recipe, design, n_rec: int, plant) -> zarr.Group:

@@ -24,7 +24,7 @@ from ..objective import feature_weights
 from ..plants import build_plant, require_simulator
 from ..playback import Played, play
 from ..polish import polish
-from ..references import Reference, named_reference, reference_class_features, reference_from_file
+from ..references import Reference, reference_class_features, task_reference
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes, synthesis_matrix
 from ..store import STAGE_FORMATS, Artifact, Store, artifact_key, file_digest
@@ -34,10 +34,10 @@ from .common import (
     StageResult,
     check_lineage,
     data_lineage,
-    data_units,
     holds_store,
     parent_artifact,
     recipe_of,
+    reference_unit,
 )
 
 STAGE = "validate"
@@ -133,13 +133,9 @@ def run_validate(
     refined, from_key = split_refine(store, from_key, plant)
     parent = parent_artifact(store, "generator", from_key, plant)
     recipe = recipe_of(parent, recipe)
-    check_lineage(store, parent, recipe)
+    root = check_lineage(store, parent, recipe)
     require_simulator(recipe.plant, "validate")
-    ref = (
-        named_reference(recipe.plant.kind, ref_name, recipe.grid)
-        if ref_name
-        else reference_from_file(ref_file, recipe.grid, data_units(store, parent)[1])
-    )
+    ref = task_reference(recipe.plant.kind, recipe.grid, reference_unit(root, ref_file), ref_name, ref_file)
     sur_art = store.resolve(parent.manifest["parents"]["surrogate"], "surrogate")
     store.require_intact(sur_art)
     config = {
@@ -236,7 +232,7 @@ def run_validate(
             metrics["analytic_rms_error"] = results["analytic_truncated"]["rms_error"]
         if class_mse:
             metrics["validation_references"] = class_mse
-        metrics["data"] = data_lineage(store, parent)
+        metrics["data"] = data_lineage(root)
         tmp = store.temp_folder(STAGE, key)
         store.discard(tmp)
         with store.guard_disk(tmp, keep=False):

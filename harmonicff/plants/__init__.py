@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import importlib
 
+import torch
+
 from ..errors import UserError
 from .base import BatchedPlant
 from .eha import EHA
@@ -77,8 +79,6 @@ def load_python_plant(params) -> BatchedPlant:
 
 def probe_protocol(plant, target: str) -> None:
     """Call rest_state, derivative and output once on 2 trajectories; ValueError on an exception or shape."""
-    import torch
-
     n = len(plant.state_names)
     where = f"plant.target {target!r}"
     try:
@@ -116,9 +116,7 @@ def build_plant(params) -> BatchedPlant:
     if params.kind == "python":
         try:
             return load_python_plant(params)
-        except UntrustedPlantError:
-            raise
-        except ValueError as exc:
+        except ValueError as exc:  # UntrustedPlantError is a UserError already
             raise UserError(str(exc)) from None
     if params.kind == "rig":
         return Rig(params)
