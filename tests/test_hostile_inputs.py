@@ -177,7 +177,8 @@ META_KEY = st.sampled_from(["sample_rate_hz", "input_unit", "output_unit", "u_ra
 
 @st.composite
 def damaged_folder(draw):
-    kind = draw(st.sampled_from(["cell", "meta", "meta_shape", "header", "name", "bytes", "link", "zarr"]))
+    kinds = ["cell", "meta", "meta_shape", "header", "name", "bytes", "link", "zarr", "design"]
+    kind = draw(st.sampled_from(kinds))
     return kind, draw(CELL), draw(META_KEY), draw(HOSTILE), draw(st.integers(0, 2))
 
 
@@ -210,6 +211,15 @@ def test_recording_folders(case):
         elif kind == "link":
             rec_file.unlink()
             rec_file.symlink_to(["/dev/zero", str(f / "recordings"), str(rec_file)][row])
+        elif kind == "design":  # a design.csv that is not the table excite writes
+            cols = ["signal", "combination", "active_1", "amplitude_1", "phase_rad_1"][: 2 + 3 * (row % 2)]
+            rows = [
+                ["0", "1", "1", "0.2", "0"],
+                ["1", cell, "1", "0.2", "1"],
+                ["0" if row == 2 else "2", "1", "1", "0", "2"],
+            ]
+            lines = [",".join(cols)] + [",".join(r[: len(cols)]) for r in rows]
+            (f / "design.csv").write_text("\n".join(lines) + "\n")
         else:
             shutil.rmtree(f / "recordings")
             import zarr

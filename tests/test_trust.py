@@ -88,7 +88,8 @@ def test_edited_config_is_a_key_mismatch(quick_runs, tmp_path):
 @pytest.mark.parametrize("damage", ["truncate", "keyless", "list"])
 def test_broken_manifest_is_an_error_of_that_artifact_only(quick_runs, tmp_path, damage):
     st = copy_store(quick_runs, tmp_path)
-    path = manifest_path(st, "validate")
+    art = next(a for a in st.artifacts("validate") if a.manifest["metrics"]["reference"] == "sin10deg")
+    path = art.path / MANIFEST
     text = path.read_text()
     path.write_text(
         {"truncate": text[: len(text) // 2], "keyless": json.dumps({"stage": "validate"}), "list": "[1, 2]"}[damage]
@@ -98,8 +99,9 @@ def test_broken_manifest_is_an_error_of_that_artifact_only(quick_runs, tmp_path,
     code, out, crash = invoke("ls", "--store", st.root)
     assert crash is None and code == 0 and "generator" in out and "CORRUPT" in out, out
     code, out, crash = invoke("validate", "--ref", "sin7deg", "--store", st.root, "--quiet")
-    assert crash is None and code in (0, 2), out  # the generator is intact: the others still work
-    assert code == 0 or "sin7deg" not in out
+    assert crash is None and code == 0, out  # the other artifacts still work: sin7deg is a cache hit
+    code, out, crash = invoke("validate", "--ref", "sin10deg", "--store", st.root, "--quiet")
+    assert crash is None and code == 2 and art.short in out, out  # the broken one is named, not overwritten
 
 
 def test_rig_folder_naming_code_never_runs_it(tmp_path):
@@ -115,6 +117,15 @@ def test_rig_folder_naming_code_never_runs_it(tmp_path):
     code, out, crash = invoke("import", folder, "--store", tmp_path / "s", "--quiet")
     assert crash is None and code == 2 and "never imports" in out, out
     assert not marker.exists()
+
+
+@pytest.mark.parametrize("command", [["validate", "--ref", "sin10deg"], ["fit-generator"]])
+def test_a_lineage_whose_data_artifact_is_gone_is_refused(quick_runs, tmp_path, command):
+    """A recorded recipe can only be trusted as far as the data artifact its key names can check it."""
+    st = copy_store(quick_runs, tmp_path)
+    shutil.rmtree(st.artifacts("simulate")[0].path)
+    code, out, crash = invoke(*command, "--store", st.root, "--quiet")
+    assert crash is None and code == 2 and "is gone" in out, out
 
 
 # ------------------------------------------------------------------ 2. same key, different content

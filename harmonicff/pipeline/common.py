@@ -145,12 +145,15 @@ def learning_recipe(stage: str, parent: Artifact, user_recipe: Recipe | None, lo
     return recipe.model_copy(update={k: getattr(user_recipe, k) for k in own})
 
 
-def check_lineage(store: Store, art: Artifact, recipe: Recipe) -> Artifact | None:
-    """The data artifact at the root of `art`'s lineage (None if it is gone), after refusing a recorded
-    recipe whose data sections are not those the root's key covers."""
+def check_lineage(store: Store, art: Artifact, recipe: Recipe) -> Artifact:
+    """The data artifact at the root of `art`'s lineage, after refusing a recorded recipe whose data
+    sections are not those the root's key covers, or a lineage whose root is gone (nothing to check against)."""
     root = lineage_root(store, art)
     if root is None:
-        return None
+        raise IntegrityError(
+            f"the simulate or import artifact under {art.stage}/{art.short} is gone, so the recipe it records "
+            f"cannot be checked against its data: rerun the stages from simulate (or import)"
+        )
     cfg = root.manifest["config"]
     if root.stage == "simulate":
         want, have = simulate_config(recipe), {k: cfg.get(k) for k in ("plant", "grid", "excitation", "solver")}
@@ -204,24 +207,15 @@ def lineage_root(store: Store, art: Artifact) -> Artifact | None:
     return seen if seen.stage in ("simulate", "import") else None
 
 
-def data_units(root: Artifact | None) -> tuple[str, str]:
+def data_units(root: Artifact) -> tuple[str, str]:
     """(input unit, output SI unit) of a lineage root's data, as its arrays record them."""
-    if root is None:
-        raise UserError("the data artifact under this artifact is gone: rerun simulate (or import)")
     attrs = open_zarr(root).attrs
     return str(attrs["input_unit"]), str(attrs["output_unit"])
 
 
-def reference_unit(root: Artifact | None, ref_file) -> str:
-    """The unit a reference file's values are converted to: the data's output unit ("" for a named one)."""
-    return data_units(root)[1] if ref_file is not None else ""
-
-
-def data_lineage(seen: Artifact | None) -> dict:
+def data_lineage(seen: Artifact) -> dict:
     """Where training data came from: a lineage root (check_lineage), with its data-quality figures (for
-    an import: estimated SNR, rejected, filled, drifting); empty if the root is gone."""
-    if seen is None:
-        return {}
+    an import: estimated SNR, rejected, filled, drifting)."""
     m = seen.manifest.get("metrics", {})
     out = {"source": seen.stage, "key": seen.key}
     out.update({k: m[k] for k in DATA_KEYS if k in m})

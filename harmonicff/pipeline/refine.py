@@ -43,10 +43,10 @@ from .common import (
     Progress,
     StageResult,
     check_lineage,
+    data_units,
     holds_store,
     parent_artifact,
     recipe_of,
-    reference_unit,
 )
 
 MAX_TRIALS = 1000
@@ -113,7 +113,7 @@ def run_refine(
     recipe = recipe_of(parent, recipe)
     root = check_lineage(store, parent, recipe)
     require_simulator(recipe.plant, "refine")
-    ref = task_reference(recipe.plant.kind, recipe.grid, reference_unit(root, ref_file), ref_name, ref_file)
+    ref = task_reference(recipe.plant.kind, recipe.grid, data_units(root)[1], ref_name, ref_file)
     rig = with_plant_overrides(recipe, plant_overrides or {})
     sur_art = store.resolve(parent.manifest["parents"]["surrogate"], "surrogate")
     store.require_intact(sur_art)

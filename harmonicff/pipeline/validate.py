@@ -34,10 +34,10 @@ from .common import (
     StageResult,
     check_lineage,
     data_lineage,
+    data_units,
     holds_store,
     parent_artifact,
     recipe_of,
-    reference_unit,
 )
 
 STAGE = "validate"
@@ -135,7 +135,7 @@ def run_validate(
     recipe = recipe_of(parent, recipe)
     root = check_lineage(store, parent, recipe)
     require_simulator(recipe.plant, "validate")
-    ref = task_reference(recipe.plant.kind, recipe.grid, reference_unit(root, ref_file), ref_name, ref_file)
+    ref = task_reference(recipe.plant.kind, recipe.grid, data_units(root)[1], ref_name, ref_file)
     sur_art = store.resolve(parent.manifest["parents"]["surrogate"], "surrogate")
     store.require_intact(sur_art)
     config = {
