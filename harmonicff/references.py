@@ -119,7 +119,7 @@ def _number(v, what: str) -> float:
         raise UserError(f"{what} must be a number, got {v!r:.60}")
     v = float(v)
     if not math.isfinite(v):
-        raise UserError(f"{what} must be finite, got {v}")
+        raise UserError(f"{what} is non-finite ({v}): give a finite number")
     return v
 
 

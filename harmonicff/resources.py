@@ -1,7 +1,8 @@
 """What a run needs before it starts: memory and disk estimated from the recipe, checked against the machine.
 
 A run that cannot fit is refused with what it needs and what is there, before anything is written, so a
-`--samples 1e12` never dies half-way with MemoryError and a temporary folder.
+`--samples 1e12` never dies half-way with MemoryError and a temporary folder. Disk is estimated only
+where the bytes are known in advance (excite's CSV text).
 """
 
 from __future__ import annotations
@@ -28,16 +29,13 @@ def available_memory_bytes() -> int:
         return 1 << 62
 
 
-def simulate_needs(signals: int, features: int, bins: int, recorded: int, pool: int, states: int) -> tuple[int, int]:
-    """(memory, disk) a simulate run needs [bytes], upper bounds.
-
-    Memory: the design (active, amplitude, phase per bin; packed features, twice while they are built)
-    for every signal, plus one pool's state, stage and output tensors. Disk: u and y uncompressed.
-    """
+def simulate_memory(signals: int, features: int, bins: int, recorded: int, pool: int, states: int) -> int:
+    """Memory a simulate run needs [bytes], an upper bound: the design (active, amplitude, phase per bin;
+    packed features, twice while they are built) for every signal, plus one pool's state, stage and output
+    tensors. Its disk is not estimated: zarr compresses, so an uncompressed bound would refuse runs that
+    fit, and a disk that fills is caught as it happens (Store.guard_disk keeps the finished blocks)."""
     design = signals * (bins * 17 + features * 8 * 2 + 64)
-    pool_bytes = pool * (states * 8 * 12 + recorded * 8 * 3 + features * 8)
-    disk = signals * (recorded * 8 * 2 + bins * 17 + 64)
-    return design + pool_bytes, disk
+    return design + pool * (states * 8 * 12 + recorded * 8 * 3 + features * 8)
 
 
 def excite_needs(signals: int, features: int, bins: int, samples_per_period: int) -> tuple[int, int]:
@@ -47,14 +45,17 @@ def excite_needs(signals: int, features: int, bins: int, samples_per_period: int
     return design + signals * samples_per_period * 8, signals * (samples_per_period * 50 + bins * 80)
 
 
-def require_resources(memory: int, disk: int, where: Path, what: str) -> None:
-    """UserError naming both figures if `memory` exceeds the free memory or `disk` the free disk at `where`."""
+def require_resources(memory: int, disk: int | None, where: Path, what: str) -> None:
+    """UserError naming both figures if `memory` exceeds the free memory or `disk` (if given) the free
+    disk at `where`."""
     free_mem = available_memory_bytes()
     if memory > free_mem:
         raise UserError(
             f"{what} needs about {memory / 1e9:.3g} GB of memory and {free_mem / 1e9:.3g} GB is free: lower the "
             f"number of signals (--samples) or run on a larger machine; nothing was written"
         )
+    if disk is None:
+        return
     probe = Path(where)
     while not probe.exists() and probe != probe.parent:
         probe = probe.parent

@@ -311,3 +311,17 @@ def test_a_long_sampled_reference_is_inside_its_class(quick_runs, tmp_path, n):
     ref = reference_from_file(path, rec.grid, "rad")
     assert ref.features[2] == pytest.approx(-np.deg2rad(10.0), rel=1e-9)
     assert envelope_check(rec, ref) == []
+
+
+def test_a_zarr_recording_of_strings_is_refused(tmp_path):
+    import zarr
+
+    f = rig_folder(tmp_path)
+    shutil.rmtree(f / "recordings")
+    g = zarr.open_group(str(f / "recordings.zarr"), mode="w")
+    g.create_array("u", data=np.array([["1.0", "2.0"], ["3.0", "x"]]))
+    g.create_array("y", data=np.zeros((2, 2)))
+    spec = REPO / "stages" / "friction.toml"
+    code, out, crash = invoke("import", f, "--plant-spec", spec, "--scale", "quick", "--store", tmp_path / "s")
+    assert crash is None and code == 2 and "recordings.zarr/u" in out and "numeric" in out, out
+    assert not (tmp_path / "s").exists() or not list((tmp_path / "s").rglob("manifest.json"))

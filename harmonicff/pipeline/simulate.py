@@ -22,7 +22,7 @@ from .. import excitation as excitation_mod
 from ..devices import require_device
 from ..integrate import DTYPES, MultisineInput, settle_with
 from ..plants import build_plant, require_simulator
-from ..resources import require_resources, simulate_needs
+from ..resources import require_resources, simulate_memory
 from ..schemas import Recipe
 from ..spectral import synthesise
 from ..store import STAGE_FORMATS, Store, artifact_key
@@ -111,7 +111,7 @@ def run_simulate(
     config = simulate_config(recipe)
     key = artifact_key(STAGE, FORMAT, config, {})
     sol = recipe.solver
-    mem, disk = simulate_needs(
+    mem = simulate_memory(
         recipe.excitation.samples,
         recipe.grid.n_features,
         len(recipe.grid.bins),
@@ -119,7 +119,7 @@ def run_simulate(
         sol.chunk_size,
         16,  # states per trajectory: above the built-in plants'; the pool's share is small beside the design
     )
-    require_resources(mem, disk, store.root, f"simulate of {recipe.excitation.samples:,} signals")
+    require_resources(mem, None, store.root, f"simulate of {recipe.excitation.samples:,} signals")
     with store.lock(STAGE, key):
         hit = store.get(STAGE, key)
         if hit is not None:
