@@ -13,6 +13,7 @@ from harmonicff.cli import app
 from harmonicff.errors import UserError
 from harmonicff.pipeline.export import c_comment_text
 from harmonicff.pipeline.refine import run_refine
+from harmonicff.pipeline.validate import run_validate
 from harmonicff.recipes import load_recipe
 from harmonicff.store import MANIFEST, Store, manifest_digest
 from harmonicff.units import factor
@@ -88,7 +89,7 @@ def test_edited_config_is_a_key_mismatch(quick_runs, tmp_path):
 @pytest.mark.parametrize("damage", ["truncate", "keyless", "list"])
 def test_broken_manifest_is_an_error_of_that_artifact_only(quick_runs, tmp_path, damage):
     st = copy_store(quick_runs, tmp_path)
-    art = next(a for a in st.artifacts("validate") if a.manifest["metrics"]["reference"] == "sin10deg")
+    art = run_validate(st, ref_name="sin10deg").artifact  # the artifact `validate --ref sin10deg` reads
     path = art.path / MANIFEST
     text = path.read_text()
     path.write_text(
