@@ -294,7 +294,8 @@ def test_numeric_options(quick_runs, option, value):
         before = tree_snapshot(st_.root)
         code, out, crash = invoke(cmd, *extra, opt, value, "--store", st_.root)
         assert crash is None and code == 2, out
-        assert opt in out or "Invalid value" in out, out
+        names = {"--samples": ("--samples", "excitation.samples")}.get(opt, (opt,))  # the option or its field
+        assert any(n in out for n in names) or "Invalid value" in out, out
         assert tree_snapshot(st_.root) == before
 
 
