@@ -60,7 +60,8 @@ def numpy_rhs(p, u_of_t):
     return eha
 
 
-@pytest.mark.parametrize("kind", ["friction", "eha"])
+# the EHA twin (10-28 s) is slow: the default run stays under 10 minutes on 2 cores
+@pytest.mark.parametrize("kind", ["friction", pytest.param("eha", marks=pytest.mark.slow)])
 def test_steady_state_matches_solve_ivp(kind):
     params, f0, h, dt, comps, tol = CASES[kind]
     plant = build_plant(params)
@@ -370,7 +371,8 @@ def test_recipe_precision_is_the_measured_choice(plant):
 PRESETTLE_GAIN = {"friction": (0.1, 1.1), "eha": (0.9, 0.5)}
 
 
-@pytest.mark.parametrize("kind", ["friction", "eha"])
+# the EHA twin (10-28 s) is slow: the default run stays under 10 minutes on 2 cores
+@pytest.mark.parametrize("kind", ["friction", pytest.param("eha", marks=pytest.mark.slow)])
 def test_presettling_records_the_same_steady_state_at_dt(kind):
     """Presettling at 5 x dt then recording at dt ends where plain settling ends (within the settling
     tolerance of each other). For the EHA nearly every trajectory passes the check of its first fine
