@@ -22,9 +22,7 @@ from harmonicff.plants import BatchedPlant
 
 class Duffing(BatchedPlant):
     state_names = ("position_m", "velocity_m_per_s")  # the state size is len(state_names)
-    input_name = "force"
     input_unit = "N"
-    output_name = "position"
     output_unit = "m"  # SI inside
     display_unit = "mm"  # reports
     display_scale = 1e3  # y[mm] = y[m] * 1e3

@@ -3,8 +3,7 @@
 The public API: load a recipe, run stages against a store, read their results.
 """
 
-__version__ = "0.1.0"
-
+from ._version import __version__
 from .errors import IntegrityError, UserError  # noqa: E402
 from .recipes import load_recipe  # noqa: E402
 from .schemas import Recipe  # noqa: E402

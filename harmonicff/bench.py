@@ -28,9 +28,11 @@ from scipy.integrate import LSODA
 
 from .devices import require_device
 from .excitation import design
-from .integrate import DTYPES, MultisineInput, rk4_period, settle_with, synthesises_input
+from .integrate import DTYPES, rk4_period
+from .periodic_input import MultisineInput, synthesises_input
 from .plants import build_plant, require_simulator
 from .schemas import Recipe
+from .settling import SettleRule, settle
 from .spectral import synthesis_matrix
 
 PAPER_SIGNALS = {"friction": 1_280_000, "eha": 4_540_000}
@@ -72,6 +74,8 @@ def numpy_derivative(p):
 
 
 def numpy_rk4_period(f, x, table, dt):
+    """One period of plain batched RK4 in numpy: the state (B, n) after the 2N half steps of `table`
+    (2N, B), step `dt` [s]."""
     n = table.shape[0] // 2
     for s in range(n):
         u0, uh, u1 = table[2 * s], table[2 * s + 1], table[(2 * s + 2) % (2 * n)]
@@ -85,6 +89,8 @@ def numpy_rk4_period(f, x, table, dt):
 
 @dataclass
 class BenchRow:
+    """One row of the benchmark table: throughput in traj-steps/s and trajectories/s."""
+
     plant: str
     method: str
     batch: int
@@ -94,6 +100,7 @@ class BenchRow:
 
 
 def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far [MB]."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
@@ -152,81 +159,66 @@ def solve_ivp_to_steady_state(recipe: Recipe, plant, f, features: np.ndarray) ->
         prev = y
 
 
+def one_period_rate(recipe: Recipe, plant, feats: np.ndarray) -> float:
+    """traj-steps/s of the kernel simulate runs, over one period of `feats` (after a warm-up / compile)."""
+    sol, n, h = recipe.solver, recipe.steps_per_period, recipe.grid.harmonics
+    dtype, b = DTYPES[sol.dtype], len(feats)
+    stride = n // sol.record_samples_per_period
+    inp = MultisineInput(feats, h, n, dtype, sol.device)
+    x = plant.rest_state(b, dtype, sol.device)
+    faults = {nm: torch.zeros(b, dtype=torch.int32, device=sol.device) for nm in plant.fault_names} or None
+    # compiled, the kernel synthesises the input from the features; eager, it reads a table
+    if synthesises_input(inp, sol.backend):
+        data, basis = inp.features.T.contiguous(), inp.basis_closed
+        warm = (data, basis[: 2 * stride + 1])
+    else:
+        data, basis = inp.half_step_table(torch.arange(b, device=sol.device)), None
+        warm = (data[: 2 * stride], None)
+    kw = dict(dt=sol.dt_s, stride=stride, faults=faults, backend=sol.backend)
+    rk4_period(plant, x, warm[0], basis=warm[1], **kw)  # compile
+    best = math.inf
+    for _ in range(2):  # the first full period also pays the allocator's growth: the faster of two
+        t0 = time.perf_counter()
+        rk4_period(plant, x, data, basis=basis, **kw)
+        best = min(best, time.perf_counter() - t0)
+    return b * n / best
+
+
 def bench_plant(
     recipe: Recipe, batches: list[int], settle_batch: int, ivp_samples: int, numpy_batch: int, log=print
 ) -> tuple[list[BenchRow], dict]:
-    """Benchmark one plant; returns the rows and a summary with ratios and projections."""
+    """Benchmark one plant; returns the rows and a summary with ratios and projections.
+
+    The one-period kernel is timed at each of `batches` and at the pool's own batch, which is what the
+    run to steady state of `settle_batch` trajectories is held to (`steady_vs_one_period`).
+    """
     require_simulator(recipe.plant, "bench")
     require_device(recipe.solver.device)
     plant = build_plant(recipe.plant)
-    sol = recipe.solver
-    n = recipe.steps_per_period
-    h = recipe.grid.harmonics
-    dtype = DTYPES[sol.dtype]
+    sol, n, h = recipe.solver, recipe.steps_per_period, recipe.grid.harmonics
     big = max(batches + [settle_batch, numpy_batch, ivp_samples])
     feats = design(recipe.grid, recipe.excitation.model_copy(update={"samples": big})).features(h)
-    stride = n // sol.record_samples_per_period
+    ours = f"harmonicff ({sol.dtype}, {sol.backend}, {sol.device})"
+    pool = min(sol.chunk_size, settle_batch)
     rows: list[BenchRow] = []
+    one_period: dict[int, float] = {}
     with torch.no_grad():
-        for b in batches:
-            inp = MultisineInput(feats[:b], h, n, dtype, sol.device)
-            x = plant.rest_state(b, dtype, sol.device)
-            faults = {nm: torch.zeros(b, dtype=torch.int32, device=sol.device) for nm in plant.fault_names} or None
-            # the kernel simulate runs: compiled, it synthesises the input from the features; eager, a table
-            if synthesises_input(inp, sol.backend):
-                data, basis = inp.features.T.contiguous(), inp.basis_closed
-                warm = (data, basis[: 2 * stride + 1])
-            else:
-                data, basis = inp.half_step_table(torch.arange(b, device=sol.device)), None
-                warm = (data[: 2 * stride], None)
-            rk4_period(plant, x, warm[0], sol.dt_s, stride, faults, sol.backend, warm[1])  # warm-up / compile
-            t0 = time.perf_counter()
-            rk4_period(plant, x, data, sol.dt_s, stride, faults, sol.backend, basis)
-            dt = time.perf_counter() - t0
-            rows.append(
-                BenchRow(
-                    recipe.name,
-                    f"harmonicff ({sol.dtype}, {sol.backend}, {sol.device})",
-                    b,
-                    b * n / dt,
-                    None,
-                    "one period",
-                )
-            )
-            log(f"  {recipe.name}: kernel batch {b}: {b * n / dt:.3g} traj-steps/s")
-        inp = MultisineInput(feats[:settle_batch], h, n, dtype, sol.device)
-        c = sol.presettle_factor
-        if c > 1:  # compile the coarse step's kernel before the clock starts: settle 2 trajectories
-            settle_with(plant, MultisineInput(feats[:2], h, n, dtype, sol.device), sol, n)
-        t0 = time.perf_counter()
-        res = settle_with(plant, inp, sol, n)
-        t_settle = time.perf_counter() - t0
+        for b in sorted(set(batches) | {pool}):
+            one_period[b] = one_period_rate(recipe, plant, feats[:b])
+            rows.append(BenchRow(recipe.name, ours, b, one_period[b], None, "one period"))
+            log(f"  {recipe.name}: kernel batch {b}: {one_period[b]:.3g} traj-steps/s")
+        res, t_settle = _settle(recipe, plant, feats[:settle_batch])
+    c = sol.presettle_factor
     fine_periods = res.settle_periods + sol.record_periods
     # the cost of a trajectory in periods of dt-steps: the coarse periods cost 1/c each
     periods = fine_periods + res.presettle_periods / c
     tps = settle_batch / t_settle
+    steady = float(periods.sum() * n / t_settle)
     pre = f", {np.mean(res.presettle_periods):.1f} periods at {c} x dt first" if c > 1 else ""
-    rows.append(
-        BenchRow(
-            recipe.name,
-            f"harmonicff ({sol.dtype}, {sol.backend}, {sol.device})",
-            settle_batch,
-            float(periods.sum() * n / t_settle),
-            tps,
-            f"to steady state (pool {min(sol.chunk_size, settle_batch)}), "
-            f"{np.mean(fine_periods):.2f} periods at dt{pre}",
-        )
-    )
+    note = f"to steady state (pool {pool}), {np.mean(fine_periods):.2f} periods at dt{pre}"
+    rows.append(BenchRow(recipe.name, ours, settle_batch, steady, tps, note))
     log(f"  {recipe.name}: to steady state: {tps:.3g} traj/s")
-    # plain numpy RK4, same inputs, one period
-    f = numpy_derivative(recipe.plant)
-    th = 2 * np.pi * np.arange(2 * n) / (2 * n)
-    table = synthesis_matrix(h, th) @ feats[:numpy_batch].T
-    x0 = plant.rest_state(numpy_batch, torch.float64, "cpu").numpy()
-    t0 = time.perf_counter()
-    numpy_rk4_period(f, x0, table, sol.dt_s)
-    t_np = time.perf_counter() - t0
-    np_steps = numpy_batch * n / t_np
+    np_steps = _numpy_rate(recipe, plant, feats[:numpy_batch])
     rows.append(
         BenchRow(
             recipe.name,
@@ -238,14 +230,7 @@ def bench_plant(
         )
     )
     log(f"  {recipe.name}: numpy RK4: {np_steps:.3g} traj-steps/s")
-    # solve_ivp on a sample of the same inputs, each to its own steady state by the recipe's rule
-    t0 = time.perf_counter()
-    # spread over the whole design: its rows are ordered by combination, and the first ones (a single
-    # component) settle slower than the average
-    ivp_rows = np.unique(np.linspace(0, settle_batch - 1, ivp_samples).round().astype(int))
-    ivp_periods = [solve_ivp_to_steady_state(recipe, plant, f, feats[i])[0] for i in ivp_rows]
-    ivp_samples = len(ivp_rows)
-    t_ivp = (time.perf_counter() - t0) / ivp_samples
+    t_ivp, ivp_periods = _solve_ivp_cost(recipe, plant, feats[:settle_batch], ivp_samples)
     rows.append(
         BenchRow(
             recipe.name,
@@ -253,15 +238,18 @@ def bench_plant(
             1,
             None,
             1 / t_ivp,
-            f"{ivp_samples} trajectories to steady state, {t_ivp:.3g} s and {np.mean(ivp_periods):.1f} periods each",
+            f"{len(ivp_periods)} trajectories to steady state, {t_ivp:.3g} s and "
+            f"{np.mean(ivp_periods):.1f} periods each",
         )
     )
     log(f"  {recipe.name}: solve_ivp: {t_ivp:.3g} s per trajectory")
     paper = PAPER_SIGNALS.get(recipe.plant.kind)
     summary = {
         "plant": recipe.name,
+        "steady_vs_one_period": steady / one_period[pool],
+        "pool": pool,
         "speedup_vs_solve_ivp": tps * t_ivp,
-        "speedup_vs_numpy": rows[-3].traj_steps_per_s / np_steps,
+        "speedup_vs_numpy": steady / np_steps,
         "traj_per_s": tps,
         "projected_paper_dataset_s": paper / tps if paper else None,
         "paper_signals": paper,
@@ -272,7 +260,42 @@ def bench_plant(
     return rows, summary
 
 
+def _settle(recipe: Recipe, plant, feats: np.ndarray):
+    """(Outputs, seconds) of settling `feats` by the recipe's rule, the coarse kernel compiled first."""
+    sol, n, h = recipe.solver, recipe.steps_per_period, recipe.grid.harmonics
+    dtype, rule = DTYPES[sol.dtype], SettleRule.from_solver(sol, n)
+    if sol.presettle_factor > 1:  # compile the coarse step's kernel before the clock starts: settle 2 trajectories
+        settle(plant, MultisineInput(feats[:2], h, n, dtype, sol.device), rule)
+    inp = MultisineInput(feats, h, n, dtype, sol.device)
+    t0 = time.perf_counter()
+    res = settle(plant, inp, rule)
+    return res, time.perf_counter() - t0
+
+
+def _numpy_rate(recipe: Recipe, plant, feats: np.ndarray) -> float:
+    """traj-steps/s of a plain batched numpy RK4 over one period of `feats`."""
+    n, h = recipe.steps_per_period, recipe.grid.harmonics
+    f = numpy_derivative(recipe.plant)
+    th = 2 * np.pi * np.arange(2 * n) / (2 * n)
+    table = synthesis_matrix(h, th) @ feats.T
+    x0 = plant.rest_state(len(feats), torch.float64, "cpu").numpy()
+    t0 = time.perf_counter()
+    numpy_rk4_period(f, x0, table, recipe.solver.dt_s)
+    return len(feats) * n / (time.perf_counter() - t0)
+
+
+def _solve_ivp_cost(recipe: Recipe, plant, feats: np.ndarray, samples: int) -> tuple[float, list[int]]:
+    """(seconds per trajectory, periods each) of LSODA to steady state on `samples` rows spread over
+    `feats`: its rows are ordered by combination, and the first ones (one component) settle slower."""
+    f = numpy_derivative(recipe.plant)
+    rows = np.unique(np.linspace(0, len(feats) - 1, samples).round().astype(int))
+    t0 = time.perf_counter()
+    periods = [solve_ivp_to_steady_state(recipe, plant, f, feats[i])[0] for i in rows]
+    return (time.perf_counter() - t0) / len(rows), periods
+
+
 def format_report(rows: list[BenchRow], summaries: list[dict]) -> str:
+    """The benchmark as two markdown tables: the rows, and per plant the ratios and projections."""
     lines = ["| plant | method | batch | traj-steps/s | traj/s | note |", "|---|---|---|---|---|---|"]
     for r in rows:
         tss = f"{r.traj_steps_per_s:.3g}" if r.traj_steps_per_s else ""
@@ -280,13 +303,15 @@ def format_report(rows: list[BenchRow], summaries: list[dict]) -> str:
         lines.append(f"| {r.plant} | {r.method} | {r.batch} | {tss} | {tps} | {r.note} |")
     lines += [
         "",
-        "| plant | × solve_ivp per trajectory | × numpy RK4 | projected paper data set | peak RSS |",
-        "|---|---|---|---|---|",
+        "| plant | to steady state / one period at the pool's batch | × solve_ivp per trajectory | × numpy RK4 "
+        "| projected paper data set | peak RSS |",
+        "|---|---|---|---|---|---|",
     ]
     for s in summaries:
         proj = s["projected_paper_dataset_s"]
         lines.append(
-            f"| {s['plant']} | {s['speedup_vs_solve_ivp']:.0f}× | {s['speedup_vs_numpy']:.1f}× | "
+            f"| {s['plant']} | {s['steady_vs_one_period']:.2f}× (pool {s['pool']}) | "
+            f"{s['speedup_vs_solve_ivp']:.0f}× | {s['speedup_vs_numpy']:.1f}× | "
             f"{s['paper_signals']:,} signals in {proj / 60:.1f} min | {s['peak_rss_mb']:.0f} MB |"
         )
     return "\n".join(lines)

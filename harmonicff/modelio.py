@@ -9,17 +9,19 @@ from pathlib import Path
 import torch
 
 from .errors import UserError
-from .nets import ConstraintLayer, Generator, Surrogate
+from .nets import ConstraintLayer, GeneratorNet, Surrogate
 
 FORMAT = 1
 
 
 def save_model(path: Path, kind: str, config: dict, module: torch.nn.Module, **extra) -> None:
+    """Write a model file: its kind, its JSON config and plain tensors (read back with weights_only=True)."""
     state = {k: v.detach().cpu() for k, v in module.state_dict().items()}
     torch.save({"format": FORMAT, "kind": kind, "config": config, "state_dict": state, **extra}, path)
 
 
 def load_payload(path: Path, kind: str) -> dict:
+    """A model file's payload, loaded with torch.load(weights_only=True): tensors and JSON, never code."""
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as exc:
@@ -34,6 +36,7 @@ def load_payload(path: Path, kind: str) -> dict:
 
 
 def load_surrogate(path: Path) -> tuple[Surrogate, dict]:
+    """The surrogate F of a model file (float64, eval mode) and the file's payload."""
     p = load_payload(path, "surrogate")
     c = p["config"]
     m = Surrogate(c["n_features"], c["hidden"], c["activation"]).double()
@@ -42,14 +45,16 @@ def load_surrogate(path: Path) -> tuple[Surrogate, dict]:
     return m, p
 
 
-def build_generator(c: dict) -> Generator:
+def build_generator(c: dict) -> GeneratorNet:
+    """A generator G with its constraint layer from a model config (untrained weights)."""
     cl = ConstraintLayer(
         c["harmonics"], c["max_components"], c["allowed_bins"], c["amp_max"], c["dc_range"], c.get("peak_limit")
     )
-    return Generator(c["n_features"], c["hidden"], c["activation"], cl)
+    return GeneratorNet(c["n_features"], c["hidden"], c["activation"], cl)
 
 
-def load_generator(path: Path) -> tuple[Generator, dict]:
+def load_generator(path: Path) -> tuple[GeneratorNet, dict]:
+    """The generator G of a model file (float64, eval mode) and the file's payload."""
     p = load_payload(path, "generator")
     m = build_generator(p["config"]).double()
     m.load_state_dict(p["state_dict"])

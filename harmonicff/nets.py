@@ -6,13 +6,17 @@ standardisers inside each module make the MLPs see O(1) numbers.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
+
+from .spectral import bin_amplitudes, synthesis_matrix
 
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "gelu": nn.GELU, "silu": nn.SiLU}
 
 
 def mlp(n_in: int, n_out: int, hidden: list[int], activation: str) -> nn.Sequential:
+    """A multilayer perceptron n_in -> hidden... -> n_out with the named activation between layers."""
     layers: list[nn.Module] = []
     w = n_in
     for h in hidden:
@@ -198,20 +202,22 @@ class ConstraintLayer(nn.Module):
         self.register_buffer("dc_range", torch.as_tensor(dc_range, dtype=torch.float64))
         self.peak_limit = peak_limit
         self.ref_threshold = ref_threshold
-        th = torch.linspace(0, 2 * torch.pi, 256 + 1, dtype=torch.float64)[:-1]
-        cols = [torch.ones_like(th)]
-        for k in range(1, harmonics + 1):
-            cols += [torch.cos(k * th), -torch.sin(k * th)]
-        self.register_buffer("synth", torch.stack(cols, dim=1))  # (256, F)
+        # 256 samples of one period, where the peak |u(t)| of the actuator limit is looked for
+        th = np.arange(256) * (2 * np.pi / 256)
+        self.register_buffer("synth", torch.as_tensor(synthesis_matrix(harmonics, th)))  # (256, F)
 
     def bin_amplitudes(self, f):
-        ac = torch.sqrt(f[..., 1::2] ** 2 + f[..., 2::2] ** 2 + 1e-30)
-        return torch.cat([f[..., :1].abs(), ac], dim=-1)
+        """|DC|, |c_k| per bin (..., H+1), differentiable at a zero component."""
+        return bin_amplitudes(f, eps=1e-30)
+
+    def reference_bins(self, ref):
+        """Boolean mask (B, H+1) of the bins the references themselves occupy."""
+        amps = self.bin_amplitudes(ref)
+        return amps > self.ref_threshold * amps.amax(-1, keepdim=True)
 
     def selection(self, u, ref):
         """Boolean mask (B, H+1) of the kept bins."""
-        ref_on = self.bin_amplitudes(ref) > self.ref_threshold * self.bin_amplitudes(ref).amax(-1, keepdim=True)
-        ref_on = ref_on & self.allowed
+        ref_on = self.reference_bins(ref) & self.allowed
         score = self.bin_amplitudes(u).detach().clone()
         score = torch.where(self.allowed, score, torch.full_like(score, -1.0))
         score = torch.where(ref_on, torch.full_like(score, float("inf")), score)
@@ -241,7 +247,7 @@ class ConstraintLayer(nn.Module):
         return out
 
 
-class Generator(nn.Module):
+class GeneratorNet(nn.Module):
     """G: reference spectrum Yr (SI) -> input spectrum U (SI) = BLA^-1(Yr) + MLP correction, then constraints.
 
     The inverse of the surrogate's linear part is the classical linear feedforward; the MLP (whose last

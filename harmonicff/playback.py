@@ -7,7 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .integrate import MultisineInput, simulate_periods
+from .integrate import simulate_periods
+from .periodic_input import MultisineInput
 from .plants import build_plant, require_simulator
 from .schemas import Recipe
 from .spectral import synthesis_matrix

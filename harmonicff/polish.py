@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch.func import jacrev, vmap
 
-from .nets import ConstraintLayer, Generator, Surrogate
+from .nets import ConstraintLayer, GeneratorNet, Surrogate
 
 
 def candidate_sets(ref_bins: set[int], allowed: list[int], n: int) -> list[tuple[int, ...]]:
@@ -31,6 +31,7 @@ def candidate_sets(ref_bins: set[int], allowed: list[int], n: int) -> list[tuple
 
 
 def feature_mask(bins: tuple[int, ...], harmonics: int) -> torch.Tensor:
+    """Boolean mask (2H+1,) of the packed features of the given bins."""
     m = torch.zeros(2 * harmonics + 1, dtype=torch.bool)
     for k in bins:
         if k == 0:
@@ -42,7 +43,7 @@ def feature_mask(bins: tuple[int, ...], harmonics: int) -> torch.Tensor:
 
 def polish(
     surrogate: Surrogate,
-    generator: Generator,
+    generator: GeneratorNet,
     refs: np.ndarray,
     weights: torch.Tensor,
     display_scale: float,
@@ -55,7 +56,7 @@ def polish(
     r = torch.as_tensor(refs, dtype=torch.float64)
     with torch.no_grad():
         u_free = generator(r, select=False)
-        ref_on = layer.bin_amplitudes(r) > layer.ref_threshold * layer.bin_amplitudes(r).amax(-1, keepdim=True)
+        ref_on = layer.reference_bins(r)
     w = weights.to(torch.float64)
     sw = torch.sqrt(w) * display_scale / np.sqrt(2 * h + 1)
     rows, masks, sets = [], [], []

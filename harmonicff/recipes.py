@@ -27,10 +27,12 @@ def stages_dir() -> Path:
 
 
 def builtin_recipes() -> list[str]:
+    """The recipes shipped in stages/, by plant name."""
     return sorted(p.stem for p in stages_dir().glob("*.toml"))
 
 
 def deep_merge(base: dict, over: dict) -> dict:
+    """`base` with `over` merged into it, tables key by key (a scale over the top level)."""
     out = copy.deepcopy(base)
     for k, v in over.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
@@ -41,6 +43,7 @@ def deep_merge(base: dict, over: dict) -> dict:
 
 
 def format_validation_error(exc: ValidationError, source: str) -> str:
+    """A pydantic ValidationError as one line per field: `dotted.path: what is wrong`."""
     lines = [f"{source}: invalid recipe:"]
     for err in exc.errors():
         loc = ".".join(str(p) for p in err["loc"] if not str(p).startswith("function-after"))
@@ -73,6 +76,7 @@ def read_toml(path: Path, what: str = "recipe", max_bytes: int = MAX_FILE_BYTES)
 
 
 def recipe_source(plant_or_path: str) -> Path:
+    """The recipe file a plant name or a path names; UserError if there is none."""
     p = Path(plant_or_path)
     if p.suffix == ".toml" or p.exists() or "/" in plant_or_path:
         if not p.exists():
@@ -87,6 +91,7 @@ def recipe_source(plant_or_path: str) -> Path:
 
 
 def resolve_raw(raw: dict, scale: str | None, overrides: dict | None, source: str) -> tuple[dict, str]:
+    """The raw recipe with the scale's tables and the overrides merged in, and the scale applied."""
     raw = dict(raw)
     scales = raw.pop("scales", {})
     default = raw.pop("default_scale", PAPER_SCALE)
@@ -180,6 +185,7 @@ def check_step_limits(recipe: Recipe, source: str = "recipe") -> None:
 
 
 def validate_recipe(raw: dict, source: str = "recipe") -> Recipe:
+    """A Recipe from raw data (validated as data: no plant is built); UserError naming each bad field."""
     try:
         return Recipe.model_validate(raw)
     except ValidationError as exc:

@@ -124,6 +124,7 @@ def periodic_noise(x: np.ndarray, periods: int) -> tuple[float, float]:
 
 
 def snr_db(power: float, noise: float) -> float:
+    """Signal-to-noise ratio [dB] of a signal's power against a noise power."""
     if noise <= 0:
         return np.inf
     return float(10 * np.log10(max(power, 1e-300) / noise))

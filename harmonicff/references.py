@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from scipy.stats import qmc
 from .errors import UserError
 from .recipes import read_toml
 from .schemas import FrequencyGrid, ReferenceClass
-from .spectral import analyse, sine_features
+from .spectral import analyse, sine_features, synthesis_matrix
 from .units import factor
 
 DEG = math.pi / 180.0
@@ -26,14 +27,15 @@ MM = 1e-3
 
 @dataclass(frozen=True)
 class Reference:
+    """A periodic reference: its name, its grid features [SI, packed] and, if it has one, its full waveform."""
+
     name: str
     features: np.ndarray  # (2H+1,) SI, the reference's grid part
-    waveform: callable  # t_s -> y_r(t) SI, the full reference (may have content off the grid)
+    waveform: Callable[[np.ndarray], np.ndarray]  # t_s -> y_r(t) SI, the full reference (may be off the grid)
     description: str
 
     def on_grid(self, grid: FrequencyGrid, t_s: np.ndarray) -> np.ndarray:
-        from .spectral import synthesis_matrix
-
+        """The reference's grid part at times `t_s` [s], SI."""
         return synthesis_matrix(grid.harmonics, 2 * np.pi * grid.f0_hz * t_s) @ self.features
 
 
@@ -93,6 +95,7 @@ NAMED = {
 
 
 def named_reference(plant_kind: str, name: str, grid: FrequencyGrid) -> Reference:
+    """A named reference of a plant kind (sin10deg, square45mm, ...) on a grid."""
     refs = NAMED.get(plant_kind, {})
     if name not in refs:
         raise UserError(

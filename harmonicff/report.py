@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
 
 from .spectral import analyse, bin_amplitudes, synthesis_matrix
@@ -21,6 +24,7 @@ LABELS = {
 
 
 def plain_pyplot():
+    """matplotlib's pyplot, headless, with math text off (names are drawn as typed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -31,125 +35,156 @@ def plain_pyplot():
     return plt
 
 
-def write_figures(folder, recipe, ref, played, names, rows, results, surrogate, scale, unit, v, spp):
-    plt = plain_pyplot()
-    grid = recipe.grid
-    h = grid.harmonics
-    freqs = np.arange(h + 1) * grid.f0_hz
-    m = v.measure_periods * spp
-    t_ss = played.t[-m:]
-    th = 2 * np.pi * grid.f0_hz * t_ss
-    B = synthesis_matrix(h, th)
-    yr = ref.on_grid(grid, t_ss) * scale
-    in_unit = "V" if recipe.plant.kind == "friction" else "A"
-    width = 0.8 * grid.f0_hz / max(1, len(names))
+@dataclass(frozen=True)
+class FigureInputs:
+    """What validate's figures show: the inputs played on the plant (by name), their results, the
+    surrogate's prediction, and the units."""
 
-    # 1. frequency-domain input: analytic vs data-driven
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    for i, n in enumerate(names):
-        ax.bar(
-            freqs + (i - (len(names) - 1) / 2) * width, bin_amplitudes(rows[n]), width, label=LABELS[n], color=COLORS[n]
-        )
-    ax.set(xlabel="frequency [Hz]", ylabel=f"|U| [{in_unit}]", title=f"Feedforward input spectrum: {ref.name}")
-    ax.set_xticks(freqs)
-    ax.legend()
+    recipe: Any
+    ref: Any
+    played: Any
+    names: list[str]
+    rows: dict[str, np.ndarray]
+    results: dict[str, dict]
+    surrogate: Any
+    scale: float
+    unit: str
+    validation: Any
+    spp: int
+
+
+def write_figures(folder, f: FigureInputs) -> None:
+    """validate's five figures, as PNG files in `folder`."""
+    plt = plain_pyplot()
+    for draw in (_input_spectrum, _tracking_time, _tracking_freq, _error, _input):
+        draw(plt, folder, f, *_common(f))
+
+
+def _input_bar(ax, f: FigureInputs, name: str, i: int, freqs, width: float) -> None:
+    """The i-th input's |U_k| per harmonic, beside the others'."""
+    offset = (i - (len(f.names) - 1) / 2) * width
+    ax.bar(freqs + offset, bin_amplitudes(f.rows[name]), width, color=COLORS[name], label=LABELS[name])
+
+
+def _save(plt, fig, path) -> None:
     fig.tight_layout()
-    fig.savefig(folder / "input_spectrum.png", dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
 
-    # 2. time-domain tracking: reference, plant, surrogate; input below
+
+def _common(f: FigureInputs):
+    """(t of the measured window, the grid's synthesis there, the reference there [display unit], the
+    harmonic frequencies [Hz], the input's unit, a bar width, samples in the window)."""
+    grid = f.recipe.grid
+    h = grid.harmonics
+    m = f.validation.measure_periods * f.spp
+    t_ss = f.played.t[-m:]
+    B = synthesis_matrix(h, 2 * np.pi * grid.f0_hz * t_ss)
+    yr = f.ref.on_grid(grid, t_ss) * f.scale
+    in_unit = "V" if f.recipe.plant.kind == "friction" else "A"
+    width = 0.8 * grid.f0_hz / max(1, len(f.names))
+    return t_ss, B, yr, np.arange(h + 1) * grid.f0_hz, in_unit, width, m
+
+
+def _input_spectrum(plt, folder, f: FigureInputs, t_ss, B, yr, freqs, in_unit, width, m) -> None:
+    """Frequency-domain input: analytic vs data-driven."""
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for i, n in enumerate(f.names):
+        _input_bar(ax, f, n, i, freqs, width)
+    ax.set(xlabel="frequency [Hz]", ylabel=f"|U| [{in_unit}]", title=f"Feedforward input spectrum: {f.ref.name}")
+    ax.set_xticks(freqs)
+    ax.legend()
+    _save(plt, fig, folder / "input_spectrum.png")
+
+
+def _tracking_time(plt, folder, f: FigureInputs, t_ss, B, yr, freqs, in_unit, width, m) -> None:
+    """Time-domain tracking: reference, plant, surrogate; input below."""
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     a1.plot(t_ss, yr, "k--", lw=2, label="reference (grid part)")
-    for i, n in enumerate(names):
-        a1.plot(t_ss, played.y[i, -m:] * scale, color=COLORS[n], label=f"plant, {LABELS[n]}")
-        ys = B @ np.asarray(results[n]["surrogate_y_features"]) * scale
+    for i, n in enumerate(f.names):
+        a1.plot(t_ss, f.played.y[i, -m:] * f.scale, color=COLORS[n], label=f"plant, {LABELS[n]}")
+        ys = B @ np.asarray(f.results[n]["surrogate_y_features"]) * f.scale
         a1.plot(t_ss, ys, color=COLORS[n], ls=":", lw=2, label=f"surrogate, {LABELS[n]}")
-        a2.plot(t_ss, played.u[i, -m:], color=COLORS[n], label=LABELS[n])
-    a1.set(ylabel=f"y [{unit}]", title=f"Tracking after steady state: {ref.name}")
+        a2.plot(t_ss, f.played.u[i, -m:], color=COLORS[n], label=LABELS[n])
+    a1.set(ylabel=f"y [{f.unit}]", title=f"Tracking after steady state: {f.ref.name}")
     a1.legend(fontsize=8)
     a2.set(xlabel="t [s] (steady-state window)", ylabel=f"u [{in_unit}]")
     a2.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(folder / "tracking_time.png", dpi=120)
-    plt.close(fig)
+    _save(plt, fig, folder / "tracking_time.png")
 
-    # 3. frequency-domain tracking and input
+
+def _tracking_freq(plt, folder, f: FigureInputs, t_ss, B, yr, freqs, in_unit, width, m) -> None:
+    """Frequency-domain tracking and input."""
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    wb = 0.8 * grid.f0_hz / (1 + 2 * len(names))
-    a1.bar(freqs - len(names) * wb, bin_amplitudes(ref.features) * scale, wb, color="k", label="reference")
-    for i, n in enumerate(names):
+    wb = 0.8 * f.recipe.grid.f0_hz / (1 + 2 * len(f.names))
+    a1.bar(freqs - len(f.names) * wb, bin_amplitudes(f.ref.features) * f.scale, wb, color="k", label="reference")
+    for i, n in enumerate(f.names):
         a1.bar(
-            freqs + (2 * i - len(names) + 1) * wb,
-            bin_amplitudes(np.asarray(results[n]["y_features"])) * scale,
+            freqs + (2 * i - len(f.names) + 1) * wb,
+            bin_amplitudes(np.asarray(f.results[n]["y_features"])) * f.scale,
             wb,
             color=COLORS[n],
             label=f"plant, {LABELS[n]}",
         )
         a1.bar(
-            freqs + (2 * i - len(names) + 2) * wb,
-            bin_amplitudes(np.asarray(results[n]["surrogate_y_features"])) * scale,
+            freqs + (2 * i - len(f.names) + 2) * wb,
+            bin_amplitudes(np.asarray(f.results[n]["surrogate_y_features"])) * f.scale,
             wb,
             color=COLORS[n],
             alpha=0.4,
             label=f"surrogate, {LABELS[n]}",
         )
-        a2.bar(
-            freqs + (i - (len(names) - 1) / 2) * width, bin_amplitudes(rows[n]), width, color=COLORS[n], label=LABELS[n]
-        )
-    a1.set(ylabel=f"|Y| [{unit}]", title=f"Frequency-domain tracking: {ref.name}")
+        _input_bar(a2, f, n, i, freqs, width)
+    a1.set(ylabel=f"|Y| [{f.unit}]", title=f"Frequency-domain tracking: {f.ref.name}")
     a1.legend(fontsize=8)
     a2.set(xlabel="frequency [Hz]", ylabel=f"|U| [{in_unit}]")
     a2.set_xticks(freqs)
     a2.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(folder / "tracking_freq.png", dpi=120)
-    plt.close(fig)
+    _save(plt, fig, folder / "tracking_freq.png")
 
-    # 4. error in time (whole run, from rest) and frequency (grid and beyond)
+
+def _error(plt, folder, f: FigureInputs, t_ss, B, yr, freqs, in_unit, width, m) -> None:
+    """Error in time (whole run, from rest) and frequency (grid and beyond)."""
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6))
-    yr_all = ref.on_grid(grid, played.t) * scale
-    hx = min(3 * h, spp // 2 - 1)
-    for i, n in enumerate(names):
+    yr_all = f.ref.on_grid(f.recipe.grid, f.played.t) * f.scale
+    hx = min(3 * f.recipe.grid.harmonics, f.spp // 2 - 1)
+    for i, n in enumerate(f.names):
         a1.plot(
-            played.t,
-            played.y[i] * scale - yr_all,
+            f.played.t,
+            f.played.y[i] * f.scale - yr_all,
             color=COLORS[n],
             lw=0.8,
-            label=f"{LABELS[n]}: max|e| = {results[n]['max_abs_error']:.3g} {unit} (steady)",
+            label=f"{LABELS[n]}: max|e| = {f.results[n]['max_abs_error']:.3g} {f.unit} (steady)",
         )
-        e_ss = played.y[i, -m:] * scale - yr
-        fe = bin_amplitudes(analyse(e_ss[None, :], hx, v.measure_periods)[0])
+        e_ss = f.played.y[i, -m:] * f.scale - yr
+        fe = bin_amplitudes(analyse(e_ss[None, :], hx, f.validation.measure_periods)[0])
         a2.bar(
-            np.arange(hx + 1) * grid.f0_hz + (i - (len(names) - 1) / 2) * width,
+            np.arange(hx + 1) * f.recipe.grid.f0_hz + (i - (len(f.names) - 1) / 2) * width,
             fe,
             width,
             color=COLORS[n],
             label=LABELS[n],
         )
-    a1.axvspan(played.t[-m], played.t[-1], color="0.9", label="measured window")
-    a1.set(xlabel="t [s]", ylabel=f"e [{unit}]", title=f"Tracking error: {ref.name}")
+    a1.axvspan(f.played.t[-m], f.played.t[-1], color="0.9", label="measured window")
+    a1.set(xlabel="t [s]", ylabel=f"e [{f.unit}]", title=f"Tracking error: {f.ref.name}")
     a1.legend(fontsize=8)
-    a2.axvline(h * grid.f0_hz + grid.f0_hz / 2, color="0.5", ls="--", lw=1)
-    a2.set(xlabel="frequency [Hz] (dashed: edge of the grid)", ylabel=f"|E| [{unit}]", yscale="log")
+    a2.axvline(f.recipe.grid.harmonics * f.recipe.grid.f0_hz + f.recipe.grid.f0_hz / 2, color="0.5", ls="--", lw=1)
+    a2.set(xlabel="frequency [Hz] (dashed: edge of the grid)", ylabel=f"|E| [{f.unit}]", yscale="log")
     a2.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(folder / "error.png", dpi=120)
-    plt.close(fig)
+    _save(plt, fig, folder / "error.png")
 
-    # 5. control input in time and frequency
+
+def _input(plt, folder, f: FigureInputs, t_ss, B, yr, freqs, in_unit, width, m) -> None:
+    """Control input in time and frequency."""
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 5))
-    for i, n in enumerate(names):
-        a1.plot(t_ss, played.u[i, -m:], color=COLORS[n], label=LABELS[n])
-        a2.bar(
-            freqs + (i - (len(names) - 1) / 2) * width, bin_amplitudes(rows[n]), width, color=COLORS[n], label=LABELS[n]
-        )
-    a1.set(xlabel="t [s]", ylabel=f"u [{in_unit}]", title=f"Control input: {ref.name}")
+    for i, n in enumerate(f.names):
+        a1.plot(t_ss, f.played.u[i, -m:], color=COLORS[n], label=LABELS[n])
+        _input_bar(a2, f, n, i, freqs, width)
+    a1.set(xlabel="t [s]", ylabel=f"u [{in_unit}]", title=f"Control input: {f.ref.name}")
     a2.set(xlabel="frequency [Hz]", ylabel=f"|U| [{in_unit}]")
     a2.set_xticks(freqs)
     a1.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(folder / "input.png", dpi=120)
-    plt.close(fig)
+    _save(plt, fig, folder / "input.png")
 
 
 def data_line(d: dict) -> str:
@@ -187,6 +222,7 @@ def data_line(d: dict) -> str:
 
 
 def write_markdown(path, report: dict) -> None:
+    """validate's report.md: the tracking table, |E_k| per bin, the class MSE, warnings, the data and the figures."""
     m = report["metrics"]
     u = report["unit"]
     lines = [
@@ -209,8 +245,8 @@ def write_markdown(path, report: dict) -> None:
         vr = m["validation_references"]
         lines += [
             "",
-            f"Validation references ({vr['references']}): "
-            + ", ".join(f"{k} = {v:.4g}" for k, v in vr.items() if k != "references"),
+            f"Validation references ({vr['references']}): time MSE = {vr['time_mse']:.4g} {vr['unit']}², "
+            f"frequency MSE = {vr['freq_mse']:.4g} {vr['unit']}²",
         ]
     if m.get("warnings"):
         lines += ["", "**Outside the training class:**"] + [f"- {w}" for w in m["warnings"]]

@@ -122,6 +122,7 @@ def write_excitation(
 
 
 def read_excitation(folder: Path) -> dict | None:
+    """excitation.json of a rig folder as a checked dict, or None if the folder has none."""
     p = folder / EXCITATION_JSON
     if not p.exists() and not p.is_symlink():
         return None
@@ -137,6 +138,7 @@ def read_excitation(folder: Path) -> dict | None:
 
 
 def read_design(folder: Path) -> dict[str, np.ndarray] | None:
+    """design.csv of a rig folder as columns of numbers, or None if the folder has none."""
     p = folder / "design.csv"
     if not p.exists() and not p.is_symlink():
         return None
@@ -162,6 +164,7 @@ class Recordings:
     source: str
     digests: dict[str, str] = field(default_factory=dict)
     ignored: list[str] = field(default_factory=list)  # files in recordings/ not named signal_NNNNNN.csv
+    settled_by_rig: bool = False  # the rig judged settling itself: t_s counts from there
 
 
 def read_numeric_csv(path: Path, *, allow_missing: bool) -> dict[str, np.ndarray]:
@@ -243,7 +246,15 @@ def read_recordings(folder: Path, *, input_unit: str, output_unit: str) -> Recor
             '{"sample_rate_hz": 1000, "input_unit": "V", "output_unit": "rad"}'
         )
     meta = read_json_object(meta_path, "recording description")
-    unknown = set(meta) - {"sample_rate_hz", "input_unit", "output_unit", "u_range", "y_range", "note"}
+    unknown = set(meta) - {
+        "sample_rate_hz",
+        "input_unit",
+        "output_unit",
+        "u_range",
+        "y_range",
+        "note",
+        "settled_by_rig",
+    }
     if unknown:
         raise UserError(f"{meta_path}: unknown key(s) {sorted(unknown)}")
     rate = meta.get("sample_rate_hz")
@@ -252,6 +263,9 @@ def read_recordings(folder: Path, *, input_unit: str, output_unit: str) -> Recor
     ku = factor(meta.get("input_unit", input_unit), input_unit, f"{meta_path}: input_unit")
     ky = factor(meta.get("output_unit", output_unit), output_unit, f"{meta_path}: output_unit")
     u_range, y_range = _range(meta, "u_range", ku, meta_path), _range(meta, "y_range", ky, meta_path)
+    settled_by_rig = meta.get("settled_by_rig", False)
+    if not isinstance(settled_by_rig, bool):
+        raise UserError(f"{meta_path}: settled_by_rig must be true or false, got {settled_by_rig!r:.40}")
 
     digests = {RECORDING_JSON: file_digest(meta_path)}
     ids, ts, us, ys = [], [], [], []
@@ -303,6 +317,7 @@ def read_recordings(folder: Path, *, input_unit: str, output_unit: str) -> Recor
         source=source,
         digests=digests,
         ignored=ignored,
+        settled_by_rig=settled_by_rig,
     )
 
 
@@ -376,9 +391,20 @@ def write_recordings(
     write_recording_meta(folder, rate_hz, input_unit, output_unit, u_range, y_range)
 
 
-def write_recording_meta(folder: Path, rate_hz: float, input_unit: str, output_unit: str, u_range=None, y_range=None):
-    """recording.json: the sample rate, the units, and the converter ranges when known."""
+def write_recording_meta(
+    folder: Path,
+    rate_hz: float,
+    input_unit: str,
+    output_unit: str,
+    u_range=None,
+    y_range=None,
+    settled_by_rig: bool = False,
+):
+    """recording.json: the sample rate, the units, the converter ranges when known, and whether the rig
+    judged each signal's settling itself (then t_s counts from that moment, not from the signal's start)."""
     meta = {"sample_rate_hz": rate_hz, "input_unit": input_unit, "output_unit": output_unit}
+    if settled_by_rig:
+        meta["settled_by_rig"] = True
     if u_range is not None:
         meta["u_range"] = list(u_range)
     if y_range is not None:

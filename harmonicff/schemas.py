@@ -9,7 +9,17 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, Strict, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    Strict,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from .units import UNITS, known
 
@@ -22,21 +32,28 @@ Int = Annotated[int, Strict()]
 Bool = Annotated[bool, Strict()]
 
 
+def _ordered(value: tuple[float, float], info: ValidationInfo) -> tuple[float, float]:
+    lo, hi = value
+    if lo >= hi:
+        raise ValueError(f"{info.field_name} is inverted or empty: ({lo}, {hi}); give (low, high) with low < high")
+    return (float(lo), float(hi))
+
+
+def _amplitudes(value: tuple[float, float], info: ValidationInfo) -> tuple[float, float]:
+    if value[0] < 0:
+        raise ValueError(f"{info.field_name} low end must be >= 0 (an amplitude), got {value[0]}")
+    return value
+
+
+# (low, high) with low < high; an amplitude range also has low >= 0 (finite: Float refuses inf and NaN)
+Range = Annotated[tuple[Float, Float], AfterValidator(_ordered)]
+AmplitudeRange = Annotated[tuple[Float, Float], AfterValidator(_ordered), AfterValidator(_amplitudes)]
+
+
 class Schema(BaseModel):
     """Base of every schema: immutable, no unknown keys, no inf or NaN in any number."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
-
-
-def _check_range(name: str, value: tuple[float, float], nonneg: bool = False) -> tuple[float, float]:
-    lo, hi = value
-    if not (math.isfinite(lo) and math.isfinite(hi)):
-        raise ValueError(f"{name} must be finite, got ({lo}, {hi})")
-    if lo >= hi:
-        raise ValueError(f"{name} is inverted or empty: ({lo}, {hi}); give (low, high) with low < high")
-    if nonneg and lo < 0:
-        raise ValueError(f"{name} low end must be >= 0 (an amplitude), got {lo}")
-    return (float(lo), float(hi))
 
 
 MAX_STEPS_PER_PERIOD = 10_000_000  # beyond this one trajectory's period alone takes minutes
@@ -213,26 +230,11 @@ class Excitation(Schema):
 
     min_components: Int = Field(1, ge=1, description="fewest active components per signal [-]")
     max_components: Int = Field(3, ge=1, description="most active components per signal [-]")
-    dc_amplitude: tuple[Float, Float] = Field((0.0, 0.1), description="DC value range [input unit]")
-    ac_amplitude: tuple[Float, Float] = Field((0.0, 0.35), description="sine amplitude range [input unit]")
-    phase: tuple[Float, Float] = Field((0.0, TWO_PI), description="phase range [rad]")
+    dc_amplitude: Range = Field((0.0, 0.1), description="DC value range [input unit]")
+    ac_amplitude: AmplitudeRange = Field((0.0, 0.35), description="sine amplitude range [input unit]")
+    phase: Range = Field((0.0, TWO_PI), description="phase range [rad]")
     samples: Int = Field(1000, ge=1, description="total number of signals, spread evenly over combinations")
     seed: Int = Field(0, ge=0, description="seed of the Latin Hypercube; same seed, same design")
-
-    @field_validator("dc_amplitude")
-    @classmethod
-    def _dc(cls, v):
-        return _check_range("dc_amplitude", v)
-
-    @field_validator("ac_amplitude")
-    @classmethod
-    def _ac(cls, v):
-        return _check_range("ac_amplitude", v, nonneg=True)
-
-    @field_validator("phase")
-    @classmethod
-    def _ph(cls, v):
-        return _check_range("phase", v)
 
     @model_validator(mode="after")
     def _counts(self) -> Excitation:
@@ -267,7 +269,8 @@ class Solver(Schema):
     backend: Literal["eager", "compile"] = Field(
         "eager",
         description="'compile': torch.compile of 2 fused RK4 steps on the state's components that synthesise a "
-        "multisine input in the kernel (one 10-85 s compile per process; ~6x eager for the EHA)",
+        "multisine input in the kernel (one compile per process, cached on disk; much faster than eager for the EHA: "
+        "docs/results/bench.md)",
     )
     presettle_factor: Int = Field(
         1,
@@ -330,8 +333,8 @@ class ReferenceClass(Schema):
     """The class of references the generator is trained on (Latin Hypercube over it)."""
 
     fundamental: Int = Field(1, ge=1, description="harmonic index of the fundamental [-]")
-    amplitude: tuple[Float, Float] = Field(description="fundamental amplitude range [output unit, SI]")
-    phase: tuple[Float, Float] = Field((0.0, TWO_PI), description="phase range [rad]")
+    amplitude: AmplitudeRange = Field(description="fundamental amplitude range [output unit, SI]")
+    phase: Range = Field((0.0, TWO_PI), description="phase range [rad]")
     extra_harmonics: list[Int] = Field(
         default_factory=list, description="harmonic indices (0 = DC) that may join the fundamental"
     )
@@ -342,16 +345,6 @@ class ReferenceClass(Schema):
     dc_amplitude: tuple[Float, Float] = Field((0.0, 0.0), description="DC range if 0 is an extra [SI]")
     samples: Int = Field(10000, ge=10, description="number of training references [-]")
     seed: Int = Field(1, ge=0)
-
-    @field_validator("amplitude")
-    @classmethod
-    def _amp(cls, v):
-        return _check_range("references.amplitude", v, nonneg=True)
-
-    @field_validator("phase")
-    @classmethod
-    def _ph(cls, v):
-        return _check_range("references.phase", v)
 
 
 class Generator(Schema):

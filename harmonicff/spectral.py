@@ -18,10 +18,6 @@ import numpy as np
 import torch
 
 
-def n_features(harmonics: int) -> int:
-    return 2 * harmonics + 1
-
-
 def synthesis_matrix(harmonics: int, phase_rad: np.ndarray) -> np.ndarray:
     """Matrix B (len(phase), 2H+1) with x = B @ features, at phases w0 t (rad) of the fundamental."""
     th = np.asarray(phase_rad, dtype=np.float64)
@@ -86,10 +82,12 @@ def from_complex(dc, ck) -> np.ndarray:
     return out
 
 
-def bin_amplitudes(features):
-    """Amplitude per bin (..., H+1): |DC| then |c_k|; numpy or torch."""
+def bin_amplitudes(features, eps: float = 0.0):
+    """Amplitude per bin (..., H+1): |DC| then |c_k|; numpy or torch. `eps` (torch) is added under the
+    square root, so that the gradient at a zero component is finite."""
     if isinstance(features, torch.Tensor):
-        ac = torch.sqrt(features[..., 1::2] ** 2 + features[..., 2::2] ** 2)
+        power = features[..., 1::2] ** 2 + features[..., 2::2] ** 2
+        ac = torch.sqrt(power + eps if eps else power)
         return torch.cat([features[..., :1].abs(), ac], dim=-1)
     f = np.asarray(features)
     return np.concatenate([np.abs(f[..., :1]), np.hypot(f[..., 1::2], f[..., 2::2])], axis=-1)

@@ -24,26 +24,47 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from ._version import __version__
 from .errors import IntegrityError, UserError
 
-# Each stage's format version is part of its keys: bumping it makes every old artifact of that stage
-# (and everything built on it) a cache miss. Version 2+ manifests carry `manifest_sha256`.
-STAGE_FORMATS = {
-    "simulate": 2,
-    "import": 2,
-    "spectra": 2,
-    "surrogate": 3,
-    "generator": 3,
-    "validate": 2,
-    "refine": 3,
+
+@dataclass(frozen=True)
+class StageInfo:
+    """One stage of the pipeline as the store knows it.
+
+    `format` is part of every key of the stage: bumping it makes every old artifact of that stage (and
+    everything built on it) a cache miss. Version 2+ manifests carry `manifest_sha256`. `reads` are the
+    stages whose artifacts it may take as parents; `command` is the CLI command that makes it.
+    """
+
+    name: str
+    format: int
+    reads: tuple[str, ...]
+    command: str
+
+
+REGISTRY: dict[str, StageInfo] = {
+    s.name: s
+    for s in (
+        StageInfo("simulate", 2, (), "simulate"),
+        StageInfo("import", 2, (), "import"),
+        StageInfo("spectra", 2, ("simulate", "import"), "spectra"),
+        StageInfo("surrogate", 4, ("spectra",), "fit-surrogate"),
+        StageInfo("generator", 4, ("surrogate",), "fit-generator"),
+        StageInfo("validate", 3, ("generator", "refine"), "validate"),
+        StageInfo("refine", 3, ("generator",), "refine"),
+    )
 }
-STAGES = tuple(STAGE_FORMATS)
+STAGE_FORMATS = {name: info.format for name, info in REGISTRY.items()}
+STAGES = tuple(REGISTRY)
+DATA_STAGES = tuple(name for name, info in REGISTRY.items() if not info.reads)  # lineage roots: measured data
 MANIFEST = "manifest.json"
 STORE_LOCK = ".store-lock"
 MAX_MANIFEST_BYTES = 64 * 2**20
 
 
 def canonical_json(obj) -> str:
+    """JSON with sorted keys and no spaces: the bytes a key is the sha256 of."""
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
 
 
@@ -97,6 +118,7 @@ def read_manifest(path: Path) -> dict:
 
 
 def file_digest(path: Path) -> str:
+    """sha256 of a file's bytes, read in 1 MiB blocks."""
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         for block in iter(lambda: fh.read(1 << 20), b""):
@@ -115,6 +137,8 @@ def digest_tree(folder: Path) -> dict[str, str]:
 
 @dataclass(frozen=True)
 class Artifact:
+    """A committed artifact: its stage, key, folder and manifest."""
+
     stage: str
     key: str
     path: Path
@@ -143,9 +167,11 @@ class Store:
 
     # ------------------------------------------------------------------------------------- reading
     def folder(self, stage: str, key: str) -> Path:
+        """Where an artifact of a key lives (it may not exist)."""
         return self.root / stage / key[:16]
 
     def get(self, stage: str, key: str) -> Artifact | None:
+        """The artifact of a key, verified against its manifest, or None if there is none."""
         path = self.folder(stage, key)
         man = path / MANIFEST
         if not man.is_file():
@@ -235,7 +261,11 @@ class Store:
             if plant is None or a.plant == plant:
                 return a
         what = " or ".join(stages) + " artifact" + (f" for plant {plant!r}" if plant else "")
-        raise UserError(f"no {what} in store {self.root}: run the stage that makes it first, or pass --from KEY")
+        make = " or ".join(f"`harmonicff {REGISTRY[s].command}`" for s in stages if s in REGISTRY)
+        raise UserError(
+            f"no {what} in store {self.root}: run {make or 'the stage that makes it'} first (or `harmonicff "
+            f"run`), or pass --from KEY"
+        )
 
     def verify(self, art: Artifact) -> list[str]:
         """Problems found when recomputing every digest of the manifest (empty list = intact)."""
@@ -254,6 +284,7 @@ class Store:
         return problems
 
     def require_intact(self, art: Artifact) -> None:
+        """IntegrityError unless every file digest of the artifact matches its manifest."""
         problems = self.verify(art)
         if problems:
             raise IntegrityError(
@@ -327,8 +358,6 @@ class Store:
             created=_dt.datetime.now(_dt.UTC).isoformat(timespec="microseconds"),
             files=digest_tree(tmp),
         )
-        from . import __version__
-
         manifest.setdefault("harmonicff_version", __version__)
         manifest["manifest_sha256"] = manifest_digest(manifest)
         try:
@@ -349,6 +378,7 @@ class Store:
         return Artifact(stage, key, final, manifest)
 
     def discard(self, tmp: Path) -> None:
+        """Remove a temporary build folder (if any)."""
         shutil.rmtree(tmp, ignore_errors=True)
 
     @contextlib.contextmanager

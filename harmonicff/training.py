@@ -17,11 +17,17 @@ from .schemas import Network
 
 @dataclass
 class TrainResult:
+    """History of a training run: per-epoch losses, the best epoch, epochs run and seconds."""
+
     best_epoch: int
     best_val: float
     epochs_run: int
     seconds: float
     history: list[dict] = field(default_factory=list)
+
+    def figures(self) -> dict:
+        """What a learning stage's metrics report of the run: epochs run, the best one, seconds [s]."""
+        return {"epochs_run": self.epochs_run, "best_epoch": self.best_epoch, "train_seconds": self.seconds}
 
 
 def _scheduler(opt, cfg: Network, steps_per_epoch: int):

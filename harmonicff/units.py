@@ -18,6 +18,8 @@ from .errors import UserError
 
 @dataclass(frozen=True)
 class Unit:
+    """A unit of the table: its dimension and its factor to SI."""
+
     name: str
     dimension: str
     to_si: float  # value [SI] = value [unit] * to_si

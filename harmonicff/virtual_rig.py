@@ -16,15 +16,19 @@ import torch
 import zarr
 from scipy.interpolate import CubicSpline
 
-from .integrate import DTYPES, MultisineInput, settle_with
+from .integrate import DTYPES
+from .periodic_input import MultisineInput
 from .plants import build_plant, require_simulator
 from .rigfiles import write_recording_meta
 from .schemas import Recipe
+from .settling import SettleRule, settle
 from .spectral import synthesis_matrix
 
 
 @dataclass
 class VirtualRecording:
+    """What the virtual rig logged: time, input and output per signal, as a real rig would."""
+
     t_s: list[np.ndarray]
     u: list[np.ndarray]
     y: list[np.ndarray]
@@ -39,6 +43,7 @@ class SteadyState:
     u_features: np.ndarray  # (S, 2H+1)
     y_period: np.ndarray  # (S, steps_per_period) [SI]
     settle_periods: np.ndarray  # (S,)
+    final_state: np.ndarray | None = None  # (S, n_states) after the recorded period [SI]
 
 
 def fine_samples(recipe: Recipe, at_least: int = 1000) -> int:
@@ -48,8 +53,11 @@ def fine_samples(recipe: Recipe, at_least: int = 1000) -> int:
     return min(d for d in range(1, n + 1) if n % d == 0 and (d >= at_least or d == n))
 
 
-def steady_state(recipe: Recipe, u_features: np.ndarray, samples_per_period: int | None = None) -> SteadyState:
-    """Run every input to periodic steady state on the physics model (the expensive part of a recording)."""
+def steady_state(
+    recipe: Recipe, u_features: np.ndarray, samples_per_period: int | None = None, x0: torch.Tensor | None = None
+) -> SteadyState:
+    """Run every input to periodic steady state on the physics model (the expensive part of a recording),
+    from rest or from the states `x0` (B, n)."""
     require_simulator(recipe.plant, "the virtual rig")
     plant = build_plant(recipe.plant)
     n = recipe.steps_per_period
@@ -59,10 +67,27 @@ def steady_state(recipe: Recipe, u_features: np.ndarray, samples_per_period: int
     # settle by the checks simulate makes (on the recipe's recorded samples), so the rig's steady state is
     # the one simulate records, not one a tolerance away
     every = n // recipe.solver.record_samples_per_period
+    rule = SettleRule.from_solver(sol, n, check_every=every if every % (n // m) == 0 else None)
     with torch.no_grad():
-        res = settle_with(plant, inp, sol, n, check_every=every if every % (n // m) == 0 else None)
+        res = settle(plant, inp, rule, x0=x0)
     # the time played before the recorded period: the coarse presettling periods are periods of the rig too
-    return SteadyState(np.asarray(u_features), res.y, res.settle_periods + res.presettle_periods)
+    return SteadyState(np.asarray(u_features), res.y, res.settle_periods + res.presettle_periods, res.final_state)
+
+
+def back_to_back(recipe: Recipe, u_features: np.ndarray, chains: int, samples_per_period: int) -> SteadyState:
+    """Play the inputs back to back, each from where the one before left the plant (at a period boundary,
+    after its recorded period), in `chains` independent chains (signal i in chain i % chains): a chain is
+    one rig playing without returning to rest. Each signal costs its own settling from there."""
+    s = len(u_features)
+    y = np.zeros((s, samples_per_period))
+    periods = np.zeros(s, dtype=np.int64)
+    final = None
+    for lo in range(0, s, chains):
+        hi = min(s, lo + chains)
+        x0 = None if final is None else torch.as_tensor(final[: hi - lo])
+        st = steady_state(recipe, u_features[lo:hi], samples_per_period, x0=x0)
+        y[lo:hi], periods[lo:hi], final = st.y_period, st.settle_periods, st.final_state
+    return SteadyState(np.asarray(u_features), y, periods, final)
 
 
 def log(
@@ -131,19 +156,28 @@ def record_to_zarr(
     seed: int = 0,
     chunk: int = 8192,
     on_chunk=None,
-) -> np.ndarray:
+    chains: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Record every input into folder/recordings.zarr (one time base from start_s), chunk by chunk so
-    memory stays bounded; returns the noise std per signal [SI]."""
+    memory stays bounded. `chains`: play back to back in that many chains (`back_to_back`), each
+    recording from the moment its signal settled, else each signal from rest. Returns the noise std
+    per signal [SI] and the periods each was played before its recording."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     plant = build_plant(recipe.plant)
     s = len(u_features)
     g = None
     noise = np.zeros(s)
+    played = np.zeros(s, dtype=np.int64)
     fine = fine_samples(recipe)
     for lo in range(0, s, chunk):
         hi = min(s, lo + chunk)
-        steady = steady_state(recipe, u_features[lo:hi], fine)
+        steady = (
+            back_to_back(recipe, u_features[lo:hi], chains, fine)
+            if chains
+            else steady_state(recipe, u_features[lo:hi], fine)
+        )
+        played[lo:hi] = steady.settle_periods
         vr = log(recipe, steady, rate_hz=rate_hz, periods=periods, snr_db=snr_db, seed=seed + lo, start_s=start_s)
         if g is None:
             m = len(vr.t_s[0])
@@ -156,5 +190,5 @@ def record_to_zarr(
         noise[lo:hi] = vr.noise_std
         if on_chunk is not None:
             on_chunk(hi - lo)
-    write_recording_meta(folder, rate_hz, plant.input_unit, plant.output_unit)
-    return noise
+    write_recording_meta(folder, rate_hz, plant.input_unit, plant.output_unit, settled_by_rig=bool(chains))
+    return noise, played

@@ -5,9 +5,10 @@ import pytest
 import torch
 
 from harmonicff.bench import numpy_derivative, solve_ivp_to_steady_state
-from harmonicff.integrate import MultisineInput, settle_with
+from harmonicff.periodic_input import MultisineInput
 from harmonicff.plants import build_plant
 from harmonicff.recipes import load_recipe
+from harmonicff.settling import SettleRule, settle
 
 
 @pytest.mark.parametrize("kind", ["friction", "eha"])
@@ -23,7 +24,7 @@ def test_solve_ivp_baseline_settles_where_our_kernel_does(kind):
     feats = design(rec.grid, rec.excitation.model_copy(update={"samples": 32})).features(h)
     feats = feats[[8, 19] if kind == "friction" else [8]]
     plant = build_plant(rec.plant)
-    ours = settle_with(plant, MultisineInput(feats, h, n, torch.float64, "cpu"), rec.solver, n)
+    ours = settle(plant, MultisineInput(feats, h, n, torch.float64, "cpu"), SettleRule.from_solver(rec.solver, n))
     f = numpy_derivative(rec.plant)
     for i in range(len(feats)):
         periods, y = solve_ivp_to_steady_state(rec, plant, f, feats[i])

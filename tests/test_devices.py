@@ -10,10 +10,12 @@ import pytest
 import torch
 
 from harmonicff import excitation
-from harmonicff.integrate import DTYPES, MultisineInput, settle_with, simulate_periods
+from harmonicff.integrate import DTYPES, simulate_periods
 from harmonicff.nets import Surrogate
+from harmonicff.periodic_input import MultisineInput
 from harmonicff.plants import build_plant
 from harmonicff.recipes import load_recipe
+from harmonicff.settling import SettleRule, settle
 
 from .conftest import PLANTS, cli, tree_snapshot
 
@@ -34,9 +36,11 @@ def test_kernel_names_its_device_for_every_tensor(plant):
     n = rec.steps_per_period
     dt = DTYPES[rec.solver.dtype]
     with torch.no_grad():
-        ref = settle_with(p, MultisineInput(feats, rec.grid.harmonics, n, dt, "cpu"), rec.solver, n)
+        ref = settle(p, MultisineInput(feats, rec.grid.harmonics, n, dt, "cpu"), SettleRule.from_solver(rec.solver, n))
         with torch.device("meta"):
-            got = settle_with(p, MultisineInput(feats, rec.grid.harmonics, n, dt, "cpu"), rec.solver, n)
+            got = settle(
+                p, MultisineInput(feats, rec.grid.harmonics, n, dt, "cpu"), SettleRule.from_solver(rec.solver, n)
+            )
             y, _, _ = simulate_periods(
                 p,
                 MultisineInput(feats[:2], rec.grid.harmonics, n, dt, "cpu"),

@@ -27,6 +27,7 @@ def test_example_script_quick(tmp_path, plant):
     assert "max |e|" in p.stderr  # the validation table reached the user
 
 
+@pytest.mark.slow  # 37 s; test_acquire runs the virtual rig process and import in the default run
 def test_rig_workflow_script_quick(tmp_path):
     """examples/rig.sh: excite -> virtual rig (30 dB, 333.3 Hz) -> import -> ... -> validate -> export."""
     env = dict(os.environ, SCALE="quick", STORE=str(tmp_path / "st"), RUN=str(tmp_path / "run"))

@@ -7,10 +7,23 @@ import pytest
 import torch
 from scipy.integrate import solve_ivp
 
-from harmonicff.integrate import MultisineInput, SampledInput, settle_chunk, simulate_periods
+from harmonicff.integrate import simulate_periods
+from harmonicff.periodic_input import MultisineInput, SampledInput
 from harmonicff.plants import EHA, Friction, build_plant
 from harmonicff.schemas import EHAPlant, FrictionPlant
+from harmonicff.settling import SettleRule, settle
 from harmonicff.spectral import sine_features, synthesis_matrix
+
+
+def settle_chunk(plant, inp, x0=None, on_period=None, **rule):
+    """settle() with the rule given as keywords."""
+    return settle(plant, inp, SettleRule(**rule), x0=x0, on_period=on_period)
+
+
+def settle_with(plant, inp, solver, steps_per_period):
+    """settle() by a recipe's solver."""
+    return settle(plant, inp, SettleRule.from_solver(solver, steps_per_period))
+
 
 CASES = {
     # plant, f0, H, dt for the agreement test, inputs (k, A, phi) per trajectory, settle tol
@@ -227,7 +240,6 @@ def quick_case(kind: str, samples: int):
 def settled_states(kind: str, samples: int = 24):
     """Plant, recipe, states (B, n) two periods from rest and their period-start inputs (B,): realistic
     points to evaluate a plant at."""
-    from harmonicff.integrate import settle_with
 
     m, rec, feats = quick_case(kind, samples)
     n, h = rec.steps_per_period, rec.grid.harmonics
@@ -287,7 +299,7 @@ def test_a_plant_with_only_a_stacked_derivative_integrates_bitwise_the_same(kind
     out = []
     for plant in (m, OnlyStackedDerivative(m)):
         faults = {nm: torch.zeros(6, dtype=torch.int32) for nm in m.fault_names}
-        xe, y = rk4_period(plant, x, table, rec.solver.dt_s, 10, faults)
+        xe, y = rk4_period(plant, x, table, dt=rec.solver.dt_s, stride=10, faults=faults)
         out.append((xe, y, faults))
     assert torch.equal(out[0][0], out[1][0]) and torch.equal(out[0][1], out[1][1])
     assert all(torch.equal(out[0][2][nm], out[1][2][nm]) for nm in m.fault_names)
@@ -306,7 +318,7 @@ def test_a_plant_with_only_a_stacked_derivative_integrates_bitwise_the_same(kind
 def test_compiled_multistep_kernel_matches_eager(plant, tol):
     """The compiled kernel (2 fused steps per call, input synthesised in the kernel from the features,
     a batch of 1 run as 2) settles every trajectory like eager RK4 on the half-step table."""
-    from harmonicff.integrate import settle_with, steps_per_call
+    from harmonicff.integrate import steps_per_call
 
     m, rec, feats = quick_case(plant, samples=9)
     n, h = rec.steps_per_period, rec.grid.harmonics
@@ -343,7 +355,7 @@ def test_recipe_precision_is_the_measured_choice(plant):
     precisions and check the recipe's choice: float32 only if its steady state is within settle_tol / 10.
     """
     from harmonicff import excitation
-    from harmonicff.integrate import DTYPES, settle_with
+    from harmonicff.integrate import DTYPES
     from harmonicff.recipes import load_recipe
 
     rec, _ = load_recipe(plant, "paper", {"excitation": {"samples": 1000}})
@@ -378,7 +390,6 @@ def test_presettling_records_the_same_steady_state_at_dt(kind):
     tolerance of each other). For the EHA nearly every trajectory passes the check of its first fine
     period against its last coarse one, at under half the dt-steps; had the coarse step read the wrong
     input rows, that check would fail and nothing would be saved."""
-    from harmonicff.integrate import settle_with
 
     m, rec, feats = quick_case(kind, 32)
     # eight inputs that settle in 3-6 periods from rest (the slowest of the 32 need up to 39; eager EHA
@@ -450,7 +461,6 @@ def test_presettled_eha_paper_data_is_no_farther_from_steady_state():
     steady state than plain settling's (share beyond settle_tol, 99th percentile), for at most 3/4 of its
     dt-steps."""
     from harmonicff.excitation import design
-    from harmonicff.integrate import settle_with
     from harmonicff.recipes import load_recipe
 
     rec, _ = load_recipe("eha", "paper")

@@ -8,8 +8,8 @@ import torch
 
 from harmonicff.errors import UserError
 from harmonicff.nets import ConstraintLayer, Surrogate
-from harmonicff.pipeline.common import NullProgress
 from harmonicff.pipeline.generator import fit_generator
+from harmonicff.progress import SilentProgress
 from harmonicff.schemas import FrequencyGrid, Generator, Network, ReferenceClass
 from harmonicff.spectral import bin_amplitudes
 from harmonicff.training import train
@@ -59,7 +59,7 @@ def test_generator_recovers_inverse_of_linear_surrogate():
     A = np.eye(5) + 0.3 * rng.normal(size=(5, 5))
     b = 0.1 * rng.normal(size=5)
     sur = linear_surrogate(A, b)
-    gen, sur, res, refs, val = fit_generator(sur, GRID, gen_cfg(), OPEN_ENVELOPE, 1.0, NullProgress())
+    gen, sur, res, refs, val = fit_generator(sur, GRID, gen_cfg(), OPEN_ENVELOPE, 1.0, SilentProgress())
     r = torch.as_tensor(val)
     with torch.no_grad():
         u = gen(r).numpy()
@@ -78,7 +78,7 @@ def test_jff_weights_change_which_bin_error_is_smallest():
     errs = {}
     for favour in (1, 2):
         w = {favour: 10.0}
-        gen, sur2, _, _, val = fit_generator(sur, GRID, gen_cfg(w, epochs=150), OPEN_ENVELOPE, 1.0, NullProgress())
+        gen, sur2, _, _, val = fit_generator(sur, GRID, gen_cfg(w, epochs=150), OPEN_ENVELOPE, 1.0, SilentProgress())
         with torch.no_grad():
             y = sur2(gen(torch.as_tensor(val))).numpy()
         e = bin_amplitudes(y - val)

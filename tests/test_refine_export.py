@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from harmonicff.errors import UserError
-from harmonicff.integrate import SampledInput, simulate_periods
+from harmonicff.integrate import simulate_periods
 from harmonicff.modelio import load_generator
+from harmonicff.periodic_input import SampledInput
 from harmonicff.pipeline.export import run_export
 from harmonicff.pipeline.refine import run_refine
 from harmonicff.plants import build_plant

@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 import zarr
 
-from harmonicff.pipeline.simulate import FORMAT as SIM_FORMAT
 from harmonicff.pipeline.simulate import run_simulate, simulate_config
 from harmonicff.pipeline.spectra import run_spectra
 from harmonicff.recipes import load_recipe
-from harmonicff.store import Store, artifact_key
+from harmonicff.store import STAGE_FORMATS, Store, artifact_key
 
 
 def small(plant):
@@ -47,7 +46,7 @@ def test_same_recipe_same_key_and_cache_hit(tmp_path, plant):
     else:
         changed = rec.model_copy(update={"plant": rec.plant.model_copy(update={"P_s": 11e6})})
     # (the key is computed before anything runs: compare keys, no third simulation needed)
-    assert artifact_key("simulate", SIM_FORMAT, simulate_config(changed), {}) != r1.artifact.key
+    assert artifact_key("simulate", STAGE_FORMATS["simulate"], simulate_config(changed), {}) != r1.artifact.key
     s1 = run_spectra(st, from_key=r1.artifact.key)
     s2 = run_spectra(st, from_key=r1.artifact.key)
     assert s2.cached and s1.artifact.key == s2.artifact.key
@@ -96,8 +95,10 @@ def test_presettled_simulate_stores_its_counts_and_keeps_other_keys(tmp_path, pl
     """Presettling is in the simulate key only when on: the builtin recipes with it off keep their keys
     (their solver config carries no presettle fields). When on, simulate stores the coarse periods and
     the rejected runs per signal, the ones `settle_with` gives for the same inputs, and their summary."""
-    from harmonicff.integrate import DTYPES, MultisineInput, settle_with
+    from harmonicff.integrate import DTYPES
+    from harmonicff.periodic_input import MultisineInput
     from harmonicff.plants import build_plant
+    from harmonicff.settling import SettleRule, settle
 
     rec = small(plant)
     assert "presettle_factor" not in simulate_config(rec)["solver"]
@@ -112,11 +113,10 @@ def test_presettled_simulate_stores_its_counts_and_keeps_other_keys(tmp_path, pl
     from harmonicff.excitation import design
 
     feats = design(on.grid, on.excitation).features(on.grid.harmonics)
-    res = settle_with(
+    res = settle(
         build_plant(on.plant),
         MultisineInput(feats, on.grid.harmonics, on.steps_per_period, DTYPES[on.solver.dtype], "cpu"),
-        on.solver,
-        on.steps_per_period,
+        SettleRule.from_solver(on.solver, on.steps_per_period),
     )
     assert np.array_equal(g["presettle_periods"][:], res.presettle_periods)
     assert np.array_equal(g["presettle_rejected"][:], res.presettle_rejected)

@@ -1,5 +1,5 @@
 """One module per stage. Each takes validated config and a Store and returns a StageResult."""
 
-from .common import NullProgress, Progress, StageResult
+from .lifecycle import StageResult, StageSpec, run_stage
 
-__all__ = ["NullProgress", "Progress", "StageResult"]
+__all__ = ["StageResult", "StageSpec", "run_stage"]

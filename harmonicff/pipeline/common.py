@@ -1,40 +1,20 @@
-"""What every stage shares: the result object, progress reporting, and reading a parent artifact."""
+"""What the stages share: reading a parent artifact, the recipe it was made with, and its lineage."""
 
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, field
+import time
+from collections.abc import Callable
 
 import zarr
 
+from ..devices import require_device
 from ..errors import IntegrityError, UserError
+from ..progress import ProgressSink, SilentProgress
 from ..recipes import validate_recipe
 from ..schemas import Recipe
 from ..store import Artifact, Store
-
-
-class Progress:
-    """Progress sink a stage reports into (the CLI draws it with rich; the library default is silent)."""
-
-    def start(self, total: int, label: str, unit: str = "traj") -> None: ...
-
-    def advance(self, n: int = 1, **info) -> None: ...
-
-    def stop(self) -> None: ...
-
-    def log(self, message: str) -> None: ...
-
-
-class NullProgress(Progress):
-    pass
-
-
-@dataclass
-class StageResult:
-    artifact: Artifact
-    cached: bool
-    seconds: float
-    summary: dict = field(default_factory=dict)
+from .lifecycle import StageResult, StageSpec, run_stage
 
 
 def parent_artifact(store: Store, stage: str | tuple[str, ...], from_key: str | None, plant: str | None) -> Artifact:
@@ -67,8 +47,8 @@ MUST_AGREE = ("plant", "grid")  # a recipe for another plant or grid than the da
 
 
 def solver_config(solver) -> dict:
-    """The solver settings in simulate's key. Presettling off leaves its fields out, so recipes that do
-    not use it keep the keys they had before it existed."""
+    """The solver settings in simulate's key. Presettling off leaves its fields out: a recipe that does
+    not presettle is keyed by what its data depend on, and keeps its keys."""
     cfg = solver.model_dump(mode="json", exclude={"device"})
     if cfg["presettle_factor"] == 1:
         del cfg["presettle_factor"], cfg["presettle_tol"]
@@ -169,7 +149,59 @@ def check_lineage(store: Store, art: Artifact, recipe: Recipe) -> Artifact:
     return root
 
 
+def learning_parent(
+    store: Store, stage: str, parent_stage: str, from_key: str | None, plant: str | None, user_recipe, log
+) -> tuple[Artifact, Recipe]:
+    """The parent a learning stage trains on (--from, else the newest for the plant), verified, and the
+    recipe it trains with (`learning_recipe`), checked against the lineage's data."""
+    parent = parent_artifact(store, parent_stage, from_key, plant)
+    recipe = learning_recipe(stage, parent, user_recipe, log)
+    check_lineage(store, parent, recipe)
+    return parent, recipe
+
+
+def learning_stage(stage: str, parent_stage: str, config_of: Callable, fit_into: Callable, doc: str) -> Callable:
+    """The entry point of a learning stage: `run_fit_<stage>(store, *, from_key, plant, recipe, progress,
+    device)` trains on the parent (--from, else the newest of `parent_stage` for the plant) with the
+    recipe `learning_recipe` gives, keyed by `config_of(recipe)` and the parent, and built by
+    `fit_into(tmp, parent, recipe, progress, device) -> metrics`."""
+
+    @holds_store
+    def run(
+        store: Store,
+        *,
+        from_key: str | None = None,
+        plant: str | None = None,
+        recipe: Recipe | None = None,
+        progress: ProgressSink | None = None,
+        device: str = "cpu",
+    ) -> StageResult:
+        require_device(device)
+        progress = progress or SilentProgress()
+        t0 = time.perf_counter()
+        parent, rec = learning_parent(store, stage, parent_stage, from_key, plant, recipe, progress.log)
+        spec = learning_spec(stage, parent, rec, config_of(rec))
+        return run_stage(store, spec, lambda tmp: fit_into(tmp, parent, rec, progress, device), t0)
+
+    run.__name__ = run.__qualname__ = f"run_fit_{stage}"
+    run.__doc__ = doc
+    return run
+
+
+def learning_spec(stage: str, parent: Artifact, recipe: Recipe, config: dict) -> StageSpec:
+    """The StageSpec of a learning stage: its own config on one parent, the recipe it trained with."""
+    return StageSpec(
+        stage,
+        config,
+        {parent.stage: parent.key},
+        parent.plant,
+        parent.manifest.get("scale", ""),
+        recipe.model_dump(mode="json"),
+    )
+
+
 def open_zarr(art: Artifact) -> zarr.Group:
+    """An artifact's data.zarr, opened read-only."""
     return zarr.open_group(str(art.file("data.zarr")), mode="r")
 
 
@@ -187,6 +219,7 @@ DATA_KEYS = (
     "snr_db_y_median",
     "snr_db_y_p05",
     "snr_db_u_median",
+    "rig_seconds",
 )
 
 

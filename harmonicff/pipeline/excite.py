@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
 from .. import excitation as excitation_mod
+from .._version import __version__
 from ..errors import UserError
 from ..plants import build_plant
 from ..resources import excite_needs, require_resources
@@ -28,6 +28,8 @@ from ..spectral import synthesise
 
 @dataclass
 class ExciteResult:
+    """What `excite --export` wrote: the folder, the signals, their rate [Hz] and how long to play them [s]."""
+
     folder: Path
     signals: int
     rate_hz: float
@@ -47,6 +49,7 @@ def settle_time_s(recipe: Recipe, plant) -> float:
 
 
 def design_table(des, bins) -> dict[str, np.ndarray]:
+    """The excitation design as columns per bin (active, amplitude [input unit], phase [rad]), one row per signal."""
     cols: dict[str, np.ndarray] = {"signal": np.arange(des.size), "combination": des.combination}
     for j, k in enumerate(bins):
         cols[f"active_{k}"] = des.active[:, j].astype(np.int64)

@@ -18,15 +18,16 @@ from ..errors import UserError
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
 from ..polish import polish
-from ..references import task_reference
 from ..spectral import synthesis_matrix
 from ..store import Store
-from .common import check_lineage, data_units, holds_store, parent_artifact, recipe_of
-from .validate import check_reference, split_refine
+from .common import data_units, holds_store
+from .task import Task, resolve_task
 
 
 @dataclass
 class Exported:
+    """What export wrote: the waveform CSV, the C header, G's file, the samples and the input [packed features]."""
+
     waveform_csv: Path
     header: Path
     generator: Path | None
@@ -45,18 +46,16 @@ def c_comment_text(text: str, limit: int = 120) -> str:
     return SAFE.sub("_", str(text))[:limit]
 
 
-def headline_input(store: Store, gen_art, recipe, ref, refined, plant: str | None) -> np.ndarray:
-    """The input validate reports for a reference: a refine artifact's (refused for another reference),
-    else G polished through F."""
-    if refined is not None:
-        check_reference(refined, ref)
-        return np.asarray(json.loads(refined.file("report.json").read_text())["u_features"])
-    gen, _ = load_generator(gen_art.file("model.pt"))
+def headline_input(task: Task) -> np.ndarray:
+    """The input validate reports for a task: its refine artifact's, else G polished through F."""
+    if task.refined is not None:
+        return np.asarray(json.loads(task.refined.file("report.json").read_text())["u_features"])
+    recipe, ref = task.recipe, task.reference
+    gen, _ = load_generator(task.generator.file("model.pt"))
     with torch.no_grad():
         u = gen(torch.as_tensor(ref.features[None, :])).numpy()[0]
     if recipe.validation.polish:
-        sur_art = parent_artifact(store, "surrogate", gen_art.manifest["parents"]["surrogate"], plant)
-        sur, sp = load_surrogate(sur_art.file("model.pt"))
+        sur, sp = load_surrogate(task.surrogate.file("model.pt"))
         w = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
         scale = float(sp["display_scale"])
         u = polish(sur, gen, ref.features[None, :], w, scale, recipe.validation.polish_iterations)[0][0]
@@ -93,19 +92,29 @@ def run_export(
     plant: str | None = None,
     generator_out: Path | None = None,
 ) -> Exported:
+    """Write one period of the feedforward input for a reference as a CSV and a C header.
+
+    Parameters
+    ----------
+    out : the CSV path (the .h header goes beside it)
+    rate_hz : the controller's sample rate [Hz]; must give a whole number of samples per period
+    ref_name, ref_file : the reference, by name or as a TOML file (exactly one)
+    from_key : a generator, or a refine artifact whose input is exported (default: the newest generator)
+    generator_out : also write G as TorchScript here
+
+    Returns
+    -------
+    Exported : the files written and the input [input unit, packed features]"""
     if (ref_name is None) == (ref_file is None):
         raise UserError("give exactly one of --ref NAME or --ref-file FILE (the task whose waveform is exported)")
     if not (math.isfinite(rate_hz) and rate_hz > 0):
         raise UserError(f"--rate must be a finite sample rate > 0 [Hz], got {rate_hz}")
     csv_path = check_out_path(out)
-
-    refined, gen_key = split_refine(store, from_key, plant)
-    gen_art = parent_artifact(store, "generator", gen_key, plant)
-    recipe = recipe_of(gen_art)
-    input_unit, output_unit = data_units(check_lineage(store, gen_art, recipe))
-    ref = task_reference(recipe.plant.kind, recipe.grid, output_unit, ref_name, ref_file)
-    u = headline_input(store, gen_art, recipe, ref, refined, plant)
-    src = refined or gen_art
+    task = resolve_task(store, from_key=from_key, plant=plant, ref_name=ref_name, ref_file=ref_file)
+    recipe = task.recipe
+    input_unit = data_units(task.root)[0]
+    u = headline_input(task)
+    src = task.refined or task.generator
     n = rate_hz * recipe.grid.period_s
     if n > MAX_SAMPLES:
         raise UserError(
@@ -147,7 +156,7 @@ def run_export(
         raise UserError(f"--out {out}: cannot write {exc.filename} ({exc.strerror})") from None
     gpath = None
     if generator_out is not None:
-        gpath = export_generator(gen_art, Path(generator_out))
+        gpath = export_generator(task.generator, Path(generator_out))
     return Exported(csv_path, hdr, gpath, n, f"{src.stage}/{src.short}", u)
 
 

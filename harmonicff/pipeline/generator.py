@@ -4,27 +4,25 @@ inside the surrogate's training envelope, optional actuator limit)."""
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import torch
 
-from ..devices import require_device
 from ..modelio import build_generator, load_surrogate, save_model
 from ..nets import rotation_invariant_scale
 from ..objective import feature_weights, j_ff
+from ..progress import ProgressSink
 from ..references import reference_class_features
-from ..schemas import FrequencyGrid
-from ..schemas import Generator as GeneratorCfg
-from ..store import STAGE_FORMATS, Store, artifact_key
+from ..results import GeneratorMetrics
+from ..schemas import FrequencyGrid, Recipe
+from ..schemas import Generator as GeneratorCfg  # the schema; the network is nets.GeneratorNet
 from ..training import train
-from .common import NullProgress, Progress, StageResult, check_lineage, holds_store, learning_recipe, parent_artifact
+from .common import learning_stage
 
 STAGE = "generator"
-FORMAT = STAGE_FORMATS[STAGE]
 
 
 def generator_model_config(grid: FrequencyGrid, cfg: GeneratorCfg, envelope: dict) -> dict:
+    """The model config of a generator for a grid, its schema and the surrogate's training envelope."""
     return {
         "n_features": grid.n_features,
         "hidden": cfg.network.hidden,
@@ -44,7 +42,7 @@ def fit_generator(
     cfg: GeneratorCfg,
     envelope: dict,
     display_scale: float,
-    progress: Progress,
+    progress: ProgressSink,
     device: str = "cpu",
 ):
     """Train G through the frozen F; returns (G, train result, train refs, val refs)."""
@@ -105,69 +103,57 @@ def fit_generator(
     return gen.double().cpu(), surrogate.double().cpu(), res, refs, val_refs
 
 
-@holds_store
-def run_fit_generator(
-    store: Store,
-    *,
-    from_key: str | None = None,
-    plant: str | None = None,
-    recipe=None,
-    progress: Progress | None = None,
-    device: str = "cpu",
-) -> StageResult:
-    require_device(device)
-    progress = progress or NullProgress()
-    t0 = time.perf_counter()
-    parent = parent_artifact(store, "surrogate", from_key, plant)
-    recipe = learning_recipe(STAGE, parent, recipe, progress.log)
-    check_lineage(store, parent, recipe)
+def _fit_into(tmp, parent, recipe: Recipe, progress: ProgressSink, device: str) -> GeneratorMetrics:
     cfg = recipe.generator
-    config = {"generator": cfg.model_dump(mode="json"), "grid": recipe.grid.model_dump(mode="json")}
-    key = artifact_key(STAGE, FORMAT, config, {"surrogate": parent.key})
-    with store.lock(STAGE, key):
-        hit = store.get(STAGE, key)
-        if hit is not None:
-            return StageResult(hit, True, time.perf_counter() - t0, hit.manifest.get("metrics", {}))
-        surrogate, payload = load_surrogate(parent.file("model.pt"))
-        env = payload["envelope"]
-        scale = float(payload["display_scale"])
-        unit = payload["display_unit"]
-        gen, surrogate, res, refs, val_refs = fit_generator(surrogate, recipe.grid, cfg, env, scale, progress, device)
-        with torch.no_grad():
+    surrogate, payload = load_surrogate(parent.file("model.pt"))
+    env = payload["envelope"]
+    scale = float(payload["display_scale"])
+    unit = payload["display_unit"]
+    gen, surrogate, res, refs, val_refs = fit_generator(surrogate, recipe.grid, cfg, env, scale, progress, device)
+    with torch.no_grad():
 
-            def mse(x):
-                x = torch.as_tensor(x)
-                return float(torch.mean(((surrogate(gen(x)) - x) * scale) ** 2))
+        def mse(x):
+            x = torch.as_tensor(x)
+            return float(torch.mean(((surrogate(gen(x)) - x) * scale) ** 2))
 
-            metrics = {
-                f"train_mse_{unit}2": mse(refs),
-                f"val_mse_{unit}2": mse(val_refs),
-                "references": len(refs),
-                "val_references": len(val_refs),
-                "epochs_run": res.epochs_run,
-                "best_epoch": res.best_epoch,
-                "train_seconds": res.seconds,
-            }
-        tmp = store.temp_folder(STAGE, key)
-        store.discard(tmp)
-        with store.guard_disk(tmp, keep=False):
-            tmp.mkdir(parents=True)
-            save_model(
-                tmp / "model.pt",
-                "generator",
-                generator_model_config(recipe.grid, cfg, env),
-                gen,
-                display_unit=unit,
-                display_scale=scale,
-                history=res.history,
-            )
-            manifest = {
-                "plant": parent.plant,
-                "scale": parent.manifest.get("scale", ""),
-                "config": config,
-                "parents": {"surrogate": parent.key},
-                "recipe": recipe.model_dump(mode="json"),
-                "metrics": metrics,
-            }
-            art = store.commit(STAGE, key, tmp, manifest)
-    return StageResult(art, False, time.perf_counter() - t0, metrics)
+        metrics = GeneratorMetrics(
+            unit=unit,
+            train_mse=mse(refs),
+            val_mse=mse(val_refs),
+            references=len(refs),
+            val_references=len(val_refs),
+            **res.figures(),
+        )
+    save_model(
+        tmp / "model.pt",
+        "generator",
+        generator_model_config(recipe.grid, cfg, env),
+        gen,
+        display_unit=unit,
+        display_scale=scale,
+        history=res.history,
+    )
+    return metrics
+
+
+run_fit_generator = learning_stage(
+    STAGE,
+    "surrogate",
+    lambda recipe: {"generator": recipe.generator.model_dump(mode="json"), "grid": recipe.grid.model_dump(mode="json")},
+    _fit_into,
+    """Train the generator through a surrogate artifact (the newest for `plant`, or `from_key`).
+
+    Parameters
+    ----------
+    store : the artifact store
+    from_key, plant : the parent surrogate artifact (a key prefix), or the newest for the plant
+    recipe : a recipe whose `generator` and `validation` sections replace the parent's (its plant and
+        grid must be the data's); None: the parent's recipe
+    progress : where training reports its epochs (default: silent)
+    device : torch device to train on
+
+    Returns
+    -------
+    StageResult : the generator artifact, with `GeneratorMetrics` (J_FF through F in the report unit²)
+    """,
+)

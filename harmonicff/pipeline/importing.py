@@ -10,6 +10,7 @@ them. The key is the hash of the recording files, the recipe and the options: sa
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -17,16 +18,18 @@ import zarr
 
 from ..errors import UserError
 from ..plants import build_plant
+from ..progress import ProgressSink, SilentProgress
 from ..recipes import validate_recipe
 from ..recording import condition, lattice
+from ..results import ImportMetrics
 from ..rigfiles import read_design, read_excitation, read_recordings
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes
-from ..store import STAGE_FORMATS, Store, artifact_key
-from .common import NullProgress, Progress, StageResult, holds_store
+from ..store import Store
+from .common import holds_store
+from .lifecycle import StageResult, StageSpec, run_stage
 
 STAGE = "import"
-FORMAT = STAGE_FORMATS[STAGE]
 DRIFT_SIGMA = 5.0  # noise standard deviations a period-to-period change must exceed to count as drift
 PLATEAU_FRACTION = 0.01  # a flat top this long (share of a period) at the extreme is clipping
 
@@ -78,6 +81,19 @@ def _measured_design(fu: np.ndarray, bins: list[int]):
     return act, amp, ph, np.full(len(fu), -1, dtype=np.int64)
 
 
+@dataclass(frozen=True)
+class Layout:
+    """How the recordings map onto whole periods of the grid."""
+
+    rate_hz: float  # the recordings' sample rate [Hz]
+    native: float  # samples per period at that rate [-] (not whole: resampled)
+    whole: bool  # the rate divides the period
+    samples_per_period: int  # after resampling [-]
+    max_gap: int  # longest run of missing samples filled [samples]
+    lattices: list  # per recording, the sample indices on the rate's lattice
+    periods: int  # whole periods analysed, the last ones of each record [-]
+
+
 @holds_store
 def run_import(
     folder: Path,
@@ -87,10 +103,25 @@ def run_import(
     scale: str = "",
     periods: int | None = None,
     max_gap: int | None = None,
-    progress: Progress | None = None,
+    progress: ProgressSink | None = None,
+    rig: dict | None = None,
 ) -> StageResult:
-    """Import a recording folder; a cache hit if the same files were imported with the same settings."""
-    progress = progress or NullProgress()
+    """Import a recording folder; a cache hit if the same files were imported with the same settings.
+
+    Parameters
+    ----------
+    folder : a folder with recording.json and recordings/ (or recordings.zarr), e.g. from `excite --export`
+    recipe : the plant spec (default: the one excitation.json records)
+    periods : whole periods analysed [-] (default: the typical record length)
+    max_gap : longest run of missing samples filled [samples] (default: 1 % of a period)
+    rig : how the recordings were made (`adapters.RigRun.manifest()`: adapter, rig seconds, the rig's
+        description), recorded in the manifest beside the source; not part of the key
+
+    Returns
+    -------
+    StageResult : the import artifact, with `ImportMetrics` (usable, rejected and drifting recordings, SNR)
+    """
+    progress = progress or SilentProgress()
     t0 = time.perf_counter()
     folder = Path(folder)
     if not folder.is_dir():
@@ -101,22 +132,42 @@ def run_import(
         raise UserError(f"--periods must be at least 1, got {periods}")
     recipe, meta = import_recipe(folder, recipe)
     plant = build_plant(recipe.plant)
-    grid, sol = recipe.grid, recipe.solver
-    h, period = grid.harmonics, grid.period_s
     recs = read_recordings(folder, input_unit=plant.input_unit, output_unit=plant.output_unit)
     if recs.ignored:
         progress.log(
             f"ignored {len(recs.ignored)} file(s) in recordings/ not named signal_NNNNNN.csv: "
             + ", ".join(recs.ignored[:5])
         )
+    lay = _layout(recs, recipe, periods, max_gap)
+    config = {
+        "recipe": recipe.model_dump(mode="json"),
+        "files": recs.digests,
+        # every setting that changes what import writes is in the key (a changed threshold is a new artifact)
+        "options": {
+            "periods": lay.periods,
+            "max_gap": lay.max_gap,
+            "plateau_fraction": PLATEAU_FRACTION,
+            "drift_sigma": DRIFT_SIGMA,
+        },
+    }
+    extra = {"source": str(folder.resolve())} | ({"rig": rig} if rig else {})
+    spec = StageSpec(STAGE, config, {}, recipe.name, scale, recipe.model_dump(mode="json"), extra=extra)
+    rig_seconds = rig.get("rig_seconds") if rig else None
+    return run_stage(
+        store, spec, lambda tmp: _import_into(tmp, folder, recipe, plant, recs, lay, meta, progress, rig_seconds), t0
+    )
+
+
+def _layout(recs, recipe: Recipe, periods: int | None, max_gap: int | None) -> Layout:
+    grid = recipe.grid
     rate = recs.rate_hz
-    n_native = rate * period
+    n_native = rate * grid.period_s
     integer = abs(n_native - round(n_native)) < 1e-9 * n_native
-    n_out = round(n_native) if integer else sol.record_samples_per_period
-    if n_out < 2 * h + 2:
+    n_out = round(n_native) if integer else recipe.solver.record_samples_per_period
+    if n_out < 2 * grid.harmonics + 2:
         raise UserError(
-            f"{n_out} samples per period cannot resolve {h} harmonics (Nyquist): record faster than "
-            f"{(2 * h + 2) * grid.f0_hz:g} Hz"
+            f"{n_out} samples per period cannot resolve {grid.harmonics} harmonics (Nyquist): record faster than "
+            f"{(2 * grid.harmonics + 2) * grid.f0_hz:g} Hz"
         )
     gap = max_gap if max_gap is not None else max(1, int(0.01 * n_native))
     idx = []
@@ -132,73 +183,52 @@ def run_import(
         raise UserError(f"--periods must be at least 1, got {p}")
     if p > max(whole):
         raise UserError(f"--periods {p}: no recording holds more than {max(whole)} whole periods")
-    config = {
-        "recipe": recipe.model_dump(mode="json"),
-        "files": recs.digests,
-        # every setting that changes what import writes is in the key (a changed threshold is a new artifact)
-        "options": {"periods": p, "max_gap": gap, "plateau_fraction": PLATEAU_FRACTION, "drift_sigma": DRIFT_SIGMA},
-    }
-    key = artifact_key(STAGE, FORMAT, config, {})
-    with store.lock(STAGE, key):
-        hit = store.get(STAGE, key)
-        if hit is not None:
-            return StageResult(hit, True, time.perf_counter() - t0, hit.manifest.get("metrics", {}))
-        s = len(recs.ids)
-        m = p * n_out
-        u_out, y_out = np.zeros((s, m)), np.zeros((s, m))
-        res = []
-        progress.start(s, f"import {recipe.name}", unit="rec")
-        for j in range(s):
-            c = condition(
-                idx[j],
-                recs.u[j],
-                recs.y[j],
-                rate_hz=rate,
-                period_s=period,
-                harmonics=h,
-                periods=p,
-                samples_per_period=n_out,
-                settle_tol=sol.settle_tol,
-                max_gap=gap,
-                plateau_fraction=PLATEAU_FRACTION,
-                drift_sigma=DRIFT_SIGMA,
-                u_range=recs.u_range,
-                y_range=recs.y_range,
-            )
-            if not c.rejected:
-                u_out[j], y_out[j] = c.u, c.y
-            res.append(c)
-            progress.advance(1)
-        progress.stop()
-        rejected = np.array([c.rejected != "" for c in res])
-        settled = np.array([c.settled for c in res]) & ~rejected
-        rows = _design_rows(read_design(folder), recs.ids, grid.bins)
-        if rows is None:  # no design.csv: read the design off the measured input (spectra redoes this DFT)
-            rows = _measured_design(analyse(u_out, h, p), grid.bins)
-        start_s = np.array([(ix[-1] + 1) / rate - p * period for ix in idx])
-        settle_s = float(meta["settle_s"]) if meta else getattr(plant, "settle_s", 0.0)
-        metrics = _metrics(res, rejected, settled, p, n_native, n_out, integer, start_s, settle_s, recs)
-        for line in _messages(metrics, rate):
-            progress.log(line)
-        tmp = store.temp_folder(STAGE, key)
-        store.discard(tmp)
-        with store.guard_disk(tmp, keep=False):
-            tmp.mkdir(parents=True)
-            _write(
-                tmp / "data.zarr", recipe, plant, p, n_out, u_out, y_out, rows, res, rejected, settled, recs, metrics
-            )
-            manifest = {
-                "plant": recipe.name,
-                "scale": scale,
-                "config": config,
-                "parents": {},
-                "recipe": recipe.model_dump(mode="json"),
-                "metrics": metrics,
-                "source": str(folder.resolve()),
-            }
-            art = store.commit(STAGE, key, tmp, manifest)
-    metrics["seconds"] = time.perf_counter() - t0
-    return StageResult(art, False, metrics["seconds"], metrics)
+    return Layout(rate, n_native, integer, n_out, gap, idx, p)
+
+
+def _import_into(tmp, folder, recipe: Recipe, plant, recs, lay: Layout, meta, progress, rig_seconds) -> ImportMetrics:
+    """Condition every recording, write data.zarr into `tmp` and return the metrics."""
+    grid, sol, p, n_out = recipe.grid, recipe.solver, lay.periods, lay.samples_per_period
+    s = len(recs.ids)
+    u_out, y_out = np.zeros((s, p * n_out)), np.zeros((s, p * n_out))
+    res = []
+    progress.start(s, f"import {recipe.name}", unit="rec")
+    for j in range(s):
+        c = condition(
+            lay.lattices[j],
+            recs.u[j],
+            recs.y[j],
+            rate_hz=lay.rate_hz,
+            period_s=grid.period_s,
+            harmonics=grid.harmonics,
+            periods=p,
+            samples_per_period=n_out,
+            settle_tol=sol.settle_tol,
+            max_gap=lay.max_gap,
+            plateau_fraction=PLATEAU_FRACTION,
+            drift_sigma=DRIFT_SIGMA,
+            u_range=recs.u_range,
+            y_range=recs.y_range,
+        )
+        if not c.rejected:
+            u_out[j], y_out[j] = c.u, c.y
+        res.append(c)
+        progress.advance(1)
+    progress.stop()
+    rejected = np.array([c.rejected != "" for c in res])
+    settled = np.array([c.settled for c in res]) & ~rejected
+    rows = _design_rows(read_design(folder), recs.ids, grid.bins)
+    if rows is None:  # no design.csv: read the design off the measured input (spectra redoes this DFT)
+        rows = _measured_design(analyse(u_out, grid.harmonics, p), grid.bins)
+    start_s = np.array([(ix[-1] + 1) / lay.rate_hz - p * grid.period_s for ix in lay.lattices])
+    settle_s = float(meta["settle_s"]) if meta else getattr(plant, "settle_s", 0.0)
+    metrics = _metrics(res, rejected, settled, lay, start_s, settle_s, recs)
+    if rig_seconds is not None:
+        metrics["rig_seconds"] = rig_seconds
+    for line in _messages(metrics, lay.rate_hz):
+        progress.log(line)
+    _write(tmp / "data.zarr", recipe, plant, p, n_out, u_out, y_out, rows, res, rejected, settled, recs, metrics)
+    return ImportMetrics(**metrics)
 
 
 def _q(x: np.ndarray, q: float):
@@ -206,7 +236,7 @@ def _q(x: np.ndarray, q: float):
     return float(np.quantile(x, q)) if x.size else None
 
 
-def _metrics(res, rejected, settled, p, n_native, n_out, integer, start_s, settle_s, recs) -> dict:
+def _metrics(res, rejected, settled, lay: Layout, start_s, settle_s, recs) -> dict:
     why = [c.rejected for c in res]
     snr_y = np.array([c.snr_db_y for c in res])[~rejected]
     snr_u = np.array([c.snr_db_u for c in res])[~rejected]
@@ -215,11 +245,11 @@ def _metrics(res, rejected, settled, p, n_native, n_out, integer, start_s, settl
     return {
         "signals": len(res),
         "usable": int(settled.sum()),
-        "periods": p,
+        "periods": lay.periods,
         "sample_rate_hz": recs.rate_hz,
-        "native_samples_per_period": n_native,
-        "samples_per_period": n_out,
-        "resampled": not integer,
+        "native_samples_per_period": lay.native,
+        "samples_per_period": lay.samples_per_period,
+        "resampled": not lay.whole,
         "filled_samples": int(sum(c.filled for c in res if not c.rejected)),
         "recordings_with_filled_samples": int(sum(1 for c in res if c.filled and not c.rejected)),
         "rejected_missing": why.count("missing"),
@@ -230,7 +260,9 @@ def _metrics(res, rejected, settled, p, n_native, n_out, integer, start_s, settl
         "drifting": int((~settled & ~rejected).sum()),
         "drift_max": _q(drift, 1.0),
         "drift_median": _q(drift, 0.5),
-        "recorded_before_settle_s": int((start_s < settle_s - 1e-9).sum()),
+        # a rig that judged each signal's settling itself records from there (its drift is still checked)
+        "recorded_before_settle_s": 0 if recs.settled_by_rig else int((start_s < settle_s - 1e-9).sum()),
+        "settled_by_rig": recs.settled_by_rig,
         "snr_db_y_median": _q(snr_y, 0.5),
         "snr_db_y_p05": _q(snr_y, 0.05),
         "snr_db_u_median": _q(snr_u, 0.5),

@@ -22,6 +22,7 @@ import csv
 import json
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -31,27 +32,20 @@ from torch.func import jacrev
 from ..errors import UserError
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
-from ..plants import build_plant, require_simulator
+from ..plants import build_plant
 from ..playback import play
 from ..polish import feature_mask, polish
-from ..references import task_reference
+from ..progress import ProgressSink, SilentProgress
+from ..results import RefineMetrics
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes
-from ..store import STAGE_FORMATS, Store, artifact_key, file_digest
-from .common import (
-    NullProgress,
-    Progress,
-    StageResult,
-    check_lineage,
-    data_units,
-    holds_store,
-    parent_artifact,
-    recipe_of,
-)
+from ..store import Store
+from .common import holds_store
+from .lifecycle import StageResult, StageSpec, run_stage
+from .task import Task, reference_config, resolve_task
 
 MAX_TRIALS = 1000
 STAGE = "refine"
-FORMAT = STAGE_FORMATS[STAGE]
 
 
 def with_plant_overrides(recipe: Recipe, overrides: dict[str, float]) -> Recipe:
@@ -95,12 +89,25 @@ def run_refine(
     trials: int = 5,
     damping: float = 1e-3,
     plant_overrides: dict[str, float] | None = None,
-    progress: Progress | None = None,
+    progress: ProgressSink | None = None,
 ) -> StageResult:
-    progress = progress or NullProgress()
+    """Refine the input for a reference on the plant, trial by trial (see the module's docstring).
+
+    Parameters
+    ----------
+    recipe : the recipe file that authorises a python plant recorded in the store (None otherwise)
+    ref_name, ref_file : the reference, by name or as a TOML file (exactly one)
+    from_key : the generator whose polished input the trials start from (default: the newest)
+    trials : plant trials after the first [-]
+    damping : relative Levenberg-Marquardt damping [-]
+    plant_overrides : plant parameters of the played plant that differ from the recipe's [SI]
+
+    Returns
+    -------
+    StageResult : the refine artifact, with `RefineMetrics` (errors in the plant's report unit)
+    """
+    progress = progress or SilentProgress()
     t0 = time.perf_counter()
-    if (ref_name is None) == (ref_file is None):
-        raise UserError("give exactly one of --ref NAME or --ref-file FILE")
     if trials < 1:
         raise UserError(f"--trials must be at least 1, got {trials}")
     if trials > MAX_TRIALS:
@@ -109,120 +116,135 @@ def run_refine(
         raise UserError(
             f"--damping must be a finite number >= 0 (a relative Levenberg-Marquardt damping), got {damping}"
         )
-    parent = parent_artifact(store, "generator", from_key, plant)
-    recipe = recipe_of(parent, recipe)
-    root = check_lineage(store, parent, recipe)
-    require_simulator(recipe.plant, "refine")
-    ref = task_reference(recipe.plant.kind, recipe.grid, data_units(root)[1], ref_name, ref_file)
-    rig = with_plant_overrides(recipe, plant_overrides or {})
-    sur_art = store.resolve(parent.manifest["parents"]["surrogate"], "surrogate")
-    store.require_intact(sur_art)
+    task = resolve_task(
+        store,
+        from_key=from_key,
+        plant=plant,
+        ref_name=ref_name,
+        ref_file=ref_file,
+        recipe=recipe,
+        stage=STAGE,
+        allow_refined=False,
+    )
+    played = with_plant_overrides(task.recipe, plant_overrides or {})
     config = {
-        "reference": ref.name,
-        "reference_features": [round(x, 15) for x in ref.features.tolist()],
+        **reference_config(task.reference, ref_file),
         "trials": trials,
         "damping": damping,
-        "plant": rig.plant.model_dump(mode="json"),
-        "validation": recipe.validation.model_dump(mode="json"),
+        "plant": played.plant.model_dump(mode="json"),
+        "validation": task.recipe.validation.model_dump(mode="json"),
     }
-    if ref_file is not None:
-        config["reference_file_sha256"] = file_digest(ref_file)
-    key = artifact_key(STAGE, FORMAT, config, {"generator": parent.key})
-    with store.lock(STAGE, key):
-        hit = store.get(STAGE, key)
-        if hit is not None:
-            return StageResult(hit, True, time.perf_counter() - t0, hit.manifest.get("metrics", {}))
-        gen, _ = load_generator(parent.file("model.pt"))
-        sur, sp = load_surrogate(sur_art.file("model.pt"))
-        scale = float(sp["display_scale"])
-        unit = sp["display_unit"]
-        h = recipe.grid.harmonics
-        weights = feature_weights(h, recipe.generator.bin_weights)
-        u0, _, sets = polish(sur, gen, ref.features[None, :], weights, scale, recipe.validation.polish_iterations)
-        u = u0[0]
-        bins = sets[0]
-        mask = feature_mask(bins, h).numpy()
-        layer = gen.constraint
-        spp = recipe.solver.record_samples_per_period
-        t = np.arange(recipe.validation.measure_periods * spp) / (spp * recipe.grid.f0_hz)
-        yr = ref.on_grid(recipe.grid, t)
+    spec = StageSpec(
+        STAGE,
+        config,
+        {"generator": task.generator.key},
+        task.generator.plant,
+        task.generator.manifest.get("scale", ""),
+        task.recipe.model_dump(mode="json"),
+    )
+    overrides = plant_overrides or {}
+    return run_stage(store, spec, lambda tmp: _refine_into(tmp, task, played, trials, damping, overrides, progress), t0)
 
-        def record(u):
-            fy, y, faults = measure(rig, u[None, :])
-            e_bins = bin_amplitudes(fy[0] - ref.features) * scale
-            return fy[0], {
-                "max_abs_error": float(np.max(np.abs(y[0] - yr)) * scale),
-                "rms_error": float(np.sqrt(np.mean((y[0] - yr) ** 2)) * scale),
-                "max_error_at_input_bins": float(max(e_bins[k] for k in bins)),
-                "error_per_bin": e_bins.tolist(),
-                "faults": {k: int(c[0]) for k, c in faults.items()},
-            }
 
-        def jac(u):
-            return jacrev(lambda x: sur(x[None, :])[0])(torch.as_tensor(u)).detach().numpy()
+@dataclass
+class Trials:
+    """The trials of a refine run: the best input [input unit, packed features], every trial's record."""
 
-        progress.start(trials + 1, f"refine {ref.name}", unit="trial")
-        fy, rec = record(u)
-        history = [dict(rec, trial=0, u_features=u.tolist(), step=0.0)]
-        progress.advance(1, max_e=rec["max_abs_error"])
-        best_u, best_fy, best = u, fy, rec
-        step_scale = 1.0
-        J = jac(best_u)[np.ix_(mask, mask)]  # the surrogate's Jacobian at the start ...
-        for trial in range(1, trials + 1):
-            e = (ref.features - best_fy)[mask]
-            JtJ = J.T @ J
-            d = np.linalg.solve(JtJ + damping * np.diag(np.diag(JtJ)) + 1e-15 * np.eye(len(e)), J.T @ e)
-            radius = 0.5 * max(float(np.linalg.norm(best_u[mask])), 1e-12)  # trust region: half the input
-            if np.linalg.norm(d) > radius:
-                d *= radius / np.linalg.norm(d)
-            cand = best_u.copy()
-            cand[mask] += step_scale * d
-            with torch.no_grad():
-                cand = layer.clip(torch.as_tensor(cand[None, :]))[0].numpy() * feature_mask(bins, h).numpy()
-            fy, rec = record(cand)
-            du, dy = (cand - best_u)[mask], (fy - best_fy)[mask]
-            if float(du @ du) > 0:  # ... corrected by what the plant did (Broyden's secant update)
-                J = J + np.outer(dy - J @ du, du) / float(du @ du)
-            improved = rec["max_error_at_input_bins"] < best["max_error_at_input_bins"]
-            history.append(dict(rec, trial=trial, u_features=cand.tolist(), step=step_scale, kept=improved))
-            progress.advance(1, max_e=rec["max_abs_error"])
-            if improved:
-                best_u, best_fy, best = cand, fy, rec
-                step_scale = min(1.0, step_scale * 2)
-            else:  # a worse trial: shorter step, and start the Jacobian afresh from the surrogate
-                step_scale *= 0.5
-                J = jac(best_u)[np.ix_(mask, mask)]
-        progress.stop()
-        metrics = {
-            "reference": ref.name,
-            "unit": unit,
-            "trials": trials,
-            "input_bins": list(bins),
-            "initial_max_abs_error": history[0]["max_abs_error"],
-            "initial_max_error_at_input_bins": history[0]["max_error_at_input_bins"],
-            "max_abs_error": best["max_abs_error"],
-            "rms_error": best["rms_error"],
-            "max_error_at_input_bins": best["max_error_at_input_bins"],
-            "plant_overrides": plant_overrides or {},
+    bins: list[int]
+    best_u: np.ndarray
+    best: dict  # the best trial's record
+    history: list[dict]
+
+
+def refine_trials(task: Task, played: Recipe, gen, sur, scale: float, trials: int, damping: float, progress) -> Trials:
+    """Play `trials` corrected inputs on the plant `played` (damped Gauss-Newton with Broyden updates)."""
+    ref, h = task.reference, task.recipe.grid.harmonics
+    weights = feature_weights(h, task.recipe.generator.bin_weights)
+    u0, _, sets = polish(sur, gen, ref.features[None, :], weights, scale, task.recipe.validation.polish_iterations)
+    u, bins = u0[0], sets[0]
+    mask = feature_mask(bins, h).numpy()
+    spp = task.recipe.solver.record_samples_per_period
+    t = np.arange(task.recipe.validation.measure_periods * spp) / (spp * task.recipe.grid.f0_hz)
+    yr = ref.on_grid(task.recipe.grid, t)
+
+    def record(u):
+        fy, y, faults = measure(played, u[None, :])
+        e_bins = bin_amplitudes(fy[0] - ref.features) * scale
+        return fy[0], {
+            "max_abs_error": float(np.max(np.abs(y[0] - yr)) * scale),
+            "rms_error": float(np.sqrt(np.mean((y[0] - yr) ** 2)) * scale),
+            "max_error_at_input_bins": float(max(e_bins[k] for k in bins)),
+            "error_per_bin": e_bins.tolist(),
+            "faults": {k: int(c[0]) for k, c in faults.items()},
         }
-        tmp = store.temp_folder(STAGE, key)
-        store.discard(tmp)
-        with store.guard_disk(tmp, keep=False):
-            (tmp / "figures").mkdir(parents=True)
-            (tmp / "report.json").write_text(
-                json.dumps({"metrics": metrics, "history": history, "u_features": best_u.tolist()}, indent=2)
-            )
-            _write_outputs(tmp, rig, best_u, history, unit, ref.name, build_plant(rig.plant).input_unit)
-            manifest = {
-                "plant": parent.plant,
-                "scale": parent.manifest.get("scale", ""),
-                "config": config,
-                "parents": {"generator": parent.key},
-                "recipe": recipe.model_dump(mode="json"),
-                "metrics": metrics,
-            }
-            art = store.commit(STAGE, key, tmp, manifest)
-    return StageResult(art, False, time.perf_counter() - t0, metrics)
+
+    def jac(u):
+        return jacrev(lambda x: sur(x[None, :])[0])(torch.as_tensor(u)).detach().numpy()[np.ix_(mask, mask)]
+
+    progress.start(trials + 1, f"refine {ref.name}", unit="trial")
+    fy, rec = record(u)
+    history = [dict(rec, trial=0, u_features=u.tolist(), step=0.0)]
+    progress.advance(1, max_e=rec["max_abs_error"])
+    best_u, best_fy, best = u, fy, rec
+    step_scale = 1.0
+    J = jac(best_u)  # the surrogate's Jacobian at the start ...
+    for trial in range(1, trials + 1):
+        e = (ref.features - best_fy)[mask]
+        JtJ = J.T @ J
+        d = np.linalg.solve(JtJ + damping * np.diag(np.diag(JtJ)) + 1e-15 * np.eye(len(e)), J.T @ e)
+        radius = 0.5 * max(float(np.linalg.norm(best_u[mask])), 1e-12)  # trust region: half the input
+        if np.linalg.norm(d) > radius:
+            d *= radius / np.linalg.norm(d)
+        cand = best_u.copy()
+        cand[mask] += step_scale * d
+        with torch.no_grad():
+            cand = gen.constraint.clip(torch.as_tensor(cand[None, :]))[0].numpy() * mask
+        fy, rec = record(cand)
+        du, dy = (cand - best_u)[mask], (fy - best_fy)[mask]
+        if float(du @ du) > 0:  # ... corrected by what the plant did (Broyden's secant update)
+            J = J + np.outer(dy - J @ du, du) / float(du @ du)
+        improved = rec["max_error_at_input_bins"] < best["max_error_at_input_bins"]
+        history.append(dict(rec, trial=trial, u_features=cand.tolist(), step=step_scale, kept=improved))
+        progress.advance(1, max_e=rec["max_abs_error"])
+        if improved:
+            best_u, best_fy, best = cand, fy, rec
+            step_scale = min(1.0, step_scale * 2)
+        else:  # a worse trial: shorter step, and start the Jacobian afresh from the surrogate
+            step_scale *= 0.5
+            J = jac(best_u)
+    progress.stop()
+    return Trials(list(bins), best_u, best, history)
+
+
+def _refine_into(tmp, task: Task, played: Recipe, trials: int, damping: float, overrides, progress) -> RefineMetrics:
+    gen, _ = load_generator(task.generator.file("model.pt"))
+    sur, sp = load_surrogate(task.surrogate.file("model.pt"))
+    scale, unit = float(sp["display_scale"]), sp["display_unit"]
+    run = refine_trials(task, played, gen, sur, scale, trials, damping, progress)
+    first = run.history[0]
+    best = min((h for h in run.history if h["trial"] == 0 or h.get("kept")), key=lambda h: h["max_error_at_input_bins"])
+    metrics = RefineMetrics(
+        reference=task.reference.name,
+        unit=unit,
+        trials=trials,
+        input_bins=run.bins,
+        initial_max_abs_error=first["max_abs_error"],
+        initial_max_error_at_input_bins=first["max_error_at_input_bins"],
+        max_abs_error=best["max_abs_error"],
+        rms_error=best["rms_error"],
+        max_error_at_input_bins=best["max_error_at_input_bins"],
+        plant_overrides=overrides,
+    )
+    (tmp / "figures").mkdir(parents=True)
+    (tmp / "report.json").write_text(
+        json.dumps(
+            {"metrics": metrics.model_dump(mode="json"), "history": run.history, "u_features": run.best_u.tolist()},
+            indent=2,
+        )
+    )
+    input_unit = build_plant(played.plant).input_unit
+    _write_outputs(tmp, played, run.best_u, run.history, unit, task.reference.name, input_unit)
+    return metrics
 
 
 def _write_outputs(

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
+from ..progress import ProgressSink
 from ..references import NAMED
 from ..schemas import Recipe
 from ..store import Store
-from .common import Progress, StageResult
 from .generator import run_fit_generator
+from .lifecycle import StageResult
 from .simulate import run_simulate
 from .spectra import run_spectra
 from .surrogate import run_fit_surrogate
@@ -19,9 +22,9 @@ def run_all(
     *,
     scale: str = "",
     refs: list[str] | None = None,
-    progress: Progress | None = None,
+    progress: ProgressSink | None = None,
     device: str = "cpu",
-    on_stage=None,
+    on_stage: Callable[[str, StageResult], None] | None = None,
 ) -> list[StageResult]:
     """Simulate -> spectra -> fit-surrogate -> fit-generator -> validate (each named reference)."""
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable
 from functools import partial
 
 import numpy as np
@@ -20,16 +21,21 @@ import zarr
 
 from .. import excitation as excitation_mod
 from ..devices import require_device
-from ..integrate import DTYPES, MultisineInput, settle_with
+from ..integrate import DTYPES
+from ..periodic_input import MultisineInput
 from ..plants import build_plant, require_simulator
+from ..progress import ProgressSink, SilentProgress
 from ..resources import require_resources, simulate_memory
+from ..results import SimulateMetrics
 from ..schemas import Recipe
+from ..settling import SettleRule, settle
 from ..spectral import synthesise
-from ..store import STAGE_FORMATS, Store, artifact_key
-from .common import NullProgress, Progress, StageResult, holds_store, simulate_config
+from ..store import Store
+from ..zarrio import zarr_array
+from .common import holds_store, simulate_config
+from .lifecycle import StageResult, StageSpec, run_stage
 
 STAGE = "simulate"
-FORMAT = STAGE_FORMATS[STAGE]
 DONE_FILE = "chunks_done.json"
 
 
@@ -39,10 +45,7 @@ def _create_arrays(path: str, recipe: Recipe, design, n_rec: int, plant) -> zarr
     g = zarr.open_group(path, mode="w")
     nb = len(design.bins)
 
-    def arr(name, shape, dtype, dims, chunks=None, **attrs):
-        a = g.create_array(name, shape=shape, dtype=dtype, chunks=chunks or shape, dimension_names=dims, fill_value=0)
-        a.attrs.update(attrs)
-        return a
+    arr = partial(zarr_array, g)
 
     arr("t_s", (n_rec,), "float64", ("time",), unit="s", note="time since the start of the recorded window")
     arr("u", (s, n_rec), "float64", ("sample", "time"), (ch, n_rec), unit=plant.input_unit)
@@ -96,20 +99,28 @@ def _create_arrays(path: str, recipe: Recipe, design, n_rec: int, plant) -> zarr
 
 @holds_store
 def run_simulate(
-    recipe: Recipe, store: Store, *, scale: str = "", progress: Progress | None = None, chunk_runner=None
+    recipe: Recipe,
+    store: Store,
+    *,
+    scale: str = "",
+    progress: ProgressSink | None = None,
+    chunk_runner: Callable | None = None,
 ) -> StageResult:
     """Simulate the recipe's excitation design; a cache hit if the same artifact exists.
 
     `chunk_runner`, if given, is called as chunk_runner(pending_block_indices, task, on_done) and may run
     blocks elsewhere (dask): task(i) writes block i into the temporary artifact and is picklable;
-    on_done(i) must be called on the driver as each block finishes.
+    on_done(i) must be called on the driver as each block finishes. An interrupted build is resumed
+    from its finished blocks by the next run of the same recipe.
+
+    Returns
+    -------
+    StageResult : the simulate artifact, with `SimulateMetrics`
     """
-    progress = progress or NullProgress()
+    progress = progress or SilentProgress()
     require_simulator(recipe.plant, "simulate")
     require_device(recipe.solver.device)
     t0 = time.perf_counter()
-    config = simulate_config(recipe)
-    key = artifact_key(STAGE, FORMAT, config, {})
     sol = recipe.solver
     mem = simulate_memory(
         recipe.excitation.samples,
@@ -120,70 +131,58 @@ def run_simulate(
         16,  # states per trajectory: above the built-in plants'; the pool's share is small beside the design
     )
     require_resources(mem, None, store.root, f"simulate of {recipe.excitation.samples:,} signals")
-    with store.lock(STAGE, key):
-        hit = store.get(STAGE, key)
-        if hit is not None:
-            return StageResult(hit, True, time.perf_counter() - t0, hit.manifest.get("metrics", {}))
-        tmp = store.temp_folder(STAGE, key)
-        tmp.mkdir(parents=True, exist_ok=True)
-        plant = build_plant(recipe.plant)
-        des = excitation_mod.design(recipe.grid, recipe.excitation)
-        sol = recipe.solver
-        n_rec = sol.record_periods * sol.record_samples_per_period
-        zpath = str(tmp / "data.zarr")
-        done_path = tmp / DONE_FILE
-        done: set[int] = set()
-        if done_path.is_file() and (tmp / "data.zarr").is_dir():
-            done = set(json.loads(done_path.read_text())["done"])
-            progress.log(f"resuming {STAGE} {key[:16]}: {len(done)} chunk(s) already done")
+    spec = StageSpec(
+        STAGE, simulate_config(recipe), {}, recipe.name, scale, recipe.model_dump(mode="json"), resumable=True
+    )
+    return run_stage(store, spec, lambda tmp: _simulate_into(tmp, recipe, progress, chunk_runner), t0)
+
+
+def _simulate_into(tmp, recipe: Recipe, progress: ProgressSink, chunk_runner) -> SimulateMetrics:
+    """Simulate every block not yet done in `tmp` (resuming an interrupted build), then finish the arrays."""
+    plant = build_plant(recipe.plant)
+    des = excitation_mod.design(recipe.grid, recipe.excitation)
+    sol = recipe.solver
+    n_rec = sol.record_periods * sol.record_samples_per_period
+    zpath = str(tmp / "data.zarr")
+    done_path = tmp / DONE_FILE
+    done: set[int] = set()
+    if done_path.is_file() and (tmp / "data.zarr").is_dir():
+        done = set(json.loads(done_path.read_text())["done"])
+        progress.log(f"resuming {STAGE} {tmp.name[5:]}: {len(done)} chunk(s) already done")
+    else:
+        g = _create_arrays(zpath, recipe, des, n_rec, plant)
+        g["t_s"][:] = np.arange(n_rec) * recipe.grid.period_s / sol.record_samples_per_period
+        g["bins"][:] = des.bins
+    features = des.features(recipe.grid.harmonics)
+    chunk = sol.chunk_size
+    blocks = block_layout(des.size, chunk, sol.block_chunks)
+    pending = [bi for bi, chunks in enumerate(blocks) if not set(chunks) <= done]
+    progress.start(des.size, f"simulate {recipe.name}")
+    progress.advance(sum(block_rows(blocks[bi], chunk, des.size) for bi in range(len(blocks)) if bi not in pending))
+    task = partial(write_block, zpath, recipe, des, features, blocks)
+
+    def on_done(bi: int) -> None:
+        done.update(blocks[bi])
+        _write_done(done_path, done)
+
+    def on_remote_done(bi: int) -> None:
+        on_done(bi)
+        progress.advance(block_rows(blocks[bi], chunk, des.size))
+
+    try:
+        if chunk_runner is None:
+            for bi in pending:
+                task(bi, on_period=progress.advance)
+                on_done(bi)
         else:
-            with store.guard_disk(tmp, keep=False):
-                g = _create_arrays(zpath, recipe, des, n_rec, plant)
-                g["t_s"][:] = np.arange(n_rec) * recipe.grid.period_s / sol.record_samples_per_period
-                g["bins"][:] = des.bins
-        features = des.features(recipe.grid.harmonics)
-        chunk = sol.chunk_size
-        blocks = block_layout(des.size, chunk, sol.block_chunks)
-        pending = [bi for bi, chunks in enumerate(blocks) if not set(chunks) <= done]
-        progress.start(des.size, f"simulate {recipe.name}")
-        progress.advance(sum(block_rows(blocks[bi], chunk, des.size) for bi in range(len(blocks)) if bi not in pending))
-
-        task = partial(write_block, zpath, recipe, des, features, blocks)
-
-        def on_done(bi: int) -> None:
-            done.update(blocks[bi])
-            _write_done(done_path, done)
-
-        def on_remote_done(bi: int) -> None:
-            on_done(bi)
-            progress.advance(block_rows(blocks[bi], chunk, des.size))
-
-        try:
-            with store.guard_disk(tmp, keep=True):
-                if chunk_runner is None:
-                    for bi in pending:
-                        task(bi, on_period=progress.advance)
-                        on_done(bi)
-                else:
-                    chunk_runner(pending, task, on_remote_done)
-        finally:
-            progress.stop()
-        done_path.unlink(missing_ok=True)
-        g = zarr.open_group(zpath, mode="r+")
-        metrics = _metrics(g, plant, recipe.grid.period_s)
-        with store.guard_disk(tmp, keep=True):
-            _finish_attrs(g, recipe, plant, des, metrics)
-        manifest = {
-            "plant": recipe.name,
-            "scale": scale,
-            "config": config,
-            "parents": {},
-            "recipe": recipe.model_dump(mode="json"),
-            "metrics": metrics,
-        }
-        art = store.commit(STAGE, key, tmp, manifest)
-    metrics["seconds"] = time.perf_counter() - t0
-    return StageResult(art, False, metrics["seconds"], metrics)
+            chunk_runner(pending, task, on_remote_done)
+    finally:
+        progress.stop()
+    done_path.unlink(missing_ok=True)
+    g = zarr.open_group(zpath, mode="r+")
+    metrics = _metrics(g, plant, recipe.grid.period_s)
+    _finish_attrs(g, recipe, plant, des, metrics)
+    return metrics
 
 
 def _finish_attrs(g, recipe, plant, des, metrics) -> None:
@@ -197,7 +196,7 @@ def _finish_attrs(g, recipe, plant, des, metrics) -> None:
         display_unit=plant.display_unit,
         display_scale=plant.display_scale,
         combinations=[list(c) for c in des.combinations],
-        metrics=metrics,
+        metrics=metrics.model_dump(mode="json"),
     )
 
 
@@ -208,6 +207,7 @@ def block_layout(n_rows: int, chunk: int, block_chunks: int) -> list[list[int]]:
 
 
 def block_rows(chunks: list[int], chunk: int, n_rows: int) -> int:
+    """Rows (signals) in a block of zarr chunks."""
     return min((chunks[-1] + 1) * chunk, n_rows) - chunks[0] * chunk
 
 
@@ -220,7 +220,7 @@ def write_block(zpath: str, recipe: Recipe, des, features: np.ndarray, blocks, b
     dtype = DTYPES[sol.dtype]
     inp = MultisineInput(features[lo:hi], recipe.grid.harmonics, recipe.steps_per_period, dtype, sol.device)
     with torch.no_grad():
-        res = settle_with(plant, inp, sol, recipe.steps_per_period, on_period=on_period)
+        res = settle(plant, inp, SettleRule.from_solver(sol, recipe.steps_per_period), on_period=on_period)
     g = zarr.open_group(zpath, mode="r+")
     u = synthesise(features[lo:hi], recipe.grid.harmonics, sol.record_samples_per_period, sol.record_periods)
     g["u"][lo:hi] = u
@@ -246,7 +246,7 @@ def _write_done(path, done: set[int]) -> None:
     os.replace(tmp, path)
 
 
-def _metrics(g: zarr.Group, plant, period_s: float) -> dict:
+def _metrics(g: zarr.Group, plant, period_s: float) -> SimulateMetrics:
     conv = g["converged"][:]
     div = g["diverged"][:]
     settle = g["settle_periods"][:]
@@ -267,4 +267,4 @@ def _metrics(g: zarr.Group, plant, period_s: float) -> dict:
     for name in plant.fault_names:
         m[f"trajectories_with_{name}"] = int((g[f"fault_{name}"][:] > 0).sum())
     m["flagged"] = int((~conv | div).sum())
-    return m
+    return SimulateMetrics(**m)

@@ -18,33 +18,28 @@ import numpy as np
 import torch
 import zarr
 
-from ..errors import UserError
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
-from ..plants import build_plant, require_simulator
+from ..plants import build_plant
 from ..playback import Played, play
 from ..polish import polish
-from ..references import Reference, reference_class_features, task_reference
+from ..progress import ProgressSink, SilentProgress
+from ..references import Reference, reference_class_features
+from ..report import FigureInputs
+from ..results import ClassErrors, ValidateMetrics
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes, synthesis_matrix
-from ..store import STAGE_FORMATS, Artifact, Store, artifact_key, file_digest
-from .common import (
-    NullProgress,
-    Progress,
-    StageResult,
-    check_lineage,
-    data_lineage,
-    data_units,
-    holds_store,
-    parent_artifact,
-    recipe_of,
-)
+from ..store import Store
+from .common import data_lineage, holds_store
+from .lifecycle import StageResult, StageSpec, run_stage
+from .task import Task, reference_config, resolve_task
 
 STAGE = "validate"
-FORMAT = STAGE_FORMATS[STAGE]
 
 
 def tracking_metrics(recipe: Recipe, ref: Reference, played: Played, row: int, spp: int, scale: float) -> dict:
+    """Tracking of the played input `row` over the measured window: errors in the display unit, |E_k|
+    per bin, the input's figures."""
     v = recipe.validation
     m = v.measure_periods * spp
     t = played.t[-m:]
@@ -123,163 +118,148 @@ def run_validate(
     ref_file: Path | None = None,
     from_key: str | None = None,
     plant: str | None = None,
-    progress: Progress | None = None,
+    progress: ProgressSink | None = None,
     figures: bool = True,
 ) -> StageResult:
-    progress = progress or NullProgress()
+    """Play the designed input for a reference on the plant and measure tracking after steady state.
+
+    Parameters
+    ----------
+    recipe : the recipe file that authorises a python plant recorded in the store (None otherwise)
+    ref_name, ref_file : the reference, by name or as a TOML file (exactly one)
+    from_key : a generator, or a refine artifact whose input is validated (default: the newest generator)
+    figures : also write the figures and report.md
+
+    Returns
+    -------
+    StageResult : the validate artifact, with `ValidateMetrics` (errors in the plant's report unit)
+    """
+    progress = progress or SilentProgress()
     t0 = time.perf_counter()
-    if (ref_name is None) == (ref_file is None):
-        raise UserError("give exactly one of --ref NAME or --ref-file FILE")
-    refined, from_key = split_refine(store, from_key, plant)
-    parent = parent_artifact(store, "generator", from_key, plant)
-    recipe = recipe_of(parent, recipe)
-    root = check_lineage(store, parent, recipe)
-    require_simulator(recipe.plant, "validate")
-    ref = task_reference(recipe.plant.kind, recipe.grid, data_units(root)[1], ref_name, ref_file)
-    sur_art = store.resolve(parent.manifest["parents"]["surrogate"], "surrogate")
-    store.require_intact(sur_art)
+    task = resolve_task(
+        store, from_key=from_key, plant=plant, ref_name=ref_name, ref_file=ref_file, recipe=recipe, stage=STAGE
+    )
     config = {
-        "reference": ref.name,
-        "reference_features": [round(x, 15) for x in ref.features.tolist()],
-        "validation": recipe.validation.model_dump(mode="json"),
+        **reference_config(task.reference, ref_file),
+        "validation": task.recipe.validation.model_dump(mode="json"),
     }
-    if ref_file is not None:
-        config["reference_file_sha256"] = file_digest(Path(ref_file))
-    parents = {"generator": parent.key}
-    if refined is not None:
-        check_reference(refined, ref)
-        parents["refine"] = refined.key
-    key = artifact_key(STAGE, FORMAT, config, parents)
-    with store.lock(STAGE, key):
-        hit = store.get(STAGE, key)
-        if hit is not None:
-            return StageResult(hit, True, time.perf_counter() - t0, hit.manifest.get("metrics", {}))
-        warnings = envelope_check(recipe, ref)
-        for w in warnings:
-            progress.log(f"[yellow]warning:[/] reference {ref.name}: {w}")
-        gen, gp = load_generator(parent.file("model.pt"))
-        sur, sp = load_surrogate(sur_art.file("model.pt"))
-        scale = float(sp["display_scale"])
-        unit = sp["display_unit"]
-        v = recipe.validation
-        spp = recipe.solver.record_samples_per_period
-        periods = v.settle_periods + v.measure_periods
+    parents = {"generator": task.generator.key}
+    if task.refined is not None:
+        parents["refine"] = task.refined.key
+    spec = StageSpec(
+        STAGE,
+        config,
+        parents,
+        task.generator.plant,
+        task.generator.manifest.get("scale", ""),
+        task.recipe.model_dump(mode="json"),
+    )
+    return run_stage(store, spec, lambda tmp: _validate_into(tmp, task, progress, figures), t0)
+
+
+def candidate_inputs(task: Task, gen, sur, scale: float, unit: str) -> tuple[dict[str, np.ndarray], dict]:
+    """The inputs validated for a task, by name (G alone, G polished, the refined input, the analytic c(v)),
+    and what polishing did."""
+    recipe, ref, v = task.recipe, task.reference, task.recipe.validation
+    with torch.no_grad():
+        rows = {"data_driven": gen(torch.as_tensor(ref.features[None, :])).numpy()[0]}
+    polish_info = {}
+    if v.polish:
         weights = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
+        up, jp, sp_ = polish(sur, gen, ref.features[None, :], weights, scale, v.polish_iterations)
+        rows["data_driven_polished"] = up[0]
+        polish_info = {"bins": list(sp_[0]), f"jff_{unit}2": float(jp[0])}
+    if task.refined is not None:
+        rows["refined"] = np.asarray(json.loads(task.refined.file("report.json").read_text())["u_features"])
+    u_an = analytic_truncated(recipe, ref)
+    if u_an is not None:
+        rows["analytic_truncated"] = u_an
+    return rows, polish_info
+
+
+def class_errors(recipe: Recipe, gen, sur, scale: float, unit: str) -> ClassErrors | None:
+    """Tracking over the validation references of the training class, played on the plant."""
+    v = recipe.validation
+    if not v.validation_references:
+        return None
+    spp = recipe.solver.record_samples_per_period
+    rc = recipe.generator.references
+    vr = reference_class_features(recipe.grid, rc, v.validation_references, seed=rc.seed + 2000)
+    with torch.no_grad():
+        uv = gen(torch.as_tensor(vr)).numpy()
+    if v.polish:
+        weights = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
+        uv = polish(sur, gen, vr, weights, scale, v.polish_iterations)[0]
+    pv = play(recipe, uv, v.settle_periods + v.measure_periods, spp)
+    m = v.measure_periods * spp
+    th = 2 * np.pi * recipe.grid.f0_hz * pv.t[-m:]
+    yr = vr @ synthesis_matrix(recipe.grid.harmonics, th).T
+    ev = (pv.y[:, -m:] - yr) * scale
+    fe = (analyse(pv.y[:, -m:], recipe.grid.harmonics, v.measure_periods) - vr) * scale
+    return ClassErrors(unit=unit, time_mse=float(np.mean(ev**2)), freq_mse=float(np.mean(fe**2)), references=len(vr))
+
+
+def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool) -> ValidateMetrics:
+    recipe, ref = task.recipe, task.reference
+    warnings = envelope_check(recipe, ref)
+    for w in warnings:
+        progress.log(f"[yellow]warning:[/] reference {ref.name}: {w}")
+    gen, _ = load_generator(task.generator.file("model.pt"))
+    sur, sp = load_surrogate(task.surrogate.file("model.pt"))
+    scale, unit = float(sp["display_scale"]), sp["display_unit"]
+    v = recipe.validation
+    spp = recipe.solver.record_samples_per_period
+    rows, polish_info = candidate_inputs(task, gen, sur, scale, unit)
+    names = list(rows)
+    played = play(recipe, np.stack([rows[n] for n in names]), v.settle_periods + v.measure_periods, spp)
+    results = {}
+    for i, n in enumerate(names):
+        r = tracking_metrics(recipe, ref, played, i, spp, scale)
         with torch.no_grad():
-            u_dd = gen(torch.as_tensor(ref.features[None, :])).numpy()[0]
-        rows = {"data_driven": u_dd}
-        polish_info = {}
-        if v.polish:
-            up, jp, sp_ = polish(sur, gen, ref.features[None, :], weights, scale, v.polish_iterations)
-            rows["data_driven_polished"] = up[0]
-            polish_info = {"bins": list(sp_[0]), f"jff_{unit}2": float(jp[0])}
-        if refined is not None:
-            rows["refined"] = np.asarray(json.loads(refined.file("report.json").read_text())["u_features"])
-        u_an = analytic_truncated(recipe, ref)
-        if u_an is not None:
-            rows["analytic_truncated"] = u_an
-        names = list(rows)
-        played = play(recipe, np.stack([rows[n] for n in names]), periods, spp)
-        results = {}
-        for i, n in enumerate(names):
-            r = tracking_metrics(recipe, ref, played, i, spp, scale)
-            with torch.no_grad():
-                r["surrogate_y_features"] = sur(torch.as_tensor(rows[n][None, :])).numpy()[0].tolist()
-            results[n] = r
-        # validation references of the training class, played on the plant
-        class_mse = None
-        if v.validation_references:
-            vr = reference_class_features(
-                recipe.grid,
-                recipe.generator.references,
-                v.validation_references,
-                seed=recipe.generator.references.seed + 2000,
-            )
-            with torch.no_grad():
-                uv = gen(torch.as_tensor(vr)).numpy()
-            if v.polish:
-                uv = polish(sur, gen, vr, weights, scale, v.polish_iterations)[0]
-            pv = play(recipe, uv, periods, spp)
-            m = v.measure_periods * spp
-            th = 2 * np.pi * recipe.grid.f0_hz * pv.t[-m:]
-            yr = vr @ synthesis_matrix(recipe.grid.harmonics, th).T
-            ev = (pv.y[:, -m:] - yr) * scale
-            fe = (analyse(pv.y[:, -m:], recipe.grid.harmonics, v.measure_periods) - vr) * scale
-            class_mse = {
-                f"time_mse_{unit}2": float(np.mean(ev**2)),
-                f"freq_mse_{unit}2": float(np.mean(fe**2)),
-                "references": int(len(vr)),
-            }
-        primary = "refined" if refined is not None else ("data_driven_polished" if v.polish else "data_driven")
-        dd = results[primary]
-        metrics = {
-            "reference": ref.name,
-            "input": primary,
-            "network_max_abs_error": results["data_driven"]["max_abs_error"],
-            "network_max_error_at_input_bins": _max_at_input_bins(results["data_driven"]),
-            "polish": polish_info,
-            "unit": unit,
-            "max_abs_error": dd["max_abs_error"],
-            "rms_error": dd["rms_error"],
-            "max_abs_error_full_reference": dd["max_abs_error_full_reference"],
-            "max_error_at_input_bins": _max_at_input_bins(dd),
-            "input_components": dd["input_components"],
-            "warnings": warnings,
-            "outside_training_class": bool(warnings),
-        }
-        if "analytic_truncated" in results:
-            metrics["analytic_max_abs_error"] = results["analytic_truncated"]["max_abs_error"]
-            metrics["analytic_rms_error"] = results["analytic_truncated"]["rms_error"]
-        if class_mse:
-            metrics["validation_references"] = class_mse
-        metrics["data"] = data_lineage(root)
-        tmp = store.temp_folder(STAGE, key)
-        store.discard(tmp)
-        with store.guard_disk(tmp, keep=False):
-            (tmp / "figures").mkdir(parents=True)
-            report = {
-                "reference": {"name": ref.name, "description": ref.description, "features": ref.features.tolist()},
-                "unit": unit,
-                "grid": recipe.grid.model_dump(mode="json"),
-                "results": results,
-                "metrics": metrics,
-                "generator": parent.key,
-                "surrogate": sur_art.key,
-            }
-            (tmp / "report.json").write_text(json.dumps(report, indent=2))
-            _write_signals(tmp, recipe, played, names, ref, names.index(primary))
-            if figures:
-                from ..report import write_figures, write_markdown
+            r["surrogate_y_features"] = sur(torch.as_tensor(rows[n][None, :])).numpy()[0].tolist()
+        results[n] = r
+    primary = "refined" if task.refined is not None else ("data_driven_polished" if v.polish else "data_driven")
+    dd, an = results[primary], results.get("analytic_truncated")
+    metrics = ValidateMetrics(
+        reference=ref.name,
+        input=primary,
+        network_max_abs_error=results["data_driven"]["max_abs_error"],
+        network_max_error_at_input_bins=_max_at_input_bins(results["data_driven"]),
+        polish=polish_info,
+        unit=unit,
+        max_abs_error=dd["max_abs_error"],
+        rms_error=dd["rms_error"],
+        max_abs_error_full_reference=dd["max_abs_error_full_reference"],
+        max_error_at_input_bins=_max_at_input_bins(dd),
+        input_components=dd["input_components"],
+        warnings=warnings,
+        outside_training_class=bool(warnings),
+        analytic_max_abs_error=an["max_abs_error"] if an else None,
+        analytic_rms_error=an["rms_error"] if an else None,
+        validation_references=class_errors(recipe, gen, sur, scale, unit),
+        data=data_lineage(task.root),
+    )
+    (tmp / "figures").mkdir(parents=True)
+    report = {
+        "reference": {"name": ref.name, "description": ref.description, "features": ref.features.tolist()},
+        "unit": unit,
+        "grid": recipe.grid.model_dump(mode="json"),
+        "results": results,
+        "metrics": metrics.model_dump(mode="json"),
+        "generator": task.generator.key,
+        "surrogate": task.surrogate.key,
+    }
+    (tmp / "report.json").write_text(json.dumps(report, indent=2))
+    _write_signals(tmp, recipe, played, names, ref, names.index(primary))
+    if figures:
+        from ..report import write_figures, write_markdown
 
-                write_figures(tmp / "figures", recipe, ref, played, names, rows, results, sur, scale, unit, v, spp)
-                write_markdown(tmp / "report.md", report)
-            manifest = {
-                "plant": parent.plant,
-                "scale": parent.manifest.get("scale", ""),
-                "config": config,
-                "parents": parents,
-                "recipe": recipe.model_dump(mode="json"),
-                "metrics": metrics,
-            }
-            art = store.commit(STAGE, key, tmp, manifest)
-    return StageResult(art, False, time.perf_counter() - t0, metrics)
-
-
-def split_refine(store: Store, from_key: str | None, plant: str | None) -> tuple[Artifact | None, str | None]:
-    """(the refine artifact, its generator's key) when --from names a refine artifact, else (None, from_key)."""
-    if not from_key or store.resolve(from_key).stage != "refine":
-        return None, from_key
-    refined = parent_artifact(store, "refine", from_key, plant)
-    return refined, refined.manifest["parents"]["generator"]
-
-
-def check_reference(art: Artifact, ref: Reference) -> None:
-    """Refuse a reference other than the one a validate or refine artifact was made for."""
-    if art.manifest["config"].get("reference_features") != [round(x, 15) for x in ref.features.tolist()]:
-        raise UserError(
-            f"{art.stage} artifact {art.short} was made for reference {art.manifest['config'].get('reference')!r}, "
-            f"not {ref.name!r}: give that reference, or --from a generator to design an input for {ref.name!r}"
+        write_figures(
+            tmp / "figures",
+            FigureInputs(recipe, ref, played, names, rows, results, sur, scale, unit, v, spp),
         )
+        write_markdown(tmp / "report.md", report)
+    return metrics
 
 
 def _max_at_input_bins(r: dict) -> float:

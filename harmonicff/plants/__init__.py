@@ -3,35 +3,24 @@
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable
 
 import torch
 
 from ..errors import UserError
-from .base import BatchedPlant
+from .base import BatchedPlant, PlantProtocol, UserPlant, protocol_gaps
 from .eha import EHA
 from .friction import Friction
 from .rig import Rig, require_simulator
 
-__all__ = ["BatchedPlant", "EHA", "Friction", "Rig", "build_plant", "require_simulator"]
-
-
-PROTOCOL = {
-    "state_names": "a tuple of state names (its length is the state size)",
-    "derivative": "derivative(x, u) -> dx/dt for x (B, n) and u (B,), torch",
-    "output": "output(x) -> measured y (B,)",
-    "rest_state": "rest_state(batch, dtype, device) -> initial states (B, n)",
-    "input_unit": "the input's unit, e.g. 'V'",
-    "output_unit": "the output's SI unit, e.g. 'm'",
-    "display_unit": "the unit of reports, e.g. 'mm'",
-    "display_scale": "y[display] = y[SI] * display_scale",
-}
+__all__ = ["BatchedPlant", "EHA", "Friction", "PlantProtocol", "Rig", "UserPlant", "build_plant", "require_simulator"]
 
 
 class UntrustedPlantError(UserError):
     """A python plant that does not come from a recipe file the user named."""
 
 
-def load_python_plant(params) -> BatchedPlant:
+def load_python_plant(params) -> UserPlant:
     """Import and instantiate a user's plant class, then probe the protocol once on a batch of 2.
 
     Only a plant the user named (recipes.load_recipe marks it) is imported: one recorded in a store
@@ -65,16 +54,13 @@ def load_python_plant(params) -> BatchedPlant:
         raise ValueError(f"plant.target {params.target!r}: cannot be built from plant.params ({exc})") from None
     except Exception as exc:
         raise ValueError(f"plant.target {params.target!r}: its constructor raised {exc!r}") from None
-    missing = [f"{k} ({v})" for k, v in PROTOCOL.items() if not hasattr(plant, k)]
+    missing = protocol_gaps(plant)
     if missing:
         raise ValueError(f"plant.target {params.target!r} lacks part of the plant protocol: " + "; ".join(missing))
     if not plant.state_names:
         raise ValueError(f"plant.target {params.target!r}: state_names is empty")
-    if not getattr(plant, "kind", ""):
-        plant.kind = "python"
-    plant.fault_names = tuple(getattr(plant, "fault_names", ()))
     probe_protocol(plant, params.target)
-    return plant
+    return UserPlant(plant)
 
 
 def probe_protocol(plant, target: str) -> None:
@@ -107,17 +93,26 @@ def _shape(v) -> str:
     return f"shape {tuple(v.shape)}" if hasattr(v, "shape") else type(v).__name__
 
 
+def _python_plant(params) -> BatchedPlant:
+    try:
+        return load_python_plant(params)
+    except ValueError as exc:  # UntrustedPlantError is a UserError already
+        raise UserError(str(exc)) from None
+
+
+# plant kind -> the simulator of a validated plant schema of that kind
+BUILDERS: dict[str, Callable[..., BatchedPlant]] = {
+    "friction": Friction,
+    "eha": EHA,
+    "python": _python_plant,
+    "rig": Rig,
+}
+
+
 def build_plant(params) -> BatchedPlant:
-    """Simulator for a validated plant schema (friction, eha, or your own python class)."""
-    if params.kind == "friction":
-        return Friction(params)
-    if params.kind == "eha":
-        return EHA(params)
-    if params.kind == "python":
-        try:
-            return load_python_plant(params)
-        except ValueError as exc:  # UntrustedPlantError is a UserError already
-            raise UserError(str(exc)) from None
-    if params.kind == "rig":
-        return Rig(params)
-    raise ValueError(f"unknown plant kind {params.kind!r}; valid kinds: friction, eha, python, rig")
+    """Simulator for a validated plant schema (friction, eha, a rig, or your own python class)."""
+    try:
+        build = BUILDERS[params.kind]
+    except KeyError:
+        raise ValueError(f"unknown plant kind {params.kind!r}; valid kinds: {', '.join(BUILDERS)}") from None
+    return build(params)

@@ -9,13 +9,46 @@ integrator to count; nothing is clipped silently.
 from __future__ import annotations
 
 import math
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
 
+@runtime_checkable
+class PlantProtocol(Protocol):
+    """What a user's plant class must have (subclassing BatchedPlant gives all but `derivative`).
+
+    Optional besides: `fault_names` and `fault_masks(x)` (boolean masks of impossible states, counted
+    per trajectory), and `derivative_parts(s, u)` / `fault_masks_parts(s)` on the state's components.
+    """
+
+    state_names: tuple[str, ...]  # the state's names; its size is their number
+    input_unit: str  # the input's unit, e.g. 'V'
+    output_unit: str  # the output's SI unit, e.g. 'm'
+    display_unit: str  # the unit of reports, e.g. 'mm'
+    display_scale: float  # y[display] = y[SI] * display_scale
+
+    def rest_state(self, batch: int, dtype: torch.dtype, device) -> torch.Tensor:
+        """Initial states (B, n)."""
+
+    def derivative(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """dx/dt for x (B, n) and u (B,), torch."""
+
+    def output(self, x: torch.Tensor) -> torch.Tensor:
+        """The measured y (B,)."""
+
+
+def protocol_gaps(plant) -> list[str]:
+    """The members of PlantProtocol a plant lacks, each with what it must be."""
+    doc = {n: f.__doc__ for n, f in vars(PlantProtocol).items() if callable(f) and not n.startswith("_")}
+    names = [*PlantProtocol.__annotations__, "rest_state", "derivative", "output"]
+    return [f"{n} ({doc.get(n) or PlantProtocol.__annotations__[n]})" for n in names if not hasattr(plant, n)]
+
+
 class BatchedPlant:
-    """Base class: subclasses set the class attributes and implement `derivative` and `output`.
+    """Base class of every simulator: subclasses set the class attributes and implement `derivative` (and
+    `output`, if y is not the first state).
 
     A plant may also implement `derivative_parts` / `fault_masks_parts` on the state's components (a tuple
     of (B,) tensors). The integrator uses those when present: each component is then a contiguous array,
@@ -24,18 +57,19 @@ class BatchedPlant:
 
     kind: str = ""
     state_names: tuple[str, ...] = ()
-    input_name: str = "u"
     input_unit: str = ""
-    output_name: str = "y"
     output_unit: str = ""  # SI unit of y
     display_unit: str = ""  # unit used in reports
     display_scale: float = 1.0  # y[display] = y[SI] * display_scale
     fault_names: tuple[str, ...] = ()
-    preferred_dtype: torch.dtype = torch.float64
 
     @property
     def n_states(self) -> int:
         return len(self.state_names)
+
+    def identity(self) -> str:
+        """What makes two plants the same equations: a compiled kernel is cached under it."""
+        return f"{type(self).__module__}.{type(self).__qualname__}:{getattr(self, 'p', None)!r}"
 
     def rest_state(self, batch: int, dtype: torch.dtype, device: torch.device | str) -> torch.Tensor:
         """Initial state of every trajectory (at rest), shape (batch, n_states)."""
@@ -94,3 +128,45 @@ class BatchedPlant:
         """|lambda|/(2 pi) of the fastest linearised mode at rest [Hz]."""
         lam = np.linalg.eigvals(self.jacobian_at_rest())
         return float(np.max(np.abs(lam)) / (2 * math.pi))
+
+
+class UserPlant(BatchedPlant):
+    """A user's plant class wrapped once, so the integrator calls every plant the same way: what the class
+    defines is used, what it lacks (components, fault masks, the step limit) comes from BatchedPlant."""
+
+    def __init__(self, inner, kind: str = "python"):
+        self.inner = inner
+        self.kind = getattr(inner, "kind", "") or kind
+        self.state_names = tuple(inner.state_names)
+        self.fault_names = tuple(getattr(inner, "fault_names", ()))
+        for name in ("input_unit", "output_unit", "display_unit"):
+            setattr(self, name, str(getattr(inner, name, "")))
+        self.display_scale = float(getattr(inner, "display_scale", 1.0))
+        for name in ("derivative_parts", "fault_masks", "fault_masks_parts", "rk4_stable_dt", "jacobian_at_rest"):
+            if hasattr(inner, name):
+                setattr(self, name, getattr(inner, name))
+
+    def rest_state(self, batch, dtype, device):
+        if hasattr(self.inner, "rest_state"):
+            return self.inner.rest_state(batch, dtype, device)
+        return super().rest_state(batch, dtype, device)
+
+    def derivative(self, x, u):
+        return self.inner.derivative(x, u)
+
+    def output(self, x):
+        return self.inner.output(x) if hasattr(self.inner, "output") else super().output(x)
+
+    def identity(self) -> str:
+        cls = type(self.inner)
+        return f"{cls.__module__}.{cls.__qualname__}:{sorted(vars(self.inner).items())!r}"
+
+    def __getattr__(self, name):  # anything else the class offers (its parameters, an analytic input)
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+
+def as_batched(plant) -> BatchedPlant:
+    """The plant as the integrator calls it: a BatchedPlant as it is, anything else wrapped in UserPlant."""
+    return plant if isinstance(plant, BatchedPlant) else UserPlant(plant)

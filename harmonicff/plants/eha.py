@@ -22,11 +22,11 @@ from .base import BatchedPlant
 
 
 class EHA(BatchedPlant):
+    """The electrohydraulic actuator of the paper (section 4.2): servo valve, two chambers, piston [SI]."""
+
     kind = "eha"
     state_names = ("position_m", "velocity_m_per_s", "p1_Pa", "p2_Pa", "spool_m", "spool_velocity_m_per_s")
-    input_name = "current"
     input_unit = "A"
-    output_name = "position"
     output_unit = "m"
     display_unit = "mm"
     display_scale = 1e3

@@ -21,11 +21,11 @@ from .base import BatchedPlant
 
 
 class Friction(BatchedPlant):
+    """The DC motor with Coulomb/Stribeck friction of the paper (section 4.1) [SI: rad, V]."""
+
     kind = "friction"
     state_names = ("position_rad", "velocity_rad_per_s")
-    input_name = "voltage"
     input_unit = "V"
-    output_name = "position"
     output_unit = "rad"
     display_unit = "deg"
     display_scale = 180.0 / math.pi
@@ -57,7 +57,3 @@ class Friction(BatchedPlant):
         v1 = amplitude_rad * np.sin(omega_rad_s * t_s + phase_rad)
         v2 = amplitude_rad * np.cos(omega_rad_s * t_s + phase_rad)
         return (self.p.a2 - omega_rad_s**2) / self.p.a1 * v1 + self.friction(omega_rad_s * v2)
-
-    def analytic_initial_state(self, amplitude_rad: float, omega_rad_s: float, phase_rad: float = 0.0):
-        """pi(v0): the state on the zero-error manifold at t = 0."""
-        return np.array([amplitude_rad * math.sin(phase_rad), amplitude_rad * omega_rad_s * math.cos(phase_rad)])

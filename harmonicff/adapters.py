@@ -1,0 +1,166 @@
+"""Rig adapters: how harmonicff has a rig play a batch of periodic inputs and gets the recordings back.
+
+A batch is an excitation folder as `excite --export` writes it (excitation.json, design.csv, the
+signals). An adapter has the rig play it and leaves in the same folder what a data logger writes
+(recording.json and recordings/ or recordings.zarr, read by `import` with all its checks) and
+`rig.json`: how many seconds of rig time the batch took, and the rig's own description. harmonicff
+never trusts either file: both are read as data, size-limited and validated.
+
+- `CommandAdapter` runs the user's command (a dSPACE, LabVIEW, Simulink Real-Time or Python-DAQ
+  script) with the folder as argument and waits for it, with a timeout.
+- The virtual rig is such a command: `python -m harmonicff.rig_process FOLDER ...` runs the physics
+  model behind a data logger in a separate process with its own clock (`virtual_adapter`).
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import UserError
+from .rigfiles import RECORDING_JSON, read_json_object
+
+RIG_JSON = "rig.json"
+RIG_FORMAT = "harmonicff-rig-run/1"
+
+
+@dataclass(frozen=True)
+class RigRun:
+    """What playing a batch cost and on what: rig seconds (the rig's clock: settling, transitions and
+    recording), the adapter, the rig's description, and the seconds the adapter waited for it."""
+
+    adapter: str
+    rig_seconds: float
+    signals: int
+    description: dict = field(default_factory=dict)
+    wall_seconds: float = 0.0
+    per_signal_s: tuple[float, ...] = ()
+
+    def manifest(self) -> dict:
+        """The run as the import artifact's manifest records it."""
+        out = {
+            "adapter": self.adapter,
+            "rig_seconds": self.rig_seconds,
+            "signals": self.signals,
+            "description": self.description,
+            "wall_seconds": self.wall_seconds,
+        }
+        if self.per_signal_s:
+            s = sorted(self.per_signal_s)
+            out["per_signal_s"] = {"min": s[0], "median": s[len(s) // 2], "max": s[-1]}
+        return out
+
+
+class RigAdapter(abc.ABC):
+    """A rig harmonicff drives."""
+
+    name: str = ""
+
+    @abc.abstractmethod
+    def play(self, folder: Path) -> RigRun:
+        """Play the excitation in `folder` and leave its recordings and rig.json there."""
+
+
+class CommandAdapter(RigAdapter):
+    """Runs `command` (a string; `{folder}` is replaced by the folder, else the folder is appended) and
+    waits at most `timeout_s` for it. A nonzero exit, a timeout or missing recordings is a UserError
+    with the command's last words; nothing is retried."""
+
+    name = "command"
+
+    def __init__(self, command: str, timeout_s: float = 3600.0):
+        if not command.strip():
+            raise UserError("--rig-command is empty: give the command that plays a folder on your rig")
+        if not (math.isfinite(timeout_s) and timeout_s > 0):
+            raise UserError(f"--timeout must be a finite number of seconds > 0, got {timeout_s}")
+        try:
+            self.argv = shlex.split(command)
+        except ValueError as exc:
+            raise UserError(f"--rig-command {command!r}: cannot be split into arguments ({exc})") from None
+        self.command = command
+        self.timeout_s = timeout_s
+
+    def arguments(self, folder: Path) -> list[str]:
+        if any("{folder}" in a for a in self.argv):
+            return [a.replace("{folder}", str(folder)) for a in self.argv]
+        return [*self.argv, str(folder)]
+
+    def play(self, folder: Path) -> RigRun:
+        argv = self.arguments(folder)
+        t0 = time.monotonic()
+        try:
+            done = subprocess.run(argv, capture_output=True, text=True, timeout=self.timeout_s)
+        except FileNotFoundError:
+            raise UserError(f"rig command {argv[0]!r} not found: give its full path, or put it on PATH") from None
+        except subprocess.TimeoutExpired:
+            raise UserError(
+                f"rig command {self.command!r} did not finish within {self.timeout_s:g} s: it was stopped, "
+                f"nothing was imported; raise --timeout or check the rig"
+            ) from None
+        wall = time.monotonic() - t0
+        if done.returncode != 0:
+            tail = (done.stderr or done.stdout or "").strip().splitlines()[-5:]
+            raise UserError(
+                f"rig command {self.command!r} failed with exit code {done.returncode}; nothing was imported. "
+                f"Its last words: {' | '.join(tail) or '(none)'}"
+            )
+        return read_rig_run(folder, self.name, wall)
+
+
+def read_rig_run(folder: Path, adapter: str, wall_seconds: float) -> RigRun:
+    """The rig.json a rig left in `folder` (hostile input: validated field by field), or, for a rig that
+    writes none, its wall time as the rig seconds. UserError if it left no recordings."""
+    if not (folder / RECORDING_JSON).is_file():
+        raise UserError(
+            f"the rig left no {RECORDING_JSON} in {folder}: a rig must write its recordings there (see "
+            f"`harmonicff import --help`)"
+        )
+    path = folder / RIG_JSON
+    if not path.is_file():
+        return RigRun(
+            adapter, wall_seconds, -1, {"note": "no rig.json: rig seconds are the command's wall time"}, wall_seconds
+        )
+    meta = read_json_object(path, "the rig's account of a batch")
+    if meta.get("format") != RIG_FORMAT:
+        raise UserError(f"{path}: format must be {RIG_FORMAT!r}, got {meta.get('format')!r}")
+    seconds, signals = meta.get("rig_seconds"), meta.get("signals")
+    if not isinstance(seconds, int | float) or isinstance(seconds, bool) or not math.isfinite(seconds) or seconds < 0:
+        raise UserError(f"{path}: rig_seconds must be a finite number >= 0, got {seconds!r}")
+    if not isinstance(signals, int) or isinstance(signals, bool) or signals < 0:
+        raise UserError(f"{path}: signals must be a whole number >= 0, got {signals!r}")
+    per = meta.get("per_signal_s", [])
+    if not isinstance(per, list) or not all(
+        isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) and x >= 0 for x in per
+    ):
+        raise UserError(f"{path}: per_signal_s must be a list of finite numbers >= 0")
+    description = meta.get("rig", {})
+    if not isinstance(description, dict):
+        raise UserError(f"{path}: rig must be an object describing the rig")
+    return RigRun(adapter, float(seconds), signals, description, wall_seconds, tuple(float(x) for x in per))
+
+
+def virtual_adapter(
+    snr_db: float | None = 30.0,
+    rate_hz: float | None = None,
+    seed: int = 0,
+    timeout_s: float = 3600,
+    chains: int | None = 64,
+) -> CommandAdapter:
+    """The virtual rig in its own process (`python -m harmonicff.rig_process`), driven like a real rig:
+    back to back in `chains` chains (None: each signal from rest)."""
+    argv = [sys.executable, "-m", "harmonicff.rig_process", "{folder}", "--seed", str(seed)]
+    if chains is not None:
+        argv += ["--chains", str(int(chains))]
+    if snr_db is not None:
+        argv += ["--snr", repr(float(snr_db))]
+    if rate_hz is not None:
+        argv += ["--rate", repr(float(rate_hz))]
+    adapter = CommandAdapter(shlex.join(argv), timeout_s)
+    adapter.name = "virtual"
+    return adapter

@@ -1,0 +1,149 @@
+"""The commands that make no artifact: ls, show, verify, gc, schema, bench and export (cli.py registers them)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .cli_options import DeviceOpt, FromOpt, PlantOpt, RefFileOpt, RefOpt, ScaleOpt, StageName, StoreOpt
+from .errors import UserError
+from .recipes import load_recipe
+from .store import Store
+from .terminal import artifacts_table, err, out
+
+
+def ls_(stage: Annotated[StageName | None, typer.Option(help="only this stage")] = None, store: StoreOpt = None):
+    """List the artifacts in the store, newest first."""
+    st = Store(store)
+    name = stage.value if stage else None
+    out.print(artifacts_table(st.artifacts(name)))
+    for path, why in st.broken(name):
+        err.print(f"[red]CORRUPT[/] {path}: {why} (`harmonicff verify --all`)", highlight=False, markup=True)
+
+
+def show(key: str, store: StoreOpt = None):
+    """Print an artifact's manifest (JSON)."""
+    out.print_json(json.dumps(Store(store).resolve(key).manifest))
+
+
+def verify(
+    key: Annotated[str | None, typer.Argument(help="artifact key (prefix)")] = None,
+    all_: Annotated[bool, typer.Option("--all", help="verify every artifact")] = False,
+    store: StoreOpt = None,
+):
+    """Recompute every file digest of the manifest; exit 2 if any artifact is corrupt."""
+    st = Store(store)
+    whole = all_ or key is None
+    arts = st.artifacts() if whole else [st.resolve(key)]
+    broken = st.broken() if whole else []
+    for path, why in broken:
+        err.print(f"[red]CORRUPT[/] {path.parent.name}/{path.name}: {why}", highlight=False)
+    bad = len(broken)
+    for a in arts:
+        problems = st.verify(a)
+        if problems:
+            bad += 1
+            err.print(f"[red]CORRUPT[/] {a.stage}/{a.short}: " + "; ".join(problems), highlight=False)
+        else:
+            out.print(f"ok {a.stage}/{a.short} ({len(a.manifest.get('files', {}))} files)", highlight=False)
+    if bad:
+        raise UserError(f"{bad} of {len(arts) + len(broken)} artifact(s) failed verification")
+
+
+def bench(
+    plant: Annotated[list[str] | None, typer.Option("--plant", "-p", help="friction and/or eha")] = None,
+    scale: ScaleOpt = "paper",
+    batch: Annotated[list[int] | None, typer.Option(help="batch sizes for the one-period kernel timing")] = None,
+    settle_batch: Annotated[int, typer.Option(help="trajectories run to steady state for traj/s")] = 4096,
+    ivp_samples: Annotated[int, typer.Option(help="trajectories integrated by solve_ivp")] = 10,
+    numpy_batch: Annotated[int, typer.Option(help="batch for the plain numpy RK4 timing")] = 10000,
+    dtype: Annotated[str | None, typer.Option(help="float32 or float64 (default: the recipe's)")] = None,
+    device: DeviceOpt = None,
+    out_file: Annotated[Path | None, typer.Option("--out", help="also write the markdown table here")] = None,
+):
+    """Simulation throughput side by side with numpy RK4 and solve_ivp; projected paper data-set times."""
+    from .bench import bench_plant, format_report
+
+    rows, sums = [], []
+    for p in plant or ["friction", "eha"]:
+        solver = {k: v for k, v in (("dtype", dtype), ("device", device)) if v}
+        rec, _ = load_recipe(p, scale, {"solver": solver})
+        err.print(f"[bold]bench[/] {p} ({scale})")
+        r, s = bench_plant(
+            rec, batch or [10_000, 100_000], settle_batch, ivp_samples, numpy_batch, log=lambda m: err.print(m)
+        )
+        rows += r
+        sums.append(s)
+    text = format_report(rows, sums)
+    out.print(text, highlight=False)
+    if out_file:
+        out_file.write_text(text + "\n")
+
+
+def gc(
+    unreferenced: Annotated[
+        bool, typer.Option(help="also remove artifacts no other artifact refers to (older than --keep-days)")
+    ] = False,
+    keep_days: Annotated[float, typer.Option(help="artifacts newer than this are always kept (days)")] = 7.0,
+    dry_run: Annotated[bool, typer.Option(help="only print what would be removed")] = False,
+    store: StoreOpt = None,
+):
+    """Remove abandoned temporary folders (and, with a flag, unreferenced old artifacts)."""
+    freed = Store(store).gc(unreferenced=unreferenced, keep_days=keep_days, dry_run=dry_run)
+    verb = "would remove" if dry_run else "removed"
+    for p, n in freed:
+        out.print(f"{verb} {p} ({n / 1e6:.2f} MB)", highlight=False)
+    err.print(f"gc: {verb} {len(freed)} item(s), {sum(n for _, n in freed) / 1e6:.2f} MB", highlight=False)
+
+
+def schema(
+    name: Annotated[str, typer.Argument(help="recipe, grid, friction, eha, excitation, solver, ...")] = "recipe",
+):
+    """Print the JSON schema of a configuration object."""
+    from .schemas import SCHEMAS
+
+    if name not in SCHEMAS:
+        raise UserError(f"unknown schema {name!r}; valid: {', '.join(SCHEMAS)}")
+    out.print_json(json.dumps(SCHEMAS[name].model_json_schema()))
+
+
+def export(
+    out_file: Annotated[Path, typer.Option("--out", help="waveform CSV path (a .h C header is written beside it)")],
+    rate: Annotated[float, typer.Option("--rate", help="sample rate of the waveform [Hz]")] = 1000.0,
+    ref: RefOpt = None,
+    ref_file: RefFileOpt = None,
+    generator: Annotated[Path | None, typer.Option("--generator", help="also write G as TorchScript here")] = None,
+    from_: FromOpt = None,
+    plant: PlantOpt = None,
+    store: StoreOpt = None,
+):
+    """Write the feedforward waveform (CSV, C lookup table) and optionally G as TorchScript."""
+    from .pipeline.export import run_export
+
+    r = run_export(
+        Store(store),
+        out=out_file,
+        rate_hz=rate,
+        ref_name=ref,
+        ref_file=ref_file,
+        from_key=from_,
+        plant=plant,
+        generator_out=generator,
+    )
+    also = f", generator -> {r.generator}" if r.generator else ""
+    err.print(f"export: {r.samples} samples from {r.source} -> {r.waveform_csv}, {r.header}{also}", highlight=False)
+    out.print(str(r.waveform_csv), highlight=False)
+
+
+COMMANDS = [
+    ("ls", ls_, "Example: harmonicff ls --stage simulate"),
+    ("show", show, "Example: harmonicff show 3fa2c1"),
+    ("verify", verify, "Example: harmonicff verify --all"),
+    ("bench", bench, "Example: harmonicff bench --plant friction --batch 10000 --batch 100000"),
+    ("gc", gc, "Example: harmonicff gc --unreferenced --keep-days 30 --dry-run"),
+    ("schema", schema, "Example: harmonicff schema eha"),
+    ("export", export, "Example: harmonicff export --plant friction --ref sin10deg --rate 1000 --out ff/sin10deg.csv"),
+]

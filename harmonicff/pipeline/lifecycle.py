@@ -1,0 +1,114 @@
+"""The one lifecycle every stage runs: key -> lock -> cache hit, or build in a temporary folder -> commit.
+
+A stage states what its artifact depends on (a `StageSpec`: its config and parents, which make the key)
+and gives a `build(tmp) -> metrics` that writes the payload into `tmp`. `run_stage` does the rest: it
+holds the store shared (so `gc --unreferenced` never removes a parent in use), takes the key's lock,
+returns the artifact if it exists, else builds it under the disk guard, writes the manifest and renames
+the folder into place. A build that fails leaves nothing behind, unless the stage is `resumable`
+(simulate), whose finished chunks are kept for the next run of the same key.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from ..errors import IntegrityError
+from ..results import StageMetrics, metrics_of
+from ..store import STAGE_FORMATS, Artifact, Store, artifact_key
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """What an artifact of a stage depends on, and what its manifest says besides its metrics.
+
+    Parameters
+    ----------
+    stage : the stage's name (a key of `store.REGISTRY`)
+    config : everything besides the parents that determines the artifact (JSON-like)
+    parents : stage -> key of each parent artifact
+    plant, scale : the recipe's name and scale, for `ls`
+    recipe : the resolved recipe the artifact was made with (JSON), or None to copy nothing
+    resumable : keep the temporary folder when the build fails (its finished chunks are resumed)
+    extra : further manifest fields (import: the folder the recordings came from)
+    """
+
+    stage: str
+    config: dict
+    parents: dict[str, str]
+    plant: str
+    scale: str
+    recipe: dict | None
+    resumable: bool = False
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def key(self) -> str:
+        return artifact_key(self.stage, STAGE_FORMATS[self.stage], self.config, self.parents)
+
+
+@dataclass
+class StageResult:
+    """An artifact a stage made or found, how long it took [s], and its metrics."""
+
+    artifact: Artifact
+    cached: bool
+    seconds: float
+    metrics: StageMetrics
+
+    @property
+    def summary(self) -> dict:
+        """The metrics as a JSON-like dict (what the manifest holds)."""
+        return self.metrics.model_dump(mode="json")
+
+
+def stored_metrics(art: Artifact) -> StageMetrics:
+    """The metrics of an artifact's manifest, as its stage's model."""
+    try:
+        return metrics_of(art.stage, art.manifest.get("metrics", {}))
+    except ValidationError as exc:
+        raise IntegrityError(
+            f"artifact {art.stage}/{art.short}: its metrics do not match the stage's ({exc.error_count()} "
+            f"problem(s), e.g. {exc.errors()[0]['loc']}); remove {art.path} and rerun the stage"
+        ) from None
+
+
+def run_stage(
+    store: Store, spec: StageSpec, build: Callable[[Path], StageMetrics], started: float | None = None
+) -> StageResult:
+    """The artifact of `spec`: found in the store, or built by `build(tmp)` and committed.
+
+    `started` is the perf_counter time the stage began (its reading of parents counts), default now.
+    """
+    t0 = time.perf_counter() if started is None else started
+    key = spec.key
+    with store.in_use(), store.lock(spec.stage, key):
+        hit = store.get(spec.stage, key)
+        if hit is not None:
+            return StageResult(hit, True, time.perf_counter() - t0, stored_metrics(hit))
+        tmp = store.temp_folder(spec.stage, key)
+        if not spec.resumable:
+            store.discard(tmp)
+        try:
+            with store.guard_disk(tmp, keep=spec.resumable):
+                tmp.mkdir(parents=True, exist_ok=True)
+                metrics = build(tmp)
+            manifest = {
+                "plant": spec.plant,
+                "scale": spec.scale,
+                "config": spec.config,
+                "parents": spec.parents,
+                "recipe": spec.recipe,
+                "metrics": metrics.model_dump(mode="json"),
+                **spec.extra,
+            }
+            art = store.commit(spec.stage, key, tmp, manifest)
+        except BaseException:
+            if not spec.resumable:
+                store.discard(tmp)
+            raise
+    return StageResult(art, False, time.perf_counter() - t0, metrics)

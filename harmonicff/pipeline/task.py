@@ -1,0 +1,84 @@
+"""A reference to track with a trained generator: what validate, refine and export start from."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..errors import UserError
+from ..plants import require_simulator
+from ..references import Reference, task_reference
+from ..schemas import Recipe
+from ..store import Artifact, Store, file_digest
+from .common import check_lineage, data_units, parent_artifact, recipe_of
+
+
+@dataclass(frozen=True)
+class Task:
+    """The generator and its surrogate, the recipe they were made with, the data at the lineage's root,
+    the reference, and the refine artifact the input comes from (validate and export of a refined input)."""
+
+    generator: Artifact
+    surrogate: Artifact
+    recipe: Recipe
+    root: Artifact
+    reference: Reference
+    refined: Artifact | None = None
+
+
+def resolve_task(
+    store: Store,
+    *,
+    from_key: str | None,
+    plant: str | None,
+    ref_name: str | None,
+    ref_file: Path | None,
+    recipe: Recipe | None = None,
+    stage: str | None = None,
+    allow_refined: bool = True,
+) -> Task:
+    """The task `--from` (a generator, or with `allow_refined` a refine artifact; default the newest
+    generator for the plant) and `--ref`/`--ref-file` name, every artifact verified and the lineage checked.
+
+    `recipe`: the user's recipe file that authorises a python plant recorded in the store. `stage`: the
+    stage that plays the task on the plant (refused for a rig, which has no simulator); None: export.
+    """
+    if (ref_name is None) == (ref_file is None):
+        raise UserError("give exactly one of --ref NAME or --ref-file FILE")
+    refined, gen_key = split_refine(store, from_key, plant) if allow_refined else (None, from_key)
+    gen = parent_artifact(store, "generator", gen_key, plant)
+    recipe = recipe_of(gen, recipe)
+    root = check_lineage(store, gen, recipe)
+    if stage is not None:
+        require_simulator(recipe.plant, stage)
+    ref = task_reference(recipe.plant.kind, recipe.grid, data_units(root)[1], ref_name, ref_file)
+    sur = store.resolve(gen.manifest["parents"]["surrogate"], "surrogate")
+    store.require_intact(sur)
+    if refined is not None:
+        check_reference(refined, ref)
+    return Task(gen, sur, recipe, root, ref, refined)
+
+
+def reference_config(ref: Reference, ref_file: Path | None) -> dict:
+    """The reference as a key covers it: its name, its features [SI] and the digest of its file."""
+    cfg = {"reference": ref.name, "reference_features": [round(x, 15) for x in ref.features.tolist()]}
+    if ref_file is not None:
+        cfg["reference_file_sha256"] = file_digest(Path(ref_file))
+    return cfg
+
+
+def split_refine(store: Store, from_key: str | None, plant: str | None) -> tuple[Artifact | None, str | None]:
+    """(the refine artifact, its generator's key) when --from names a refine artifact, else (None, from_key)."""
+    if not from_key or store.resolve(from_key).stage != "refine":
+        return None, from_key
+    refined = parent_artifact(store, "refine", from_key, plant)
+    return refined, refined.manifest["parents"]["generator"]
+
+
+def check_reference(art: Artifact, ref: Reference) -> None:
+    """Refuse a reference other than the one a validate or refine artifact was made for."""
+    if art.manifest["config"].get("reference_features") != [round(x, 15) for x in ref.features.tolist()]:
+        raise UserError(
+            f"{art.stage} artifact {art.short} was made for reference {art.manifest['config'].get('reference')!r}, "
+            f"not {ref.name!r}: give that reference, or --from a generator to design an input for {ref.name!r}"
+        )

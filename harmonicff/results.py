@@ -1,0 +1,183 @@
+"""What each stage reports: typed metrics, stored as the manifest's `metrics` and printed by the CLI.
+
+The figures a table or a caller reads are declared fields, with the unit of an error or an MSE in a
+`unit` field (errors in `unit`, MSEs in `unit`²) instead of in the key's name. A stage may add detail
+figures beyond the declared ones (per-fault counts, per-bin lists, data lineage); they are kept as
+given (`extra="allow"`), so a manifest holds everything a stage measured.
+"""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict
+
+
+class StageMetrics(BaseModel):
+    """Base of every stage's metrics."""
+
+    model_config = ConfigDict(extra="allow")
+
+    def headline(self) -> str:
+        """The one line the CLI prints after the stage."""
+        return ""
+
+
+def _g(x: float | None, unit: str = "") -> str:
+    return "n/a" if x is None else f"{x:.3g}{unit}"
+
+
+class SimulateMetrics(StageMetrics):
+    signals: int
+    converged: int
+    not_converged: int
+    diverged: int
+    flagged: int
+    settle_periods_median: float
+    settle_periods_max: int
+    settle_s_median: float
+
+    def headline(self) -> str:
+        return f"{self.signals} signals, {self.flagged} flagged"
+
+
+class ImportMetrics(StageMetrics):
+    signals: int
+    usable: int
+    periods: int
+    sample_rate_hz: float
+    samples_per_period: int
+    resampled: bool
+    drifting: int
+    rejected_missing: int
+    rejected_clipped: int
+    rejected_short: int
+    rig_seconds: float | None = None  # rig time the recordings took, when harmonicff drove the rig [s]
+
+    def headline(self) -> str:
+        rig = "" if self.rig_seconds is None else f", {self.rig_seconds / 3600:.3g} h of rig time"
+        return f"{self.usable} usable / {self.signals} recordings{rig}"
+
+
+class SpectraMetrics(StageMetrics):
+    samples: int
+    usable: int
+    excluded: int
+    offgrid_energy_y_median: float | None
+    offgrid_energy_y_p99: float | None
+    offgrid_energy_y_max: float | None
+
+    def headline(self) -> str:
+        return f"{self.usable} usable / {self.samples} samples"
+
+
+class TrainedMetrics(StageMetrics):
+    """What a learning stage reports of its training run (`training.TrainResult.figures`)."""
+
+    unit: str  # the plant's report unit (deg, mm): MSEs are in unit²
+    epochs_run: int
+    best_epoch: int
+    train_seconds: float
+
+
+class SurrogateMetrics(TrainedMetrics):
+    """MSEs over the packed features in `unit`²."""
+
+    train_mse: float | None
+    val_mse: float | None
+    test_mse: float | None
+    linear_only_test_mse: float | None
+    signals_used: int
+    excluded: int
+    train: int
+    val: int
+    test: int
+
+    def headline(self) -> str:
+        u = f" {self.unit}²"
+        return (
+            f"MSE train {_g(self.train_mse, u)}, val {_g(self.val_mse, u)}, test {_g(self.test_mse, u)} "
+            f"(linear part alone {_g(self.linear_only_test_mse, u)}); {self.signals_used} signals"
+        )
+
+
+class GeneratorMetrics(TrainedMetrics):
+    """J_FF through the surrogate: the MSE of F(G(y_r)) against y_r in `unit`²."""
+
+    train_mse: float
+    val_mse: float
+    references: int
+    val_references: int
+
+    def headline(self) -> str:
+        u = f" {self.unit}²"
+        return f"MSE train {_g(self.train_mse, u)}, val {_g(self.val_mse, u)}; {self.references} references"
+
+
+class ClassErrors(StageMetrics):
+    """Tracking over validation references of the training class, played on the plant: MSEs in `unit`²."""
+
+    unit: str
+    time_mse: float
+    freq_mse: float
+    references: int
+
+
+class ValidateMetrics(StageMetrics):
+    """Tracking of one reference after steady state, errors in `unit`."""
+
+    reference: str
+    input: str
+    unit: str
+    max_abs_error: float
+    rms_error: float
+    max_abs_error_full_reference: float
+    max_error_at_input_bins: float
+    network_max_abs_error: float
+    network_max_error_at_input_bins: float
+    input_components: int
+    warnings: list[str]
+    outside_training_class: bool
+    analytic_max_abs_error: float | None = None
+    analytic_rms_error: float | None = None
+    validation_references: ClassErrors | None = None
+
+    def headline(self) -> str:
+        return f"{self.reference}: max |e| {self.max_abs_error:.4g} {self.unit}, RMS {self.rms_error:.4g} {self.unit}"
+
+
+class RefineMetrics(StageMetrics):
+    """The best trial against the first, errors in `unit`."""
+
+    reference: str
+    unit: str
+    trials: int
+    input_bins: list[int]
+    initial_max_abs_error: float
+    initial_max_error_at_input_bins: float
+    max_abs_error: float
+    rms_error: float
+    max_error_at_input_bins: float
+    plant_overrides: dict[str, float]
+
+    def headline(self) -> str:
+        u = self.unit
+        return (
+            f"refine {self.reference}: max |e| {self.initial_max_abs_error:.4g} -> {self.max_abs_error:.4g} {u}, "
+            f"at the input bins {self.initial_max_error_at_input_bins:.4g} -> {self.max_error_at_input_bins:.4g} "
+            f"{u} in {self.trials} trials"
+        )
+
+
+METRICS: dict[str, type[StageMetrics]] = {
+    "simulate": SimulateMetrics,
+    "import": ImportMetrics,
+    "spectra": SpectraMetrics,
+    "surrogate": SurrogateMetrics,
+    "generator": GeneratorMetrics,
+    "validate": ValidateMetrics,
+    "refine": RefineMetrics,
+}
+
+
+def metrics_of(stage: str, raw: dict) -> StageMetrics:
+    """A manifest's metrics as the stage's model (validated: a manifest is data)."""
+    return METRICS[stage].model_validate(raw)

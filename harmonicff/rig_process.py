@@ -1,0 +1,121 @@
+"""The virtual rig as a process of its own: play an excitation folder on the physics model, log it.
+
+    python -m harmonicff.rig_process FOLDER [--snr 30] [--rate HZ] [--periods N] [--plant-param a1=30]
+
+It is what `harmonicff acquire --rig virtual` runs, and what a real rig's script replaces. It reads the
+exported periods (inputs.zarr or signals/*.csv) and excitation.json, waits settle_s, logs `--periods`
+periods of u and y at `--rate` (default: the export's; it need not divide the period), adds white noise
+to y at `--snr` dB, and writes recording.json + recordings.zarr into the folder. Last it writes rig.json:
+the rig seconds on its own clock (each signal played from rest: settle_s, then the logged periods) and
+its description. `--plant-param` makes the rig's plant differ from the recipe's, as a real one does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from .adapters import RIG_FORMAT, RIG_JSON
+from .errors import UserError
+from .pipeline.refine import with_plant_overrides
+from .recipes import validate_recipe
+from .rigfiles import read_excitation
+from .spectral import analyse
+from .virtual_rig import record_to_zarr
+
+
+def exported_inputs(folder: Path) -> np.ndarray:
+    """One period of u per signal, as the rig would load it."""
+    if (folder / "inputs.zarr").is_dir():
+        return zarr.open_group(str(folder / "inputs.zarr"), mode="r")["u"][:]
+    files = sorted((folder / "signals").glob("signal_*.csv"))
+    return np.stack([np.loadtxt(f, delimiter=",", skiprows=1)[:, 1] for f in files])
+
+
+def play_folder(
+    folder: Path, *, rate_hz=None, periods=None, snr_db=None, seed=0, plant_params=None, chains: int | None = None
+) -> dict:
+    """Play and log every signal of an excitation folder; returns what rig.json says.
+
+    `chains` None: each signal from rest, recorded after the export's settle_s. Else back to back in
+    that many chains, each signal recorded as soon as it has settled (the rig's own judgement, checked
+    by import's drift test): it costs its own settling, not the worst case."""
+    meta = read_excitation(folder)
+    if meta is None:
+        raise UserError(f"{folder} has no excitation.json: give a folder `harmonicff excite --export` wrote")
+    recipe = with_plant_overrides(validate_recipe(meta["recipe"], "excitation.json"), plant_params or {})
+    feats = analyse(exported_inputs(folder), recipe.grid.harmonics, 1)
+    rate = rate_hz or meta["sample_rate_hz"]
+    periods = periods or max(4, int(meta.get("record_periods", 1)))  # >= 2: import estimates drift and SNR
+    settle_s = float(meta["settle_s"])
+    noise, played = record_to_zarr(
+        folder,
+        recipe,
+        feats,
+        rate_hz=rate,
+        periods=periods,
+        start_s=0.0 if chains else settle_s,
+        snr_db=snr_db,
+        seed=seed,
+        chains=chains,
+    )
+    period = recipe.grid.period_s
+    # on the rig's clock: from rest, settle_s and the logged periods; back to back, its own settling
+    per_signal = (played + periods) * period if chains else np.full(len(feats), settle_s + periods * period)
+    run = {
+        "format": RIG_FORMAT,
+        "rig_seconds": float(per_signal.sum()),
+        "signals": len(feats),
+        "per_signal_s": per_signal.tolist(),
+        "rig": {
+            "name": "harmonicff virtual rig",
+            "plant": recipe.plant.model_dump(mode="json"),
+            "sample_rate_hz": rate,
+            "snr_db": snr_db,
+            "noise_std_median": float(np.median(noise)) if len(noise) else None,
+            "playback": f"back to back in {chains} chains" if chains else "one signal at a time from rest",
+        },
+    }
+    (folder / RIG_JSON).write_text(json.dumps(run, indent=2))
+    return run
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("folder", type=Path, help="an excitation export (harmonicff excite --export)")
+    ap.add_argument("--rate", type=float, default=None, help="logger sample rate [Hz]")
+    ap.add_argument("--periods", type=int, default=None, help="periods logged after settle_s (default 4)")
+    ap.add_argument("--snr", type=float, default=None, help="white noise on y, SNR in dB (default: none)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--plant-param", action="append", default=[], help="NAME=VALUE: the rig's plant differs")
+    ap.add_argument("--chains", type=int, default=None, help="play back to back in N chains (default: from rest)")
+    a = ap.parse_args(argv)
+    if a.chains is not None and a.chains < 1:
+        print(f"error: --chains must be at least 1, got {a.chains}", file=sys.stderr)
+        return 2
+    from .cli_options import plant_params
+
+    try:
+        run = play_folder(
+            a.folder,
+            rate_hz=a.rate,
+            periods=a.periods,
+            snr_db=a.snr,
+            seed=a.seed,
+            plant_params=plant_params(a.plant_param),
+            chains=a.chains,
+        )
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"logged {run['signals']} signals, {run['rig_seconds']:.6g} s of rig time", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

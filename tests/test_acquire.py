@@ -1,0 +1,146 @@
+"""acquire drives a rig through an adapter: the virtual rig in its own process, or the user's command.
+The rig time it reports is the rig's own clock; a failing, slow or lying rig is an error, not data."""
+
+import json
+import math
+import shlex
+import sys
+
+import numpy as np
+import pytest
+
+from harmonicff.adapters import RIG_FORMAT, RIG_JSON, CommandAdapter, virtual_adapter
+from harmonicff.errors import UserError
+from harmonicff.pipeline.acquire import batch_folder, run_acquire
+from harmonicff.pipeline.common import open_zarr
+from harmonicff.pipeline.spectra import run_spectra
+from harmonicff.recipes import load_recipe
+from harmonicff.store import Store
+
+SIGNALS = 24
+
+
+def small(kind: str):
+    rec, scale = load_recipe(kind, "quick", {"excitation": {"samples": SIGNALS}})
+    return rec, scale
+
+
+@pytest.mark.parametrize("kind", ["friction", pytest.param("eha", marks=pytest.mark.slow)])
+def test_virtual_rig_process_is_played_imported_and_timed_by_its_own_clock(kind, tmp_path):
+    """From rest, a signal costs the export's settle_s plus the logged periods; back to back, its own
+    settling: less rig time for the same data (the same spectra but for the noise-free steady state)."""
+    rec, scale = small(kind)
+    rest_store, chain_store = Store(tmp_path / "rest"), Store(tmp_path / "chain")
+    rest = run_acquire(rec, rest_store, virtual_adapter(snr_db=30.0, chains=None), scale=scale)
+    chain = run_acquire(rec, chain_store, virtual_adapter(snr_db=30.0, chains=4), scale=scale)
+    meta = json.loads((batch_folder(rest_store, rec) / "excitation.json").read_text())
+    per_signal = meta["settle_s"] + 4 * rec.grid.period_s
+    rig = rest.artifact.manifest["rig"]
+    assert rig["adapter"] == "virtual" and rig["signals"] == SIGNALS
+    assert rig["rig_seconds"] == pytest.approx(SIGNALS * per_signal, rel=1e-12)
+    assert rest.metrics.rig_seconds == rig["rig_seconds"]
+    assert rig["per_signal_s"]["min"] == rig["per_signal_s"]["max"] == pytest.approx(per_signal)
+    assert rig["description"]["plant"] == rec.plant.model_dump(mode="json")
+    for res in (rest, chain):
+        assert res.metrics.snr_db_y_median == pytest.approx(30.0, abs=1.0)  # import's estimate of the noise
+        assert res.metrics.usable == SIGNALS and res.metrics.drifting == 0
+    crig = chain.artifact.manifest["rig"]
+    # back to back: whole periods of its own settling (at least min_settle_periods) plus the 4 logged
+    periods = np.asarray(json.loads((batch_folder(chain_store, rec) / "rig.json").read_text())["per_signal_s"])
+    periods = periods / rec.grid.period_s - 4
+    assert np.allclose(periods, np.round(periods)) and periods.min() >= rec.solver.min_settle_periods
+    assert crig["rig_seconds"] < 0.6 * rig["rig_seconds"] and chain.metrics.settled_by_rig
+    ys = [
+        open_zarr(run_spectra(st, from_key=r.artifact.key).artifact)["Y"][:]
+        for st, r in ((rest_store, rest), (chain_store, chain))
+    ]
+    # the same noise draws: what differs is where each run called the orbit settled
+    assert np.abs(ys[0] - ys[1]).max() < rec.solver.settle_tol
+
+
+def test_a_rerun_imports_what_the_rig_recorded_and_plays_nothing(tmp_path):
+    rec, scale = small("friction")
+    store = Store(tmp_path / "store")
+    first = run_acquire(rec, store, virtual_adapter(snr_db=30.0), scale=scale)
+    never = CommandAdapter(shlex.join([sys.executable, "-c", "raise SystemExit(7)"]))  # would fail if run
+    again = run_acquire(rec, store, never, scale=scale)
+    assert again.cached and again.artifact.key == first.artifact.key
+    # another recipe (more signals) in the same folder is exported and played anew
+    more, _ = load_recipe("friction", "quick", {"excitation": {"samples": SIGNALS + 1}})
+    with pytest.raises(UserError, match="exit code 7"):
+        run_acquire(more, store, never, folder=batch_folder(store, rec))
+
+
+def _command(code: str) -> str:
+    return shlex.join([sys.executable, "-c", code, "{folder}"])
+
+
+@pytest.mark.parametrize(
+    ("command", "timeout", "message"),
+    [
+        (_command("import sys; print('valve fault', file=sys.stderr); sys.exit(3)"), 60, "exit code 3.*valve fault"),
+        (_command("import time; time.sleep(30)"), 0.5, "did not finish within 0.5 s"),
+        (_command("pass"), 60, "left no recording.json"),
+        ("no-such-rig-command-xyz {folder}", 60, "not found"),
+    ],
+)
+def test_a_failing_slow_or_silent_rig_is_an_error_and_nothing_is_imported(tmp_path, command, timeout, message):
+    rec, scale = small("friction")
+    store = Store(tmp_path / "store")
+    with pytest.raises(UserError, match=message):
+        run_acquire(rec, store, CommandAdapter(command, timeout), scale=scale)
+    assert store.artifacts() == []
+
+
+GARBAGE = [
+    {"format": "other/1", "rig_seconds": 1.0, "signals": 1},
+    {"format": RIG_FORMAT, "rig_seconds": "12", "signals": 1},
+    {"format": RIG_FORMAT, "rig_seconds": -1.0, "signals": 1},
+    {"format": RIG_FORMAT, "rig_seconds": math.inf, "signals": 1},
+    {"format": RIG_FORMAT, "rig_seconds": True, "signals": 1},
+    {"format": RIG_FORMAT, "rig_seconds": 1.0, "signals": 1.5},
+    {"format": RIG_FORMAT, "rig_seconds": 1.0, "signals": 1, "per_signal_s": [1.0, float("nan")]},
+    {"format": RIG_FORMAT, "rig_seconds": 1.0, "signals": 1, "rig": "a string"},
+    [1, 2, 3],
+]
+
+
+@pytest.mark.parametrize("garbage", GARBAGE, ids=range(len(GARBAGE)))
+def test_a_rig_account_that_is_not_one_is_refused(tmp_path, garbage):
+    """A rig that records but writes a rig.json that lies: refused, naming the file (the failing-command
+    tests above show that a refusal imports nothing)."""
+    from harmonicff.adapters import read_rig_run
+    from harmonicff.rigfiles import RECORDING_JSON
+
+    (tmp_path / RECORDING_JSON).write_text(json.dumps({"sample_rate_hz": 100}))
+    (tmp_path / RIG_JSON).write_text(json.dumps(garbage, allow_nan=True))
+    with pytest.raises(UserError, match="rig.json"):
+        read_rig_run(tmp_path, "command", 1.0)
+    (tmp_path / RIG_JSON).write_text(json.dumps({"format": RIG_FORMAT, "rig_seconds": 12.5, "signals": 3}))
+    assert read_rig_run(tmp_path, "command", 1.0).rig_seconds == 12.5  # the honest account is read
+
+
+def test_acquire_cli_runs_the_command_adapter_and_refuses_a_half_given_rig(tmp_path):
+    from typer.testing import CliRunner
+
+    from harmonicff.cli import app
+
+    runner = CliRunner()
+    store = tmp_path / "store"
+    cmd = shlex.join([sys.executable, "-m", "harmonicff.rig_process", "{folder}", "--snr", "30"])
+    args = ["acquire", "--plant", "friction", "--scale", "quick", "--samples", str(SIGNALS), "--store", str(store)]
+    r = runner.invoke(app, [*args, "--rig", "command", "--rig-command", cmd])
+    assert r.exit_code == 0, r.output
+    man = json.loads(next((store / "import").glob("*/manifest.json")).read_text())
+    assert man["rig"]["adapter"] == "command" and man["rig"]["signals"] == SIGNALS
+    r = runner.invoke(app, [*args, "--rig", "command"])
+    assert r.exit_code == 2 and "--rig-command" in r.output
+
+
+@pytest.mark.parametrize("value", ["yes", 1, None, [True]])
+def test_a_recording_json_whose_settled_by_rig_is_not_a_bool_is_refused(tmp_path, value):
+    from harmonicff.rigfiles import RECORDING_JSON, read_recordings
+
+    (tmp_path / RECORDING_JSON).write_text(json.dumps({"sample_rate_hz": 100, "settled_by_rig": value}))
+    with pytest.raises(UserError, match="settled_by_rig must be true or false"):
+        read_recordings(tmp_path, input_unit="V", output_unit="rad")
