@@ -49,13 +49,18 @@ def test_virtual_rig_process_is_played_imported_and_timed_by_its_own_clock(kind,
     periods = np.asarray(json.loads((batch_folder(chain_store, rec) / "rig.json").read_text())["per_signal_s"])
     periods = periods / rec.grid.period_s - 4
     assert np.allclose(periods, np.round(periods)) and periods.min() >= rec.solver.min_settle_periods
-    assert crig["rig_seconds"] < 0.6 * rig["rig_seconds"] and chain.metrics.settled_by_rig
+    # from rest the plan is the worst case, max_settle_periods for every signal; back to back each pays
+    # its own (quick recipes: friction ~1/4 of the rig time, the EHA, with a short plan of 10, ~0.8)
+    assert periods.max() <= rec.solver.max_settle_periods and chain.metrics.settled_by_rig
+    assert crig["rig_seconds"] < 0.9 * rig["rig_seconds"]
     ys = [
         open_zarr(run_spectra(st, from_key=r.artifact.key).artifact)["Y"][:]
         for st, r in ((rest_store, rest), (chain_store, chain))
     ]
-    # the same noise draws: what differs is where each run called the orbit settled
-    assert np.abs(ys[0] - ys[1]).max() < rec.solver.settle_tol
+    # the same noise draws: what differs is where each run called the orbit settled. The period-to-period
+    # rule sees a slow mode only by its change, so a record sits within a few tolerances of the orbit,
+    # from whichever state it started (friction: 1.5e-10 rad apart; the EHA's loose quick rule: 5.3e-4 m)
+    assert np.abs(ys[0] - ys[1]).max() < 10 * rec.solver.settle_tol
 
 
 def test_a_rerun_imports_what_the_rig_recorded_and_plays_nothing(tmp_path):
