@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -24,17 +25,47 @@ from .adapters import RIG_FORMAT, RIG_JSON
 from .errors import UserError
 from .pipeline.refine import with_plant_overrides
 from .recipes import validate_recipe
-from .rigfiles import read_excitation
+from .rigfiles import read_excitation, read_numeric_csv, regular_file
 from .spectral import analyse
 from .virtual_rig import record_to_zarr
 
+MAX_RECORD_PERIODS = 1000  # periods logged per signal; more is not a recording plan
+
 
 def exported_inputs(folder: Path) -> np.ndarray:
-    """One period of u per signal, as the rig would load it."""
-    if (folder / "inputs.zarr").is_dir():
-        return zarr.open_group(str(folder / "inputs.zarr"), mode="r")["u"][:]
+    """One period of u per signal, as the rig would load it (a folder is data: sizes, names and numbers
+    are checked, a damaged file is a UserError naming it)."""
+    zpath = folder / "inputs.zarr"
+    if zpath.is_dir():
+        try:
+            u = zarr.open_group(str(zpath), mode="r")["u"]
+            values = np.asarray(u[:], dtype=np.float64) if u.dtype.kind in "fiu" and u.ndim == 2 else None
+        except Exception as exc:  # zarr raises many types for a malformed store
+            raise UserError(f"{zpath}: not a readable table of inputs ({type(exc).__name__}: {exc})") from None
+        if values is None or 0 in values.shape or not np.isfinite(values).all():
+            raise UserError(f"{zpath}/u: must be a finite numeric table (signals, samples)")
+        return values
     files = sorted((folder / "signals").glob("signal_*.csv"))
-    return np.stack([np.loadtxt(f, delimiter=",", skiprows=1)[:, 1] for f in files])
+    if not files:
+        raise UserError(f"{folder} holds neither inputs.zarr nor signals/signal_NNNNNN.csv")
+    periods = [read_numeric_csv(regular_file(f, folder), allow_missing=False) for f in files]
+    if any("u" not in p for p in periods) or len({len(p["u"]) for p in periods}) != 1:
+        raise UserError(f"{folder}/signals: every file needs a column u of one period, all of one length")
+    return np.stack([p["u"] for p in periods])
+
+
+def _plan(meta: dict, periods: int | None) -> tuple[float, int]:
+    """(sample rate [Hz], periods logged) from excitation.json, checked as data."""
+    rate, record = meta.get("sample_rate_hz"), meta.get("record_periods", 1)
+    if isinstance(rate, bool) or not isinstance(rate, int | float) or not (math.isfinite(rate) and rate > 0):
+        raise UserError(f"excitation.json: sample_rate_hz must be a finite number > 0 [Hz], got {rate!r:.40}")
+    if isinstance(record, bool) or not isinstance(record, int) or not 1 <= record <= MAX_RECORD_PERIODS:
+        raise UserError(
+            f"excitation.json: record_periods must be a whole number 1..{MAX_RECORD_PERIODS}, got {record!r:.40}"
+        )
+    if periods is not None and not 1 <= periods <= MAX_RECORD_PERIODS:
+        raise UserError(f"--periods must be 1..{MAX_RECORD_PERIODS}, got {periods}")
+    return float(rate), periods or max(4, record)  # >= 2: import estimates drift and SNR
 
 
 def play_folder(
@@ -50,8 +81,10 @@ def play_folder(
         raise UserError(f"{folder} has no excitation.json: give a folder `harmonicff excite --export` wrote")
     recipe = with_plant_overrides(validate_recipe(meta["recipe"], "excitation.json"), plant_params or {})
     feats = analyse(exported_inputs(folder), recipe.grid.harmonics, 1)
-    rate = rate_hz or meta["sample_rate_hz"]
-    periods = periods or max(4, int(meta.get("record_periods", 1)))  # >= 2: import estimates drift and SNR
+    export_rate, periods = _plan(meta, periods)
+    if rate_hz is not None and not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise UserError(f"--rate must be a finite number > 0 [Hz], got {rate_hz}")
+    rate = rate_hz or export_rate
     settle_s = float(meta["settle_s"])
     noise, played = record_to_zarr(
         folder,

@@ -149,3 +149,55 @@ def test_a_recording_json_whose_settled_by_rig_is_not_a_bool_is_refused(tmp_path
     (tmp_path / RECORDING_JSON).write_text(json.dumps({"sample_rate_hz": 100, "settled_by_rig": value}))
     with pytest.raises(UserError, match="settled_by_rig must be true or false"):
         read_recordings(tmp_path, input_unit="V", output_unit="rad")
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        ("rate", "sample_rate_hz must be a finite number > 0"),
+        ("periods", "record_periods must be a whole number"),
+        ("inputs", "must be a finite numeric table"),
+        ("no_inputs", "holds neither inputs.zarr nor signals"),
+    ],
+)
+def test_the_virtual_rig_refuses_a_damaged_excitation_folder(tmp_path, damage, message):
+    """The rig process reads a folder someone hands it: bad numbers or inputs are exit 2 with a message."""
+    import shutil
+
+    import zarr
+
+    from harmonicff.pipeline.excite import run_excite
+    from harmonicff.rig_process import main
+
+    rec, scale = small("friction")
+    folder = tmp_path / "run"
+    run_excite(rec, folder, scale=scale, fmt="zarr")
+    meta_path = folder / "excitation.json"
+    meta = json.loads(meta_path.read_text())
+    if damage == "rate":
+        meta["sample_rate_hz"] = "fast"
+    elif damage == "periods":
+        meta["record_periods"] = 10**9
+    elif damage == "inputs":
+        g = zarr.open_group(str(folder / "inputs.zarr"), mode="r+")
+        u = g["u"][:]
+        u[0, 0] = np.nan
+        g["u"][:] = u
+    else:
+        shutil.rmtree(folder / "inputs.zarr")
+    meta_path.write_text(json.dumps(meta))
+    assert main([str(folder)]) == 2
+    assert not (folder / RIG_JSON).exists() and not (folder / "recording.json").exists()
+    with pytest.raises(UserError, match=message):
+        from harmonicff.rig_process import play_folder
+
+        play_folder(folder)
+
+
+def test_a_rerun_at_another_rate_plays_the_batch_again(tmp_path):
+    rec, scale = small("friction")
+    store = Store(tmp_path / "store")
+    run_acquire(rec, store, virtual_adapter(snr_db=30.0), scale=scale)
+    never = CommandAdapter(shlex.join([sys.executable, "-c", "raise SystemExit(7)"]))
+    with pytest.raises(UserError, match="exit code 7"):  # the recorded batch was at 200 Hz, not 400 Hz
+        run_acquire(rec, store, never, scale=scale, rate_hz=400.0)

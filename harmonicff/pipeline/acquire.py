@@ -18,7 +18,7 @@ from ..progress import ProgressSink, SilentProgress
 from ..rigfiles import read_excitation
 from ..schemas import Recipe
 from ..store import Store, canonical_json
-from .excite import run_excite
+from .excite import default_rate_hz, run_excite
 from .importing import run_import
 from .lifecycle import StageResult
 
@@ -58,7 +58,8 @@ def run_acquire(
     progress = progress or SilentProgress()
     folder = Path(folder) if folder is not None else batch_folder(store, recipe)
     done = folder / RIG_JSON
-    if done.is_file() and _same_batch(folder, recipe):
+    rate = float(rate_hz) if rate_hz is not None else default_rate_hz(recipe)
+    if done.is_file() and _same_batch(folder, recipe, rate):
         progress.log(f"acquire: {folder} holds this batch's recordings already; importing them, playing nothing")
         run = read_rig_run(folder, adapter.name, 0.0)
     else:
@@ -70,10 +71,14 @@ def run_acquire(
     return run_import(folder, store, recipe=recipe, scale=scale, periods=periods, progress=progress, rig=run.manifest())
 
 
-def _same_batch(folder: Path, recipe: Recipe) -> bool:
-    """Whether the folder's excitation.json is this recipe's (a batch of another recipe is played anew)."""
+def _same_batch(folder: Path, recipe: Recipe, rate_hz: float) -> bool:
+    """Whether the folder's excitation.json is this recipe's at this rate (another batch is played anew)."""
     try:
         meta = read_excitation(folder)
     except UserError:  # damaged: export and play again
         return False
-    return meta is not None and meta.get("recipe") == recipe.model_dump(mode="json")
+    return (
+        meta is not None
+        and meta.get("recipe") == recipe.model_dump(mode="json")
+        and meta.get("sample_rate_hz") == rate_hz
+    )

@@ -13,7 +13,7 @@ from ..errors import IntegrityError, UserError
 from ..progress import ProgressSink, SilentProgress
 from ..recipes import validate_recipe
 from ..schemas import Recipe
-from ..store import Artifact, Store
+from ..store import DATA_STAGES, REGISTRY, Artifact, Store
 from .lifecycle import StageResult, StageSpec, run_stage
 
 
@@ -224,20 +224,16 @@ DATA_KEYS = (
 
 
 def lineage_root(store: Store, art: Artifact) -> Artifact | None:
-    """The simulate or import artifact at the root of an artifact's ancestry (None if it is gone)."""
+    """The simulate or import artifact at the root of an artifact's ancestry (None if it is gone).
+    Any parent leads there: every stage but the data stages reads one (store.REGISTRY)."""
     seen = art
-    while True:
+    while seen.stage not in DATA_STAGES:
         parents = seen.manifest.get("parents", {})
-        for stage in ("refine", "generator", "surrogate", "spectra", "simulate", "import"):
-            if stage in parents:
-                nxt = store.get(stage, parents[stage])
-                break
-        else:
-            nxt = None
+        nxt = next((store.get(st, key) for st, key in sorted(parents.items()) if st in REGISTRY), None)
         if nxt is None:
-            break
+            return None
         seen = nxt
-    return seen if seen.stage in ("simulate", "import") else None
+    return seen
 
 
 def data_units(root: Artifact) -> tuple[str, str]:

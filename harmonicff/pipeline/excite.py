@@ -48,6 +48,12 @@ def settle_time_s(recipe: Recipe, plant) -> float:
     return recipe.solver.max_settle_periods * recipe.grid.period_s
 
 
+def default_rate_hz(recipe: Recipe) -> float:
+    """The rate the signals are exported at when the rig's is not given: the recipe's recorded samples
+    per period [Hz]."""
+    return recipe.solver.record_samples_per_period * recipe.grid.f0_hz
+
+
 def design_table(des, bins) -> dict[str, np.ndarray]:
     """The excitation design as columns per bin (active, amplitude [input unit], phase [rad]), one row per signal."""
     cols: dict[str, np.ndarray] = {"signal": np.arange(des.size), "combination": des.combination}
@@ -86,7 +92,7 @@ def run_excite(
     if fmt not in ("csv", "zarr"):
         raise UserError(f"unknown --format {fmt!r}: use csv (one file per signal) or zarr (one table)")
     grid, sol = recipe.grid, recipe.solver
-    rate = float(rate_hz) if rate_hz is not None else sol.record_samples_per_period * grid.f0_hz
+    rate = float(rate_hz) if rate_hz is not None else default_rate_hz(recipe)
     n = rate * grid.period_s
     if not math.isfinite(n) or abs(n - round(n)) > 1e-9 * max(n, 1.0):
         lo = max(1, math.floor(n))

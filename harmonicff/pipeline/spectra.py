@@ -16,12 +16,12 @@ import zarr
 from ..progress import ProgressSink, SilentProgress
 from ..results import SpectraMetrics
 from ..spectral import analyse, offgrid_energy_fraction
-from ..store import Store
+from ..store import REGISTRY, Store
 from ..zarrio import zarr_array
 from .common import holds_store, open_zarr, parent_artifact
 from .lifecycle import StageResult, StageSpec, run_stage
 
-PARENT_STAGES = ("simulate", "import")  # spectra reads simulated or imported recordings alike
+PARENT_STAGES = REGISTRY["spectra"].reads  # simulated or imported recordings alike
 
 STAGE = "spectra"
 BLOCK = 16384
