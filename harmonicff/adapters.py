@@ -66,6 +66,10 @@ class RigAdapter(abc.ABC):
     def play(self, folder: Path) -> RigRun:
         """Play the excitation in `folder` and leave its recordings and rig.json there."""
 
+    @abc.abstractmethod
+    def identity(self) -> dict:
+        """What names this rig in a key (a refine on it depends on its measurements)."""
+
 
 class CommandAdapter(RigAdapter):
     """Runs `command` (a string; `{folder}` is replaced by the folder, else the folder is appended) and
@@ -85,6 +89,9 @@ class CommandAdapter(RigAdapter):
             raise UserError(f"--rig-command {command!r}: cannot be split into arguments ({exc})") from None
         self.command = command
         self.timeout_s = timeout_s
+
+    def identity(self) -> dict:
+        return {"adapter": self.name, "command": self.command}
 
     def arguments(self, folder: Path) -> list[str]:
         if any("{folder}" in a for a in self.argv):
@@ -150,13 +157,13 @@ def virtual_adapter(
     rate_hz: float | None = None,
     seed: int = 0,
     timeout_s: float = 3600,
-    chains: int | None = 64,
+    chains: int | str | None = 64,
 ) -> CommandAdapter:
     """The virtual rig in its own process (`python -m harmonicff.rig_process`), driven like a real rig:
     back to back in `chains` chains (None: each signal from rest)."""
     argv = [sys.executable, "-m", "harmonicff.rig_process", "{folder}", "--seed", str(seed)]
     if chains is not None:
-        argv += ["--chains", str(int(chains))]
+        argv += ["--chains", str(chains)]
     if snr_db is not None:
         argv += ["--snr", repr(float(snr_db))]
     if rate_hz is not None:

@@ -7,10 +7,7 @@ exits with code 2; Ctrl-C exits with 130.
 
 from __future__ import annotations
 
-import functools
 import importlib
-import json
-import signal
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -18,122 +15,40 @@ from typing import Annotated
 import typer
 
 from . import cli_tools
+from .cli_app import RichProgress, app, command, maybe_recipe, print_metrics, recipe_from, task_args
 from .cli_options import (
+    BudgetOpt,
     DeviceOpt,
+    EndpointOpt,
     FromOpt,
     JsonOpt,
     PlantOpt,
     PlantRecipeOpt,
+    PriorParamOpt,
+    PriorSamplesOpt,
     QuietOpt,
     RecipeOpt,
     RefFileOpt,
     RefOpt,
+    RigCommandOpt,
     RigKind,
+    RigOpt,
+    RoundsOpt,
     SamplesOpt,
     ScaleOpt,
     SignalFormat,
+    SnrOpt,
     SpecOpt,
     StoreOpt,
-    plant_params,
+    TimeoutOpt,
+    TrialRigOpt,
+    duration_s,
+    rig_adapter,
 )
 from .errors import UserError
-from .recipes import load_recipe
+from .recipes import plant_params
 from .store import Store
-from .terminal import RichProgress as _RichProgress
-from .terminal import err, out, stage_line, tracking_table
-
-app = typer.Typer(
-    name="harmonicff",
-    help="Data-driven steady-state feedforward design for unknown nonlinear plants.\n\n"
-    "Example: harmonicff run --plant friction --scale quick",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-)
-
-_interrupted = False  # set by the first Ctrl-C of this process
-
-
-def _on_sigint(signum, frame) -> None:
-    """Ctrl-C: raise KeyboardInterrupt now, and remember it. Python drops an exception raised while a
-    finaliser (__del__, a weakref callback) runs, so a Ctrl-C that lands there would be lost and the run
-    would go on to exit 0; the next progress report raises it again."""
-    global _interrupted
-    _interrupted = True
-    raise KeyboardInterrupt
-
-
-RichProgress = functools.partial(_RichProgress, interrupted=lambda: _interrupted)
-
-
-def command(name: str | None = None, epilog: str | None = None):
-    """Register a command whose body runs under the one error handler: UserError -> its message and its
-    exit code (2); Ctrl-C -> a message and 130."""
-
-    def register(fn):
-        @functools.wraps(fn)
-        def guarded(*args, **kwargs):
-            signal.signal(signal.SIGINT, _on_sigint)
-            try:
-                return fn(*args, **kwargs)
-            except UserError as exc:
-                err.print(f"[bold red]error:[/] {exc}", highlight=False)
-                raise typer.Exit(exc.exit_code) from None
-            except KeyboardInterrupt:
-                err.print("[bold yellow]interrupted:[/] finished chunks are kept; rerun the same command to resume")
-                raise typer.Exit(130) from None
-
-        return app.command(name, epilog=epilog)(guarded)
-
-    return register
-
-
-def _recipe(plant: str | None, recipe: Path | None, scale: str | None, samples=None, device=None, seed=None):
-    """The recipe named by --plant or --recipe, with the command line's overrides."""
-    if recipe is None and plant is None:
-        raise UserError("name a case study with --plant friction|eha, or a recipe file with --recipe FILE")
-    ov: dict = {}
-    for section, name, value in (("excitation", "samples", samples), ("excitation", "seed", seed)):
-        if value is not None:
-            ov.setdefault(section, {})[name] = value
-    if device is not None:
-        ov["solver"] = {"device": device}
-    return load_recipe(str(recipe) if recipe else plant, scale, ov)
-
-
-def _maybe_recipe(plant, recipe, scale):
-    """A recipe only when the user names one; otherwise the stage takes its parent's recipe."""
-    if recipe is None and scale is None:
-        return None
-    if plant is None and recipe is None:
-        raise UserError("--scale needs --plant (or --recipe) to know which recipe to load")
-    return _recipe(plant, recipe, scale)[0]
-
-
-def _task_args(store, recipe: Path | None, ref, ref_file, from_, plant, quiet) -> dict:
-    """The arguments validate and refine share: the store, the recipe a user names to authorise a python
-    plant recorded in the store (None if not given), the reference, the parent and the progress sink."""
-    return {
-        "store": Store(store),
-        "recipe": load_recipe(str(recipe))[0] if recipe is not None else None,
-        "ref_name": ref,
-        "ref_file": ref_file,
-        "from_key": from_,
-        "plant": plant,
-        "progress": RichProgress(quiet),
-    }
-
-
-def _print_metrics(command_name: str, res, as_json: bool, text) -> None:
-    """A task stage's result: JSON on stdout, or `text` and the key; the status line on stderr."""
-    if as_json:
-        out.print_json(json.dumps(dict(res.summary, key=res.artifact.key)))
-    else:
-        err.print(text, highlight=False)
-    status = "cache hit" if res.cached else "built"
-    err.print(f"[bold]{command_name}[/] {res.artifact.short} ({status}) in {res.seconds:.1f} s", highlight=False)
-    if not as_json:
-        out.print(res.artifact.key, highlight=False)
+from .terminal import campaign_lines, err, out, stage_line, tracking_table
 
 
 # ---------------------------------------------------------------------------------------- stages
@@ -156,7 +71,7 @@ def simulate(
     """Excite the plant with multisines and record its periodic steady state."""
     from .pipeline.simulate import run_simulate
 
-    rec, sc = _recipe(plant, recipe, scale, samples=samples, device=device, seed=seed)
+    rec, sc = recipe_from(plant, recipe, scale, samples=samples, device=device, seed=seed)
     runner = None
     if workers or scheduler:
         from .distributed import dask_chunk_runner
@@ -190,7 +105,7 @@ def excite(
     """Write the excitation design as signal files a test rig can play, with the settling time."""
     from .pipeline.excite import run_excite
 
-    rec, sc = _recipe(plant, plant_spec, scale, samples=samples)
+    rec, sc = recipe_from(plant, plant_spec, scale, samples=samples)
     res = run_excite(rec, export, scale=sc, rate_hz=rate, fmt=fmt.value, force=force)
     err.print(
         f"[bold]excite[/] {res.signals} signals at {res.rate_hz:g} Hz ({res.samples_per_period} samples per "
@@ -217,7 +132,7 @@ def import_(
     """Read measured u(t), y(t) into an artifact that spectra accepts like a simulate artifact."""
     from .pipeline.importing import run_import
 
-    rec, sc = _recipe(plant, plant_spec, scale) if (plant or plant_spec) else (None, "")
+    rec, sc = recipe_from(plant, plant_spec, scale) if (plant or plant_spec) else (None, "")
     res = run_import(
         folder, Store(store), recipe=rec, scale=sc, periods=periods, max_gap=max_gap, progress=RichProgress(quiet)
     )
@@ -241,7 +156,7 @@ def _fit_command(name: str, stage_module: str, runner: str, doc: str) -> None:
             Store(store),
             from_key=from_,
             plant=plant,
-            recipe=_maybe_recipe(plant, recipe, scale),
+            recipe=maybe_recipe(plant, recipe, scale),
             progress=RichProgress(quiet),
             device=device or "cpu",
         )
@@ -279,10 +194,10 @@ def validate(
     """Play G's input on the physics plant and report tracking after steady state."""
     from .pipeline.validate import run_validate
 
-    res = run_validate(**_task_args(store, recipe, ref, ref_file, from_, plant, quiet))
+    res = run_validate(**task_args(store, recipe, ref, ref_file, from_, plant, quiet))
     if not json_:
         err.print(tracking_table([(res.metrics, res.artifact.key)]))
-    _print_metrics("validate", res, json_, f"report: {res.artifact.path / 'report.md'}")
+    print_metrics("validate", res, json_, f"report: {res.artifact.path / 'report.md'}")
 
 
 @command(epilog="Example: harmonicff run --plant friction --scale quick --ref sin10deg")
@@ -299,7 +214,7 @@ def run(
     """Chain every stage (cache hits where nothing changed) and print the validation metrics."""
     from .pipeline.run import run_all
 
-    rec, sc = _recipe(plant, recipe, scale, samples=samples, device=device)
+    rec, sc = recipe_from(plant, recipe, scale, samples=samples, device=device)
     results = run_all(
         rec,
         Store(store),
@@ -321,6 +236,12 @@ def refine(
     plant_param: Annotated[
         list[str] | None, typer.Option(help="NAME=VALUE: the plant played differs from the recipe's (repeatable)")
     ] = None,
+    rig: TrialRigOpt = None,
+    rig_command: RigCommandOpt = None,
+    endpoint: EndpointOpt = None,
+    timeout: TimeoutOpt = 3600.0,
+    snr: SnrOpt = 30.0,
+    rig_periods: Annotated[int, typer.Option(help="with --rig: periods the rig logs per trial")] = 4,
     from_: FromOpt = None,
     plant: PlantOpt = None,
     recipe: PlantRecipeOpt = None,
@@ -328,49 +249,53 @@ def refine(
     json_: JsonOpt = False,
     quiet: QuietOpt = False,
 ):
-    """Iterative learning on the plant: correct the input with the surrogate's Jacobian, trial by trial."""
+    """Iterative learning on the plant or a rig: correct the input with the surrogate's Jacobian, trial by trial."""
     from .pipeline.refine import run_refine
 
-    overrides = plant_params(plant_param)
-    res = run_refine(
-        **_task_args(store, recipe, ref, ref_file, from_, plant, quiet),
-        trials=trials,
-        damping=damping,
-        plant_overrides=overrides,
+    adapter = (
+        rig_adapter(rig.value, command=rig_command, endpoint=endpoint, timeout_s=timeout, snr_db=snr) if rig else None
     )
-    _print_metrics("refine", res, json_, res.metrics.headline())
+    args = task_args(store, recipe, ref, ref_file, from_, plant, quiet)
+    res = run_refine(
+        **args, trials=trials, damping=damping, plant_overrides=plant_params(plant_param), rig=adapter,
+        rig_periods=rig_periods,
+    )  # fmt: skip
+    print_metrics("refine", res, json_, res.metrics.headline())
 
 
-@command(epilog="Example: harmonicff acquire --plant friction --scale quick --rig virtual")
+@command(epilog="Example: harmonicff acquire --plant friction --scale rig --rig virtual --budget 1h")
 def acquire(
     plant_spec: SpecOpt = None,
     plant: PlantOpt = None,
     scale: ScaleOpt = None,
     samples: SamplesOpt = None,
-    rig: Annotated[RigKind, typer.Option(help="virtual (the physics model in its own process) or command")] = (
-        RigKind.virtual
-    ),
-    rig_command: Annotated[
-        str | None, typer.Option(help="with --rig command: the command that plays FOLDER ({folder} is replaced)")
-    ] = None,
-    timeout: Annotated[float, typer.Option(help="seconds the rig may take for the batch")] = 3600.0,
-    snr: Annotated[float | None, typer.Option(help="virtual rig: white noise on y [dB]")] = 30.0,
+    rig: RigOpt = RigKind.virtual,
+    rig_command: RigCommandOpt = None,
+    endpoint: EndpointOpt = None,
+    timeout: TimeoutOpt = 3600.0,
+    snr: SnrOpt = 30.0,
+    budget: BudgetOpt = None,
+    rounds: RoundsOpt = None,
+    prior_param: PriorParamOpt = None,
+    prior_samples: PriorSamplesOpt = 0,
     folder: Annotated[Path | None, typer.Option(help="batch folder (default: under the store)")] = None,
     store: StoreOpt = None,
     quiet: QuietOpt = False,
 ):
-    """Export the excitation, have the rig play it, import the recordings: the rig time is in the manifest."""
-    from .adapters import CommandAdapter, virtual_adapter
+    """Have the rig play the excitation (or, with --budget, a sequential campaign) and import it."""
     from .pipeline.acquire import run_acquire
+    from .pipeline.campaign import campaign_plan, run_campaign
 
-    if (rig == RigKind.command) != (rig_command is not None):
-        raise UserError("give --rig virtual, or --rig command with --rig-command 'your command {folder}'")
-    adapter = (
-        virtual_adapter(snr, timeout_s=timeout) if rig == RigKind.virtual else CommandAdapter(rig_command, timeout)
-    )
-    rec, sc = _recipe(plant, plant_spec, scale, samples=samples)
-    res = run_acquire(rec, Store(store), adapter, scale=sc, folder=folder, progress=RichProgress(quiet))
-    stage_line(f"acquire ({adapter.name} rig)", res)
+    adapter = rig_adapter(rig.value, command=rig_command, endpoint=endpoint, timeout_s=timeout, snr_db=snr)
+    rec, sc = recipe_from(plant, plant_spec, scale, samples=samples)
+    if budget is None:  # one batch: the recipe's excitation
+        if rounds is not None or prior_param or prior_samples:
+            raise UserError("--rounds, --prior-param and --prior-samples plan a campaign: give --budget too")
+        res = run_acquire(rec, Store(store), adapter, scale=sc, folder=folder, progress=RichProgress(quiet))
+        return stage_line(f"acquire ({adapter.name} rig)", res)
+    plan = campaign_plan(duration_s(budget), rounds, plant_params(prior_param), prior_samples)
+    res = run_campaign(rec, Store(store), adapter, plan, scale=sc, progress=RichProgress(quiet))
+    campaign_lines(res)
 
 
 # ------------------------------------------------------------------------------- inspection, bench

@@ -5,12 +5,15 @@ from __future__ import annotations
 import math
 from enum import Enum, StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from .errors import UserError
 from .store import STAGES
+
+if TYPE_CHECKING:
+    from .adapters import RigAdapter
 
 StageName = Enum("StageName", {s: s for s in STAGES}, type=str)
 
@@ -20,6 +23,25 @@ class RigKind(StrEnum):
 
     virtual = "virtual"
     command = "command"
+    opcua = "opcua"
+
+
+DURATION_UNITS = {"s": 1.0, "sec": 1.0, "min": 60.0, "m": 60.0, "h": 3600.0, "hr": 3600.0, "d": 86400.0}
+
+
+def duration_s(text: str | None) -> float | None:
+    """A duration such as '1h', '15min', '90s', '2.5h' or a plain number of seconds, in seconds."""
+    if text is None:
+        return None
+    t = text.strip().lower()
+    unit = next((u for u in sorted(DURATION_UNITS, key=len, reverse=True) if t.endswith(u)), "")
+    try:
+        value = float(t[: len(t) - len(unit)] if unit else t)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise UserError(f"--budget {text!r}: give a rig time such as 1h, 15min or 900s (a number > 0 with a unit)")
+    return value * DURATION_UNITS.get(unit, 1.0)
 
 
 class SignalFormat(StrEnum):
@@ -27,20 +49,6 @@ class SignalFormat(StrEnum):
 
     csv = "csv"
     zarr = "zarr"
-
-
-def plant_params(items: list[str] | None) -> dict[str, float]:
-    """--plant-param NAME=VALUE (repeatable) as a dict; UserError for anything else."""
-    params = {}
-    for item in items or []:
-        name, sep, val = item.partition("=")
-        try:
-            params[name.strip()] = float(val)
-        except ValueError:
-            raise UserError(f"--plant-param {item!r}: give NAME=NUMBER, e.g. P_s=8e6") from None
-        if not sep or not math.isfinite(params[name.strip()]):
-            raise UserError(f"--plant-param {item!r}: give NAME=NUMBER with a finite number")
-    return params
 
 
 PlantOpt = Annotated[str | None, typer.Option("--plant", "-p", help="case study: friction or eha")]
@@ -65,3 +73,52 @@ PlantRecipeOpt = Annotated[
         "a recipe you name, never from the store; its plant must equal the one the artifact was made for",
     ),
 ]
+
+# acquire: the rig and the campaign
+RigOpt = Annotated[RigKind, typer.Option(help="virtual (the physics model in its own process), command or opcua")]
+TrialRigOpt = Annotated[
+    RigKind | None, typer.Option("--rig", help="play the trials on this rig (default: the physics plant)")
+]
+RigCommandOpt = Annotated[
+    str | None, typer.Option(help="with --rig command: the command that plays FOLDER ({folder} is replaced)")
+]
+EndpointOpt = Annotated[str | None, typer.Option(help="with --rig opcua: the server, e.g. opc.tcp://10.0.0.5:4840")]
+TimeoutOpt = Annotated[float, typer.Option(help="seconds the rig may take for one batch")]
+SnrOpt = Annotated[float | None, typer.Option(help="virtual rig: white noise on y [dB]")]
+BudgetOpt = Annotated[
+    str | None,
+    typer.Option(help="run a sequential campaign within this rig time, e.g. 1h, 15min (default: one batch)"),
+]
+RoundsOpt = Annotated[int | None, typer.Option(help="campaign: most rounds, the space-filling start included")]
+PriorParamOpt = Annotated[
+    list[str] | None,
+    typer.Option(help="campaign: the rough model for the prior is the plant with NAME=VALUE (repeatable)"),
+]
+PriorSamplesOpt = Annotated[int, typer.Option(help="campaign: signals simulated on the prior model (0: no prior)")]
+
+
+def rig_adapter(
+    kind: str,
+    *,
+    command: str | None = None,
+    endpoint: str | None = None,
+    timeout_s: float = 3600.0,
+    snr_db: float | None = 30.0,
+) -> RigAdapter:
+    """The adapter `acquire --rig KIND` drives: 'virtual', 'command' (with `command`) or 'opcua' (with
+    `endpoint`); UserError for a kind given the other's settings."""
+    if (kind == "command") != (command is not None):
+        raise UserError("--rig-command goes with --rig command (and --rig command needs it): 'your command {folder}'")
+    if (kind == "opcua") != (endpoint is not None):
+        raise UserError("--endpoint goes with --rig opcua (and --rig opcua needs it): opc.tcp://HOST:PORT")
+    from .adapters import CommandAdapter, virtual_adapter
+
+    if kind == "virtual":
+        return virtual_adapter(snr_db, timeout_s=timeout_s, chains="auto")
+    if kind == "command":
+        return CommandAdapter(command, timeout_s)
+    if kind == "opcua":
+        from .opcua import OpcUaAdapter
+
+        return OpcUaAdapter(endpoint, timeout_s=timeout_s)
+    raise UserError(f"unknown rig {kind!r}: use virtual, command or opcua")

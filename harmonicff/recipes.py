@@ -7,6 +7,7 @@ partial recipe deep-merged over the top level. `default_scale` names the scale u
 from __future__ import annotations
 
 import copy
+import math
 import tomllib
 from pathlib import Path
 
@@ -190,3 +191,34 @@ def validate_recipe(raw: dict, source: str = "recipe") -> Recipe:
         return Recipe.model_validate(raw)
     except ValidationError as exc:
         raise UserError(format_validation_error(exc, source)) from None
+
+
+def with_plant_overrides(recipe: Recipe, overrides: dict[str, float]) -> Recipe:
+    """The recipe with some plant parameters changed (refused if a name is not a plant parameter)."""
+    if not overrides:
+        return recipe
+    fields = set(type(recipe.plant).model_fields) - {"kind"}
+    bad = sorted(set(overrides) - fields)
+    if bad:
+        raise UserError(f"unknown plant parameter(s) {bad} for plant {recipe.plant.kind!r}; valid: {sorted(fields)}")
+    raw = recipe.model_dump(mode="json")
+    raw["plant"].update(overrides)
+    out = validate_recipe(raw, "refine --plant-param")
+    if getattr(recipe.plant, "_user_named", False):
+        out.plant._user_named = True
+    check_step_limits(out, "refine --plant-param")
+    return out
+
+
+def plant_params(items: list[str] | None) -> dict[str, float]:
+    """--plant-param NAME=VALUE (repeatable) as a dict; UserError for anything else."""
+    params = {}
+    for item in items or []:
+        name, sep, val = item.partition("=")
+        try:
+            params[name.strip()] = float(val)
+        except ValueError:
+            raise UserError(f"--plant-param {item!r}: give NAME=NUMBER, e.g. P_s=8e6") from None
+        if not sep or not math.isfinite(params[name.strip()]):
+            raise UserError(f"--plant-param {item!r}: give NAME=NUMBER with a finite number")
+    return params

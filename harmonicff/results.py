@@ -57,6 +57,28 @@ class ImportMetrics(StageMetrics):
         return f"{self.usable} usable / {self.signals} recordings{rig}"
 
 
+class CampaignMetrics(StageMetrics):
+    """A campaign's data so far: rounds, signals, rig seconds and the surrogate's error on each new round."""
+
+    unit: str  # the plant's report unit: new_data_mse is in unit²
+    rounds: int
+    signals: int
+    usable: int
+    rig_seconds: float  # the rig's clock over every round: settling, transitions and recording [s]
+    rig_seconds_per_signal_median: float | None
+    rig_seconds_per_signal_p90: float | None
+    rig_seconds_per_signal_max: float | None
+    new_data_mse: list[float | None]  # per round: the earlier rounds' ensemble on it, before training on it
+    round_signals: list[int]
+    round_rig_seconds: list[float]
+
+    def headline(self) -> str:
+        return (
+            f"{self.usable} usable / {self.signals} recordings in {self.rounds} round(s), "
+            f"{self.rig_seconds / 3600:.3g} h of rig time"
+        )
+
+
 class SpectraMetrics(StageMetrics):
     samples: int
     usable: int
@@ -157,6 +179,8 @@ class RefineMetrics(StageMetrics):
     rms_error: float
     max_error_at_input_bins: float
     plant_overrides: dict[str, float]
+    rig_seconds: float | None = None  # trials on a rig: the rig time they took [s]
+    adapter: str | None = None
 
     def headline(self) -> str:
         u = self.unit
@@ -164,12 +188,14 @@ class RefineMetrics(StageMetrics):
             f"refine {self.reference}: max |e| {self.initial_max_abs_error:.4g} -> {self.max_abs_error:.4g} {u}, "
             f"at the input bins {self.initial_max_error_at_input_bins:.4g} -> {self.max_error_at_input_bins:.4g} "
             f"{u} in {self.trials} trials"
+            + ("" if self.rig_seconds is None else f" ({self.rig_seconds:.0f} s on the {self.adapter} rig)")
         )
 
 
 METRICS: dict[str, type[StageMetrics]] = {
     "simulate": SimulateMetrics,
     "import": ImportMetrics,
+    "campaign": CampaignMetrics,
     "spectra": SpectraMetrics,
     "surrogate": SurrogateMetrics,
     "generator": GeneratorMetrics,

@@ -4,8 +4,9 @@
 
 It is what `harmonicff acquire --rig virtual` runs, and what a real rig's script replaces. It reads the
 exported periods (inputs.zarr or signals/*.csv) and excitation.json, waits settle_s, logs `--periods`
-periods of u and y at `--rate` (default: the export's; it need not divide the period), adds white noise
-to y at `--snr` dB, and writes recording.json + recordings.zarr into the folder. Last it writes rig.json:
+periods of u and y (default: the export's record_periods, 4 if it asks for fewer than 2) at `--rate`
+(default: the export's; it need not divide the period), adds white noise to y at `--snr` dB, and
+writes recording.json + recordings.zarr into the folder. Last it writes rig.json:
 the rig seconds on its own clock (each signal played from rest: settle_s, then the logged periods) and
 its description. `--plant-param` makes the rig's plant differ from the recipe's, as a real one does.
 """
@@ -13,6 +14,7 @@ its description. `--plant-param` makes the rig's plant differ from the recipe's,
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import sys
@@ -23,13 +25,13 @@ import zarr
 
 from .adapters import RIG_FORMAT, RIG_JSON
 from .errors import UserError
-from .pipeline.refine import with_plant_overrides
-from .recipes import validate_recipe
+from .recipes import plant_params, validate_recipe, with_plant_overrides
 from .rigfiles import read_excitation, read_numeric_csv, regular_file
 from .spectral import analyse
 from .virtual_rig import record_to_zarr
 
 MAX_RECORD_PERIODS = 1000  # periods logged per signal; more is not a recording plan
+DEFAULT_LOGGED_PERIODS = 4
 
 
 def exported_inputs(folder: Path) -> np.ndarray:
@@ -54,7 +56,7 @@ def exported_inputs(folder: Path) -> np.ndarray:
     return np.stack([p["u"] for p in periods])
 
 
-def _plan(meta: dict, periods: int | None) -> tuple[float, int]:
+def logging_plan(meta: dict, periods: int | None) -> tuple[float, int]:
     """(sample rate [Hz], periods logged) from excitation.json, checked as data."""
     rate, record = meta.get("sample_rate_hz"), meta.get("record_periods", 1)
     if isinstance(rate, bool) or not isinstance(rate, int | float) or not (math.isfinite(rate) and rate > 0):
@@ -65,11 +67,25 @@ def _plan(meta: dict, periods: int | None) -> tuple[float, int]:
         )
     if periods is not None and not 1 <= periods <= MAX_RECORD_PERIODS:
         raise UserError(f"--periods must be 1..{MAX_RECORD_PERIODS}, got {periods}")
-    return float(rate), periods or max(4, record)  # >= 2: import estimates drift and SNR
+    return float(rate), periods or logged_periods(record)
+
+
+def logged_periods(record_periods: int) -> int:
+    """Periods a rig logs for an export that asks for `record_periods`: at least 2, because import
+    estimates drift and SNR from their spread; an export asking for one (the solver's record_periods)
+    gets the default of 4, a campaign's plan what it asks for."""
+    return record_periods if record_periods >= 2 else DEFAULT_LOGGED_PERIODS
 
 
 def play_folder(
-    folder: Path, *, rate_hz=None, periods=None, snr_db=None, seed=0, plant_params=None, chains: int | None = None
+    folder: Path,
+    *,
+    rate_hz=None,
+    periods=None,
+    snr_db=None,
+    seed=0,
+    plant_params=None,
+    chains: int | str | None = None,
 ) -> dict:
     """Play and log every signal of an excitation folder; returns what rig.json says.
 
@@ -81,11 +97,12 @@ def play_folder(
         raise UserError(f"{folder} has no excitation.json: give a folder `harmonicff excite --export` wrote")
     recipe = with_plant_overrides(validate_recipe(meta["recipe"], "excitation.json"), plant_params or {})
     feats = analyse(exported_inputs(folder), recipe.grid.harmonics, 1)
-    export_rate, periods = _plan(meta, periods)
+    export_rate, periods = logging_plan(meta, periods)
     if rate_hz is not None and not (math.isfinite(rate_hz) and rate_hz > 0):
         raise UserError(f"--rate must be a finite number > 0 [Hz], got {rate_hz}")
     rate = rate_hz or export_rate
     settle_s = float(meta["settle_s"])
+    chains = chain_count(chains, len(feats))
     noise, played = record_to_zarr(
         folder,
         recipe,
@@ -94,7 +111,7 @@ def play_folder(
         periods=periods,
         start_s=0.0 if chains else settle_s,
         snr_db=snr_db,
-        seed=seed,
+        seed=noise_seed(seed, feats),
         chains=chains,
     )
     period = recipe.grid.period_s
@@ -118,21 +135,41 @@ def play_folder(
     return run
 
 
+def noise_seed(seed: int, features: np.ndarray) -> int:
+    """The noise draw of a batch: fresh for every batch a rig plays (as a real rig's noise is), the same
+    for the same inputs and seed (a replayed batch is the same data)."""
+    digest = hashlib.sha256(np.ascontiguousarray(features, dtype=np.float64).tobytes())
+    digest.update(str(int(seed)).encode())
+    return int.from_bytes(digest.digest()[:8], "little")
+
+
+AUTO_CHAIN_LENGTH = 8  # signals per chain at least, with --chains auto
+AUTO_MIN_CHAINS = 16
+
+
+def chain_count(chains: int | str | None, signals: int) -> int | None:
+    """Chains the batch is played in: a number, None (from rest), or 'auto': as many chains as keep each at
+    least AUTO_CHAIN_LENGTH signals long, and at least AUTO_MIN_CHAINS. A chain is one rig playing back to
+    back; the rig seconds are summed over every signal whichever way they are split, and more chains are
+    only faster to simulate (each chain starts from rest once)."""
+    if chains == "auto":
+        return max(AUTO_MIN_CHAINS, math.ceil(signals / AUTO_CHAIN_LENGTH))
+    if chains is not None and (isinstance(chains, bool) or not isinstance(chains, int) or chains < 1):
+        raise UserError(f"--chains must be a whole number >= 1 or 'auto', got {chains!r}")
+    return chains
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("folder", type=Path, help="an excitation export (harmonicff excite --export)")
     ap.add_argument("--rate", type=float, default=None, help="logger sample rate [Hz]")
-    ap.add_argument("--periods", type=int, default=None, help="periods logged after settle_s (default 4)")
+    ap.add_argument("--periods", type=int, default=None, help="periods logged (default: the export's, >= 2)")
     ap.add_argument("--snr", type=float, default=None, help="white noise on y, SNR in dB (default: none)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--plant-param", action="append", default=[], help="NAME=VALUE: the rig's plant differs")
-    ap.add_argument("--chains", type=int, default=None, help="play back to back in N chains (default: from rest)")
+    ap.add_argument("--chains", default=None, help="play back to back in N chains, or auto (default: from rest)")
     a = ap.parse_args(argv)
-    if a.chains is not None and a.chains < 1:
-        print(f"error: --chains must be at least 1, got {a.chains}", file=sys.stderr)
-        return 2
-    from .cli_options import plant_params
-
+    chains = a.chains if a.chains in (None, "auto") else (int(a.chains) if a.chains.isdigit() else a.chains)
     try:
         run = play_folder(
             a.folder,
@@ -141,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
             snr_db=a.snr,
             seed=a.seed,
             plant_params=plant_params(a.plant_param),
-            chains=a.chains,
+            chains=chains,
         )
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)

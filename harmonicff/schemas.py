@@ -384,6 +384,43 @@ class Validation(Schema):
 
 
 # ------------------------------------------------------------------------------------------- recipe
+class Campaign(Schema):
+    """A sequential experiment campaign on a rig (`harmonicff acquire --budget`): a space-filling start,
+    then rounds of fit -> propose -> play -> add until the rig-time budget is spent or the surrogate's
+    error on each new round (measured before it is trained on) stops improving."""
+
+    budget_s: Float = Field(gt=0, description="rig time the campaign may use: settling, transitions, recording [s]")
+    rounds: Int = Field(
+        5,
+        ge=1,
+        le=100,
+        description="rounds planned, the space-filling start included, plus a top-up of what is left [-]",
+    )
+    start_fraction: Float = Field(0.3, gt=0, le=1, description="share of the budget for the space-filling start [-]")
+    record_periods: Int = Field(2, ge=2, le=100, description="periods the rig logs per signal (>= 2: drift, SNR) [-]")
+    ensemble: Int = Field(3, ge=2, le=16, description="surrogates whose disagreement scores the candidates [-]")
+    ensemble_epochs: Int | None = Field(
+        300, ge=1, description="epochs of each round's ensemble (None: the recipe's surrogate epochs) [-]"
+    )
+    candidates: Int = Field(4, ge=1, le=64, description="candidates per class reference, G's input the first [-]")
+    perturbation: Float = Field(
+        0.15, ge=0, le=1, description="candidate perturbation around G's input, share of its bin rms [-]"
+    )
+    explore_fraction: Float = Field(
+        0.2, ge=0, le=1, description="share of each round drawn space-filling from the recipe's excitation [-]"
+    )
+    stop_improvement: Float = Field(
+        0.0, ge=0, lt=1, description="stop once a round improves the new-data error by less than this share [-]"
+    )
+    prior_samples: Int = Field(0, ge=0, description="signals simulated on the prior model to pre-train on (0: none)")
+    prior_epochs: Int = Field(200, ge=1, description="epochs of the prior's pre-training [-]")
+    prior_batch_size: Int = Field(512, ge=1, description="minibatch of the prior's pre-training [-]")
+    prior_params: dict[str, Float] = Field(
+        default_factory=dict, description="the prior model: the recipe's plant with these parameters [SI]"
+    )
+    seed: Int = Field(0, ge=0, description="seed of the campaign's draws; same seed, same proposals")
+
+
 class Recipe(Schema):
     """One `stages/*.toml` file after its scale and CLI overrides are applied."""
 
@@ -454,4 +491,5 @@ SCHEMAS: dict[str, type[BaseModel]] = {
     "generator": Generator,
     "references": ReferenceClass,
     "validation": Validation,
+    "campaign": Campaign,
 }

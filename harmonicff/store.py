@@ -48,7 +48,8 @@ REGISTRY: dict[str, StageInfo] = {
     for s in (
         StageInfo("simulate", 2, (), "simulate"),
         StageInfo("import", 2, (), "import"),
-        StageInfo("spectra", 2, ("simulate", "import"), "spectra"),
+        StageInfo("campaign", 1, (), "acquire --budget"),
+        StageInfo("spectra", 2, ("simulate", "import", "campaign"), "spectra"),
         StageInfo("surrogate", 4, ("spectra",), "fit-surrogate"),
         StageInfo("generator", 4, ("surrogate",), "fit-generator"),
         StageInfo("validate", 3, ("generator", "refine"), "validate"),

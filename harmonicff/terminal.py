@@ -89,6 +89,15 @@ def stage_line(command: str, res) -> None:
     out.print(res.artifact.key, highlight=False)
 
 
+def campaign_lines(res) -> None:
+    """What a campaign made (prior, data, spectra), why it stopped, then its surrogate as a stage line."""
+    for name, r in (("prior", res.prior), ("campaign", res.campaign), ("spectra", res.spectra)):
+        if r is not None:
+            err.print(f"[bold]{name}[/] {r.artifact.short} {r.metrics.headline()}", highlight=False)
+    err.print(f"campaign: {res.stopped}", highlight=False)
+    stage_line("acquire (campaign surrogate)", res.surrogate)
+
+
 def tracking_table(rows: list[tuple[ValidateMetrics, str]]) -> Table:
     """validate's figures, one row per (metrics, artifact key)."""
     t = Table(

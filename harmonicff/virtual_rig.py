@@ -76,17 +76,19 @@ def steady_state(
 
 def back_to_back(recipe: Recipe, u_features: np.ndarray, chains: int, samples_per_period: int) -> SteadyState:
     """Play the inputs back to back, each from where the one before left the plant (at a period boundary,
-    after its recorded period), in `chains` independent chains (signal i in chain i % chains): a chain is
-    one rig playing without returning to rest. Each signal costs its own settling from there."""
+    after its recorded period), in the order given, cut into `chains` contiguous stretches played side by
+    side (chain c: signals c*L .. c*L+L-1): a chain is one rig playing its list without returning to
+    rest. Each signal costs its own settling from where its predecessor left the plant."""
     s = len(u_features)
+    length = -(-s // chains)
     y = np.zeros((s, samples_per_period))
     periods = np.zeros(s, dtype=np.int64)
     final = None
-    for lo in range(0, s, chains):
-        hi = min(s, lo + chains)
-        x0 = None if final is None else torch.as_tensor(final[: hi - lo])
-        st = steady_state(recipe, u_features[lo:hi], samples_per_period, x0=x0)
-        y[lo:hi], periods[lo:hi], final = st.y_period, st.settle_periods, st.final_state
+    for step in range(length):
+        rows = np.arange(step, s, length)  # the step-th signal of every chain still playing (the last is shortest)
+        x0 = None if final is None else torch.as_tensor(final[: len(rows)])
+        st = steady_state(recipe, u_features[rows], samples_per_period, x0=x0)
+        y[rows], periods[rows], final = st.y_period, st.settle_periods, st.final_state
     return SteadyState(np.asarray(u_features), y, periods, final)
 
 

@@ -26,7 +26,10 @@ NUMERICS = {
     "plants.eha",
     "plants.rig",
 }
-FRONT_ENDS = {"cli", "cli_options", "cli_tools", "terminal", "__main__", "bench", "distributed", "rig_process"}
+FRONT_ENDS = {
+    "cli", "cli_app", "cli_options", "cli_tools", "terminal", "__main__",
+    "bench", "distributed", "rig_process", "opcua",
+}  # fmt: skip
 
 
 def _modules() -> dict[str, Path]:

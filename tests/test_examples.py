@@ -46,3 +46,23 @@ def test_rig_workflow_script_quick(tmp_path):
     assert val.manifest["metrics"]["data"]["source"] == "import"
     assert "estimated SNR of y" in val.file("report.md").read_text()
     assert (tmp_path / "run" / "feedforward" / "sin10deg.csv").is_file()
+
+
+@pytest.mark.slow  # 68 s; test_campaign runs a campaign through the virtual rig process in the default run
+def test_campaign_script_quick(tmp_path):
+    """examples/campaign.sh at the quick scale: acquire --budget on the virtual rig process, then
+    fit-generator, validate and export on the campaign's data, within the budget."""
+    env = dict(os.environ, SCALE="quick", STORE=str(tmp_path / "st"), OUT=str(tmp_path / "ff"))
+    p = subprocess.run(
+        ["bash", str(REPO / "examples" / "campaign.sh")], env=env, capture_output=True, text=True, cwd=tmp_path
+    )
+    assert p.returncode == 0, p.stderr
+    from harmonicff.store import Store
+
+    st = Store(tmp_path / "st")
+    assert not st.artifacts("simulate")  # the data came from the rig
+    camp = st.latest("campaign", "friction").manifest["metrics"]
+    assert 0 < camp["rig_seconds"] <= 500 and camp["rounds"] >= 2
+    val = st.latest("validate", "friction").manifest["metrics"]
+    assert val["data"]["source"] == "campaign" and val["data"]["rig_seconds"] == camp["rig_seconds"]
+    assert {p.name for p in (tmp_path / "ff").glob("*.csv")} == {"sin10deg.csv", "sin7deg.csv"}

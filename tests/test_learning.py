@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from harmonicff.errors import UserError
+from harmonicff.learning import fit_generator
 from harmonicff.nets import ConstraintLayer, Surrogate
-from harmonicff.pipeline.generator import fit_generator
 from harmonicff.progress import SilentProgress
 from harmonicff.schemas import FrequencyGrid, Generator, Network, ReferenceClass
 from harmonicff.spectral import bin_amplitudes

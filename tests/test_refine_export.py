@@ -115,3 +115,40 @@ def test_export_refuses_a_rate_that_does_not_fit_the_period(quick_runs, tmp_path
     st, _, _ = quick_runs["friction"]
     with pytest.raises(UserError, match="whole number of samples per period"):
         run_export(st, out=tmp_path / "x.csv", rate_hz=1234.5, ref_name="sin10deg")
+
+
+@pytest.mark.slow  # 20 s: four rig processes and two validates
+def test_refine_on_a_rig_plays_each_trial_once_and_its_input_tracks_better_on_the_plant(quick_runs, tmp_path):
+    """refine --rig: every trial is a batch the virtual rig process plays (30 dB noise) and an import
+    artifact; the refined input, played on the noise-free plant by validate, tracks better at its bins
+    than the starting one. A refine started again finds every trial recorded and plays none (a rig
+    command that would fail is never run)."""
+    import shlex
+    import sys
+
+    from harmonicff.adapters import CommandAdapter, virtual_adapter
+    from harmonicff.pipeline.rig_trial import RigTrials
+    from harmonicff.pipeline.validate import run_validate
+
+    st, rec, _ = quick_runs["friction"]
+    rig = virtual_adapter(snr_db=30.0, chains=None)
+    r = run_refine(st, ref_name="sin10deg", trials=3, rig=rig)
+    m = r.metrics
+    hist = json.loads(r.artifact.file("report.json").read_text())["history"]
+    assert m.adapter == "virtual" and m.rig_seconds == pytest.approx(sum(h["rig_seconds"] for h in hist))
+    assert r.artifact.manifest["config"]["rig"]["adapter"] == "virtual" and len(hist) == 4
+    assert len({h["import"] for h in hist}) == 4 and not any(h["recorded_before"] for h in hist)
+    start = run_validate(st, ref_name="sin10deg").metrics.max_error_at_input_bins
+    refined = run_validate(st, ref_name="sin10deg", from_key=r.artifact.key).metrics.max_error_at_input_bins
+    assert refined < 0.5 * start
+    # the same trials again: all recorded, nothing played (this rig would fail if it were asked)
+    root = next((st.root / "rig-runs").glob(f"refine-{r.artifact.key[:16]}"))
+    never = CommandAdapter(shlex.join([sys.executable, "-c", "raise SystemExit(7)"]))
+    again = RigTrials(never, rec, st, root, periods=4)
+    for h in hist:
+        t = again(h["trial"], np.asarray(h["u_features"]))
+        assert t.replayed and t.import_key == h["import"]
+    with pytest.raises(UserError, match="exit code 7"):  # a new input is played: the rig is asked
+        again(len(hist), np.asarray(hist[0]["u_features"]) * 1.01)
+    with pytest.raises(UserError, match="a rig is what it is"):
+        run_refine(st, ref_name="sin10deg", trials=1, rig=rig, plant_overrides={"a1": 300.0})

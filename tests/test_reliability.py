@@ -90,7 +90,7 @@ def test_a_ctrl_c_swallowed_by_a_finaliser_is_raised_at_the_next_progress_report
     interrupt, so the run still stops (exit 130) instead of finishing with exit 0."""
     import gc
 
-    from harmonicff import cli as cli_mod
+    from harmonicff import cli_app as cli_mod
 
     monkeypatch.setattr(cli_mod, "_interrupted", False)
 

@@ -131,8 +131,8 @@ def check_lineage(store: Store, art: Artifact, recipe: Recipe) -> Artifact:
     root = lineage_root(store, art)
     if root is None:
         raise IntegrityError(
-            f"the simulate or import artifact under {art.stage}/{art.short} is gone, so the recipe it records "
-            f"cannot be checked against its data: rerun the stages from simulate (or import)"
+            f"the data artifact (simulate, import, campaign) under {art.stage}/{art.short} is gone, so the recipe "
+            f"it records cannot be checked against its data: rerun the stages from simulate (or import)"
         )
     cfg = root.manifest["config"]
     if root.stage == "simulate":
@@ -160,11 +160,15 @@ def learning_parent(
     return parent, recipe
 
 
-def learning_stage(stage: str, parent_stage: str, config_of: Callable, fit_into: Callable, doc: str) -> Callable:
+def learning_stage(
+    stage: str, parent_stage: str, config_of: Callable, fit_into: Callable, doc: str, options: Callable | None = None
+) -> Callable:
     """The entry point of a learning stage: `run_fit_<stage>(store, *, from_key, plant, recipe, progress,
-    device)` trains on the parent (--from, else the newest of `parent_stage` for the plant) with the
-    recipe `learning_recipe` gives, keyed by `config_of(recipe)` and the parent, and built by
-    `fit_into(tmp, parent, recipe, progress, device) -> metrics`."""
+    device, **more)` trains on the parent (--from, else the newest of `parent_stage` for the plant) with
+    the recipe `learning_recipe` gives, keyed by `config_of(recipe)` and the parent, and built by
+    `fit_into(tmp, parent, recipe, progress, device) -> metrics`. A stage with `options(store, **more)
+    -> (config, fit keywords)` takes further keywords: their config joins the key, their keywords go to
+    `fit_into`."""
 
     @holds_store
     def run(
@@ -175,13 +179,17 @@ def learning_stage(stage: str, parent_stage: str, config_of: Callable, fit_into:
         recipe: Recipe | None = None,
         progress: ProgressSink | None = None,
         device: str = "cpu",
+        **more,
     ) -> StageResult:
         require_device(device)
+        if more and options is None:
+            raise TypeError(f"run_fit_{stage} takes no keyword(s) {sorted(more)}")
         progress = progress or SilentProgress()
         t0 = time.perf_counter()
+        extra, kw = options(store, **more) if options else ({}, {})
         parent, rec = learning_parent(store, stage, parent_stage, from_key, plant, recipe, progress.log)
-        spec = learning_spec(stage, parent, rec, config_of(rec))
-        return run_stage(store, spec, lambda tmp: fit_into(tmp, parent, rec, progress, device), t0)
+        spec = learning_spec(stage, parent, rec, {**config_of(rec), **extra})
+        return run_stage(store, spec, lambda tmp: fit_into(tmp, parent, rec, progress, device, **kw), t0)
 
     run.__name__ = run.__qualname__ = f"run_fit_{stage}"
     run.__doc__ = doc
@@ -248,6 +256,6 @@ def data_lineage(seen: Artifact) -> dict:
     m = seen.manifest.get("metrics", {})
     out = {"source": seen.stage, "key": seen.key}
     out.update({k: m[k] for k in DATA_KEYS if k in m})
-    if seen.stage == "import":
-        out["recordings"] = m.get("source", "")
+    if seen.stage in ("import", "campaign"):
+        out["recordings"] = seen.manifest.get("source", m.get("source", ""))
     return out

@@ -23,7 +23,7 @@ from ..plants import build_plant
 from ..resources import excite_needs, require_resources
 from ..rigfiles import EXCITATION_FORMAT, write_excitation
 from ..schemas import Recipe
-from ..spectral import synthesise
+from ..spectral import bin_amplitudes, synthesise
 
 
 @dataclass
@@ -64,6 +64,23 @@ def design_table(des, bins) -> dict[str, np.ndarray]:
     return cols
 
 
+def feature_table(features: np.ndarray, bins: list[int]) -> dict[str, np.ndarray]:
+    """The design table (design.csv) of arbitrary packed inputs: a bin is active where it carries
+    amplitude; amplitude [input unit] and phase [rad] of A sin(k w0 t + phi); DC signed."""
+    s = len(features)
+    amps = bin_amplitudes(features)
+    cols: dict[str, np.ndarray] = {"signal": np.arange(s), "combination": np.full(s, -1, dtype=np.int64)}
+    for k in bins:
+        if k == 0:
+            amp, ph = features[:, 0], np.zeros(s)
+        else:
+            amp, ph = amps[:, k], np.arctan2(features[:, 2 * k - 1], -features[:, 2 * k])
+        cols[f"active_{k}"] = (np.abs(amp) > 0).astype(np.int64)
+        cols[f"amplitude_{k}"] = amp
+        cols[f"phase_rad_{k}"] = ph
+    return cols
+
+
 EXPORT_FILES = ("signals", "inputs.zarr", "design.csv", "excitation.json")
 
 
@@ -76,6 +93,26 @@ def remove_previous_export(folder: Path) -> None:
             p.unlink()
         elif p.is_dir():
             shutil.rmtree(p)
+
+
+def export_samples_per_period(recipe: Recipe, rate_hz: float) -> int:
+    """Samples per period at the rig's rate [-]; UserError unless whole and above Nyquist."""
+    grid, rate = recipe.grid, float(rate_hz)
+    n = rate * grid.period_s
+    if not math.isfinite(n) or abs(n - round(n)) > 1e-9 * max(n, 1.0):
+        lo = max(1, math.floor(n))
+        raise UserError(
+            f"--rate {rate:g} Hz gives {n:.6g} samples per period of {grid.period_s:g} s; a rig plays a "
+            f"period on whole samples: use a multiple of f0 = {grid.f0_hz:g} Hz, e.g. {lo * grid.f0_hz:g} or "
+            f"{(lo + 1) * grid.f0_hz:g} Hz"
+        )
+    n = round(n)
+    if n < 2 * grid.harmonics + 2:
+        raise UserError(
+            f"--rate {rate:g} Hz gives {n} samples per period: too few for {grid.harmonics} harmonics "
+            f"(Nyquist); use at least {(2 * grid.harmonics + 2) * grid.f0_hz:g} Hz"
+        )
+    return n
 
 
 def run_excite(
@@ -91,49 +128,68 @@ def run_excite(
     folder = Path(folder)
     if fmt not in ("csv", "zarr"):
         raise UserError(f"unknown --format {fmt!r}: use csv (one file per signal) or zarr (one table)")
-    grid, sol = recipe.grid, recipe.solver
+    grid = recipe.grid
     rate = float(rate_hz) if rate_hz is not None else default_rate_hz(recipe)
-    n = rate * grid.period_s
-    if not math.isfinite(n) or abs(n - round(n)) > 1e-9 * max(n, 1.0):
-        lo = max(1, math.floor(n))
-        raise UserError(
-            f"--rate {rate:g} Hz gives {n:.6g} samples per period of {grid.period_s:g} s; a rig plays a "
-            f"period on whole samples: use a multiple of f0 = {grid.f0_hz:g} Hz, e.g. {lo * grid.f0_hz:g} or "
-            f"{(lo + 1) * grid.f0_hz:g} Hz"
-        )
-    n = round(n)
-    if n < 2 * grid.harmonics + 2:
-        raise UserError(
-            f"--rate {rate:g} Hz gives {n} samples per period: too few for {grid.harmonics} harmonics "
-            f"(Nyquist); use at least {(2 * grid.harmonics + 2) * grid.f0_hz:g} Hz"
-        )
+    n = export_samples_per_period(recipe, rate)
     if folder.exists() and not folder.is_dir():
         raise UserError(f"--export {folder} is a file: give a folder to write the signals into")
     if folder.exists() and any(folder.iterdir()) and not force:
         raise UserError(f"{folder} is not empty: choose a new folder for the export, or pass --force to overwrite")
     mem, disk = excite_needs(recipe.excitation.samples, grid.n_features, len(grid.bins), n)
     require_resources(mem, disk, folder, "excite")
-    plant = build_plant(recipe.plant)
     des = excitation_mod.design(grid, recipe.excitation)
-    features = des.features(grid.harmonics)
-    u = synthesise(features, grid.harmonics, n)
+    return export_features(
+        recipe,
+        folder,
+        des.features(grid.harmonics),
+        design_table(des, grid.bins),
+        scale=scale,
+        rate_hz=rate,
+        fmt=fmt,
+        force=force,
+    )
+
+
+def export_features(
+    recipe: Recipe,
+    folder: Path,
+    features: np.ndarray,
+    table: dict[str, np.ndarray],
+    *,
+    scale: str = "",
+    rate_hz: float,
+    fmt: str = "zarr",
+    force: bool = False,
+    note: str = "",
+    record_periods: int | None = None,
+    u_period: np.ndarray | None = None,
+) -> ExciteResult:
+    """Write packed input spectra (S, 2H+1) [SI] with their design table as an excitation export at
+    `rate_hz` (a whole number of samples per period, checked by the caller); `note` says where the
+    signals come from when they are not the recipe's design (a campaign round); `record_periods`: the
+    periods the rig should log (default: the solver's); `u_period`: the table to write, one period per
+    signal (default: synthesised from the features; a rig that was sent a table keeps it bit for bit)."""
+    grid = recipe.grid
+    record = record_periods or recipe.solver.record_periods
+    n = round(rate_hz * grid.period_s)
+    plant = build_plant(recipe.plant)
+    u = synthesise(features, grid.harmonics, n) if u_period is None else np.asarray(u_period, dtype=np.float64)
     settle = settle_time_s(recipe, plant)
     settle_periods = math.ceil(settle / grid.period_s - 1e-9)
-    table = design_table(des, grid.bins)
     meta = {
         "format": EXCITATION_FORMAT,
         "harmonicff_version": __version__,
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "plant": recipe.name,
         "scale": scale,
-        "signals": des.size,
-        "sample_rate_hz": rate,
+        "signals": len(features),
+        "sample_rate_hz": float(rate_hz),
         "samples_per_period": n,
         "period_s": grid.period_s,
         "settle_s": settle,
-        "record_periods": sol.record_periods,
-        "play_periods": settle_periods + sol.record_periods,
-        "play_s": (settle_periods + sol.record_periods) * grid.period_s,
+        "record_periods": record,
+        "play_periods": settle_periods + record,
+        "play_s": (settle_periods + record) * grid.period_s,
         "input_unit": plant.input_unit,
         "output_unit": plant.output_unit,
         "files": "signals/signal_NNNNNN.csv (t_s,u)" if fmt == "csv" else "inputs.zarr (u: signals x samples)",
@@ -146,7 +202,9 @@ def run_excite(
         "design_sha256": hashlib.sha256(np.ascontiguousarray(features).tobytes()).hexdigest(),
         "recipe": recipe.model_dump(mode="json"),
     }
+    if note:
+        meta["design"] = note
     if force:
         remove_previous_export(folder)
-    files = write_excitation(folder, meta=meta, design_table=table, u_period=u, rate_hz=rate, fmt=fmt)
-    return ExciteResult(folder, des.size, rate, n, settle, meta["play_periods"], sol.record_periods, len(files))
+    files = write_excitation(folder, meta=meta, design_table=table, u_period=u, rate_hz=rate_hz, fmt=fmt)
+    return ExciteResult(folder, len(features), float(rate_hz), n, settle, meta["play_periods"], record, len(files))

@@ -29,6 +29,7 @@ import torch
 import zarr
 from torch.func import jacrev
 
+from ..adapters import RigAdapter
 from ..errors import UserError
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
@@ -36,35 +37,18 @@ from ..plants import build_plant
 from ..playback import play
 from ..polish import feature_mask, polish
 from ..progress import ProgressSink, SilentProgress
+from ..recipes import with_plant_overrides
 from ..results import RefineMetrics
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes
 from ..store import Store
 from .common import holds_store
 from .lifecycle import StageResult, StageSpec, run_stage
+from .rig_trial import RigTrials
 from .task import Task, reference_config, resolve_task
 
 MAX_TRIALS = 1000
 STAGE = "refine"
-
-
-def with_plant_overrides(recipe: Recipe, overrides: dict[str, float]) -> Recipe:
-    """The recipe with some plant parameters changed (refused if a name is not a plant parameter)."""
-    if not overrides:
-        return recipe
-    fields = set(type(recipe.plant).model_fields) - {"kind"}
-    bad = sorted(set(overrides) - fields)
-    if bad:
-        raise UserError(f"unknown plant parameter(s) {bad} for plant {recipe.plant.kind!r}; valid: {sorted(fields)}")
-    from ..recipes import check_step_limits, validate_recipe
-
-    raw = recipe.model_dump(mode="json")
-    raw["plant"].update(overrides)
-    out = validate_recipe(raw, "refine --plant-param")
-    if getattr(recipe.plant, "_user_named", False):
-        out.plant._user_named = True
-    check_step_limits(out, "refine --plant-param")
-    return out
 
 
 def measure(recipe: Recipe, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -89,9 +73,11 @@ def run_refine(
     trials: int = 5,
     damping: float = 1e-3,
     plant_overrides: dict[str, float] | None = None,
+    rig: RigAdapter | None = None,
+    rig_periods: int = 4,
     progress: ProgressSink | None = None,
 ) -> StageResult:
-    """Refine the input for a reference on the plant, trial by trial (see the module's docstring).
+    """Refine the input for a reference on the plant, or on a rig, trial by trial (module docstring).
 
     Parameters
     ----------
@@ -101,6 +87,9 @@ def run_refine(
     trials : plant trials after the first [-]
     damping : relative Levenberg-Marquardt damping [-]
     plant_overrides : plant parameters of the played plant that differ from the recipe's [SI]
+    rig : play the trials on this rig instead (`adapters`); each trial is an import artifact, and a
+        killed refine replays none the rig recorded
+    rig_periods : periods the rig logs per trial (>= 2) [-]
 
     Returns
     -------
@@ -116,6 +105,8 @@ def run_refine(
         raise UserError(
             f"--damping must be a finite number >= 0 (a relative Levenberg-Marquardt damping), got {damping}"
         )
+    if rig is not None and plant_overrides:
+        raise UserError("--plant-param changes the simulated plant; a rig is what it is: give one or the other")
     task = resolve_task(
         store,
         from_key=from_key,
@@ -123,7 +114,7 @@ def run_refine(
         ref_name=ref_name,
         ref_file=ref_file,
         recipe=recipe,
-        stage=STAGE,
+        stage=None if rig is not None else STAGE,
         allow_refined=False,
     )
     played = with_plant_overrides(task.recipe, plant_overrides or {})
@@ -134,6 +125,8 @@ def run_refine(
         "plant": played.plant.model_dump(mode="json"),
         "validation": task.recipe.validation.model_dump(mode="json"),
     }
+    if rig is not None:  # the trials are measurements: the rig and how it logs are what they depend on
+        config["rig"] = {**rig.identity(), "periods": rig_periods}
     spec = StageSpec(
         STAGE,
         config,
@@ -143,7 +136,15 @@ def run_refine(
         task.recipe.model_dump(mode="json"),
     )
     overrides = plant_overrides or {}
-    return run_stage(store, spec, lambda tmp: _refine_into(tmp, task, played, trials, damping, overrides, progress), t0)
+    measure_fn = None
+    if rig is not None:
+        root = store.root / "rig-runs" / f"refine-{spec.key[:16]}"
+        measure_fn = RigTrials(rig, task.recipe, store, root, periods=rig_periods, progress=progress)
+
+    def build(tmp):
+        return _refine_into(tmp, task, played, trials, damping, overrides, progress, measure_fn)
+
+    return run_stage(store, spec, build, t0)
 
 
 @dataclass
@@ -156,26 +157,52 @@ class Trials:
     history: list[dict]
 
 
-def refine_trials(task: Task, played: Recipe, gen, sur, scale: float, trials: int, damping: float, progress) -> Trials:
-    """Play `trials` corrected inputs on the plant `played` (damped Gauss-Newton with Broyden updates)."""
+def physics_trials(played: Recipe):
+    """Trials on the physics plant `played`: (trial, u) -> (Y, y over the measured periods, t [s], extra)."""
+    spp = played.solver.record_samples_per_period
+    t = np.arange(played.validation.measure_periods * spp) / (spp * played.grid.f0_hz)
+
+    def record(trial: int, u: np.ndarray):
+        fy, y, faults = measure(played, u[None, :])
+        return fy[0], y[0], t, {"faults": {k: int(c[0]) for k, c in faults.items()}}
+
+    return record
+
+
+def rig_trials(trials: RigTrials):
+    """Trials on a rig: (trial, u) -> (Y, y averaged over the logged periods, t [s], the rig's account)."""
+
+    def record(trial: int, u: np.ndarray):
+        r = trials(trial, u)
+        extra = {"rig_seconds": r.rig_seconds, "import": r.import_key, "recorded_before": r.replayed}
+        return r.features, r.y_period, r.t_s, extra
+
+    return record
+
+
+def refine_trials(
+    task: Task, played: Recipe, gen, sur, scale: float, trials: int, damping: float, progress, measure_fn=None
+) -> Trials:
+    """Play `trials` corrected inputs on the plant `played` (damped Gauss-Newton with Broyden updates),
+    or on a rig through `measure_fn` (`rig_trials`)."""
     ref, h = task.reference, task.recipe.grid.harmonics
     weights = feature_weights(h, task.recipe.generator.bin_weights)
     u0, _, sets = polish(sur, gen, ref.features[None, :], weights, scale, task.recipe.validation.polish_iterations)
     u, bins = u0[0], sets[0]
     mask = feature_mask(bins, h).numpy()
-    spp = task.recipe.solver.record_samples_per_period
-    t = np.arange(task.recipe.validation.measure_periods * spp) / (spp * task.recipe.grid.f0_hz)
-    yr = ref.on_grid(task.recipe.grid, t)
+    measure_fn = measure_fn or physics_trials(played)
+    count = iter(range(trials + 1))
 
     def record(u):
-        fy, y, faults = measure(played, u[None, :])
-        e_bins = bin_amplitudes(fy[0] - ref.features) * scale
-        return fy[0], {
-            "max_abs_error": float(np.max(np.abs(y[0] - yr)) * scale),
-            "rms_error": float(np.sqrt(np.mean((y[0] - yr) ** 2)) * scale),
+        fy, y, t, extra = measure_fn(next(count), u)
+        yr = ref.on_grid(task.recipe.grid, t)
+        e_bins = bin_amplitudes(fy - ref.features) * scale
+        return fy, {
+            "max_abs_error": float(np.max(np.abs(y - yr)) * scale),
+            "rms_error": float(np.sqrt(np.mean((y - yr) ** 2)) * scale),
             "max_error_at_input_bins": float(max(e_bins[k] for k in bins)),
             "error_per_bin": e_bins.tolist(),
-            "faults": {k: int(c[0]) for k, c in faults.items()},
+            **extra,
         }
 
     def jac(u):
@@ -216,11 +243,14 @@ def refine_trials(task: Task, played: Recipe, gen, sur, scale: float, trials: in
     return Trials(list(bins), best_u, best, history)
 
 
-def _refine_into(tmp, task: Task, played: Recipe, trials: int, damping: float, overrides, progress) -> RefineMetrics:
+def _refine_into(
+    tmp, task: Task, played: Recipe, trials: int, damping: float, overrides, progress, rig: RigTrials | None = None
+) -> RefineMetrics:
     gen, _ = load_generator(task.generator.file("model.pt"))
     sur, sp = load_surrogate(task.surrogate.file("model.pt"))
     scale, unit = float(sp["display_scale"]), sp["display_unit"]
-    run = refine_trials(task, played, gen, sur, scale, trials, damping, progress)
+    measure_fn = rig_trials(rig) if rig is not None else None
+    run = refine_trials(task, played, gen, sur, scale, trials, damping, progress, measure_fn)
     first = run.history[0]
     best = min((h for h in run.history if h["trial"] == 0 or h.get("kept")), key=lambda h: h["max_error_at_input_bins"])
     metrics = RefineMetrics(
@@ -234,6 +264,8 @@ def _refine_into(tmp, task: Task, played: Recipe, trials: int, damping: float, o
         rms_error=best["rms_error"],
         max_error_at_input_bins=best["max_error_at_input_bins"],
         plant_overrides=overrides,
+        rig_seconds=None if rig is None else rig.rig_seconds,
+        adapter=None if rig is None else rig.adapter.name,
     )
     (tmp / "figures").mkdir(parents=True)
     (tmp / "report.json").write_text(

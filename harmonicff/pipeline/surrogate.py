@@ -11,27 +11,21 @@ import numpy as np
 import torch
 
 from ..errors import UserError
-from ..modelio import save_model
-from ..nets import Surrogate, rotate
+from ..learning import split_indices, train_surrogate
+from ..modelio import load_surrogate, save_model
 from ..progress import ProgressSink
 from ..results import SurrogateMetrics
 from ..schemas import Recipe
 from ..spectral import bin_amplitudes
-from ..training import train
+from ..store import Store
 from .common import learning_stage, open_zarr
 
 STAGE = "surrogate"
 
 
-def split_indices(n: int, val_fraction: float, test_fraction: float, seed: int):
-    """(train, validation, test) row indices of a seeded random split."""
-    perm = np.random.default_rng(seed).permutation(n)
-    n_val = max(1, int(round(n * val_fraction)))
-    n_test = int(round(n * test_fraction))
-    return perm[n_val + n_test :], perm[:n_val], perm[n_val : n_val + n_test]
-
-
-def _fit_into(tmp, parent, recipe: Recipe, progress: ProgressSink, device: str) -> SurrogateMetrics:
+def _fit_into(
+    tmp, parent, recipe: Recipe, progress: ProgressSink, device: str, init_state: dict | None = None
+) -> SurrogateMetrics:
     cfg = recipe.surrogate
     g = open_zarr(parent)
     ok = g["usable"][:]
@@ -45,7 +39,7 @@ def _fit_into(tmp, parent, recipe: Recipe, progress: ProgressSink, device: str) 
     scale = float(g.attrs["display_scale"])
     unit = g.attrs["display_unit"]
     tr, va, te = split_indices(U.shape[0], cfg.val_fraction, cfg.test_fraction, cfg.seed)
-    model, res = train_surrogate(U, Y, tr, va, cfg, progress, device)
+    model, res = train_surrogate(U, Y, tr, va, cfg, progress, device, init_state=init_state)
     with torch.no_grad():  # in blocks: a 5 x 256 net on 1.28 M rows at once would hold GBs of activations
         Ut = torch.as_tensor(U)
         pred = np.concatenate([model(Ut[i : i + 65536]).numpy() for i in range(0, len(Ut), 65536)])
@@ -83,37 +77,12 @@ def _fit_into(tmp, parent, recipe: Recipe, progress: ProgressSink, device: str) 
     )
 
 
-def train_surrogate(U, Y, tr, va, cfg, progress: ProgressSink, device: str = "cpu"):
-    """The surrogate trained on rows `tr` of (U, Y), early-stopped on rows `va`; (model in float64 on the
-    CPU, training result)."""
-    torch.manual_seed(cfg.seed)  # the initial weights too: same key, same model
-    model = Surrogate(U.shape[1], cfg.hidden, cfg.activation)
-    Ut = torch.as_tensor(U)
-    Yt = torch.as_tensor(Y)
-    model.fit_scales(Ut[tr], Yt[tr], linear=cfg.linear_part)
-    model = model.to(device=device, dtype=torch.float32)
-    Uf = Ut.to(device=device, dtype=torch.float32)
-    Yf = Yt.to(device=device, dtype=torch.float32)
-    gen = torch.Generator(device=device).manual_seed(cfg.seed + 1)
-
-    def loss(batch):
-        u, y = Uf[batch], Yf[batch]
-        if model.training and cfg.augment_time_shift:
-            theta = torch.rand(len(batch), generator=gen, device=device) * (2 * torch.pi)
-            u, y = rotate(u, theta), rotate(y, theta)
-        return torch.mean((model.forward_standardised(u) - model.residual_target(u, y)) ** 2)
-
-    progress.start(cfg.epochs, "fit-surrogate", unit="epoch")
-    res = train(
-        model,
-        loss,
-        torch.as_tensor(tr, device=device),
-        torch.as_tensor(va, device=device),
-        cfg,
-        on_epoch=lambda r: progress.advance(1, train=r["train"], val=r["val"]),
-    )
-    progress.stop()
-    return model.double().cpu(), res
+def _prior(store: Store, prior_key: str | None = None) -> tuple[dict, dict]:
+    """A prior surrogate to fine-tune from: its key joins the config, its weights start the training."""
+    if prior_key is None:
+        return {}, {}
+    prior = store.resolve(prior_key, STAGE)
+    return {"prior": prior.key}, {"init_state": load_surrogate(prior.file("model.pt"))[0].state_dict()}
 
 
 run_fit_surrogate = learning_stage(
@@ -131,9 +100,12 @@ run_fit_surrogate = learning_stage(
         (its plant and grid must be the data's); None: the parent's recipe
     progress : where training reports its epochs (default: silent)
     device : torch device to train on
+    prior_key : fine-tune from this surrogate artifact (a prior pre-trained on a rough model's simulated
+        data; its network must be the recipe's) instead of a fresh start; its key joins this one's
 
     Returns
     -------
     StageResult : the surrogate artifact, with `SurrogateMetrics` (MSEs in the plant's report unit²)
     """,
+    options=_prior,
 )

@@ -1,0 +1,172 @@
+"""Rig-time study: tracking on the plant against the rig time a campaign spent, with and without a prior.
+
+Each case runs a whole campaign against the virtual rig process (30 dB output noise, drift and clipping
+checks on), then fit-generator and validate on the named references and the reference class, and
+records the rig hours beside the compute seconds. Beside the campaigns: today's one-shot design (the
+recipe's Latin Hypercube, played back to back) with as many signals as the same rig time buys.
+
+    python examples/rig_time_study.py --plant friction --budgets 15min 30min 1h --seeds 0 1 2
+    python examples/rig_time_study.py --plant eha --budgets 1h --prior 15min --one-shot 1h
+
+Results: docs/results/<plant>/rig_time.json and .md, and rig_time.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from harmonicff.adapters import virtual_adapter
+from harmonicff.cli_options import duration_s
+from harmonicff.pipeline.acquire import run_acquire
+from harmonicff.pipeline.campaign import campaign_plan, run_campaign
+from harmonicff.pipeline.generator import run_fit_generator
+from harmonicff.pipeline.spectra import run_spectra
+from harmonicff.pipeline.surrogate import run_fit_surrogate
+from harmonicff.pipeline.validate import run_validate
+from harmonicff.recipes import load_recipe
+from harmonicff.store import Store
+
+REFS = {"friction": ["sin10deg", "sin7deg"], "eha": ["twoharm", "threeharm", "square45mm"]}
+# the prior: the recipe's plant with the parameters that matter 20 % off (the rig is the recipe's plant)
+PRIOR = {
+    "friction": lambda p: {"a1": p.a1 * 1.2, "a2": p.a2 * 0.8, "alpha1": p.alpha1 * 1.2, "alpha2": p.alpha2 * 0.8},
+    "eha": lambda p: {"beta": p.beta * 0.8, "P_s": p.P_s * 1.2, "C_d": p.C_d * 0.8},
+}
+PRIOR_SAMPLES = {"friction": 20000, "eha": 40000}
+# drawn beside the points: the issue's goal at 1 h, and the grid's limit (../shared/limits.md: the best
+# input on the grid, bins zeroed; the EHA's with at most 4 components)
+GOALS = {"sin10deg": 0.15, "sin7deg": 0.15, "twoharm": 1.8, "threeharm": 1.4}
+LIMITS = {"sin10deg": 0.127, "sin7deg": 0.105, "twoharm": 1.35, "threeharm": 1.13}
+
+
+def tracking(store: Store, rec, gen_key: str, plant: str) -> dict:
+    row = {}
+    for ref in REFS[plant]:
+        m = run_validate(store, ref_name=ref, from_key=gen_key).metrics
+        row[ref] = {"max_abs_error": m.max_abs_error, "max_error_at_input_bins": m.max_error_at_input_bins}
+        row["class_time_mse"] = m.validation_references.time_mse
+        row["unit"] = m.unit
+    return row
+
+
+def one_case(plant: str, kind: str, budget_s: float, seed: int, root: Path) -> dict:
+    rec, scale = load_recipe(plant, "rig", {})
+    store = Store(root / f"{kind}-{int(budget_s)}s-seed{seed}")
+    adapter = virtual_adapter(snr_db=30.0, seed=seed, chains="auto")
+    t0 = time.perf_counter()
+    if kind == "one-shot":  # the recipe's design, as many signals as the campaign's rig time buys
+        cost = {"friction": 4.3, "eha": 1.45}[plant]  # measured s per signal back to back (2 logged periods)
+        n = int(budget_s / cost)
+        one = rec.model_copy(update={"excitation": rec.excitation.model_copy(update={"samples": n, "seed": seed})})
+        imp = run_acquire(one, store, adapter, scale=scale)
+        spec = run_spectra(store, from_key=imp.artifact.key)
+        sur = run_fit_surrogate(store, from_key=spec.artifact.key, recipe=one)
+        rig_s, signals = imp.metrics.rig_seconds, imp.metrics.signals
+    else:
+        prior = PRIOR[plant](rec.plant) if kind == "prior" else {}
+        plan = campaign_plan(
+            budget_s, prior_params=prior, prior_samples=PRIOR_SAMPLES[plant] if prior else 0, seed=seed
+        )
+        res = run_campaign(rec, store, adapter, plan, scale=scale)
+        sur, rig_s, signals = res.surrogate, res.campaign.metrics.rig_seconds, res.campaign.metrics.signals
+    t1 = time.perf_counter()
+    gen = run_fit_generator(store, from_key=sur.artifact.key)
+    t2 = time.perf_counter()
+    row = {"kind": kind, "budget_s": budget_s, "seed": seed, "rig_seconds": rig_s, "signals": signals}
+    row |= {"surrogate_test_mse": sur.metrics.test_mse, "compute_s": {"acquire": t1 - t0, "generator": t2 - t1}}
+    row |= tracking(store, rec, gen.artifact.key, plant)
+    row["compute_s"]["validate"] = time.perf_counter() - t2
+    row["timings"] = timings(store.root)
+    print(json.dumps(row), file=sys.stderr, flush=True)
+    return row
+
+
+def timings(root: Path) -> dict:
+    """Wall seconds of a case from its store's files (so a rerun from the cache reports the first run):
+    from the store's first use to the last validate, the part the virtual rig's process took (export
+    to rig.json, per batch), and the rest: harmonicff's own compute."""
+    exports = [*root.glob("campaigns/*/round_*/excitation.json"), *root.glob("rig-runs/*/excitation.json")]
+    lock = root / ".store-lock"
+    start = lock.stat().st_mtime if lock.is_file() else min(p.stat().st_mtime for p in exports)
+    end = max(p.stat().st_mtime for p in root.glob("validate/*/manifest.json"))
+    played = [e for e in exports if (e.parent / "rig.json").is_file()]
+    rig = sum((e.parent / "rig.json").stat().st_mtime - e.stat().st_mtime for e in played)
+    return {"wall_s": end - start, "virtual_rig_s": rig, "harmonicff_s": end - start - rig}
+
+
+def spread(rows: list[dict], key, fmt: str = ".3g") -> str:
+    """The median over seeds and, with more than one, (min–max)."""
+    v = np.array([key(r) for r in rows])
+    return f"{np.median(v):{fmt}} ({v.min():{fmt}}–{v.max():{fmt}})" if len(v) > 1 else f"{v[0]:{fmt}}"
+
+
+def write_report(plant: str, rows: list[dict], out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "rig_time.json").write_text(json.dumps(rows, indent=2))
+    unit = rows[0]["unit"]
+    head = ["case", "seeds", "rig h", "signals", *[f"{r} max abs e / at its bins [{unit}]" for r in REFS[plant]]]
+    head += [f"class time MSE [{unit}²]", "harmonicff compute min", "virtual rig sim min"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["kind"], r["budget_s"]), []).append(r)
+    for (kind, budget), g in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1])):
+        cells = [f"{kind} {budget / 3600:.3g} h", str(len(g)), spread(g, lambda r: r["rig_seconds"] / 3600)]
+        cells.append(spread(g, lambda r: r["signals"], ".0f"))
+        cells += [
+            spread(g, lambda r, ref=ref: r[ref]["max_abs_error"])
+            + " / "
+            + spread(g, lambda r, ref=ref: r[ref]["max_error_at_input_bins"])
+            for ref in REFS[plant]
+        ]
+        cells.append(spread(g, lambda r: r["class_time_mse"]))
+        cells.append(spread(g, lambda r: r["timings"]["harmonicff_s"] / 60))
+        cells.append(spread(g, lambda r: r["timings"]["virtual_rig_s"] / 60))
+        lines.append("| " + " | ".join(cells) + " |")
+    (out / "rig_time.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    from harmonicff.report import plain_pyplot
+
+    plt = plain_pyplot()
+    fig, axes = plt.subplots(1, len(REFS[plant]), figsize=(4 * len(REFS[plant]), 3.6), sharey=False)
+    for ax, ref in zip(np.atleast_1d(axes), REFS[plant], strict=True):
+        for kind, marker in (("campaign", "o"), ("prior", "s"), ("one-shot", "^")):
+            pts = [(r["rig_seconds"] / 3600, r[ref]["max_abs_error"]) for r in rows if r["kind"] == kind]
+            if pts:
+                x, y = zip(*pts, strict=True)
+                ax.plot(x, y, marker, label=kind, alpha=0.8)
+        if ref in GOALS:
+            ax.axhline(GOALS[ref], color="k", ls="--", lw=1, label="goal")
+            ax.axhline(LIMITS[ref], color="g", ls=":", lw=1, label="grid limit")
+        ax.set(xlabel="rig time [h]", ylabel=f"max |e| [{unit}]", title=ref, xlim=(0, 1.1), ylim=(0, None))
+        ax.grid(True, alpha=0.3)
+    np.atleast_1d(axes)[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "rig_time.png", dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--plant", default="friction", choices=sorted(REFS))
+    ap.add_argument("--budgets", nargs="*", default=["1h"], help="campaign budgets, e.g. 15min 1h")
+    ap.add_argument("--prior", nargs="*", default=[], help="budgets of campaigns with the 20 %% off prior")
+    ap.add_argument("--one-shot", nargs="*", default=[], help="rig times of the one-shot design beside them")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--work", default=".harmonicff-study", help="stores of the cases (cached between runs)")
+    ap.add_argument("--out", default="docs/results")
+    a = ap.parse_args()
+    cases = [("campaign", b) for b in a.budgets] + [("prior", b) for b in a.prior]
+    cases += [("one-shot", b) for b in a.one_shot]
+    rows = [one_case(a.plant, k, duration_s(b), s, Path(a.work) / a.plant) for k, b in cases for s in a.seeds]
+    write_report(a.plant, rows, Path(a.out) / a.plant)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,110 @@
+"""The `harmonicff` app and what its commands share: the one error handler, the progress sink that
+notices Ctrl-C, and the recipe and task arguments built from options (cli.py holds the commands)."""
+
+from __future__ import annotations
+
+import functools
+import json
+import signal
+from pathlib import Path
+
+import typer
+
+from .errors import UserError
+from .recipes import load_recipe
+from .store import Store
+from .terminal import RichProgress as _RichProgress
+from .terminal import err, out
+
+app = typer.Typer(
+    name="harmonicff",
+    help="Data-driven steady-state feedforward design for unknown nonlinear plants.\n\n"
+    "Example: harmonicff run --plant friction --scale quick",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+_interrupted = False  # set by the first Ctrl-C of this process
+
+
+def _on_sigint(signum, frame) -> None:
+    """Ctrl-C: raise KeyboardInterrupt now, and remember it. Python drops an exception raised while a
+    finaliser (__del__, a weakref callback) runs, so a Ctrl-C that lands there would be lost and the run
+    would go on to exit 0; the next progress report raises it again."""
+    global _interrupted
+    _interrupted = True
+    raise KeyboardInterrupt
+
+
+RichProgress = functools.partial(_RichProgress, interrupted=lambda: _interrupted)
+
+
+def command(name: str | None = None, epilog: str | None = None):
+    """Register a command whose body runs under the one error handler: UserError -> its message and its
+    exit code (2); Ctrl-C -> a message and 130."""
+
+    def register(fn):
+        @functools.wraps(fn)
+        def guarded(*args, **kwargs):
+            signal.signal(signal.SIGINT, _on_sigint)
+            try:
+                return fn(*args, **kwargs)
+            except UserError as exc:
+                err.print(f"[bold red]error:[/] {exc}", highlight=False)
+                raise typer.Exit(exc.exit_code) from None
+            except KeyboardInterrupt:
+                err.print("[bold yellow]interrupted:[/] finished chunks are kept; rerun the same command to resume")
+                raise typer.Exit(130) from None
+
+        return app.command(name, epilog=epilog)(guarded)
+
+    return register
+
+
+def recipe_from(plant: str | None, recipe: Path | None, scale: str | None, samples=None, device=None, seed=None):
+    """The recipe named by --plant or --recipe, with the command line's overrides."""
+    if recipe is None and plant is None:
+        raise UserError("name a case study with --plant friction|eha, or a recipe file with --recipe FILE")
+    ov: dict = {}
+    for section, name, value in (("excitation", "samples", samples), ("excitation", "seed", seed)):
+        if value is not None:
+            ov.setdefault(section, {})[name] = value
+    if device is not None:
+        ov["solver"] = {"device": device}
+    return load_recipe(str(recipe) if recipe else plant, scale, ov)
+
+
+def maybe_recipe(plant, recipe, scale):
+    """A recipe only when the user names one; otherwise the stage takes its parent's recipe."""
+    if recipe is None and scale is None:
+        return None
+    if plant is None and recipe is None:
+        raise UserError("--scale needs --plant (or --recipe) to know which recipe to load")
+    return recipe_from(plant, recipe, scale)[0]
+
+
+def task_args(store, recipe: Path | None, ref, ref_file, from_, plant, quiet) -> dict:
+    """The arguments validate and refine share: the store, the recipe a user names to authorise a python
+    plant recorded in the store (None if not given), the reference, the parent and the progress sink."""
+    return {
+        "store": Store(store),
+        "recipe": load_recipe(str(recipe))[0] if recipe is not None else None,
+        "ref_name": ref,
+        "ref_file": ref_file,
+        "from_key": from_,
+        "plant": plant,
+        "progress": RichProgress(quiet),
+    }
+
+
+def print_metrics(command_name: str, res, as_json: bool, text) -> None:
+    """A task stage's result: JSON on stdout, or `text` and the key; the status line on stderr."""
+    if as_json:
+        out.print_json(json.dumps(dict(res.summary, key=res.artifact.key)))
+    else:
+        err.print(text, highlight=False)
+    status = "cache hit" if res.cached else "built"
+    err.print(f"[bold]{command_name}[/] {res.artifact.short} ({status}) in {res.seconds:.1f} s", highlight=False)
+    if not as_json:
+        out.print(res.artifact.key, highlight=False)

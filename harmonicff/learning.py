@@ -1,0 +1,151 @@
+"""Training the two networks in memory: the surrogate F on arrays (U, Y), the generator G through a
+frozen F. No files: the stages (pipeline.surrogate, pipeline.generator) and a campaign's rounds
+(sequential) call these, and keep what they write to themselves."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .errors import UserError
+from .modelio import build_generator
+from .nets import Surrogate, rotate, rotation_invariant_scale
+from .objective import feature_weights, j_ff
+from .progress import ProgressSink
+from .references import reference_class_features
+from .schemas import FrequencyGrid
+from .schemas import Generator as GeneratorCfg  # the schema; the network is nets.GeneratorNet
+from .training import train
+
+
+def split_indices(n: int, val_fraction: float, test_fraction: float, seed: int):
+    """(train, validation, test) row indices of a seeded random split."""
+    perm = np.random.default_rng(seed).permutation(n)
+    n_val = max(1, int(round(n * val_fraction)))
+    n_test = int(round(n * test_fraction))
+    return perm[n_val + n_test :], perm[:n_val], perm[n_val : n_val + n_test]
+
+
+def train_surrogate(U, Y, tr, va, cfg, progress: ProgressSink, device: str = "cpu", init_state: dict | None = None):
+    """The surrogate trained on rows `tr` of (U, Y), early-stopped on rows `va`; (model in float64 on the
+    CPU, training result). `init_state`: fine-tune from these weights (a prior's, with its linear part
+    and scales) instead of training from a fresh start."""
+    torch.manual_seed(cfg.seed)  # the initial weights too: same key, same model
+    model = Surrogate(U.shape[1], cfg.hidden, cfg.activation)
+    Ut = torch.as_tensor(U)
+    Yt = torch.as_tensor(Y)
+    if init_state is None:
+        model.fit_scales(Ut[tr], Yt[tr], linear=cfg.linear_part)
+    else:
+        try:
+            model.double().load_state_dict(init_state)
+        except RuntimeError as exc:  # another shape of network
+            raise UserError(
+                f"the prior surrogate does not fit this recipe's network ({str(exc).splitlines()[0]}): give a "
+                f"prior trained with the same surrogate section"
+            ) from None
+    model = model.to(device=device, dtype=torch.float32)
+    Uf = Ut.to(device=device, dtype=torch.float32)
+    Yf = Yt.to(device=device, dtype=torch.float32)
+    gen = torch.Generator(device=device).manual_seed(cfg.seed + 1)
+
+    def loss(batch):
+        u, y = Uf[batch], Yf[batch]
+        if model.training and cfg.augment_time_shift:
+            theta = torch.rand(len(batch), generator=gen, device=device) * (2 * torch.pi)
+            u, y = rotate(u, theta), rotate(y, theta)
+        return torch.mean((model.forward_standardised(u) - model.residual_target(u, y)) ** 2)
+
+    progress.start(cfg.epochs, "fit-surrogate", unit="epoch")
+    res = train(
+        model,
+        loss,
+        torch.as_tensor(tr, device=device),
+        torch.as_tensor(va, device=device),
+        cfg,
+        on_epoch=lambda r: progress.advance(1, train=r["train"], val=r["val"]),
+    )
+    progress.stop()
+    return model.double().cpu(), res
+
+
+def generator_model_config(grid: FrequencyGrid, cfg: GeneratorCfg, envelope: dict) -> dict:
+    """The model config of a generator for a grid, its schema and the surrogate's training envelope."""
+    return {
+        "n_features": grid.n_features,
+        "hidden": cfg.network.hidden,
+        "activation": cfg.network.activation,
+        "harmonics": grid.harmonics,
+        "max_components": cfg.max_components,
+        "allowed_bins": grid.bins,
+        "amp_max": envelope["amp_max"],
+        "dc_range": envelope["dc_range"],
+        "peak_limit": cfg.peak_input_limit,
+    }
+
+
+def fit_generator(
+    surrogate,
+    grid: FrequencyGrid,
+    cfg: GeneratorCfg,
+    envelope: dict,
+    display_scale: float,
+    progress: ProgressSink,
+    device: str = "cpu",
+):
+    """Train G through the frozen F; returns (G, train result, train refs, val refs)."""
+    net = cfg.network
+    refs = reference_class_features(grid, cfg.references)
+    n_val = max(10, int(round(len(refs) * net.val_fraction)))
+    val_refs = reference_class_features(grid, cfg.references, n_val, seed=cfg.references.seed + 1000)
+    allr = torch.as_tensor(np.concatenate([refs, val_refs]))
+    torch.manual_seed(net.seed)  # the initial weights too: same key, same model
+    gen = build_generator(generator_model_config(grid, cfg, envelope))
+    gen.bla.load_state_dict(surrogate.bla.state_dict())
+    m, s_ = rotation_invariant_scale(allr[: len(refs)])
+    gen.r_std.mean.copy_(m)
+    gen.r_std.std.copy_(s_)
+    gen.u_std.mean.zero_()
+    gen.u_std.std.copy_(surrogate.x_std.std)
+    surrogate = surrogate.to(device=device, dtype=torch.float32)
+    for p in surrogate.parameters():
+        p.requires_grad_(False)
+    gen = gen.to(device=device, dtype=torch.float32)
+    w = feature_weights(grid.harmonics, cfg.bin_weights).to(device=device, dtype=torch.float32)
+    r = allr.to(device=device, dtype=torch.float32)
+    s = float(display_scale)
+
+    phase = {"select": False}
+
+    def loss(rows):
+        yr = r[rows]
+        return j_ff(yr * s, surrogate(gen(yr, select=phase["select"])) * s, w)
+
+    tr_rows = torch.arange(len(refs), device=device)
+    va_rows = torch.arange(len(refs), len(allr), device=device)
+    free = int(round(net.epochs * cfg.free_epochs_fraction))
+    progress.start(net.epochs, "fit-generator", unit="epoch")
+    hist: list[dict] = []
+    if free:
+        r1 = train(
+            gen,
+            loss,
+            tr_rows,
+            va_rows,
+            net.model_copy(update={"epochs": free}),
+            on_epoch=lambda rec: progress.advance(1, phase="free", train=rec["train"], val=rec["val"]),
+        )
+        hist = [dict(h, phase="free") for h in r1.history]
+    phase["select"] = True
+    res = train(
+        gen,
+        loss,
+        tr_rows,
+        va_rows,
+        net.model_copy(update={"epochs": net.epochs - free}),
+        on_epoch=lambda rec: progress.advance(1, phase="constrained", train=rec["train"], val=rec["val"]),
+    )
+    progress.stop()
+    res.history = hist + [dict(h, phase="constrained", epoch=h["epoch"] + free) for h in res.history]
+    res.epochs_run += free
+    return gen.double().cpu(), surrogate.double().cpu(), res, refs, val_refs

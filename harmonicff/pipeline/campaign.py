@@ -1,0 +1,424 @@
+"""acquire --budget: a sequential campaign on a rig, from a space-filling start to where G's inputs live.
+
+Round 0 plays a Latin Hypercube of the recipe's excitation (or, with a prior model, G's inputs of the
+prior already). Every later round trains a small ensemble on everything recorded, proposes signals near
+G's inputs for fresh references of the class (`sequential.propose`), has the rig play them through the
+adapter, and imports them with every check `import` makes. Before a round is trained on, the ensemble's
+error on it is measured: that is the surrogate's error where G's inputs live, on data it has not seen,
+and the campaign stops when it no longer improves (`stop_improvement`) or the rig-time budget is spent.
+
+Every round is an artifact: its folder under the campaign's (proposal, recordings, rig.json) and its
+import artifact; after each round the recordings so far are committed as one `campaign` artifact (the
+data stage spectra reads). A campaign killed at any point and started again with the same command
+replays nothing the rig recorded: a round whose rig.json exists is imported, not played; a round
+proposed but not played is played as proposed. At the end the campaign's spectra and surrogate are
+made, so `fit-generator`, `validate` and `export` follow as on simulated data.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zarr
+from pydantic import ValidationError
+
+from ..adapters import RIG_JSON, RigAdapter, read_rig_run
+from ..errors import IntegrityError, UserError
+from ..modelio import load_surrogate
+from ..progress import ProgressSink, SilentProgress
+from ..results import CampaignMetrics
+from ..rigfiles import EXCITATION_JSON, read_json_object
+from ..schemas import Campaign, Recipe
+from ..sequential import (
+    Proposal,
+    envelope,
+    neighbour_order,
+    new_data_error,
+    propose,
+    start_design,
+    train_ensemble,
+)
+from ..spectral import analyse
+from ..store import Store, canonical_json
+from .common import holds_store, open_zarr
+from .excite import default_rate_hz, export_features, export_samples_per_period, feature_table
+from .importing import run_import
+from .lifecycle import StageResult, StageSpec, run_stage
+
+STAGE = "campaign"
+ROUND_JSON = "round.json"
+MIN_ROUND = 10  # a round of fewer signals does not move a surrogate: the budget is spent
+SAFETY = 0.95  # share of a round's budget planned: what is left after it carries the next round
+
+
+@dataclass
+class RoundRecord:
+    """One round of a campaign: what was proposed, what the rig took, how the surrogate did on it."""
+
+    index: int
+    folder: str
+    import_key: str
+    signals: int
+    usable: int
+    rig_seconds: float
+    per_signal_s: list[float] = field(default_factory=list)
+    targeted: int = 0
+    explored: int = 0
+    capped: int = 0
+    new_data_mse: float | None = None  # the ensemble of the earlier rounds on this round [report unit^2]
+
+
+@dataclass
+class CampaignResult:
+    """What a campaign made: its data artifact, the spectra and surrogate on it, the rounds, why it stopped."""
+
+    campaign: StageResult
+    spectra: StageResult
+    surrogate: StageResult
+    rounds: list[RoundRecord]
+    stopped: str
+    prior: StageResult | None = None
+
+
+def campaign_plan(
+    budget_s: float, rounds: int | None = None, prior_params: dict | None = None, prior_samples: int = 0, **more
+) -> Campaign:
+    """The campaign of `acquire --budget` (UserError for values the schema refuses)."""
+    raw = {"budget_s": budget_s, "prior_params": prior_params or {}, "prior_samples": prior_samples, **more}
+    if rounds is not None:
+        raw["rounds"] = rounds
+    if raw["prior_params"] and not prior_samples:
+        raise UserError("--prior-param describes a prior model: give --prior-samples N (signals simulated on it)")
+    try:
+        return Campaign(**raw)
+    except ValidationError as exc:
+        e = exc.errors()[0]
+        raise UserError(f"campaign {'.'.join(map(str, e['loc']))}: {e['msg']}") from None
+
+
+def campaign_folder(store: Store, recipe: Recipe, plan: Campaign, rate_hz: float) -> Path:
+    """Where a campaign keeps its rounds: under the store, named by the recipe, the plan and the rate."""
+    what = {"recipe": recipe.model_dump(mode="json"), "plan": plan.model_dump(mode="json"), "rate_hz": rate_hz}
+    digest = hashlib.sha256(canonical_json(what).encode()).hexdigest()[:16]
+    return store.root / "campaigns" / f"{recipe.name}-{digest}"
+
+
+def round_spectra(art) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(U, Y, usable) of an import artifact, as spectra computes them."""
+    g = open_zarr(art)
+    h, p = int(g.attrs["grid"]["harmonics"]), int(g.attrs["solver"]["record_periods"])
+    U, Y = analyse(g["u"][:], h, p), analyse(g["y"][:], h, p)
+    ok = g["converged"][:] & ~g["diverged"][:] & ~g["rejected"][:] & np.isfinite(Y).all(axis=1)
+    return U, Y, ok
+
+
+def signal_cost_s(rounds: list[RoundRecord], recipe: Recipe, plan: Campaign) -> float:
+    """Rig seconds one more signal is planned at: the 90th percentile of the last round's (the signals
+    most like the next ones: a start from rest costs other settling than a chain of G's inputs), else
+    a cautious guess (half the recipe's longest settling plus the logged periods)."""
+    if rounds and rounds[-1].per_signal_s:
+        return float(np.quantile(rounds[-1].per_signal_s, 0.9))
+    return (recipe.solver.max_settle_periods / 2 + plan.record_periods) * recipe.grid.period_s
+
+
+LAST_SHARE = 0.75  # of what is left, the last planned round spends this; top-up rounds then spend the rest
+TOP_UPS = 2  # rounds after the planned ones, while at least MIN_ROUND signals fit
+
+
+def round_size(index: int, plan: Campaign, spent_s: float, cost_s: float, like_last: bool = True) -> int:
+    """Signals in round `index` at `cost_s` rig seconds each.
+
+    The start gets start_fraction of the budget, each later round an equal share of what is left over
+    the rounds left, and the last planned one LAST_SHARE of it. Top-up rounds (index >= rounds) spend
+    what is then left: all of it when `cost_s` was measured on signals like theirs (`like_last`: the
+    round before was near G's inputs too), else LAST_SHARE of it. So the budget is a limit, not a
+    target the last round overshoots because its signals settle slower than the ones it was planned on.
+    """
+    left = plan.budget_s - spent_s
+    if index == 0:
+        share = plan.start_fraction * plan.budget_s
+    elif index < plan.rounds - 1:
+        share = left / (plan.rounds - index)
+    elif index == plan.rounds - 1 or not like_last:
+        share = LAST_SHARE * left
+    else:
+        share = left
+    return max(0, math.floor(SAFETY * min(share, left) / cost_s))
+
+
+@holds_store
+def run_campaign(
+    recipe: Recipe,
+    store: Store,
+    adapter: RigAdapter,
+    plan: Campaign,
+    *,
+    scale: str = "",
+    rate_hz: float | None = None,
+    progress: ProgressSink | None = None,
+) -> CampaignResult:
+    """Run (or resume) a sequential campaign on the rig until its budget is spent or it stops improving.
+
+    Parameters
+    ----------
+    recipe : the plant spec (a rig or a plant harmonicff simulates), grid, excitation, networks
+    adapter : the rig (`adapters.CommandAdapter`, `adapters.virtual_adapter()`, `opcua.OpcUaAdapter`)
+    plan : the campaign: budget [s], rounds, ensemble, candidates, prior model
+    rate_hz : the rig's sample rate for the exported signals [Hz] (default: the recipe's)
+
+    Returns
+    -------
+    CampaignResult : the campaign artifact (all rounds' recordings, rig seconds, per-round figures), its
+    spectra and surrogate (fine-tuned from the prior's when the plan has one), and why it stopped
+    """
+    progress = progress or SilentProgress()
+    rate = float(rate_hz) if rate_hz is not None else default_rate_hz(recipe)
+    export_samples_per_period(recipe, rate)
+    root = campaign_folder(store, recipe, plan, rate)
+    root.mkdir(parents=True, exist_ok=True)
+    prior = _prior_surrogate(recipe, plan, store, scale, progress) if plan.prior_samples else None
+    prior_state = load_surrogate(prior.artifact.file("model.pt"))[0].state_dict() if prior else None
+    display_scale = None
+    rounds: list[RoundRecord] = []
+    data: list[tuple[np.ndarray, np.ndarray]] = []
+    imports: list[StageResult] = []
+    result, stopped = None, f"all {plan.rounds} rounds and {TOP_UPS} top-ups played"
+    for r in range(plan.rounds + TOP_UPS):
+        folder = root / f"round_{r:03d}"
+        models = None
+        if not (folder / EXCITATION_JSON).is_file():
+            spent = sum(x.rig_seconds for x in rounds)
+            like = bool(rounds) and rounds[-1].targeted > 0
+            n = round_size(r, plan, spent, signal_cost_s(rounds, recipe, plan), like)
+            if n < MIN_ROUND:
+                stopped = f"budget spent ({spent:.0f} of {plan.budget_s:.0f} s)"
+                break
+            models, proposal = _proposal(recipe, plan, r, n, data, prior, prior_state, display_scale, progress)
+            export_features(
+                recipe, folder, proposal.features, feature_table(proposal.features, recipe.grid.bins),
+                scale=scale, rate_hz=rate, force=True, note=f"campaign round {r}", record_periods=plan.record_periods,
+            )  # fmt: skip
+            _write_round_note(folder, proposal)
+        run, imp = _play_and_import(folder, adapter, store, recipe, scale, plan, progress, r)
+        display_scale = float(open_zarr(imp.artifact).attrs["display_scale"])
+        U, Y, ok = round_spectra(imp.artifact)
+        record = _round_record(r, folder, imp, run, U, Y, ok, data, models, recipe, plan, prior, display_scale)
+        rounds.append(record)
+        imports.append(imp)
+        data.append((U[ok], Y[ok]))
+        result = _commit(store, recipe, plan, scale, imports, rounds)
+        progress.log(
+            f"round {r}: {record.signals} signals, {record.rig_seconds:.0f} s of rig time "
+            f"({sum(x.rig_seconds for x in rounds) / 3600:.3g} h in all)"
+            + (
+                ""
+                if record.new_data_mse is None
+                else f", surrogate MSE on it before training {record.new_data_mse:.3g}"
+            )
+        )
+        errs = [x.new_data_mse for x in rounds if x.new_data_mse is not None]
+        if plan.stop_improvement and len(errs) >= 2 and errs[-1] > (1 - plan.stop_improvement) * errs[-2]:
+            stopped = f"the surrogate's error on new rounds stopped improving ({errs[-2]:.3g} -> {errs[-1]:.3g})"
+            break
+    if result is None:
+        raise UserError(
+            f"a budget of {plan.budget_s:g} s buys fewer than {MIN_ROUND} signals here (about "
+            f"{signal_cost_s([], recipe, plan):.3g} s each): raise --budget"
+        )
+    return _finish(store, recipe, result, rounds, stopped, prior, progress)
+
+
+def _proposal(recipe, plan, r, n, data, prior, prior_state, display_scale, progress) -> tuple[list, Proposal]:
+    """The ensemble trained on the rounds so far (None for a plain start) and round r's proposal."""
+    if r == 0 and prior is None:
+        feats = start_design(recipe, n, seed=recipe.excitation.seed + 1 + plan.seed)
+        return None, Proposal(feats[neighbour_order(feats)], 0, n, 0, float("nan"))
+    if r == 0:  # the prior alone: G's inputs of the rough model, inside the envelope it was trained on
+        model, payload = load_surrogate(prior.artifact.file("model.pt"))
+        models, env, scale = [model], payload["envelope"], float(payload["display_scale"])
+    else:
+        progress.log(f"round {r}: training {plan.ensemble} surrogates on {sum(len(d[0]) for d in data)} recordings")
+        models = round_ensemble(data, recipe, plan, r, prior_state)
+        env, scale = envelope(np.concatenate([d[0] for d in data])), display_scale
+    progress.log(f"round {r}: proposing {n} signals near G's inputs")
+    return models, propose(models, env, recipe, plan, n, r, scale, progress)
+
+
+def round_ensemble(data: list, recipe: Recipe, plan: Campaign, r: int, prior_state: dict | None) -> list:
+    """The ensemble round r proposes with: trained on rounds 0..r-1 (seeded by the plan and the round, so
+    a resumed campaign trains the same one), fine-tuned from the prior's weights when there is one."""
+    U = np.concatenate([d[0] for d in data])
+    Y = np.concatenate([d[1] for d in data])
+    seed = 1000 * plan.seed + 100 * r
+    return train_ensemble(U, Y, recipe, plan.ensemble, seed, prior_state, epochs=plan.ensemble_epochs)
+
+
+def _play_and_import(folder, adapter, store, recipe, scale, plan, progress, r):
+    """Round r played (or read back) and imported; a rig fault names the round and what is kept."""
+    try:
+        run = _play(folder, adapter, progress, r)
+        imp = run_import(
+            folder, store, recipe=recipe, scale=scale, periods=plan.record_periods, progress=progress,
+            rig=run.manifest(),
+        )  # fmt: skip
+    except UserError as exc:
+        kept = f"rounds 0..{r - 1} are kept, their artifacts intact" if r else "nothing was recorded before it"
+        stale = (folder / RIG_JSON).is_file()
+        raise UserError(
+            f"campaign round {r}: {exc}. {kept[0].upper() + kept[1:]}; fix the rig and rerun the same command: it "
+            f"resumes at round {r}" + (f" (remove {folder / RIG_JSON} to play the round again)" if stale else "")
+        ) from None
+    return run, imp
+
+
+def _play(folder: Path, adapter: RigAdapter, progress: ProgressSink, r: int):
+    """The rig's account of the round: read back if it was played (nothing is replayed), else played now."""
+    if (folder / RIG_JSON).is_file():
+        progress.log(f"round {r}: recorded already ({folder}); importing, playing nothing")
+        return read_rig_run(folder, adapter.name, 0.0)
+    progress.log(f"round {r}: playing on the {adapter.name} rig ({folder})")
+    return adapter.play(folder)
+
+
+def _write_round_note(folder: Path, proposal: Proposal) -> None:
+    note = {k: v for k, v in asdict(proposal).items() if k != "features"}
+    note["disagreement_median"] = None if math.isnan(proposal.disagreement_median) else proposal.disagreement_median
+    (folder / "proposal.json").write_text(json.dumps(note, indent=2))
+
+
+def _round_record(r, folder, imp, run, U, Y, ok, data, models, recipe, plan, prior, display_scale) -> RoundRecord:
+    """The round's record (round.json), with the earlier rounds' ensemble's error on it: measured now if
+    the ensemble is at hand, read back if a killed run measured it, else retrained (seeded: the same)."""
+    path = folder / ROUND_JSON
+    saved = _numbers_of(path, ("new_data_mse",), float)
+    note = _numbers_of(folder / "proposal.json", ("targeted", "explored", "capped"), int)
+    err = saved.get("new_data_mse")
+    if err is None and ok.any() and (models is not None or r > 0):  # round 0 with a prior: the prior's error
+        if models is None:
+            state = load_surrogate(prior.artifact.file("model.pt"))[0].state_dict() if prior else None
+            models = round_ensemble(data, recipe, plan, r, state)
+        err = new_data_error(models, U[ok], Y[ok], display_scale)
+    per = list(run.per_signal_s) or [run.rig_seconds / max(1, int(imp.metrics.signals))] * int(imp.metrics.signals)
+    rec = RoundRecord(
+        r, folder.name, imp.artifact.key, int(imp.metrics.signals), int(imp.metrics.usable), float(run.rig_seconds),
+        per, note.get("targeted", 0), note.get("explored", 0), note.get("capped", 0), err,
+    )  # fmt: skip
+    path.write_text(json.dumps(asdict(rec), indent=2))
+    return rec
+
+
+def _numbers_of(path: Path, names: tuple[str, ...], kind: type) -> dict:
+    """The named numbers of a round's own record (absent file: none), checked: a round.json or
+    proposal.json that was edited into something else is an integrity error naming it."""
+    if not path.is_file():
+        return {}
+    raw = read_json_object(path, "a campaign round's record")
+    out = {}
+    for name in names:
+        v = raw.get(name)
+        if v is None:
+            continue
+        ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
+        if not ok or (kind is int and v != int(v)):
+            raise IntegrityError(f"{path}: {name} is {v!r:.40}, not a number >= 0; remove the file and rerun")
+        out[name] = kind(v)
+    return out
+
+
+def _commit(store, recipe, plan, scale, imports: list[StageResult], rounds: list[RoundRecord]) -> StageResult:
+    """The campaign artifact of the rounds so far: their recordings as one data set, keyed by the rounds'
+    import keys and the plan."""
+    config = {
+        "recipe": recipe.model_dump(mode="json"),
+        "plan": plan.model_dump(mode="json"),
+        "rounds": [i.artifact.key for i in imports],
+    }
+    first = imports[0].artifact
+    extra = {
+        "rig": {**first.manifest.get("rig", {}), "rig_seconds": sum(r.rig_seconds for r in rounds)},
+        "source": str(Path(first.manifest.get("source", "")).parent),
+    }
+    spec = StageSpec(STAGE, config, {}, recipe.name, scale, recipe.model_dump(mode="json"), extra=extra)
+    return run_stage(store, spec, lambda tmp: _merge_into(tmp, imports, rounds))
+
+
+def _merge_into(tmp: Path, imports: list[StageResult], rounds: list[RoundRecord]) -> CampaignMetrics:
+    srcs = [open_zarr(i.artifact) for i in imports]
+    g = zarr.open_group(str(tmp / "data.zarr"), mode="w")
+    first = srcs[0]
+    for name in sorted(first.array_keys()):
+        a0 = first[name]
+        dims = tuple(a0.metadata.dimension_names or ())
+        if dims and dims[0] == "sample":
+            data = np.concatenate([s[name][:] for s in srcs])
+        else:
+            data = a0[:]
+            for j, s in enumerate(srcs[1:], 1):
+                if name not in s or s[name].shape != data.shape or not np.array_equal(s[name][:], data):
+                    raise IntegrityError(
+                        f"round {j} of the campaign recorded {name} differently from round 0 (another rate or "
+                        f"record length): a campaign's rounds must share them; start a new campaign"
+                    )
+        chunks = (min(8192, max(1, len(data))),) + data.shape[1:] if dims and dims[0] == "sample" else data.shape
+        a = g.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunks, dimension_names=dims or None)
+        a[:] = data
+        a.attrs.update(dict(a0.attrs))
+    r_of = np.concatenate([np.full(s["u"].shape[0], j, dtype=np.int64) for j, s in enumerate(srcs)])
+    a = g.create_array(
+        "round", shape=r_of.shape, dtype="int64", chunks=(min(8192, len(r_of)),), dimension_names=("sample",)
+    )
+    a[:] = r_of
+    per = np.concatenate([np.asarray(r.per_signal_s, dtype=np.float64) for r in rounds])
+    metrics = CampaignMetrics(
+        unit=str(first.attrs["display_unit"]),
+        rounds=len(rounds),
+        signals=int(sum(r.signals for r in rounds)),
+        usable=int(sum(r.usable for r in rounds)),
+        rig_seconds=float(sum(r.rig_seconds for r in rounds)),
+        rig_seconds_per_signal_median=float(np.median(per)) if per.size else None,
+        rig_seconds_per_signal_p90=float(np.quantile(per, 0.9)) if per.size else None,
+        rig_seconds_per_signal_max=float(per.max()) if per.size else None,
+        new_data_mse=[r.new_data_mse for r in rounds],
+        round_signals=[r.signals for r in rounds],
+        round_rig_seconds=[r.rig_seconds for r in rounds],
+    )
+    g.attrs.update({**dict(first.attrs), "stage": STAGE, "metrics": metrics.model_dump(mode="json")})
+    return metrics
+
+
+def _prior_surrogate(recipe: Recipe, plan: Campaign, store: Store, scale: str, progress) -> StageResult:
+    """The prior: a surrogate trained on `prior_samples` signals simulated on the rough model (the
+    recipe's plant with `prior_params`), cached like any simulate/spectra/surrogate chain."""
+    from ..recipes import with_plant_overrides
+    from .simulate import run_simulate
+    from .spectra import run_spectra
+    from .surrogate import run_fit_surrogate
+
+    rough = with_plant_overrides(recipe, dict(plan.prior_params))
+    # pre-trained like a laptop-scale run: the rig's network (to fine-tune it), on many cheap signals
+    pre = {"epochs": plan.prior_epochs, "patience": plan.prior_epochs, "batch_size": plan.prior_batch_size}
+    rough = rough.model_copy(
+        update={
+            "excitation": rough.excitation.model_copy(update={"samples": plan.prior_samples}),
+            "surrogate": rough.surrogate.model_copy(update=pre),
+        }
+    )
+    progress.log(f"prior: simulating {plan.prior_samples} signals on the rough model {dict(plan.prior_params)}")
+    sim = run_simulate(rough, store, scale=scale, progress=progress)
+    spec = run_spectra(store, from_key=sim.artifact.key, progress=progress)
+    return run_fit_surrogate(store, from_key=spec.artifact.key, recipe=rough, progress=progress)
+
+
+def _finish(store, recipe, result, rounds, stopped, prior, progress) -> CampaignResult:
+    from .spectra import run_spectra
+    from .surrogate import run_fit_surrogate
+
+    spec = run_spectra(store, from_key=result.artifact.key, progress=progress)
+    prior_key = None if prior is None else prior.artifact.key
+    sur = run_fit_surrogate(store, from_key=spec.artifact.key, recipe=recipe, progress=progress, prior_key=prior_key)
+    return CampaignResult(result, spec, sur, rounds, stopped, prior)

@@ -1,0 +1,123 @@
+"""One input played on a rig as a trial: exported, played through the adapter, imported with every
+check, and read back as the measured output spectrum and period. refine's trials on a rig run here.
+
+Each trial keeps its folder (trial_NNN under the refine's run folder) and its import artifact. A
+refine killed and started again finds the trials the rig recorded (the same input, rig.json written)
+and imports them instead of playing them again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..adapters import RIG_JSON, RigAdapter, read_rig_run
+from ..errors import UserError
+from ..progress import ProgressSink, SilentProgress
+from ..rigfiles import RECORDING_JSON, read_excitation
+from ..schemas import Recipe
+from ..spectral import analyse
+from ..store import Store
+from .common import open_zarr
+from .excite import default_rate_hz, export_features, feature_table
+from .importing import run_import
+
+RECORDING_FILES = (RIG_JSON, RECORDING_JSON, "recordings.zarr", "recordings")
+
+
+@dataclass
+class RigTrial:
+    """What a trial measured: the output spectrum [SI], one period of y averaged over the analysed
+    periods [SI] with its times [s], and the rig's account."""
+
+    features: np.ndarray
+    y_period: np.ndarray
+    t_s: np.ndarray
+    rig_seconds: float
+    import_key: str
+    replayed: bool
+
+
+class RigTrials:
+    """Plays one input per trial on `adapter` for `recipe`'s grid, in folders under `root`.
+
+    Parameters
+    ----------
+    periods : whole periods the rig logs and import analyses per trial (>= 2: drift and SNR) [-]
+    rate_hz : the rig's sample rate [Hz] (default: the recipe's)
+    """
+
+    def __init__(
+        self,
+        adapter: RigAdapter,
+        recipe: Recipe,
+        store: Store,
+        root: Path,
+        *,
+        periods: int = 4,
+        rate_hz: float | None = None,
+        progress: ProgressSink | None = None,
+    ):
+        if periods < 2:
+            raise UserError(f"--rig-periods must be at least 2 (drift and noise need two), got {periods}")
+        self.adapter, self.recipe, self.store, self.root = adapter, recipe, store, Path(root)
+        self.periods = periods
+        self.rate_hz = float(rate_hz) if rate_hz is not None else default_rate_hz(recipe)
+        self.progress = progress or SilentProgress()
+        self.rig_seconds = 0.0
+
+    def __call__(self, trial: int, u: np.ndarray) -> RigTrial:
+        """Trial `trial` of input u (packed features [input unit]): played, or read back if recorded."""
+        folder = self.root / f"trial_{trial:03d}"
+        feats = np.ascontiguousarray(np.atleast_2d(u), dtype=np.float64)
+        digest = hashlib.sha256(feats.tobytes()).hexdigest()
+        recorded = (folder / RIG_JSON).is_file() and _exported(folder) == digest
+        if recorded:
+            run = read_rig_run(folder, self.adapter.name, 0.0)
+        else:
+            _clear(folder)
+            table = feature_table(feats, self.recipe.grid.bins)
+            export_features(
+                self.recipe, folder, feats, table, rate_hz=self.rate_hz, record_periods=self.periods,
+                note=f"refine trial {trial}",
+            )  # fmt: skip
+            run = self.adapter.play(folder)
+        imp = run_import(
+            folder, self.store, recipe=self.recipe, periods=self.periods, progress=self.progress, rig=run.manifest()
+        )
+        m = imp.metrics
+        if m.usable != 1:
+            why = "drifting" if m.drifting else "rejected (clipped, gaps or too short)"
+            raise UserError(
+                f"refine trial {trial}: the rig's recording in {folder} is {why}; nothing was refined from it. "
+                f"Check the rig, or log more periods (--rig-periods)"
+            )
+        g = open_zarr(imp.artifact)
+        h, n = self.recipe.grid.harmonics, int(m.samples_per_period)
+        y = g["y"][0].reshape(self.periods, n).mean(axis=0)
+        self.rig_seconds += run.rig_seconds
+        t = np.arange(n) * self.recipe.grid.period_s / n
+        return RigTrial(analyse(g["y"][:1], h, self.periods)[0], y, t, run.rig_seconds, imp.artifact.key, recorded)
+
+
+def _exported(folder: Path) -> str | None:
+    """The digest of the inputs exported into `folder`, or None (no export, or a damaged one)."""
+    try:
+        meta = read_excitation(folder)
+    except UserError:
+        return None
+    return None if meta is None else meta.get("design_sha256")
+
+
+def _clear(folder: Path) -> None:
+    """Remove an earlier trial's recordings from `folder` (its account must not outlive its input)."""
+    for name in RECORDING_FILES:
+        p = folder / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()

@@ -1,0 +1,264 @@
+"""acquire --budget: a sequential campaign on a rig. It stays inside its rig-time budget, its artifact is
+exactly its rounds' recordings, it resumes after kill -9 without replaying anything the rig recorded, a
+faulty rig is an error that keeps the rounds, and the prior model is what the first round is built on."""
+
+import json
+import shlex
+import signal
+import sys
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from harmonicff.adapters import RIG_JSON, CommandAdapter, virtual_adapter
+from harmonicff.cli_options import duration_s
+from harmonicff.errors import IntegrityError, UserError
+from harmonicff.pipeline.campaign import campaign_plan, round_size, run_campaign
+from harmonicff.pipeline.common import open_zarr
+from harmonicff.pipeline.excite import feature_table
+from harmonicff.recipes import load_recipe
+from harmonicff.schemas import Campaign
+from harmonicff.sequential import cap_to_excitation, start_design
+from harmonicff.spectral import bin_amplitudes
+from harmonicff.store import Store
+from tests.conftest import cli
+
+BUDGET = {"friction": 500.0, "eha": 80.0}  # quick scale: ~12 + ~80 signals
+PLAN = {"rounds": 1}
+
+
+def quick(kind):
+    return load_recipe(kind, "quick", {})
+
+
+def rig_wrapper(tmp_path, body: str) -> str:
+    """A rig command that logs each folder it is asked to play, then runs `body` (python) with `folder`
+    and `play()` (the virtual rig) in scope: a test's stand-in for a user's rig script."""
+    script = tmp_path / "rig.py"
+    script.write_text(
+        "import os, signal, sys\n"
+        "from pathlib import Path\n"
+        "from harmonicff.rig_process import main\n"
+        "folder = Path(sys.argv[1])\n"
+        f"with open({str(tmp_path / 'plays.log')!r}, 'a') as f:\n"
+        "    f.write(folder.name + '\\n')\n"
+        "def play():\n"
+        "    assert main([str(folder), '--snr', '30', '--chains', '16']) == 0\n" + body
+    )
+    return shlex.join([sys.executable, str(script), "{folder}"])
+
+
+def plays(tmp_path) -> list[str]:
+    log = tmp_path / "plays.log"
+    return log.read_text().split() if log.exists() else []
+
+
+@pytest.mark.parametrize("kind", ["friction", pytest.param("eha", marks=pytest.mark.slow)])
+def test_a_campaign_stays_in_budget_and_its_artifact_is_its_rounds(kind, tmp_path):
+    rec, scale = quick(kind)
+    store = Store(tmp_path / "store")
+    plan = Campaign(budget_s=BUDGET[kind], **PLAN)
+    res = run_campaign(rec, store, virtual_adapter(snr_db=30.0, chains=16), plan, scale=scale)
+    m = res.campaign.metrics
+    imports = [store.resolve(r.import_key, "import") for r in res.rounds]
+    # the rig's clock, summed over the rounds as each import recorded it, and inside the budget
+    assert m.rig_seconds == sum(i.manifest["rig"]["rig_seconds"] for i in imports) <= plan.budget_s
+    assert m.rounds == len(res.rounds) >= 2 and m.signals == sum(i.manifest["metrics"]["signals"] for i in imports)
+    # the campaign's data are its rounds' recordings, bit for bit, in round order
+    data = open_zarr(res.campaign.artifact)
+    for name in ("u", "y", "converged", "rejected"):
+        assert np.array_equal(data[name][:], np.concatenate([open_zarr(i)[name][:] for i in imports]))
+    assert np.array_equal(data["round"][:], np.repeat(np.arange(m.rounds), m.round_signals))
+    # the surrogate is trained on exactly the usable recordings, through spectra
+    assert res.spectra.metrics.usable == m.usable == res.surrogate.metrics.signals_used
+    assert res.surrogate.artifact.manifest["parents"] == {"spectra": res.spectra.artifact.key}
+    # round 0 is space-filling; every later round is near G's inputs with the explore share, and the
+    # earlier rounds' ensemble was measured on it before training on it
+    assert m.new_data_mse[0] is None and all(e is not None and e > 0 for e in m.new_data_mse[1:])
+    for r in res.rounds[1:]:
+        assert r.explored == round(r.signals * plan.explore_fraction) and r.targeted == r.signals - r.explored
+    assert res.campaign.artifact.manifest["rig"]["adapter"] == "virtual"
+
+
+@pytest.mark.parametrize(
+    "when", ["after the rig recorded", pytest.param("before the rig played", marks=pytest.mark.slow)]
+)
+def test_a_campaign_killed_mid_round_resumes_and_replays_nothing(tmp_path, when):
+    """kill -9 of harmonicff while the rig plays round 1: once after the rig wrote its recordings, once
+    before it played anything. The rerun plays each round exactly once, and ends where an uninterrupted
+    campaign ends (the same surrogate key: the same proposals, recordings and rounds)."""
+    kill = "    play()\n" if when == "after the rig recorded" else ""
+    body = (
+        "marker = folder.parent / 'killed'\n"
+        "if folder.name == 'round_001' and not marker.exists():\n"
+        "    marker.write_text('')\n" + kill + "    os.kill(os.getppid(), signal.SIGKILL)\n"
+        "    raise SystemExit(0)\n"
+        "play()\n"
+    )
+    command = rig_wrapper(tmp_path, body)
+    args = ["acquire", "--plant", "friction", "--scale", "quick", "--rig", "command", "--rig-command", command]
+    args += ["--budget", "500s", "--rounds", "1", "--quiet"]
+    store = tmp_path / "store"
+    killed = cli(*args, store=store)
+    assert killed.returncode == -signal.SIGKILL
+    proposal = next(store.glob("campaigns/*/round_001/inputs.zarr"))
+    before = {p.name: p.read_bytes() for p in proposal.rglob("*") if p.is_file()}
+    done = cli(*args, store=store, check=0)
+    # after the rig recorded, round 1 is imported, not played again; before it played, the rig was asked
+    # twice for round 1 and recorded it once. Every round of the campaign was played, once.
+    rounds = sorted(p.name for p in store.glob("campaigns/*/round_*"))
+    asked = Counter(plays(tmp_path))
+    assert len(rounds) >= 2 and asked == {
+        r: 1 + (r == "round_001" and when != "after the rig recorded") for r in rounds
+    }
+    assert {p.name: p.read_bytes() for p in proposal.rglob("*") if p.is_file()} == before  # played as proposed
+    if when == "before the rig played":
+        return
+    (tmp_path / "clean").mkdir()
+    plain = rig_wrapper(tmp_path / "clean", "play()\n")
+    clean = cli(*[plain if a == command else a for a in args], store=tmp_path / "clean" / "store", check=0)
+    assert clean.stdout.split()[-1] == done.stdout.split()[-1]
+
+
+def test_a_rig_that_fails_or_lies_mid_campaign_is_an_error_and_the_rounds_stay(tmp_path):
+    body = (
+        "if folder.name == 'round_001':\n"
+        "    play()\n"
+        "    lie = {'format': 'harmonicff-rig-run/1', 'rig_seconds': -5, 'signals': 1}\n"
+        "    (folder / 'rig.json').write_text(__import__('json').dumps(lie))\n"
+        "    raise SystemExit(0)\n"
+        "play()\n"
+    )
+    rec, scale = quick("friction")
+    store = Store(tmp_path / "store")
+    plan = Campaign(budget_s=BUDGET["friction"], **PLAN)
+    with pytest.raises(UserError, match=r"campaign round 1: .*rig_seconds.*Rounds 0..0 are kept.*remove .*rig.json"):
+        run_campaign(rec, store, CommandAdapter(rig_wrapper(tmp_path, body)), plan, scale=scale)
+    kept = store.artifacts("campaign")
+    assert len(kept) == 1 and kept[0].manifest["metrics"]["rounds"] == 1
+    assert cli("verify", "--all", store=store.root).returncode == 0
+    slow = rig_wrapper(tmp_path, "import time\nif folder.name == 'round_001':\n    time.sleep(30)\nplay()\n")
+    (next(store.root.glob("campaigns/*/round_001")) / RIG_JSON).unlink()
+    with pytest.raises(UserError, match="campaign round 1: .*did not finish within 2 s"):
+        run_campaign(rec, store, CommandAdapter(slow, timeout_s=2), plan, scale=scale)
+    assert plays(tmp_path).count("round_000") == 1  # round 0 was never played again
+    # a round's own record edited into something else: an integrity error naming it, not a crash
+    record = next(store.root.glob("campaigns/*/round_000/round.json"))
+    record.write_text(json.dumps({**json.loads(record.read_text()), "new_data_mse": "low"}))
+    with pytest.raises(IntegrityError, match="round_000/round.json: new_data_mse"):
+        run_campaign(rec, store, CommandAdapter(slow, timeout_s=2), plan, scale=scale)
+
+
+@pytest.mark.slow  # 25 s: a prior simulated, pre-trained, then a campaign
+def test_with_a_prior_the_first_round_is_g_of_the_rough_model_and_the_surrogate_is_fine_tuned(tmp_path):
+    rec, scale = quick("friction")
+    store = Store(tmp_path / "store")
+    rough = {"a1": rec.plant.a1 * 1.2, "a2": rec.plant.a2 * 0.8}
+    plan = campaign_plan(BUDGET["friction"], rounds=1, prior_params=rough, prior_samples=400)
+    res = run_campaign(rec, store, virtual_adapter(snr_db=30.0, chains=16), plan, scale=scale)
+    assert res.prior is not None
+    assert {k: res.prior.artifact.manifest["recipe"]["plant"][k] for k in rough} == rough
+    assert res.campaign.artifact.manifest["recipe"]["plant"]["a1"] == rec.plant.a1  # the rig is the true plant
+    assert res.rounds[0].targeted > 0 and res.rounds[0].explored == round(res.rounds[0].signals * plan.explore_fraction)
+    assert res.surrogate.artifact.manifest["config"]["prior"] == res.prior.artifact.key
+    # fine-tuned from the prior: the prior's linear part and scales are kept, the weights moved
+    from harmonicff.modelio import load_surrogate
+
+    prior, _ = load_surrogate(res.prior.artifact.file("model.pt"))
+    tuned, _ = load_surrogate(res.surrogate.artifact.file("model.pt"))
+    assert tuned.bla.gain.equal(prior.bla.gain) and tuned.x_std.std.equal(prior.x_std.std)
+    assert not tuned.net[0].weight.equal(prior.net[0].weight)
+
+
+def test_proposals_are_capped_into_the_excitation_ranges_and_counted():
+    rec, _ = quick("friction")
+    top = rec.excitation.ac_amplitude[1]
+    f = start_design(rec, 50, seed=3)
+    f[:10, 1:] *= 3.0  # ten proposals beyond the declared amplitude range
+    out, capped = cap_to_excitation(f, rec)
+    assert capped == int((bin_amplitudes(f)[:, 1:] > top).any(axis=1).sum()) >= 1
+    amp = bin_amplitudes(out)[:, 1:]
+    assert amp.max() <= top * (1 + 1e-12)
+    inside = ~(bin_amplitudes(f)[:, 1:] > top).any(axis=1)
+    assert np.array_equal(out[inside], f[inside])  # what was inside is untouched, bit for bit
+    # a capped bin keeps its phase and lands exactly on the range's top
+    over = bin_amplitudes(f)[:, 1:] > top
+    assert np.allclose(amp[over], top, rtol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["friction", "eha"])
+def test_the_design_table_of_arbitrary_inputs_rebuilds_them(kind):
+    """design.csv of a campaign round: active bins, amplitudes and phases that excitation.Design turns
+    back into the same packed inputs."""
+    from harmonicff.excitation import Design
+
+    rec, _ = quick(kind)
+    f = start_design(rec, 40, seed=5)
+    t = feature_table(f, rec.grid.bins)
+    cols = lambda what: np.stack([t[f"{what}_{k}"] for k in rec.grid.bins], axis=1)  # noqa: E731
+    d = Design(np.array(rec.grid.bins), t["combination"], [], cols("active") > 0, cols("amplitude"), cols("phase_rad"))
+    assert np.allclose(d.features(rec.grid.harmonics), f, atol=1e-15)
+
+
+def test_round_sizes_split_the_budget():
+    plan = Campaign(budget_s=1000.0, rounds=4, start_fraction=0.3)
+    assert round_size(0, plan, 0.0, 3.0) == int(0.95 * 300 / 3)
+    assert round_size(1, plan, 280.0, 4.0) == int(0.95 * 720 / 3 / 4)  # an equal share of what is left
+    assert round_size(3, plan, 600.0, 4.0) == int(0.95 * 0.75 * 400 / 4)  # the last planned: 3/4 of it
+    assert round_size(4, plan, 900.0, 4.0) == int(0.95 * 100 / 4)  # a top-up: the rest
+    assert round_size(4, plan, 900.0, 4.0, like_last=False) == int(0.95 * 0.75 * 100 / 4)  # unlike: 3/4
+    assert round_size(2, plan, 1200.0, 4.0) == 0  # overspent: nothing more
+
+
+@pytest.mark.parametrize(
+    ("text", "seconds"), [("1h", 3600), ("15min", 900), ("90s", 90), ("2.5h", 9000), ("600", 600), ("1 d", 86400)]
+)
+def test_budgets_are_read_with_their_unit(text, seconds):
+    assert duration_s(text) == seconds
+
+
+@pytest.mark.parametrize("text", ["", "h", "-1h", "0", "1 fortnight", "nan", "infh", "1e400s"])
+def test_a_budget_that_is_not_a_duration_is_refused(text):
+    with pytest.raises(UserError, match="--budget"):
+        duration_s(text)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--budget", "soon"], "--budget"),
+        (["--budget", "1h", "--rounds", "0"], "rounds"),
+        (["--budget", "1h", "--prior-param", "a1=3"], "--prior-samples"),
+        (["--prior-samples", "100"], "give --budget"),
+        (["--budget", "1h", "--rig", "opcua"], "--endpoint"),
+        (["--budget", "1h", "--rig-command", "x"], "--rig command"),
+        (["--budget", "1h", "--prior-param", "nope=3", "--prior-samples", "10"], "unknown plant parameter"),
+        (["--budget", "30s"], "fewer than 10 signals"),
+    ],
+)
+def test_acquire_refuses_a_campaign_it_cannot_run(tmp_path, args, message):
+    from typer.testing import CliRunner
+
+    from harmonicff.cli import app
+
+    p = CliRunner().invoke(
+        app, ["acquire", "--plant", "friction", "--scale", "quick", *args, "--store", str(tmp_path / "s")]
+    )
+    assert p.exit_code == 2 and message in p.output and "Traceback" not in p.output, p.output
+    assert not list((tmp_path / "s").glob("campaigns/*/round_*/rig.json"))
+
+
+def test_the_play_order_visits_every_signal_once_nearest_first():
+    from harmonicff.sequential import neighbour_order
+
+    rec, _ = quick("friction")
+    f = start_design(rec, 60, seed=2)
+    order = neighbour_order(f)
+    assert sorted(order) == list(range(60)) and order[0] == 0
+    d = lambda a, b: float(((f[a] - f[b]) ** 2).sum())  # noqa: E731
+    for i in range(1, 60):  # each step goes to the nearest signal not yet played
+        rest = [j for j in range(60) if j not in set(order[:i])]
+        assert d(order[i - 1], order[i]) == min(d(order[i - 1], j) for j in rest)
+    tour = sum(d(order[i - 1], order[i]) ** 0.5 for i in range(1, 60))
+    assert tour < 0.8 * sum(d(i - 1, i) ** 0.5 for i in range(1, 60))  # shorter than the design's own order

@@ -1,0 +1,210 @@
+"""The OPC UA adapter against servers on 127.0.0.1: the virtual rig behind one (its own process, started
+and stopped here), and hostile ones that lie, fault or stall. What comes back over the wire is data: a
+server that returns the wrong sizes, times that do not increase, a fault or nothing in time is an error
+naming the rig, and nothing is imported."""
+
+import asyncio
+import json
+import math
+import socket
+import subprocess
+import sys
+import threading
+import time
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+
+pytest.importorskip("asyncua")
+
+from harmonicff.adapters import virtual_adapter  # noqa: E402
+from harmonicff.errors import UserError  # noqa: E402
+from harmonicff.opcua import OpcUaAdapter, serve  # noqa: E402
+from harmonicff.pipeline.acquire import run_acquire  # noqa: E402
+from harmonicff.pipeline.common import open_zarr  # noqa: E402
+from harmonicff.pipeline.excite import run_excite  # noqa: E402
+from harmonicff.recipes import load_recipe  # noqa: E402
+from harmonicff.store import Store  # noqa: E402
+
+SIGNALS = 24
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def virtual_rig_server():
+    """`python -m harmonicff.opcua`: the friction quick plant behind an OPC UA server, in its own process."""
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "harmonicff.opcua", "--plant", "friction", "--scale", "quick", "--port", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    try:
+        line = proc.stdout.readline()  # the server prints its endpoint once it listens
+        assert line.startswith("listening on "), line
+        yield line.split()[-1]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+
+
+def small():
+    return load_recipe("friction", "quick", {"excitation": {"samples": SIGNALS}})
+
+
+def test_the_virtual_rig_over_opc_ua_records_what_it_records_as_a_command(virtual_rig_server, tmp_path):
+    """The same batch through OPC UA (table uploaded, logs read back) and through the command adapter:
+    the same recordings (one noise seed, one rig) to round-off, the same rig seconds, and the manifest
+    names the adapter and the endpoint."""
+    rec, scale = small()
+    over_ua = run_acquire(rec, Store(tmp_path / "ua"), OpcUaAdapter(virtual_rig_server, timeout_s=120), scale=scale)
+    as_cmd = run_acquire(rec, Store(tmp_path / "cmd"), virtual_adapter(snr_db=30.0, chains=16), scale=scale)
+    a, b = open_zarr(over_ua.artifact), open_zarr(as_cmd.artifact)
+    assert np.abs(a["y"][:] - b["y"][:]).max() < 1e-9 and np.abs(a["u"][:] - b["u"][:]).max() < 1e-12
+    rig = over_ua.artifact.manifest["rig"]
+    assert rig["adapter"] == "opcua" and rig["description"]["endpoint"] == virtual_rig_server
+    assert rig["rig_seconds"] == as_cmd.artifact.manifest["rig"]["rig_seconds"] and rig["signals"] == SIGNALS
+    assert over_ua.metrics.usable == SIGNALS and over_ua.metrics.snr_db_y_median == pytest.approx(30.0, abs=1.0)
+
+
+@pytest.mark.slow  # 20 s; the adapter's round trip and its hostile servers are in the default run
+def test_a_campaign_runs_over_opc_ua_from_the_cli(virtual_rig_server, tmp_path):
+    from typer.testing import CliRunner
+
+    from harmonicff.cli import app
+
+    store = tmp_path / "store"
+    args = ["acquire", "--plant", "friction", "--scale", "quick", "--rig", "opcua", "--endpoint", virtual_rig_server]
+    r = CliRunner().invoke(app, [*args, "--budget", "500s", "--rounds", "1", "--quiet", "--store", str(store)])
+    assert r.exit_code == 0, r.output
+    mans = [json.loads(p.read_text()) for p in (store / "campaign").glob("*/manifest.json")]
+    man = max(mans, key=lambda m: m["metrics"]["rounds"])  # one campaign artifact per round
+    assert len(mans) == man["metrics"]["rounds"] >= 2 and 0 < man["metrics"]["rig_seconds"] <= 500
+    assert man["rig"]["adapter"] == "opcua" and man["rig"]["description"]["endpoint"] == virtual_rig_server
+
+
+@contextmanager
+def server_in_thread(player):
+    """A harmonicff-shaped OPC UA server whose player is the test's, in a thread of this process."""
+    port = free_port()
+    loop = asyncio.new_event_loop()
+    ready = threading.Event()
+    task = {}
+
+    def run():
+        asyncio.set_event_loop(loop)
+        task["t"] = loop.create_task(serve(player, "127.0.0.1", port, ready=lambda _e: ready.set()))
+        try:
+            loop.run_until_complete(task["t"])
+        except asyncio.CancelledError:
+            pass
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    assert ready.wait(30), "the test server did not start"
+    try:
+        yield f"opc.tcp://127.0.0.1:{port}"
+    finally:
+        loop.call_soon_threadsafe(task["t"].cancel)
+        th.join(5)
+
+
+def honest(table, rate_hz, periods):
+    s, n = table.shape
+    m = periods * n
+    t = np.arange(m) / rate_hz
+    return {
+        "LoggedSamples": m,
+        "LoggedT": t.tolist(),
+        "LoggedU": np.tile(table, periods).ravel().tolist(),
+        "LoggedY": (0.5 * np.tile(table, periods)).ravel().tolist(),
+        "RigSeconds": 3.0 * s,
+        "PerSignalSeconds": [3.0] * s,
+        "SettledByRig": True,
+        "InputUnit": "V",
+        "OutputUnit": "rad",
+        "Description": json.dumps({"name": "test bench"}),
+    }
+
+
+def lying(**change):
+    def play(table, rate_hz, periods):
+        out = honest(table, rate_hz, periods)
+        for k, v in change.items():
+            out[k] = v(out) if callable(v) else v
+        return out
+
+    return play
+
+
+def faulting(table, rate_hz, periods):
+    raise UserError("hydraulic pressure low")
+
+
+def stalling(table, rate_hz, periods):
+    time.sleep(4)
+    return honest(table, rate_hz, periods)
+
+
+@pytest.mark.parametrize(
+    ("player", "message"),
+    [
+        (lying(LoggedU=lambda o: o["LoggedU"][:-1]), "values of LoggedU, expected"),
+        (lying(LoggedT=lambda o: o["LoggedT"][::-1]), "LoggedT that does not increase"),
+        (lying(LoggedSamples=0), "LoggedSamples 0"),
+        (lying(RigSeconds=math.nan), "RigSeconds nan"),
+        (lying(PerSignalSeconds=lambda o: [-1.0] * len(o["PerSignalSeconds"])), "non-finite times"),
+        (lying(PerSignalSeconds=[1.0]), "values of PerSignalSeconds"),
+        (lying(Description="not json {"), "Description that is not a JSON object"),
+        (faulting, "reports 'fault: hydraulic pressure low'"),
+        (stalling, "did not finish within 1 s"),
+    ],
+    ids=[
+        "short-u",
+        "time-backwards",
+        "no-samples",
+        "nan-seconds",
+        "negative-seconds",
+        "few-seconds",
+        "description",
+        "fault",
+        "stall",
+    ],  # fmt: skip
+)
+def test_an_opc_ua_rig_that_lies_faults_or_stalls_is_an_error_and_nothing_is_imported(tmp_path, player, message):
+    rec, scale = small()
+    store = Store(tmp_path / "store")
+    with server_in_thread(player) as endpoint:
+        with pytest.raises(UserError, match=message):
+            run_acquire(rec, store, OpcUaAdapter(endpoint, timeout_s=1 if player is stalling else 30), scale=scale)
+    assert store.artifacts() == []
+    assert not list((tmp_path / "store").rglob("rig.json"))  # no account of a batch that was not delivered
+
+
+def test_the_honest_test_server_is_imported(tmp_path):
+    """The hostile cases above differ from this one only in what they change: this one is imported."""
+    rec, scale = small()
+    with server_in_thread(honest) as endpoint:
+        res = run_acquire(rec, Store(tmp_path / "s"), OpcUaAdapter(endpoint, timeout_s=30), scale=scale)
+    assert (
+        res.metrics.rig_seconds == 3.0 * SIGNALS and res.artifact.manifest["rig"]["description"]["name"] == "test bench"
+    )
+    y = open_zarr(res.artifact)["y"][:]
+    assert np.allclose(y, 0.5 * open_zarr(res.artifact)["u"][:], atol=1e-12)  # the rows arrived in order
+
+
+def test_an_endpoint_with_nothing_behind_it_or_not_a_rig_is_an_error(tmp_path):
+    rec, scale = small()
+    folder = tmp_path / "batch"
+    run_excite(rec, folder, scale=scale, fmt="zarr")
+    with pytest.raises(UserError, match="OPC UA rig at .*Is the server running"):
+        OpcUaAdapter(f"opc.tcp://127.0.0.1:{free_port()}", connect_timeout_s=2).play(folder)
+    with pytest.raises(UserError, match="give an OPC UA endpoint"):
+        OpcUaAdapter("http://127.0.0.1:4840")
