@@ -43,7 +43,6 @@ from ..sequential import (
     start_design,
     train_ensemble,
 )
-from ..spectral import analyse
 from ..store import Store, canonical_json
 from .common import holds_store, open_zarr
 from .excite import default_rate_hz, export_features, export_samples_per_period, feature_table
@@ -110,10 +109,11 @@ def campaign_folder(store: Store, recipe: Recipe, plan: Campaign, rate_hz: float
 
 def round_spectra(art) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(U, Y, usable) of an import artifact, as spectra computes them."""
+    from .spectra import spectra_block
+
     g = open_zarr(art)
     h, p = int(g.attrs["grid"]["harmonics"]), int(g.attrs["solver"]["record_periods"])
-    U, Y = analyse(g["u"][:], h, p), analyse(g["y"][:], h, p)
-    ok = g["converged"][:] & ~g["diverged"][:] & ~g["rejected"][:] & np.isfinite(Y).all(axis=1)
+    _, _, U, Y, ok = spectra_block(g, 0, g["u"].shape[0], h, p)
     return U, Y, ok
 
 
@@ -207,7 +207,7 @@ def run_campaign(
         run, imp = _play_and_import(folder, adapter, store, recipe, scale, plan, progress, r)
         display_scale = float(open_zarr(imp.artifact).attrs["display_scale"])
         U, Y, ok = round_spectra(imp.artifact)
-        record = _round_record(r, folder, imp, run, U, Y, ok, data, models, recipe, plan, prior, display_scale)
+        record = _round_record(r, folder, imp, run, U, Y, ok, data, models, recipe, plan, prior_state, display_scale)
         rounds.append(record)
         imports.append(imp)
         data.append((U[ok], Y[ok]))
@@ -291,7 +291,7 @@ def _write_round_note(folder: Path, proposal: Proposal) -> None:
     (folder / "proposal.json").write_text(json.dumps(note, indent=2))
 
 
-def _round_record(r, folder, imp, run, U, Y, ok, data, models, recipe, plan, prior, display_scale) -> RoundRecord:
+def _round_record(r, folder, imp, run, U, Y, ok, data, models, recipe, plan, prior_state, display_scale) -> RoundRecord:
     """The round's record (round.json), with the earlier rounds' ensemble's error on it: measured now if
     the ensemble is at hand, read back if a killed run measured it, else retrained (seeded: the same)."""
     path = folder / ROUND_JSON
@@ -300,8 +300,7 @@ def _round_record(r, folder, imp, run, U, Y, ok, data, models, recipe, plan, pri
     err = saved.get("new_data_mse")
     if err is None and ok.any() and (models is not None or r > 0):  # round 0 with a prior: the prior's error
         if models is None:
-            state = load_surrogate(prior.artifact.file("model.pt"))[0].state_dict() if prior else None
-            models = round_ensemble(data, recipe, plan, r, state)
+            models = round_ensemble(data, recipe, plan, r, prior_state)
         err = new_data_error(models, U[ok], Y[ok], display_scale)
     per = list(run.per_signal_s) or [run.rig_seconds / max(1, int(imp.metrics.signals))] * int(imp.metrics.signals)
     rec = RoundRecord(

@@ -62,6 +62,19 @@ def run_spectra(
     return run_stage(store, spec, lambda tmp: _write_spectra(tmp, src, h, periods, progress), t0)
 
 
+def spectra_block(src: zarr.Group, lo: int, hi: int, h: int, periods: int):
+    """Rows lo..hi of a data artifact: (u, y, U, Y, usable), where usable is converged, not diverged,
+    finite spectra and, for recordings, not rejected (clipped, long gaps, too short)."""
+    u = src["u"][lo:hi]
+    y = src["y"][lo:hi]
+    fu = analyse(u, h, periods)
+    fy = analyse(y, h, periods)
+    ok = src["converged"][lo:hi] & ~src["diverged"][lo:hi] & np.isfinite(fy).all(axis=1)
+    if "rejected" in src:
+        ok &= ~src["rejected"][lo:hi]
+    return u, y, fu, fy, ok
+
+
 def _write_spectra(tmp, src: zarr.Group, h: int, periods: int, progress: ProgressSink) -> SpectraMetrics:
     n = src["y"].shape[0]
     nf = 2 * h + 1
@@ -76,13 +89,7 @@ def _write_spectra(tmp, src: zarr.Group, h: int, periods: int, progress: Progres
     progress.start(n, "spectra", unit="samples")
     for lo in range(0, n, BLOCK):
         hi = min(n, lo + BLOCK)
-        u = src["u"][lo:hi]
-        y = src["y"][lo:hi]
-        fu = analyse(u, h, periods)
-        fy = analyse(y, h, periods)
-        ok = src["converged"][lo:hi] & ~src["diverged"][lo:hi] & np.isfinite(fy).all(axis=1)
-        if "rejected" in src:  # imported recordings: clipped, long gaps, too short
-            ok &= ~src["rejected"][lo:hi]
+        u, y, fu, fy, ok = spectra_block(src, lo, hi, h, periods)
         a_u[lo:hi] = fu
         a_y[lo:hi] = np.where(np.isfinite(fy), fy, 0.0)
         a_off[lo:hi] = np.where(ok, offgrid_energy_fraction(np.nan_to_num(y), np.nan_to_num(fy)), np.nan)
