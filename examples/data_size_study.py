@@ -11,15 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 from pathlib import Path
 
+import harmonicff as hff
+
 REFS = {"friction": ["sin7deg", "sin10deg"], "eha": ["twoharm", "threeharm", "square45mm"]}
-
-
-def cli(*args: str) -> str:
-    return subprocess.run(["harmonicff", *args], check=True, capture_output=True, text=True).stdout
 
 
 def main() -> None:
@@ -31,25 +28,25 @@ def main() -> None:
     ap.add_argument("--store", default=".harmonicff")
     ap.add_argument("--out", default="docs/results")
     a = ap.parse_args()
+    store = hff.Store(a.store)
     rows = []
     for n in a.sizes:
         print(f"== {n} signals", file=sys.stderr, flush=True)
-        st = ["--store", a.store, "--quiet"]
-        src = ["--recipe", a.recipe] if a.recipe else ["--plant", a.plant]
-        sim = _key(cli("simulate", *src, "--scale", a.scale, "--samples", str(n), *st))
-        spec = _key(cli("spectra", "--from", sim, *st))
         # the learning stages get the recipe explicitly: a cached parent may record another recipe's settings
-        sur = _key(cli("fit-surrogate", "--from", spec, *src, "--scale", a.scale, *st))
-        gen = _key(cli("fit-generator", "--from", sur, *src, "--scale", a.scale, *st))
-        row = {"signals": n, "surrogate": json.loads(cli("show", sur, "--store", a.store))["metrics"]}
+        recipe, scale = hff.load_recipe(a.recipe or a.plant, a.scale, {"excitation": {"samples": n}})
+        sim = hff.run_simulate(recipe, store, scale=scale)
+        spec = hff.run_spectra(store, from_key=sim.artifact.key)
+        sur = hff.run_fit_surrogate(store, from_key=spec.artifact.key, recipe=recipe)
+        gen = hff.run_fit_generator(store, from_key=sur.artifact.key, recipe=recipe)
+        row = {"signals": n, "surrogate": sur.summary}
         for ref in REFS[a.plant]:
-            m = json.loads(cli("validate", "--from", gen, "--ref", ref, *st, "--json"))
+            m = hff.run_validate(store, from_key=gen.artifact.key, ref_name=ref, recipe=recipe).metrics
             row[ref] = {
-                "max_abs_error": m["max_abs_error"],
-                "max_error_at_input_bins": m["max_error_at_input_bins"],
-                "unit": m["unit"],
+                "max_abs_error": m.max_abs_error,
+                "max_error_at_input_bins": m.max_error_at_input_bins,
+                "unit": m.unit,
             }
-            row["class"] = m.get("validation_references", {})
+            row["class"] = m.validation_references.model_dump() if m.validation_references else {}
         rows.append(row)
     out = Path(a.out) / a.plant
     out.mkdir(parents=True, exist_ok=True)
@@ -93,11 +90,6 @@ def main() -> None:
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "data_size.png", dpi=120)
-
-
-def _key(stdout: str) -> str:
-    """The artifact key a stage prints as its last line."""
-    return stdout.strip().splitlines()[-1]
 
 
 if __name__ == "__main__":

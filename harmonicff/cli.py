@@ -8,6 +8,8 @@ exits with code 2; Ctrl-C exits with 130.
 from __future__ import annotations
 
 import importlib
+import json
+import os
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -15,13 +17,14 @@ from typing import Annotated
 import typer
 
 from . import cli_tools
-from .cli_app import RichProgress, app, command, maybe_recipe, print_metrics, recipe_from, task_args
+from .cli_app import RichProgress, app, command, gate, maybe_recipe, print_metrics, recipe_from, task_args
 from .cli_options import (
     BudgetOpt,
     DeviceOpt,
     EndpointOpt,
     FromOpt,
     JsonOpt,
+    MaxErrorOpt,
     PlantOpt,
     PlantRecipeOpt,
     PriorParamOpt,
@@ -47,8 +50,11 @@ from .cli_options import (
 )
 from .errors import UserError
 from .recipes import plant_params
+from .resources import free_cores
 from .store import Store
 from .terminal import campaign_lines, err, out, stage_line, tracking_table
+
+HEAVY_COMMANDS = {"simulate", "fit-surrogate", "fit-generator", "validate", "run", "refine", "acquire", "bench"}
 
 
 # ---------------------------------------------------------------------------------------- stages
@@ -69,9 +75,9 @@ def simulate(
     quiet: QuietOpt = False,
 ):
     """Excite the plant with multisines and record its periodic steady state."""
-    from .pipeline.simulate import run_simulate
-
     rec, sc = recipe_from(plant, recipe, scale, samples=samples, device=device, seed=seed)
+    from .pipeline.simulate import run_simulate  # after the recipe: a bad one is refused without torch
+
     runner = None
     if workers or scheduler:
         from .distributed import dask_chunk_runner
@@ -103,9 +109,9 @@ def excite(
     force: Annotated[bool, typer.Option(help="overwrite a non-empty export folder")] = False,
 ):
     """Write the excitation design as signal files a test rig can play, with the settling time."""
+    rec, sc = recipe_from(plant, plant_spec, scale, samples=samples)
     from .pipeline.excite import run_excite
 
-    rec, sc = recipe_from(plant, plant_spec, scale, samples=samples)
     res = run_excite(rec, export, scale=sc, rate_hz=rate, fmt=fmt.value, force=force)
     err.print(
         f"[bold]excite[/] {res.signals} signals at {res.rate_hz:g} Hz ({res.samples_per_period} samples per "
@@ -190,14 +196,16 @@ def validate(
     store: StoreOpt = None,
     json_: JsonOpt = False,
     quiet: QuietOpt = False,
+    max_error: MaxErrorOpt = None,
 ):
     """Play G's input on the physics plant and report tracking after steady state."""
     from .pipeline.validate import run_validate
 
     res = run_validate(**task_args(store, recipe, ref, ref_file, from_, plant, quiet))
     if not json_:
-        err.print(tracking_table([(res.metrics, res.artifact.key)]))
+        tracking_table([(res.metrics, res.artifact.key)]).show(err)
     print_metrics("validate", res, json_, f"report: {res.artifact.path / 'report.md'}")
+    gate(res.metrics, max_error)
 
 
 @command(epilog="Example: harmonicff run --plant friction --scale quick --ref sin10deg")
@@ -209,6 +217,7 @@ def run(
     samples: SamplesOpt = None,
     device: DeviceOpt = None,
     store: StoreOpt = None,
+    json_: JsonOpt = False,
     quiet: QuietOpt = False,
 ):
     """Chain every stage (cache hits where nothing changed) and print the validation metrics."""
@@ -222,9 +231,12 @@ def run(
         refs=ref,
         progress=RichProgress(quiet),
         device=device or "cpu",
-        on_stage=stage_line,
+        on_stage=None if json_ else stage_line,
     )
-    out.print(tracking_table([(r.metrics, r.artifact.key) for r in results]))
+    if json_:
+        out.print_json(json.dumps([dict(r.summary, key=r.artifact.key) for r in results]))
+    else:
+        tracking_table([(r.metrics, r.artifact.key) for r in results]).show(out)
 
 
 @command(epilog="Example: harmonicff refine --plant eha --ref twoharm --trials 5 --plant-param P_s=8e6")
@@ -248,6 +260,7 @@ def refine(
     store: StoreOpt = None,
     json_: JsonOpt = False,
     quiet: QuietOpt = False,
+    max_error: MaxErrorOpt = None,
 ):
     """Iterative learning on the plant or a rig: correct the input with the surrogate's Jacobian, trial by trial."""
     from .pipeline.refine import run_refine
@@ -261,6 +274,7 @@ def refine(
         rig_periods=rig_periods,
     )  # fmt: skip
     print_metrics("refine", res, json_, res.metrics.headline())
+    gate(res.metrics, max_error)
 
 
 @command(epilog="Example: harmonicff acquire --plant friction --scale rig --rig virtual --budget 1h")
@@ -278,6 +292,9 @@ def acquire(
     rounds: RoundsOpt = None,
     prior_param: PriorParamOpt = None,
     prior_samples: PriorSamplesOpt = 0,
+    polish_proposals: Annotated[
+        bool, typer.Option(help="campaign: centre proposals on G's input polished through F (what validate plays)")
+    ] = False,
     folder: Annotated[Path | None, typer.Option(help="batch folder (default: under the store)")] = None,
     store: StoreOpt = None,
     quiet: QuietOpt = False,
@@ -289,11 +306,15 @@ def acquire(
     adapter = rig_adapter(rig.value, command=rig_command, endpoint=endpoint, timeout_s=timeout, snr_db=snr)
     rec, sc = recipe_from(plant, plant_spec, scale, samples=samples)
     if budget is None:  # one batch: the recipe's excitation
-        if rounds is not None or prior_param or prior_samples:
-            raise UserError("--rounds, --prior-param and --prior-samples plan a campaign: give --budget too")
+        if rounds is not None or prior_param or prior_samples or polish_proposals:
+            raise UserError(
+                "--rounds, --prior-param, --prior-samples and --polish-proposals plan a campaign: give --budget too"
+            )
         res = run_acquire(rec, Store(store), adapter, scale=sc, folder=folder, progress=RichProgress(quiet))
         return stage_line(f"acquire ({adapter.name} rig)", res)
-    plan = campaign_plan(duration_s(budget), rounds, plant_params(prior_param), prior_samples)
+    plan = campaign_plan(
+        duration_s(budget), rounds, plant_params(prior_param), prior_samples, polish_proposals=polish_proposals
+    )
     res = run_campaign(rec, Store(store), adapter, plan, scale=sc, progress=RichProgress(quiet))
     campaign_lines(res)
 
@@ -304,7 +325,13 @@ for _name, _fn, _epilog in cli_tools.COMMANDS:
 
 
 def main() -> None:
-    """The console script: run the typer app and exit with its code."""
+    """The console script: run the typer app and exit with its code.
+
+    Unless OMP_NUM_THREADS is set, torch gets as many threads as there are cores free when the command
+    starts: a thread on a core another process holds makes every parallel region wait for it (with one
+    of two cores busy, simulate took 4.6x its idle time; docs/results/bench.md)."""
+    if "OMP_NUM_THREADS" not in os.environ and len(sys.argv) > 1 and sys.argv[1] in HEAVY_COMMANDS:
+        os.environ["OMP_NUM_THREADS"] = str(free_cores())
     try:
         app()
     except SystemExit as exc:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import typer
 
+from ._version import __version__
 from .errors import UserError
 from .recipes import load_recipe
 from .store import Store
@@ -23,7 +24,24 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # help text is plain: rich markup would swallow "[samples]", "[dB]" and the like
 )
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        out.print(f"harmonicff {__version__}", highlight=False)
+        raise typer.Exit()
+
+
+@app.callback()
+def _global_options(
+    version: bool = typer.Option(
+        False, "--version", callback=_print_version, is_eager=True, help="print the version and exit"
+    ),
+) -> None:
+    """Data-driven steady-state feedforward design for unknown nonlinear plants."""
+
 
 _interrupted = False  # set by the first Ctrl-C of this process
 
@@ -108,3 +126,14 @@ def print_metrics(command_name: str, res, as_json: bool, text) -> None:
     err.print(f"[bold]{command_name}[/] {res.artifact.short} ({status}) in {res.seconds:.1f} s", highlight=False)
     if not as_json:
         out.print(res.artifact.key, highlight=False)
+
+
+def gate(metrics, max_error: float | None) -> None:
+    """`--max-error`: exit 1 (tracking worse than the gate) after the result was printed and stored."""
+    if max_error is not None and metrics.max_abs_error > max_error:
+        err.print(
+            f"[bold red]gate failed:[/] max |e| {metrics.max_abs_error:.4g} {metrics.unit} on {metrics.reference} "
+            f"exceeds --max-error {max_error:g} {metrics.unit}",
+            highlight=False,
+        )
+        raise typer.Exit(1)

@@ -18,6 +18,13 @@ if TYPE_CHECKING:
 StageName = Enum("StageName", {s: s for s in STAGES}, type=str)
 
 
+class ExportFormat(StrEnum):
+    """The waveform file export writes (the C header is always written beside it)."""
+
+    csv = "csv"
+    mat = "mat"
+
+
 class RigKind(StrEnum):
     """The rig `acquire` drives: the virtual rig in its own process, or the user's command."""
 
@@ -54,9 +61,21 @@ class SignalFormat(StrEnum):
 PlantOpt = Annotated[str | None, typer.Option("--plant", "-p", help="case study: friction or eha")]
 RecipeOpt = Annotated[Path | None, typer.Option("--recipe", help="recipe TOML file (instead of --plant)")]
 ScaleOpt = Annotated[str | None, typer.Option("--scale", "-s", help="recipe scale: quick, laptop, paper")]
-StoreOpt = Annotated[Path | None, typer.Option("--store", help="artifact store folder (default ./.harmonicff)")]
+StoreOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--store", envvar="HARMONICFF_STORE", show_envvar=True, help="artifact store folder (default ./.harmonicff)"
+    ),
+]
 FromOpt = Annotated[str | None, typer.Option("--from", help="parent artifact key (prefix); default: newest")]
 QuietOpt = Annotated[bool, typer.Option(help="no progress output")]
+MaxErrorOpt = Annotated[
+    float | None,
+    typer.Option(
+        min=0.0,
+        help="CI gate: exit 1 when the steady-state max |e| exceeds this, in the reference's unit (deg, mm)",
+    ),
+]
 JsonOpt = Annotated[bool, typer.Option("--json", help="print the metrics as JSON on stdout")]
 SamplesOpt = Annotated[int | None, typer.Option(help="number of signals (overrides the recipe)")]
 DeviceOpt = Annotated[str | None, typer.Option("--device", help="torch device: cpu or cuda")]

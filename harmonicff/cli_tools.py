@@ -8,18 +8,43 @@ from typing import Annotated
 
 import typer
 
-from .cli_options import DeviceOpt, FromOpt, PlantOpt, RefFileOpt, RefOpt, ScaleOpt, StageName, StoreOpt
+from .cli_options import (
+    DeviceOpt,
+    ExportFormat,
+    FromOpt,
+    JsonOpt,
+    PlantOpt,
+    RefFileOpt,
+    RefOpt,
+    ScaleOpt,
+    StageName,
+    StoreOpt,
+)
 from .errors import UserError
 from .recipes import load_recipe
 from .store import Store
-from .terminal import artifacts_table, err, out
+from .terminal import artifacts_table, err, out, summary_of
 
 
-def ls_(stage: Annotated[StageName | None, typer.Option(help="only this stage")] = None, store: StoreOpt = None):
+def ls_(
+    stage: Annotated[StageName | None, typer.Option(help="only this stage")] = None,
+    store: StoreOpt = None,
+    json_: JsonOpt = False,
+):
     """List the artifacts in the store, newest first."""
     st = Store(store)
     name = stage.value if stage else None
-    out.print(artifacts_table(st.artifacts(name)))
+    arts = st.artifacts(name)
+    if json_:
+        rows = [
+            {"stage": a.stage, "key": a.key, "plant": a.plant, "scale": a.manifest.get("scale", ""),
+             "created": a.manifest.get("created", ""), "summary": summary_of(a),
+             "metrics": a.manifest.get("metrics", {})}
+            for a in arts
+        ]  # fmt: skip
+        out.print_json(json.dumps(rows))
+    else:
+        artifacts_table(arts).show(out)
     for path, why in st.broken(name):
         err.print(f"[red]CORRUPT[/] {path}: {why} (`harmonicff verify --all`)", highlight=False, markup=True)
 
@@ -33,24 +58,29 @@ def verify(
     key: Annotated[str | None, typer.Argument(help="artifact key (prefix)")] = None,
     all_: Annotated[bool, typer.Option("--all", help="verify every artifact")] = False,
     store: StoreOpt = None,
+    json_: JsonOpt = False,
 ):
     """Recompute every file digest of the manifest; exit 2 if any artifact is corrupt."""
     st = Store(store)
     whole = all_ or key is None
     arts = st.artifacts() if whole else [st.resolve(key)]
-    broken = st.broken() if whole else []
-    for path, why in broken:
-        err.print(f"[red]CORRUPT[/] {path.parent.name}/{path.name}: {why}", highlight=False)
-    bad = len(broken)
+    report = [{"path": str(path), "ok": False, "problems": [why]} for path, why in (st.broken() if whole else [])]
     for a in arts:
         problems = st.verify(a)
-        if problems:
-            bad += 1
-            err.print(f"[red]CORRUPT[/] {a.stage}/{a.short}: " + "; ".join(problems), highlight=False)
-        else:
-            out.print(f"ok {a.stage}/{a.short} ({len(a.manifest.get('files', {}))} files)", highlight=False)
+        report.append({"stage": a.stage, "key": a.key, "ok": not problems, "problems": problems,
+                       "files": len(a.manifest.get("files", {}))})  # fmt: skip
+    bad = sum(not r["ok"] for r in report)
+    if json_:
+        out.print_json(json.dumps(report))
+    else:
+        for r in report:
+            name = f"{r['stage']}/{r['key'][:16]}" if "key" in r else "/".join(Path(r["path"]).parts[-2:])
+            if r["ok"]:
+                out.print(f"ok {name} ({r['files']} files)", highlight=False)
+            else:
+                err.print(f"[red]CORRUPT[/] {name}: " + "; ".join(r["problems"]), highlight=False)
     if bad:
-        raise UserError(f"{bad} of {len(arts) + len(broken)} artifact(s) failed verification")
+        raise UserError(f"{bad} of {len(report)} artifact(s) failed verification")
 
 
 def bench(
@@ -90,10 +120,14 @@ def gc(
     keep_days: Annotated[float, typer.Option(help="artifacts newer than this are always kept (days)")] = 7.0,
     dry_run: Annotated[bool, typer.Option(help="only print what would be removed")] = False,
     store: StoreOpt = None,
+    json_: JsonOpt = False,
 ):
     """Remove abandoned temporary folders (and, with a flag, unreferenced old artifacts)."""
     freed = Store(store).gc(unreferenced=unreferenced, keep_days=keep_days, dry_run=dry_run)
     verb = "would remove" if dry_run else "removed"
+    if json_:
+        out.print_json(json.dumps({"dry_run": dry_run, "items": [{"path": str(p), "bytes": n} for p, n in freed]}))
+        return
     for p, n in freed:
         out.print(f"{verb} {p} ({n / 1e6:.2f} MB)", highlight=False)
     err.print(f"gc: {verb} {len(freed)} item(s), {sum(n for _, n in freed) / 1e6:.2f} MB", highlight=False)
@@ -115,12 +149,20 @@ def export(
     rate: Annotated[float, typer.Option("--rate", help="sample rate of the waveform [Hz]")] = 1000.0,
     ref: RefOpt = None,
     ref_file: RefFileOpt = None,
-    generator: Annotated[Path | None, typer.Option("--generator", help="also write G as TorchScript here")] = None,
+    generator: Annotated[
+        Path | None,
+        typer.Option(
+            "--generator", help="also write G here: G.pt2 (torch.export) or G.onnx (ONNX, checked with onnxruntime)"
+        ),
+    ] = None,
+    fmt: Annotated[
+        ExportFormat, typer.Option("--format", help="waveform file: csv (t_s,u) or mat (MATLAB)")
+    ] = ExportFormat.csv,
     from_: FromOpt = None,
     plant: PlantOpt = None,
     store: StoreOpt = None,
 ):
-    """Write the feedforward waveform (CSV, C lookup table) and optionally G as TorchScript."""
+    """Write the feedforward waveform (CSV or .mat, and a C lookup table) and optionally G (.pt2 or .onnx)."""
     from .pipeline.export import run_export
 
     r = run_export(
@@ -132,10 +174,11 @@ def export(
         from_key=from_,
         plant=plant,
         generator_out=generator,
+        fmt=fmt.value,
     )
     also = f", generator -> {r.generator}" if r.generator else ""
-    err.print(f"export: {r.samples} samples from {r.source} -> {r.waveform_csv}, {r.header}{also}", highlight=False)
-    out.print(str(r.waveform_csv), highlight=False)
+    err.print(f"export: {r.samples} samples from {r.source} -> {r.waveform}, {r.header}{also}", highlight=False)
+    out.print(str(r.waveform), highlight=False)
 
 
 COMMANDS = [

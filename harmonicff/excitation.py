@@ -11,7 +11,6 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import qmc
 
 from .schemas import Excitation, FrequencyGrid
 from .spectral import from_complex
@@ -67,6 +66,8 @@ def design(grid: FrequencyGrid, exc: Excitation) -> Design:
     amp = np.zeros((s, len(bins)))
     phase = np.zeros((s, len(bins)))
     combination = np.repeat(np.arange(n_c), per)
+    from scipy.stats import qmc  # here, not at import: scipy.stats costs a CLI command ~1 s to import
+
     row = 0
     for c, (combo, n) in enumerate(zip(combos, per, strict=True)):
         if n == 0:

@@ -4,6 +4,9 @@ frozen F. No files: the stages (pipeline.surrogate, pipeline.generator) and a ca
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from pathlib import Path
+
 import numpy as np
 import torch
 
@@ -13,8 +16,10 @@ from .nets import Surrogate, rotate, rotation_invariant_scale
 from .objective import feature_weights, j_ff
 from .progress import ProgressSink
 from .references import reference_class_features
-from .schemas import FrequencyGrid
+from .results import SurrogateMetrics
+from .schemas import FrequencyGrid, Network
 from .schemas import Generator as GeneratorCfg  # the schema; the network is nets.GeneratorNet
+from .spectral import bin_amplitudes
 from .training import train
 
 
@@ -26,10 +31,21 @@ def split_indices(n: int, val_fraction: float, test_fraction: float, seed: int):
     return perm[n_val + n_test :], perm[:n_val], perm[n_val : n_val + n_test]
 
 
-def train_surrogate(U, Y, tr, va, cfg, progress: ProgressSink, device: str = "cpu", init_state: dict | None = None):
+def train_surrogate(
+    U,
+    Y,
+    tr,
+    va,
+    cfg,
+    progress: ProgressSink,
+    device: str = "cpu",
+    init_state: dict | None = None,
+    checkpoint: Path | None = None,
+):
     """The surrogate trained on rows `tr` of (U, Y), early-stopped on rows `va`; (model in float64 on the
     CPU, training result). `init_state`: fine-tune from these weights (a prior's, with its linear part
-    and scales) instead of training from a fresh start."""
+    and scales) instead of training from a fresh start. `checkpoint`: where training keeps its state,
+    and resumes from (training.train)."""
     torch.manual_seed(cfg.seed)  # the initial weights too: same key, same model
     model = Surrogate(U.shape[1], cfg.hidden, cfg.activation)
     Ut = torch.as_tensor(U)
@@ -64,9 +80,72 @@ def train_surrogate(U, Y, tr, va, cfg, progress: ProgressSink, device: str = "cp
         torch.as_tensor(va, device=device),
         cfg,
         on_epoch=lambda r: progress.advance(1, train=r["train"], val=r["val"]),
+        checkpoint=checkpoint,
+        rngs=(gen,),
+        log=progress.log,
     )
     progress.stop()
     return model.double().cpu(), res
+
+
+@dataclass
+class SurrogateFit:
+    """A surrogate trained on spectra in memory: the model (float64, CPU), its training history, the
+    training envelope (per-bin amplitude maxima, DC range [input unit]) and the metrics (MSEs in the
+    report unit²)."""
+
+    model: Surrogate
+    history: list[dict]
+    envelope: dict
+    metrics: SurrogateMetrics
+    test_rows: np.ndarray | None = None  # the rows of (U, Y) held out as the test split
+    test_prediction: np.ndarray | None = None  # F on them [SI output unit]
+
+    def predict(self, U: np.ndarray) -> np.ndarray:
+        """Y_hat (N, 2H+1) [SI output unit] for inputs U_hat (N, 2H+1) [input unit], packed features."""
+        with torch.no_grad():
+            return self.model(torch.as_tensor(np.asarray(U, dtype=np.float64))).numpy()
+
+
+def fit_on_arrays(
+    U: np.ndarray,
+    Y: np.ndarray,
+    cfg: Network,
+    scale: float,
+    unit: str,
+    progress: ProgressSink,
+    device: str = "cpu",
+    init_state: dict | None = None,
+    checkpoint: Path | None = None,
+) -> SurrogateFit:
+    """Train F on usable spectra (U, Y) [input unit, SI output unit; packed features], split by
+    `cfg`'s fractions and seed, and measure it; `scale` turns the output into the report unit `unit`."""
+    tr, va, te = split_indices(U.shape[0], cfg.val_fraction, cfg.test_fraction, cfg.seed)
+    model, res = train_surrogate(U, Y, tr, va, cfg, progress, device, init_state=init_state, checkpoint=checkpoint)
+    with torch.no_grad():  # in blocks: a 5 x 256 net on 1.28 M rows at once would hold GBs of activations
+        Ut = torch.as_tensor(U)
+        pred = np.concatenate([model(Ut[i : i + 65536]).numpy() for i in range(0, len(Ut), 65536)])
+        lin = model.bla(Ut).numpy()
+
+    def mse(p, rows):
+        return float(np.mean(((p[rows] - Y[rows]) * scale) ** 2)) if len(rows) else None
+
+    amps = bin_amplitudes(U[tr])
+    envelope = {"amp_max": amps.max(axis=0).tolist(), "dc_range": [float(U[tr, 0].min()), float(U[tr, 0].max())]}
+    metrics = SurrogateMetrics(
+        unit=unit,
+        train_mse=mse(pred, tr),
+        val_mse=mse(pred, va),
+        test_mse=mse(pred, te),
+        linear_only_test_mse=mse(lin, te),
+        signals_used=int(U.shape[0]),
+        excluded=0,
+        train=len(tr),
+        val=len(va),
+        test=len(te),
+        **res.figures(),
+    )
+    return SurrogateFit(model, res.history, envelope, metrics, test_rows=te, test_prediction=pred[te])
 
 
 def generator_model_config(grid: FrequencyGrid, cfg: GeneratorCfg, envelope: dict) -> dict:

@@ -198,6 +198,8 @@ class ConstraintLayer(nn.Module):
         allowed = torch.zeros(harmonics + 1, dtype=torch.bool)
         allowed[list(allowed_bins)] = True
         self.register_buffer("allowed", allowed)
+        # a plain int, not read from the buffer: torch.export cannot specialise on a tensor's value
+        self.slots = min(max_components, int(allowed.sum()))
         self.register_buffer("amp_max", torch.as_tensor(amp_max, dtype=torch.float64))  # (H+1,), [0] unused
         self.register_buffer("dc_range", torch.as_tensor(dc_range, dtype=torch.float64))
         self.peak_limit = peak_limit
@@ -221,8 +223,7 @@ class ConstraintLayer(nn.Module):
         score = self.bin_amplitudes(u).detach().clone()
         score = torch.where(self.allowed, score, torch.full_like(score, -1.0))
         score = torch.where(ref_on, torch.full_like(score, float("inf")), score)
-        k = min(self.n, int(self.allowed.sum()))
-        top = torch.topk(score, k, dim=-1).indices
+        top = torch.topk(score, self.slots, dim=-1).indices
         keep = torch.zeros_like(ref_on)
         keep.scatter_(-1, top, torch.ones_like(top, dtype=torch.bool))
         keep = keep & (score > -1.0)

@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import qmc
 
 from .errors import UserError
 from .recipes import read_toml
@@ -226,6 +225,8 @@ def reference_class_features(
     per = np.full(len(subsets), n // len(subsets))
     per[: n % len(subsets)] += 1
     out = np.zeros((n, 2 * grid.harmonics + 1))
+    from scipy.stats import qmc  # here, not at import: scipy.stats costs a CLI command ~1 s to import
+
     row = 0
     for c, (sub, m) in enumerate(zip(subsets, per, strict=True)):
         if m == 0:

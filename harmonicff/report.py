@@ -66,6 +66,26 @@ def _input_bar(ax, f: FigureInputs, name: str, i: int, freqs, width: float) -> N
     ax.bar(freqs + offset, bin_amplitudes(f.rows[name]), width, color=COLORS[name], label=LABELS[name])
 
 
+def plain_log_axis(ax, values: np.ndarray, axis: str = "y", decades: float = 6.0) -> None:
+    """A log axis labelled in plain numbers (mathtext is off, so matplotlib's own 10^k labels would be
+    drawn as their TeX source), floored `decades` below the largest value so round-off (1e-17 bars)
+    does not stretch it."""
+    from matplotlib.ticker import FuncFormatter, NullFormatter
+
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v) & (v > 0)]
+    getattr(ax, f"set_{axis}scale")("log")
+    if v.size:
+        top = float(v.max())
+        getattr(ax, f"set_{axis}lim")(max(float(v.min()), top * 10.0**-decades) / 2, top * 2)
+    target = ax.yaxis if axis == "y" else ax.xaxis
+    plain = FuncFormatter(lambda x, _: f"{x:.2g}")
+    target.set_major_formatter(plain)
+    lo, hi = getattr(ax, f"get_{axis}lim")()
+    # under two decades a single 10^k tick would be the only label: label the minor ticks too
+    target.set_minor_formatter(plain if lo > 0 and hi / lo < 100 else NullFormatter())
+
+
 def _save(plt, fig, path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -81,7 +101,7 @@ def _common(f: FigureInputs):
     t_ss = f.played.t[-m:]
     B = synthesis_matrix(h, 2 * np.pi * grid.f0_hz * t_ss)
     yr = f.ref.on_grid(grid, t_ss) * f.scale
-    in_unit = "V" if f.recipe.plant.kind == "friction" else "A"
+    in_unit = f.played.input_unit  # the plant's own (a Duffing's N, a rig's), not a guess from the kind
     width = 0.8 * grid.f0_hz / max(1, len(f.names))
     return t_ss, B, yr, np.arange(h + 1) * grid.f0_hz, in_unit, width, m
 
@@ -148,6 +168,7 @@ def _error(plt, folder, f: FigureInputs, t_ss, B, yr, freqs, in_unit, width, m) 
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6))
     yr_all = f.ref.on_grid(f.recipe.grid, f.played.t) * f.scale
     hx = min(3 * f.recipe.grid.harmonics, f.spp // 2 - 1)
+    bars = []
     for i, n in enumerate(f.names):
         a1.plot(
             f.played.t,
@@ -158,6 +179,7 @@ def _error(plt, folder, f: FigureInputs, t_ss, B, yr, freqs, in_unit, width, m) 
         )
         e_ss = f.played.y[i, -m:] * f.scale - yr
         fe = bin_amplitudes(analyse(e_ss[None, :], hx, f.validation.measure_periods)[0])
+        bars.append(fe)
         a2.bar(
             np.arange(hx + 1) * f.recipe.grid.f0_hz + (i - (len(f.names) - 1) / 2) * width,
             fe,
@@ -169,7 +191,8 @@ def _error(plt, folder, f: FigureInputs, t_ss, B, yr, freqs, in_unit, width, m) 
     a1.set(xlabel="t [s]", ylabel=f"e [{f.unit}]", title=f"Tracking error: {f.ref.name}")
     a1.legend(fontsize=8)
     a2.axvline(f.recipe.grid.harmonics * f.recipe.grid.f0_hz + f.recipe.grid.f0_hz / 2, color="0.5", ls="--", lw=1)
-    a2.set(xlabel="frequency [Hz] (dashed: edge of the grid)", ylabel=f"|E| [{f.unit}]", yscale="log")
+    a2.set(xlabel="frequency [Hz] (dashed: edge of the grid)", ylabel=f"|E| [{f.unit}]")
+    plain_log_axis(a2, np.concatenate(bars))
     a2.legend(fontsize=8)
     _save(plt, fig, folder / "error.png")
 
@@ -260,3 +283,35 @@ def write_markdown(path, report: dict) -> None:
         "![input](figures/input.png)",
     ]
     path.write_text("\n".join(lines) + "\n")
+
+
+def write_surrogate_figures(folder, history: list[dict], y_true: np.ndarray, y_pred: np.ndarray, unit: str) -> None:
+    """fit-surrogate's figures in `folder`: the training curves (standardised train and validation loss
+    per epoch, log scale) and a parity plot of F against the data on the test split, per packed feature
+    group (DC, the Re parts, the Im parts) [report unit]."""
+    plt = plain_pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    epochs = [h["epoch"] for h in history]
+    ax.plot(epochs, [h["train"] for h in history], label="train")
+    ax.plot(epochs, [h["val"] for h in history], label="validation")
+    plain_log_axis(ax, np.array([h[k] for h in history for k in ("train", "val")]))
+    best = min(history, key=lambda h: h["val"])
+    ax.axvline(best["epoch"], color="0.5", ls=":", lw=1, label=f"best epoch {best['epoch']}")
+    ax.set(xlabel="epoch", ylabel="loss (standardised residual MSE)", title="Surrogate training")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    _save(plt, fig, folder / "training.png")
+
+    fig, axes = plt.subplots(1, 3, figsize=(10, 3.6))
+    groups = (("DC", y_true[:, :1], y_pred[:, :1]), ("Re c_k", y_true[:, 1::2], y_pred[:, 1::2]))
+    groups += (("Im c_k", y_true[:, 2::2], y_pred[:, 2::2]),)
+    for ax, (name, t, p) in zip(axes, groups, strict=True):
+        lim = float(max(np.abs(t).max(), np.abs(p).max(), 1e-12)) * 1.05
+        ax.plot([-lim, lim], [-lim, lim], color="0.6", lw=1)
+        ax.plot(t.ravel(), p.ravel(), ".", ms=2, alpha=0.5)
+        rms = float(np.sqrt(np.mean((p - t) ** 2)))
+        ax.set(xlabel=f"plant [{unit}]", ylabel=f"surrogate [{unit}]", title=f"{name}: RMS error {rms:.3g} {unit}")
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
+        ax.set_aspect("equal")
+    fig.suptitle(f"Surrogate against the data on the test split ({len(y_true)} signals)", fontsize=10)
+    _save(plt, fig, folder / "parity.png")

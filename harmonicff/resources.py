@@ -65,3 +65,30 @@ def require_resources(memory: int, disk: int | None, where: Path, what: str) -> 
             f"{what} writes up to {disk / 1e9:.3g} GB and the disk holding {where} has {free_disk / 1e9:.3g} GB "
             f"free: free space, use another --store, or lower --samples; nothing was written"
         )
+
+
+def _cpu_times() -> tuple[int, int] | None:
+    """(idle, total) jiffies of all cores from /proc/stat; None where there is none (not Linux)."""
+    try:
+        with open("/proc/stat") as fh:
+            fields = [int(x) for x in fh.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    return fields[3] + (fields[4] if len(fields) > 4 else 0), sum(fields[:8])
+
+
+def free_cores(sample_s: float = 0.15) -> int:
+    """Cores no other process is using now: the machine's cores times its idle share over `sample_s`
+    seconds, at least 1. Where it cannot be measured, every core (os.cpu_count)."""
+    import time
+
+    n = os.cpu_count() or 1
+    a = _cpu_times()
+    if a is None or n == 1:
+        return n
+    time.sleep(sample_s)
+    b = _cpu_times()
+    if b is None or b[1] <= a[1]:
+        return n
+    idle_share = (b[0] - a[0]) / (b[1] - a[1])
+    return max(1, min(n, round(idle_share * n)))

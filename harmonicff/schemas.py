@@ -403,6 +403,11 @@ class Campaign(Schema):
         300, ge=1, description="epochs of each round's ensemble (None: the recipe's surrogate epochs) [-]"
     )
     candidates: Int = Field(4, ge=1, le=64, description="candidates per class reference, G's input the first [-]")
+    polish_proposals: Bool = Field(
+        False,
+        description="centre the candidates on G's input polished through F, the input validate plays, when the "
+        "recipe's validation polishes (else on G's own output) [-]",
+    )
     perturbation: Float = Field(
         0.15, ge=0, le=1, description="candidate perturbation around G's input, share of its bin rms [-]"
     )

@@ -3,9 +3,10 @@
 The inverse G needs the surrogate F accurate exactly where G's inputs live, for every reference of the
 class. So each round trains a small ensemble of surrogates on everything recorded so far, trains G
 through one of them, draws fresh references of the class, and proposes for each reference the
-candidate near G's input (G's input itself, or a perturbation of it) on which the ensemble disagrees
-most. A share of every round is drawn space-filling from the recipe's excitation, so F stays sound
-around the path G takes while it moves. Everything here is numerics on arrays: no files, no rig.
+candidate near the input validate would play (G's, polished through F: that input itself, or a
+perturbation of it) on which the ensemble disagrees most. A share of every round is drawn
+space-filling from the recipe's excitation, so F stays sound around the path G takes while it moves.
+Everything here is numerics on arrays: no files, no rig.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ import torch
 from . import excitation
 from .learning import fit_generator, split_indices, train_surrogate
 from .nets import Surrogate
+from .objective import feature_weights
+from .polish import polish
 from .progress import ProgressSink, SilentProgress
 from .references import reference_class_features
 from .schemas import Campaign, Recipe
@@ -157,6 +160,9 @@ def propose(
         refs = reference_class_features(recipe.grid, rc, targeted, seed=rc.seed + 1009 * (round_index + 1) + plan.seed)
         with torch.no_grad():
             u_star = gen(torch.as_tensor(refs)).numpy()
+        if plan.polish_proposals and recipe.validation.polish:  # where validate's inputs will be, not G's
+            weights = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
+            u_star = polish(models[0], gen, refs, weights, display_scale, recipe.validation.polish_iterations)[0]
         c = plan.candidates
         rms = np.sqrt(np.mean(u_star**2, axis=0, keepdims=True))  # per packed feature, over the round
         rms[:, 1:] = np.sqrt(0.5 * (rms[:, 1::2] ** 2 + rms[:, 2::2] ** 2)).repeat(2, axis=1)  # shift-invariant

@@ -14,7 +14,6 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import errno
-import fcntl
 import hashlib
 import json
 import math
@@ -23,6 +22,8 @@ import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+
+from filelock import FileLock, ReadWriteLock, Timeout
 
 from ._version import __version__
 from .errors import IntegrityError, UserError
@@ -119,12 +120,9 @@ def read_manifest(path: Path) -> dict:
 
 
 def file_digest(path: Path) -> str:
-    """sha256 of a file's bytes, read in 1 MiB blocks."""
-    h = hashlib.sha256()
+    """sha256 of a file's bytes (hex)."""
     with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+        return hashlib.file_digest(fh, "sha256").hexdigest()
 
 
 def digest_tree(folder: Path) -> dict[str, str]:
@@ -312,12 +310,8 @@ class Store:
         self._check_writable()
         d = self.root / stage
         d.mkdir(parents=True, exist_ok=True)
-        with self.in_use(), open(d / f".lock-{key[:16]}", "a+") as fh:  # in_use: the root exists by now
-            fcntl.flock(fh, fcntl.LOCK_EX)
-            try:
-                yield
-            finally:
-                fcntl.flock(fh, fcntl.LOCK_UN)
+        with self.in_use(), FileLock(d / f".lock-{key[:16]}"):  # in_use: the root exists by now
+            yield
 
     @contextlib.contextmanager
     def in_use(self) -> Iterator[None]:
@@ -337,14 +331,16 @@ class Store:
             yield
             return
         self._check_writable()
-        with open(self.root / STORE_LOCK, "a+") as fh:
-            fcntl.flock(fh, fcntl.LOCK_SH)
-            _IN_USE[root] = 1
-            try:
-                yield
-            finally:
-                _IN_USE[root] = 0
-                fcntl.flock(fh, fcntl.LOCK_UN)
+        store_lock = ReadWriteLock(self.root / STORE_LOCK, is_singleton=False)
+        try:
+            with store_lock.read_lock():
+                _IN_USE[root] = 1
+                try:
+                    yield
+                finally:
+                    _IN_USE[root] = 0
+        finally:
+            store_lock.close()
 
     def temp_folder(self, stage: str, key: str) -> Path:
         """Deterministic temporary folder of a key's build (a resumed build finds its chunks here)."""
@@ -402,13 +398,11 @@ class Store:
         path = self.root / stage / f".lock-{key16}"
         if not path.exists():
             return True
-        with open(path, "a+") as fh:
-            try:
-                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                return False
-            fcntl.flock(fh, fcntl.LOCK_UN)
-            return True
+        try:
+            with FileLock(path, blocking=False):
+                return True
+        except Timeout:
+            return False
 
     def gc(self, unreferenced: bool = False, keep_days: float = 7.0, dry_run: bool = False) -> list[tuple[Path, int]]:
         """Remove abandoned temporary folders (no process holds their lock) and, with `unreferenced`,
@@ -426,26 +420,27 @@ class Store:
         if not unreferenced:
             return self._gc_temps(dry_run)
         self._check_writable()
-        with open(self.root / STORE_LOCK, "a+") as fh:
-            try:
-                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
+        store_lock = ReadWriteLock(self.root / STORE_LOCK, is_singleton=False)
+        try:
+            store_lock.acquire_write(blocking=False)
+        except Timeout:
+            raise UserError(
+                f"a harmonicff stage is running on store {self.root}: gc --unreferenced could remove a parent it "
+                f"is using, so it did nothing; rerun it when no stage is running"
+            ) from None
+        try:
+            alive, broken = self._scan(None)
+            if broken:
                 raise UserError(
-                    f"a harmonicff stage is running on store {self.root}: gc --unreferenced could remove a parent it "
-                    f"is using, so it did nothing; rerun it when no stage is running"
-                ) from None
-            try:
-                alive, broken = self._scan(None)
-                if broken:
-                    raise UserError(
-                        f"{len(broken)} artifact(s) in {self.root} have a missing or corrupt manifest (e.g. "
-                        f"{broken[0][0]}: {broken[0][1]}), so which parents they need is unknown: gc "
-                        f"--unreferenced did nothing; `harmonicff verify --all` lists them, remove or repair them"
-                    )
-                freed = self._gc_temps(dry_run)
-                freed += self._gc_unreferenced(alive, keep_days, dry_run)
-            finally:
-                fcntl.flock(fh, fcntl.LOCK_UN)
+                    f"{len(broken)} artifact(s) in {self.root} have a missing or corrupt manifest (e.g. "
+                    f"{broken[0][0]}: {broken[0][1]}), so which parents they need is unknown: gc "
+                    f"--unreferenced did nothing; `harmonicff verify --all` lists them, remove or repair them"
+                )
+            freed = self._gc_temps(dry_run)
+            freed += self._gc_unreferenced(alive, keep_days, dry_run)
+        finally:
+            store_lock.release()
+            store_lock.close()
         return freed
 
     def _gc_temps(self, dry_run: bool) -> list[tuple[Path, int]]:

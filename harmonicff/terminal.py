@@ -5,8 +5,11 @@ Tables and summaries read the typed metrics of `harmonicff.results`; nothing her
 
 from __future__ import annotations
 
+import textwrap
+import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 
 from rich.console import Console
 from rich.progress import (
@@ -28,19 +31,37 @@ out = Console(soft_wrap=True)
 
 
 class RichProgress(ProgressSink):
-    """Progress bar on stderr: items done, rate, ETA. `interrupted` says whether a Ctrl-C has come that
-    Python may have dropped (see cli._on_sigint): the next report raises it again."""
+    """Progress on stderr: items done, rate, ETA. On a terminal a live bar; elsewhere (a CI log, a pipe)
+    plain lines, at the start, at least every `every_s` seconds from a heartbeat thread (so a long chunk
+    cannot leave a log silent long enough to trip a no-output timeout) and at the end. `interrupted`
+    says whether a Ctrl-C has come that Python may have dropped (see cli_app._on_sigint): the next report
+    raises it again."""
 
-    def __init__(self, quiet: bool = False, interrupted: Callable[[], bool] = lambda: False):
+    def __init__(
+        self,
+        quiet: bool = False,
+        interrupted: Callable[[], bool] = lambda: False,
+        console: Console | None = None,
+        every_s: float = 20.0,
+    ):
         self.quiet = quiet
         self.interrupted = interrupted
+        self.console = console or err
+        self.every_s = every_s
         self._p: Progress | None = None
+        self._plain: _PlainProgress | None = None
         self._task = None
         self._t0 = 0.0
         self._unit = ""
 
     def start(self, total: int, label: str, unit: str = "traj") -> None:
         if self.quiet:
+            return
+        self.stop()  # a task still open ends where the next begins
+        self._unit = unit
+        self._t0 = time.perf_counter()
+        if not self.console.is_terminal:
+            self._plain = _PlainProgress(self.console, label, total, unit, self.every_s)
             return
         self._p = Progress(
             TextColumn("[bold]{task.description}"),
@@ -51,32 +72,78 @@ class RichProgress(ProgressSink):
             TextColumn("ETA"),
             TimeRemainingColumn(),
             TextColumn("{task.fields[info]}"),
-            console=err,
+            console=self.console,
             transient=False,
         )
         self._p.start()
         self._task = self._p.add_task(label, total=total, rate="", info="")
-        self._unit = unit
-        self._t0 = time.perf_counter()
 
     def advance(self, n: int = 1, **info) -> None:
         if self.interrupted():
             raise KeyboardInterrupt
+        text = " ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in info.items())
+        if self._plain is not None:
+            self._plain.advance(n, text)
         if self._p is None:
             return
         self._p.advance(self._task, n)
         done = self._p.tasks[0].completed
         dt = max(time.perf_counter() - self._t0, 1e-9)
-        text = " ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in info.items())
         self._p.update(self._task, rate=f"{done / dt:,.0f} {self._unit}/s", info=text)
 
     def stop(self) -> None:
         if self._p is not None:
             self._p.stop()
             self._p = None
+        if self._plain is not None:
+            self._plain.stop()
+            self._plain = None
 
     def log(self, message: str) -> None:
-        err.print(message)
+        self.console.print(message)
+
+
+class _PlainProgress:
+    """The progress lines of a non-terminal: `label: done/total unit (pct), rate, elapsed, ETA, info`."""
+
+    def __init__(self, console: Console, label: str, total: int, unit: str, every_s: float):
+        self.console, self.label, self.total, self.unit = console, label, total, unit
+        self.done, self.info = 0, ""
+        self.t0 = time.perf_counter()
+        self._lock = threading.Lock()
+        self._stopped = threading.Event()
+        self._line("started")
+        self._beat = threading.Thread(target=self._heartbeat, args=(every_s,), daemon=True)
+        self._beat.start()
+
+    def _heartbeat(self, every_s: float) -> None:
+        while not self._stopped.wait(every_s):
+            self._line()
+
+    def advance(self, n: int, info: str) -> None:
+        with self._lock:
+            self.done += n
+            self.info = info
+
+    def stop(self) -> None:
+        self._stopped.set()
+        self._beat.join()
+        self._line("done")
+
+    def _line(self, state: str = "") -> None:
+        with self._lock:
+            done, info = self.done, self.info
+        dt = time.perf_counter() - self.t0
+        parts = [f"{self.label}: {done}/{self.total} {self.unit}"]
+        if self.total:
+            parts[0] += f" ({100 * done / self.total:.0f} %)"
+        parts.append(f"{dt:.0f} s")
+        if done and dt > 0:
+            parts.append(f"{done / dt:,.0f} {self.unit}/s")
+            if done < self.total:
+                parts.append(f"ETA {(self.total - done) * dt / done:.0f} s")
+        parts += [p for p in (info, state) if p]
+        self.console.print(", ".join(parts), highlight=False, markup=False)
 
 
 def stage_line(command: str, res) -> None:
@@ -98,42 +165,78 @@ def campaign_lines(res) -> None:
     stage_line("acquire (campaign surrogate)", res.surrogate)
 
 
-def tracking_table(rows: list[tuple[ValidateMetrics, str]]) -> Table:
+@dataclass
+class Rows:
+    """A table as text: a rich table on a terminal; elsewhere (a CI log, a pipe) one record per row, its
+    first cell as a title and each other cell on a line `  header: value`, wrapped at the console's
+    width (80 columns in a log), so nothing is cut to fit."""
+
+    header: tuple[str, ...]
+    rows: list[tuple[str, ...]] = field(default_factory=list)
+
+    def show(self, console: Console) -> None:
+        if console.is_terminal:
+            table = Table(*self.header)
+            for r in self.rows:
+                table.add_row(*r)
+            console.print(table)
+            return
+        width = max(40, console.width)
+        for r in self.rows:
+            console.print(r[0], highlight=False, markup=False)
+            for h, v in zip(self.header[1:], r[1:], strict=True):
+                if v:
+                    lines = textwrap.wrap(f"  {h}: {v}", width, subsequent_indent="    ", break_long_words=False)
+                    console.print("\n".join(lines), highlight=False, markup=False)
+
+
+def tracking_table(rows: list[tuple[ValidateMetrics, str]]) -> Rows:
     """validate's figures, one row per (metrics, artifact key)."""
-    t = Table(
-        "reference",
-        "max |e|",
-        "RMS e",
-        "max |e| at input bins",
-        "analytic c(v) max |e|",
-        "components",
-        "class time MSE",
-        "artifact",
+    t = Rows(
+        (
+            "reference",
+            "max |e|",
+            "RMS e",
+            "max |e| at input bins",
+            "analytic c(v) max |e|",
+            "components",
+            "class time MSE",
+            "artifact",
+        )
     )
     for m, key in rows:
         u = m.unit
         vr = m.validation_references
-        t.add_row(
-            m.reference + (" (!)" if m.outside_training_class else ""),
-            f"{m.max_abs_error:.4g} {u}",
-            f"{m.rms_error:.4g} {u}",
-            f"{m.max_error_at_input_bins:.4g} {u}",
-            "" if m.analytic_max_abs_error is None else f"{m.analytic_max_abs_error:.4g} {u}",
-            str(m.input_components),
-            "" if vr is None else f"{vr.time_mse:.4g} {vr.unit}²",
-            key[:16],
+        t.rows.append(
+            (
+                m.reference + (" (!)" if m.outside_training_class else ""),
+                f"{m.max_abs_error:.4g} {u}",
+                f"{m.rms_error:.4g} {u}",
+                f"{m.max_error_at_input_bins:.4g} {u}",
+                "" if m.analytic_max_abs_error is None else f"{m.analytic_max_abs_error:.4g} {u}",
+                str(m.input_components),
+                "" if vr is None else f"{vr.time_mse:.4g} {vr.unit}²",
+                key[:16],
+            )
         )
     return t
 
 
-def artifacts_table(arts: list[Artifact]) -> Table:
+def artifacts_table(arts: list[Artifact]) -> Rows:
     """`ls`: stage, key, plant, scale, creation time and each artifact's headline."""
-    t = Table("stage", "key", "plant", "scale", "created", "summary")
+    t = Rows(("stage", "key", "plant", "scale", "created", "summary"))
     for a in arts:
-        try:
-            summary = metrics_of(a.stage, a.manifest.get("metrics", {})).headline()
-        except ValueError:  # metrics the stage's model does not read: show the first figures as they are
-            m = a.manifest.get("metrics", {})
-            summary = ", ".join(f"{k}={v}" for k, v in list(m.items())[:4])
-        t.add_row(a.stage, a.short, a.plant, a.manifest.get("scale", ""), a.manifest.get("created", "")[:19], summary)
+        t.rows.append(
+            (a.stage, a.short, a.plant, a.manifest.get("scale", ""), a.manifest.get("created", "")[:19], summary_of(a))
+        )
     return t
+
+
+def summary_of(a: Artifact) -> str:
+    """An artifact's headline from its typed metrics; metrics its stage's model does not read (another
+    version's) as their first figures, `name=value`."""
+    m = a.manifest.get("metrics", {})
+    try:
+        return metrics_of(a.stage, m).headline()
+    except ValueError:
+        return ", ".join(f"{k}={v}" for k, v in list(m.items())[:4] if not isinstance(v, (dict, list)))

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
 
@@ -43,6 +45,9 @@ def _scheduler(opt, cfg: Network, steps_per_epoch: int):
     return None
 
 
+CHECKPOINT_EVERY = 10  # epochs between checkpoints: a few seconds of a laptop run, not minutes
+
+
 def train(
     model: torch.nn.Module,
     loss_fn: Callable[[torch.Tensor], torch.Tensor],
@@ -51,30 +56,41 @@ def train(
     cfg: Network,
     val_metric: Callable[[], float] | None = None,
     on_epoch: Callable[[dict], None] | None = None,
+    checkpoint: Path | None = None,
+    rngs: tuple[torch.Generator, ...] = (),
+    log: Callable[[str], None] | None = None,
 ) -> TrainResult:
     """Minimise mean loss_fn(batch) over rows of train_x; stop early on the validation loss.
 
     `loss_fn(rows)` takes a tensor of row indices into the data the closure holds (train or val data
     selected by the caller through `train_x`/`val_x`, which are index tensors). The best weights (by
     validation loss) are loaded back into `model` before returning.
+
+    With `checkpoint`, the whole training state (weights, optimiser, schedule, the shuffling generator
+    and the caller's `rngs`, the best weights, the history) is written there every CHECKPOINT_EVERY
+    epochs, and a run that finds one continues from it: a killed run resumes to the same weights, bit
+    for bit. A checkpoint that does not fit (another network, a damaged file) is reported to `log` and
+    training starts from the beginning.
     """
     torch.manual_seed(cfg.seed)
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = (
-        torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-        if cfg.weight_decay
-        else torch.optim.Adam(params, lr=cfg.lr)
-    )
     n = train_x.numel()
     bs = min(cfg.batch_size, n)
     steps = max(1, n // bs)
-    sched = _scheduler(opt, cfg, steps)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    best, best_epoch, best_state, stale = math.inf, 0, copy.deepcopy(model.state_dict()), 0
-    hist = []
-    t0 = time.perf_counter()
-    epoch = 0
-    for epoch in range(1, cfg.epochs + 1):
+    opt, sched, gen = _optimiser(model, cfg, steps)
+    state = _State(math.inf, 0, copy.deepcopy(model.state_dict()), 0, [], 0)
+    if checkpoint is not None and checkpoint.is_file():
+        initial = (copy.deepcopy(model.state_dict()), [g.get_state() for g in rngs])
+        resumed = _resume(checkpoint, model, opt, sched, (gen, *rngs), log)
+        if resumed is None:  # back to the fresh start, every piece of it
+            model.load_state_dict(initial[0])
+            for g, st in zip(rngs, initial[1], strict=True):
+                g.set_state(st)
+            opt, sched, gen = _optimiser(model, cfg, steps)
+        else:
+            state = resumed
+    t0 = time.perf_counter() - (state.hist[-1]["seconds"] if state.hist else 0.0)
+    epoch = state.epoch
+    for epoch in range(state.epoch + 1, cfg.epochs + 1):
         model.train()
         perm = train_x[torch.randperm(n, generator=gen)]
         tot = 0.0
@@ -104,16 +120,87 @@ def train(
             "lr": opt.param_groups[0]["lr"],
             "seconds": time.perf_counter() - t0,
         }
-        hist.append(rec)
+        state.hist.append(rec)
+        state.epoch = epoch
         if on_epoch is not None:
             on_epoch(rec)
-        if val < best * (1 - 1e-6):
-            best, best_epoch, stale = val, epoch, 0
-            best_state = copy.deepcopy(model.state_dict())
+        if val < state.best * (1 - 1e-6):
+            state.best, state.best_epoch, state.stale = val, epoch, 0
+            state.best_state = copy.deepcopy(model.state_dict())
         else:
-            stale += 1
-            if stale >= cfg.patience:
+            state.stale += 1
+            if state.stale >= cfg.patience:
                 break
-    model.load_state_dict(best_state)
+        if checkpoint is not None and epoch % CHECKPOINT_EVERY == 0 and epoch < cfg.epochs:
+            _save(checkpoint, model, opt, sched, (gen, *rngs), state)
+    model.load_state_dict(state.best_state)
     model.eval()
-    return TrainResult(best_epoch, best, epoch, time.perf_counter() - t0, hist)
+    return TrainResult(state.best_epoch, state.best, epoch, time.perf_counter() - t0, state.hist)
+
+
+def _optimiser(model: torch.nn.Module, cfg: Network, steps: int):
+    """A fresh optimiser, schedule and shuffling generator for `cfg`."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = (
+        torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        if cfg.weight_decay
+        else torch.optim.Adam(params, lr=cfg.lr)
+    )
+    return opt, _scheduler(opt, cfg, steps), torch.Generator().manual_seed(cfg.seed)
+
+
+@dataclass
+class _State:
+    """What the loop carries from epoch to epoch besides the model, optimiser and generators."""
+
+    best: float
+    best_epoch: int
+    best_state: dict
+    stale: int
+    hist: list[dict]
+    epoch: int
+
+
+def _save(path: Path, model, opt, sched, gens, state: _State) -> None:
+    """The training state, written to a temporary file and renamed: a kill leaves the old one or the new."""
+    blob = {
+        "model": model.state_dict(),
+        "opt": opt.state_dict(),
+        "sched": sched.state_dict() if sched is not None else {},
+        "rngs": [g.get_state() for g in gens],
+        "best": state.best,
+        "best_epoch": state.best_epoch,
+        "best_state": state.best_state,
+        "stale": state.stale,
+        "hist": state.hist,
+        "epoch": state.epoch,
+    }
+    part = path.with_name(path.name + ".part")
+    torch.save(blob, part)
+    os.replace(part, path)
+
+
+def _resume(path: Path, model, opt, sched, gens, log) -> _State | None:
+    """Load a checkpoint into the model, optimiser, schedule and generators (read as tensors and plain
+    values only); None, reported, if it does not fit (the caller then starts afresh)."""
+    try:
+        blob = torch.load(path, weights_only=True, map_location="cpu")
+        if len(blob["rngs"]) != len(gens):
+            raise ValueError(f"{len(blob['rngs'])} generator states for {len(gens)} generators")
+        model.load_state_dict(blob["model"])
+        opt.load_state_dict(blob["opt"])
+        if sched is not None:
+            sched.load_state_dict(blob["sched"])
+        for g, st in zip(gens, blob["rngs"], strict=True):
+            g.set_state(st)
+        state = _State(
+            float(blob["best"]), int(blob["best_epoch"]), blob["best_state"], int(blob["stale"]),
+            list(blob["hist"]), int(blob["epoch"]),
+        )  # fmt: skip
+    except Exception as exc:  # a damaged or foreign checkpoint: start over rather than train on it
+        if log is not None:
+            log(f"checkpoint {path} not used ({type(exc).__name__}: {str(exc)[:120]}); training from the start")
+        return None
+    if log is not None:
+        log(f"resuming training from the checkpoint at epoch {state.epoch} ({path})")
+    return state

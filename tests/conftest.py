@@ -8,6 +8,11 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # one torch thread per test worker (and in the CLI processes it starts): two workers on two cores
+    # then share the machine instead of four threads spinning for two cores
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 PLANTS = ["friction", "eha"]
 
 

@@ -28,7 +28,7 @@ NUMERICS = {
 }
 FRONT_ENDS = {
     "cli", "cli_app", "cli_options", "cli_tools", "terminal", "__main__",
-    "bench", "distributed", "rig_process", "opcua",
+    "bench", "distributed", "rig_process", "opcua", "api",
 }  # fmt: skip
 
 
@@ -119,3 +119,29 @@ def test_every_stage_commits_through_the_one_lifecycle():
             if call in text:
                 callers.setdefault(call, []).append(path.name)
     assert callers == {c: ["lifecycle.py"] for c in ("store.commit(", "store.lock(", "store.temp_folder(")}
+
+
+def test_every_module_imports_where_there_is_no_fcntl():
+    """Windows has no fcntl: the store locks through filelock, and nothing in the package imports a
+    POSIX-only module at import time (bench's `resource` is imported by `harmonicff bench` alone)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, importlib, pkgutil\n"
+        "sys.modules['fcntl'] = None\n"
+        "import harmonicff\n"
+        "bad = []\n"
+        "for m in pkgutil.walk_packages(harmonicff.__path__, 'harmonicff.'):\n"
+        "    if m.name in ('harmonicff.__main__', 'harmonicff.bench'):\n"
+        "        continue\n"
+        "    try:\n"
+        "        importlib.import_module(m.name)\n"
+        "    except ImportError as exc:\n"
+        "        bad.append(f'{m.name}: {exc}')\n"
+        "print(len(bad), bad)\n"
+    )
+    p = subprocess.run([sys.executable, "-W", "ignore", "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and p.stdout.startswith("0 "), p.stdout + p.stderr
+    text = "\n".join(f.read_text() for f in PKG.rglob("*.py"))
+    assert "fcntl" not in text

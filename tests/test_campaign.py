@@ -262,3 +262,41 @@ def test_the_play_order_visits_every_signal_once_nearest_first():
         assert d(order[i - 1], order[i]) == min(d(order[i - 1], j) for j in rest)
     tour = sum(d(order[i - 1], order[i]) ** 0.5 for i in range(1, 60))
     assert tour < 0.8 * sum(d(i - 1, i) ** 0.5 for i in range(1, 60))  # shorter than the design's own order
+
+
+def test_polished_proposals_centre_on_the_input_validate_plays(quick_runs, monkeypatch):
+    """--polish-proposals: the candidates sit around G's input polished through F (the input validate
+    plays), which J_FF through F scores better than G's own; off, nothing is polished."""
+    import torch
+
+    from harmonicff import sequential
+    from harmonicff.objective import feature_weights
+
+    st, rec, _ = quick_runs["friction"]
+    g = open_zarr(st.latest("spectra", plant="friction"))
+    ok = g["usable"][:]
+    U, Y = g["U"][:][ok], g["Y"][:][ok]
+    models = sequential.train_ensemble(U, Y, rec, 2, 0, None, epochs=10)
+    env = sequential.envelope(U)
+    calls = []
+    real = sequential.polish
+
+    def recording(*args, **kwargs):
+        out = real(*args, **kwargs)
+        calls.append((args, out))
+        return out
+
+    monkeypatch.setattr(sequential, "polish", recording)
+    scale = 180 / np.pi
+    base = dict(budget_s=100.0, candidates=1, explore_fraction=0.0)
+    plain = sequential.propose(models, env, rec, Campaign(**base), 6, 1, scale)
+    assert calls == []
+    polished = sequential.propose(models, env, rec, Campaign(**base, polish_proposals=True), 6, 1, scale)
+    assert len(calls) == 1 and not np.allclose(np.sort(plain.features, 0), np.sort(polished.features, 0))
+    (sur, gen, refs, *_), (u_pol, j_pol, _) = calls[0]
+    w = feature_weights(rec.grid.harmonics, rec.generator.bin_weights).double()
+    with torch.no_grad():
+        r = torch.as_tensor(refs)
+        j_gen = (torch.sum(w * ((r - sur(gen(r))) * scale) ** 2, dim=-1) / r.shape[-1]).numpy()
+    assert np.all(j_pol <= j_gen * (1 + 1e-9)) and np.mean(j_pol) < np.mean(j_gen)
+    assert np.allclose(np.sort(polished.features, 0), np.sort(sequential.cap_to_excitation(u_pol, rec)[0], 0))

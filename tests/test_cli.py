@@ -1,6 +1,7 @@
 """The console script: stages chain on the quick scale; bad input exits 2, names the field, writes nothing."""
 
 import json
+import os
 
 import pytest
 
@@ -92,3 +93,118 @@ def test_schema_command_prints_json_schema():
     sch = json.loads(p.stdout)
     assert sch["properties"]["beta"]["default"] == 7e8 and "Pa" in sch["properties"]["beta"]["description"]
     assert cli("schema", "nope").returncode == 2
+
+
+def test_version_and_help_keep_bracketed_text_and_the_store_env_var():
+    from harmonicff import __version__
+
+    assert cli("--version", check=0).stdout.strip() == f"harmonicff {__version__}"
+    # rich markup used to swallow "[samples]" (and "[dB]") out of the rendered help
+    help_import = " ".join(cli("import", "--help", check=0, env={"COLUMNS": "80"}).stdout.split())
+    assert "filled [samples]; default 1 % of a period" in help_import
+    assert "env var: HARMONICFF_STORE" in help_import
+    assert "white noise on y [dB]" in " ".join(cli("acquire", "--help", check=0).stdout.split())
+    assert all(
+        len(line) <= 80 for line in cli("validate", "--help", check=0, env={"COLUMNS": "80"}).stdout.splitlines()
+    )
+
+
+def test_the_store_comes_from_harmonicff_store(quick_runs):
+    st, _, _ = quick_runs["friction"]
+    p = cli("ls", "--stage", "generator", env={"HARMONICFF_STORE": str(st.root)}, check=0)
+    assert st.latest("generator").short in p.stdout
+
+
+def test_validate_max_error_is_a_ci_gate(quick_runs):
+    st, _, _ = quick_runs["friction"]
+    ok = cli("validate", "--ref", "sin10deg", "--json", "--max-error", "90", store=st.root, check=0)
+    e = json.loads(ok.stdout)["max_abs_error"]
+    assert 0 < e < 90
+    bad = cli("validate", "--ref", "sin10deg", "--max-error", f"{e / 2}", store=st.root)
+    assert bad.returncode == 1 and "gate failed" in bad.stderr and f"{e:.4g} deg" in bad.stderr
+    assert cli("validate", "--ref", "sin10deg", "--max-error", "-1", store=st.root).returncode == 2
+
+
+def test_progress_in_a_log_is_plain_lines_with_a_heartbeat():
+    import io
+    import time
+
+    from rich.console import Console
+
+    from harmonicff.terminal import RichProgress
+
+    buf = io.StringIO()
+    p = RichProgress(console=Console(file=buf, width=80), every_s=0.05)
+    p.start(10, "simulate")
+    p.advance(3, loss=0.5)
+    time.sleep(0.4)  # no advance: only the heartbeat speaks
+    p.stop()
+    lines = buf.getvalue().splitlines()
+    assert lines[0].startswith("simulate: 0/10 traj (0 %)") and lines[0].endswith("started")
+    beats = [x for x in lines[1:-1] if x.startswith("simulate: 3/10 traj (30 %)") and "loss=0.5" in x and "ETA" in x]
+    assert len(beats) >= 3, lines
+    assert lines[-1].startswith("simulate: 3/10 traj (30 %)") and lines[-1].endswith("done")
+    assert "\x1b[" not in buf.getvalue()
+
+
+def test_tables_in_a_log_are_records_nothing_cut(quick_runs):
+    st, _, _ = quick_runs["friction"]
+    p = cli("validate", "--ref", "sin10deg", store=st.root, check=0, env={"COLUMNS": "80"})
+    assert "…" not in p.stderr and "\x1b[" not in p.stderr
+    lines = p.stderr.splitlines()
+    i = lines.index("sin10deg")
+    assert lines[i + 1].startswith("  max |e|: ") and lines[i + 1].endswith(" deg")
+    assert any(x.startswith("  class time MSE: ") for x in lines[i:])
+    ls = cli("ls", store=st.root, check=0, env={"COLUMNS": "80"}).stdout
+    assert "…" not in ls and "{" not in ls and f"  key: {st.latest('generator').short}" in ls
+    assert all(len(x) <= 80 for x in ls.splitlines())
+
+
+def test_json_of_ls_verify_gc_and_run(quick_runs):
+    st, _, _ = quick_runs["friction"]
+    arts = json.loads(cli("ls", "--json", store=st.root, check=0).stdout)
+    assert {a["key"] for a in arts} == {a.key for a in st.artifacts()}
+    assert {a["stage"] for a in arts} >= {"simulate", "spectra", "surrogate", "generator", "validate"}
+    ver = json.loads(cli("verify", "--json", store=st.root, check=0).stdout)
+    assert len(ver) == len(arts) and all(v["ok"] and v["files"] > 0 for v in ver)
+    assert json.loads(cli("gc", "--json", "--dry-run", store=st.root, check=0).stdout) == {"dry_run": True, "items": []}
+    run = json.loads(cli("run", "--plant", "friction", "--scale", "quick", "--json", store=st.root, check=0).stdout)
+    val = {a.manifest["metrics"]["reference"]: a.manifest["metrics"]["max_abs_error"] for a in st.artifacts("validate")}
+    assert {r["reference"]: r["max_abs_error"] for r in run} == {r["reference"]: val[r["reference"]] for r in run}
+
+
+def test_threads_come_from_the_cores_that_are_free(monkeypatch):
+    """With one of two cores busy, torch gets one thread (a second would wait on the busy core)."""
+    from harmonicff import resources
+
+    samples = iter([(1000, 4000), (1050, 4100)])  # idle share over the window: 50 of 100 jiffies
+    monkeypatch.setattr(resources, "_cpu_times", lambda: next(samples))
+    monkeypatch.setattr(resources.os, "cpu_count", lambda: 2)
+    assert resources.free_cores(sample_s=0.0) == 1
+    samples = iter([(1000, 4000), (1099, 4100)])
+    assert resources.free_cores(sample_s=0.0) == 2
+    samples = iter([(1000, 4000), (1000, 4100)])  # every core taken: still one thread
+    assert resources.free_cores(sample_s=0.0) == 1
+    monkeypatch.setattr(resources, "_cpu_times", lambda: None)  # nothing to measure: every core
+    assert resources.free_cores(sample_s=0.0) == 2
+
+
+def test_a_heavy_command_sets_its_threads_unless_the_user_did(monkeypatch):
+    import sys
+
+    from harmonicff import cli as cli_mod
+
+    monkeypatch.setattr(cli_mod, "free_cores", lambda: 1)
+    monkeypatch.setattr(cli_mod, "app", lambda: None)
+    for argv, preset, want in (
+        (["harmonicff", "simulate"], None, "1"),
+        (["harmonicff", "ls"], None, None),
+        (["harmonicff", "simulate"], "3", "3"),
+    ):
+        monkeypatch.setattr(sys, "argv", argv)
+        if preset is None:
+            monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+        else:
+            monkeypatch.setenv("OMP_NUM_THREADS", preset)
+        cli_mod.main()
+        assert os.environ.get("OMP_NUM_THREADS") == want

@@ -22,14 +22,24 @@ def examples_on_path(monkeypatch):
     monkeypatch.setenv("PYTHONPATH", str(REPO / "examples") + os.pathsep + os.environ.get("PYTHONPATH", ""))
 
 
-def test_linear_custom_plant_is_tracked_exactly(tmp_path):
-    """With k3 = 0 the plant is linear: its best linear approximation is the plant, G's start is exact."""
+def test_linear_custom_plant_is_tracked_exactly(tmp_path, monkeypatch):
+    """With k3 = 0 the plant is linear: its best linear approximation is the plant, G's start is exact.
+    The figures label its input in its own unit (N), not in a unit guessed from the plant kind."""
+    from matplotlib.axes import Axes
+
     rec, _ = load_recipe(str(RECIPE), "quick", {"plant": {"params": {"k3": 0.0}}})
     st = Store(tmp_path / "s")
     run_all(rec, st, scale="quick")
     ref = tmp_path / "r.toml"
     ref.write_text(REF)
+    labels = []
+    set_ylabel = Axes.set_ylabel
+    monkeypatch.setattr(
+        Axes, "set_ylabel", lambda ax, text, *a, **k: labels.append(text) or set_ylabel(ax, text, *a, **k)
+    )
     m = run_validate(st, recipe=rec, ref_file=ref).summary
+    input_labels = [x for x in labels if x.startswith(("|U|", "u ["))]
+    assert input_labels and all(x.endswith("[N]") for x in input_labels), labels
     assert m["unit"] == "mm"
     assert m["max_abs_error"] < 0.01 * 30.0  # < 1 % of the amplitude
 

@@ -145,3 +145,46 @@ def test_nan_loss_stops_training_with_clear_error():
 
     with pytest.raises(UserError, match="loss became nan at epoch 1"):
         train(model, loss, torch.arange(8), torch.arange(8, 10), cfg)
+
+
+def _toy_training(checkpoint=None, stop_at=None, log=None):
+    """A small net on a fixed nonlinear map with a random augmentation generator; KeyboardInterrupt at
+    epoch `stop_at` stands in for a kill."""
+    torch.manual_seed(0)
+    x = torch.randn(256, 3, dtype=torch.float32)
+    y = torch.tanh(x @ torch.tensor([[1.0], [-2.0], [0.5]])) + 0.1 * x[:, :1] ** 2
+    model = torch.nn.Sequential(torch.nn.Linear(3, 16), torch.nn.Tanh(), torch.nn.Linear(16, 1))
+    aug = torch.Generator().manual_seed(7)
+    cfg = Network(hidden=[16], epochs=35, batch_size=32, lr=3e-3, lr_schedule="onecycle", patience=35)
+
+    def loss(rows):
+        noise = 0.01 * torch.randn(len(rows), 1, generator=aug) if model.training else 0.0
+        return torch.mean((model(x[rows]) - y[rows] - noise) ** 2)
+
+    def on_epoch(rec):
+        if rec["epoch"] == stop_at:
+            raise KeyboardInterrupt
+
+    res = train(model, loss, torch.arange(200), torch.arange(200, 256), cfg, on_epoch=on_epoch,
+                checkpoint=checkpoint, rngs=(aug,), log=log)  # fmt: skip
+    return model, res
+
+
+def test_a_killed_training_resumes_from_its_checkpoint_to_the_same_weights(tmp_path):
+    whole, res = _toy_training()
+    ck = tmp_path / "checkpoint.pt"
+    with pytest.raises(KeyboardInterrupt):
+        _toy_training(checkpoint=ck, stop_at=27)  # the last checkpoint was written after epoch 20
+    said = []
+    resumed, res2 = _toy_training(checkpoint=ck, log=said.append)
+    assert said == [f"resuming training from the checkpoint at epoch 20 ({ck})"]
+    for a, b in zip(whole.state_dict().values(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    assert (res2.best_epoch, res2.best_val, res2.epochs_run) == (res.best_epoch, res.best_val, res.epochs_run)
+    assert [h["val"] for h in res2.history] == [h["val"] for h in res.history]
+    # a damaged checkpoint is reported and training starts over, to the same weights again
+    ck.write_bytes(b"not a checkpoint")
+    said.clear()
+    again, _ = _toy_training(checkpoint=ck, log=said.append)
+    assert len(said) == 1 and "not used" in said[0] and "training from the start" in said[0]
+    assert all(torch.equal(a, b) for a, b in zip(whole.state_dict().values(), again.state_dict().values(), strict=True))

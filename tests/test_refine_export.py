@@ -14,7 +14,9 @@ from harmonicff.pipeline.export import run_export
 from harmonicff.pipeline.refine import run_refine
 from harmonicff.plants import build_plant
 
-from .conftest import cli
+from .conftest import PLANTS, cli
+
+NAMED_REFS = {"friction": "sin10deg", "eha": "twoharm"}
 
 # the paper's per-component error figures: 1 % of them is what refine must reach. The README shows it within
 # 5 trials at the laptop scale (1e-8 deg, 5e-8 mm); the quick scale's rough surrogate (800 signals) gets 8.
@@ -100,15 +102,63 @@ def test_exported_waveform_tracks_like_validate(quick_runs, tmp_path, plant, ref
     assert np.max(np.abs(e)) == pytest.approx(val["max_abs_error"], rel=1e-6)
 
 
-def test_exported_generator_matches_artifact(quick_runs, tmp_path):
-    st, rec, _ = quick_runs["eha"]
-    ex = run_export(st, out=tmp_path / "ff.csv", rate_hz=1000, ref_name="twoharm", generator_out=tmp_path / "g.pt")
+@pytest.mark.parametrize("plant", PLANTS)
+def test_exported_generator_matches_artifact(quick_runs, tmp_path, plant):
+    """torch.export (.pt2) gives G bitwise; ONNX, run by onnxruntime, G to 1e-12 at batch sizes neither
+    export saw; both with the reference class's spread of inputs."""
+    import onnxruntime
+
+    st, rec, _ = quick_runs[plant]
+    ref = NAMED_REFS[plant]
     g, _ = load_generator(st.latest("generator").file("model.pt"))
-    ts = torch.jit.load(str(ex.generator))
-    rng = np.random.default_rng(0)
-    r = torch.as_tensor(rng.normal(scale=0.02, size=(9, rec.grid.n_features)))
-    with torch.no_grad():
-        assert torch.equal(g(r), ts(r))
+    ex = run_export(st, out=tmp_path / "ff.csv", rate_hz=1000, ref_name=ref, generator_out=tmp_path / "g.pt2")
+    program = torch.export.load(str(ex.generator)).module()
+    rng = np.random.default_rng(1)
+    scale = float(g.r_std.std.max())
+    for b in (1, 9, 200):
+        r = torch.as_tensor(rng.normal(scale=scale, size=(b, rec.grid.n_features)))
+        with torch.no_grad():
+            assert torch.equal(g(r), program(r))
+    ex = run_export(st, out=tmp_path / "ff.csv", rate_hz=1000, ref_name=ref, generator_out=tmp_path / "g.onnx")
+    session = onnxruntime.InferenceSession(str(ex.generator), providers=["CPUExecutionProvider"])
+    for b in (2, 17):
+        r = rng.normal(scale=scale, size=(b, rec.grid.n_features))
+        with torch.no_grad():
+            want = g(torch.as_tensor(r)).numpy()
+        np.testing.assert_allclose(session.run(None, {"ref": r})[0], want, rtol=0, atol=1e-12 * np.abs(want).max())
+    with pytest.raises(UserError, match="TorchScript export was removed"):
+        run_export(st, out=tmp_path / "ff.csv", rate_hz=1000, ref_name=ref, generator_out=tmp_path / "g.pt")
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_mat_export_holds_the_waveform_the_reference_and_the_metrics(quick_runs, tmp_path, plant):
+    import scipy.io
+
+    st, rec, _ = quick_runs[plant]
+    ref = NAMED_REFS[plant]
+    csv = run_export(st, out=tmp_path / "ff.csv", rate_hz=1000, ref_name=ref)
+    mat = run_export(st, out=tmp_path / "ff", rate_hz=1000, ref_name=ref, fmt="mat")
+    assert mat.waveform == tmp_path / "ff.mat"
+    m = scipy.io.loadmat(mat.waveform, squeeze_me=True)
+    data = np.loadtxt(csv.waveform, delimiter=",", skiprows=1)
+    np.testing.assert_array_equal(m["t"], np.arange(data.shape[0]) / 1000)
+    np.testing.assert_allclose(m["u"], data[:, 1], rtol=0, atol=1e-15 * np.abs(data[:, 1]).max())
+    from harmonicff.references import named_reference
+
+    np.testing.assert_allclose(m["y_ref"], named_reference(plant, ref, rec.grid).on_grid(rec.grid, m["t"]), atol=1e-12)
+    assert (
+        str(m["u_unit"]) == {"friction": "V", "eha": "A"}[plant]
+        and str(m["y_unit"]) == {"friction": "rad", "eha": "m"}[plant]
+    )
+    assert float(m["rate_hz"]) == 1000 and float(m["f0_hz"]) == rec.grid.f0_hz
+    gen = st.latest("generator", plant=plant).key  # the validate of G's input, not of a refined one
+    val = next(
+        a
+        for a in st.artifacts("validate")
+        if a.manifest["metrics"]["reference"] == ref and a.manifest["parents"] == {"generator": gen}
+    )
+    assert float(m["metrics"]["max_abs_error"]) == val.manifest["metrics"]["max_abs_error"]
+    assert str(m["metrics"]["unit"]) == val.manifest["metrics"]["unit"]
 
 
 def test_export_refuses_a_rate_that_does_not_fit_the_period(quick_runs, tmp_path):

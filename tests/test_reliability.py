@@ -74,6 +74,47 @@ def test_sigkill_then_resume_is_bit_identical(tmp_path):
     assert not list(a.glob("simulate/.tmp-*"))  # no second half-run remains
 
 
+def test_fit_surrogate_killed_mid_training_resumes_from_its_checkpoint_to_the_same_model(quick_runs, tmp_path):
+    import shutil
+
+    import torch
+
+    from harmonicff.modelio import load_surrogate
+    from harmonicff.store import Store
+
+    src, _, _ = quick_runs["friction"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    shutil.copytree(src.root, a)
+    shutil.copytree(src.root, b)
+    raw = tomllib.loads((REPO / "stages" / "friction.toml").read_text())
+    raw["scales"]["quick"]["surrogate"].update(epochs=80, patience=80, batch_size=16)  # ~50 steps an epoch
+    rec = tmp_path / "long.toml"
+    rec.write_text(dump_toml(raw))
+    args = ["fit-surrogate", "--recipe", rec, "--scale", "quick"]
+    p = _spawn(args, a)
+    t0 = time.time()
+    while not list(a.glob("surrogate/.tmp-*/checkpoint.pt")):
+        assert p.poll() is None, f"fit-surrogate ended before its first checkpoint: {p.stderr.read()}"
+        assert time.time() - t0 < 120, "no checkpoint in time"
+        time.sleep(0.02)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert not list(a.glob("surrogate/*/manifest.json")) or len(list(a.glob("surrogate/*/manifest.json"))) == len(
+        list(src.root.glob("surrogate/*/manifest.json"))
+    )  # nothing half-written is visible
+    resumed = cli(*args, store=a, check=0)
+    assert "resuming training from the checkpoint at epoch " in resumed.stderr
+    clean = cli(*args, store=b, check=0)
+    ka, kb = resumed.stdout.split()[-1], clean.stdout.split()[-1]
+    assert ka == kb
+    sa, sb = Store(a).resolve(ka, "surrogate"), Store(b).resolve(kb, "surrogate")
+    ma, _ = load_surrogate(sa.file("model.pt"))
+    mb, _ = load_surrogate(sb.file("model.pt"))
+    assert all(torch.equal(x, y) for x, y in zip(ma.state_dict().values(), mb.state_dict().values(), strict=True))
+    assert sa.manifest["metrics"]["test_mse"] == sb.manifest["metrics"]["test_mse"]
+    assert "checkpoint.pt" not in sa.manifest["files"] and not list(a.glob("surrogate/.tmp-*"))
+
+
 def test_sigint_stops_cleanly_and_says_how_to_resume(tmp_path):
     rec = chunked_recipe(tmp_path)
     st = tmp_path / "s"

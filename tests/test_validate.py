@@ -118,3 +118,32 @@ def test_reference_outside_training_class_is_warned_and_marked(quick_runs, tmp_p
     assert m["outside_training_class"] is True and any("0.349" in w for w in m["warnings"])
     inside = json.loads(cli("validate", "--ref", "sin10deg", "--json", "--quiet", store=st.root, check=0).stdout)
     assert inside["outside_training_class"] is False
+
+
+def test_log_axes_are_labelled_in_plain_numbers_and_floored_above_round_off():
+    """Math text is off in every figure (names are drawn as typed), so matplotlib's 10^k log labels used
+    to be drawn as their TeX source; and a 1e-17 bar stretched the axis over 16 decades."""
+    from harmonicff.report import plain_log_axis, plain_pyplot
+
+    plt = plain_pyplot()
+    fig, ax = plt.subplots()
+    values = np.array([2.0, 0.3, 0.004, 1e-17])
+    ax.bar(np.arange(4), values)
+    plain_log_axis(ax, values)
+    fig.canvas.draw()
+    labels = [t.get_text() for t in ax.get_yticklabels() if t.get_text()]
+    plt.close(fig)
+    assert labels and not any("$" in x or "mathdefault" in x for x in labels), labels
+    assert all(float(x) > 0 for x in labels)
+    lo, hi = ax.get_ylim()
+    assert lo == pytest.approx(2.0e-6 / 2) and hi == pytest.approx(4.0)
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_fit_surrogate_draws_its_training_curves_and_parity(quick_runs, plant):
+    st, _, _ = quick_runs[plant]
+    sur = st.latest("surrogate", plant=plant)
+    for name in ("training", "parity"):
+        png = sur.file(f"figures/{name}.png")
+        assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"figures/{name}.png" in sur.manifest["files"]

@@ -100,9 +100,15 @@ def campaign_plan(
         raise UserError(f"campaign {'.'.join(map(str, e['loc']))}: {e['msg']}") from None
 
 
+def plan_config(plan: Campaign) -> dict:
+    """The plan as its keys record it: `polish_proposals` only when on, so a campaign planned before
+    the option existed keeps its folder and its key."""
+    return plan.model_dump(mode="json", exclude=set() if plan.polish_proposals else {"polish_proposals"})
+
+
 def campaign_folder(store: Store, recipe: Recipe, plan: Campaign, rate_hz: float) -> Path:
     """Where a campaign keeps its rounds: under the store, named by the recipe, the plan and the rate."""
-    what = {"recipe": recipe.model_dump(mode="json"), "plan": plan.model_dump(mode="json"), "rate_hz": rate_hz}
+    what = {"recipe": recipe.model_dump(mode="json"), "plan": plan_config(plan), "rate_hz": rate_hz}
     digest = hashlib.sha256(canonical_json(what).encode()).hexdigest()[:16]
     return store.root / "campaigns" / f"{recipe.name}-{digest}"
 
@@ -334,7 +340,7 @@ def _commit(store, recipe, plan, scale, imports: list[StageResult], rounds: list
     import keys and the plan."""
     config = {
         "recipe": recipe.model_dump(mode="json"),
-        "plan": plan.model_dump(mode="json"),
+        "plan": plan_config(plan),
         "rounds": [i.artifact.key for i in imports],
     }
     first = imports[0].artifact

@@ -161,14 +161,20 @@ def learning_parent(
 
 
 def learning_stage(
-    stage: str, parent_stage: str, config_of: Callable, fit_into: Callable, doc: str, options: Callable | None = None
+    stage: str,
+    parent_stage: str,
+    config_of: Callable,
+    fit_into: Callable,
+    doc: str,
+    options: Callable | None = None,
+    resumable: bool = False,
 ) -> Callable:
     """The entry point of a learning stage: `run_fit_<stage>(store, *, from_key, plant, recipe, progress,
     device, **more)` trains on the parent (--from, else the newest of `parent_stage` for the plant) with
     the recipe `learning_recipe` gives, keyed by `config_of(recipe)` and the parent, and built by
     `fit_into(tmp, parent, recipe, progress, device) -> metrics`. A stage with `options(store, **more)
     -> (config, fit keywords)` takes further keywords: their config joins the key, their keywords go to
-    `fit_into`."""
+    `fit_into`. A `resumable` stage keeps its temporary folder across a kill (a training checkpoint)."""
 
     @holds_store
     def run(
@@ -188,7 +194,7 @@ def learning_stage(
         t0 = time.perf_counter()
         extra, kw = options(store, **more) if options else ({}, {})
         parent, rec = learning_parent(store, stage, parent_stage, from_key, plant, recipe, progress.log)
-        spec = learning_spec(stage, parent, rec, {**config_of(rec), **extra})
+        spec = learning_spec(stage, parent, rec, {**config_of(rec), **extra}, resumable)
         return run_stage(store, spec, lambda tmp: fit_into(tmp, parent, rec, progress, device, **kw), t0)
 
     run.__name__ = run.__qualname__ = f"run_fit_{stage}"
@@ -196,7 +202,7 @@ def learning_stage(
     return run
 
 
-def learning_spec(stage: str, parent: Artifact, recipe: Recipe, config: dict) -> StageSpec:
+def learning_spec(stage: str, parent: Artifact, recipe: Recipe, config: dict, resumable: bool = False) -> StageSpec:
     """The StageSpec of a learning stage: its own config on one parent, the recipe it trained with."""
     return StageSpec(
         stage,
@@ -205,6 +211,7 @@ def learning_spec(stage: str, parent: Artifact, recipe: Recipe, config: dict) ->
         parent.plant,
         parent.manifest.get("scale", ""),
         recipe.model_dump(mode="json"),
+        resumable=resumable,
     )
 
 

@@ -1,13 +1,13 @@
-"""export: the feedforward for a controller: one period of u(t) at a sample rate (CSV and a C header of
-a lookup table), and optionally G with its constraint layer as TorchScript (reference coefficients in,
-input coefficients out), for use without harmonicff."""
+"""export: the feedforward for a controller: one period of u(t) at a sample rate (CSV or a MATLAB .mat
+file, and a C header of a lookup table), and optionally G with its constraint layer as a torch.export
+program (.pt2) or an ONNX model (.onnx): reference coefficients in, input coefficients out, for use
+without harmonicff."""
 
 from __future__ import annotations
 
 import json
 import math
 import os
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,35 +15,35 @@ import numpy as np
 import torch
 
 from ..errors import UserError
+from ..feedforward import Feedforward, c_comment_text  # noqa: F401  (c_comment_text: re-exported)
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
 from ..polish import polish
-from ..spectral import synthesis_matrix
 from ..store import Store
-from .common import data_units, holds_store
+from .common import data_units, holds_store, open_zarr
 from .task import Task, resolve_task
+from .validate import validate_parents
 
 
 @dataclass
 class Exported:
-    """What export wrote: the waveform CSV, the C header, G's file, the samples and the input [packed features]."""
+    """What export wrote: the waveform (CSV or .mat), the C header, G's file, the samples and the input
+    [packed features]."""
 
-    waveform_csv: Path
+    waveform: Path
     header: Path
     generator: Path | None
     samples: int
     source: str
     u_features: np.ndarray
 
+    @property
+    def waveform_csv(self) -> Path:
+        """The waveform file (its name before `--format mat` existed)."""
+        return self.waveform
 
-MAX_SAMPLES = 1_000_000  # one period; a controller's table is kB, and 1e6 rows is already a 40 MB CSV
-SAFE = re.compile(r"[^A-Za-z0-9 _.,:+=()/-]")
 
-
-def c_comment_text(text: str, limit: int = 120) -> str:
-    """Text that is safe inside a C block comment: a fixed alphabet without `*`, newline or `?`, so it
-    cannot close the comment, start a directive or form a trigraph."""
-    return SAFE.sub("_", str(text))[:limit]
+FORMATS = ("csv", "mat")
 
 
 def headline_input(task: Task) -> np.ndarray:
@@ -62,22 +62,67 @@ def headline_input(task: Task) -> np.ndarray:
     return u
 
 
-def check_out_path(out: Path) -> Path:
-    """The CSV path to write; UserError for a directory or a folder that cannot be written."""
+def check_out_path(out: Path, fmt: str = "csv") -> Path:
+    """The waveform path to write (suffix `.csv` or `.mat` for `fmt`); UserError for a directory or a
+    folder that cannot be written."""
     out = Path(out)
     if out.is_dir() or str(out).endswith(os.sep):
-        raise UserError(f"--out {out} is a directory: give a file name, e.g. {out / 'u.csv'}")
-    csv_path = out if out.suffix == ".csv" else out.with_suffix(".csv")
-    for p in (csv_path, csv_path.with_suffix(".h")):
+        raise UserError(f"--out {out} is a directory: give a file name, e.g. {out / ('u.' + fmt)}")
+    path = out if out.suffix == f".{fmt}" else out.with_suffix(f".{fmt}")
+    for p in (path, path.with_suffix(".h")):
         if p.is_dir():
             raise UserError(f"--out: {p} is a directory: give another file name")
     try:
-        csv_path.parent.mkdir(parents=True, exist_ok=True)
+        path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise UserError(f"--out {out}: cannot create folder {csv_path.parent} ({exc.strerror})") from None
-    if not os.access(csv_path.parent, os.W_OK):
-        raise UserError(f"--out {out}: folder {csv_path.parent} is not writable")
-    return csv_path
+        raise UserError(f"--out {out}: cannot create folder {path.parent} ({exc.strerror})") from None
+    if not os.access(path.parent, os.W_OK):
+        raise UserError(f"--out {out}: folder {path.parent} is not writable")
+    return path
+
+
+@holds_store
+def design(
+    store: Store,
+    *,
+    ref_name: str | None = None,
+    ref_file: Path | None = None,
+    from_key: str | None = None,
+    plant: str | None = None,
+) -> Feedforward:
+    """The feedforward input for a reference, as validate plays it: a refine artifact's input, else G's
+    (polished through F when the recipe polishes).
+
+    Parameters
+    ----------
+    store : the artifact store
+    ref_name, ref_file : the reference, by name or as a TOML file (exactly one)
+    from_key : a generator, or a refine artifact (default: the newest generator)
+    plant : with no `from_key`, the newest generator of this plant
+
+    Returns
+    -------
+    Feedforward : the input [input unit, packed features], with `.waveform(rate)`, `.to_csv`, `.to_mat`,
+        `.plot()` and validate's metrics for it when it was validated
+    """
+    if (ref_name is None) == (ref_file is None):
+        raise UserError("give exactly one of --ref NAME or --ref-file FILE (the task whose waveform is exported)")
+    task = resolve_task(store, from_key=from_key, plant=plant, ref_name=ref_name, ref_file=ref_file)
+    src = task.refined or task.generator
+    input_unit, output_unit = data_units(task.root)
+    attrs = open_zarr(task.root).attrs
+    return Feedforward(
+        reference=task.reference,
+        u_features=headline_input(task),
+        grid=task.recipe.grid,
+        input_unit=input_unit,
+        output_unit=output_unit,
+        display_unit=str(attrs["display_unit"]),
+        display_scale=float(attrs["display_scale"]),
+        plant=task.recipe.name,
+        source=f"{src.stage} {src.short}",
+        metrics=validated_metrics(store, validate_parents(task), task.reference.name),
+    )
 
 
 @holds_store
@@ -91,16 +136,19 @@ def run_export(
     from_key: str | None = None,
     plant: str | None = None,
     generator_out: Path | None = None,
+    fmt: str = "csv",
 ) -> Exported:
-    """Write one period of the feedforward input for a reference as a CSV and a C header.
+    """Write one period of the feedforward input for a reference as a CSV (or .mat) and a C header.
 
     Parameters
     ----------
-    out : the CSV path (the .h header goes beside it)
+    out : the waveform's path (the .h header goes beside it)
     rate_hz : the controller's sample rate [Hz]; must give a whole number of samples per period
     ref_name, ref_file : the reference, by name or as a TOML file (exactly one)
     from_key : a generator, or a refine artifact whose input is exported (default: the newest generator)
-    generator_out : also write G as TorchScript here
+    generator_out : also write G here: `.pt2` a torch.export program, `.onnx` an ONNX model (checked
+        with onnxruntime against G before it is kept)
+    fmt : "csv" (t_s,u) or "mat" (MATLAB: t, u, y_ref, units, rate, the validate metrics of the task)
 
     Returns
     -------
@@ -109,58 +157,55 @@ def run_export(
         raise UserError("give exactly one of --ref NAME or --ref-file FILE (the task whose waveform is exported)")
     if not (math.isfinite(rate_hz) and rate_hz > 0):
         raise UserError(f"--rate must be a finite sample rate > 0 [Hz], got {rate_hz}")
-    csv_path = check_out_path(out)
-    task = resolve_task(store, from_key=from_key, plant=plant, ref_name=ref_name, ref_file=ref_file)
-    recipe = task.recipe
-    input_unit = data_units(task.root)[0]
-    u = headline_input(task)
-    src = task.refined or task.generator
-    n = rate_hz * recipe.grid.period_s
-    if n > MAX_SAMPLES:
-        raise UserError(
-            f"--rate {rate_hz:g} Hz gives {n:.6g} samples per period, more than {MAX_SAMPLES:,}: a controller "
-            f"plays one period from a table; use a lower rate"
-        )
-    if abs(n - round(n)) > 1e-9 * max(n, 1):
-        raise UserError(
-            f"--rate {rate_hz:g} Hz does not give a whole number of samples per period "
-            f"({recipe.grid.period_s:g} s): use a multiple of f0 = {recipe.grid.f0_hz:g} Hz, "
-            f"e.g. {round(max(n, 1)) * recipe.grid.f0_hz:g} Hz"
-        )
-    n = int(round(n))
-    if n < 2 * recipe.grid.harmonics + 2:
-        raise UserError(
-            f"--rate {rate_hz:g} Hz is below twice the highest grid frequency; use at least "
-            f"{(2 * recipe.grid.harmonics + 2) * recipe.grid.f0_hz:g} Hz"
-        )
-    t = np.arange(n) / rate_hz
-    wave = synthesis_matrix(recipe.grid.harmonics, 2 * np.pi * recipe.grid.f0_hz * t) @ u
+    if fmt not in FORMATS:
+        raise UserError(f"--format {fmt!r} is not one of {', '.join(FORMATS)}")
+    path = check_out_path(out, fmt)
+    ff = design(store, ref_name=ref_name, ref_file=ref_file, from_key=from_key, plant=plant)
+    n = ff.samples_per_period(rate_hz)
+    if generator_out is not None:  # before anything is written
+        check_generator_path(Path(generator_out))
     try:
-        with open(csv_path, "w") as fh:
-            fh.write("t_s,u\n")
-            for ti, x in zip(t, wave, strict=True):
-                fh.write(f"{ti:.12g},{x:.17g}\n")
-        hdr = csv_path.with_suffix(".h")
-        name = "harmonicff_u"
-        body = ",\n  ".join(", ".join(f"{x:.9e}f" for x in wave[i : i + 6]) for i in range(0, n, 6))
-        hdr.write_text(
-            f"/* Feedforward input from harmonicff ({src.stage} {src.short}), plant {c_comment_text(recipe.name)}.\n"
-            f" * One period of u(t) [{c_comment_text(input_unit, 20)}], {n} samples at {rate_hz:g} Hz "
-            f"(period {recipe.grid.period_s:g} s).\n"
-            f" * Play it cyclically, sample k at t = k / {rate_hz:g} s. */\n"
-            f"#ifndef HARMONICFF_U_H\n#define HARMONICFF_U_H\n"
-            f"#define HARMONICFF_U_LEN {n}\n#define HARMONICFF_SAMPLE_RATE_HZ {rate_hz:.17g}\n"
-            f"static const float {name}[HARMONICFF_U_LEN] = {{\n  {body}\n}};\n#endif\n"
-        )
+        (ff.to_mat if fmt == "mat" else ff.to_csv)(path, rate_hz)
+        header = ff.to_c_header(path.with_suffix(".h"), rate_hz)
     except OSError as exc:
         raise UserError(f"--out {out}: cannot write {exc.filename} ({exc.strerror})") from None
     gpath = None
     if generator_out is not None:
+        task = resolve_task(store, from_key=from_key, plant=plant, ref_name=ref_name, ref_file=ref_file)
         gpath = export_generator(task.generator, Path(generator_out))
-    return Exported(csv_path, hdr, gpath, n, f"{src.stage}/{src.short}", u)
+    return Exported(path, header, gpath, n, ff.source.replace(" ", "/"), ff.u_features)
 
 
-class _Scripted(torch.nn.Module):
+def validated_metrics(store: Store, parents: dict[str, str], reference: str) -> dict:
+    """The metrics of the newest validate artifact of exactly this input (its parents: the generator,
+    and the refine artifact when the input is refined) and reference; {} when it was never validated."""
+    found = [
+        a
+        for a in store.artifacts("validate")
+        if a.manifest.get("parents") == parents and a.manifest.get("metrics", {}).get("reference") == reference
+    ]
+    return found[0].manifest["metrics"] if found else {}
+
+
+GENERATOR_SUFFIXES = (".pt2", ".onnx")
+
+
+def check_generator_path(path: Path) -> None:
+    """UserError unless `path` names a format G is exported in."""
+    if path.suffix == ".pt":
+        raise UserError(
+            f"--generator {path}: TorchScript export was removed (deprecated in torch 2.13); use a .pt2 file "
+            f"(torch.export, load with torch.export.load) or a .onnx file (ONNX)"
+        )
+    if path.suffix not in GENERATOR_SUFFIXES:
+        raise UserError(f"--generator {path}: give a .pt2 (torch.export) or .onnx (ONNX) file name")
+    if path.is_dir():
+        raise UserError(f"--generator {path} is a directory: give a file name")
+
+
+class _Generator(torch.nn.Module):
+    """G with its constraint layer, one tensor in and out (what an exported program takes)."""
+
     def __init__(self, gen):
         super().__init__()
         self.gen = gen
@@ -169,13 +214,68 @@ class _Scripted(torch.nn.Module):
         return self.gen(ref)
 
 
+ONNX_CHECK_BATCHES = (1, 5, 64)  # batch sizes the exported model is checked on: none is the example's (3)
+
+
 def export_generator(gen_art, path: Path) -> Path:
-    """G with its constraint layer as TorchScript: (B, 2H+1) reference features [SI] -> input features."""
+    """G with its constraint layer as a torch.export program (.pt2) or an ONNX model (.onnx), with a
+    dynamic batch: (B, 2H+1) reference features [SI] -> (B, 2H+1) input features, float64. An ONNX model is
+    run with onnxruntime on random references at other batch sizes before it is kept: UserError if it
+    differs from G by more than 1e-9 of G's output scale."""
+    check_generator_path(path)
     gen, _ = load_generator(gen_art.file("model.pt"))
-    example = torch.zeros(3, gen.constraint.synth.shape[1], dtype=torch.float64)
+    module = _Generator(gen).eval()
+    n = gen.constraint.synth.shape[1]
+    example = torch.zeros(3, n, dtype=torch.float64)
     example[:, 1] = torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64)
-    with torch.no_grad():
-        traced = torch.jit.trace(_Scripted(gen), (example,), check_trace=False)
+    dynamic = {"ref": {0: torch.export.Dim("batch", min=1)}}
     path.parent.mkdir(parents=True, exist_ok=True)
-    traced.save(str(path))
+    with torch.no_grad():
+        if path.suffix == ".pt2":
+            torch.export.save(torch.export.export(module, (example,), dynamic_shapes=dynamic), str(path))
+            return path
+        export_onnx(module, example, dynamic, path)
+        check_onnx(module, path, gen.r_std.mean.numpy(), gen.r_std.std.numpy())
     return path
+
+
+def export_onnx(module: torch.nn.Module, example: torch.Tensor, dynamic: dict, path: Path) -> None:
+    try:
+        import onnxscript  # noqa: F401  (torch.onnx's exporter needs it)
+    except ImportError:
+        raise UserError("--generator *.onnx needs onnx and onnxscript: pip install 'harmonicff[onnx]'") from None
+    import logging
+
+    quiet = logging.getLogger("torch.onnx")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)  # the exporter logs every optional op library it does not find
+    try:
+        program = torch.onnx.export(
+            module, (example,), dynamic_shapes=dynamic, input_names=["ref"], output_names=["u"], dynamo=True,
+            verbose=False,
+        )  # fmt: skip
+    finally:
+        quiet.setLevel(level)
+    program.save(str(path))
+
+
+def check_onnx(module: torch.nn.Module, path: Path, mean: np.ndarray, std: np.ndarray) -> None:
+    """Run the ONNX model on random references drawn like G's training references (its standardiser's
+    mean and spread, per feature), at batch sizes it was not exported with, against G."""
+    try:
+        import onnxruntime
+    except ImportError:
+        raise UserError("--generator *.onnx is checked with onnxruntime: pip install 'harmonicff[onnx]'") from None
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    for b in ONNX_CHECK_BATCHES:
+        ref = mean + std * rng.normal(size=(b, len(mean)))
+        got = session.run(None, {"ref": ref})[0]
+        want = module(torch.as_tensor(ref)).numpy()
+        worst = float(np.max(np.abs(got - want)))
+        if worst > 1e-9 * max(float(np.max(np.abs(want))), 1e-30):
+            path.unlink(missing_ok=True)
+            raise UserError(
+                f"the ONNX model differs from G by {worst:.3g} at batch {b}; nothing was kept at {path}: report "
+                f"this with your torch and onnxruntime versions, and use --generator G.pt2 meanwhile"
+            )

@@ -294,13 +294,15 @@ def _write_outputs(
     g = zarr.open_group(str(tmp / "input.zarr"), mode="w")
     g.create_array("u_features", data=u, dimension_names=("feature",))
     g.attrs.update(unit=input_unit, packing="[DC, Re1, Im1, ..., ReH, ImH]")
-    from ..report import plain_pyplot
+    from ..report import plain_log_axis, plain_pyplot
 
     plt = plain_pyplot()
     fig, ax = plt.subplots(figsize=(7, 4))
     tr = [h["trial"] for h in history]
-    ax.semilogy(tr, [h["max_abs_error"] for h in history], "o-", label="max |e| (time domain)")
-    ax.semilogy(tr, [h["max_error_at_input_bins"] for h in history], "s-", label="max |E_k| at the input's bins")
+    errors = [[h[k] for h in history] for k in ("max_abs_error", "max_error_at_input_bins")]
+    ax.plot(tr, errors[0], "o-", label="max |e| (time domain)")
+    ax.plot(tr, errors[1], "s-", label="max |E_k| at the input's bins")
+    plain_log_axis(ax, np.array(errors))
     ax.set(xlabel="trial", ylabel=f"error [{unit}]", title=f"refine: {name}")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()

@@ -7,16 +7,13 @@ envelope: per-bin amplitude maxima and the DC range of the training inputs.
 
 from __future__ import annotations
 
-import numpy as np
-import torch
-
 from ..errors import UserError
-from ..learning import split_indices, train_surrogate
+from ..learning import fit_on_arrays
 from ..modelio import load_surrogate, save_model
 from ..progress import ProgressSink
+from ..report import write_surrogate_figures
 from ..results import SurrogateMetrics
 from ..schemas import Recipe
-from ..spectral import bin_amplitudes
 from ..store import Store
 from .common import learning_stage, open_zarr
 
@@ -38,43 +35,25 @@ def _fit_into(
         raise UserError(f"only {U.shape[0]} usable samples in spectra {parent.short}: simulate more signals")
     scale = float(g.attrs["display_scale"])
     unit = g.attrs["display_unit"]
-    tr, va, te = split_indices(U.shape[0], cfg.val_fraction, cfg.test_fraction, cfg.seed)
-    model, res = train_surrogate(U, Y, tr, va, cfg, progress, device, init_state=init_state)
-    with torch.no_grad():  # in blocks: a 5 x 256 net on 1.28 M rows at once would hold GBs of activations
-        Ut = torch.as_tensor(U)
-        pred = np.concatenate([model(Ut[i : i + 65536]).numpy() for i in range(0, len(Ut), 65536)])
-        lin = model.bla(Ut).numpy()
-
-    def mse(p, rows):
-        return float(np.mean(((p[rows] - Y[rows]) * scale) ** 2)) if len(rows) else None
-
-    amps = bin_amplitudes(U[tr])
-    envelope = {"amp_max": amps.max(axis=0).tolist(), "dc_range": [float(U[tr, 0].min()), float(U[tr, 0].max())]}
-    nf = U.shape[1]
+    checkpoint = tmp / "checkpoint.pt"  # a killed run resumes from it; it is not part of the artifact
+    fit = fit_on_arrays(U, Y, cfg, scale, unit, progress, device, init_state=init_state, checkpoint=checkpoint)
+    checkpoint.unlink(missing_ok=True)
+    te = fit.test_rows
+    if len(te):  # a recipe may hold no test split back
+        (tmp / "figures").mkdir(exist_ok=True)
+        write_surrogate_figures(tmp / "figures", fit.history, Y[te] * scale, fit.test_prediction * scale, unit)
     save_model(
         tmp / "model.pt",
         "surrogate",
-        {"n_features": nf, "hidden": cfg.hidden, "activation": cfg.activation},
-        model,
-        envelope=envelope,
+        {"n_features": U.shape[1], "hidden": cfg.hidden, "activation": cfg.activation},
+        fit.model,
+        envelope=fit.envelope,
         display_unit=unit,
         display_scale=scale,
         grid=dict(g.attrs["grid"]),
-        history=res.history,
+        history=fit.history,
     )
-    return SurrogateMetrics(
-        unit=unit,
-        train_mse=mse(pred, tr),
-        val_mse=mse(pred, va),
-        test_mse=mse(pred, te),
-        linear_only_test_mse=mse(lin, te),
-        signals_used=int(U.shape[0]),
-        excluded=excluded,
-        train=len(tr),
-        val=len(va),
-        test=len(te),
-        **res.figures(),
-    )
+    return fit.metrics.model_copy(update={"excluded": excluded})
 
 
 def _prior(store: Store, prior_key: str | None = None) -> tuple[dict, dict]:
@@ -108,4 +87,5 @@ run_fit_surrogate = learning_stage(
     StageResult : the surrogate artifact, with `SurrogateMetrics` (MSEs in the plant's report unit²)
     """,
     options=_prior,
+    resumable=True,
 )

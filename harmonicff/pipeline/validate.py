@@ -29,7 +29,7 @@ from ..report import FigureInputs
 from ..results import ClassErrors, ValidateMetrics
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes, synthesis_matrix
-from ..store import Store
+from ..store import Store, canonical_json
 from .common import data_lineage, holds_store
 from .lifecycle import StageResult, StageSpec, run_stage
 from .task import Task, reference_config, resolve_task
@@ -143,13 +143,10 @@ def run_validate(
         **reference_config(task.reference, ref_file),
         "validation": task.recipe.validation.model_dump(mode="json"),
     }
-    parents = {"generator": task.generator.key}
-    if task.refined is not None:
-        parents["refine"] = task.refined.key
     spec = StageSpec(
         STAGE,
         config,
-        parents,
+        validate_parents(task),
         task.generator.plant,
         task.generator.manifest.get("scale", ""),
         task.recipe.model_dump(mode="json"),
@@ -199,6 +196,28 @@ def class_errors(recipe: Recipe, gen, sur, scale: float, unit: str) -> ClassErro
     return ClassErrors(unit=unit, time_mse=float(np.mean(ev**2)), freq_mse=float(np.mean(fe**2)), references=len(vr))
 
 
+def validate_parents(task: Task) -> dict[str, str]:
+    """The parents of a task's validate artifact: its generator, and its refine artifact if refined."""
+    parents = {"generator": task.generator.key}
+    if task.refined is not None:
+        parents["refine"] = task.refined.key
+    return parents
+
+
+_CLASS_ERRORS: dict[tuple[str, str, str], ClassErrors | None] = {}  # the last few, in this process
+
+
+def class_errors_of(task: Task, gen, sur, scale: float, unit: str) -> ClassErrors | None:
+    """`class_errors` of a task's generator: they depend on its generator, surrogate and recipe, not on
+    the reference, so validating several references of one generator plays the class once."""
+    key = (task.generator.key, task.surrogate.key, canonical_json(task.recipe.model_dump(mode="json")))
+    if key not in _CLASS_ERRORS:
+        if len(_CLASS_ERRORS) >= 8:
+            _CLASS_ERRORS.pop(next(iter(_CLASS_ERRORS)))
+        _CLASS_ERRORS[key] = class_errors(task.recipe, gen, sur, scale, unit)
+    return _CLASS_ERRORS[key]
+
+
 def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool) -> ValidateMetrics:
     recipe, ref = task.recipe, task.reference
     warnings = envelope_check(recipe, ref)
@@ -236,7 +255,7 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
         outside_training_class=bool(warnings),
         analytic_max_abs_error=an["max_abs_error"] if an else None,
         analytic_rms_error=an["rms_error"] if an else None,
-        validation_references=class_errors(recipe, gen, sur, scale, unit),
+        validation_references=class_errors_of(task, gen, sur, scale, unit),
         data=data_lineage(task.root),
     )
     (tmp / "figures").mkdir(parents=True)
