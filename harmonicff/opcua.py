@@ -162,8 +162,11 @@ class OpcUaAdapter(RigAdapter):
             deadline = time.monotonic() + self.timeout_s
             status = ""
             while time.monotonic() < deadline:
+                # DoneBatchId first: the rig writes Status before it, so a status read after a finished
+                # batch is that batch's, never the one from before it ended
+                done = int(await nodes["DoneBatchId"].read_value()) == batch
                 status = str(await nodes["Status"].read_value())
-                if int(await nodes["DoneBatchId"].read_value()) == batch:
+                if done:
                     if status != "done":
                         raise UserError(f"the OPC UA rig at {self.endpoint} reports {status!r}; nothing was imported")
                     break

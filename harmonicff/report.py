@@ -274,15 +274,58 @@ def write_markdown(path, report: dict) -> None:
     if m.get("warnings"):
         lines += ["", "**Outside the training class:**"] + [f"- {w}" for w in m["warnings"]]
     lines += ["", data_line(m.get("data") or {})]
-    lines += [
-        "",
-        "![input spectrum](figures/input_spectrum.png)",
-        "![time](figures/tracking_time.png)",
-        "![freq](figures/tracking_freq.png)",
-        "![error](figures/error.png)",
-        "![input](figures/input.png)",
-    ]
+    lines += [""] + [f"![{title}](figures/{name}.png)" for name, title in FIGURES]
     path.write_text("\n".join(lines) + "\n")
+
+
+FIGURES = (
+    ("input_spectrum", "input spectrum"),
+    ("tracking_time", "time"),
+    ("tracking_freq", "freq"),
+    ("error", "error"),
+    ("input", "input"),
+)
+
+
+def write_html(path, report: dict, figures) -> None:
+    """validate's report.html: the same content as report.md in one self-contained file, the figures
+    embedded as base64 PNG. Every text from a user (the reference's name and description, warnings) is
+    HTML-escaped, so a name cannot inject markup or script."""
+    import base64
+    import html
+
+    m, u = report["metrics"], report["unit"]
+    esc = html.escape
+    rows = "".join(
+        f"<tr><td>{esc(n)}</td><td>{r['max_abs_error']:.4g} {esc(u)}</td><td>{r['rms_error']:.4g} {esc(u)}</td>"
+        f"<td>{r['max_abs_error_full_reference']:.4g} {esc(u)}</td><td>{r['input_components']}</td></tr>"
+        for n, r in report["results"].items()
+    )
+    parts = [
+        "<!DOCTYPE html><html><head><meta charset='utf-8'>",
+        f"<title>Validation: {esc(report['reference']['name'])}</title>",
+        "<style>body{font-family:sans-serif;max-width:60em;margin:auto}td,th{padding:2px 8px;text-align:right}"
+        "img{max-width:100%}</style></head><body>",
+        f"<h1>Validation: {esc(report['reference']['name'])}</h1><p>{esc(report['reference']['description'])}</p>",
+        "<table><tr><th>input</th><th>max abs e</th><th>RMS e</th><th>max abs e vs full reference</th>"
+        f"<th>components</th></tr>{rows}</table>",
+    ]
+    if m.get("validation_references"):
+        vr = m["validation_references"]
+        parts.append(
+            f"<p>Validation references ({vr['references']}): time MSE = {vr['time_mse']:.4g} {esc(vr['unit'])}², "
+            f"frequency MSE = {vr['freq_mse']:.4g} {esc(vr['unit'])}²</p>"
+        )
+    if m.get("warnings"):
+        parts.append("<p><b>Outside the training class:</b></p><ul>")
+        parts += [f"<li>{esc(w)}</li>" for w in m["warnings"]]
+        parts.append("</ul>")
+    parts.append(f"<p>{esc(data_line(m.get('data') or {}))}</p>")
+    for name, title in FIGURES:
+        png = (figures / f"{name}.png").read_bytes()
+        parts.append(f"<p><img alt='{esc(title)}' src='data:image/png;base64,{base64.b64encode(png).decode()}'></p>")
+    parts.append("</body></html>")
+    path.write_text("\n".join(parts) + "\n")
 
 
 def write_surrogate_figures(folder, history: list[dict], y_true: np.ndarray, y_pred: np.ndarray, unit: str) -> None:

@@ -147,3 +147,24 @@ def test_fit_surrogate_draws_its_training_curves_and_parity(quick_runs, plant):
         png = sur.file(f"figures/{name}.png")
         assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"figures/{name}.png" in sur.manifest["files"]
+
+
+def test_the_html_report_embeds_the_figures_and_escapes_a_hostile_name(quick_runs, tmp_path):
+    import base64
+
+    from harmonicff.pipeline.validate import run_validate
+
+    st, _, _ = quick_runs["friction"]
+    f = tmp_path / "r.toml"
+    f.write_text(
+        'name = "<script>alert(1)</script> & <b>"\n[[component]]\namplitude = 9.0\nunit = "deg"\n'
+        "frequency_hz = 1.0\nphase_rad = 0.0\n"
+    )
+    art = run_validate(st, ref_file=f).artifact
+    page = art.file("report.html").read_text()
+    assert "<script>" not in page and "&lt;script&gt;alert(1)&lt;/script&gt; &amp; &lt;b&gt;" in page
+    imgs = page.split("src='data:image/png;base64,")[1:]
+    assert len(imgs) == 5
+    for name, chunk in zip(("input_spectrum", "tracking_time", "tracking_freq", "error", "input"), imgs, strict=True):
+        assert base64.b64decode(chunk.split("'")[0]) == art.file(f"figures/{name}.png").read_bytes()
+    assert f"{art.manifest['metrics']['max_abs_error']:.4g} deg" in page

@@ -271,13 +271,14 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
     (tmp / "report.json").write_text(json.dumps(report, indent=2))
     _write_signals(tmp, recipe, played, names, ref, names.index(primary))
     if figures:
-        from ..report import write_figures, write_markdown
+        from ..report import write_figures, write_html, write_markdown
 
         write_figures(
             tmp / "figures",
             FigureInputs(recipe, ref, played, names, rows, results, sur, scale, unit, v, spp),
         )
         write_markdown(tmp / "report.md", report)
+        write_html(tmp / "report.html", report, tmp / "figures")
     return metrics
 
 
