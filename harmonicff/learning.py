@@ -98,8 +98,8 @@ class SurrogateFit:
     history: list[dict]
     envelope: dict
     metrics: SurrogateMetrics
-    test_rows: np.ndarray | None = None  # the rows of (U, Y) held out as the test split
-    test_prediction: np.ndarray | None = None  # F on them [SI output unit]
+    test_rows: np.ndarray  # the rows of (U, Y) held out as the test split
+    test_prediction: np.ndarray  # F on them [SI output unit]
 
     def predict(self, U: np.ndarray) -> np.ndarray:
         """Y_hat (N, 2H+1) [SI output unit] for inputs U_hat (N, 2H+1) [input unit], packed features."""

@@ -158,11 +158,12 @@ def propose(
         rc = recipe.generator.references
         gen, _, _, _, _ = fit_generator(models[0], recipe.grid, recipe.generator, env, display_scale, progress)
         refs = reference_class_features(recipe.grid, rc, targeted, seed=rc.seed + 1009 * (round_index + 1) + plan.seed)
-        with torch.no_grad():
-            u_star = gen(torch.as_tensor(refs)).numpy()
         if plan.polish_proposals and recipe.validation.polish:  # where validate's inputs will be, not G's
             weights = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
             u_star = polish(models[0], gen, refs, weights, display_scale, recipe.validation.polish_iterations)[0]
+        else:
+            with torch.no_grad():
+                u_star = gen(torch.as_tensor(refs)).numpy()
         c = plan.candidates
         rms = np.sqrt(np.mean(u_star**2, axis=0, keepdims=True))  # per packed feature, over the round
         rms[:, 1:] = np.sqrt(0.5 * (rms[:, 1::2] ** 2 + rms[:, 2::2] ** 2)).repeat(2, axis=1)  # shift-invariant

@@ -19,6 +19,7 @@ import json
 import math
 import os
 import shutil
+import sqlite3
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -331,16 +332,41 @@ class Store:
             yield
             return
         self._check_writable()
-        store_lock = ReadWriteLock(self.root / STORE_LOCK, is_singleton=False)
+        with self._store_lock(write=False):
+            _IN_USE[root] = 1
+            try:
+                yield
+            finally:
+                _IN_USE[root] = 0
+
+    @contextlib.contextmanager
+    def _store_lock(self, write: bool) -> Iterator[None]:
+        """The store's lock (filelock's SQLite ReadWriteLock): shared, waiting for a writer; or exclusive,
+        Timeout at once if anyone holds it. A `.store-lock` that is not a lock database (a store copied
+        from elsewhere, a damaged file) is a UserError, never an sqlite traceback."""
+        path = self.root / STORE_LOCK
+        lock = None
         try:
-            with store_lock.read_lock():
-                _IN_USE[root] = 1
-                try:
-                    yield
-                finally:
-                    _IN_USE[root] = 0
+            lock = ReadWriteLock(path, is_singleton=False)
+            if write:
+                lock.acquire_write(blocking=False)
+            else:
+                lock.acquire_read()
+        except (sqlite3.DatabaseError, ValueError) as exc:
+            if lock is not None:
+                lock.close()
+            raise UserError(
+                f"{path} is not harmonicff's store lock ({exc}): if no harmonicff runs on store {self.root}, "
+                f"remove that file and rerun"
+            ) from None
+        except BaseException:
+            lock.close()
+            raise
+        try:
+            yield
         finally:
-            store_lock.close()
+            lock.release()
+            lock.close()
 
     def temp_folder(self, stage: str, key: str) -> Path:
         """Deterministic temporary folder of a key's build (a resumed build finds its chunks here)."""
@@ -420,27 +446,22 @@ class Store:
         if not unreferenced:
             return self._gc_temps(dry_run)
         self._check_writable()
-        store_lock = ReadWriteLock(self.root / STORE_LOCK, is_singleton=False)
         try:
-            store_lock.acquire_write(blocking=False)
+            with self._store_lock(write=True):  # Timeout only here, on taking it: the body takes no lock
+                alive, broken = self._scan(None)
+                if broken:
+                    raise UserError(
+                        f"{len(broken)} artifact(s) in {self.root} have a missing or corrupt manifest (e.g. "
+                        f"{broken[0][0]}: {broken[0][1]}), so which parents they need is unknown: gc "
+                        f"--unreferenced did nothing; `harmonicff verify --all` lists them, remove or repair them"
+                    )
+                freed = self._gc_temps(dry_run)
+                freed += self._gc_unreferenced(alive, keep_days, dry_run)
         except Timeout:
             raise UserError(
                 f"a harmonicff stage is running on store {self.root}: gc --unreferenced could remove a parent it "
                 f"is using, so it did nothing; rerun it when no stage is running"
             ) from None
-        try:
-            alive, broken = self._scan(None)
-            if broken:
-                raise UserError(
-                    f"{len(broken)} artifact(s) in {self.root} have a missing or corrupt manifest (e.g. "
-                    f"{broken[0][0]}: {broken[0][1]}), so which parents they need is unknown: gc "
-                    f"--unreferenced did nothing; `harmonicff verify --all` lists them, remove or repair them"
-                )
-            freed = self._gc_temps(dry_run)
-            freed += self._gc_unreferenced(alive, keep_days, dry_run)
-        finally:
-            store_lock.release()
-            store_lock.close()
         return freed
 
     def _gc_temps(self, dry_run: bool) -> list[tuple[Path, int]]:

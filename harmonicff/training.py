@@ -187,6 +187,7 @@ def _resume(path: Path, model, opt, sched, gens, log) -> _State | None:
         blob = torch.load(path, weights_only=True, map_location="cpu")
         if len(blob["rngs"]) != len(gens):
             raise ValueError(f"{len(blob['rngs'])} generator states for {len(gens)} generators")
+        model.load_state_dict(blob["best_state"])  # the best weights must fit too: they are loaded at the end
         model.load_state_dict(blob["model"])
         opt.load_state_dict(blob["opt"])
         if sched is not None:
@@ -197,6 +198,8 @@ def _resume(path: Path, model, opt, sched, gens, log) -> _State | None:
             float(blob["best"]), int(blob["best_epoch"]), blob["best_state"], int(blob["stale"]),
             list(blob["hist"]), int(blob["epoch"]),
         )  # fmt: skip
+        if state.hist and not isinstance(state.hist[-1].get("seconds"), float):
+            raise ValueError("its history has no time of its last epoch")
     except Exception as exc:  # a damaged or foreign checkpoint: start over rather than train on it
         if log is not None:
             log(f"checkpoint {path} not used ({type(exc).__name__}: {str(exc)[:120]}); training from the start")

@@ -18,7 +18,7 @@ from harmonicff.recipes import load_recipe
 from harmonicff.store import MANIFEST, Store, manifest_digest
 from harmonicff.units import factor
 
-from .conftest import REPO, dump_toml, tree_snapshot
+from .conftest import REPO, cli, dump_toml, tree_snapshot
 
 runner = CliRunner()
 
@@ -369,3 +369,17 @@ def test_excite_force_leaves_no_stale_signals(tmp_path):
     )
     assert code == 0, out
     assert len(list((d / "signals").glob("signal_*.csv"))) == 20
+
+
+def test_a_store_lock_that_is_not_a_lock_database_is_exit_2(tmp_path):
+    """A store handed over with a damaged `.store-lock` (filelock's SQLite lock): every stage and gc
+    refuse it with a message, no sqlite traceback, and nothing is written."""
+    st = tmp_path / "s"
+    st.mkdir()
+    (st / ".store-lock").write_bytes(b"this is not a SQLite database, just bytes" * 4)
+    before = tree_snapshot(st)
+    for args in (["simulate", "--plant", "friction", "--scale", "quick", "--samples", "10", "--quiet"],
+                 ["gc", "--unreferenced"]):  # fmt: skip
+        p = cli(*args, store=st)
+        assert p.returncode == 2 and "is not harmonicff's store lock" in p.stderr and "Traceback" not in p.stderr
+    assert tree_snapshot(st) == before

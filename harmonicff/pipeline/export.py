@@ -20,7 +20,7 @@ from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
 from ..polish import polish
 from ..store import Store
-from .common import data_units, holds_store, open_zarr
+from .common import holds_store, open_zarr
 from .task import Task, resolve_task
 from .validate import validate_parents
 
@@ -108,15 +108,19 @@ def design(
     if (ref_name is None) == (ref_file is None):
         raise UserError("give exactly one of --ref NAME or --ref-file FILE (the task whose waveform is exported)")
     task = resolve_task(store, from_key=from_key, plant=plant, ref_name=ref_name, ref_file=ref_file)
+    return feedforward_of(store, task)
+
+
+def feedforward_of(store: Store, task: Task) -> Feedforward:
+    """The headline input of a resolved task as a Feedforward, with its units and validate's metrics."""
     src = task.refined or task.generator
-    input_unit, output_unit = data_units(task.root)
-    attrs = open_zarr(task.root).attrs
+    attrs = open_zarr(task.root).attrs  # units and report scale, read once
     return Feedforward(
         reference=task.reference,
         u_features=headline_input(task),
         grid=task.recipe.grid,
-        input_unit=input_unit,
-        output_unit=output_unit,
+        input_unit=str(attrs["input_unit"]),
+        output_unit=str(attrs["output_unit"]),
         display_unit=str(attrs["display_unit"]),
         display_scale=float(attrs["display_scale"]),
         plant=task.recipe.name,
@@ -160,7 +164,8 @@ def run_export(
     if fmt not in FORMATS:
         raise UserError(f"--format {fmt!r} is not one of {', '.join(FORMATS)}")
     path = check_out_path(out, fmt)
-    ff = design(store, ref_name=ref_name, ref_file=ref_file, from_key=from_key, plant=plant)
+    task = resolve_task(store, from_key=from_key, plant=plant, ref_name=ref_name, ref_file=ref_file)
+    ff = feedforward_of(store, task)
     n = ff.samples_per_period(rate_hz)
     if generator_out is not None:  # before anything is written
         check_generator_path(Path(generator_out))
@@ -171,7 +176,6 @@ def run_export(
         raise UserError(f"--out {out}: cannot write {exc.filename} ({exc.strerror})") from None
     gpath = None
     if generator_out is not None:
-        task = resolve_task(store, from_key=from_key, plant=plant, ref_name=ref_name, ref_file=ref_file)
         gpath = export_generator(task.generator, Path(generator_out))
     return Exported(path, header, gpath, n, ff.source.replace(" ", "/"), ff.u_features)
 
