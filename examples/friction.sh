@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The friction case study end to end, the way a user's CI would chain the stages.
-# SCALE=quick (seconds) | laptop (default: minutes on a 2-core CPU) | paper (hours); STORE=folder.
+# SCALE=quick (seconds; a smoke test, rough numbers) | laptop (default: minutes on a 2-core CPU) | paper (hours); STORE=folder.
 set -euo pipefail
 SCALE=${SCALE:-laptop}
 STORE=${STORE:-.harmonicff}

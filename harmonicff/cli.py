@@ -52,9 +52,16 @@ from .errors import UserError
 from .recipes import plant_params
 from .resources import free_cores
 from .store import Store
-from .terminal import campaign_lines, err, out, stage_line, tracking_table
+from .terminal import campaign_lines, err, out, scale_note, stage_line, tracking_table
 
 HEAVY_COMMANDS = {"simulate", "fit-surrogate", "fit-generator", "validate", "run", "refine", "acquire", "bench"}
+
+
+def smoke_note(results) -> None:
+    """Under validated figures of a smoke-test scale, say that they are one (on stderr)."""
+    note = scale_note({r.artifact.manifest.get("scale", "") for r in results})
+    if note:
+        err.print(note, highlight=False, style="yellow")
 
 
 # ---------------------------------------------------------------------------------------- stages
@@ -204,6 +211,7 @@ def validate(
     res = run_validate(**task_args(store, recipe, ref, ref_file, from_, plant, quiet))
     if not json_:
         tracking_table([(res.metrics, res.artifact.key)]).show(err)
+        smoke_note([res])
     print_metrics("validate", res, json_, f"report: {res.artifact.path / 'report.md'}")
     gate(res.metrics, max_error)
 
@@ -237,6 +245,7 @@ def run(
         out.print_json(json.dumps([dict(r.summary, key=r.artifact.key) for r in results]))
     else:
         tracking_table([(r.metrics, r.artifact.key) for r in results]).show(out)
+        smoke_note(results)
 
 
 @command(epilog="Example: harmonicff refine --plant eha --ref twoharm --trials 5 --plant-param P_s=8e6")

@@ -222,6 +222,21 @@ def tracking_table(rows: list[tuple[ValidateMetrics, str]]) -> Rows:
     return t
 
 
+SMOKE_SCALES = {"quick"}  # the built-in recipes' scale that only shows the pipeline runs
+
+
+def scale_note(scales: set[str]) -> str | None:
+    """What to print under figures made at a smoke-test scale: they are not the method's accuracy."""
+    smoke = sorted(scales & SMOKE_SCALES)
+    if not smoke:
+        return None
+    return (
+        f"note: the {smoke[0]} scale is a smoke test: a few hundred signals and a few epochs, so these "
+        "errors show that the pipeline runs end to end, not how well harmonicff tracks; --scale laptop (or "
+        "a campaign) gives the figures of the README"
+    )
+
+
 def artifacts_table(arts: list[Artifact]) -> Rows:
     """`ls`: stage, key, plant, scale, creation time and each artifact's headline."""
     t = Rows(("stage", "key", "plant", "scale", "created", "summary"))

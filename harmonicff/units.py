@@ -85,8 +85,8 @@ def factor(from_unit, to_unit, what: str) -> float:
     a, b = unit(from_unit, what), unit(to_unit, f"{what} (the plant's unit)")
     if a.dimension != b.dimension:
         raise UserError(
-            f"{what} is in {a.name!r} ({a.dimension}) but the plant's is {b.name!r} ({b.dimension}): a "
-            f"{a.dimension} cannot be converted to a {b.dimension}; give the values in {b.name!r} or another "
+            f"{what} is in {a.name!r} ({a.dimension}) but the plant's is {b.name!r} ({b.dimension}): "
+            f"{a.dimension} cannot be converted to {b.dimension}; give the values in {b.name!r} or another "
             f"{b.dimension} unit"
         )
     return a.to_si / b.to_si

@@ -20,6 +20,7 @@ NUMERICS = {
     "training",
     "polish",
     "recording",
+    "linear_gains",
     "plants",
     "plants.base",
     "plants.friction",

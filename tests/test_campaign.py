@@ -70,6 +70,9 @@ def test_a_campaign_stays_in_budget_and_its_artifact_is_its_rounds(kind, tmp_pat
     for name in ("u", "y", "converged", "rejected"):
         assert np.array_equal(data[name][:], np.concatenate([open_zarr(i)[name][:] for i in imports]))
     assert np.array_equal(data["round"][:], np.repeat(np.arange(m.rounds), m.round_signals))
+    # its coordinates are made anew from the grid, not copied round by round
+    assert data["u"].attrs["coordinates"] == "t_s"
+    assert data["bin_frequency_hz"][:].tolist() == [k * rec.grid.f0_hz for k in rec.grid.bins]
     # the surrogate is trained on exactly the usable recordings, through spectra
     assert res.spectra.metrics.usable == m.usable == res.surrogate.metrics.signals_used
     assert res.surrogate.artifact.manifest["parents"] == {"spectra": res.spectra.artifact.key}

@@ -125,6 +125,17 @@ def test_validate_max_error_is_a_ci_gate(quick_runs):
     assert cli("validate", "--ref", "sin10deg", "--max-error", "-1", store=st.root).returncode == 2
 
 
+def test_quick_scale_figures_are_called_a_smoke_test(quick_runs):
+    from harmonicff.terminal import scale_note
+
+    st, _, _ = quick_runs["friction"]
+    p = cli("validate", "--ref", "sin10deg", store=st.root, check=0)
+    assert "the quick scale is a smoke test" in p.stderr
+    # --json stays machine-readable: the note is for people
+    assert "smoke" not in cli("validate", "--ref", "sin10deg", "--json", store=st.root, check=0).stderr
+    assert scale_note({"laptop", "rig", ""}) is None and "quick" in scale_note({"quick", "laptop"})
+
+
 def test_progress_in_a_log_is_plain_lines_with_a_heartbeat():
     import io
     import time
@@ -208,3 +219,10 @@ def test_a_heavy_command_sets_its_threads_unless_the_user_did(monkeypatch):
             monkeypatch.setenv("OMP_NUM_THREADS", preset)
         cli_mod.main()
         assert os.environ.get("OMP_NUM_THREADS") == want
+
+
+def test_a_missing_recipe_file_and_an_empty_store_say_what_to_do(tmp_path):
+    p = cli("simulate", "--recipe", tmp_path / "nope.toml", store=tmp_path / "st")
+    assert p.returncode == 2 and "nope.toml does not exist" in p.stderr and "unknown plant" not in p.stderr
+    p = cli("validate", "--ref", "sin10deg", store=tmp_path / "st")
+    assert p.returncode == 2 and "harmonicff fit-generator" in p.stderr and "harmonicff run" in p.stderr

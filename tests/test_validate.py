@@ -21,7 +21,7 @@ def test_validate_report_files_and_numbers(quick_runs, plant):
     for r in results:
         a = r.artifact
         for f in ["report.json", "report.md", "u.csv", "signals.zarr/zarr.json"] + [
-            f"figures/{n}.png" for n in ("input_spectrum", "tracking_time", "tracking_freq", "error", "input")
+            f"figures/{n}.png" for n in ("input_spectrum", "tracking_time", "tracking_freq", "error", "input", "bode")
         ]:
             assert a.file(f).is_file(), f
         rep = json.loads(a.file("report.json").read_text())
@@ -164,7 +164,49 @@ def test_the_html_report_embeds_the_figures_and_escapes_a_hostile_name(quick_run
     page = art.file("report.html").read_text()
     assert "<script>" not in page and "&lt;script&gt;alert(1)&lt;/script&gt; &amp; &lt;b&gt;" in page
     imgs = page.split("src='data:image/png;base64,")[1:]
-    assert len(imgs) == 5
-    for name, chunk in zip(("input_spectrum", "tracking_time", "tracking_freq", "error", "input"), imgs, strict=True):
+    names = ("input_spectrum", "tracking_time", "tracking_freq", "error", "input", "bode")
+    assert len(imgs) == len(names)
+    for name, chunk in zip(names, imgs, strict=True):
         assert base64.b64decode(chunk.split("'")[0]) == art.file(f"figures/{name}.png").read_bytes()
     assert f"{art.manifest['metrics']['max_abs_error']:.4g} deg" in page
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_figures_keep_legends_off_the_data_and_draw_phase_beside_magnitude(quick_runs, plant, tmp_path, monkeypatch):
+    from harmonicff import report
+    from harmonicff.pipeline.task import resolve_task
+    from harmonicff.pipeline.validate import _validate_into
+    from harmonicff.progress import SilentProgress
+
+    st, rec, _ = quick_runs[plant]
+    ref = {"friction": "sin10deg", "eha": "twoharm"}[plant]
+    task = resolve_task(st, from_key=None, plant=plant, ref_name=ref, ref_file=None, stage="validate")
+    figs = {}
+    def keep(plt, fig, path):  # saved (the HTML report embeds the files) and kept open to measure
+        figs[path.stem] = fig
+        fig.savefig(path, dpi=40)
+
+    monkeypatch.setattr(report, "save", keep)
+    _validate_into(tmp_path, task, SilentProgress(), True)
+    assert sorted(figs) == sorted(n for n, _ in report.FIGURES)
+    for name, fig in figs.items():
+        fig.canvas.draw()
+        page = fig.bbox
+        for ax in fig.axes:
+            leg = ax.get_legend()
+            if leg is None:
+                continue
+            box = leg.get_window_extent()
+            assert not box.overlaps(ax.get_window_extent()), f"{name}: a legend covers the axes {ax.get_title()!r}"
+            assert page.x0 <= box.x0 and box.x1 <= page.x1 + 1 and page.y0 <= box.y0, f"{name}: legend cut off"
+    # tracking_freq: magnitude left, phase right; the reference's phase is its own
+    (a1, p1), (_, p2) = np.array(figs["tracking_freq"].axes).reshape(2, 2)
+    line = next(x for x in p1.get_lines() if x.get_label() == "reference")
+    ph = np.asarray(line.get_ydata(), dtype=float)
+    want = np.degrees(np.angle(task.reference.features[1::2] + 1j * task.reference.features[2::2]))
+    amp = np.hypot(task.reference.features[1::2], task.reference.features[2::2])
+    np.testing.assert_allclose(ph[1:][amp > 0.01 * amp.max()], want[amp > 0.01 * amp.max()], atol=1e-9)
+    assert np.isnan(ph[1:][amp == 0]).all()  # no phase is drawn for a component that is not there
+    assert "phase" in p1.get_ylabel() and "phase" in p2.get_ylabel() and "|Y|" in a1.get_ylabel()
+    for fig in figs.values():
+        report.plain_pyplot().close(fig)

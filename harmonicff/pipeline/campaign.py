@@ -44,6 +44,7 @@ from ..sequential import (
     train_ensemble,
 )
 from ..store import Store, canonical_json
+from ..zarrio import DERIVED_COORDINATES, label_coordinates
 from .common import holds_store, open_zarr
 from .excite import default_rate_hz, export_features, export_samples_per_period, feature_table
 from .importing import run_import
@@ -356,7 +357,7 @@ def _merge_into(tmp: Path, imports: list[StageResult], rounds: list[RoundRecord]
     srcs = [open_zarr(i.artifact) for i in imports]
     g = zarr.open_group(str(tmp / "data.zarr"), mode="w")
     first = srcs[0]
-    for name in sorted(first.array_keys()):
+    for name in sorted(set(first.array_keys()) - set(DERIVED_COORDINATES)):
         a0 = first[name]
         dims = tuple(a0.metadata.dimension_names or ())
         if dims and dims[0] == "sample":
@@ -378,6 +379,7 @@ def _merge_into(tmp: Path, imports: list[StageResult], rounds: list[RoundRecord]
         "round", shape=r_of.shape, dtype="int64", chunks=(min(8192, len(r_of)),), dimension_names=("sample",)
     )
     a[:] = r_of
+    label_coordinates(g, float(first.attrs["grid"]["f0_hz"]))
     per = np.concatenate([np.asarray(r.per_signal_s, dtype=np.float64) for r in rounds])
     metrics = CampaignMetrics(
         unit=str(first.attrs["display_unit"]),

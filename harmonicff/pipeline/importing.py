@@ -26,6 +26,7 @@ from ..rigfiles import read_design, read_excitation, read_recordings
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes
 from ..store import Store
+from ..zarrio import label_coordinates
 from .common import holds_store
 from .lifecycle import StageResult, StageSpec, run_stage
 
@@ -336,10 +337,11 @@ def _write(path, recipe, plant, p, n_out, u, y, rows, res, rejected, settled, re
     arr(
         "snr_db_bin_y",
         np.array([c.snr_db_bin_y for c in res]),
-        ("sample", "bin"),
+        ("sample", "harmonic"),
         unit="dB",
         note="SNR of the period-averaged coefficient of each harmonic 0..H",
     )
+    label_coordinates(g, recipe.grid.f0_hz)
     solver = recipe.solver.model_dump(mode="json")
     solver.update(record_periods=p, record_samples_per_period=n_out)
     g.attrs.update(

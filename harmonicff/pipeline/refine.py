@@ -42,6 +42,7 @@ from ..results import RefineMetrics
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes
 from ..store import Store
+from ..zarrio import label_coordinates
 from .common import holds_store
 from .lifecycle import StageResult, StageSpec, run_stage
 from .rig_trial import RigTrials
@@ -292,12 +293,15 @@ def _write_outputs(
         for i, x in enumerate(wave):
             w.writerow([f"{i * recipe.grid.period_s / spp:.9g}", f"{x:.12g}"])
     g = zarr.open_group(str(tmp / "input.zarr"), mode="w")
-    g.create_array("u_features", data=u, dimension_names=("feature",))
+    g.create_array("u_features", data=u, dimension_names=("feature",)).attrs["unit"] = input_unit
+    label_coordinates(g, recipe.grid.f0_hz)
     g.attrs.update(unit=input_unit, packing="[DC, Re1, Im1, ..., ReH, ImH]")
-    from ..report import plain_log_axis, plain_pyplot
+    from matplotlib.ticker import MaxNLocator
+
+    from ..report import figure, legend_outside, plain_log_axis, plain_pyplot, save
 
     plt = plain_pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = figure(plt, 1, 1, (8.5, 4))
     tr = [h["trial"] for h in history]
     errors = [[h[k] for h in history] for k in ("max_abs_error", "max_error_at_input_bins")]
     ax.plot(tr, errors[0], "o-", label="max |e| (time domain)")
@@ -305,7 +309,7 @@ def _write_outputs(
     plain_log_axis(ax, np.array(errors))
     ax.set(xlabel="trial", ylabel=f"error [{unit}]", title=f"refine: {name}")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(tmp / "figures" / "refine.png", dpi=120)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # trials are whole numbers
+    legend_outside(ax)
+    save(plt, fig, tmp / "figures" / "refine.png")
     plt.close(fig)

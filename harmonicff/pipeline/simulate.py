@@ -31,7 +31,7 @@ from ..schemas import Recipe
 from ..settling import SettleRule, settle
 from ..spectral import synthesise
 from ..store import Store
-from ..zarrio import zarr_array
+from ..zarrio import label_coordinates, zarr_array
 from .common import holds_store, simulate_config
 from .lifecycle import StageResult, StageSpec, run_stage
 
@@ -153,6 +153,7 @@ def _simulate_into(tmp, recipe: Recipe, progress: ProgressSink, chunk_runner) ->
         g = _create_arrays(zpath, recipe, des, n_rec, plant)
         g["t_s"][:] = np.arange(n_rec) * recipe.grid.period_s / sol.record_samples_per_period
         g["bins"][:] = des.bins
+        label_coordinates(g, recipe.grid.f0_hz)
     features = des.features(recipe.grid.harmonics)
     chunk = sol.chunk_size
     blocks = block_layout(des.size, chunk, sol.block_chunks)

@@ -17,7 +17,7 @@ from ..progress import ProgressSink, SilentProgress
 from ..results import SpectraMetrics
 from ..spectral import analyse, offgrid_energy_fraction
 from ..store import REGISTRY, Store
-from ..zarrio import zarr_array
+from ..zarrio import label_coordinates, zarr_array
 from .common import holds_store, open_zarr, parent_artifact
 from .lifecycle import StageResult, StageSpec, run_stage
 
@@ -86,6 +86,10 @@ def _write_spectra(tmp, src: zarr.Group, h: int, periods: int, progress: Progres
     a_offu = new("offgrid_energy_u", (n,), "float64", ("sample",))
     a_ok = new("usable", (n,), "bool", ("sample",), note="converged, not diverged, finite spectra")
     a_act = new("active", src["active"].shape, "bool", ("sample", "bin"))
+    new("bins", src["bins"].shape, "int64", ("bin",), note="harmonic index of each design column (0 = DC)")[:] = src[
+        "bins"
+    ][:]
+    label_coordinates(g, float(src.attrs["grid"]["f0_hz"]))
     progress.start(n, "spectra", unit="samples")
     for lo in range(0, n, BLOCK):
         hi = min(n, lo + BLOCK)

@@ -24,6 +24,7 @@ class Task:
     root: Artifact
     reference: Reference
     refined: Artifact | None = None
+    spectra: Artifact | None = None  # the surrogate's training spectra (its BLA is drawn beside the design)
 
 
 def resolve_task(
@@ -56,7 +57,9 @@ def resolve_task(
     store.require_intact(sur)
     if refined is not None:
         check_reference(refined, ref)
-    return Task(gen, sur, recipe, root, ref, refined)
+    spec_key = sur.manifest["parents"].get("spectra")
+    spectra = store.get("spectra", spec_key) if spec_key else None
+    return Task(gen, sur, recipe, root, ref, refined, spectra)
 
 
 def reference_config(ref: Reference, ref_file: Path | None) -> dict:

@@ -18,6 +18,14 @@ import numpy as np
 import torch
 import zarr
 
+from ..linear_gains import (
+    LocalGains,
+    bla_of_sums,
+    bla_sums,
+    finite_difference_gain,
+    perturbed_inputs,
+    surrogate_local_gain,
+)
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
 from ..plants import build_plant
@@ -30,7 +38,8 @@ from ..results import ClassErrors, ValidateMetrics
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes, synthesis_matrix
 from ..store import Store, canonical_json
-from .common import data_lineage, holds_store
+from ..zarrio import label_coordinates
+from .common import data_lineage, holds_store, open_zarr
 from .lifecycle import StageResult, StageSpec, run_stage
 from .task import Task, reference_config, resolve_task
 
@@ -259,6 +268,7 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
         data=data_lineage(task.root),
     )
     (tmp / "figures").mkdir(parents=True)
+    gains = local_gains(task, rows[primary], primary, sur) if figures else None
     report = {
         "reference": {"name": ref.name, "description": ref.description, "features": ref.features.tolist()},
         "unit": unit,
@@ -268,6 +278,8 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
         "generator": task.generator.key,
         "surrogate": task.surrogate.key,
     }
+    if gains is not None:
+        report["local_gains"] = gains.to_json(scale)
     (tmp / "report.json").write_text(json.dumps(report, indent=2))
     _write_signals(tmp, recipe, played, names, ref, names.index(primary))
     if figures:
@@ -275,11 +287,48 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
 
         write_figures(
             tmp / "figures",
-            FigureInputs(recipe, ref, played, names, rows, results, sur, scale, unit, v, spp),
+            FigureInputs(recipe, ref, played, names, rows, results, sur, scale, unit, v, spp, gains),
         )
         write_markdown(tmp / "report.md", report)
         write_html(tmp / "report.html", report, tmp / "figures")
     return metrics
+
+
+FD_STEP = 0.01  # finite-difference step of the plant's local gain, as a share of the input's largest |U_k|
+BLA_BLOCK = 65536  # spectra rows read at a time for the BLA
+
+
+def local_gains(task: Task, u: np.ndarray, name: str, sur) -> LocalGains:
+    """The Bode view of a designed input `u` (packed, input unit): the BLA of the surrogate's training
+    data, and the local gain dY_k/dU_k at `u` of the surrogate (autograd) and of the plant (one-sided
+    finite differences, `FD_STEP` of the input's largest harmonic, all perturbations in one batch)."""
+    recipe, v = task.recipe, task.recipe.validation
+    h, spp = recipe.grid.harmonics, recipe.solver.record_samples_per_period
+    step = FD_STEP * max(float(bin_amplitudes(u)[1:].max()), 1e-12)
+    pl = play(recipe, np.vstack([u, perturbed_inputs(u, step)]), v.settle_periods + v.measure_periods, spp)
+    ys = analyse(pl.y[:, -v.measure_periods * spp :], h, v.measure_periods)
+    if task.spectra is not None:
+        bla, n = _bla_of(open_zarr(task.spectra))
+    else:  # a surrogate made from arrays in memory: no data set to take a BLA of
+        bla, n = np.full(h, np.nan + 0j), np.zeros(h, dtype=np.int64)
+    return LocalGains(
+        frequency_hz=np.arange(1, h + 1) * recipe.grid.f0_hz,
+        bla=bla,
+        bla_signals=n,
+        plant=finite_difference_gain(ys[0], ys[1:], step),
+        surrogate=surrogate_local_gain(sur, u),
+        step=step,
+        input_name=name,
+    )
+
+
+def _bla_of(g: zarr.Group) -> tuple[np.ndarray, np.ndarray]:
+    """`best_linear_approximation` of a spectra artifact's usable rows, summed block by block."""
+    blocks = []
+    for lo in range(0, g["U"].shape[0], BLA_BLOCK):
+        ok = g["usable"][lo : lo + BLA_BLOCK]
+        blocks.append(bla_sums(g["U"][lo : lo + BLA_BLOCK][ok], g["Y"][lo : lo + BLA_BLOCK][ok]))
+    return bla_of_sums(*(np.sum(parts, axis=0) for parts in zip(*blocks, strict=True)))
 
 
 def _max_at_input_bins(r: dict) -> float:
@@ -301,6 +350,9 @@ def _write_signals(tmp: Path, recipe: Recipe, played: Played, names: list[str], 
     g.create_array("y", data=played.y, dimension_names=("input", "time"))
     g.create_array("y_ref", data=ref.on_grid(recipe.grid, played.t), dimension_names=("time",))
     g.create_array("u_features", data=played.u_features, dimension_names=("input", "feature"))
+    g["u"].attrs["unit"] = played.input_unit
+    g["y"].attrs["unit"] = g["y_ref"].attrs["unit"] = played.output_unit
+    label_coordinates(g, recipe.grid.f0_hz)
     g.attrs.update(
         headline=names[row],
         inputs=names,
