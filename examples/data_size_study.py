@@ -14,6 +14,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 import harmonicff as hff
 
 REFS = {"friction": ["sin7deg", "sin10deg"], "eha": ["twoharm", "threeharm", "square45mm"]}
@@ -64,12 +66,10 @@ def main() -> None:
         )
     (out / "data_size.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
-    import matplotlib
+    from harmonicff.report import figure, legend_outside, plain_log_axis, plain_pyplot, save
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
+    plt = plain_pyplot()
+    fig, ax = figure(plt, 1, 1, (9, 4))
     ns = [r["signals"] for r in rows]
     for ref in REFS[a.plant]:
         ax.plot(ns, [r[ref]["max_abs_error"] for r in rows], "o-", label=f"{ref}: max |e|")
@@ -79,17 +79,17 @@ def main() -> None:
         "k--s",
         label=f"class time MSE [{unit}²]",
     )
+    drawn = [v for line in ax.get_lines() for v in line.get_ydata()]
+    plain_log_axis(ax, np.asarray(drawn, dtype=float))
+    plain_log_axis(ax, np.asarray(ns, dtype=float), axis="x")
     ax.set(
-        xscale="log",
-        yscale="log",
         xlabel="simulated signals",
         ylabel=f"[{unit}] / [{unit}²]",
         title=f"{a.plant}: tracking on the plant vs data size ({a.scale} scale)",
     )
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "data_size.png", dpi=120)
+    legend_outside(ax)
+    save(plt, fig, out / "data_size.png")
 
 
 if __name__ == "__main__":

@@ -131,10 +131,10 @@ def write_report(plant: str, rows: list[dict], out: Path) -> None:
         lines.append("| " + " | ".join(cells) + " |")
     (out / "rig_time.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
-    from harmonicff.report import plain_pyplot
+    from harmonicff.report import figure, legend_outside, plain_pyplot, save
 
     plt = plain_pyplot()
-    fig, axes = plt.subplots(1, len(REFS[plant]), figsize=(4 * len(REFS[plant]), 3.6), sharey=False)
+    fig, axes = figure(plt, 1, len(REFS[plant]), (4 * len(REFS[plant]) + 1.5, 3.6), sharey=False)
     for ax, ref in zip(np.atleast_1d(axes), REFS[plant], strict=True):
         for kind, marker in (("campaign", "o"), ("prior", "s"), ("one-shot", "^")):
             pts = [(r["rig_seconds"] / 3600, r[ref]["max_abs_error"]) for r in rows if r["kind"] == kind]
@@ -144,12 +144,11 @@ def write_report(plant: str, rows: list[dict], out: Path) -> None:
         if ref in GOALS:
             ax.axhline(GOALS[ref], color="k", ls="--", lw=1, label="goal")
             ax.axhline(LIMITS[ref], color="g", ls=":", lw=1, label="grid limit")
-        ax.set(xlabel="rig time [h]", ylabel=f"max |e| [{unit}]", title=ref, xlim=(0, 1.1), ylim=(0, None))
+        top = 1.1 * max(1.0, max(r["rig_seconds"] for r in rows) / 3600)
+        ax.set(xlabel="rig time [h]", ylabel=f"max |e| [{unit}]", title=ref, xlim=(0, top), ylim=(0, None))
         ax.grid(True, alpha=0.3)
-    np.atleast_1d(axes)[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "rig_time.png", dpi=120)
-    plt.close(fig)
+    legend_outside(np.atleast_1d(axes)[-1])
+    save(plt, fig, out / "rig_time.png")
 
 
 def main() -> None:
