@@ -55,10 +55,10 @@ def tracking(store: Store, rec, gen_key: str, plant: str) -> dict:
     return row
 
 
-def one_case(plant: str, kind: str, budget_s: float, seed: int, root: Path) -> dict:
+def one_case(plant: str, kind: str, budget_s: float, seed: int, root: Path, judge: str = "model") -> dict:
     rec, scale = load_recipe(plant, "rig", {})
-    store = Store(root / f"{kind}-{int(budget_s)}s-seed{seed}")
-    adapter = virtual_adapter(snr_db=30.0, seed=seed, chains="auto")
+    store = Store(root / (f"{kind}-{int(budget_s)}s-seed{seed}" + ("" if judge == "model" else f"-{judge}-judge")))
+    adapter = virtual_adapter(snr_db=30.0, seed=seed, chains="auto", judge=judge)
     t0 = time.perf_counter()
     if kind == "one-shot":  # the recipe's design, as many signals as the campaign's rig time buys
         cost = {"friction": 4.3, "eha": 1.45}[plant]  # measured s per signal back to back (2 logged periods)
@@ -78,7 +78,8 @@ def one_case(plant: str, kind: str, budget_s: float, seed: int, root: Path) -> d
     t1 = time.perf_counter()
     gen = run_fit_generator(store, from_key=sur.artifact.key)
     t2 = time.perf_counter()
-    row = {"kind": kind, "budget_s": budget_s, "seed": seed, "rig_seconds": rig_s, "signals": signals}
+    row = {"kind": kind if judge == "model" else f"{kind}, settling judged from the noisy output"}
+    row |= {"budget_s": budget_s, "seed": seed, "rig_seconds": rig_s, "signals": signals, "judge": judge}
     row |= {"surrogate_test_mse": sur.metrics.test_mse, "compute_s": {"acquire": t1 - t0, "generator": t2 - t1}}
     row |= tracking(store, rec, gen.artifact.key, plant)
     row["compute_s"]["validate"] = time.perf_counter() - t2
@@ -134,9 +135,10 @@ def write_report(plant: str, rows: list[dict], out: Path) -> None:
     from harmonicff.report import figure, legend_outside, plain_pyplot, save
 
     plt = plain_pyplot()
-    fig, axes = figure(plt, 1, len(REFS[plant]), (4 * len(REFS[plant]) + 1.5, 3.6), sharey=False)
+    fig, axes = figure(plt, 1, len(REFS[plant]), (4 * len(REFS[plant]) + 3, 3.6), sharey=False)
     for ax, ref in zip(np.atleast_1d(axes), REFS[plant], strict=True):
-        for kind, marker in (("campaign", "o"), ("prior", "s"), ("one-shot", "^")):
+        kinds = list(dict.fromkeys(r["kind"] for r in rows))
+        for kind, marker in zip(kinds, "os^vDP", strict=False):
             pts = [(r["rig_seconds"] / 3600, r[ref]["max_abs_error"]) for r in rows if r["kind"] == kind]
             if pts:
                 x, y = zip(*pts, strict=True)
@@ -158,12 +160,18 @@ def main() -> None:
     ap.add_argument("--prior", nargs="*", default=[], help="budgets of campaigns with the 20 %% off prior")
     ap.add_argument("--one-shot", nargs="*", default=[], help="rig times of the one-shot design beside them")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument(
+        "--judge",
+        choices=("model", "noisy"),
+        default="model",
+        help="the virtual rig judges settling from the model's output, or from the noisy output as a rig must",
+    )
     ap.add_argument("--work", default=".harmonicff-study", help="stores of the cases (cached between runs)")
     ap.add_argument("--out", default="docs/results")
     a = ap.parse_args()
     cases = [("campaign", b) for b in a.budgets] + [("prior", b) for b in a.prior]
     cases += [("one-shot", b) for b in a.one_shot]
-    rows = [one_case(a.plant, k, duration_s(b), s, Path(a.work) / a.plant) for k, b in cases for s in a.seeds]
+    rows = [one_case(a.plant, k, duration_s(b), s, Path(a.work) / a.plant, a.judge) for k, b in cases for s in a.seeds]
     write_report(a.plant, rows, Path(a.out) / a.plant)
 
 

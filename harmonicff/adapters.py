@@ -158,10 +158,14 @@ def virtual_adapter(
     seed: int = 0,
     timeout_s: float = 3600,
     chains: int | str | None = 64,
+    judge: str = "model",
 ) -> CommandAdapter:
     """The virtual rig in its own process (`python -m harmonicff.rig_process`), driven like a real rig:
-    back to back in `chains` chains (None: each signal from rest)."""
+    back to back in `chains` chains (None: each signal from rest), each judged settled from the model's
+    output (`judge="model"`) or from the noisy output a rig sees (`"noisy"`)."""
     argv = [sys.executable, "-m", "harmonicff.rig_process", "{folder}", "--seed", str(seed)]
+    if judge != "model":
+        argv += ["--judge", judge]
     if chains is not None:
         argv += ["--chains", str(chains)]
     if snr_db is not None:

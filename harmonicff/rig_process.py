@@ -86,12 +86,14 @@ def play_folder(
     seed=0,
     plant_params=None,
     chains: int | str | None = None,
+    judge: str = "model",
 ) -> dict:
     """Play and log every signal of an excitation folder; returns what rig.json says.
 
     `chains` None: each signal from rest, recorded after the export's settle_s. Else back to back in
     that many chains, each signal recorded as soon as it has settled (the rig's own judgement, checked
-    by import's drift test): it costs its own settling, not the worst case."""
+    by import's drift test): it costs its own settling, not the worst case. `judge`: that judgement
+    from the model's output ("model") or from the noisy output the logger sees ("noisy")."""
     meta = read_excitation(folder)
     if meta is None:
         raise UserError(f"{folder} has no excitation.json: give a folder `harmonicff excite --export` wrote")
@@ -113,6 +115,7 @@ def play_folder(
         snr_db=snr_db,
         seed=noise_seed(seed, feats),
         chains=chains,
+        judge=judge,
     )
     period = recipe.grid.period_s
     # on the rig's clock: from rest, settle_s and the logged periods; back to back, its own settling
@@ -129,6 +132,7 @@ def play_folder(
             "snr_db": snr_db,
             "noise_std_median": float(np.median(noise)) if len(noise) else None,
             "playback": f"back to back in {chains} chains" if chains else "one signal at a time from rest",
+            "settling_judged_from": "the noisy output" if judge == "noisy" else "the model's output",
         },
     }
     (folder / RIG_JSON).write_text(json.dumps(run, indent=2))
@@ -168,6 +172,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--plant-param", action="append", default=[], help="NAME=VALUE: the rig's plant differs")
     ap.add_argument("--chains", default=None, help="play back to back in N chains, or auto (default: from rest)")
+    ap.add_argument(
+        "--judge",
+        choices=("model", "noisy"),
+        default="model",
+        help="judge each signal settled from the model's output or, as a rig must, from the noisy output",
+    )
     a = ap.parse_args(argv)
     chains = a.chains if a.chains in (None, "auto") else (int(a.chains) if a.chains.isdigit() else a.chains)
     try:
@@ -179,6 +189,7 @@ def main(argv: list[str] | None = None) -> int:
             seed=a.seed,
             plant_params=plant_params(a.plant_param),
             chains=chains,
+            judge=a.judge,
         )
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)

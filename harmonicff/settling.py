@@ -57,6 +57,14 @@ class SettleRule:
     check_every : dt-steps between the samples the settling checks compare [-], a multiple of the
         output stride (None: the stride, every recorded sample). The virtual rig records every step but
         checks at the recipe's samples, so it settles exactly where simulate does.
+    judge_snr_db : judge settling as a rig sees it (the virtual rig's `--judge noisy`): each checked
+        period is observed with white noise at this SNR added (variance var(y) / 10**(snr/10), as the
+        logger adds it), and its harmonic coefficients 0..`judge_harmonics` are compared with those of
+        the previous period, observed with noise of its own. A trajectory is settled when the largest
+        change is below settle_tol plus what the noise alone gives (`noise_allowance`). None: judge from
+        the model's own output, sample by sample (simulate).
+    judge_harmonics : H of that comparison (the grid's harmonics) [-]
+    judge_seed : seed of the judgement's noise [-]
     """
 
     dt_s: float
@@ -73,6 +81,9 @@ class SettleRule:
     presettle_factor: int = 1
     presettle_tol: float | None = None
     check_every: int | None = None
+    judge_snr_db: float | None = None
+    judge_harmonics: int = 0
+    judge_seed: int = 0
 
     def __post_init__(self):
         c, n = int(self.presettle_factor), self.steps_per_period
@@ -82,6 +93,8 @@ class SettleRule:
             raise ValueError(
                 f"check_every ({self.check_every} steps) must be a multiple of the output stride {self.stride}"
             )
+        if self.judge_snr_db is not None and self.judge_harmonics < 1:
+            raise ValueError("judging from a noisy output needs judge_harmonics >= 1 (the grid's harmonics)")
 
     @classmethod
     def from_solver(cls, solver, steps_per_period: int, check_every: int | None = None) -> SettleRule:
@@ -121,6 +134,29 @@ class SettleRule:
     @property
     def coarse_tol(self) -> float:
         return self.settle_tol if self.presettle_tol is None else self.presettle_tol
+
+
+JUDGE_FALSE_ALARM = 1e-3  # chance that noise alone holds back a settled trajectory at one check
+
+
+def noise_allowance(noise_std: torch.Tensor, samples: int, harmonics: int) -> torch.Tensor:
+    """What noise alone gives to the largest change of harmonic coefficients 0..H between two periods,
+    each observed over `samples` equally spaced samples with white noise of `noise_std` [SI]: the
+    1 - JUDGE_FALSE_ALARM quantile (a union bound over the H+1 coefficients).
+
+    A coefficient c_k = (2/n) sum y_i exp(-j k theta_i) carries noise of variance 2 sigma^2/n in its
+    real and its imaginary part, so the change between two periods has 4 sigma^2/n in each and
+    P(|change| > r) = exp(-r^2 n / (8 sigma^2)); the mean (k = 0) varies less, so the bound holds for it.
+    """
+    return noise_std * math.sqrt(8.0 * math.log((harmonics + 1) / JUDGE_FALSE_ALARM) / samples)
+
+
+def _coefficients(y: torch.Tensor, harmonics: int) -> torch.Tensor:
+    """Harmonic coefficients 0..H of periods sampled at equally spaced times (rows of y), as x = c_0 +
+    sum Re(c_k e^{j k theta}): c_0 the mean, c_k = (2/n) sum y_i exp(-j k theta_i)."""
+    n = y.shape[1]
+    c = torch.fft.rfft(y, dim=1)[:, : harmonics + 1] * (2.0 / n)
+    return torch.cat([c[:, :1] / 2, c[:, 1:]], dim=1)
 
 
 @dataclass
@@ -205,6 +241,7 @@ class Pool:
         self.inputs = torch.zeros(n_cols, self.size, dtype=dt, device=dev)
         self.prev = torch.full((self.size, rule.record_samples_per_period), float("nan"), dtype=dt, device=dev)
         self.coarse = torch.zeros(self.size, dtype=torch.bool, device=dev)
+        self.judge_noise = None if rule.judge_snr_db is None else torch.Generator(dev).manual_seed(rule.judge_seed)
 
     # ------------------------------------------------------------------------------------- phases
     def refill(self) -> None:
@@ -316,8 +353,11 @@ class Pool:
             n_check = rule.steps_per_period // rule.common_check
             vs_coarse = (yp[:, ::every] - prev[:, :n_check]).abs().amax(dim=1)
             change = torch.where((period == 1) & (presettled > 0), vs_coarse, change)
+        tol = rule.settle_tol
+        if self.judge_noise is not None:  # as a rig sees it; a first fine period after presettling
+            change, tol = self._noisy_change(yp[:, ::sub], prev[:, ::sub])  # has NaN there: not settled
         checked = (period + presettled) >= rule.min_settle_periods
-        settled = ~recording & ~bad & checked & (change < rule.settle_tol)
+        settled = ~recording & ~bad & checked & (change < tol)
         forced = ~recording & ~bad & ~settled & (period >= rule.max_settle_periods)
         start = settled | forced
         first = traj[start]
@@ -333,6 +373,18 @@ class Pool:
         finished = bad | (out.recorded[traj] >= rule.record_periods)
         out.final[traj[finished]] = xf[finished]
         return finished
+
+    def _noisy_change(self, y: torch.Tensor, prev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(largest change of the noisy periods' coefficients, settle_tol + the noise's allowance), per row."""
+        rule = self.rule
+        std = torch.sqrt(y.var(dim=1) / 10 ** (rule.judge_snr_db / 10))
+
+        def seen(v):
+            noise = torch.randn(v.shape, generator=self.judge_noise, dtype=v.dtype, device=v.device)
+            return _coefficients(v + std[:, None] * noise, rule.judge_harmonics)
+
+        change = (seen(y) - seen(prev)).abs().amax(dim=1)
+        return change, rule.settle_tol + noise_allowance(std, y.shape[1], rule.judge_harmonics)
 
     def compact(self) -> None:
         """Once the queue is empty, shrink the pool to its live slots (the fine phase then needs no gather)."""

@@ -8,7 +8,7 @@ start of the excitation, so `harmonicff import` sees what it would see from a ri
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +16,7 @@ import torch
 import zarr
 from scipy.interpolate import CubicSpline
 
+from .errors import UserError
 from .integrate import DTYPES
 from .periodic_input import MultisineInput
 from .plants import build_plant, require_simulator
@@ -54,10 +55,16 @@ def fine_samples(recipe: Recipe, at_least: int = 1000) -> int:
 
 
 def steady_state(
-    recipe: Recipe, u_features: np.ndarray, samples_per_period: int | None = None, x0: torch.Tensor | None = None
+    recipe: Recipe,
+    u_features: np.ndarray,
+    samples_per_period: int | None = None,
+    x0: torch.Tensor | None = None,
+    judge_snr_db: float | None = None,
+    judge_seed: int = 0,
 ) -> SteadyState:
     """Run every input to periodic steady state on the physics model (the expensive part of a recording),
-    from rest or from the states `x0` (B, n)."""
+    from rest or from the states `x0` (B, n). `judge_snr_db`: judge settling from the output as the
+    logger sees it, with noise at that SNR (`settling.SettleRule.judge_snr_db`); None: from the model's."""
     require_simulator(recipe.plant, "the virtual rig")
     plant = build_plant(recipe.plant)
     n = recipe.steps_per_period
@@ -68,17 +75,27 @@ def steady_state(
     # the one simulate records, not one a tolerance away
     every = n // recipe.solver.record_samples_per_period
     rule = SettleRule.from_solver(sol, n, check_every=every if every % (n // m) == 0 else None)
+    if judge_snr_db is not None:
+        rule = replace(rule, judge_snr_db=judge_snr_db, judge_harmonics=recipe.grid.harmonics, judge_seed=judge_seed)
     with torch.no_grad():
         res = settle(plant, inp, rule, x0=x0)
     # the time played before the recorded period: the coarse presettling periods are periods of the rig too
     return SteadyState(np.asarray(u_features), res.y, res.settle_periods + res.presettle_periods, res.final_state)
 
 
-def back_to_back(recipe: Recipe, u_features: np.ndarray, chains: int, samples_per_period: int) -> SteadyState:
+def back_to_back(
+    recipe: Recipe,
+    u_features: np.ndarray,
+    chains: int,
+    samples_per_period: int,
+    judge_snr_db: float | None = None,
+    judge_seed: int = 0,
+) -> SteadyState:
     """Play the inputs back to back, each from where the one before left the plant (at a period boundary,
     after its recorded period), in the order given, cut into `chains` contiguous stretches played side by
     side (chain c: signals c*L .. c*L+L-1): a chain is one rig playing its list without returning to
-    rest. Each signal costs its own settling from where its predecessor left the plant."""
+    rest. Each signal costs its own settling from where its predecessor left the plant (judged as
+    `steady_state` says)."""
     s = len(u_features)
     length = -(-s // chains)
     y = np.zeros((s, samples_per_period))
@@ -87,7 +104,7 @@ def back_to_back(recipe: Recipe, u_features: np.ndarray, chains: int, samples_pe
     for step in range(length):
         rows = np.arange(step, s, length)  # the step-th signal of every chain still playing (the last is shortest)
         x0 = None if final is None else torch.as_tensor(final[: len(rows)])
-        st = steady_state(recipe, u_features[rows], samples_per_period, x0=x0)
+        st = steady_state(recipe, u_features[rows], samples_per_period, x0, judge_snr_db, judge_seed + step)
         y[rows], periods[rows], final = st.y_period, st.settle_periods, st.final_state
     return SteadyState(np.asarray(u_features), y, periods, final)
 
@@ -159,11 +176,19 @@ def record_to_zarr(
     chunk: int = 8192,
     on_chunk=None,
     chains: int | None = None,
+    judge: str = "model",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Record every input into folder/recordings.zarr (one time base from start_s), chunk by chunk so
     memory stays bounded. `chains`: play back to back in that many chains (`back_to_back`), each
-    recording from the moment its signal settled, else each signal from rest. Returns the noise std
-    per signal [SI] and the periods each was played before its recording."""
+    recording from the moment its signal settled, else each signal from rest. `judge`: settled as the
+    model's output says ("model"), or as the noisy output at `snr_db` shows it ("noisy", what a rig
+    can judge). Returns the noise std per signal [SI] and the periods each was played before its
+    recording."""
+    if judge not in ("model", "noisy"):
+        raise UserError(f"the settling judgement is 'model' or 'noisy', got {judge!r}")
+    if judge == "noisy" and snr_db is None:
+        raise UserError("judging settling from the noisy output needs an SNR (--snr): there is no noise")
+    judge_snr = snr_db if judge == "noisy" else None
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     plant = build_plant(recipe.plant)
@@ -175,9 +200,9 @@ def record_to_zarr(
     for lo in range(0, s, chunk):
         hi = min(s, lo + chunk)
         steady = (
-            back_to_back(recipe, u_features[lo:hi], chains, fine)
+            back_to_back(recipe, u_features[lo:hi], chains, fine, judge_snr, seed + lo)
             if chains
-            else steady_state(recipe, u_features[lo:hi], fine)
+            else steady_state(recipe, u_features[lo:hi], fine, None, judge_snr, seed + lo)
         )
         played[lo:hi] = steady.settle_periods
         vr = log(recipe, steady, rate_hz=rate_hz, periods=periods, snr_db=snr_db, seed=seed + lo, start_s=start_s)

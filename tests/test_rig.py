@@ -321,3 +321,45 @@ def test_a_rig_without_a_simulator_runs_excite_import_spectra_surrogate(tmp_path
     cli("fit-generator", store=store, check=0)
     p = cli("validate", "--ref", "sin10deg", store=store)
     assert p.returncode == 2 and "no simulator" in p.stderr
+
+
+def test_the_noise_allowance_is_what_noise_alone_gives():
+    """Two noisy looks at one settled period: the largest change of its harmonic coefficients exceeds the
+    allowance about as often as the false-alarm rate says (Monte Carlo against the formula)."""
+    import torch
+
+    from harmonicff.settling import JUDGE_FALSE_ALARM, _coefficients, noise_allowance
+
+    g = torch.Generator().manual_seed(7)
+    n, h, trials, sigma = 400, 6, 40000, 0.3
+    theta = 2 * np.pi * torch.arange(n, dtype=torch.float64) / n
+    y = (1.0 + torch.sin(theta) + 0.2 * torch.cos(3 * theta)).expand(trials, n)
+    look = [_coefficients(y + sigma * torch.randn(trials, n, generator=g, dtype=torch.float64), h) for _ in range(2)]
+    change = (look[0] - look[1]).abs().amax(dim=1)
+    rate = float((change > noise_allowance(torch.tensor(sigma), n, h)).double().mean())
+    # the union bound over H + 1 coefficients, the mean's tighter: a little under the nominal rate
+    assert 0.4 * JUDGE_FALSE_ALARM < rate <= 1.2 * JUDGE_FALSE_ALARM, rate
+    # the coefficients are those of the packing: a unit sine is c_1 = -j
+    np.testing.assert_allclose(_coefficients(torch.sin(theta)[None, :], 2)[0].numpy(), [0, -1j, 0], atol=1e-12)
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_settling_judged_from_the_noisy_output_ends_within_the_noise(direct, plant):
+    """A rig sees only its noisy output: judged that way, each signal settles sooner on average (the
+    noise hides changes below it), and what it records is the model-judged steady state to within a few
+    times the tolerance plus the noise's allowance."""
+    import torch
+
+    from harmonicff.settling import noise_allowance
+
+    _, rec, _, spec = direct[plant]
+    u = spec["U"][:16]
+    model = virtual_rig.steady_state(rec, u)
+    noisy = virtual_rig.steady_state(rec, u, judge_snr_db=30.0, judge_seed=3)
+    h = rec.grid.harmonics
+    assert model.settle_periods.min() >= 1 and noisy.settle_periods.min() >= 1
+    assert noisy.settle_periods.mean() <= model.settle_periods.mean()
+    err = np.abs(analyse(model.y_period, h, 1) - analyse(noisy.y_period, h, 1)).max(axis=1)
+    sigma = torch.as_tensor(np.sqrt(model.y_period.var(axis=1) / 1e3))
+    bound = rec.solver.settle_tol + noise_allowance(sigma, rec.solver.record_samples_per_period, h).numpy()
+    assert np.all(err <= 4 * bound), (err / bound).max()
