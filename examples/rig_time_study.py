@@ -55,9 +55,12 @@ def tracking(store: Store, rec, gen_key: str, plant: str) -> dict:
     return row
 
 
-def one_case(plant: str, kind: str, budget_s: float, seed: int, root: Path, judge: str = "model") -> dict:
+def one_case(
+    plant: str, kind: str, budget_s: float, seed: int, root: Path, judge: str = "model", pool: int = 1
+) -> dict:
     rec, scale = load_recipe(plant, "rig", {})
-    store = Store(root / (f"{kind}-{int(budget_s)}s-seed{seed}" + ("" if judge == "model" else f"-{judge}-judge")))
+    name = f"{kind}-{int(budget_s)}s-seed{seed}" + ("" if judge == "model" else f"-{judge}-judge")
+    store = Store(root / (name + ("" if pool == 1 else f"-pool{pool}")))
     adapter = virtual_adapter(snr_db=30.0, seed=seed, chains="auto", judge=judge)
     t0 = time.perf_counter()
     if kind == "one-shot":  # the recipe's design, as many signals as the campaign's rig time buys
@@ -71,14 +74,19 @@ def one_case(plant: str, kind: str, budget_s: float, seed: int, root: Path, judg
     else:
         prior = PRIOR[plant](rec.plant) if kind == "prior" else {}
         plan = campaign_plan(
-            budget_s, prior_params=prior, prior_samples=PRIOR_SAMPLES[plant] if prior else 0, seed=seed
+            budget_s,
+            prior_params=prior,
+            prior_samples=PRIOR_SAMPLES[plant] if prior else 0,
+            seed=seed,
+            reference_pool=pool,
         )
         res = run_campaign(rec, store, adapter, plan, scale=scale)
         sur, rig_s, signals = res.surrogate, res.campaign.metrics.rig_seconds, res.campaign.metrics.signals
     t1 = time.perf_counter()
     gen = run_fit_generator(store, from_key=sur.artifact.key)
     t2 = time.perf_counter()
-    row = {"kind": kind if judge == "model" else f"{kind}, settling judged from the noisy output"}
+    label = kind + ("" if judge == "model" else ", settling judged from the noisy output")
+    row = {"kind": label + ("" if pool == 1 else f", reference pool {pool}"), "reference_pool": pool}
     row |= {"budget_s": budget_s, "seed": seed, "rig_seconds": rig_s, "signals": signals, "judge": judge}
     row |= {"surrogate_test_mse": sur.metrics.test_mse, "compute_s": {"acquire": t1 - t0, "generator": t2 - t1}}
     row |= tracking(store, rec, gen.artifact.key, plant)
@@ -166,12 +174,17 @@ def main() -> None:
         default="model",
         help="the virtual rig judges settling from the model's output, or from the noisy output as a rig must",
     )
+    ap.add_argument("--reference-pool", type=int, default=1, help="campaigns: class references drawn per signal")
     ap.add_argument("--work", default=".harmonicff-study", help="stores of the cases (cached between runs)")
     ap.add_argument("--out", default="docs/results")
     a = ap.parse_args()
     cases = [("campaign", b) for b in a.budgets] + [("prior", b) for b in a.prior]
     cases += [("one-shot", b) for b in a.one_shot]
-    rows = [one_case(a.plant, k, duration_s(b), s, Path(a.work) / a.plant, a.judge) for k, b in cases for s in a.seeds]
+    rows = [
+        one_case(a.plant, k, duration_s(b), s, Path(a.work) / a.plant, a.judge, a.reference_pool)
+        for k, b in cases
+        for s in a.seeds
+    ]
     write_report(a.plant, rows, Path(a.out) / a.plant)
 
 

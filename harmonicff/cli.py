@@ -304,6 +304,9 @@ def acquire(
     polish_proposals: Annotated[
         bool, typer.Option(help="campaign: centre proposals on G's input polished through F (what validate plays)")
     ] = False,
+    reference_pool: Annotated[
+        int, typer.Option(help="campaign: class references drawn per signal, the uncertain ones played", min=1)
+    ] = 1,
     folder: Annotated[Path | None, typer.Option(help="batch folder (default: under the store)")] = None,
     store: StoreOpt = None,
     quiet: QuietOpt = False,
@@ -315,14 +318,20 @@ def acquire(
     adapter = rig_adapter(rig.value, command=rig_command, endpoint=endpoint, timeout_s=timeout, snr_db=snr)
     rec, sc = recipe_from(plant, plant_spec, scale, samples=samples)
     if budget is None:  # one batch: the recipe's excitation
-        if rounds is not None or prior_param or prior_samples or polish_proposals:
+        if rounds is not None or prior_param or prior_samples or polish_proposals or reference_pool != 1:
             raise UserError(
-                "--rounds, --prior-param, --prior-samples and --polish-proposals plan a campaign: give --budget too"
+                "--rounds, --prior-param, --prior-samples, --polish-proposals and --reference-pool plan a "
+                "campaign: give --budget too"
             )
         res = run_acquire(rec, Store(store), adapter, scale=sc, folder=folder, progress=RichProgress(quiet))
         return stage_line(f"acquire ({adapter.name} rig)", res)
     plan = campaign_plan(
-        duration_s(budget), rounds, plant_params(prior_param), prior_samples, polish_proposals=polish_proposals
+        duration_s(budget),
+        rounds,
+        plant_params(prior_param),
+        prior_samples,
+        polish_proposals=polish_proposals,
+        reference_pool=reference_pool,
     )
     res = run_campaign(rec, Store(store), adapter, plan, scale=sc, progress=RichProgress(quiet))
     campaign_lines(res)

@@ -408,6 +408,13 @@ class Campaign(Schema):
         description="centre the candidates on G's input polished through F, the input validate plays, when the "
         "recipe's validation polishes (else on G's own output) [-]",
     )
+    reference_pool: Int = Field(
+        1,
+        ge=1,
+        le=64,
+        description="class references drawn per targeted signal; those played are drawn from them with "
+        "probability proportional to the ensemble's disagreement on G's input (1: every one drawn is played) [-]",
+    )
     perturbation: Float = Field(
         0.15, ge=0, le=1, description="candidate perturbation around G's input, share of its bin rms [-]"
     )

@@ -128,6 +128,20 @@ def cap_to_excitation(features: np.ndarray, recipe: Recipe) -> tuple[np.ndarray,
     return out, int(changed.sum())
 
 
+def uncertain_rows(models: list[Surrogate], U: np.ndarray, n: int, display_scale: float, seed: list[int]) -> np.ndarray:
+    """`n` of the rows of U (inputs, packed), drawn without replacement with probability proportional
+    to the ensemble's disagreement on them (variance over the members, summed over the output's
+    features, report unit^2) plus a uniform tenth: the uncertain ones mostly, never only the most
+    extreme ones."""
+    score = predictions(models, U).var(axis=0).sum(axis=1) * display_scale**2
+    total = float(score.sum())
+    p = np.full(len(U), 1.0 / len(U))
+    if total > 0 and np.all(np.isfinite(score)):
+        p = 0.9 * score / total + 0.1 * p
+    rng = np.random.default_rng(np.random.SeedSequence(seed))
+    return np.sort(rng.choice(len(U), size=n, replace=False, p=p))
+
+
 def propose(
     models: list[Surrogate],
     env: dict,
@@ -157,10 +171,18 @@ def propose(
     if targeted:
         rc = recipe.generator.references
         gen, _, _, _, _ = fit_generator(models[0], recipe.grid, recipe.generator, env, display_scale, progress)
-        refs = reference_class_features(recipe.grid, rc, targeted, seed=rc.seed + 1009 * (round_index + 1) + plan.seed)
+        drawn = targeted * plan.reference_pool
+        refs = reference_class_features(recipe.grid, rc, drawn, seed=rc.seed + 1009 * (round_index + 1) + plan.seed)
+        if plan.reference_pool > 1:  # the class references whose G input the ensemble is least sure of
+            with torch.no_grad():
+                u_g = gen(torch.as_tensor(refs)).numpy()
+            keep = uncertain_rows(models, u_g, targeted, display_scale, [plan.seed, round_index, 11])
+            refs = refs[keep]
         if plan.polish_proposals and recipe.validation.polish:  # where validate's inputs will be, not G's
             weights = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
             u_star = polish(models[0], gen, refs, weights, display_scale, recipe.validation.polish_iterations)[0]
+        elif plan.reference_pool > 1:
+            u_star = u_g[keep]
         else:
             with torch.no_grad():
                 u_star = gen(torch.as_tensor(refs)).numpy()

@@ -303,3 +303,35 @@ def test_polished_proposals_centre_on_the_input_validate_plays(quick_runs, monke
         j_gen = (torch.sum(w * ((r - sur(gen(r))) * scale) ** 2, dim=-1) / r.shape[-1]).numpy()
     assert np.all(j_pol <= j_gen * (1 + 1e-9)) and np.mean(j_pol) < np.mean(j_gen)
     assert np.allclose(np.sort(polished.features, 0), np.sort(sequential.cap_to_excitation(u_pol, rec)[0], 0))
+
+
+def test_a_reference_pool_plays_the_references_the_ensemble_is_least_sure_of(quick_runs):
+    """--reference-pool N: N class references are drawn per targeted signal and those played are drawn in
+    proportion to the ensemble's disagreement on G's input, so they are more uncertain than the pool on
+    average; the default (1) plays every reference drawn and keeps the campaign's key."""
+    from harmonicff import sequential
+    from harmonicff.pipeline.campaign import plan_config
+
+    st, rec, _ = quick_runs["friction"]
+    g = open_zarr(st.latest("spectra", plant="friction"))
+    ok = g["usable"][:]
+    U, Y = g["U"][:][ok], g["Y"][:][ok]
+    models = sequential.train_ensemble(U, Y, rec, 3, 0, None, epochs=10)
+    scale = 180 / np.pi
+    pool = U[:400]
+    keep = sequential.uncertain_rows(models, pool, 100, scale, [0, 1, 11])
+    assert len(set(keep.tolist())) == 100 and keep.max() < len(pool)
+    score = sequential.predictions(models, pool).var(axis=0).sum(axis=1)
+    # a uniform draw would give the pool's mean and a quarter from its most uncertain quarter
+    top = score >= np.quantile(score, 0.75)
+    assert score[keep].mean() > 1.15 * score.mean() and top[keep].mean() > 0.32
+    # the same seed draws the same rows; another seed other ones
+    assert np.array_equal(keep, sequential.uncertain_rows(models, pool, 100, scale, [0, 1, 11]))
+    assert not np.array_equal(keep, sequential.uncertain_rows(models, pool, 100, scale, [0, 2, 11]))
+    env = sequential.envelope(U)
+    base = dict(budget_s=100.0, candidates=1, explore_fraction=0.0)
+    one = sequential.propose(models, env, rec, Campaign(**base), 6, 1, scale)
+    four = sequential.propose(models, env, rec, Campaign(**base, reference_pool=4), 6, 1, scale)
+    assert one.targeted == four.targeted == 6 and not np.allclose(np.sort(one.features, 0), np.sort(four.features, 0))
+    assert "reference_pool" not in plan_config(Campaign(budget_s=100.0))
+    assert plan_config(Campaign(budget_s=100.0, reference_pool=4))["reference_pool"] == 4

@@ -101,10 +101,13 @@ def campaign_plan(
         raise UserError(f"campaign {'.'.join(map(str, e['loc']))}: {e['msg']}") from None
 
 
+OPT_IN = {"polish_proposals": False, "reference_pool": 1}  # options added later, and their defaults
+
+
 def plan_config(plan: Campaign) -> dict:
-    """The plan as its keys record it: `polish_proposals` only when on, so a campaign planned before
-    the option existed keeps its folder and its key."""
-    return plan.model_dump(mode="json", exclude=set() if plan.polish_proposals else {"polish_proposals"})
+    """The plan as its keys record it: the options added later (`OPT_IN`) only when they differ from
+    their defaults, so a campaign planned before they existed keeps its folder and its key."""
+    return plan.model_dump(mode="json", exclude={k for k, off in OPT_IN.items() if getattr(plan, k) == off})
 
 
 def campaign_folder(store: Store, recipe: Recipe, plan: Campaign, rate_hz: float) -> Path:
