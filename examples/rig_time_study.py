@@ -98,11 +98,11 @@ def one_case(
 
 def timings(root: Path) -> dict:
     """Wall seconds of a case from its store's files (so a rerun from the cache reports the first run):
-    from the store's first use to the last validate, the part the virtual rig's process took (export
+    from the first file it wrote to the last validate, the part the virtual rig's process took (export
     to rig.json, per batch), and the rest: harmonicff's own compute."""
     exports = [*root.glob("campaigns/*/round_*/excitation.json"), *root.glob("rig-runs/*/excitation.json")]
-    lock = root / ".store-lock"
-    start = lock.stat().st_mtime if lock.is_file() else min(p.stat().st_mtime for p in exports)
+    # the first file the case wrote (the store's lock database is rewritten all along: not its mtime)
+    start = min(p.stat().st_mtime for p in root.rglob("*") if p.is_file() and p.name != ".store-lock")
     end = max(p.stat().st_mtime for p in root.glob("validate/*/manifest.json"))
     played = [e for e in exports if (e.parent / "rig.json").is_file()]
     rig = sum((e.parent / "rig.json").stat().st_mtime - e.stat().st_mtime for e in played)
