@@ -182,6 +182,7 @@ def test_figures_keep_legends_off_the_data_and_draw_phase_beside_magnitude(quick
     ref = {"friction": "sin10deg", "eha": "twoharm"}[plant]
     task = resolve_task(st, from_key=None, plant=plant, ref_name=ref, ref_file=None, stage="validate")
     figs = {}
+
     def keep(plt, fig, path):  # saved (the HTML report embeds the files) and kept open to measure
         figs[path.stem] = fig
         fig.savefig(path, dpi=40)
