@@ -173,19 +173,16 @@ def propose(
         gen, _, _, _, _ = fit_generator(models[0], recipe.grid, recipe.generator, env, display_scale, progress)
         drawn = targeted * plan.reference_pool
         refs = reference_class_features(recipe.grid, rc, drawn, seed=rc.seed + 1009 * (round_index + 1) + plan.seed)
-        if plan.reference_pool > 1:  # the class references whose G input the ensemble is least sure of
-            with torch.no_grad():
-                u_g = gen(torch.as_tensor(refs)).numpy()
-            keep = uncertain_rows(models, u_g, targeted, display_scale, [plan.seed, round_index, 11])
-            refs = refs[keep]
-        if plan.polish_proposals and recipe.validation.polish:  # where validate's inputs will be, not G's
-            weights = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
-            u_star = polish(models[0], gen, refs, weights, display_scale, recipe.validation.polish_iterations)[0]
-        elif plan.reference_pool > 1:
-            u_star = u_g[keep]
-        else:
+        polishing = plan.polish_proposals and recipe.validation.polish
+        if plan.reference_pool > 1 or not polishing:  # polish runs G itself
             with torch.no_grad():
                 u_star = gen(torch.as_tensor(refs)).numpy()
+        if plan.reference_pool > 1:  # the class references whose G input the ensemble is least sure of
+            keep = uncertain_rows(models, u_star, targeted, display_scale, [plan.seed, round_index, 11])
+            refs, u_star = refs[keep], u_star[keep]
+        if polishing:  # where validate's inputs will be, not G's
+            weights = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
+            u_star = polish(models[0], gen, refs, weights, display_scale, recipe.validation.polish_iterations)[0]
         c = plan.candidates
         rms = np.sqrt(np.mean(u_star**2, axis=0, keepdims=True))  # per packed feature, over the round
         rms[:, 1:] = np.sqrt(0.5 * (rms[:, 1::2] ** 2 + rms[:, 2::2] ** 2)).repeat(2, axis=1)  # shift-invariant

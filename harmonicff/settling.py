@@ -30,6 +30,7 @@ import torch
 from .integrate import DTYPES, fault_masks_of_parts, rk4_period
 from .periodic_input import PeriodicInput, synthesises_input
 from .plants.base import BatchedPlant, as_batched
+from .spectral import analyse, to_complex
 
 
 @dataclass(frozen=True)
@@ -154,9 +155,8 @@ def noise_allowance(noise_std: torch.Tensor, samples: int, harmonics: int) -> to
 def _coefficients(y: torch.Tensor, harmonics: int) -> torch.Tensor:
     """Harmonic coefficients 0..H of periods sampled at equally spaced times (rows of y), as x = c_0 +
     sum Re(c_k e^{j k theta}): c_0 the mean, c_k = (2/n) sum y_i exp(-j k theta_i)."""
-    n = y.shape[1]
-    c = torch.fft.rfft(y, dim=1)[:, : harmonics + 1] * (2.0 / n)
-    return torch.cat([c[:, :1] / 2, c[:, 1:]], dim=1)
+    dc, ck = to_complex(analyse(y, harmonics, 1))
+    return torch.cat([dc[:, None].to(ck.dtype), ck], dim=1)
 
 
 @dataclass

@@ -33,16 +33,19 @@ def synthesise(features: np.ndarray, harmonics: int, samples_per_period: int, pe
     return np.asarray(features) @ synthesis_matrix(harmonics, th).T
 
 
-def analyse(x: np.ndarray, harmonics: int, periods: int) -> np.ndarray:
-    """Packed features (..., 2H+1) of x (..., periods * N) recorded over whole periods."""
-    x = np.asarray(x, dtype=np.float64)
+def analyse(x, harmonics: int, periods: int):
+    """Packed features (..., 2H+1) of x (..., periods * N) recorded over whole periods; numpy, or torch
+    (any device, x's dtype)."""
+    torch_in = isinstance(x, torch.Tensor)
+    x = x if torch_in else np.asarray(x, dtype=np.float64)
     m = x.shape[-1]
     if m % periods:
         raise ValueError(f"{m} samples do not split into {periods} whole periods")
     if harmonics * periods >= m / 2:
         raise ValueError(f"{m // periods} samples per period cannot resolve {harmonics} harmonics (Nyquist)")
-    spec = np.fft.rfft(x, axis=-1) / m
-    out = np.empty(x.shape[:-1] + (2 * harmonics + 1,), dtype=np.float64)
+    spec = (torch.fft.rfft(x, dim=-1) if torch_in else np.fft.rfft(x, axis=-1)) / m
+    shape = x.shape[:-1] + (2 * harmonics + 1,)
+    out = x.new_empty(shape) if torch_in else np.empty(shape, dtype=np.float64)
     out[..., 0] = spec[..., 0].real
     ck = 2.0 * spec[..., periods : harmonics * periods + 1 : periods]
     out[..., 1::2] = ck.real

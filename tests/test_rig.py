@@ -363,3 +363,15 @@ def test_settling_judged_from_the_noisy_output_ends_within_the_noise(direct, pla
     sigma = torch.as_tensor(np.sqrt(model.y_period.var(axis=1) / 1e3))
     bound = rec.solver.settle_tol + noise_allowance(sigma, rec.solver.record_samples_per_period, h).numpy()
     assert np.all(err <= 4 * bound), (err / bound).max()
+
+
+def test_a_settling_judgement_the_rig_cannot_make_is_refused(direct, tmp_path):
+    from harmonicff.errors import UserError
+
+    _, rec, _, spec = direct["friction"]
+    kw = dict(rate_hz=1000.0, periods=2, start_s=0.0)
+    with pytest.raises(UserError, match="needs an SNR"):
+        virtual_rig.record_to_zarr(tmp_path, rec, spec["U"][:2], judge="noisy", **kw)
+    with pytest.raises(UserError, match="'model' or 'noisy'"):
+        virtual_rig.record_to_zarr(tmp_path, rec, spec["U"][:2], snr_db=30.0, judge="oracle", **kw)
+    assert not (tmp_path / "recordings.zarr").exists()  # refused before anything is written

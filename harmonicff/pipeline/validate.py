@@ -9,6 +9,7 @@ numbers for the analytic regulator-equation input c(v) truncated to the grid.
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import math
 import time
@@ -39,7 +40,7 @@ from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes, synthesis_matrix
 from ..store import Store, canonical_json
 from ..zarrio import label_coordinates
-from .common import data_lineage, holds_store, open_zarr
+from .common import data_lineage, holds_store
 from .lifecycle import StageResult, StageSpec, run_stage
 from .task import Task, reference_config, resolve_task
 
@@ -308,7 +309,7 @@ def local_gains(task: Task, u: np.ndarray, name: str, sur) -> LocalGains:
     pl = play(recipe, np.vstack([u, perturbed_inputs(u, step)]), v.settle_periods + v.measure_periods, spp)
     ys = analyse(pl.y[:, -v.measure_periods * spp :], h, v.measure_periods)
     if task.spectra is not None:
-        bla, n = _bla_of(open_zarr(task.spectra))
+        bla, n = _bla_of(task.spectra.key, str(task.spectra.file("data.zarr")))
     else:  # a surrogate made from arrays in memory: no data set to take a BLA of
         bla, n = np.full(h, np.nan + 0j), np.zeros(h, dtype=np.int64)
     return LocalGains(
@@ -322,8 +323,10 @@ def local_gains(task: Task, u: np.ndarray, name: str, sur) -> LocalGains:
     )
 
 
-def _bla_of(g: zarr.Group) -> tuple[np.ndarray, np.ndarray]:
-    """`best_linear_approximation` of a spectra artifact's usable rows, summed block by block."""
+@functools.lru_cache(maxsize=8)  # an artifact never changes: several references of one generator read it once
+def _bla_of(key: str, path: str) -> tuple[np.ndarray, np.ndarray]:
+    """`best_linear_approximation` of a spectra artifact's usable rows (`key`, at `path`), block by block."""
+    g = zarr.open_group(path, mode="r")
     blocks = []
     for lo in range(0, g["U"].shape[0], BLA_BLOCK):
         ok = g["usable"][lo : lo + BLA_BLOCK]
