@@ -21,6 +21,8 @@ The rig exposes one object `HarmonicffRig` in namespace `urn:harmonicff:rig` wit
     RigSeconds        Double     the batch on the rig's clock: settling, transitions, logging [s]
     PerSignalSeconds  Double[]   the same per signal [s]
     SettledByRig      Boolean    each signal was logged once the rig judged it settled
+    SignalSettled     Boolean[]  optional, per signal: False where the rig played it to its allowance
+                                 without judging it settled (import then does not use it)
     InputUnit, OutputUnit, Description   String   units of u and y, and the rig's description (JSON)
 
 `OpcUaAdapter` uploads the exported table, sets the rate, triggers, polls Status, and reads the logs back
@@ -48,6 +50,7 @@ NAMESPACE = "urn:harmonicff:rig"
 OBJECT = "HarmonicffRig"
 MAX_TABLE_VALUES = 8 * 2**20  # 64 MiB of doubles: under asyncua's 100 MB message limit
 POLL_S = 0.05
+OPTIONAL = {"SignalSettled"}  # a rig server of the first layout may lack these
 
 # name -> (OPC UA type, written by the client, initial value)
 NODES: dict[str, tuple[str, bool, object]] = {
@@ -68,6 +71,7 @@ NODES: dict[str, tuple[str, bool, object]] = {
     "RigSeconds": ("Double", False, 0.0),
     "PerSignalSeconds": ("Double", False, [0.0]),
     "SettledByRig": ("Boolean", False, False),
+    "SignalSettled": ("Boolean", False, [True]),
     "InputUnit": ("String", False, ""),
     "OutputUnit": ("String", False, ""),
     "Description": ("String", False, "{}"),
@@ -176,9 +180,9 @@ class OpcUaAdapter(RigAdapter):
                     f"the OPC UA rig at {self.endpoint} did not finish within {self.timeout_s:g} s (status "
                     f"{status!r}); nothing was imported: raise --timeout or check the rig"
                 )
-            return {
-                name: await nodes[name].read_value() for name, (_t, written, _v) in NODES.items() if not written
-            } | {"Signals": int(table.shape[0])}
+            return {name: await node.read_value() for name, node in nodes.items() if not NODES[name][1]} | {
+                "Signals": int(table.shape[0])
+            }
 
 
 async def _nodes(client, endpoint: str) -> dict:
@@ -191,6 +195,8 @@ async def _nodes(client, endpoint: str) -> dict:
         try:
             out[name] = await client.nodes.objects.get_child([f"{idx}:{OBJECT}", f"{idx}:{name}"])
         except Exception:  # asyncua raises BadNoMatch and friends
+            if name in OPTIONAL:
+                continue
             raise UserError(
                 f"{endpoint}: {OBJECT} has no variable {name!r}; see harmonicff.opcua for the layout"
             ) from None
@@ -208,6 +214,18 @@ def _numbers(logs: dict, name: str, size: int | None, endpoint: str) -> np.ndarr
     if size is not None and a.size != size:
         raise UserError(f"the OPC UA rig at {endpoint} returned {a.size} values of {name}, expected {size}")
     return a
+
+
+def _unsettled(logs: dict, signals: int, endpoint: str) -> list[int]:
+    """The signals SignalSettled says the rig did not judge settled (none where the rig lacks the node)."""
+    if "SignalSettled" not in logs:
+        return []
+    flags = logs["SignalSettled"]
+    if not isinstance(flags, list | tuple) or len(flags) != signals or not all(isinstance(f, bool) for f in flags):
+        raise UserError(
+            f"the OPC UA rig at {endpoint} returned SignalSettled that is not {signals} booleans, one per signal"
+        )
+    return [i for i, f in enumerate(flags) if not f]
 
 
 def write_logs(folder: Path, logs: dict, endpoint: str) -> None:
@@ -243,7 +261,7 @@ def write_logs(folder: Path, logs: dict, endpoint: str) -> None:
     rate = 1.0 / float(np.median(dt))
     write_recording_meta(
         folder, rate, str(logs.get("InputUnit", "")), str(logs.get("OutputUnit", "")),
-        settled_by_rig=bool(logs.get("SettledByRig", False)),
+        settled_by_rig=bool(logs.get("SettledByRig", False)), unsettled=_unsettled(logs, s, endpoint),
     )  # fmt: skip
     run = {
         "format": RIG_FORMAT,
@@ -297,6 +315,7 @@ async def serve(
                 rate = float(await nodes["SampleRateHz"].read_value())
                 periods = int(await nodes["RecordPeriods"].read_value())
                 out = await asyncio.to_thread(player, flat.reshape(s, n), rate, periods)
+                out.setdefault("SignalSettled", [True] * s)  # a player that does not say: as the first layout
                 for name, value in out.items():
                     await nodes[name].write_value(_variant(ua, name, value))
                 status = "done"
@@ -337,6 +356,7 @@ def virtual_player(recipe, *, snr_db: float | None = 30.0, seed: int = 0, chains
             g = zarr.open_group(str(folder / "recordings.zarr"), mode="r")
             u, y, t = g["u"][:], g["y"][:], g["t_s"][:]
             units = json.loads((folder / "recording.json").read_text())
+        unsettled = set(units.get("unsettled", []))
         return {
             "LoggedSamples": int(t.size),
             "LoggedT": t.tolist(),
@@ -345,6 +365,7 @@ def virtual_player(recipe, *, snr_db: float | None = 30.0, seed: int = 0, chains
             "RigSeconds": float(run["rig_seconds"]),
             "PerSignalSeconds": [float(x) for x in run["per_signal_s"]],
             "SettledByRig": bool(chains),
+            "SignalSettled": [i not in unsettled for i in range(len(feats))],
             "InputUnit": str(units["input_unit"]),
             "OutputUnit": str(units["output_unit"]),
             "Description": json.dumps({**run["rig"], "name": "harmonicff virtual rig behind OPC UA"}),

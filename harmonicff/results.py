@@ -47,6 +47,7 @@ class ImportMetrics(StageMetrics):
     samples_per_period: int
     resampled: bool
     drifting: int
+    rig_unsettled: int = 0
     rejected_missing: int
     rejected_clipped: int
     rejected_short: int

@@ -105,7 +105,7 @@ def play_folder(
     rate = rate_hz or export_rate
     settle_s = float(meta["settle_s"])
     chains = chain_count(chains, len(feats))
-    noise, played = record_to_zarr(
+    logged = record_to_zarr(
         folder,
         recipe,
         feats,
@@ -119,6 +119,7 @@ def play_folder(
     )
     period = recipe.grid.period_s
     # on the rig's clock: from rest, settle_s and the logged periods; back to back, its own settling
+    played = logged.periods_played
     per_signal = (played + periods) * period if chains else np.full(len(feats), settle_s + periods * period)
     run = {
         "format": RIG_FORMAT,
@@ -130,7 +131,7 @@ def play_folder(
             "plant": recipe.plant.model_dump(mode="json"),
             "sample_rate_hz": rate,
             "snr_db": snr_db,
-            "noise_std_median": float(np.median(noise)) if len(noise) else None,
+            "noise_std_median": float(np.median(logged.noise_std)) if len(feats) else None,
             "playback": f"back to back in {chains} chains" if chains else "one signal at a time from rest",
             "settling_judged_from": "the noisy output" if judge == "noisy" else "the model's output",
         },

@@ -165,6 +165,7 @@ class Recordings:
     digests: dict[str, str] = field(default_factory=dict)
     ignored: list[str] = field(default_factory=list)  # files in recordings/ not named signal_NNNNNN.csv
     settled_by_rig: bool = False  # the rig judged settling itself: t_s counts from there
+    unsettled: list[int] = field(default_factory=list)  # signal ids the rig says did not settle in time
 
 
 def read_numeric_csv(path: Path, *, allow_missing: bool) -> dict[str, np.ndarray]:
@@ -254,6 +255,7 @@ def read_recordings(folder: Path, *, input_unit: str, output_unit: str) -> Recor
         "y_range",
         "note",
         "settled_by_rig",
+        "unsettled",
     }
     if unknown:
         raise UserError(f"{meta_path}: unknown key(s) {sorted(unknown)}")
@@ -305,6 +307,7 @@ def read_recordings(folder: Path, *, input_unit: str, output_unit: str) -> Recor
         source = f"{len(ids)} rows of {zpath}"
     else:
         raise UserError(f"{folder} has neither recordings/ (CSV per signal) nor recordings.zarr")
+    unsettled = _unsettled(meta.get("unsettled", []), ids, meta_path)
     return Recordings(
         rate_hz=float(rate),
         ids=ids,
@@ -318,7 +321,22 @@ def read_recordings(folder: Path, *, input_unit: str, output_unit: str) -> Recor
         digests=digests,
         ignored=ignored,
         settled_by_rig=settled_by_rig,
+        unsettled=unsettled,
     )
+
+
+def _unsettled(value, ids: list[int], where: Path) -> list[int]:
+    """recording.json's `unsettled`: the ids of recorded signals, each once, that the rig played to its
+    allowance without judging them settled."""
+    ok = isinstance(value, list) and all(isinstance(i, int) and not isinstance(i, bool) for i in value)
+    if not ok:
+        raise UserError(f"{where}: unsettled must be a list of signal ids (whole numbers), got {value!r:.60}")
+    if len(set(value)) != len(value):
+        raise UserError(f"{where}: unsettled names a signal twice: list each id once")
+    missing = sorted(set(value) - set(ids))
+    if missing:
+        raise UserError(f"{where}: unsettled names signal(s) {missing[:5]} that have no recording")
+    return sorted(value)
 
 
 def _read_zarr(zpath: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -399,12 +417,16 @@ def write_recording_meta(
     u_range=None,
     y_range=None,
     settled_by_rig: bool = False,
+    unsettled: list[int] | None = None,
 ):
-    """recording.json: the sample rate, the units, the converter ranges when known, and whether the rig
-    judged each signal's settling itself (then t_s counts from that moment, not from the signal's start)."""
+    """recording.json: the sample rate, the units, the converter ranges when known, whether the rig
+    judged each signal's settling itself (then t_s counts from that moment, not from the signal's start),
+    and the signals it played to its allowance without judging them settled (`unsettled`, their ids)."""
     meta = {"sample_rate_hz": rate_hz, "input_unit": input_unit, "output_unit": output_unit}
     if settled_by_rig:
         meta["settled_by_rig"] = True
+    if unsettled:
+        meta["unsettled"] = sorted(int(i) for i in unsettled)
     if u_range is not None:
         meta["u_range"] = list(u_range)
     if y_range is not None:

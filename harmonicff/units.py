@@ -25,37 +25,28 @@ class Unit:
     to_si: float  # value [SI] = value [unit] * to_si
 
 
-_TABLE: dict[str, tuple[str, float]] = {
-    "rad": ("angle", 1.0),
-    "mrad": ("angle", 1e-3),
-    "urad": ("angle", 1e-6),
-    "deg": ("angle", math.pi / 180),
-    "degree": ("angle", math.pi / 180),
-    "degrees": ("angle", math.pi / 180),
-    "°": ("angle", math.pi / 180),
-    "m": ("length", 1.0),
-    "cm": ("length", 1e-2),
-    "mm": ("length", 1e-3),
-    "um": ("length", 1e-6),
-    "nm": ("length", 1e-9),
-    "V": ("voltage", 1.0),
-    "mV": ("voltage", 1e-3),
-    "kV": ("voltage", 1e3),
-    "A": ("current", 1.0),
-    "mA": ("current", 1e-3),
-    "uA": ("current", 1e-6),
-    "N": ("force", 1.0),
-    "mN": ("force", 1e-3),
-    "kN": ("force", 1e3),
-    "N m": ("torque", 1.0),
-    "Nm": ("torque", 1.0),
-    "Pa": ("pressure", 1.0),
-    "kPa": ("pressure", 1e3),
-    "MPa": ("pressure", 1e6),
-    "bar": ("pressure", 1e5),
-    "s": ("time", 1.0),
-    "ms": ("time", 1e-3),
+PREFIXES = {"n": 1e-9, "u": 1e-6, "m": 1e-3, "c": 1e-2, "k": 1e3, "M": 1e6}
+
+# dimension: its SI unit, the prefixes rigs and references use with it, and other names with their factor
+_DIMENSIONS: dict[str, tuple[str, str, dict[str, float]]] = {
+    "angle": (
+        "rad",
+        "mu",
+        {"deg": math.pi / 180, "degree": math.pi / 180, "degrees": math.pi / 180, "°": math.pi / 180},
+    ),
+    "length": ("m", "cmun", {}),
+    "voltage": ("V", "mk", {}),
+    "current": ("A", "mu", {}),
+    "force": ("N", "mk", {}),
+    "torque": ("N m", "", {"Nm": 1.0}),
+    "pressure": ("Pa", "kM", {"bar": 1e5}),
+    "time": ("s", "m", {}),
 }
+_TABLE: dict[str, tuple[str, float]] = {}
+for _dim, (_si, _prefixes, _others) in _DIMENSIONS.items():
+    _TABLE[_si] = (_dim, 1.0)
+    _TABLE.update({p + _si: (_dim, PREFIXES[p]) for p in _prefixes})
+    _TABLE.update({name: (_dim, k) for name, k in _others.items()})
 # both micro signs people type (U+00B5 and the Greek U+03BC) spell the "u" prefix
 for _name, _v in list(_TABLE.items()):
     if _name.startswith("u"):

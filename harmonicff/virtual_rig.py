@@ -45,6 +45,16 @@ class SteadyState:
     y_period: np.ndarray  # (S, steps_per_period) [SI]
     settle_periods: np.ndarray  # (S,)
     final_state: np.ndarray | None = None  # (S, n_states) after the recorded period [SI]
+    converged: np.ndarray | None = None  # (S,) bool: judged settled within the allowance (else recorded anyway)
+
+
+@dataclass
+class RigLog:
+    """What the virtual rig knows of a batch it recorded, per signal."""
+
+    noise_std: np.ndarray  # (S,) the output noise added [SI]
+    periods_played: np.ndarray  # (S,) periods played before the recorded ones [-]
+    converged: np.ndarray  # (S,) bool: judged settled within the allowance
 
 
 def fine_samples(recipe: Recipe, at_least: int = 1000) -> int:
@@ -80,7 +90,9 @@ def steady_state(
     with torch.no_grad():
         res = settle(plant, inp, rule, x0=x0)
     # the time played before the recorded period: the coarse presettling periods are periods of the rig too
-    return SteadyState(np.asarray(u_features), res.y, res.settle_periods + res.presettle_periods, res.final_state)
+    return SteadyState(
+        np.asarray(u_features), res.y, res.settle_periods + res.presettle_periods, res.final_state, res.converged
+    )
 
 
 def back_to_back(
@@ -100,13 +112,14 @@ def back_to_back(
     length = -(-s // chains)
     y = np.zeros((s, samples_per_period))
     periods = np.zeros(s, dtype=np.int64)
+    converged = np.zeros(s, dtype=bool)
     final = None
     for step in range(length):
         rows = np.arange(step, s, length)  # the step-th signal of every chain still playing (the last is shortest)
         x0 = None if final is None else torch.as_tensor(final[: len(rows)])
         st = steady_state(recipe, u_features[rows], samples_per_period, x0, judge_snr_db, judge_seed + step)
-        y[rows], periods[rows], final = st.y_period, st.settle_periods, st.final_state
-    return SteadyState(np.asarray(u_features), y, periods, final)
+        y[rows], periods[rows], converged[rows], final = st.y_period, st.settle_periods, st.converged, st.final_state
+    return SteadyState(np.asarray(u_features), y, periods, final, converged)
 
 
 def log(
@@ -177,13 +190,14 @@ def record_to_zarr(
     on_chunk=None,
     chains: int | None = None,
     judge: str = "model",
-) -> tuple[np.ndarray, np.ndarray]:
+) -> RigLog:
     """Record every input into folder/recordings.zarr (one time base from start_s), chunk by chunk so
     memory stays bounded. `chains`: play back to back in that many chains (`back_to_back`), each
     recording from the moment its signal settled, else each signal from rest. `judge`: settled as the
     model's output says ("model"), or as the noisy output at `snr_db` shows it ("noisy", what a rig
-    can judge). Returns the noise std per signal [SI] and the periods each was played before its
-    recording."""
+    can judge). A signal not judged settled within the recipe's `max_settle_periods` is recorded
+    anyway and listed as `unsettled` in recording.json, so import counts it and does not use it: the
+    logged periods repeat one period, so they cannot show the drift a real rig's log would."""
     if judge not in ("model", "noisy"):
         raise UserError(f"the settling judgement is 'model' or 'noisy', got {judge!r}")
     if judge == "noisy" and snr_db is None:
@@ -196,6 +210,7 @@ def record_to_zarr(
     g = None
     noise = np.zeros(s)
     played = np.zeros(s, dtype=np.int64)
+    converged = np.zeros(s, dtype=bool)
     fine = fine_samples(recipe)
     for lo in range(0, s, chunk):
         hi = min(s, lo + chunk)
@@ -204,7 +219,7 @@ def record_to_zarr(
             if chains
             else steady_state(recipe, u_features[lo:hi], fine, None, judge_snr, seed + lo)
         )
-        played[lo:hi] = steady.settle_periods
+        played[lo:hi], converged[lo:hi] = steady.settle_periods, steady.converged
         vr = log(recipe, steady, rate_hz=rate_hz, periods=periods, snr_db=snr_db, seed=seed + lo, start_s=start_s)
         if g is None:
             m = len(vr.t_s[0])
@@ -217,5 +232,12 @@ def record_to_zarr(
         noise[lo:hi] = vr.noise_std
         if on_chunk is not None:
             on_chunk(hi - lo)
-    write_recording_meta(folder, rate_hz, plant.input_unit, plant.output_unit, settled_by_rig=bool(chains))
-    return noise, played
+    write_recording_meta(
+        folder,
+        rate_hz,
+        plant.input_unit,
+        plant.output_unit,
+        settled_by_rig=bool(chains),
+        unsettled=np.flatnonzero(~converged).tolist(),
+    )
+    return RigLog(noise, played, converged)

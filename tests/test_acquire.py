@@ -43,7 +43,10 @@ def test_virtual_rig_process_is_played_imported_and_timed_by_its_own_clock(kind,
     assert rig["description"]["plant"] == rec.plant.model_dump(mode="json")
     for res in (rest, chain):
         assert res.metrics.snr_db_y_median == pytest.approx(30.0, abs=1.0)  # import's estimate of the noise
-        assert res.metrics.usable == SIGNALS and res.metrics.drifting == 0
+        assert res.metrics.drifting == 0 and res.metrics.usable + res.metrics.rig_unsettled == SIGNALS
+        # the friction motor settles in 2-3 of its 20 periods; the EHA's slow DC mode outlasts the quick 10
+        # for a few large-DC inputs, which the rig names unsettled (off the orbit by up to ~150 tolerances)
+        assert (res.metrics.rig_unsettled > 0) == (kind == "eha")
     crig = chain.artifact.manifest["rig"]
     # back to back: whole periods of its own settling (at least min_settle_periods) plus the 4 logged
     periods = np.asarray(json.loads((batch_folder(chain_store, rec) / "rig.json").read_text())["per_signal_s"])
@@ -53,14 +56,14 @@ def test_virtual_rig_process_is_played_imported_and_timed_by_its_own_clock(kind,
     # its own (quick recipes: friction ~1/4 of the rig time, the EHA, with a short plan of 10, ~0.8)
     assert periods.max() <= rec.solver.max_settle_periods and chain.metrics.settled_by_rig
     assert crig["rig_seconds"] < 0.9 * rig["rig_seconds"]
-    ys = [
-        open_zarr(run_spectra(st, from_key=r.artifact.key).artifact)["Y"][:]
-        for st, r in ((rest_store, rest), (chain_store, chain))
-    ]
+    runs = ((rest_store, rest), (chain_store, chain))
+    ys = [open_zarr(run_spectra(st, from_key=r.artifact.key).artifact)["Y"][:] for st, r in runs]
+    both = open_zarr(rest.artifact)["converged"][:] & open_zarr(chain.artifact)["converged"][:]
     # the same noise draws: what differs is where each run called the orbit settled. The period-to-period
-    # rule sees a slow mode only by its change, so a record sits within a few tolerances of the orbit,
-    # from whichever state it started (friction: 1.5e-10 rad apart; the EHA's loose quick rule: 5.3e-4 m)
-    assert np.abs(ys[0] - ys[1]).max() < 10 * rec.solver.settle_tol
+    # rule sees a slow mode only by its change, so a settled record sits within a few tolerances of the
+    # orbit from whichever state it started (friction: 1.5e-10 rad apart)
+    assert both.sum() >= SIGNALS - 6
+    assert np.abs(ys[0] - ys[1])[both].max() < 10 * rec.solver.settle_tol
 
 
 def test_a_rerun_imports_what_the_rig_recorded_and_plays_nothing(tmp_path):
@@ -148,6 +151,33 @@ def test_a_recording_json_whose_settled_by_rig_is_not_a_bool_is_refused(tmp_path
 
     (tmp_path / RECORDING_JSON).write_text(json.dumps({"sample_rate_hz": 100, "settled_by_rig": value}))
     with pytest.raises(UserError, match="settled_by_rig must be true or false"):
+        read_recordings(tmp_path, input_unit="V", output_unit="rad")
+
+
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        ("0,1", "unsettled must be a list of signal ids"),
+        ([True], "unsettled must be a list of signal ids"),
+        ([1.5], "unsettled must be a list of signal ids"),
+        ([1, 1], "names a signal twice"),
+        ([99], r"names signal\(s\) \[99\] that have no recording"),
+    ],
+)
+def test_a_recording_json_whose_unsettled_list_is_malformed_is_refused(tmp_path, value, message):
+    from harmonicff.rigfiles import RECORDING_JSON, read_recordings, write_recordings
+
+    t = np.arange(100) / 100
+    write_recordings(
+        tmp_path, ids=[0, 1], t_s=[t, t], u=[np.sin(t), np.cos(t)], y=[t, t], rate_hz=100.0, input_unit="V",
+        output_unit="rad",
+    )  # fmt: skip
+    meta = json.loads((tmp_path / RECORDING_JSON).read_text())
+    assert read_recordings(tmp_path, input_unit="V", output_unit="rad").unsettled == []
+    (tmp_path / RECORDING_JSON).write_text(json.dumps({**meta, "unsettled": [1]}))
+    assert read_recordings(tmp_path, input_unit="V", output_unit="rad").unsettled == [1]
+    (tmp_path / RECORDING_JSON).write_text(json.dumps({**meta, "unsettled": value}))
+    with pytest.raises(UserError, match=message):
         read_recordings(tmp_path, input_unit="V", output_unit="rad")
 
 

@@ -163,6 +163,7 @@ def stalling(table, rate_hz, periods):
         (lying(PerSignalSeconds=lambda o: [-1.0] * len(o["PerSignalSeconds"])), "non-finite times"),
         (lying(PerSignalSeconds=[1.0]), "values of PerSignalSeconds"),
         (lying(Description="not json {"), "Description that is not a JSON object"),
+        (lying(SignalSettled=[False]), "SignalSettled that is not 24 booleans"),
         (faulting, "reports 'fault: hydraulic pressure low'"),
         (stalling, "did not finish within 1 s"),
     ],
@@ -174,6 +175,7 @@ def stalling(table, rate_hz, periods):
         "negative-seconds",
         "few-seconds",
         "description",
+        "settled-flags",
         "fault",
         "stall",
     ],  # fmt: skip
@@ -208,3 +210,14 @@ def test_an_endpoint_with_nothing_behind_it_or_not_a_rig_is_an_error(tmp_path):
         OpcUaAdapter(f"opc.tcp://127.0.0.1:{free_port()}", connect_timeout_s=2).play(folder)
     with pytest.raises(UserError, match="give an OPC UA endpoint"):
         OpcUaAdapter("http://127.0.0.1:4840")
+
+
+def test_signals_an_opc_ua_rig_did_not_see_settle_are_not_used(tmp_path):
+    """SignalSettled False for a signal: recording.json names it unsettled and import leaves it out."""
+    rec, scale = small()
+    flags = lying(SignalSettled=lambda o: [i % 5 != 2 for i in range(SIGNALS)])
+    with server_in_thread(flags) as endpoint:
+        res = run_acquire(rec, Store(tmp_path / "s"), OpcUaAdapter(endpoint, timeout_s=30), scale=scale)
+    unsettled = [i for i in range(SIGNALS) if i % 5 == 2]
+    assert res.metrics.rig_unsettled == len(unsettled) and res.metrics.usable == SIGNALS - len(unsettled)
+    assert np.flatnonzero(~open_zarr(res.artifact)["converged"][:]).tolist() == unsettled

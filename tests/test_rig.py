@@ -375,3 +375,30 @@ def test_a_settling_judgement_the_rig_cannot_make_is_refused(direct, tmp_path):
     with pytest.raises(UserError, match="'model' or 'noisy'"):
         virtual_rig.record_to_zarr(tmp_path, rec, spec["U"][:2], snr_db=30.0, judge="oracle", **kw)
     assert not (tmp_path / "recordings.zarr").exists()  # refused before anything is written
+
+
+# the allowance (max_settle_periods) under which some of the first 16 design inputs do not settle: the
+# friction motor settles in 2-3 periods, so it gets 3; the EHA's slow DC mode outlasts its quick 10
+SHORT_ALLOWANCE = {"friction": 3, "eha": 10}
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_a_signal_the_virtual_rig_did_not_see_settle_is_listed_unsettled_and_not_used(direct, plant, tmp_path):
+    """The virtual rig logs one settled period over and over, so its log cannot show the drift a real
+    rig's would: a signal not judged settled within the allowance is named in recording.json's
+    `unsettled`, and import counts it and leaves it out."""
+    st, rec, _, spec = direct[plant]
+    rec = rec.model_copy(
+        update={"solver": rec.solver.model_copy(update={"max_settle_periods": SHORT_ALLOWANCE[plant]})}
+    )
+    u = spec["U"][:16]
+    expected = np.flatnonzero(~virtual_rig.steady_state(rec, u).converged)
+    assert 0 < len(expected) < len(u)
+    folder = tmp_path / "rec"
+    logged = virtual_rig.record_to_zarr(folder, rec, u, rate_hz=EVEN_RATE[plant], periods=3, start_s=0.0, snr_db=40.0)
+    assert np.array_equal(np.flatnonzero(~logged.converged), expected)
+    assert json.loads((folder / "recording.json").read_text())["unsettled"] == expected.tolist()
+    imp = run_import(folder, Store(tmp_path / "s"), recipe=rec, periods=3)
+    assert imp.metrics.rig_unsettled == len(expected) and imp.metrics.usable == len(u) - len(expected)
+    converged = open_zarr(imp.artifact)["converged"][:]
+    assert np.array_equal(np.flatnonzero(~converged), expected)

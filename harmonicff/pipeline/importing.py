@@ -217,13 +217,14 @@ def _import_into(tmp, folder, recipe: Recipe, plant, recs, lay: Layout, meta, pr
         progress.advance(1)
     progress.stop()
     rejected = np.array([c.rejected != "" for c in res])
-    settled = np.array([c.settled for c in res]) & ~rejected
+    flagged_by_rig = np.isin(np.asarray(recs.ids, dtype=np.int64), recs.unsettled) & ~rejected
+    settled = np.array([c.settled for c in res]) & ~rejected & ~flagged_by_rig
     rows = _design_rows(read_design(folder), recs.ids, grid.bins)
     if rows is None:  # no design.csv: read the design off the measured input (spectra redoes this DFT)
         rows = _measured_design(analyse(u_out, grid.harmonics, p), grid.bins)
     start_s = np.array([(ix[-1] + 1) / lay.rate_hz - p * grid.period_s for ix in lay.lattices])
     settle_s = float(meta["settle_s"]) if meta else getattr(plant, "settle_s", 0.0)
-    metrics = _metrics(res, rejected, settled, lay, start_s, settle_s, recs)
+    metrics = _metrics(res, rejected, settled, flagged_by_rig, lay, start_s, settle_s, recs)
     if rig_seconds is not None:
         metrics["rig_seconds"] = rig_seconds
     for line in _messages(metrics, lay.rate_hz):
@@ -237,7 +238,7 @@ def _q(x: np.ndarray, q: float):
     return float(np.quantile(x, q)) if x.size else None
 
 
-def _metrics(res, rejected, settled, lay: Layout, start_s, settle_s, recs) -> dict:
+def _metrics(res, rejected, settled, flagged_by_rig, lay: Layout, start_s, settle_s, recs) -> dict:
     why = [c.rejected for c in res]
     snr_y = np.array([c.snr_db_y for c in res])[~rejected]
     snr_u = np.array([c.snr_db_u for c in res])[~rejected]
@@ -258,7 +259,8 @@ def _metrics(res, rejected, settled, lay: Layout, start_s, settle_s, recs) -> di
         "rejected_short": why.count("short"),
         "clipped_u": int(sum(c.clipped_u for c in res)),
         "clipped_y": int(sum(c.clipped_y for c in res)),
-        "drifting": int((~settled & ~rejected).sum()),
+        "drifting": int((~settled & ~rejected & ~flagged_by_rig).sum()),
+        "rig_unsettled": int(flagged_by_rig.sum()),
         "drift_max": _q(drift, 1.0),
         "drift_median": _q(drift, 0.5),
         # a rig that judged each signal's settling itself records from there (its drift is still checked)
@@ -275,26 +277,22 @@ def _metrics(res, rejected, settled, lay: Layout, start_s, settle_s, recs) -> di
 
 
 def _messages(m: dict, rate: float) -> list[str]:
-    out = []
-    if m["resampled"]:
-        out.append(
-            f"resampled: {rate:g} Hz gives {m['native_samples_per_period']:.6g} samples per period (not a whole "
-            f"number); cubic-spline interpolated onto {m['samples_per_period']} samples per period"
-        )
-    if m["filled_samples"]:
-        out.append(
-            f"filled {m['filled_samples']} missing sample(s) in {m['recordings_with_filled_samples']} recording(s)"
-        )
-    for what in ("missing", "clipped", "short"):
-        if m[f"rejected_{what}"]:
-            out.append(f"rejected {m[f'rejected_{what}']} recording(s): {what}")
-    if m["drifting"]:
-        out.append(
-            f"{m['drifting']} recording(s) still drift between the first and last period (max {m['drift_max']:.3g}):"
-            f" excluded; wait longer before recording"
-        )
-    if m["recorded_before_settle_s"]:
-        out.append(f"{m['recorded_before_settle_s']} recording(s) analysed from before settle_s")
+    # (the count or flag that calls for a line, the line): formatted only where it is said
+    lines = [
+        ("resampled", lambda: f"resampled: {rate:g} Hz gives {m['native_samples_per_period']:.6g} samples per "
+         f"period (not a whole number); cubic-spline interpolated onto {m['samples_per_period']} samples per period"),
+        ("filled_samples", lambda: f"filled {m['filled_samples']} missing sample(s) in "
+         f"{m['recordings_with_filled_samples']} recording(s)"),
+        *((f"rejected_{w}", lambda w=w: f"rejected {m[f'rejected_{w}']} recording(s): {w}")
+          for w in ("missing", "clipped", "short")),
+        ("drifting", lambda: f"{m['drifting']} recording(s) still drift between the first and last period (max "
+         f"{m['drift_max']:.3g}): excluded; wait longer before recording"),
+        ("rig_unsettled", lambda: f"{m['rig_unsettled']} recording(s) the rig played to its allowance without "
+         f"judging them settled: excluded (recording.json's unsettled); a longer allowance would keep them"),
+        ("recorded_before_settle_s", lambda: f"{m['recorded_before_settle_s']} recording(s) analysed from before "
+         f"settle_s"),
+    ]  # fmt: skip
+    out = [line() for key, line in lines if m[key]]
     if m["snr_db_y_median"] is not None:
         out.append(f"estimated SNR of y: median {m['snr_db_y_median']:.1f} dB (5 % below {m['snr_db_y_p05']:.1f} dB)")
     elif m["periods"] < 2:
@@ -324,7 +322,7 @@ def _write(path, recipe, plant, p, n_out, u, y, rows, res, rejected, settled, re
     arr("phase", ph, ("sample", "bin"), unit="rad")
     arr("combination", comb, ("sample",), note="-1: no design.csv, read off the measured input")
     arr("signal_id", np.array(recs.ids, dtype=np.int64), ("sample",))
-    arr("converged", settled, ("sample",), note="not rejected, no drift beyond tolerance + noise")
+    arr("converged", settled, ("sample",), note="not rejected or rig-unsettled, no drift beyond tolerance + noise")
     arr("diverged", np.zeros(s, dtype=bool), ("sample",))
     arr("rejected", rejected, ("sample",), note="clipped, long gap of missing values, or too short")
     arr("settle_change", np.nan_to_num([c.drift for c in res], nan=0.0), ("sample",), unit=plant.output_unit)
