@@ -64,7 +64,7 @@ def one_case(
     adapter = virtual_adapter(snr_db=30.0, seed=seed, chains="auto", judge=judge)
     t0 = time.perf_counter()
     if kind == "one-shot":  # the recipe's design, as many signals as the campaign's rig time buys
-        cost = {"friction": 6.1, "eha": 1.45}[plant]  # s per signal back to back (friction: 837 took 1.42 h)
+        cost = {"friction": 6.1, "eha": 1.82}[plant]  # s per signal back to back (837 took 1.42 h; 2482, 1.26 h)
         n = int(budget_s / cost)
         one = rec.model_copy(update={"excitation": rec.excitation.model_copy(update={"samples": n, "seed": seed})})
         imp = run_acquire(one, store, adapter, scale=scale)
