@@ -53,12 +53,10 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="a JSON list of rows to add to")
     a = ap.parse_args()
     store = Store(a.store)
-    gens = sorted(store.artifacts("generator"), key=lambda g: g.manifest.get("created", ""))
-    if not gens:
-        raise SystemExit(f"{a.store} has no generator: run fit-generator first")
+    gen = store.latest("generator")
     rows = json.loads(a.out.read_text()) if a.out and a.out.exists() else []
     for ref in a.refs:
-        row = refine_row(store, gens[-1].key, ref, a.trials, a.seed)
+        row = refine_row(store, gen.key, ref, a.trials, a.seed)
         print(json.dumps(row), flush=True)
         rows = [r for r in rows if (r["generator"], r["reference"]) != (row["generator"], ref)] + [row]
     if a.out:

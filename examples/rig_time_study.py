@@ -140,7 +140,7 @@ def write_report(plant: str, rows: list[dict], out: Path) -> None:
         lines.append("| " + " | ".join(cells) + " |")
     (out / "rig_time.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
-    from harmonicff.report import figure, plain_pyplot, save
+    from harmonicff.report import figure, legend_outside, plain_pyplot, save
 
     plt = plain_pyplot()
     fig, axes = figure(plt, 1, len(REFS[plant]), (4 * len(REFS[plant]) + 3, 3.6), sharey=False)
@@ -157,12 +157,8 @@ def write_report(plant: str, rows: list[dict], out: Path) -> None:
         top = 1.1 * max(1.0, max(r["rig_seconds"] for r in rows) / 3600)
         ax.set(xlabel="rig time [h]", ylabel=f"max |e| [{unit}]", title=ref, xlim=(0, top), ylim=(0, None))
         ax.grid(True, alpha=0.3)
-    seen = {}  # every axes' entries (the last may have no goal lines), once each, beside the last
-    for ax in np.atleast_1d(axes):
-        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
-            seen.setdefault(label, handle)
-    last = np.atleast_1d(axes)[-1]
-    last.legend(seen.values(), seen.keys(), loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    panels = list(np.atleast_1d(axes))
+    legend_outside(panels[-1], panels[:-1])  # the last panel may have no goal lines: every panel's entries
     save(plt, fig, out / "rig_time.png")
 
 

@@ -91,9 +91,17 @@ def plain_log_axis(ax, values: np.ndarray, axis: str = "y", decades: float = 6.0
     target.set_minor_formatter(some if lo > 0 and hi / lo < 100 else NullFormatter())
 
 
-def legend_outside(ax) -> None:
-    """The legend to the right of the axes, outside them, so it never covers the data."""
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize=8, frameon=False)
+def legend_outside(ax, entries_of=()) -> None:
+    """The legend to the right of the axes, outside them, so it never covers the data. `entries_of`:
+    further axes whose entries it lists too, each label once (a row of panels with one legend)."""
+    seen = {}
+    for a in (ax, *entries_of):
+        for handle, label in zip(*a.get_legend_handles_labels(), strict=True):
+            seen.setdefault(label, handle)
+    ax.legend(
+        seen.values(), seen.keys(), loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize=8,
+        frameon=False,
+    )  # fmt: skip
 
 
 def figure(plt, rows: int, cols: int, size: tuple[float, float], **kw):

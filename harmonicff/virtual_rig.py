@@ -44,8 +44,8 @@ class SteadyState:
     u_features: np.ndarray  # (S, 2H+1)
     y_period: np.ndarray  # (S, steps_per_period) [SI]
     settle_periods: np.ndarray  # (S,)
+    converged: np.ndarray  # (S,) bool: judged settled within the allowance (else recorded anyway)
     final_state: np.ndarray | None = None  # (S, n_states) after the recorded period [SI]
-    converged: np.ndarray | None = None  # (S,) bool: judged settled within the allowance (else recorded anyway)
 
 
 @dataclass
@@ -91,7 +91,7 @@ def steady_state(
         res = settle(plant, inp, rule, x0=x0)
     # the time played before the recorded period: the coarse presettling periods are periods of the rig too
     return SteadyState(
-        np.asarray(u_features), res.y, res.settle_periods + res.presettle_periods, res.final_state, res.converged
+        np.asarray(u_features), res.y, res.settle_periods + res.presettle_periods, res.converged, res.final_state
     )
 
 
@@ -119,7 +119,7 @@ def back_to_back(
         x0 = None if final is None else torch.as_tensor(final[: len(rows)])
         st = steady_state(recipe, u_features[rows], samples_per_period, x0, judge_snr_db, judge_seed + step)
         y[rows], periods[rows], converged[rows], final = st.y_period, st.settle_periods, st.converged, st.final_state
-    return SteadyState(np.asarray(u_features), y, periods, final, converged)
+    return SteadyState(np.asarray(u_features), y, periods, converged, final)
 
 
 def log(
