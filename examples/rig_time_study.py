@@ -56,11 +56,19 @@ def tracking(store: Store, rec, gen_key: str, plant: str) -> dict:
 
 
 def one_case(
-    plant: str, kind: str, budget_s: float, seed: int, root: Path, judge: str = "model", pool: int = 1
+    plant: str,
+    kind: str,
+    budget_s: float,
+    seed: int,
+    root: Path,
+    judge: str = "model",
+    pool: int = 1,
+    start_fraction: float | None = None,
 ) -> dict:
     rec, scale = load_recipe(plant, "rig", {})
     name = f"{kind}-{int(budget_s)}s-seed{seed}" + ("" if judge == "model" else f"-{judge}-judge")
-    store = Store(root / (name + ("" if pool == 1 else f"-pool{pool}")))
+    start = "" if start_fraction is None else f"-start{start_fraction:g}"
+    store = Store(root / (name + ("" if pool == 1 else f"-pool{pool}") + start))
     adapter = virtual_adapter(snr_db=30.0, seed=seed, chains="auto", judge=judge)
     t0 = time.perf_counter()
     if kind == "one-shot":  # the recipe's design, as many signals as the campaign's rig time buys
@@ -79,6 +87,7 @@ def one_case(
             prior_samples=PRIOR_SAMPLES[plant] if prior else 0,
             seed=seed,
             reference_pool=pool,
+            **({} if start_fraction is None else {"start_fraction": start_fraction}),
         )
         res = run_campaign(rec, store, adapter, plan, scale=scale)
         sur, rig_s, signals = res.surrogate, res.campaign.metrics.rig_seconds, res.campaign.metrics.signals
@@ -86,7 +95,9 @@ def one_case(
     gen = run_fit_generator(store, from_key=sur.artifact.key)
     t2 = time.perf_counter()
     label = kind + ("" if judge == "model" else ", settling judged from the noisy output")
-    row = {"kind": label + ("" if pool == 1 else f", reference pool {pool}"), "reference_pool": pool}
+    label += "" if pool == 1 else f", reference pool {pool}"
+    label += "" if start_fraction is None or kind == "one-shot" else f", start {start_fraction:g}"
+    row = {"kind": label, "reference_pool": pool, "start_fraction": start_fraction}
     row |= {"budget_s": budget_s, "seed": seed, "rig_seconds": rig_s, "signals": signals, "judge": judge}
     row |= {"surrogate_test_mse": sur.metrics.test_mse, "compute_s": {"acquire": t1 - t0, "generator": t2 - t1}}
     row |= tracking(store, rec, gen.artifact.key, plant)
@@ -176,13 +187,16 @@ def main() -> None:
         help="the virtual rig judges settling from the model's output, or from the noisy output as a rig must",
     )
     ap.add_argument("--reference-pool", type=int, default=1, help="campaigns: class references drawn per signal")
+    ap.add_argument(
+        "--start-fraction", type=float, default=None, help="campaigns: share of the budget for the space-filling start"
+    )
     ap.add_argument("--work", default=".harmonicff-study", help="stores of the cases (cached between runs)")
     ap.add_argument("--out", default="docs/results")
     a = ap.parse_args()
     cases = [("campaign", b) for b in a.budgets] + [("prior", b) for b in a.prior]
     cases += [("one-shot", b) for b in a.one_shot]
     rows = [
-        one_case(a.plant, k, duration_s(b), s, Path(a.work) / a.plant, a.judge, a.reference_pool)
+        one_case(a.plant, k, duration_s(b), s, Path(a.work) / a.plant, a.judge, a.reference_pool, a.start_fraction)
         for k, b in cases
         for s in a.seeds
     ]

@@ -17,11 +17,11 @@ from typing import Annotated
 import typer
 
 from . import cli_tools
-from .cli_app import RichProgress, app, command, gate, maybe_recipe, print_metrics, recipe_from, task_args
+from .cli_app import Session, app, command, gate, maybe_recipe, print_metrics, recipe_from, task_args
 from .cli_options import (
     BudgetOpt,
+    Design,
     DeviceOpt,
-    EndpointOpt,
     FromOpt,
     JsonOpt,
     MaxErrorOpt,
@@ -29,29 +29,21 @@ from .cli_options import (
     PlantRecipeOpt,
     PriorParamOpt,
     PriorSamplesOpt,
-    QuietOpt,
     RecipeOpt,
-    RefFileOpt,
-    RefOpt,
-    RigCommandOpt,
     RigKind,
     RigOpt,
+    RigSettings,
     RoundsOpt,
     SamplesOpt,
     ScaleOpt,
     SignalFormat,
-    SnrOpt,
     SpecOpt,
-    StoreOpt,
-    TimeoutOpt,
     TrialRigOpt,
     duration_s,
-    rig_adapter,
 )
 from .errors import UserError
 from .recipes import plant_params
 from .resources import free_cores
-from .store import Store
 from .terminal import campaign_lines, err, out, scale_note, stage_line, tracking_table
 
 HEAVY_COMMANDS = {"simulate", "fit-surrogate", "fit-generator", "validate", "run", "refine", "acquire", "bench"}
@@ -73,13 +65,12 @@ def simulate(
     samples: SamplesOpt = None,
     seed: Annotated[int | None, typer.Option(help="design seed (overrides the recipe)")] = None,
     device: DeviceOpt = None,
-    store: StoreOpt = None,
     workers: Annotated[int | None, typer.Option(help="run chunks on a local dask cluster of N workers")] = None,
     scheduler: Annotated[str | None, typer.Option(help="address of a dask.distributed scheduler")] = None,
     scheduler_timeout: Annotated[
         float, typer.Option(help="seconds to wait for the --scheduler before giving up", min=0.1)
     ] = 10.0,
-    quiet: QuietOpt = False,
+    session: Session = Session(),
 ):
     """Excite the plant with multisines and record its periodic steady state."""
     rec, sc = recipe_from(plant, recipe, scale, samples=samples, device=device, seed=seed)
@@ -90,16 +81,16 @@ def simulate(
         from .distributed import dask_chunk_runner
 
         runner = dask_chunk_runner(workers=workers, scheduler=scheduler, connect_timeout_s=scheduler_timeout)
-    res = run_simulate(rec, Store(store), scale=sc, progress=RichProgress(quiet), chunk_runner=runner)
+    res = run_simulate(rec, session.open(), scale=sc, progress=session.progress(), chunk_runner=runner)
     stage_line(f"simulate ({rec.name}, {sc})", res)
 
 
 @command(epilog="Example: harmonicff spectra --from 3fa2c1")
-def spectra(from_: FromOpt = None, plant: PlantOpt = None, store: StoreOpt = None, quiet: QuietOpt = False):
+def spectra(from_: FromOpt = None, plant: PlantOpt = None, session: Session = Session()):
     """DFT over whole periods at the grid bins: U_hat, Y_hat per sample."""
     from .pipeline.spectra import run_spectra
 
-    stage_line("spectra", run_spectra(Store(store), from_key=from_, plant=plant, progress=RichProgress(quiet)))
+    stage_line("spectra", run_spectra(session.open(), from_key=from_, plant=plant, progress=session.progress()))
 
 
 @command(epilog="Example: harmonicff excite --plant-spec my_rig.toml --export rig_run/ --rate 1000")
@@ -139,15 +130,14 @@ def import_(
     max_gap: Annotated[
         int | None, typer.Option(help="longest run of missing samples filled [samples]; default 1 % of a period")
     ] = None,
-    store: StoreOpt = None,
-    quiet: QuietOpt = False,
+    session: Session = Session(),
 ):
     """Read measured u(t), y(t) into an artifact that spectra accepts like a simulate artifact."""
     from .pipeline.importing import run_import
 
     rec, sc = recipe_from(plant, plant_spec, scale) if (plant or plant_spec) else (None, "")
     res = run_import(
-        folder, Store(store), recipe=rec, scale=sc, periods=periods, max_gap=max_gap, progress=RichProgress(quiet)
+        folder, session.open(), recipe=rec, scale=sc, periods=periods, max_gap=max_gap, progress=session.progress()
     )
     stage_line("import", res)
 
@@ -161,18 +151,11 @@ def _fit_command(name: str, stage_module: str, runner: str, doc: str) -> None:
         recipe: RecipeOpt = None,
         scale: ScaleOpt = None,
         device: DeviceOpt = None,
-        store: StoreOpt = None,
-        quiet: QuietOpt = False,
+        session: Session = Session(),
     ):
         run_fit = getattr(importlib.import_module(stage_module), runner)
-        res = run_fit(
-            Store(store),
-            from_key=from_,
-            plant=plant,
-            recipe=maybe_recipe(plant, recipe, scale),
-            progress=RichProgress(quiet),
-            device=device or "cpu",
-        )
+        store, progress, recipe = session.open(), session.progress(), maybe_recipe(plant, recipe, scale)
+        res = run_fit(store, from_key=from_, plant=plant, recipe=recipe, progress=progress, device=device or "cpu")
         stage_line(name, res)
 
     fit.__doc__ = doc
@@ -195,20 +178,16 @@ _fit_command(
 
 @command(epilog="Example: harmonicff validate --ref square45mm --json")
 def validate(
-    ref: RefOpt = None,
-    ref_file: RefFileOpt = None,
-    from_: FromOpt = None,
-    plant: PlantOpt = None,
+    design: Design = Design(),
     recipe: PlantRecipeOpt = None,
-    store: StoreOpt = None,
+    session: Session = Session(),
     json_: JsonOpt = False,
-    quiet: QuietOpt = False,
     max_error: MaxErrorOpt = None,
 ):
     """Play G's input on the physics plant and report tracking after steady state."""
     from .pipeline.validate import run_validate
 
-    res = run_validate(**task_args(store, recipe, ref, ref_file, from_, plant, quiet))
+    res = run_validate(**task_args(session, design, recipe))
     if not json_:
         tracking_table([(res.metrics, res.artifact.key)]).show(err)
         smoke_note([res])
@@ -224,23 +203,16 @@ def run(
     ref: Annotated[list[str] | None, typer.Option("--ref", help="references to validate (default: all named)")] = None,
     samples: SamplesOpt = None,
     device: DeviceOpt = None,
-    store: StoreOpt = None,
+    session: Session = Session(),
     json_: JsonOpt = False,
-    quiet: QuietOpt = False,
 ):
     """Chain every stage (cache hits where nothing changed) and print the validation metrics."""
     from .pipeline.run import run_all
 
     rec, sc = recipe_from(plant, recipe, scale, samples=samples, device=device)
-    results = run_all(
-        rec,
-        Store(store),
-        scale=sc,
-        refs=ref,
-        progress=RichProgress(quiet),
-        device=device or "cpu",
-        on_stage=None if json_ else stage_line,
-    )
+    on_stage = None if json_ else stage_line
+    store, progress = session.open(), session.progress()
+    results = run_all(rec, store, scale=sc, refs=ref, progress=progress, device=device or "cpu", on_stage=on_stage)
     if json_:
         out.print_json(json.dumps([dict(r.summary, key=r.artifact.key) for r in results]))
     else:
@@ -250,53 +222,38 @@ def run(
 
 @command(epilog="Example: harmonicff refine --plant eha --ref twoharm --trials 5 --plant-param P_s=8e6")
 def refine(
-    ref: RefOpt = None,
-    ref_file: RefFileOpt = None,
+    design: Design = Design(),
     trials: Annotated[int, typer.Option(help="plant trials after the first")] = 5,
     damping: Annotated[float, typer.Option(help="Levenberg-Marquardt damping (relative)")] = 1e-3,
     plant_param: Annotated[
         list[str] | None, typer.Option(help="NAME=VALUE: the plant played differs from the recipe's (repeatable)")
     ] = None,
     rig: TrialRigOpt = None,
-    rig_command: RigCommandOpt = None,
-    endpoint: EndpointOpt = None,
-    timeout: TimeoutOpt = 3600.0,
-    snr: SnrOpt = 30.0,
+    rig_settings: RigSettings = RigSettings(),
     rig_periods: Annotated[int, typer.Option(help="with --rig: periods the rig logs per trial")] = 4,
-    from_: FromOpt = None,
-    plant: PlantOpt = None,
     recipe: PlantRecipeOpt = None,
-    store: StoreOpt = None,
+    session: Session = Session(),
     json_: JsonOpt = False,
-    quiet: QuietOpt = False,
     max_error: MaxErrorOpt = None,
 ):
     """Iterative learning on the plant or a rig: correct the input with the surrogate's Jacobian, trial by trial."""
     from .pipeline.refine import run_refine
 
-    adapter = (
-        rig_adapter(rig.value, command=rig_command, endpoint=endpoint, timeout_s=timeout, snr_db=snr) if rig else None
-    )
-    args = task_args(store, recipe, ref, ref_file, from_, plant, quiet)
-    res = run_refine(
-        **args, trials=trials, damping=damping, plant_overrides=plant_params(plant_param), rig=adapter,
-        rig_periods=rig_periods,
-    )  # fmt: skip
+    adapter = rig_settings.adapter(rig) if rig else None
+    trial = {"trials": trials, "damping": damping, "plant_overrides": plant_params(plant_param), "rig": adapter}
+    res = run_refine(**task_args(session, design, recipe), **trial, rig_periods=rig_periods)
     print_metrics("refine", res, json_, res.metrics.headline())
     gate(res.metrics, max_error)
 
 
 @command(epilog="Example: harmonicff acquire --plant friction --scale rig --rig virtual --budget 1h")
 def acquire(
+    rig: RigOpt = RigKind.virtual,
+    rig_settings: RigSettings = RigSettings(),
     plant_spec: SpecOpt = None,
     plant: PlantOpt = None,
     scale: ScaleOpt = None,
     samples: SamplesOpt = None,
-    rig: RigOpt = RigKind.virtual,
-    rig_command: RigCommandOpt = None,
-    endpoint: EndpointOpt = None,
-    timeout: TimeoutOpt = 3600.0,
-    snr: SnrOpt = 30.0,
     budget: BudgetOpt = None,
     rounds: RoundsOpt = None,
     prior_param: PriorParamOpt = None,
@@ -308,14 +265,13 @@ def acquire(
         int, typer.Option(help="campaign: class references drawn per signal, the uncertain ones played", min=1)
     ] = 1,
     folder: Annotated[Path | None, typer.Option(help="batch folder (default: under the store)")] = None,
-    store: StoreOpt = None,
-    quiet: QuietOpt = False,
+    session: Session = Session(),
 ):
     """Have the rig play the excitation (or, with --budget, a sequential campaign) and import it."""
     from .pipeline.acquire import run_acquire
     from .pipeline.campaign import campaign_plan, run_campaign
 
-    adapter = rig_adapter(rig.value, command=rig_command, endpoint=endpoint, timeout_s=timeout, snr_db=snr)
+    adapter = rig_settings.adapter(rig)
     rec, sc = recipe_from(plant, plant_spec, scale, samples=samples)
     if budget is None:  # one batch: the recipe's excitation
         if rounds is not None or prior_param or prior_samples or polish_proposals or reference_pool != 1:
@@ -323,7 +279,7 @@ def acquire(
                 "--rounds, --prior-param, --prior-samples, --polish-proposals and --reference-pool plan a "
                 "campaign: give --budget too"
             )
-        res = run_acquire(rec, Store(store), adapter, scale=sc, folder=folder, progress=RichProgress(quiet))
+        res = run_acquire(rec, session.open(), adapter, scale=sc, folder=folder, progress=session.progress())
         return stage_line(f"acquire ({adapter.name} rig)", res)
     plan = campaign_plan(
         duration_s(budget),
@@ -333,7 +289,7 @@ def acquire(
         polish_proposals=polish_proposals,
         reference_pool=reference_pool,
     )
-    res = run_campaign(rec, Store(store), adapter, plan, scale=sc, progress=RichProgress(quiet))
+    res = run_campaign(rec, session.open(), adapter, plan, scale=sc, progress=session.progress())
     campaign_lines(res)
 
 

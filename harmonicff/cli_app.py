@@ -3,14 +3,18 @@ notices Ctrl-C, and the recipe and task arguments built from options (cli.py hol
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import inspect
 import json
 import signal
+import typing
 from pathlib import Path
 
 import typer
 
 from ._version import __version__
+from .cli_options import QuietOpt, StoreOpt
 from .errors import UserError
 from .recipes import load_recipe
 from .store import Store
@@ -58,16 +62,36 @@ def _on_sigint(signum, frame) -> None:
 RichProgress = functools.partial(_RichProgress, interrupted=lambda: _interrupted)
 
 
+@dataclasses.dataclass(frozen=True)
+class Session:
+    """The artifact store and whether to draw progress: the option group every stage command takes."""
+
+    store: StoreOpt = None
+    quiet: QuietOpt = False
+
+    def open(self) -> Store:
+        """The store of `--store` (or $HARMONICFF_STORE, or ./.harmonicff)."""
+        return Store(self.store)
+
+    def progress(self) -> _RichProgress:
+        """The progress sink: drawn unless `--quiet`, and noticing Ctrl-C."""
+        return RichProgress(self.quiet)
+
+
 def command(name: str | None = None, epilog: str | None = None):
     """Register a command whose body runs under the one error handler: UserError -> its message and its
     exit code (2); Ctrl-C -> a message and 130."""
 
     def register(fn):
+        signature, groups = spread_groups(fn)
+
         @functools.wraps(fn)
-        def guarded(*args, **kwargs):
+        def guarded(**kwargs):
             signal.signal(signal.SIGINT, _on_sigint)
+            for name, (group, fields) in groups.items():
+                kwargs[name] = group(**{f: kwargs.pop(f) for f in fields})
             try:
-                return fn(*args, **kwargs)
+                return fn(**kwargs)
             except UserError as exc:
                 err.print(f"[bold red]error:[/] {exc}", highlight=False)
                 raise typer.Exit(exc.exit_code) from None
@@ -75,9 +99,29 @@ def command(name: str | None = None, epilog: str | None = None):
                 err.print("[bold yellow]interrupted:[/] finished chunks are kept; rerun the same command to resume")
                 raise typer.Exit(130) from None
 
+        guarded.__signature__ = signature
         return app.command(name, epilog=epilog)(guarded)
 
     return register
+
+
+def spread_groups(fn) -> tuple[inspect.Signature, dict[str, tuple[type, list[str]]]]:
+    """The signature typer reads for `fn`: each parameter annotated with an option group (a dataclass of
+    `cli_options`) replaced by the group's fields, and {parameter: (group, its field names)}."""
+    hints = typing.get_type_hints(fn, include_extras=True)
+    params, groups = [], {}
+    for p in inspect.signature(fn).parameters.values():
+        kind = hints.get(p.name, p.annotation)
+        if not (isinstance(kind, type) and dataclasses.is_dataclass(kind)):
+            params.append(p.replace(kind=inspect.Parameter.KEYWORD_ONLY, annotation=kind))
+            continue
+        fields = typing.get_type_hints(kind, include_extras=True)
+        groups[p.name] = (kind, list(fields))
+        params += [
+            inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=f.default, annotation=fields[f.name])
+            for f in dataclasses.fields(kind)
+        ]
+    return inspect.Signature(params), groups
 
 
 def recipe_from(plant: str | None, recipe: Path | None, scale: str | None, samples=None, device=None, seed=None):
@@ -102,17 +146,14 @@ def maybe_recipe(plant, recipe, scale):
     return recipe_from(plant, recipe, scale)[0]
 
 
-def task_args(store, recipe: Path | None, ref, ref_file, from_, plant, quiet) -> dict:
+def task_args(session: Session, design, recipe: Path | None) -> dict:
     """The arguments validate and refine share: the store, the recipe a user names to authorise a python
-    plant recorded in the store (None if not given), the reference, the parent and the progress sink."""
+    plant recorded in the store (None if not given), the design (`cli_options.Design`) and the progress sink."""
     return {
-        "store": Store(store),
+        "store": session.open(),
         "recipe": load_recipe(str(recipe))[0] if recipe is not None else None,
-        "ref_name": ref,
-        "ref_file": ref_file,
-        "from_key": from_,
-        "plant": plant,
-        "progress": RichProgress(quiet),
+        **design.selection(),
+        "progress": session.progress(),
     }
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from enum import Enum, StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -141,3 +142,38 @@ def rig_adapter(
 
         return OpcUaAdapter(endpoint, timeout_s=timeout_s)
     raise UserError(f"unknown rig {kind!r}: use virtual, command or opcua")
+
+
+# ---------------------------------------------------------------------------------- option groups
+# A command parameter annotated with one of these dataclasses stands for the group's options on the
+# command line (`cli_app.command` spreads them into the signature typer reads, and gathers them back;
+# `cli_app.Session` is the one whose methods need the app).
+@dataclass(frozen=True)
+class Design:
+    """Which feedforward design a task command (validate, refine, export) works on: the reference and
+    the artifact it comes from."""
+
+    ref: RefOpt = None
+    ref_file: RefFileOpt = None
+    from_: FromOpt = None
+    plant: PlantOpt = None
+
+    def selection(self) -> dict:
+        """The keywords of `run_validate`, `run_refine` and `run_export` that name the design."""
+        return {"ref_name": self.ref, "ref_file": self.ref_file, "from_key": self.from_, "plant": self.plant}
+
+
+@dataclass(frozen=True)
+class RigSettings:
+    """How to reach the rig of `--rig`, and what the virtual rig adds."""
+
+    rig_command: RigCommandOpt = None
+    endpoint: EndpointOpt = None
+    timeout: TimeoutOpt = 3600.0
+    snr: SnrOpt = 30.0
+
+    def adapter(self, kind: RigKind) -> RigAdapter:
+        """The adapter for `--rig KIND` with these settings (`rig_adapter`)."""
+        return rig_adapter(
+            kind.value, command=self.rig_command, endpoint=self.endpoint, timeout_s=self.timeout, snr_db=self.snr
+        )

@@ -9,13 +9,10 @@ from typing import Annotated
 import typer
 
 from .cli_options import (
+    Design,
     DeviceOpt,
     ExportFormat,
-    FromOpt,
     JsonOpt,
-    PlantOpt,
-    RefFileOpt,
-    RefOpt,
     ScaleOpt,
     StageName,
     StoreOpt,
@@ -147,8 +144,7 @@ def schema(
 def export(
     out_file: Annotated[Path, typer.Option("--out", help="waveform CSV path (a .h C header is written beside it)")],
     rate: Annotated[float, typer.Option("--rate", help="sample rate of the waveform [Hz]")] = 1000.0,
-    ref: RefOpt = None,
-    ref_file: RefFileOpt = None,
+    design: Design = Design(),
     generator: Annotated[
         Path | None,
         typer.Option(
@@ -158,24 +154,13 @@ def export(
     fmt: Annotated[
         ExportFormat, typer.Option("--format", help="waveform file: csv (t_s,u) or mat (MATLAB)")
     ] = ExportFormat.csv,
-    from_: FromOpt = None,
-    plant: PlantOpt = None,
     store: StoreOpt = None,
 ):
     """Write the feedforward waveform (CSV or .mat, and a C lookup table) and optionally G (.pt2 or .onnx)."""
     from .pipeline.export import run_export
 
-    r = run_export(
-        Store(store),
-        out=out_file,
-        rate_hz=rate,
-        ref_name=ref,
-        ref_file=ref_file,
-        from_key=from_,
-        plant=plant,
-        generator_out=generator,
-        fmt=fmt.value,
-    )
+    where = {"out": out_file, "rate_hz": rate, "generator_out": generator, "fmt": fmt.value}
+    r = run_export(Store(store), **where, **design.selection())
     also = f", generator -> {r.generator}" if r.generator else ""
     err.print(f"export: {r.samples} samples from {r.source} -> {r.waveform}, {r.header}{also}", highlight=False)
     out.print(str(r.waveform), highlight=False)

@@ -226,3 +226,44 @@ def test_a_missing_recipe_file_and_an_empty_store_say_what_to_do(tmp_path):
     assert p.returncode == 2 and "nope.toml does not exist" in p.stderr and "unknown plant" not in p.stderr
     p = cli("validate", "--ref", "sin10deg", store=tmp_path / "st")
     assert p.returncode == 2 and "harmonicff fit-generator" in p.stderr and "harmonicff run" in p.stderr
+
+
+def test_an_option_group_is_spread_into_options_and_gathered_back():
+    """A command's dataclass parameter stands for its fields on the command line: typer sees the fields
+    in their place (keyword-only, their own defaults), and the body gets the group rebuilt from them."""
+    import inspect
+    from dataclasses import dataclass
+
+    from typer.testing import CliRunner
+
+    from harmonicff.cli_app import app, command, spread_groups
+    from harmonicff.cli_options import Design, PlantOpt, RefOpt
+
+    def body(first: int = 1, design: Design = Design(), last: PlantOpt = None):
+        return design
+
+    signature, groups = spread_groups(body)
+    assert list(signature.parameters) == ["first", "ref", "ref_file", "from_", "plant", "last"]
+    assert {p.kind for p in signature.parameters.values()} == {inspect.Parameter.KEYWORD_ONLY}
+    assert groups == {"design": (Design, ["ref", "ref_file", "from_", "plant"])}
+    assert signature.parameters["ref"].annotation == RefOpt
+
+    @dataclass(frozen=True)
+    class Pair:
+        ref: RefOpt = None
+        plant: PlantOpt = "friction"
+
+    seen = []
+
+    @command("group-probe")
+    def probe(pair: Pair = Pair()):
+        seen.append(pair)
+
+    try:
+        assert CliRunner().invoke(app, ["group-probe", "--ref", "twoharm"]).exit_code == 0
+        assert seen == [Pair(ref="twoharm", plant="friction")]
+        assert Design(ref="a", from_="3fa2").selection() == {
+            "ref_name": "a", "ref_file": None, "from_key": "3fa2", "plant": None
+        }  # fmt: skip
+    finally:
+        app.registered_commands[:] = [c for c in app.registered_commands if c.name != "group-probe"]
