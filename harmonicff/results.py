@@ -26,31 +26,39 @@ def _g(x: float | None, unit: str = "") -> str:
 
 
 class SimulateMetrics(StageMetrics):
+    """How the signals settled: counts of signals, and the settling time over those that converged."""
+
     signals: int
     converged: int
-    not_converged: int
+    not_converged: int  # still changing after the solver's allowance of periods
     diverged: int
-    flagged: int
-    settle_periods_median: float
-    settle_periods_max: int
-    settle_s_median: float
+    flagged: int  # not usable for training: not converged or diverged
+
+    # settling time of the converged signals
+    settle_periods_median: float  # [periods]
+    settle_periods_max: int  # [periods]
+    settle_s_median: float  # [s]
 
     def headline(self) -> str:
         return f"{self.signals} signals, {self.flagged} flagged"
 
 
 class ImportMetrics(StageMetrics):
+    """What a recording folder held and what of it is usable: counts of signals unless named otherwise."""
+
     signals: int
     usable: int
-    periods: int
-    sample_rate_hz: float
-    samples_per_period: int
+    periods: int  # whole periods of each recording analysed [-]
+    sample_rate_hz: float  # the recordings' rate [Hz]
+    samples_per_period: int  # after resampling onto the grid's period [-]
     resampled: bool
-    drifting: int
-    rig_unsettled: int = 0
-    rejected_missing: int
-    rejected_clipped: int
-    rejected_short: int
+
+    # signals not used, and why
+    drifting: int  # still drifting between the first and the last period analysed
+    rig_unsettled: int = 0  # the rig reported it did not see the signal settle
+    rejected_missing: int  # a run of missing samples longer than the longest one filled
+    rejected_clipped: int  # the input or the output sits at its range
+    rejected_short: int  # the recording holds fewer whole periods than asked for
     rig_seconds: float | None = None  # rig time the recordings took, when harmonicff drove the rig [s]
 
     def headline(self) -> str:
@@ -100,6 +108,10 @@ class TrainedMetrics(StageMetrics):
     best_epoch: int
     train_seconds: float
 
+    def mse(self, x: float | None) -> str:
+        """An MSE of these metrics as the headlines print it, with its unit²."""
+        return _g(x, f" {self.unit}²")
+
 
 class SurrogateMetrics(TrainedMetrics):
     """MSEs over the packed features in `unit`²."""
@@ -107,7 +119,9 @@ class SurrogateMetrics(TrainedMetrics):
     train_mse: float | None
     val_mse: float | None
     test_mse: float | None
-    linear_only_test_mse: float | None
+    linear_only_test_mse: float | None  # the network's linear part alone, on the test split
+
+    # signals: those used and those the spectra excluded; the split of those used
     signals_used: int
     excluded: int
     train: int
@@ -115,10 +129,9 @@ class SurrogateMetrics(TrainedMetrics):
     test: int
 
     def headline(self) -> str:
-        u = f" {self.unit}²"
         return (
-            f"MSE train {_g(self.train_mse, u)}, val {_g(self.val_mse, u)}, test {_g(self.test_mse, u)} "
-            f"(linear part alone {_g(self.linear_only_test_mse, u)}); {self.signals_used} signals"
+            f"MSE train {self.mse(self.train_mse)}, val {self.mse(self.val_mse)}, test {self.mse(self.test_mse)} "
+            f"(linear part alone {self.mse(self.linear_only_test_mse)}); {self.signals_used} signals"
         )
 
 
@@ -131,14 +144,14 @@ class GeneratorMetrics(TrainedMetrics):
     val_references: int
 
     def headline(self) -> str:
-        u = f" {self.unit}²"
-        return f"MSE train {_g(self.train_mse, u)}, val {_g(self.val_mse, u)}; {self.references} references"
+        return f"MSE train {self.mse(self.train_mse)}, val {self.mse(self.val_mse)}; {self.references} references"
 
 
 class ClassErrors(StageMetrics):
     """Tracking over validation references of the training class, played on the plant: MSEs in `unit`²."""
 
     unit: str
+    # over every reference's measured window, and over every reference's harmonic coefficients
     time_mse: float
     freq_mse: float
     references: int
@@ -148,17 +161,24 @@ class ValidateMetrics(StageMetrics):
     """Tracking of one reference after steady state, errors in `unit`."""
 
     reference: str
-    input: str
+    input: str  # what was played: G's input, polished through F, or a refined one
     unit: str
-    max_abs_error: float
+
+    # the plant's steady state against the reference [unit]
+    max_abs_error: float  # against the reference's part on the grid
     rms_error: float
-    max_abs_error_full_reference: float
-    max_error_at_input_bins: float
+    max_abs_error_full_reference: float  # against the whole reference, its content off the grid included
+    max_error_at_input_bins: float  # the error's largest harmonic amplitude at the bins the input uses
+
+    # G's own input, before any polish, on the plant [unit]
     network_max_abs_error: float
     network_max_error_at_input_bins: float
-    input_components: int
+
+    input_components: int  # harmonics of the input with non-zero amplitude [-]
     warnings: list[str]
     outside_training_class: bool
+
+    # the analytic regulator-equation input c(v) truncated to the grid, where the plant kind has one [unit]
     analytic_max_abs_error: float | None = None
     analytic_rms_error: float | None = None
     validation_references: ClassErrors | None = None
@@ -173,13 +193,16 @@ class RefineMetrics(StageMetrics):
     reference: str
     unit: str
     trials: int
-    input_bins: list[int]
+    input_bins: list[int]  # the harmonics the input may use [-]
+
+    # [unit]: the first trial, then the best
     initial_max_abs_error: float
     initial_max_error_at_input_bins: float
     max_abs_error: float
     rms_error: float
     max_error_at_input_bins: float
-    plant_overrides: dict[str, float]
+
+    plant_overrides: dict[str, float]  # the plant played differs from the recipe's in these (SI)
     rig_seconds: float | None = None  # trials on a rig: the rig time they took [s]
     adapter: str | None = None
 
