@@ -27,6 +27,16 @@ class Played:
     output_unit: str = ""
 
 
+def last_period_change(y: np.ndarray, samples_per_period: int) -> np.ndarray:
+    """How far each played output is from a periodic steady state: the largest |change| of each row of
+    y (B, periods * samples_per_period) between its last two periods [SI] (NaN with fewer than two)."""
+    y = np.atleast_2d(y)
+    n = samples_per_period
+    if y.shape[1] < 2 * n:
+        return np.full(y.shape[0], np.nan)
+    return np.max(np.abs(y[:, -n:] - y[:, -2 * n : -n]), axis=1)
+
+
 def play(recipe: Recipe, u_features: np.ndarray, periods: int, samples_per_period: int) -> Played:
     """Simulate packed input features (B, F) from rest for `periods` periods."""
     require_simulator(recipe.plant, "playing an input on the plant")

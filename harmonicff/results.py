@@ -155,6 +155,10 @@ class ClassErrors(StageMetrics):
     time_mse: float
     freq_mse: float
     references: int
+    # the largest change of an output between its last two periods played [unit], and how many of the
+    # references change by solver.settle_tol or more there: their MSEs are not of a steady state
+    steady_state_change_max: float | None = None
+    unsettled: int = 0
 
 
 class ValidateMetrics(StageMetrics):
@@ -169,6 +173,7 @@ class ValidateMetrics(StageMetrics):
     rms_error: float
     max_abs_error_full_reference: float  # against the whole reference, its content off the grid included
     max_error_at_input_bins: float  # the error's largest harmonic amplitude at the bins the input uses
+    steady_state_change: float | None = None  # largest change between the last two periods played
 
     # G's own input, before any polish, on the plant [unit]
     network_max_abs_error: float

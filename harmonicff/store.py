@@ -54,7 +54,7 @@ REGISTRY: dict[str, StageInfo] = {
         StageInfo("spectra", 2, ("simulate", "import", "campaign"), "spectra"),
         StageInfo("surrogate", 4, ("spectra",), "fit-surrogate"),
         StageInfo("generator", 4, ("surrogate",), "fit-generator"),
-        StageInfo("validate", 3, ("generator", "refine"), "validate"),
+        StageInfo("validate", 4, ("generator", "refine"), "validate"),
         StageInfo("refine", 3, ("generator",), "refine"),
     )
 }

@@ -211,3 +211,38 @@ def test_figures_keep_legends_off_the_data_and_draw_phase_beside_magnitude(quick
     assert "phase" in p1.get_ylabel() and "phase" in p2.get_ylabel() and "|Y|" in a1.get_ylabel()
     for fig in figs.values():
         report.plain_pyplot().close(fig)
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_validate_says_when_its_figures_are_not_of_a_steady_state(quick_runs, plant):
+    """The headline output's change between the last two periods played is the stored signals' own, and
+    a change of settle_tol or more is said; one settling period from rest is never a steady state."""
+    from harmonicff.pipeline.validate import steadiness_warnings, tracking_metrics
+    from harmonicff.playback import play
+    from harmonicff.results import ClassErrors
+
+    _, rec, results = quick_runs[plant]
+    spp, tol = rec.solver.record_samples_per_period, rec.solver.settle_tol
+    scale, unit = (180 / np.pi, "deg") if plant == "friction" else (1e3, "mm")
+    for r in results:
+        m = r.summary
+        g = zarr.open_group(str(r.artifact.file("signals.zarr")), mode="r")
+        y = g["y"][g.attrs["inputs"].index(m["input"])]
+        change = np.max(np.abs(y[-spp:] - y[-2 * spp : -spp]))
+        assert m["steady_state_change"] == pytest.approx(change * scale, rel=1e-12)
+        assert any("not a steady state" in w for w in m["warnings"]) == (change >= tol)
+        vr = m["validation_references"]
+        assert 0 <= vr["unsettled"] <= vr["references"] and vr["steady_state_change_max"] >= 0
+        assert any("class references are not at a steady state" in w for w in m["warnings"]) == (vr["unsettled"] > 0)
+    # one period of settling from rest: the played output is still far from periodic
+    short = rec.model_copy(update={"validation": rec.validation.model_copy(update={"settle_periods": 1})})
+    ref = named_reference(plant, results[0].summary["reference"], rec.grid)
+    played = play(short, g["u_features"][0], 2, spp)
+    first = np.max(np.abs(played.y[0, spp:] - played.y[0, :spp]))
+    tm = tracking_metrics(short, ref, played, 0, spp, scale)
+    assert tm["steady_state_change"] == pytest.approx(first * scale, rel=1e-12) and first > 10 * tol
+    classes = ClassErrors(unit=unit, time_mse=1.0, freq_mse=1.0, references=8, steady_state_change_max=0.5, unsettled=3)
+    said = steadiness_warnings(short, first, classes, scale, unit)
+    assert len(said) == 2 and f"changes by {first * scale:.3g} {unit}" in said[0] and "now 1" in said[0]
+    assert said[1].startswith("3 of 8 class references") and f"up to 0.5 {unit}" in said[1]
+    assert steadiness_warnings(short, 0.5 * tol, None, scale, unit) == []

@@ -30,7 +30,7 @@ from ..linear_gains import (
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
 from ..plants import build_plant
-from ..playback import Played, play
+from ..playback import Played, last_period_change, play
 from ..polish import polish
 from ..progress import ProgressSink, SilentProgress
 from ..references import Reference, reference_class_features
@@ -64,6 +64,7 @@ def tracking_metrics(recipe: Recipe, ref: Reference, played: Played, row: int, s
         "max_abs_error": float(np.max(np.abs(e)) * scale),
         "rms_error": float(np.sqrt(np.mean(e**2)) * scale),
         "max_abs_error_full_reference": float(np.max(np.abs(y - yr_full)) * scale),
+        "steady_state_change": float(last_period_change(played.y[row], spp)[0] * scale),
         "error_per_bin": [float(x * scale) for x in e_bins],
         "y_features": fy.tolist(),
         "input_components": int(np.sum(bin_amplitudes(played.u_features[row]) > 1e-12)),
@@ -203,7 +204,37 @@ def class_errors(recipe: Recipe, gen, sur, scale: float, unit: str) -> ClassErro
     yr = vr @ synthesis_matrix(recipe.grid.harmonics, th).T
     ev = (pv.y[:, -m:] - yr) * scale
     fe = (analyse(pv.y[:, -m:], recipe.grid.harmonics, v.measure_periods) - vr) * scale
-    return ClassErrors(unit=unit, time_mse=float(np.mean(ev**2)), freq_mse=float(np.mean(fe**2)), references=len(vr))
+    change = last_period_change(pv.y, spp)
+    return ClassErrors(
+        unit=unit,
+        time_mse=float(np.mean(ev**2)),
+        freq_mse=float(np.mean(fe**2)),
+        references=len(vr),
+        steady_state_change_max=float(np.max(change) * scale),
+        unsettled=int(np.sum(~(change < recipe.solver.settle_tol))),
+    )
+
+
+def steadiness_warnings(
+    recipe: Recipe, change_si: float, classes: ClassErrors | None, scale: float, unit: str
+) -> list[str]:
+    """What validate says when its figures are not of a steady state: the headline output [SI], or some
+    of the class references', still changes between the last two periods by settle_tol or more."""
+    tol, v = recipe.solver.settle_tol, recipe.validation
+    fix = f"raise validation.settle_periods (now {v.settle_periods}) and validate again"
+    out = []
+    if not change_si < tol:
+        out.append(
+            f"not a steady state: the output still changes by {change_si * scale:.3g} {unit} between the last two "
+            f"periods played (solver.settle_tol {tol * scale:.3g} {unit}); {fix}"
+        )
+    if classes is not None and classes.unsettled:
+        out.append(
+            f"{classes.unsettled} of {classes.references} class references are not at a steady state (their "
+            f"output changes by up to {classes.steady_state_change_max:.3g} {unit} between the last two periods, "
+            f"solver.settle_tol {tol * scale:.3g} {unit}): the class MSEs include their transients; {fix}"
+        )
+    return out
 
 
 def validate_parents(task: Task) -> dict[str, str]:
@@ -249,6 +280,10 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
         results[n] = r
     primary = "refined" if task.refined is not None else ("data_driven_polished" if v.polish else "data_driven")
     dd, an = results[primary], results.get("analytic_truncated")
+    classes = class_errors_of(task, gen, sur, scale, unit)
+    unsteady = steadiness_warnings(recipe, dd["steady_state_change"] / scale, classes, scale, unit)
+    for w in unsteady:
+        progress.log(f"[yellow]warning:[/] {w}")
     metrics = ValidateMetrics(
         reference=ref.name,
         input=primary,
@@ -261,11 +296,12 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
         max_abs_error_full_reference=dd["max_abs_error_full_reference"],
         max_error_at_input_bins=_max_at_input_bins(dd),
         input_components=dd["input_components"],
-        warnings=warnings,
+        warnings=warnings + unsteady,
         outside_training_class=bool(warnings),
+        steady_state_change=dd["steady_state_change"],
         analytic_max_abs_error=an["max_abs_error"] if an else None,
         analytic_rms_error=an["rms_error"] if an else None,
-        validation_references=class_errors_of(task, gen, sur, scale, unit),
+        validation_references=classes,
         data=data_lineage(task.root),
     )
     (tmp / "figures").mkdir(parents=True)
