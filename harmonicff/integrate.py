@@ -136,9 +136,13 @@ def step_function(plant: BatchedPlant, dt: float, backend: str = "eager", k: int
         # dynamic_threads: a parallel loop whatever batch the first call has. Without it inductor decides
         # from the first call's size, and its on-disk cache hands a kernel first compiled for a small
         # batch, single-threaded, to every later process
-        _COMPILED[key] = torch.compile(
+        compiled = torch.compile(
             make(plant, dt, k, components=True), dynamic=True, options={"cpp.dynamic_threads": True}
         )
+        # the plant's parameters and the step are constants of this kernel (it is cached per their values):
+        # traced as such, not as float inputs that every call wraps in tensors again, which is most of a
+        # call's cost when the batch is small (the pool's stragglers). Same numbers, bit for bit.
+        _COMPILED[key] = torch._dynamo.config.patch(specialize_float=True)(compiled)
     return _COMPILED[key]
 
 

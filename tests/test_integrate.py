@@ -306,6 +306,61 @@ def test_a_plant_with_only_a_stacked_derivative_integrates_bitwise_the_same(kind
     assert not torch.equal(out[0][0], x)  # it moved
 
 
+@pytest.mark.parametrize("plant", ["friction", pytest.param("eha", marks=pytest.mark.slow)])
+def test_a_compiled_kernel_holds_the_plant_parameters_as_constants_with_the_same_numbers(plant):
+    """step_function's kernel is traced with the plant's parameters as constants (no float inputs to wrap
+    in tensors at every call): bit for bit what the kernel traced with them as inputs gives, faults too."""
+    from harmonicff.integrate import make_multistep_synth, rk4_period, step_function
+
+    m, rec, feats = quick_case(plant, samples=6)
+    n, h, dt = rec.steps_per_period, rec.grid.harmonics, rec.solver.dt_s
+    inp = MultisineInput(feats, h, n, torch.float64, "cpu")
+    f = torch.as_tensor(feats.T.copy())
+    x0 = m.rest_state(6, torch.float64, "cpu")
+
+    def period(kernel):
+        faults = {nm: torch.zeros(6, dtype=torch.int32) for nm in m.fault_names}
+        advance = step_function(m, dt, "compile", 2, synth=True)
+        with torch.no_grad():
+            if kernel is not None:  # the same function traced with floats as inputs, in its place
+                step_function.__globals__["_COMPILED"][(m.identity(), float(dt), 2, True)] = kernel
+            try:
+                x, y = rk4_period(
+                    m, x0, f, dt=dt, stride=2, faults=faults or None, backend="compile", basis=inp.basis_closed
+                )
+                x, y = rk4_period(
+                    m, x, f, dt=dt, stride=2, faults=faults or None, backend="compile", basis=inp.basis_closed
+                )
+            finally:
+                step_function.__globals__["_COMPILED"][(m.identity(), float(dt), 2, True)] = advance
+        return x, y, faults
+
+    unspecialised = torch.compile(make_multistep_synth(m, dt, 2, components=True), dynamic=True)
+    with torch._dynamo.config.patch(specialize_float=False):
+        xa, ya, fa = period(unspecialised)
+    xb, yb, fb = period(None)
+    assert torch.equal(xa, xb) and torch.equal(ya, yb) and not torch.equal(xb, x0)
+    assert all(torch.equal(fa[nm], fb[nm]) for nm in m.fault_names)
+
+    def python_calls(kernel) -> int:  # Python-level calls in one call of a warm kernel
+        import sys
+
+        args = (x0.T.contiguous(), f, inp.basis_closed[:5], ())
+        with torch.no_grad():
+            kernel(*args)
+            calls = []
+            sys.setprofile(lambda frame, event, arg: calls.append(event) if event in ("call", "c_call") else None)
+            try:
+                kernel(*args)
+            finally:
+                sys.setprofile(None)
+        return len(calls)
+
+    with torch._dynamo.config.patch(specialize_float=False):
+        floats_as_inputs = python_calls(unspecialised)
+    assert python_calls(step_function(m, dt, "compile", 2, synth=True)) < floats_as_inputs
+
+
 @pytest.mark.parametrize(
     "plant,tol",
     [
