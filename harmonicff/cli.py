@@ -264,6 +264,9 @@ def acquire(
     reference_pool: Annotated[
         int, typer.Option(help="campaign: class references drawn per signal, the uncertain ones played", min=1)
     ] = 1,
+    start_fraction: Annotated[
+        float | None, typer.Option(help="campaign: share of the budget for the space-filling start (default 0.3)")
+    ] = None,
     folder: Annotated[Path | None, typer.Option(help="batch folder (default: under the store)")] = None,
     session: Session = Session(),
 ):
@@ -274,10 +277,11 @@ def acquire(
     adapter = rig_settings.adapter(rig)
     rec, sc = recipe_from(plant, plant_spec, scale, samples=samples)
     if budget is None:  # one batch: the recipe's excitation
-        if rounds is not None or prior_param or prior_samples or polish_proposals or reference_pool != 1:
+        planned = (rounds, start_fraction) != (None, None) or prior_param or prior_samples
+        if planned or polish_proposals or reference_pool != 1:
             raise UserError(
-                "--rounds, --prior-param, --prior-samples, --polish-proposals and --reference-pool plan a "
-                "campaign: give --budget too"
+                "--rounds, --start-fraction, --prior-param, --prior-samples, --polish-proposals and "
+                "--reference-pool plan a campaign: give --budget too"
             )
         res = run_acquire(rec, session.open(), adapter, scale=sc, folder=folder, progress=session.progress())
         return stage_line(f"acquire ({adapter.name} rig)", res)
@@ -288,6 +292,7 @@ def acquire(
         prior_samples,
         polish_proposals=polish_proposals,
         reference_pool=reference_pool,
+        **({} if start_fraction is None else {"start_fraction": start_fraction}),
     )
     res = run_campaign(rec, session.open(), adapter, plan, scale=sc, progress=session.progress())
     campaign_lines(res)

@@ -238,6 +238,9 @@ def test_a_budget_that_is_not_a_duration_is_refused(text):
         (["--budget", "1h", "--rig-command", "x"], "--rig command"),
         (["--budget", "1h", "--prior-param", "nope=3", "--prior-samples", "10"], "unknown plant parameter"),
         (["--budget", "30s"], "fewer than 10 signals"),
+        (["--budget", "1h", "--start-fraction", "0"], "start_fraction: Input should be greater than 0"),
+        (["--budget", "1h", "--start-fraction", "1.5"], "start_fraction: Input should be less than or equal to 1"),
+        (["--start-fraction", "0.5"], "give --budget"),
     ],
 )
 def test_acquire_refuses_a_campaign_it_cannot_run(tmp_path, args, message):
@@ -335,3 +338,24 @@ def test_a_reference_pool_plays_the_references_the_ensemble_is_least_sure_of(qui
     assert one.targeted == four.targeted == 6 and not np.allclose(np.sort(one.features, 0), np.sort(four.features, 0))
     assert "reference_pool" not in plan_config(Campaign(budget_s=100.0))
     assert plan_config(Campaign(budget_s=100.0, reference_pool=4))["reference_pool"] == 4
+
+
+@pytest.mark.parametrize(("args", "expected"), [([], 0.3), (["--start-fraction", "0.55"], 0.55)])
+def test_acquire_plans_the_space_filling_start_it_is_given(tmp_path, monkeypatch, args, expected):
+    """--start-fraction reaches the campaign's plan (and so its folder and keys); without it, the default."""
+    from typer.testing import CliRunner
+
+    import harmonicff.pipeline.campaign as campaign
+    from harmonicff.cli import app
+
+    planned = []
+
+    def capture(recipe, store, adapter, plan, **kw):
+        planned.append(plan)
+        raise UserError("captured")
+
+    monkeypatch.setattr(campaign, "run_campaign", capture)
+    cmd = ["acquire", "--plant", "friction", "--scale", "quick", "--budget", "1h", *args, "--store", str(tmp_path)]
+    p = CliRunner().invoke(app, cmd)
+    assert p.exit_code == 2 and "captured" in p.output, p.output
+    assert [pl.start_fraction for pl in planned] == [expected]
