@@ -25,6 +25,17 @@ class Played:
     faults: dict
     input_unit: str = ""
     output_unit: str = ""
+    periods: int = 0  # periods played from rest
+
+
+STEADY_CHUNK = 5  # periods played at a time past the minimum while an output still changes
+
+
+def steady_limit(recipe: Recipe) -> int:
+    """The most periods `play(..., until_steady=True)` plays: the larger of validation.settle_periods
+    and solver.max_settle_periods before the measured window, plus validation.measure_periods."""
+    v = recipe.validation
+    return max(v.settle_periods, recipe.solver.max_settle_periods) + v.measure_periods
 
 
 def last_period_change(y: np.ndarray, samples_per_period: int) -> np.ndarray:
@@ -37,18 +48,32 @@ def last_period_change(y: np.ndarray, samples_per_period: int) -> np.ndarray:
     return np.max(np.abs(y[:, -n:] - y[:, -2 * n : -n]), axis=1)
 
 
-def play(recipe: Recipe, u_features: np.ndarray, periods: int, samples_per_period: int) -> Played:
-    """Simulate packed input features (B, F) from rest for `periods` periods."""
+def play(
+    recipe: Recipe, u_features: np.ndarray, periods: int, samples_per_period: int, *, until_steady: bool = False
+) -> Played:
+    """Simulate packed input features (B, F) from rest for `periods` periods.
+
+    With `until_steady`, play on past them, `STEADY_CHUNK` periods at a time, while any output still
+    changes between its last two periods by solver.settle_tol [SI] or more, up to `steady_limit(recipe)`
+    periods in all: the whole batch, so every row has the same periods (`Played.periods`). Whether the
+    last ones are steady is for the caller to check (`last_period_change`)."""
     require_simulator(recipe.plant, "playing an input on the plant")
     plant = build_plant(recipe.plant)
     dt = recipe.validation.dt_s or recipe.solver.dt_s
     n = round(recipe.grid.period_s / dt)
     u_features = np.atleast_2d(u_features)
     inp = MultisineInput(u_features, recipe.grid.harmonics, n, torch.float64, "cpu")
+    run = {"dt_s": dt, "steps_per_period": n, "samples_per_period": samples_per_period}
+    limit = max(periods, steady_limit(recipe)) if until_steady else periods
     with torch.no_grad():
-        y, _, faults = simulate_periods(
-            plant, inp, dt_s=dt, steps_per_period=n, periods=periods, samples_per_period=samples_per_period
-        )
-    t = np.arange(periods * samples_per_period) * recipe.grid.period_s / samples_per_period
+        y, x, faults = simulate_periods(plant, inp, periods=periods, **run)
+        played = periods
+        while played < limit and not np.all(last_period_change(y, samples_per_period) < recipe.solver.settle_tol):
+            more = min(STEADY_CHUNK, limit - played)  # on from the last state: as if played in one run
+            y_more, x, counts = simulate_periods(plant, inp, periods=more, x0=torch.as_tensor(x), **run)
+            y = np.concatenate([y, y_more], axis=1)
+            faults = {k: faults[k] + counts[k] for k in faults}
+            played += more
+    t = np.arange(played * samples_per_period) * recipe.grid.period_s / samples_per_period
     u = u_features @ synthesis_matrix(recipe.grid.harmonics, 2 * np.pi * recipe.grid.f0_hz * t).T
-    return Played(u_features, t, y, u, faults, plant.input_unit, plant.output_unit)
+    return Played(u_features, t, y, u, faults, plant.input_unit, plant.output_unit, played)

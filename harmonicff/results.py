@@ -155,8 +155,10 @@ class ClassErrors(StageMetrics):
     time_mse: float
     freq_mse: float
     references: int
-    # the largest change of an output between its last two periods played [unit], and how many of the
-    # references change by solver.settle_tol or more there: their MSEs are not of a steady state
+    # periods played before the measured window (validation.settle_periods, and on while an output still
+    # changed), the largest change of an output between its last two periods [unit], and how many of the
+    # references still change by solver.settle_tol or more there: their MSEs are not of a steady state
+    settle_periods_played: int | None = None
     steady_state_change_max: float | None = None
     unsettled: int = 0
 
@@ -174,6 +176,7 @@ class ValidateMetrics(StageMetrics):
     max_abs_error_full_reference: float  # against the whole reference, its content off the grid included
     max_error_at_input_bins: float  # the error's largest harmonic amplitude at the bins the input uses
     steady_state_change: float | None = None  # largest change between the last two periods played
+    settle_periods_played: int | None = None  # before the measured window: at least validation.settle_periods
 
     # G's own input, before any polish, on the plant [unit]
     network_max_abs_error: float

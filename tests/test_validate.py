@@ -246,3 +246,27 @@ def test_validate_says_when_its_figures_are_not_of_a_steady_state(quick_runs, pl
     assert len(said) == 2 and f"changes by {first * scale:.3g} {unit}" in said[0] and "now 1" in said[0]
     assert said[1].startswith("3 of 8 class references") and f"up to 0.5 {unit}" in said[1]
     assert steadiness_warnings(short, 0.5 * tol, None, scale, unit) == []
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_validate_plays_on_until_the_output_is_steady_as_one_run_would(plant):
+    """play(..., until_steady=True) goes on, STEADY_CHUNK periods at a time, to the first chunk where
+    every output's last two periods agree within settle_tol, never past steady_limit; its record is
+    bitwise that of one run as long; a tolerance nothing meets plays to the limit."""
+    from harmonicff.playback import STEADY_CHUNK, last_period_change, play, steady_limit
+
+    rec, _ = load_recipe(plant, "quick")
+    spp, tol = rec.solver.record_samples_per_period, rec.solver.settle_tol
+    u = np.zeros((3, rec.grid.n_features))
+    amp = 0.3 if plant == "friction" else 0.05  # V, A: inside the class's input range
+    u[0, 1], u[1, 0], u[1, 2], u[2, 3] = amp, amp, amp, amp
+    p = play(rec, u, 1, spp, until_steady=True)
+    assert 1 < p.periods <= steady_limit(rec) and (p.periods - 1) % STEADY_CHUNK in (0, steady_limit(rec) - 1)
+    assert p.y.shape == (3, p.periods * spp) and p.t.size == p.periods * spp
+    assert np.all(last_period_change(p.y, spp) < tol)
+    before = last_period_change(p.y[:, : (p.periods - STEADY_CHUNK) * spp], spp)
+    assert not np.all(before < tol)  # one chunk fewer was not yet steady (a single period never is)
+    one = play(rec, u, p.periods, spp)
+    assert np.array_equal(one.y, p.y) and all(np.array_equal(one.faults[k], p.faults[k]) for k in one.faults)
+    never = rec.model_copy(update={"solver": rec.solver.model_copy(update={"settle_tol": 0.0})})  # even 0 change fails
+    assert play(never, u[:1], 1, spp, until_steady=True).periods == steady_limit(never)

@@ -30,7 +30,7 @@ from ..linear_gains import (
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
 from ..plants import build_plant
-from ..playback import Played, last_period_change, play
+from ..playback import Played, last_period_change, play, steady_limit
 from ..polish import polish
 from ..progress import ProgressSink, SilentProgress
 from ..references import Reference, reference_class_features
@@ -198,7 +198,7 @@ def class_errors(recipe: Recipe, gen, sur, scale: float, unit: str) -> ClassErro
     if v.polish:
         weights = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
         uv = polish(sur, gen, vr, weights, scale, v.polish_iterations)[0]
-    pv = play(recipe, uv, v.settle_periods + v.measure_periods, spp)
+    pv = play(recipe, uv, v.settle_periods + v.measure_periods, spp, until_steady=True)
     m = v.measure_periods * spp
     th = 2 * np.pi * recipe.grid.f0_hz * pv.t[-m:]
     yr = vr @ synthesis_matrix(recipe.grid.harmonics, th).T
@@ -210,6 +210,7 @@ def class_errors(recipe: Recipe, gen, sur, scale: float, unit: str) -> ClassErro
         time_mse=float(np.mean(ev**2)),
         freq_mse=float(np.mean(fe**2)),
         references=len(vr),
+        settle_periods_played=pv.periods - v.measure_periods,
         steady_state_change_max=float(np.max(change) * scale),
         unsettled=int(np.sum(~(change < recipe.solver.settle_tol))),
     )
@@ -221,7 +222,11 @@ def steadiness_warnings(
     """What validate says when its figures are not of a steady state: the headline output [SI], or some
     of the class references', still changes between the last two periods by settle_tol or more."""
     tol, v = recipe.solver.settle_tol, recipe.validation
-    fix = f"raise validation.settle_periods (now {v.settle_periods}) and validate again"
+    most = steady_limit(recipe) - v.measure_periods
+    fix = (
+        f"validate played the most periods it plays before measuring ({most}, the larger of "
+        f"validation.settle_periods and solver.max_settle_periods): raise one and validate again"
+    )
     out = []
     if not change_si < tol:
         out.append(
@@ -271,7 +276,8 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
     spp = recipe.solver.record_samples_per_period
     rows, polish_info = candidate_inputs(task, gen, sur, scale, unit)
     names = list(rows)
-    played = play(recipe, np.stack([rows[n] for n in names]), v.settle_periods + v.measure_periods, spp)
+    inputs = np.stack([rows[n] for n in names])
+    played = play(recipe, inputs, v.settle_periods + v.measure_periods, spp, until_steady=True)
     results = {}
     for i, n in enumerate(names):
         r = tracking_metrics(recipe, ref, played, i, spp, scale)
@@ -299,6 +305,7 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
         warnings=warnings + unsteady,
         outside_training_class=bool(warnings),
         steady_state_change=dd["steady_state_change"],
+        settle_periods_played=played.periods - v.measure_periods,
         analytic_max_abs_error=an["max_abs_error"] if an else None,
         analytic_rms_error=an["rms_error"] if an else None,
         validation_references=classes,
@@ -342,7 +349,9 @@ def local_gains(task: Task, u: np.ndarray, name: str, sur) -> LocalGains:
     recipe, v = task.recipe, task.recipe.validation
     h, spp = recipe.grid.harmonics, recipe.solver.record_samples_per_period
     step = FD_STEP * max(float(bin_amplitudes(u)[1:].max()), 1e-12)
-    pl = play(recipe, np.vstack([u, perturbed_inputs(u, step)]), v.settle_periods + v.measure_periods, spp)
+    pl = play(
+        recipe, np.vstack([u, perturbed_inputs(u, step)]), v.settle_periods + v.measure_periods, spp, until_steady=True
+    )
     ys = analyse(pl.y[:, -v.measure_periods * spp :], h, v.measure_periods)
     if task.spectra is not None:
         bla, n = _bla_of(task.spectra.key, str(task.spectra.file("data.zarr")))
