@@ -56,7 +56,7 @@ def measure(recipe: Recipe, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict
     """Play inputs (B, F) to steady state; return measured output features (B, F), y over the measured window."""
     v = recipe.validation
     spp = recipe.solver.record_samples_per_period
-    p = play(recipe, u, v.settle_periods + v.measure_periods, spp)
+    p = play(recipe, u, v.settle_periods + v.measure_periods, spp, until_steady=True)
     m = v.measure_periods * spp
     y = p.y[:, -m:]
     return analyse(y, recipe.grid.harmonics, v.measure_periods), y, p.faults
