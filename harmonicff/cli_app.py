@@ -107,7 +107,8 @@ def command(name: str | None = None, epilog: str | None = None):
 
 def spread_groups(fn) -> tuple[inspect.Signature, dict[str, tuple[type, list[str]]]]:
     """The signature typer reads for `fn`: each parameter annotated with an option group (a dataclass of
-    `cli_options`) replaced by the group's fields, and {parameter: (group, its field names)}."""
+    option annotations, such as `Session` or `cli_options.Design`) replaced by the group's fields, and
+    {parameter: (group, its field names)}."""
     hints = typing.get_type_hints(fn, include_extras=True)
     params, groups = [], {}
     for p in inspect.signature(fn).parameters.values():
