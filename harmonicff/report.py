@@ -352,23 +352,29 @@ def report_blocks(report: dict) -> list[tuple]:
         ("title", f"Validation: {report['reference']['name']}"),
         ("text", report["reference"]["description"]),
         ("table", header, rows),
-        (
-            "list",
-            f"Error per grid bin |E_k| ({u}):",
-            [f"{n}: " + ", ".join(f"{x:.3g}" for x in r["error_per_bin"]) for n, r in report["results"].items()],
-        ),
     ]
+    if m.get("settle_periods_played") is not None:
+        blocks.append(
+            (
+                "text",
+                f"Measured after {m['settle_periods_played']} periods from rest; the output "
+                f"changed by {m['steady_state_change']:.3g} {u} between its last two periods.",
+            )
+        )
+    per_bin = [f"{n}: " + ", ".join(f"{x:.3g}" for x in r["error_per_bin"]) for n, r in report["results"].items()]
+    blocks.append(("list", f"Error per grid bin |E_k| ({u}):", per_bin))
     if m.get("validation_references"):
         vr = m["validation_references"]
         blocks.append(
             (
                 "text",
                 f"Validation references ({vr['references']}): time MSE = {vr['time_mse']:.4g} {vr['unit']}², "
-                f"frequency MSE = {vr['freq_mse']:.4g} {vr['unit']}²",
+                f"frequency MSE = {vr['freq_mse']:.4g} {vr['unit']}²"
+                + ("" if vr.get("unsettled") is None else f"; {vr['unsettled']} not at a steady state"),
             )
         )
     if m.get("warnings"):
-        blocks.append(("list", "Outside the training class:", list(m["warnings"])))
+        blocks.append(("list", "Warnings:", list(m["warnings"])))
     blocks += [("text", data_line(m.get("data") or {})), ("figures",)]
     return blocks
 
