@@ -1,12 +1,14 @@
 """Time one run to steady state of N paper inputs, in this process (one side of an A/B comparison).
 
-    python examples/settle_ab.py new eha 131072     # this checkout's settling.settle
-    python examples/settle_ab.py old eha 131072     # a checkout before the fixed-slot pool (integrate.settle_with)
+    python examples/settle_ab.py new eha 131072     # label, plant, inputs: the harmonicff on the path settles
+                                                    # them (settling.settle, or integrate.settle_with in a
+                                                    # checkout before the fixed-slot pool)
 
 examples/settle_ab.sh runs both sides interleaved, each in its own process. The compiled kernel is
 warmed on 64 inputs before the clock starts.
 """
 
+import importlib.util
 import sys
 import time
 
@@ -17,9 +19,9 @@ from harmonicff.plants import build_plant
 from harmonicff.recipes import load_recipe
 
 
-def settler(which, plant, recipe):
+def settler(plant, recipe):
     sol, n, h = recipe.solver, recipe.steps_per_period, recipe.grid.harmonics
-    if which == "old":  # the API before the fixed-slot pool
+    if importlib.util.find_spec("harmonicff.settling") is None:  # a checkout before the fixed-slot pool
         from harmonicff.integrate import DTYPES, MultisineInput, settle_with
 
         return lambda f: settle_with(plant, MultisineInput(f, h, n, DTYPES[sol.dtype], "cpu"), sol, n)
@@ -37,7 +39,7 @@ def main() -> None:
     feats = design(recipe.grid, recipe.excitation.model_copy(update={"samples": signals})).features(
         recipe.grid.harmonics
     )
-    run = settler(which, build_plant(recipe.plant), recipe)
+    run = settler(build_plant(recipe.plant), recipe)
     with torch.no_grad():
         run(feats[:64])
         t0 = time.perf_counter()
