@@ -246,7 +246,7 @@ def test_validate_says_when_its_figures_are_not_of_a_steady_state(quick_runs, pl
     assert (
         len(said) == 2
         and f"changes by {first * scale:.3g} {unit}" in said[0]
-        and f"({rec.solver.max_settle_periods}, the larger" in said[0]
+        and f"({rec.solver.max_settle_periods}: the larger" in said[0]
     )
     assert said[1].startswith("3 of 8 class references") and f"up to 0.5 {unit}" in said[1]
     assert steadiness_warnings(short, 0.5 * tol, None, scale, unit) == []

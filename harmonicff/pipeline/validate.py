@@ -224,8 +224,9 @@ def steadiness_warnings(
     tol, v = recipe.solver.settle_tol, recipe.validation
     most = steady_limit(recipe) - v.measure_periods
     fix = (
-        f"validate played the most periods it plays before measuring ({most}, the larger of "
-        f"validation.settle_periods and solver.max_settle_periods): raise one and validate again"
+        f"validate played the most periods it plays before measuring ({most}: the larger of "
+        f"validation.settle_periods and solver.max_settle_periods); raise validation.settle_periods "
+        f"(fit-generator --recipe) and validate again"
     )
     out = []
     if not change_si < tol:
