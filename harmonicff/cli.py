@@ -277,7 +277,7 @@ def acquire(
     adapter = rig_settings.adapter(rig)
     rec, sc = recipe_from(plant, plant_spec, scale, samples=samples)
     if budget is None:  # one batch: the recipe's excitation
-        planned = (rounds, start_fraction) != (None, None) or prior_param or prior_samples
+        planned = rounds is not None or start_fraction is not None or prior_param or prior_samples
         if planned or polish_proposals or reference_pool != 1:
             raise UserError(
                 "--rounds, --start-fraction, --prior-param, --prior-samples, --polish-proposals and "

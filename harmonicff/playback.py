@@ -48,6 +48,14 @@ def last_period_change(y: np.ndarray, samples_per_period: int) -> np.ndarray:
     return np.max(np.abs(y[:, -n:] - y[:, -2 * n : -n]), axis=1)
 
 
+def play_to_steady(recipe: Recipe, u_features: np.ndarray) -> Played:
+    """Inputs (B, F) played as validate and refine measure them: `validation.settle_periods` and the
+    measured window, on until steady (`play(..., until_steady=True)`), at the recorded sample rate."""
+    v = recipe.validation
+    spp = recipe.solver.record_samples_per_period
+    return play(recipe, u_features, v.settle_periods + v.measure_periods, spp, until_steady=True)
+
+
 def play(
     recipe: Recipe, u_features: np.ndarray, periods: int, samples_per_period: int, *, until_steady: bool = False
 ) -> Played:

@@ -34,7 +34,7 @@ from ..errors import UserError
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
 from ..plants import build_plant
-from ..playback import play
+from ..playback import play_to_steady
 from ..polish import feature_mask, polish
 from ..progress import ProgressSink, SilentProgress
 from ..recipes import with_plant_overrides
@@ -56,7 +56,7 @@ def measure(recipe: Recipe, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict
     """Play inputs (B, F) to steady state; return measured output features (B, F), y over the measured window."""
     v = recipe.validation
     spp = recipe.solver.record_samples_per_period
-    p = play(recipe, u, v.settle_periods + v.measure_periods, spp, until_steady=True)
+    p = play_to_steady(recipe, u)
     m = v.measure_periods * spp
     y = p.y[:, -m:]
     return analyse(y, recipe.grid.harmonics, v.measure_periods), y, p.faults

@@ -30,7 +30,7 @@ from ..linear_gains import (
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
 from ..plants import build_plant
-from ..playback import Played, last_period_change, play, steady_limit
+from ..playback import Played, last_period_change, play_to_steady, steady_limit
 from ..polish import polish
 from ..progress import ProgressSink, SilentProgress
 from ..references import Reference, reference_class_features
@@ -198,7 +198,7 @@ def class_errors(recipe: Recipe, gen, sur, scale: float, unit: str) -> ClassErro
     if v.polish:
         weights = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
         uv = polish(sur, gen, vr, weights, scale, v.polish_iterations)[0]
-    pv = play(recipe, uv, v.settle_periods + v.measure_periods, spp, until_steady=True)
+    pv = play_to_steady(recipe, uv)
     m = v.measure_periods * spp
     th = 2 * np.pi * recipe.grid.f0_hz * pv.t[-m:]
     yr = vr @ synthesis_matrix(recipe.grid.harmonics, th).T
@@ -277,8 +277,7 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
     spp = recipe.solver.record_samples_per_period
     rows, polish_info = candidate_inputs(task, gen, sur, scale, unit)
     names = list(rows)
-    inputs = np.stack([rows[n] for n in names])
-    played = play(recipe, inputs, v.settle_periods + v.measure_periods, spp, until_steady=True)
+    played = play_to_steady(recipe, np.stack([rows[n] for n in names]))
     results = {}
     for i, n in enumerate(names):
         r = tracking_metrics(recipe, ref, played, i, spp, scale)
@@ -350,9 +349,7 @@ def local_gains(task: Task, u: np.ndarray, name: str, sur) -> LocalGains:
     recipe, v = task.recipe, task.recipe.validation
     h, spp = recipe.grid.harmonics, recipe.solver.record_samples_per_period
     step = FD_STEP * max(float(bin_amplitudes(u)[1:].max()), 1e-12)
-    pl = play(
-        recipe, np.vstack([u, perturbed_inputs(u, step)]), v.settle_periods + v.measure_periods, spp, until_steady=True
-    )
+    pl = play_to_steady(recipe, np.vstack([u, perturbed_inputs(u, step)]))
     ys = analyse(pl.y[:, -v.measure_periods * spp :], h, v.measure_periods)
     if task.spectra is not None:
         bla, n = _bla_of(task.spectra.key, str(task.spectra.file("data.zarr")))
