@@ -25,7 +25,7 @@ import numpy as np
 from ._exports import API as _API
 from .errors import UserError
 from .feedforward import Feedforward
-from .learning import SurrogateFit, fit_on_arrays
+from .learning import SurrogateFit, TrainingRun, fit_on_arrays
 from .pipeline.acquire import run_acquire
 from .pipeline.campaign import run_campaign
 from .pipeline.excite import run_excite
@@ -79,9 +79,8 @@ def fit_surrogate(
     if U.shape[0] < 10:
         raise UserError(f"only {U.shape[0]} rows: a surrogate needs at least 10 (train, validation and test)")
     plant = build_plant(recipe.plant)
-    return fit_on_arrays(
-        U, Y, recipe.surrogate, float(plant.display_scale), plant.display_unit, progress or SilentProgress(), device
-    )
+    run = TrainingRun(progress or SilentProgress(), device)
+    return fit_on_arrays(U, Y, recipe.surrogate, float(plant.display_scale), plant.display_unit, run)
 
 
 __all__ = list(_API)  # what `harmonicff` re-exports from here (one list, in harmonicff/__init__.py)

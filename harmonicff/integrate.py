@@ -7,6 +7,7 @@ steady state is `settling`'s, the inputs are `periodic_input`'s.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 
 import numpy as np
@@ -139,11 +140,19 @@ def step_function(plant: BatchedPlant, dt: float, backend: str = "eager", k: int
         compiled = torch.compile(
             make(plant, dt, k, components=True), dynamic=True, options={"cpp.dynamic_threads": True}
         )
-        # the plant's parameters and the step are constants of this kernel (it is cached per their values):
-        # traced as such, not as float inputs that every call wraps in tensors again, which is most of a
-        # call's cost when the batch is small (the pool's stragglers). Same numbers, bit for bit.
-        _COMPILED[key] = torch._dynamo.config.patch(specialize_float=True)(compiled)
+        _COMPILED[key] = compiled
     return _COMPILED[key]
+
+
+def kernel_tracing(backend: str):
+    """The context the compiled step functions are called in (rk4_period enters it once a period).
+
+    The plant's parameters and the step are constants of a compiled kernel (it is cached per their
+    values): traced as such, not as float inputs that every call wraps in tensors again, which is most of
+    a call's cost when the batch is small (the pool's stragglers). Same numbers, bit for bit. Dynamo
+    traces on a kernel's first call and on a call its guards refuse, so the setting must hold around
+    every call; entered per call it cost 10-15 us each."""
+    return torch._dynamo.config.patch(specialize_float=True) if backend == "compile" else contextlib.nullcontext()
 
 
 def rk4_period(
@@ -176,17 +185,18 @@ def rk4_period(
         xs, table = xs.expand(-1, 2).contiguous(), table.expand(-1, 2).contiguous()
         counts = tuple(c.expand(2).contiguous() for c in counts)
     ys = []
-    for s in range(0, n, k):
-        if s % stride == 0:
-            ys.append(plant.output(xs.T))
-        if synth:
-            xs, counts = advance(xs, table, basis[2 * s : 2 * s + 2 * k + 1], counts)
-            continue
-        if s + k < n:
-            rows = table[2 * s : 2 * s + 2 * k + 1]
-        else:  # the period's last call ends where the table starts again
-            rows = torch.cat([table[2 * s :], table[:1]])
-        xs, counts = advance(xs, rows, counts)
+    with kernel_tracing(backend):
+        for s in range(0, n, k):
+            if s % stride == 0:
+                ys.append(plant.output(xs.T))
+            if synth:
+                xs, counts = advance(xs, table, basis[2 * s : 2 * s + 2 * k + 1], counts)
+                continue
+            if s + k < n:
+                rows = table[2 * s : 2 * s + 2 * k + 1]
+            else:  # the period's last call ends where the table starts again
+                rows = torch.cat([table[2 * s :], table[:1]])
+            xs, counts = advance(xs, rows, counts)
     y = torch.stack(ys, dim=1)
     x = xs.T.contiguous()
     if single:

@@ -31,21 +31,29 @@ def split_indices(n: int, val_fraction: float, test_fraction: float, seed: int):
     return perm[n_val + n_test :], perm[:n_val], perm[n_val : n_val + n_test]
 
 
-def train_surrogate(
-    U,
-    Y,
-    tr,
-    va,
-    cfg,
-    progress: ProgressSink,
-    device: str = "cpu",
-    init_state: dict | None = None,
-    checkpoint: Path | None = None,
-):
-    """The surrogate trained on rows `tr` of (U, Y), early-stopped on rows `va`; (model in float64 on the
-    CPU, training result). `init_state`: fine-tune from these weights (a prior's, with its linear part
-    and scales) instead of training from a fresh start. `checkpoint`: where training keeps its state,
-    and resumes from (training.train)."""
+@dataclass(frozen=True)
+class TrainingRun:
+    """How a network is trained, beside what on.
+
+    Attributes
+    ----------
+    progress : where training reports its epochs
+    device : the torch device it trains on
+    init_state : weights to fine-tune from (a prior surrogate's, with its linear part and scales);
+        None: fresh weights from the network's seed
+    checkpoint : where training keeps its state and resumes from after a kill (training.train); None: none
+    """
+
+    progress: ProgressSink
+    device: str = "cpu"
+    init_state: dict | None = None
+    checkpoint: Path | None = None
+
+
+def train_surrogate(U: np.ndarray, Y: np.ndarray, tr: np.ndarray, va: np.ndarray, cfg: Network, run: TrainingRun):
+    """The surrogate trained on rows `tr` of (U, Y) [input unit, SI output unit; packed features],
+    early-stopped on rows `va`; (model in float64 on the CPU, training result)."""
+    progress, device, init_state = run.progress, run.device, run.init_state
     torch.manual_seed(cfg.seed)  # the initial weights too: same key, same model
     model = Surrogate(U.shape[1], cfg.hidden, cfg.activation)
     Ut = torch.as_tensor(U)
@@ -80,7 +88,7 @@ def train_surrogate(
         torch.as_tensor(va, device=device),
         cfg,
         on_epoch=lambda r: progress.advance(1, train=r["train"], val=r["val"]),
-        checkpoint=checkpoint,
+        checkpoint=run.checkpoint,
         rngs=(gen,),
         log=progress.log,
     )
@@ -108,20 +116,12 @@ class SurrogateFit:
 
 
 def fit_on_arrays(
-    U: np.ndarray,
-    Y: np.ndarray,
-    cfg: Network,
-    scale: float,
-    unit: str,
-    progress: ProgressSink,
-    device: str = "cpu",
-    init_state: dict | None = None,
-    checkpoint: Path | None = None,
+    U: np.ndarray, Y: np.ndarray, cfg: Network, scale: float, unit: str, run: TrainingRun
 ) -> SurrogateFit:
     """Train F on usable spectra (U, Y) [input unit, SI output unit; packed features], split by
     `cfg`'s fractions and seed, and measure it; `scale` turns the output into the report unit `unit`."""
     tr, va, te = split_indices(U.shape[0], cfg.val_fraction, cfg.test_fraction, cfg.seed)
-    model, res = train_surrogate(U, Y, tr, va, cfg, progress, device, init_state=init_state, checkpoint=checkpoint)
+    model, res = train_surrogate(U, Y, tr, va, cfg, run)
     with torch.no_grad():  # in blocks: a 5 x 256 net on 1.28 M rows at once would hold GBs of activations
         Ut = torch.as_tensor(U)
         pred = np.concatenate([model(Ut[i : i + 65536]).numpy() for i in range(0, len(Ut), 65536)])
@@ -172,7 +172,7 @@ def fit_generator(
     progress: ProgressSink,
     device: str = "cpu",
 ):
-    """Train G through the frozen F; returns (G, train result, train refs, val refs)."""
+    """Train G through the frozen F; returns (G, F, train result, train refs, val refs)."""
     net = cfg.network
     refs = reference_class_features(grid, cfg.references)
     n_val = max(10, int(round(len(refs) * net.val_fraction)))

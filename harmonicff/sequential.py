@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from . import excitation
-from .learning import fit_generator, split_indices, train_surrogate
+from .learning import TrainingRun, fit_generator, split_indices, train_surrogate
 from .nets import Surrogate
 from .objective import feature_weights
 from .polish import polish
@@ -86,7 +86,7 @@ def train_ensemble(
         short = {"epochs": epochs, "patience": min(recipe.surrogate.patience, epochs)} if epochs else {}
         cfg = recipe.surrogate.model_copy(update={"seed": seed + k, "test_fraction": 0.0, **short})
         tr, va, _ = split_indices(len(U), cfg.val_fraction, 0.0, cfg.seed)
-        model, _res = train_surrogate(U, Y, tr, va, cfg, progress, init_state=init_state)
+        model, _res = train_surrogate(U, Y, tr, va, cfg, TrainingRun(progress, init_state=init_state))
         out.append(model.eval())
     return out
 

@@ -310,7 +310,7 @@ def test_a_plant_with_only_a_stacked_derivative_integrates_bitwise_the_same(kind
 def test_a_compiled_kernel_holds_the_plant_parameters_as_constants_with_the_same_numbers(plant):
     """step_function's kernel is traced with the plant's parameters as constants (no float inputs to wrap
     in tensors at every call): bit for bit what the kernel traced with them as inputs gives, faults too."""
-    from harmonicff.integrate import make_multistep_synth, rk4_period, step_function
+    from harmonicff.integrate import kernel_tracing, make_multistep_synth, rk4_period, step_function
 
     m, rec, feats = quick_case(plant, samples=6)
     n, h, dt = rec.steps_per_period, rec.grid.harmonics, rec.solver.dt_s
@@ -336,7 +336,11 @@ def test_a_compiled_kernel_holds_the_plant_parameters_as_constants_with_the_same
         return x, y, faults
 
     unspecialised = torch.compile(make_multistep_synth(m, dt, 2, components=True), dynamic=True)
-    with torch._dynamo.config.patch(specialize_float=False):
+    with torch._dynamo.config.patch(specialize_float=False), torch.no_grad():  # traced here, floats as inputs
+        unspecialised(
+            x0.T.contiguous(), f, inp.basis_closed[:5], tuple(torch.zeros(6, dtype=torch.int32) for _ in m.fault_names)
+        )
+    with torch._dynamo.config.patch(specialize_float=False, error_on_recompile=True):
         xa, ya, fa = period(unspecialised)
     xb, yb, fb = period(None)
     assert torch.equal(xa, xb) and torch.equal(ya, yb) and not torch.equal(xb, x0)
@@ -358,7 +362,8 @@ def test_a_compiled_kernel_holds_the_plant_parameters_as_constants_with_the_same
 
     with torch._dynamo.config.patch(specialize_float=False):
         floats_as_inputs = python_calls(unspecialised)
-    assert python_calls(step_function(m, dt, "compile", 2, synth=True)) < floats_as_inputs
+    with kernel_tracing("compile"):  # as rk4_period calls it
+        assert python_calls(step_function(m, dt, "compile", 2, synth=True)) < floats_as_inputs
 
 
 @pytest.mark.parametrize(

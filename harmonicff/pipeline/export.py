@@ -10,6 +10,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Unpack
 
 import numpy as np
 import torch
@@ -21,7 +22,7 @@ from ..objective import feature_weights
 from ..polish import polish
 from ..store import Store
 from .common import holds_store, open_zarr
-from .task import Task, resolve_task
+from .task import Task, TaskNames, resolve_task, task_names
 from .validate import validate_parents
 
 
@@ -82,33 +83,22 @@ def check_out_path(out: Path, fmt: str = "csv") -> Path:
 
 
 @holds_store
-def design(
-    store: Store,
-    *,
-    ref_name: str | None = None,
-    ref_file: Path | None = None,
-    from_key: str | None = None,
-    plant: str | None = None,
-) -> Feedforward:
+def design(store: Store, **names: Unpack[TaskNames]) -> Feedforward:
     """The feedforward input for a reference, as validate plays it: a refine artifact's input, else G's
     (polished through F when the recipe polishes).
 
     Parameters
     ----------
     store : the artifact store
-    ref_name, ref_file : the reference, by name or as a TOML file (exactly one)
-    from_key : a generator, or a refine artifact (default: the newest generator)
-    plant : with no `from_key`, the newest generator of this plant
+    **names : the task (`TaskNames`): `ref_name` or `ref_file`, and `from_key` (a generator or a refine
+        artifact; default the newest generator) or `plant`
 
     Returns
     -------
     Feedforward : the input [input unit, packed features], with `.waveform(rate)`, `.to_csv`, `.to_mat`,
         `.plot()` and validate's metrics for it when it was validated
     """
-    if (ref_name is None) == (ref_file is None):
-        raise UserError("give exactly one of --ref NAME or --ref-file FILE (the task whose waveform is exported)")
-    task = resolve_task(store, from_key=from_key, plant=plant, ref_name=ref_name, ref_file=ref_file)
-    return feedforward_of(store, task)
+    return feedforward_of(store, resolve_task(store, **task_names(names, "design")))
 
 
 def feedforward_of(store: Store, task: Task) -> Feedforward:
@@ -135,12 +125,9 @@ def run_export(
     *,
     out: Path,
     rate_hz: float,
-    ref_name: str | None = None,
-    ref_file=None,
-    from_key: str | None = None,
-    plant: str | None = None,
     generator_out: Path | None = None,
     fmt: str = "csv",
+    **names: Unpack[TaskNames],
 ) -> Exported:
     """Write one period of the feedforward input for a reference as a CSV (or .mat) and a C header.
 
@@ -148,23 +135,22 @@ def run_export(
     ----------
     out : the waveform's path (the .h header goes beside it)
     rate_hz : the controller's sample rate [Hz]; must give a whole number of samples per period
-    ref_name, ref_file : the reference, by name or as a TOML file (exactly one)
-    from_key : a generator, or a refine artifact whose input is exported (default: the newest generator)
     generator_out : also write G here: `.pt2` a torch.export program, `.onnx` an ONNX model (checked
         with onnxruntime against G before it is kept)
     fmt : "csv" (t_s,u) or "mat" (MATLAB: t, u, y_ref, units, rate, the validate metrics of the task)
+    **names : the task (`TaskNames`): `ref_name` or `ref_file`, and `from_key` (a generator, or a refine
+        artifact whose input is exported; default the newest generator) or `plant`
 
     Returns
     -------
     Exported : the files written and the input [input unit, packed features]"""
-    if (ref_name is None) == (ref_file is None):
-        raise UserError("give exactly one of --ref NAME or --ref-file FILE (the task whose waveform is exported)")
+    names = task_names(names, "export")
     if not (math.isfinite(rate_hz) and rate_hz > 0):
         raise UserError(f"--rate must be a finite sample rate > 0 [Hz], got {rate_hz}")
     if fmt not in FORMATS:
         raise UserError(f"--format {fmt!r} is not one of {', '.join(FORMATS)}")
     path = check_out_path(out, fmt)
-    task = resolve_task(store, from_key=from_key, plant=plant, ref_name=ref_name, ref_file=ref_file)
+    task = resolve_task(store, **names)
     ff = feedforward_of(store, task)
     n = ff.samples_per_period(rate_hz)
     if generator_out is not None:  # before anything is written

@@ -23,6 +23,7 @@ import json
 import math
 import time
 from dataclasses import dataclass
+from typing import Unpack
 
 import numpy as np
 import torch
@@ -46,7 +47,7 @@ from ..zarrio import label_coordinates
 from .common import holds_store
 from .lifecycle import StageResult, StageSpec, run_stage
 from .rig_trial import RigTrials
-from .task import Task, reference_config, resolve_task
+from .task import Task, TaskNames, reference_config, resolve_task, task_names
 
 MAX_TRIALS = 1000
 STAGE = "refine"
@@ -67,30 +68,27 @@ def run_refine(
     store: Store,
     *,
     recipe: Recipe | None = None,
-    ref_name: str | None = None,
-    ref_file=None,
-    from_key: str | None = None,
-    plant: str | None = None,
     trials: int = 5,
     damping: float = 1e-3,
     plant_overrides: dict[str, float] | None = None,
     rig: RigAdapter | None = None,
     rig_periods: int = 4,
     progress: ProgressSink | None = None,
+    **names: Unpack[TaskNames],
 ) -> StageResult:
     """Refine the input for a reference on the plant, or on a rig, trial by trial (module docstring).
 
     Parameters
     ----------
     recipe : the recipe file that authorises a python plant recorded in the store (None otherwise)
-    ref_name, ref_file : the reference, by name or as a TOML file (exactly one)
-    from_key : the generator whose polished input the trials start from (default: the newest)
     trials : plant trials after the first [-]
     damping : relative Levenberg-Marquardt damping [-]
     plant_overrides : plant parameters of the played plant that differ from the recipe's [SI]
     rig : play the trials on this rig instead (`adapters`); each trial is an import artifact, and a
         killed refine replays none the rig recorded
     rig_periods : periods the rig logs per trial (>= 2) [-]
+    **names : the task (`TaskNames`): `ref_name` or `ref_file`, and `from_key` (the generator whose
+        polished input the trials start from; default the newest) or `plant`
 
     Returns
     -------
@@ -108,19 +106,11 @@ def run_refine(
         )
     if rig is not None and plant_overrides:
         raise UserError("--plant-param changes the simulated plant; a rig is what it is: give one or the other")
-    task = resolve_task(
-        store,
-        from_key=from_key,
-        plant=plant,
-        ref_name=ref_name,
-        ref_file=ref_file,
-        recipe=recipe,
-        stage=None if rig is not None else STAGE,
-        allow_refined=False,
-    )
+    names = task_names(names, "refine")
+    task = resolve_task(store, recipe=recipe, stage=None if rig is not None else STAGE, allow_refined=False, **names)
     played = with_plant_overrides(task.recipe, plant_overrides or {})
     config = {
-        **reference_config(task.reference, ref_file),
+        **reference_config(task.reference, names.get("ref_file")),
         "trials": trials,
         "damping": damping,
         "plant": played.plant.model_dump(mode="json"),

@@ -8,7 +8,7 @@ envelope: per-bin amplitude maxima and the DC range of the training inputs.
 from __future__ import annotations
 
 from ..errors import UserError
-from ..learning import fit_on_arrays
+from ..learning import TrainingRun, fit_on_arrays
 from ..modelio import load_surrogate, save_model
 from ..progress import ProgressSink
 from ..report import write_surrogate_figures
@@ -36,7 +36,7 @@ def _fit_into(
     scale = float(g.attrs["display_scale"])
     unit = g.attrs["display_unit"]
     checkpoint = tmp / "checkpoint.pt"  # a killed run resumes from it; it is not part of the artifact
-    fit = fit_on_arrays(U, Y, cfg, scale, unit, progress, device, init_state=init_state, checkpoint=checkpoint)
+    fit = fit_on_arrays(U, Y, cfg, scale, unit, TrainingRun(progress, device, init_state, checkpoint))
     checkpoint.unlink(missing_ok=True)
     te = fit.test_rows
     if len(te):  # a recipe may hold no test split back

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypedDict
 
 from ..errors import UserError
 from ..plants import require_simulator
@@ -27,25 +28,40 @@ class Task:
     spectra: Artifact | None = None  # the surrogate's training spectra (its BLA is drawn beside the design)
 
 
+class TaskNames(TypedDict, total=False):
+    """The keywords that name a task (`design`, `run_validate`, `run_refine`, `run_export`): the reference,
+    by name or as a TOML file (exactly one), and the design that tracks it, `from_key` (a generator, or a
+    refine artifact where the stage takes one) or else the newest generator, of `plant` when given."""
+
+    ref_name: str | None
+    ref_file: Path | None
+    from_key: str | None
+    plant: str | None
+
+
+def task_names(names: dict, caller: str) -> TaskNames:
+    """`names` checked as a caller's `**names: Unpack[TaskNames]`: no other keyword, exactly one reference."""
+    unknown = sorted(set(names) - TaskNames.__optional_keys__)
+    if unknown:
+        raise TypeError(f"{caller}() got an unexpected keyword argument {unknown[0]!r}")
+    if (names.get("ref_name") is None) == (names.get("ref_file") is None):
+        raise UserError(f"{caller}: give exactly one of --ref NAME or --ref-file FILE (the reference to track)")
+    return TaskNames(**names)
+
+
 def resolve_task(
-    store: Store,
-    *,
-    from_key: str | None,
-    plant: str | None,
-    ref_name: str | None,
-    ref_file: Path | None,
-    recipe: Recipe | None = None,
-    stage: str | None = None,
-    allow_refined: bool = True,
+    store: Store, *, recipe: Recipe | None = None, stage: str | None = None, allow_refined: bool = True, **names
 ) -> Task:
-    """The task `--from` (a generator, or with `allow_refined` a refine artifact; default the newest
-    generator for the plant) and `--ref`/`--ref-file` name, every artifact verified and the lineage checked.
+    """The task `names` name (`TaskNames`: `--from`, a generator or, with `allow_refined`, a refine
+    artifact, default the newest generator for the plant; `--ref`/`--ref-file`), every artifact verified
+    and the lineage checked.
 
     `recipe`: the user's recipe file that authorises a python plant recorded in the store. `stage`: the
     stage that plays the task on the plant (refused for a rig, which has no simulator); None: export.
     """
-    if (ref_name is None) == (ref_file is None):
-        raise UserError("give exactly one of --ref NAME or --ref-file FILE")
+    names = task_names(names, "resolve_task")
+    from_key, plant = names.get("from_key"), names.get("plant")
+    ref_name, ref_file = names.get("ref_name"), names.get("ref_file")
     refined, gen_key = split_refine(store, from_key, plant) if allow_refined else (None, from_key)
     gen = parent_artifact(store, "generator", gen_key, plant)
     recipe = recipe_of(gen, recipe)

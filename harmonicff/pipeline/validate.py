@@ -14,6 +14,7 @@ import json
 import math
 import time
 from pathlib import Path
+from typing import Unpack
 
 import numpy as np
 import torch
@@ -42,7 +43,7 @@ from ..store import Store, canonical_json
 from ..zarrio import label_coordinates
 from .common import data_lineage, holds_store
 from .lifecycle import StageResult, StageSpec, run_stage
-from .task import Task, reference_config, resolve_task
+from .task import Task, TaskNames, reference_config, resolve_task, task_names
 
 STAGE = "validate"
 
@@ -125,21 +126,18 @@ def run_validate(
     store: Store,
     *,
     recipe: Recipe | None = None,
-    ref_name: str | None = None,
-    ref_file: Path | None = None,
-    from_key: str | None = None,
-    plant: str | None = None,
     progress: ProgressSink | None = None,
     figures: bool = True,
+    **names: Unpack[TaskNames],
 ) -> StageResult:
     """Play the designed input for a reference on the plant and measure tracking after steady state.
 
     Parameters
     ----------
     recipe : the recipe file that authorises a python plant recorded in the store (None otherwise)
-    ref_name, ref_file : the reference, by name or as a TOML file (exactly one)
-    from_key : a generator, or a refine artifact whose input is validated (default: the newest generator)
     figures : also write the figures and report.md
+    **names : the task (`TaskNames`): `ref_name` or `ref_file`, and `from_key` (a generator, or a refine
+        artifact whose input is validated; default the newest generator) or `plant`
 
     Returns
     -------
@@ -147,11 +145,10 @@ def run_validate(
     """
     progress = progress or SilentProgress()
     t0 = time.perf_counter()
-    task = resolve_task(
-        store, from_key=from_key, plant=plant, ref_name=ref_name, ref_file=ref_file, recipe=recipe, stage=STAGE
-    )
+    names = task_names(names, "validate")
+    task = resolve_task(store, recipe=recipe, stage=STAGE, **names)
     config = {
-        **reference_config(task.reference, ref_file),
+        **reference_config(task.reference, names.get("ref_file")),
         "validation": task.recipe.validation.model_dump(mode="json"),
     }
     spec = StageSpec(
