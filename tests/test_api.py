@@ -104,3 +104,26 @@ def test_the_api_reference_builds_from_the_docstrings(tmp_path):
     assert "Parameters" in api and "SurrogateFit" in api
     ff = (tmp_path / "harmonicff" / "feedforward.html").read_text()
     assert all(f'id="Feedforward.{m}"' in ff for m in ("waveform", "to_csv", "to_mat", "to_c_header", "plot"))
+
+
+@pytest.mark.parametrize("call", ["design", "run_validate", "run_refine", "run_export"])
+def test_a_task_is_named_by_exactly_one_reference_and_known_keywords_only(tmp_path, call):
+    """The four names of a task are one declaration (TaskNames): a misspelt keyword is the TypeError Python
+    gives any function, not a name silently dropped; no reference, or two, is a UserError saying so."""
+    from harmonicff.pipeline.refine import run_refine
+    from harmonicff.store import Store
+
+    fn = {"design": hff.design, "run_validate": hff.run_validate, "run_refine": run_refine}.get(call)
+    extra = {}
+    if fn is None:
+        from harmonicff.pipeline.export import run_export as fn
+
+        extra = {"out": tmp_path / "u.csv", "rate_hz": 1000.0}
+    store = Store(tmp_path / "empty")
+    with pytest.raises(TypeError, match="unexpected keyword argument 'ref'"):
+        fn(store, ref="sin10deg", **extra)
+    with pytest.raises(hff.UserError, match="give exactly one of --ref NAME or --ref-file FILE"):
+        fn(store, **extra)
+    with pytest.raises(hff.UserError, match="give exactly one of --ref NAME or --ref-file FILE"):
+        fn(store, ref_name="sin10deg", ref_file=tmp_path / "r.toml", **extra)
+    assert not (tmp_path / "empty").exists() or not any((tmp_path / "empty").rglob("manifest.json"))
