@@ -159,6 +159,22 @@ def _coefficients(y: torch.Tensor, harmonics: int) -> torch.Tensor:
     return torch.cat([dc[:, None].to(ck.dtype), ck], dim=1)
 
 
+def finite_rows(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """(B,) bool: rows of the state x (B, n) and the samples y (B, m) in which every entry is finite.
+
+    From the rows' sums: a sum is finite exactly when all its terms are, unless it passes 1.8e308, which
+    no trajectory short of diverging reaches. One pass over y, where torch.isfinite(y).all(dim=1) makes
+    three and was a tenth of a period's time in a pool of 64 k EHA trajectories."""
+    return torch.isfinite(x.sum(dim=1) + y.sum(dim=1))
+
+
+def largest_change(y: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
+    """(B,) max over a row of |y - prev| [SI]; NaN where prev holds NaN (no previous period yet).
+    The difference is made absolute in place: one temporary of y's size instead of two."""
+    d = y - prev
+    return d.abs_().amax(dim=1)
+
+
 @dataclass
 class Outputs:
     """Steady state of a batch of trajectories (numpy, CPU), one entry per trajectory."""
@@ -283,8 +299,8 @@ class Pool:
         traj = self.traj[slots]
         out.presettle_periods[traj] += 1
         pc = out.presettle_periods[traj]
-        bad = ~(torch.isfinite(xc).all(dim=1) & torch.isfinite(yc).all(dim=1))
-        change = (yc - self.prev[slots, :n_check]).abs().amax(dim=1)
+        bad = ~finite_rows(xc, yc)
+        change = largest_change(yc, self.prev[slots, :n_check])
         if self.coarse_masks is not None:  # a coarse state the plant flags (a fault) is no start for the fine run
             bad |= torch.stack(self.coarse_masks(xc.unbind(dim=1)), dim=0).any(dim=0)
         done = bad | ((pc >= 2) & (change < rule.coarse_tol)) | (pc >= rule.max_settle_periods)
@@ -343,15 +359,15 @@ class Pool:
         sub, nrec = rule.fine_check, rule.record_samples_per_period
         out.periods[traj] += 1
         period = out.periods[traj]
-        bad = ~(torch.isfinite(xf).all(dim=1) & torch.isfinite(yp).all(dim=1))
+        bad = ~finite_rows(xf, yp)
         recording = out.recorded[traj] > 0
-        change = (yp[:, ::sub] - prev[:, ::sub]).abs().amax(dim=1)
+        change = largest_change(yp[:, ::sub], prev[:, ::sub])
         # the coarse periods count towards the minimum, unless the run was rejected and restarted from rest
         presettled = torch.where(out.presettle_rejected[traj], 0, out.presettle_periods[traj])
         every = rule.common_check // rule.stride
         if every > 1:  # a first fine period is checked against its coarse one at the common times
             n_check = rule.steps_per_period // rule.common_check
-            vs_coarse = (yp[:, ::every] - prev[:, :n_check]).abs().amax(dim=1)
+            vs_coarse = largest_change(yp[:, ::every], prev[:, :n_check])
             change = torch.where((period == 1) & (presettled > 0), vs_coarse, change)
         tol = rule.settle_tol
         if self.judge_noise is not None:  # as a rig sees it; a first fine period after presettling

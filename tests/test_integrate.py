@@ -551,3 +551,25 @@ def test_presettled_eha_paper_data_is_no_farther_from_steady_state():
     assert np.quantile(d_pre, 0.99) <= np.quantile(d_base, 0.99)
     cost = pre.settle_periods + 1 + pre.presettle_periods / sol.presettle_factor
     assert cost.mean() <= 0.75 * (base.settle_periods + 1).mean()
+
+
+def test_the_pool_flags_a_row_with_any_nan_or_inf_and_measures_change_as_the_elementwise_max():
+    """settling.finite_rows and largest_change, which the pool judges every period with, against the
+    elementwise definitions: each NaN or inf anywhere in a row's state or samples flags that row alone."""
+    from harmonicff.settling import finite_rows, largest_change
+
+    rng = np.random.default_rng(3)
+    x = torch.as_tensor(rng.normal(scale=1e7, size=(40, 6)))  # pressures in Pa beside positions in m
+    y = torch.as_tensor(rng.normal(scale=1e-2, size=(40, 200)))
+    bad_cells = [(1, "x", 0, np.nan), (5, "y", 199, np.inf), (9, "y", 0, -np.inf), (20, "x", 5, np.inf)]
+    bad_cells += [(21, "x", 0, np.inf), (21, "y", 3, -np.inf)]  # inf - inf in the sum: still flagged
+    for r, where, c, v in bad_cells:
+        (x if where == "x" else y)[r, c] = v
+    expect = torch.isfinite(x).all(dim=1) & torch.isfinite(y).all(dim=1)
+    assert torch.equal(finite_rows(x, y), expect) and int((~expect).sum()) == 5
+    prev = torch.as_tensor(rng.normal(scale=1e-2, size=(40, 200)))
+    prev[7] = float("nan")  # no previous period yet: not settled
+    want = (y - prev).abs().amax(dim=1)
+    got = largest_change(y, prev)
+    assert torch.equal(got[~torch.isnan(want)], want[~torch.isnan(want)]) and torch.isnan(got[7])
+    assert torch.equal(torch.isnan(got), torch.isnan(want))
