@@ -151,7 +151,7 @@ def kernel_tracing(backend: str):
     values): traced as such, not as float inputs that every call wraps in tensors again, which is most of
     a call's cost when the batch is small (the pool's stragglers). Same numbers, bit for bit. Dynamo
     traces on a kernel's first call and on a call its guards refuse, so the setting must hold around
-    every call; entered per call it cost 10-15 us each."""
+    every call; entered once a period, its cost is not paid at each of the period's calls."""
     return torch._dynamo.config.patch(specialize_float=True) if backend == "compile" else contextlib.nullcontext()
 
 

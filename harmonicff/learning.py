@@ -20,7 +20,7 @@ from .results import SurrogateMetrics
 from .schemas import FrequencyGrid, Network
 from .schemas import Generator as GeneratorCfg  # the schema; the network is nets.GeneratorNet
 from .spectral import bin_amplitudes
-from .training import train
+from .training import TrainResult, train
 
 
 def split_indices(n: int, val_fraction: float, test_fraction: float, seed: int):
@@ -50,7 +50,9 @@ class TrainingRun:
     checkpoint: Path | None = None
 
 
-def train_surrogate(U: np.ndarray, Y: np.ndarray, tr: np.ndarray, va: np.ndarray, cfg: Network, run: TrainingRun):
+def train_surrogate(
+    U: np.ndarray, Y: np.ndarray, tr: np.ndarray, va: np.ndarray, cfg: Network, run: TrainingRun
+) -> tuple[Surrogate, TrainResult]:
     """The surrogate trained on rows `tr` of (U, Y) [input unit, SI output unit; packed features],
     early-stopped on rows `va`; (model in float64 on the CPU, training result)."""
     progress, device, init_state = run.progress, run.device, run.init_state

@@ -162,9 +162,11 @@ def _coefficients(y: torch.Tensor, harmonics: int) -> torch.Tensor:
 def finite_rows(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """(B,) bool: rows of the state x (B, n) and the samples y (B, m) in which every entry is finite.
 
-    From the rows' sums: a sum is finite exactly when all its terms are, unless it passes 1.8e308, which
-    no trajectory short of diverging reaches. One pass over y, where torch.isfinite(y).all(dim=1) makes
-    three and was a tenth of a period's time in a pool of 64 k EHA trajectories."""
+    From the rows' sums: a sum is finite exactly when all its terms are (a NaN, or infinities of either
+    sign, make it NaN or infinite), unless it overflows the dtype (3.4e38 in float32, 1.8e308 in
+    float64), which no trajectory short of diverging reaches. The sums read each entry once, where
+    torch.isfinite(...).all(dim=1) writes and reads a mask as large as y: the pool checks every period
+    (docs: README, Performance)."""
     return torch.isfinite(x.sum(dim=1) + y.sum(dim=1))
 
 
