@@ -121,7 +121,8 @@ def fit_on_arrays(
     U: np.ndarray, Y: np.ndarray, cfg: Network, scale: float, unit: str, run: TrainingRun
 ) -> SurrogateFit:
     """Train F on usable spectra (U, Y) [input unit, SI output unit; packed features], split by
-    `cfg`'s fractions and seed, and measure it; `scale` turns the output into the report unit `unit`."""
+    `cfg`'s fractions and seed, trained as `run` says, and measure it; `scale` turns the output into the report
+    unit `unit`."""
     tr, va, te = split_indices(U.shape[0], cfg.val_fraction, cfg.test_fraction, cfg.seed)
     model, res = train_surrogate(U, Y, tr, va, cfg, run)
     with torch.no_grad():  # in blocks: a 5 x 256 net on 1.28 M rows at once would hold GBs of activations

@@ -401,7 +401,7 @@ class Pool:
             noise = torch.randn(v.shape, generator=self.judge_noise, dtype=v.dtype, device=v.device)
             return _coefficients(v + std[:, None] * noise, rule.judge_harmonics)
 
-        change = (seen(y) - seen(prev)).abs().amax(dim=1)
+        change = (seen(y) - seen(prev)).abs().amax(dim=1)  # complex: no in-place abs (largest_change)
         return change, rule.settle_tol + noise_allowance(std, y.shape[1], rule.judge_harmonics)
 
     def compact(self) -> None:

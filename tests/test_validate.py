@@ -174,13 +174,13 @@ def test_the_html_report_embeds_the_figures_and_escapes_a_hostile_name(quick_run
 @pytest.mark.parametrize("plant", PLANTS)
 def test_figures_keep_legends_off_the_data_and_draw_phase_beside_magnitude(quick_runs, plant, tmp_path, monkeypatch):
     from harmonicff import report
-    from harmonicff.pipeline.task import resolve_task
+    from harmonicff.pipeline.task import resolve_task, task_names
     from harmonicff.pipeline.validate import _validate_into
     from harmonicff.progress import SilentProgress
 
     st, rec, _ = quick_runs[plant]
     ref = {"friction": "sin10deg", "eha": "twoharm"}[plant]
-    task = resolve_task(st, from_key=None, plant=plant, ref_name=ref, ref_file=None, stage="validate")
+    task = resolve_task(st, task_names({"plant": plant, "ref_name": ref}, "validate"), stage="validate")
     figs = {}
 
     def keep(plt, fig, path):  # saved (the HTML report embeds the files) and kept open to measure

@@ -98,7 +98,7 @@ def design(store: Store, **names: Unpack[TaskNames]) -> Feedforward:
     Feedforward : the input [input unit, packed features], with `.waveform(rate)`, `.to_csv`, `.to_mat`,
         `.plot()` and validate's metrics for it when it was validated
     """
-    return feedforward_of(store, resolve_task(store, **task_names(names, "design")))
+    return feedforward_of(store, resolve_task(store, task_names(names, "design")))
 
 
 def feedforward_of(store: Store, task: Task) -> Feedforward:
@@ -150,7 +150,7 @@ def run_export(
     if fmt not in FORMATS:
         raise UserError(f"--format {fmt!r} is not one of {', '.join(FORMATS)}")
     path = check_out_path(out, fmt)
-    task = resolve_task(store, **names)
+    task = resolve_task(store, names)
     ff = feedforward_of(store, task)
     n = ff.samples_per_period(rate_hz)
     if generator_out is not None:  # before anything is written

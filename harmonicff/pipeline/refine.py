@@ -107,7 +107,7 @@ def run_refine(
     if rig is not None and plant_overrides:
         raise UserError("--plant-param changes the simulated plant; a rig is what it is: give one or the other")
     names = task_names(names, "refine")
-    task = resolve_task(store, recipe=recipe, stage=None if rig is not None else STAGE, allow_refined=False, **names)
+    task = resolve_task(store, names, recipe=recipe, stage=None if rig is not None else STAGE, allow_refined=False)
     played = with_plant_overrides(task.recipe, plant_overrides or {})
     config = {
         **reference_config(task.reference, names.get("ref_file")),

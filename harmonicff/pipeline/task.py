@@ -50,16 +50,20 @@ def task_names(names: dict, caller: str) -> TaskNames:
 
 
 def resolve_task(
-    store: Store, *, recipe: Recipe | None = None, stage: str | None = None, allow_refined: bool = True, **names
+    store: Store,
+    names: TaskNames,
+    *,
+    recipe: Recipe | None = None,
+    stage: str | None = None,
+    allow_refined: bool = True,
 ) -> Task:
-    """The task `names` name (`TaskNames`: `--from`, a generator or, with `allow_refined`, a refine
-    artifact, default the newest generator for the plant; `--ref`/`--ref-file`), every artifact verified
-    and the lineage checked.
+    """The task `names` name (as `task_names` checked them: `--from`, a generator or, with
+    `allow_refined`, a refine artifact, default the newest generator for the plant; `--ref`/`--ref-file`),
+    every artifact verified and the lineage checked.
 
     `recipe`: the user's recipe file that authorises a python plant recorded in the store. `stage`: the
     stage that plays the task on the plant (refused for a rig, which has no simulator); None: export.
     """
-    names = task_names(names, "resolve_task")
     from_key, plant = names.get("from_key"), names.get("plant")
     ref_name, ref_file = names.get("ref_name"), names.get("ref_file")
     refined, gen_key = split_refine(store, from_key, plant) if allow_refined else (None, from_key)

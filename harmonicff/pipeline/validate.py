@@ -146,7 +146,7 @@ def run_validate(
     progress = progress or SilentProgress()
     t0 = time.perf_counter()
     names = task_names(names, "validate")
-    task = resolve_task(store, recipe=recipe, stage=STAGE, **names)
+    task = resolve_task(store, names, recipe=recipe, stage=STAGE)
     config = {
         **reference_config(task.reference, names.get("ref_file")),
         "validation": task.recipe.validation.model_dump(mode="json"),
