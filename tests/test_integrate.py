@@ -436,6 +436,39 @@ def test_recipe_precision_is_the_measured_choice(plant):
     assert (rec.solver.dtype == "float32") == fits, f"float32 error {err:.3g} vs settle_tol {rec.solver.settle_tol:g}"
 
 
+# the EHA's recipe runs its compiled kernel presettled: a cold compile of its two kernels and eager float64
+# periods at 50 us take minutes: slow
+@pytest.mark.parametrize("plant", ["friction", pytest.param("eha", marks=pytest.mark.slow)])
+def test_the_paper_recipes_solver_as_it_runs_settles_where_float64_eager_does(plant):
+    """The paper recipe's solver as `simulate` runs it (friction: compiled float32; EHA: compiled float64)
+    ends within a tenth of the settling tolerance of the same settling rule run eagerly in float64, on 48 of
+    its design's inputs, and every trajectory settles in both. (How far presettling leaves the EHA from its
+    steady state is test_presettled_eha_paper_data_is_no_farther_from_steady_state's.)"""
+    from harmonicff import excitation
+    from harmonicff.integrate import DTYPES
+    from harmonicff.recipes import load_recipe
+
+    rec, _ = load_recipe(plant, "paper", {"excitation": {"samples": 1000}})
+    assert rec.solver.backend == "compile"
+    des = excitation.design(rec.grid, rec.excitation)
+    feats = des.features(rec.grid.harmonics)[np.random.default_rng(1).choice(des.size, 48, replace=False)]
+    n, h, m = rec.steps_per_period, rec.grid.harmonics, build_plant(rec.plant)
+    reference = rec.solver.model_copy(update={"dtype": "float64", "backend": "eager"})
+    out = {}
+    with torch.no_grad():
+        for name, sol in (("recipe", rec.solver), ("float64 eager", reference)):
+            inp = MultisineInput(feats, h, n, DTYPES[sol.dtype], "cpu")
+            out[name] = settle(m, inp, SettleRule.from_solver(sol, n))
+    a, b = out["recipe"], out["float64 eager"]
+    assert a.converged.all() and b.converged.all()
+    tol = rec.solver.settle_tol
+    # rounding may flip a settling decision (the coarse run's acceptance, or the stop) where a change lands
+    # at its tolerance: such a trajectory stays within the tolerance, nearly all others within a tenth of it
+    err = np.abs(a.y - b.y).max(axis=1)
+    near = err < 0.1 * tol
+    assert near.mean() >= 0.9 and err.max() < tol, f"{(~near).sum()} of 48 beyond tol / 10; {err.max():.3g} vs {tol:g}"
+
+
 # (plant, share recorded on the first fine period at least, cost against plain settling at most): the EHA's
 # coarse and fine steady states agree within its tolerance, so it saves; the friction plant's Coulomb
 # kink makes its coarse steady state differ by more than its tolerance, so it saves nothing (and its
