@@ -441,9 +441,10 @@ def test_recipe_precision_is_the_measured_choice(plant):
 @pytest.mark.parametrize("plant", ["friction", pytest.param("eha", marks=pytest.mark.slow)])
 def test_the_paper_recipes_solver_as_it_runs_settles_where_float64_eager_does(plant):
     """The paper recipe's solver as `simulate` runs it (friction: compiled float32; EHA: compiled float64)
-    ends within a tenth of the settling tolerance of the same settling rule run eagerly in float64, on 48 of
-    its design's inputs, and every trajectory settles in both. (How far presettling leaves the EHA from its
-    steady state is test_presettled_eha_paper_data_is_no_farther_from_steady_state's.)"""
+    against the same settling rule run eagerly in float64, on 48 of its design's inputs: every trajectory
+    settles in both, at least 90 % end within a tenth of the settling tolerance of each other and all
+    within the tolerance. (How far presettling leaves the EHA from its steady state is
+    test_presettled_eha_paper_data_is_no_farther_from_steady_state's.)"""
     from harmonicff import excitation
     from harmonicff.integrate import DTYPES
     from harmonicff.recipes import load_recipe
