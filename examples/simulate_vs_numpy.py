@@ -49,6 +49,8 @@ def simulate_seconds(plant: str, n_inputs: int) -> float:
 
 
 if __name__ == "__main__":
+    if len(sys.argv) != 3:
+        sys.exit(__doc__)
     plant, n_inputs = sys.argv[1], int(sys.argv[2])
     a = numpy_seconds(plant, n_inputs)
     b = simulate_seconds(plant, n_inputs)

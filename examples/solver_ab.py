@@ -42,6 +42,8 @@ def one(plant: str, signals: int, backend: str, pool: int) -> str:
 
 
 def main() -> None:
+    if len(sys.argv) < 4:
+        sys.exit(__doc__)
     if sys.argv[1] == "--one":
         print(one(sys.argv[2], int(sys.argv[3]), sys.argv[4], int(sys.argv[5])), flush=True)
         return
