@@ -33,9 +33,12 @@ def settler(plant, recipe):
     return lambda f: settle(plant, MultisineInput(f, h, n, DTYPES[sol.dtype], "cpu"), rule)
 
 
-def main() -> None:
-    which, kind, signals = sys.argv[1], sys.argv[2], int(sys.argv[3])
+def seconds_to_settle(kind: str, signals: int, **solver_update) -> float:
+    """Seconds to settle the paper recipe's first `signals` inputs (its solver with `solver_update`
+    applied), after a warm-up on 64 of them."""
     recipe, _ = load_recipe(kind, scale="paper")
+    if solver_update:
+        recipe = recipe.model_copy(update={"solver": recipe.solver.model_copy(update=solver_update)})
     feats = design(recipe.grid, recipe.excitation.model_copy(update={"samples": signals})).features(
         recipe.grid.harmonics
     )
@@ -44,7 +47,12 @@ def main() -> None:
         run(feats[:64])
         t0 = time.perf_counter()
         run(feats)
-        seconds = time.perf_counter() - t0
+        return time.perf_counter() - t0
+
+
+def main() -> None:
+    which, kind, signals = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    seconds = seconds_to_settle(kind, signals)
     print(f"{which} {kind} {signals}: {seconds:.1f} s, {signals / seconds:.0f} traj/s", flush=True)
 
 

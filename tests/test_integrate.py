@@ -400,6 +400,16 @@ def test_compiled_multistep_kernel_matches_eager(plant, tol):
         assert np.abs(comp.faults[name] - counts).max() <= 0.01 * max(1, counts.max())
 
 
+def paper_inputs(plant: str, seed: int, rows: int = 48):
+    """(the paper recipe with a design of 1 000 signals, `rows` of its inputs drawn with `seed`)."""
+    from harmonicff import excitation
+    from harmonicff.recipes import load_recipe
+
+    rec, _ = load_recipe(plant, "paper", {"excitation": {"samples": 1000}})
+    des = excitation.design(rec.grid, rec.excitation)
+    return rec, des.features(rec.grid.harmonics)[np.random.default_rng(seed).choice(des.size, rows, replace=False)]
+
+
 @pytest.mark.parametrize(
     "plant",
     [
@@ -414,14 +424,9 @@ def test_recipe_precision_is_the_measured_choice(plant):
     The paper-scale recipe of each plant names a dtype; run the same design rows to steady state in both
     precisions and check the recipe's choice: float32 only if its steady state is within settle_tol / 10.
     """
-    from harmonicff import excitation
     from harmonicff.integrate import DTYPES
-    from harmonicff.recipes import load_recipe
 
-    rec, _ = load_recipe(plant, "paper", {"excitation": {"samples": 1000}})
-    des = excitation.design(rec.grid, rec.excitation)
-    rows = np.random.default_rng(0).choice(des.size, 48, replace=False)
-    feats = des.features(rec.grid.harmonics)[rows]
+    rec, feats = paper_inputs(plant, seed=0)
     n = rec.steps_per_period
     out = {}
     for dt in ("float64", "float32"):
@@ -445,14 +450,10 @@ def test_the_paper_recipes_solver_as_it_runs_settles_where_float64_eager_does(pl
     settles in both, at least 90 % end within a tenth of the settling tolerance of each other and all
     within the tolerance. (How far presettling leaves the EHA from its steady state is
     test_presettled_eha_paper_data_is_no_farther_from_steady_state's.)"""
-    from harmonicff import excitation
     from harmonicff.integrate import DTYPES
-    from harmonicff.recipes import load_recipe
 
-    rec, _ = load_recipe(plant, "paper", {"excitation": {"samples": 1000}})
+    rec, feats = paper_inputs(plant, seed=1)
     assert rec.solver.backend == "compile"
-    des = excitation.design(rec.grid, rec.excitation)
-    feats = des.features(rec.grid.harmonics)[np.random.default_rng(1).choice(des.size, 48, replace=False)]
     n, h, m = rec.steps_per_period, rec.grid.harmonics, build_plant(rec.plant)
     reference = rec.solver.model_copy(update={"dtype": "float64", "backend": "eager"})
     out = {}
