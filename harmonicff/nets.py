@@ -75,11 +75,15 @@ class BestLinearApproximation(nn.Module):
 
     def fit(self, u: torch.Tensor, y: torch.Tensor) -> BestLinearApproximation:
         u, y = u.double(), y.double()
-        A = torch.stack([torch.ones_like(u[:, 0]), u[:, 0]], dim=1)
-        sol = torch.linalg.lstsq(A, y[:, :1]).solution[:, 0]
-        if float(u[:, 0].std()) < 1e-12:  # no DC excitation: offset only
-            sol = torch.tensor([float(y[:, 0].mean()), 0.0], dtype=torch.float64)
-        self.dc.copy_(sol)
+        # the straight line in closed form, not through LAPACK's least squares: MKL's gels returns other
+        # last bits on alternate calls in one process, and the same data must give the same model, bitwise
+        u0, y0 = u[:, 0], y[:, 0]
+        du = u0 - u0.mean()
+        if float(u0.std()) < 1e-12:  # no DC excitation: offset only
+            slope = torch.zeros((), dtype=torch.float64)
+        else:
+            slope = (du * (y0 - y0.mean())).sum() / (du * du).sum()
+        self.dc.copy_(torch.stack([y0.mean() - slope * u0.mean(), slope]))
         uc = torch.complex(u[:, 1::2], u[:, 2::2])
         yc = torch.complex(y[:, 1::2], y[:, 2::2])
         den = (uc.abs() ** 2).sum(0)

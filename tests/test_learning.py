@@ -1,6 +1,7 @@
 """The learning stages learn what they should: an inverse, a constraint, a weighted trade-off."""
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -188,3 +189,49 @@ def test_a_killed_training_resumes_from_its_checkpoint_to_the_same_weights(tmp_p
     again, _ = _toy_training(checkpoint=ck, log=said.append)
     assert len(said) == 1 and "not used" in said[0] and "training from the start" in said[0]
     assert all(torch.equal(a, b) for a, b in zip(whole.state_dict().values(), again.state_dict().values(), strict=True))
+
+
+FIT_THRICE = """
+import sys
+import numpy as np, torch
+import harmonicff as hff
+from harmonicff.recipes import load_recipe
+rec, _ = load_recipe(sys.argv[1], "quick")
+rng = np.random.default_rng(3)
+U = rng.normal(size=(600, rec.grid.n_features))
+Y = np.tanh(U) * 1e-3
+Y[:, 0] += 0.3 + 2.0 * U[:, 0]
+fits = [hff.fit_surrogate(U, Y, rec).model.state_dict() for _ in range(3)]
+print(*[sum(not torch.equal(v, f[k]) for k, v in fits[0].items()) for f in fits[1:]])
+"""
+
+
+@pytest.mark.parametrize("plant", ["friction", "eha"])
+def test_a_surrogate_fitted_again_in_the_same_process_has_the_same_bits(plant):
+    """Three fits of the same arrays in one fresh process give one model, every tensor bit for bit. The BLA's
+    DC line came from LAPACK's least squares (MKL gels), whose first call in a process differed from the
+    later ones in the last bits: the stage's model and the API's then differed on one buffer."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    p = subprocess.run([sys.executable, "-c", FIT_THRICE, plant], capture_output=True, text=True, timeout=300, env=env)
+    assert p.stdout.split() == ["0", "0"], p.stdout + p.stderr  # tensors that differ from the first fit's
+
+
+def test_the_surrogates_linear_part_is_the_least_squares_line():
+    """The DC line of the BLA is the least-squares line (numpy's polyfit agrees); without DC excitation it is
+    the mean output and no slope."""
+    from harmonicff.nets import BestLinearApproximation
+
+    rng = np.random.default_rng(3)
+    u = rng.normal(size=(600, 5))
+    y = rng.normal(size=(600, 5)) * 1e-3
+    y[:, 0] = 0.3 + 2.0 * u[:, 0] + 1e-3 * rng.normal(size=600)
+    dc = BestLinearApproximation(2).fit(torch.as_tensor(u), torch.as_tensor(y)).dc
+    slope, offset = np.polyfit(u[:, 0], y[:, 0], 1)
+    np.testing.assert_allclose(dc.numpy(), [offset, slope], rtol=1e-12)
+    flat = u.copy()
+    flat[:, 0] = 0.7
+    dc = BestLinearApproximation(2).fit(torch.as_tensor(flat), torch.as_tensor(y)).dc
+    assert dc[1].item() == 0.0 and dc[0].item() == pytest.approx(y[:, 0].mean(), rel=1e-14)
