@@ -64,13 +64,15 @@ def one_case(
     judge: str = "model",
     pool: int = 1,
     start_fraction: float | None = None,
+    members: int = 1,
 ) -> dict:
-    rec, scale = load_recipe(plant, "rig", {})
+    # an ensemble surrogate changes no round of a campaign: on the same store it refits, replaying nothing
+    rec, scale = load_recipe(plant, "rig", {"surrogate": {"members": members}} if members > 1 else {})
     name = f"{kind}-{int(budget_s)}s-seed{seed}" + ("" if judge == "model" else f"-{judge}-judge")
     start = "" if start_fraction is None else f"-start{start_fraction:g}"
     store = Store(root / (name + ("" if pool == 1 else f"-pool{pool}") + start))
     adapter = virtual_adapter(snr_db=30.0, seed=seed, chains="auto", judge=judge)
-    t0 = time.perf_counter()
+    t0, wall0 = time.perf_counter(), time.time()
     if kind == "one-shot":  # the recipe's design, as many signals as the campaign's rig time buys
         cost = {"friction": 6.1, "eha": 1.82}[plant]  # s per signal back to back (837 took 1.42 h; 2482, 1.26 h)
         n = int(budget_s / cost)
@@ -97,23 +99,28 @@ def one_case(
     label = kind + ("" if judge == "model" else ", settling judged from the noisy output")
     label += "" if pool == 1 else f", reference pool {pool}"
     label += "" if start_fraction is None or kind == "one-shot" else f", start {start_fraction:g}"
-    row = {"kind": label, "reference_pool": pool, "start_fraction": start_fraction}
+    label += "" if members == 1 else f", surrogate of {members}"
+    row = {"kind": label, "reference_pool": pool, "start_fraction": start_fraction, "members": members}
     row |= {"budget_s": budget_s, "seed": seed, "rig_seconds": rig_s, "signals": signals, "judge": judge}
     row |= {"surrogate_test_mse": sur.metrics.test_mse, "compute_s": {"acquire": t1 - t0, "generator": t2 - t1}}
     row |= tracking(store, rec, gen.artifact.key, plant)
     row["compute_s"]["validate"] = time.perf_counter() - t2
-    row["timings"] = timings(store.root)
+    # an ensemble's case may reuse a campaign played for the one-network case: its own files only
+    row["timings"] = timings(store.root, since=wall0 if members > 1 else None)
     print(json.dumps(row), file=sys.stderr, flush=True)
     return row
 
 
-def timings(root: Path) -> dict:
+def timings(root: Path, since: float | None = None) -> dict:
     """Wall seconds of a case from its store's files (so a rerun from the cache reports the first run):
-    from the first file it wrote to the last validate, the part the virtual rig's process took (export
-    to rig.json, per batch), and the rest: harmonicff's own compute."""
+    from the first file it wrote (`since`, the case's start, where the store holds an earlier case's
+    files) to the last validate, the part the virtual rig's process took (export to rig.json, per
+    batch), and the rest: harmonicff's own compute."""
     exports = [*root.glob("campaigns/*/round_*/excitation.json"), *root.glob("rig-runs/*/excitation.json")]
+    if since is not None:
+        exports = [e for e in exports if e.stat().st_mtime >= since]
     # the first file the case wrote (the store's lock database is rewritten all along: not its mtime)
-    start = min(p.stat().st_mtime for p in root.rglob("*") if p.is_file() and p.name != ".store-lock")
+    start = since or min(p.stat().st_mtime for p in root.rglob("*") if p.is_file() and p.name != ".store-lock")
     end = max(p.stat().st_mtime for p in root.glob("validate/*/manifest.json"))
     played = [e for e in exports if (e.parent / "rig.json").is_file()]
     rig = sum((e.parent / "rig.json").stat().st_mtime - e.stat().st_mtime for e in played)
@@ -190,13 +197,16 @@ def main() -> None:
     ap.add_argument(
         "--start-fraction", type=float, default=None, help="campaigns: share of the budget for the space-filling start"
     )
+    ap.add_argument("--members", type=int, default=1, help="the final surrogate's ensemble members")
     ap.add_argument("--work", default=".harmonicff-study", help="stores of the cases (cached between runs)")
     ap.add_argument("--out", default="docs/results")
     a = ap.parse_args()
     cases = [("campaign", b) for b in a.budgets] + [("prior", b) for b in a.prior]
     cases += [("one-shot", b) for b in a.one_shot]
     rows = [
-        one_case(a.plant, k, duration_s(b), s, Path(a.work) / a.plant, a.judge, a.reference_pool, a.start_fraction)
+        one_case(
+            a.plant, k, duration_s(b), s, Path(a.work) / a.plant, a.judge, a.reference_pool, a.start_fraction, a.members
+        )
         for k, b in cases
         for s in a.seeds
     ]

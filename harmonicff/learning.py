@@ -54,7 +54,50 @@ def train_surrogate(
     U: np.ndarray, Y: np.ndarray, tr: np.ndarray, va: np.ndarray, cfg: Network, run: TrainingRun
 ) -> tuple[Surrogate, TrainResult]:
     """The surrogate trained on rows `tr` of (U, Y) [input unit, SI output unit; packed features],
-    early-stopped on rows `va`; (model in float64 on the CPU, training result)."""
+    early-stopped on rows `va`; (model in float64 on the CPU, the first member's training result with
+    every member's seconds).
+
+    With `cfg.members` > 1 each member is trained on its own from seed `cfg.seed + k` (weights, shuffling
+    and time shifts; the split is the caller's), with its own checkpoint beside `run.checkpoint`, and the
+    members become one ensemble F (their mean residual over the shared linear part and scales).
+    """
+    models, results = [], []
+    for k in range(cfg.members):
+        member = cfg if k == 0 else cfg.model_copy(update={"seed": cfg.seed + k})
+        init = None if run.init_state is None else member_state(run.init_state, k)
+        ck = run.checkpoint if k == 0 or run.checkpoint is None else run.checkpoint.with_name(f"checkpoint-{k}.pt")
+        label = "fit-surrogate" if cfg.members == 1 else f"fit-surrogate {k + 1}/{cfg.members}"
+        model, res = _train_one(U, Y, tr, va, member, TrainingRun(run.progress, run.device, init, ck), label)
+        models.append(model)
+        results.append(res)
+    first = results[0]
+    seconds = sum(r.seconds for r in results)
+    return ensemble_of(models), TrainResult(first.best_epoch, first.best_val, first.epochs_run, seconds, first.history)
+
+
+def member_state(state: dict, k: int) -> dict:
+    """The state of a one-network surrogate for member k of an ensemble's (or a single surrogate's) state:
+    the shared linear part and scales, and member k's MLP (the first member's where it has fewer)."""
+    shared = {n: v for n, v in state.items() if not n.startswith(("net.", "extra."))}
+    prefix = f"extra.{k - 1}." if k > 0 and any(n.startswith(f"extra.{k - 1}.") for n in state) else "net."
+    return shared | {"net." + n[len(prefix) :]: v for n, v in state.items() if n.startswith(prefix)}
+
+
+def ensemble_of(models: list[Surrogate]) -> Surrogate:
+    """One surrogate whose residual is the mean of the members' (the first member itself for one)."""
+    first = models[0]
+    shared = {n: v for n, v in first.state_dict().items() if not n.startswith("net.")}
+    for m in models[1:]:  # the same data and split give the same linear part and scales, bit for bit
+        if not all(torch.equal(v, m.state_dict()[n]) for n, v in shared.items()):
+            raise RuntimeError("ensemble members disagree on the linear part or the scales: not one ensemble")
+    first.extra = torch.nn.ModuleList(m.net for m in models[1:])
+    return first
+
+
+def _train_one(
+    U: np.ndarray, Y: np.ndarray, tr: np.ndarray, va: np.ndarray, cfg: Network, run: TrainingRun, label: str
+) -> tuple[Surrogate, TrainResult]:
+    """One network of the surrogate, trained as `train_surrogate` says."""
     progress, device, init_state = run.progress, run.device, run.init_state
     torch.manual_seed(cfg.seed)  # the initial weights too: same key, same model
     model = Surrogate(U.shape[1], cfg.hidden, cfg.activation)
@@ -82,7 +125,7 @@ def train_surrogate(
             u, y = rotate(u, theta), rotate(y, theta)
         return torch.mean((model.forward_standardised(u) - model.residual_target(u, y)) ** 2)
 
-    progress.start(cfg.epochs, "fit-surrogate", unit="epoch")
+    progress.start(cfg.epochs, label, unit="epoch")
     res = train(
         model,
         loss,

@@ -39,7 +39,10 @@ def load_surrogate(path: Path) -> tuple[Surrogate, dict]:
     """The surrogate F of a model file (float64, eval mode) and the file's payload."""
     p = load_payload(path, "surrogate")
     c = p["config"]
-    m = Surrogate(c["n_features"], c["hidden"], c["activation"]).double()
+    members = c.get("members", 1)
+    if type(members) is not int or not 1 <= members <= 16:
+        raise UserError(f"{path}: its config names {members!r} ensemble members (1 to 16); rebuild the artifact")
+    m = Surrogate(c["n_features"], c["hidden"], c["activation"], members).double()
     m.load_state_dict(p["state_dict"])
     m.eval()
     return m, p

@@ -139,14 +139,22 @@ class Surrogate(nn.Module):
 
     The residual is scaled by one common factor (so the training loss is the plain MSE of Y) and the
     inputs by rotation-invariant scales (so time-shift augmentation sees a consistent standardisation).
+    With `members` > 1 it is an ensemble: `net` and the MLPs in `extra`, trained apart, share the BLA
+    and the scales, and the residual is their mean.
     """
 
-    def __init__(self, n_features: int, hidden: list[int], activation: str):
+    def __init__(self, n_features: int, hidden: list[int], activation: str, members: int = 1):
         super().__init__()
         self.bla = BestLinearApproximation((n_features - 1) // 2)
         self.x_std = Standardiser(n_features)
         self.y_std = Standardiser(n_features)
         self.net = mlp(n_features, n_features, hidden, activation)
+        self.extra = nn.ModuleList(mlp(n_features, n_features, hidden, activation) for _ in range(members - 1))
+
+    @property
+    def members(self) -> int:
+        """How many residual MLPs F averages [-]."""
+        return 1 + len(self.extra)
 
     def fit_scales(self, u: torch.Tensor, y: torch.Tensor, linear: bool = True) -> None:
         if linear:
@@ -166,7 +174,10 @@ class Surrogate(nn.Module):
         return self.y_std(y - self.bla(u))
 
     def forward_standardised(self, u):
-        return self.net(self.x_std(u))
+        x = self.x_std(u)
+        if not len(self.extra):
+            return self.net(x)
+        return (self.net(x) + sum(m(x) for m in self.extra)) / self.members
 
     def forward(self, u):
         return self.bla(u) + self.y_std.inverse(self.forward_standardised(u))

@@ -15,9 +15,11 @@ from pydantic import (
     ConfigDict,
     Field,
     PrivateAttr,
+    SerializerFunctionWrapHandler,
     Strict,
     ValidationInfo,
     field_validator,
+    model_serializer,
     model_validator,
 )
 
@@ -320,6 +322,22 @@ class Network(Schema):
     )
     test_fraction: Float = Field(0.1, ge=0, lt=0.5, description="held-out test share [-]")
     seed: Int = Field(0, ge=0)
+    members: Int = Field(
+        1,
+        ge=1,
+        le=16,
+        description="surrogate only: networks trained from seeds seed, seed + 1, ... on the same split; F is "
+        "their mean (an ensemble: its errors where the data are thin average out) [-]",
+    )
+
+    @model_serializer(mode="wrap")
+    def _members_only_when_several(self, handler: SerializerFunctionWrapHandler) -> dict:
+        # one member is the network as it was before ensembles: its dump, and so every key it is part
+        # of, stays as it was
+        d = handler(self)
+        if self.members == 1:
+            d.pop("members", None)
+        return d
 
     @field_validator("hidden")
     @classmethod
@@ -364,6 +382,13 @@ class Generator(Schema):
         description="share of epochs trained with envelope clipping only, before the component "
         "selection is switched on (so G first finds every bin it needs, then learns to do with N) [-]",
     )
+
+    @field_validator("network")
+    @classmethod
+    def _one_generator(cls, v: Network) -> Network:
+        if v.members != 1:
+            raise ValueError(f"members = {v.members}: only the surrogate can be an ensemble; remove it here")
+        return v
 
 
 class Validation(Schema):

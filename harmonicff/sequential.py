@@ -84,7 +84,7 @@ def train_ensemble(
     out = []
     for k in range(members):
         short = {"epochs": epochs, "patience": min(recipe.surrogate.patience, epochs)} if epochs else {}
-        cfg = recipe.surrogate.model_copy(update={"seed": seed + k, "test_fraction": 0.0, **short})
+        cfg = recipe.surrogate.model_copy(update={"seed": seed + k, "test_fraction": 0.0, "members": 1, **short})
         tr, va, _ = split_indices(len(U), cfg.val_fraction, 0.0, cfg.seed)
         model, _res = train_surrogate(U, Y, tr, va, cfg, TrainingRun(progress, init_state=init_state))
         out.append(model.eval())

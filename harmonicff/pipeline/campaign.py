@@ -187,6 +187,7 @@ def run_campaign(
     spectra and surrogate (fine-tuned from the prior's when the plan has one), and why it stopped
     """
     progress = progress or SilentProgress()
+    final, recipe = recipe, one_network(recipe)  # the rounds, and every key of theirs, do not depend on it
     rate = float(rate_hz) if rate_hz is not None else default_rate_hz(recipe)
     export_samples_per_period(recipe, rate)
     root = campaign_folder(store, recipe, plan, rate)
@@ -240,7 +241,14 @@ def run_campaign(
             f"a budget of {plan.budget_s:g} s buys fewer than {MIN_ROUND} signals here (about "
             f"{signal_cost_s([], recipe, plan):.3g} s each): raise --budget"
         )
-    return _finish(store, recipe, result, rounds, stopped, prior, progress)
+    return _finish(store, final, result, rounds, stopped, prior, progress)
+
+
+def one_network(recipe: Recipe) -> Recipe:
+    """The recipe with a one-network surrogate: what a campaign's rounds, its artifact and its prior are
+    keyed by. An ensemble (`surrogate.members`) is only the final surrogate's, so asking for one on a
+    campaign already played replays nothing and re-imports nothing: only the final fit runs again."""
+    return recipe.model_copy(update={"surrogate": recipe.surrogate.model_copy(update={"members": 1})})
 
 
 def _proposal(recipe, plan, r, n, data, prior, prior_state, display_scale, progress) -> tuple[list, Proposal]:

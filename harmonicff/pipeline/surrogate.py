@@ -37,7 +37,8 @@ def _fit_into(
     unit = g.attrs["display_unit"]
     checkpoint = tmp / "checkpoint.pt"  # a killed run resumes from it; it is not part of the artifact
     fit = fit_on_arrays(U, Y, cfg, scale, unit, TrainingRun(progress, device, init_state, checkpoint))
-    checkpoint.unlink(missing_ok=True)
+    for ck in tmp.glob("checkpoint*.pt"):  # every member's
+        ck.unlink()
     te = fit.test_rows
     if len(te):  # a recipe may hold no test split back
         (tmp / "figures").mkdir(exist_ok=True)
@@ -45,7 +46,8 @@ def _fit_into(
     save_model(
         tmp / "model.pt",
         "surrogate",
-        {"n_features": U.shape[1], "hidden": cfg.hidden, "activation": cfg.activation},
+        {"n_features": U.shape[1], "hidden": cfg.hidden, "activation": cfg.activation}
+        | ({"members": cfg.members} if cfg.members > 1 else {}),
         fit.model,
         envelope=fit.envelope,
         display_unit=unit,
