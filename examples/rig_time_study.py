@@ -14,6 +14,7 @@ Results: docs/results/<plant>/rig_time.json and .md, and rig_time.png.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import time
@@ -164,7 +165,7 @@ def write_report(plant: str, rows: list[dict], out: Path) -> None:
     fig, axes = figure(plt, 1, len(REFS[plant]), (4 * len(REFS[plant]) + 3, 3.6), sharey=False)
     for ax, ref in zip(np.atleast_1d(axes), REFS[plant], strict=True):
         kinds = list(dict.fromkeys(r["kind"] for r in rows))
-        for kind, marker in zip(kinds, "os^vDP", strict=False):
+        for kind, marker in zip(kinds, itertools.cycle("os^vDP<>*Xhp8"), strict=False):  # every kind drawn
             pts = [(r["rig_seconds"] / 3600, r[ref]["max_abs_error"]) for r in rows if r["kind"] == kind]
             if pts:
                 x, y = zip(*pts, strict=True)
