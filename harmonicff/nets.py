@@ -75,8 +75,9 @@ class BestLinearApproximation(nn.Module):
 
     def fit(self, u: torch.Tensor, y: torch.Tensor) -> BestLinearApproximation:
         u, y = u.double(), y.double()
-        # the straight line in closed form, not through LAPACK's least squares: MKL's gels returns other
-        # last bits on alternate calls in one process, and the same data must give the same model, bitwise
+        # the straight line in closed form, not through LAPACK's least squares: MKL's gels gives other last
+        # bits on its first call in a process than on later ones, and the same data must give the same
+        # model, bit for bit
         u0, y0 = u[:, 0], y[:, 0]
         du = u0 - u0.mean()
         if float(u0.std()) < 1e-12:  # no DC excitation: offset only

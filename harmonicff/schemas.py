@@ -332,8 +332,8 @@ class Network(Schema):
 
     @model_serializer(mode="wrap")
     def _members_only_when_several(self, handler: SerializerFunctionWrapHandler) -> dict:
-        # one member is the network as it was before ensembles: its dump, and so every key it is part
-        # of, stays as it was
+        # one member dumps without the field: a recipe without an ensemble keys as if the field did not
+        # exist, so its cached artifacts stay hits
         d = handler(self)
         if self.members == 1:
             d.pop("members", None)

@@ -62,8 +62,9 @@ def test_an_ensemble_is_the_mean_of_its_members_each_trained_as_it_would_be_alon
     assert res.epochs_run == 8 and len(res.history) == 8
 
 
-def test_an_ensembles_test_error_is_below_its_members_on_a_map_it_has_to_learn():
-    """The point of an ensemble: where the data are thin, its members' errors partly average out."""
+def test_an_ensembles_test_error_is_below_its_first_members_alone_on_a_map_it_has_to_learn():
+    """The point of an ensemble: where the data are thin, its members' errors partly average out, so four
+    networks beat the first of them trained alone (the one-network surrogate)."""
     rec, _ = load_recipe("eha", "quick")
     U, Y = arrays(rec.grid.n_features, n=300)
     cfg = Network(
