@@ -65,10 +65,11 @@ def one_case(
     judge: str = "model",
     pool: int = 1,
     start_fraction: float | None = None,
-    members: int = 1,
+    members: int | None = None,
 ) -> dict:
     # an ensemble surrogate changes no round of a campaign: on the same store it refits, replaying nothing
-    rec, scale = load_recipe(plant, "rig", {"surrogate": {"members": members}} if members > 1 else {})
+    rec, scale = load_recipe(plant, "rig", {} if members is None else {"surrogate": {"members": members}})
+    asked, members = members, rec.surrogate.members  # None: the rig scale's own
     name = f"{kind}-{int(budget_s)}s-seed{seed}" + ("" if judge == "model" else f"-{judge}-judge")
     start = "" if start_fraction is None else f"-start{start_fraction:g}"
     store = Store(root / (name + ("" if pool == 1 else f"-pool{pool}") + start))
@@ -107,7 +108,7 @@ def one_case(
     row |= tracking(store, rec, gen.artifact.key, plant)
     row["compute_s"]["validate"] = time.perf_counter() - t2
     # an ensemble's case may reuse a campaign played for the one-network case: its own files only
-    row["timings"] = timings(store.root, since=wall0 if members > 1 else None)
+    row["timings"] = timings(store.root, since=None if asked is None else wall0)
     print(json.dumps(row), file=sys.stderr, flush=True)
     return row
 
@@ -198,7 +199,9 @@ def main() -> None:
     ap.add_argument(
         "--start-fraction", type=float, default=None, help="campaigns: share of the budget for the space-filling start"
     )
-    ap.add_argument("--members", type=int, default=1, help="the final surrogate's ensemble members")
+    ap.add_argument(
+        "--members", type=int, default=None, help="the final surrogate's ensemble members (default: the rig scale's)"
+    )
     ap.add_argument("--work", default=".harmonicff-study", help="stores of the cases (cached between runs)")
     ap.add_argument("--out", default="docs/results")
     a = ap.parse_args()

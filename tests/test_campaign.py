@@ -10,6 +10,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
+import torch
 
 from harmonicff.adapters import RIG_JSON, CommandAdapter, virtual_adapter
 from harmonicff.cli_options import duration_s
@@ -151,6 +152,36 @@ def test_a_rig_that_fails_or_lies_mid_campaign_is_an_error_and_the_rounds_stay(t
     record.write_text(json.dumps({**json.loads(record.read_text()), "new_data_mse": "low"}))
     with pytest.raises(IntegrityError, match="round_000/round.json: new_data_mse"):
         run_campaign(rec, store, CommandAdapter(slow, timeout_s=2), plan, scale=scale)
+
+
+def test_an_ensemble_asked_of_a_campaign_already_played_refits_only_the_final_surrogate(tmp_path):
+    """surrogate.members changes no round: the same campaign with a surrogate of 2 plays nothing, imports
+    nothing and keeps the campaign's and the spectra's keys; only the final surrogate is new, an ensemble
+    trained on the same spectra."""
+    rec, scale = quick("friction")
+    store = Store(tmp_path / "store")
+    plan = Campaign(budget_s=BUDGET["friction"], **PLAN)
+    adapter = CommandAdapter(rig_wrapper(tmp_path, "play()\n"))
+    one = run_campaign(rec, store, adapter, plan, scale=scale)
+    played, imports = plays(tmp_path), len(store.artifacts("import"))
+    pair = rec.model_copy(update={"surrogate": rec.surrogate.model_copy(update={"members": 2})})
+    two = run_campaign(pair, store, adapter, plan, scale=scale)
+    assert plays(tmp_path) == played and len(played) == one.campaign.metrics.rounds >= 2  # nothing replayed
+    assert len(store.artifacts("import")) == imports  # nothing imported again
+    assert (
+        two.campaign.artifact.key == one.campaign.artifact.key and two.spectra.artifact.key == one.spectra.artifact.key
+    )
+    assert [r.import_key for r in two.rounds] == [r.import_key for r in one.rounds]
+    assert two.surrogate.artifact.key != one.surrogate.artifact.key
+    assert two.surrogate.artifact.manifest["parents"] == {"spectra": one.spectra.artifact.key}
+    from harmonicff.modelio import load_surrogate
+
+    single, _ = load_surrogate(one.surrogate.artifact.file("model.pt"))
+    ensemble, _ = load_surrogate(two.surrogate.artifact.file("model.pt"))
+    assert single.members == 1 and ensemble.members == 2
+    # its first member is the one-network surrogate, bit for bit: same data, same split, same seed
+    pairs = zip(ensemble.net.state_dict().values(), single.net.state_dict().values(), strict=True)
+    assert all(torch.equal(a, b) for a, b in pairs)
 
 
 @pytest.mark.slow  # 25 s: a prior simulated, pre-trained, then a campaign
