@@ -65,11 +65,10 @@ def one_case(
     judge: str = "model",
     pool: int = 1,
     start_fraction: float | None = None,
-    members: int | None = None,
+    members: int | None = None,  # None: the rig scale's own
 ) -> dict:
     # an ensemble surrogate changes no round of a campaign: on the same store it refits, replaying nothing
     rec, scale = load_recipe(plant, "rig", {} if members is None else {"surrogate": {"members": members}})
-    asked, members = members, rec.surrogate.members  # None: the rig scale's own
     name = f"{kind}-{int(budget_s)}s-seed{seed}" + ("" if judge == "model" else f"-{judge}-judge")
     start = "" if start_fraction is None else f"-start{start_fraction:g}"
     store = Store(root / (name + ("" if pool == 1 else f"-pool{pool}") + start))
@@ -101,14 +100,14 @@ def one_case(
     label = kind + ("" if judge == "model" else ", settling judged from the noisy output")
     label += "" if pool == 1 else f", reference pool {pool}"
     label += "" if start_fraction is None or kind == "one-shot" else f", start {start_fraction:g}"
-    label += "" if members == 1 else f", surrogate of {members}"
-    row = {"kind": label, "reference_pool": pool, "start_fraction": start_fraction, "members": members}
+    label += "" if rec.surrogate.members == 1 else f", surrogate of {rec.surrogate.members}"
+    row = {"kind": label, "reference_pool": pool, "start_fraction": start_fraction, "members": rec.surrogate.members}
     row |= {"budget_s": budget_s, "seed": seed, "rig_seconds": rig_s, "signals": signals, "judge": judge}
     row |= {"surrogate_test_mse": sur.metrics.test_mse, "compute_s": {"acquire": t1 - t0, "generator": t2 - t1}}
     row |= tracking(store, rec, gen.artifact.key, plant)
     row["compute_s"]["validate"] = time.perf_counter() - t2
     # an ensemble's case may reuse a campaign played for the one-network case: its own files only
-    row["timings"] = timings(store.root, since=None if asked is None else wall0)
+    row["timings"] = timings(store.root, since=None if members is None else wall0)
     print(json.dumps(row), file=sys.stderr, flush=True)
     return row
 

@@ -15,6 +15,7 @@ import torch
 from harmonicff.adapters import RIG_JSON, CommandAdapter, virtual_adapter
 from harmonicff.cli_options import duration_s
 from harmonicff.errors import IntegrityError, UserError
+from harmonicff.modelio import load_surrogate
 from harmonicff.pipeline.campaign import campaign_plan, round_size, run_campaign
 from harmonicff.pipeline.common import open_zarr
 from harmonicff.pipeline.excite import feature_table
@@ -164,7 +165,7 @@ def test_an_ensemble_asked_of_a_campaign_already_played_refits_only_the_final_su
     adapter = CommandAdapter(rig_wrapper(tmp_path, "play()\n"))
     one = run_campaign(rec, store, adapter, plan, scale=scale)
     played, imports = plays(tmp_path), len(store.artifacts("import"))
-    pair = rec.model_copy(update={"surrogate": rec.surrogate.model_copy(update={"members": 2})})
+    pair, _ = load_recipe("friction", "quick", {"surrogate": {"members": 2}})
     two = run_campaign(pair, store, adapter, plan, scale=scale)
     assert plays(tmp_path) == played and len(played) == one.campaign.metrics.rounds >= 2  # nothing replayed
     assert len(store.artifacts("import")) == imports  # nothing imported again
@@ -174,8 +175,6 @@ def test_an_ensemble_asked_of_a_campaign_already_played_refits_only_the_final_su
     assert [r.import_key for r in two.rounds] == [r.import_key for r in one.rounds]
     assert two.surrogate.artifact.key != one.surrogate.artifact.key
     assert two.surrogate.artifact.manifest["parents"] == {"spectra": one.spectra.artifact.key}
-    from harmonicff.modelio import load_surrogate
-
     single, _ = load_surrogate(one.surrogate.artifact.file("model.pt"))
     ensemble, _ = load_surrogate(two.surrogate.artifact.file("model.pt"))
     assert single.members == 1 and ensemble.members == 2
@@ -197,8 +196,6 @@ def test_with_a_prior_the_first_round_is_g_of_the_rough_model_and_the_surrogate_
     assert res.rounds[0].targeted > 0 and res.rounds[0].explored == round(res.rounds[0].signals * plan.explore_fraction)
     assert res.surrogate.artifact.manifest["config"]["prior"] == res.prior.artifact.key
     # fine-tuned from the prior: the prior's linear part and scales are kept, the weights moved
-    from harmonicff.modelio import load_surrogate
-
     prior, _ = load_surrogate(res.prior.artifact.file("model.pt"))
     tuned, _ = load_surrogate(res.surrogate.artifact.file("model.pt"))
     assert tuned.bla.gain.equal(prior.bla.gain) and tuned.x_std.std.equal(prior.x_std.std)
