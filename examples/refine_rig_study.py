@@ -5,8 +5,10 @@ the refined input on the plant: the rig seconds the trials took against the erro
         --seed 1 --out docs/results/eha/refine_rig.json
 
 `--store` is a store a campaign and fit-generator wrote (e.g. one case of `rig_time_study.py`); its
-newest generator is refined. Rows already in `--out` for the same generator and reference are kept,
-new ones appended.
+newest generator is refined. `--sets N` refines the N component sets the surrogate ranks best and keeps
+the one the rig tracks best; `--match grid` fits every bin of the grid instead of the input's own.
+Rows already in `--out` for the same generator, reference, sets and match are replaced, new ones
+appended.
 """
 
 from __future__ import annotations
@@ -22,11 +24,13 @@ from harmonicff.pipeline.validate import run_validate
 from harmonicff.store import Store
 
 
-def refine_row(store: Store, gen_key: str, ref: str, trials: int, seed: int) -> dict:
+def refine_row(
+    store: Store, gen_key: str, ref: str, trials: int, seed: int, sets: int = 1, match: str = "input-bins"
+) -> dict:
     t0 = time.perf_counter()
     before = run_validate(store, ref_name=ref, from_key=gen_key).metrics
     rig = virtual_adapter(snr_db=30.0, seed=seed)
-    refined = run_refine(store, ref_name=ref, from_key=gen_key, trials=trials, rig=rig)
+    refined = run_refine(store, ref_name=ref, from_key=gen_key, trials=trials, rig=rig, sets=sets, match=match)
     after = run_validate(store, ref_name=ref, from_key=refined.artifact.key).metrics
     return {
         "seed": seed,
@@ -35,6 +39,10 @@ def refine_row(store: Store, gen_key: str, ref: str, trials: int, seed: int) -> 
         "generator": gen_key,
         "refine": refined.artifact.key,
         "trials": refined.metrics.trials,
+        "sets": sets,
+        "match": match,
+        "input_bins": refined.metrics.input_bins,
+        "set_results": [r.model_dump() for r in refined.metrics.sets or []],
         "rig_seconds": refined.metrics.rig_seconds,
         "before_max_abs_error": before.max_abs_error,
         "before_max_error_at_input_bins": before.max_error_at_input_bins,
@@ -44,21 +52,28 @@ def refine_row(store: Store, gen_key: str, ref: str, trials: int, seed: int) -> 
     }
 
 
+def case(row: dict) -> tuple:
+    """What a row measured: its generator, reference, sets and match (rows from before name neither)."""
+    return row["generator"], row["reference"], row.get("sets", 1), row.get("match", "input-bins")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--store", type=Path, required=True)
     ap.add_argument("--refs", nargs="+", required=True)
     ap.add_argument("--trials", type=int, default=12, help="trials after the first")
     ap.add_argument("--seed", type=int, default=0, help="the virtual rig's noise seed")
+    ap.add_argument("--sets", type=int, default=1, help="component sets refined (F's lowest J_FF first)")
+    ap.add_argument("--match", default="input-bins", help="input-bins or grid (refine --match)")
     ap.add_argument("--out", type=Path, default=None, help="a JSON list of rows to add to")
     a = ap.parse_args()
     store = Store(a.store)
     gen = store.latest("generator")
     rows = json.loads(a.out.read_text()) if a.out and a.out.exists() else []
     for ref in a.refs:
-        row = refine_row(store, gen.key, ref, a.trials, a.seed)
+        row = refine_row(store, gen.key, ref, a.trials, a.seed, a.sets, a.match)
         print(json.dumps(row), flush=True)
-        rows = [r for r in rows if (r["generator"], r["reference"]) != (row["generator"], ref)] + [row]
+        rows = [r for r in rows if case(r) != case(row)] + [row]
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps(rows, indent=2))

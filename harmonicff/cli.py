@@ -30,6 +30,7 @@ from .cli_options import (
     PriorParamOpt,
     PriorSamplesOpt,
     RecipeOpt,
+    RefineMatch,
     RigKind,
     RigOpt,
     RigSettings,
@@ -231,6 +232,12 @@ def refine(
     rig: TrialRigOpt = None,
     rig_settings: RigSettings = RigSettings(),
     rig_periods: Annotated[int, typer.Option(help="with --rig: periods the rig logs per trial")] = 4,
+    sets: Annotated[
+        int, typer.Option(help="refine the N component sets F ranks best, --trials each; the plant picks one")
+    ] = 1,
+    match: Annotated[
+        RefineMatch, typer.Option(help="zero the error at the input's bins, or least squares over the grid")
+    ] = RefineMatch.input_bins,
     recipe: PlantRecipeOpt = None,
     session: Session = Session(),
     json_: JsonOpt = False,
@@ -241,7 +248,8 @@ def refine(
 
     adapter = rig_settings.adapter(rig) if rig else None
     trial = {"trials": trials, "damping": damping, "plant_overrides": plant_params(plant_param), "rig": adapter}
-    res = run_refine(**task_args(session, design, recipe), **trial, rig_periods=rig_periods)
+    how = {"rig_periods": rig_periods, "sets": sets, "match": match.value}
+    res = run_refine(**task_args(session, design, recipe), **trial, **how)
     print_metrics("refine", res, json_, res.metrics.headline())
     gate(res.metrics, max_error)
 

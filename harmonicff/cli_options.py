@@ -34,6 +34,13 @@ class RigKind(StrEnum):
     opcua = "opcua"
 
 
+class RefineMatch(StrEnum):
+    """What refine's trials drive to zero (`run_refine(match=...)`)."""
+
+    input_bins = "input-bins"
+    grid = "grid"
+
+
 DURATION_UNITS = {"s": 1.0, "sec": 1.0, "min": 60.0, "m": 60.0, "h": 3600.0, "hr": 3600.0, "d": 86400.0}
 
 

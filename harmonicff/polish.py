@@ -13,6 +13,7 @@ Everything is batched over (reference x candidate set) with torch.func (vmap of 
 from __future__ import annotations
 
 import itertools
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -41,6 +42,33 @@ def feature_mask(bins: tuple[int, ...], harmonics: int) -> torch.Tensor:
     return m
 
 
+@dataclass
+class Candidates:
+    """Every candidate set of every reference, polished: row c is reference `rows[c]` on `sets[c]`."""
+
+    refs: int  # how many references [-]
+    rows: list[int]
+    sets: list[tuple[int, ...]]
+    u: np.ndarray  # (C, F) polished inputs, zero off their set [input unit, packed]
+    j_ff: np.ndarray  # (C,) J_FF through the surrogate [display unit^2]
+
+    def best(self) -> tuple[np.ndarray, np.ndarray, list[tuple[int, ...]]]:
+        """Each reference's lowest-J_FF candidate: (U (R, F), J_FF (R,) [display unit^2], its bin sets)."""
+        best_u = np.zeros((self.refs, self.u.shape[1]))
+        best_j = np.full(self.refs, np.inf)
+        best_s: list[tuple[int, ...]] = [()] * self.refs
+        for i in range(self.refs):
+            c = self.ranked(i)[0]
+            if self.j_ff[c] < np.inf:  # a reference whose every set diverged keeps no input (J_FF inf)
+                best_u[i], best_j[i], best_s[i] = self.u[c], self.j_ff[c], self.sets[c]
+        return best_u, best_j, best_s
+
+    def ranked(self, i: int) -> list[int]:
+        """Reference i's candidate rows, lowest J_FF first (ties keep the order of `candidate_sets`)."""
+        mine = [c for c, r in enumerate(self.rows) if r == i]
+        return sorted(mine, key=lambda c: float(np.nan_to_num(self.j_ff[c], nan=np.inf)))
+
+
 def polish(
     surrogate: Surrogate,
     generator: GeneratorNet,
@@ -48,8 +76,20 @@ def polish(
     weights: torch.Tensor,
     display_scale: float,
     iterations: int = 25,
-) -> tuple[np.ndarray, np.ndarray, list[tuple[int, ...]]]:
-    """Best input per reference: (U (R, F) SI, J_FF (R,) in display units^2, chosen bin sets)."""
+) -> Candidates:
+    """Every candidate set of every reference (`candidate_sets`), its coefficients polished through F;
+    `.best()` is each reference's input, J_FF and set.
+
+    Parameters
+    ----------
+    surrogate : the frozen F
+    generator : G, whose answer (masked to each set) is the starting point and whose constraint layer
+        gives the allowed bins, the component count and the envelope
+    refs : (R, F) references' features [output unit, packed]
+    weights : (F,) J_FF's feature weights [-]
+    display_scale : output unit -> display unit [-]
+    iterations : Levenberg-Marquardt iterations [-]
+    """
     layer: ConstraintLayer = generator.constraint
     h = layer.h
     allowed = [k for k in range(h + 1) if bool(layer.allowed[k])]
@@ -95,13 +135,4 @@ def polish(
         u = torch.where(better[:, None], trial, u)
         cost = torch.where(better, c_new, cost)
         lam = torch.where(better, lam * 0.3, lam * 10.0).clamp(1e-9, 1e9)
-    best_u = np.zeros_like(refs, dtype=np.float64)
-    best_j = np.full(len(refs), np.inf)
-    best_s: list[tuple[int, ...]] = [()] * len(refs)
-    u_np = (u * mask).detach().numpy()
-    for c, i in enumerate(rows):
-        if float(cost[c]) < best_j[i]:
-            best_j[i] = float(cost[c])
-            best_u[i] = u_np[c]
-            best_s[i] = sets[c]
-    return best_u, best_j, best_s
+    return Candidates(len(refs), rows, sets, (u * mask).detach().numpy(), cost.detach().numpy().astype(np.float64))

@@ -195,6 +195,18 @@ class ValidateMetrics(StageMetrics):
         return f"{self.reference}: max |e| {self.max_abs_error:.4g} {self.unit}, RMS {self.rms_error:.4g} {self.unit}"
 
 
+class RefinedSet(BaseModel):
+    """One component set refine played: its bins, its J_FF through F, its best trial's errors [unit]."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    bins: list[int]
+    j_ff: float  # through the surrogate, at the polished input [unit^2]
+    max_abs_error: float
+    max_abs_error_from_harmonics: float  # what the sets are judged by
+    max_error_at_input_bins: float
+
+
 class RefineMetrics(StageMetrics):
     """The best trial against the first, errors in `unit`."""
 
@@ -210,9 +222,21 @@ class RefineMetrics(StageMetrics):
     rms_error: float
     max_error_at_input_bins: float
 
+    # max |e| of the error synthesised from the measured output's grid harmonics [unit]: on a rig, where
+    # the time-domain max is mostly the logger's noise, the estimate of what a noise-free record shows
+    initial_max_abs_error_from_harmonics: float | None = None
+    max_abs_error_from_harmonics: float | None = None
+    # what the trials drove to zero ("input-bins" or "grid": refine --match), and J_FF measured on the
+    # plant (weighted mean square of the output's error over the grid's features) [unit^2]
+    match: str = "input-bins"
+    initial_j_ff_measured: float | None = None
+    j_ff_measured: float | None = None
+
     plant_overrides: dict[str, float]  # the plant played differs from the recipe's in these (SI)
     rig_seconds: float | None = None  # trials on a rig: the rig time they took [s]
     adapter: str | None = None
+    # with sets > 1: each set refined, in the order played (lowest J_FF through F first); input_bins won
+    sets: list[RefinedSet] | None = None
 
     def headline(self) -> str:
         u = self.unit
@@ -220,7 +244,13 @@ class RefineMetrics(StageMetrics):
             f"refine {self.reference}: max |e| {self.initial_max_abs_error:.4g} -> {self.max_abs_error:.4g} {u}, "
             f"at the input bins {self.initial_max_error_at_input_bins:.4g} -> {self.max_error_at_input_bins:.4g} "
             f"{u} in {self.trials} trials"
-            + ("" if self.rig_seconds is None else f" ({self.rig_seconds:.0f} s on the {self.adapter} rig)")
+            + ("" if not self.sets else f" on each of {len(self.sets)} component sets, bins {self.input_bins} best")
+            + (
+                ""
+                if self.rig_seconds is None
+                else f" ({self.rig_seconds:.0f} s on the {self.adapter} rig; from the measured harmonics "
+                f"{_g(self.initial_max_abs_error_from_harmonics)} -> {_g(self.max_abs_error_from_harmonics)} {u})"
+            )
         )
 
 

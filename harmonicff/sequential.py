@@ -182,7 +182,7 @@ def propose(
             refs, u_star = refs[keep], u_star[keep]
         if polishing:  # where validate's inputs will be, not G's
             weights = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
-            u_star = polish(models[0], gen, refs, weights, display_scale, recipe.validation.polish_iterations)[0]
+            u_star = polish(models[0], gen, refs, weights, display_scale, recipe.validation.polish_iterations).best()[0]
         c = plan.candidates
         rms = np.sqrt(np.mean(u_star**2, axis=0, keepdims=True))  # per packed feature, over the round
         rms[:, 1:] = np.sqrt(0.5 * (rms[:, 1::2] ** 2 + rms[:, 2::2] ** 2)).repeat(2, axis=1)  # shift-invariant

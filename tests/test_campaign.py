@@ -327,7 +327,8 @@ def test_polished_proposals_centre_on_the_input_validate_plays(quick_runs, monke
     assert calls == []
     polished = sequential.propose(models, env, rec, Campaign(**base, polish_proposals=True), 6, 1, scale)
     assert len(calls) == 1 and not np.allclose(np.sort(plain.features, 0), np.sort(polished.features, 0))
-    (sur, gen, refs, *_), (u_pol, j_pol, _) = calls[0]
+    (sur, gen, refs, *_), candidates = calls[0]
+    u_pol, j_pol, _ = candidates.best()
     w = feature_weights(rec.grid.harmonics, rec.generator.bin_weights).double()
     with torch.no_grad():
         r = torch.as_tensor(refs)

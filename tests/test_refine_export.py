@@ -1,6 +1,7 @@
 """refine (iterative learning on the plant) and export (waveform, C table, TorchScript generator)."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -13,6 +14,8 @@ from harmonicff.periodic_input import SampledInput
 from harmonicff.pipeline.export import run_export
 from harmonicff.pipeline.refine import run_refine
 from harmonicff.plants import build_plant
+from harmonicff.references import named_reference
+from harmonicff.spectral import synthesise
 
 from .conftest import PLANTS, cli
 
@@ -58,6 +61,98 @@ def test_refine_is_stable_on_a_perturbed_plant(quick_runs, plant, ref, params):
     assert m["max_error_at_input_bins"] < 0.02 * PAPER[ref]
 
 
+def test_refine_over_component_sets_keeps_the_set_the_plant_tracks_best(quick_runs):
+    """--sets 3: the first set refined is the refine of one set, bit for bit; the sets are F's three
+    lowest J_FF in order; the winner is the set whose best trial has the lowest max |e|, and validate
+    measures that input's max |e| on the plant. (The EHA's quick grid leaves twoharm one set.)"""
+    st, ref = quick_runs["friction"][0], "sin10deg"
+    trials = 2
+    one = run_refine(st, ref_name=ref, trials=trials)
+    three = run_refine(st, ref_name=ref, trials=trials, sets=3)
+    assert three.artifact.key != one.artifact.key
+    h1 = json.loads(one.artifact.file("report.json").read_text())["history"]
+    h3 = json.loads(three.artifact.file("report.json").read_text())["history"]
+    assert [h["trial"] for h in h3] == list(range(3 * (trials + 1)))
+    first = [{k: v for k, v in h.items() if k != "set"} for h in h3[: trials + 1]]
+    assert first == [{k: v for k, v in h.items() if k != "set"} for h in h1]
+    m = three.metrics
+    assert m.sets[0].bins == one.metrics.input_bins and len({tuple(s.bins) for s in m.sets}) == 3
+    assert [s.j_ff for s in m.sets] == sorted(s.j_ff for s in m.sets)
+    best = min(m.sets, key=lambda s: s.max_abs_error_from_harmonics)
+    assert m.input_bins == best.bins and m.max_abs_error_from_harmonics == best.max_abs_error_from_harmonics
+    for s in m.sets:  # each set's best: its lowest error at its bins among its first and kept trials
+        mine = [h for h in h3 if h["input_bins"] == s.bins and (h["step"] == 0.0 or h.get("kept"))]
+        assert s.max_error_at_input_bins == min(h["max_error_at_input_bins"] for h in mine)
+    p = cli("validate", "--ref", ref, "--from", three.artifact.key[:12], "--json", "--quiet", store=st.root, check=0)
+    assert json.loads(p.stdout)["max_abs_error"] == pytest.approx(m.max_abs_error, rel=1e-9)
+    # the error from the harmonics, independently: the winner played again, its error low-passed to the grid
+    rec = quick_runs["friction"][1]
+    u = json.loads(three.artifact.file("report.json").read_text())["u_features"]
+    h, spp, v = rec.grid.harmonics, rec.solver.record_samples_per_period, rec.validation
+    n_in = round(2 / rec.solver.dt_s * rec.grid.period_s)  # the integrator's half-step grid
+    wave = synthesise(np.asarray(u)[None, :], h, n_in)
+    y, _, _ = simulate_periods(
+        build_plant(rec.plant),
+        SampledInput(wave, torch.float64, "cpu"),
+        dt_s=rec.solver.dt_s,
+        steps_per_period=rec.steps_per_period,
+        periods=v.settle_periods + v.measure_periods,
+        samples_per_period=spp,
+    )
+    t = np.arange(spp) / (spp * rec.grid.f0_hz)
+    e = y[0, -spp:] - named_reference("friction", ref, rec.grid).on_grid(rec.grid, t)
+    spectrum = np.fft.rfft(e)
+    spectrum[h + 1 :] = 0
+    e_grid = np.fft.irfft(spectrum, n=spp) * build_plant(rec.plant).display_scale
+    assert m.max_abs_error_from_harmonics == pytest.approx(np.max(np.abs(e_grid)), rel=1e-3)
+
+
+@pytest.mark.parametrize(
+    "plant,ref",
+    [
+        ("friction", "sin7deg"),
+        pytest.param("eha", "twoharm", marks=pytest.mark.slow),  # 12 eager EHA play-backs: slow
+    ],
+)
+def test_refine_matching_the_grid_lowers_the_plants_j_ff_below_matching_the_input_bins(quick_runs, plant, ref):
+    """--match grid: least squares over every bin (J_FF on the plant), not zero error at the input's bins;
+    every trial's J_FF is sum_k w_k |E_k|^2 / (2H+1) of its own error amplitudes, the kept trials lower
+    it, and from the same start it ends below what --match input-bins leaves."""
+    st, rec, _ = quick_runs[plant]
+    at_bins = run_refine(st, ref_name=ref, trials=5)
+    on_grid = run_refine(st, ref_name=ref, trials=5, match="grid")
+    assert on_grid.artifact.key != at_bins.artifact.key and on_grid.metrics.match == "grid"
+    hist = json.loads(on_grid.artifact.file("report.json").read_text())["history"]
+    w = np.array([rec.generator.bin_weights.get(k, 1.0) for k in range(rec.grid.harmonics + 1)])
+    for h in hist:
+        e = np.asarray(h["error_per_bin"])
+        assert h["j_ff_measured"] == pytest.approx(np.sum(w * e**2) / (2 * rec.grid.harmonics + 1), rel=1e-9)
+    kept = [hist[0]["j_ff_measured"]] + [h["j_ff_measured"] for h in hist[1:] if h["kept"]]
+    assert kept == sorted(kept, reverse=True) and len(kept) > 1
+    assert on_grid.metrics.j_ff_measured == kept[-1] and on_grid.metrics.initial_j_ff_measured == kept[0]
+    assert on_grid.metrics.initial_j_ff_measured == at_bins.metrics.initial_j_ff_measured  # the same start
+    assert on_grid.metrics.j_ff_measured < at_bins.metrics.j_ff_measured
+    p = cli("refine", "--ref", ref, "--trials", "1", "--match", "bins", store=st.root)
+    assert p.returncode == 2 and "'bins' is not one of" in p.stderr
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_refine_refuses_more_component_sets_than_the_reference_has(quick_runs, plant):
+    st, _, _ = quick_runs[plant]
+    ref = NAMED_REFS[plant]
+    gen, _ = load_generator(st.latest("generator").file("model.pt"))
+    layer = gen.constraint
+    allowed = [k for k in range(layer.h + 1) if bool(layer.allowed[k])]
+    feats = torch.as_tensor(named_reference(plant, ref, quick_runs[plant][1].grid).features[None, :])
+    own = [k for k in allowed if bool(layer.reference_bins(feats)[0, k])]
+    count = math.comb(len(allowed) - len(own), max(0, layer.n - len(own)))
+    p = cli("refine", "--ref", ref, "--trials", "1", "--sets", str(count + 1), store=st.root)
+    assert p.returncode == 2 and f"--sets {count + 1}: {ref} has {count} candidate component set" in p.stderr
+    p = cli("refine", "--ref", ref, "--trials", "1", "--sets", "0", store=st.root)
+    assert p.returncode == 2 and "--sets must be at least 1" in p.stderr
+    assert all(a.manifest["config"].get("sets") != count + 1 for a in st.artifacts("refine"))  # none made
+
+
 def test_refine_refuses_unknown_plant_parameter(quick_runs):
     st, _, _ = quick_runs["friction"]
     with pytest.raises(UserError, match="unknown plant parameter"):
@@ -95,7 +190,6 @@ def test_exported_waveform_tracks_like_validate(quick_runs, tmp_path, plant, ref
         periods=v.settle_periods + v.measure_periods,
         samples_per_period=spp,
     )
-    from harmonicff.references import named_reference
 
     t = np.arange(spp) / (spp * rec.grid.f0_hz)
     e = (y[0, -spp:] - named_reference(plant, ref, rec.grid).on_grid(rec.grid, t)) * plant_m.display_scale
@@ -143,7 +237,6 @@ def test_mat_export_holds_the_waveform_the_reference_and_the_metrics(quick_runs,
     data = np.loadtxt(csv.waveform, delimiter=",", skiprows=1)
     np.testing.assert_array_equal(m["t"], np.arange(data.shape[0]) / 1000)
     np.testing.assert_allclose(m["u"], data[:, 1], rtol=0, atol=1e-15 * np.abs(data[:, 1]).max())
-    from harmonicff.references import named_reference
 
     np.testing.assert_allclose(m["y_ref"], named_reference(plant, ref, rec.grid).on_grid(rec.grid, m["t"]), atol=1e-12)
     assert (

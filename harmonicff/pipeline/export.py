@@ -59,7 +59,7 @@ def headline_input(task: Task) -> np.ndarray:
         sur, sp = load_surrogate(task.surrogate.file("model.pt"))
         w = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
         scale = float(sp["display_scale"])
-        u = polish(sur, gen, ref.features[None, :], w, scale, recipe.validation.polish_iterations)[0][0]
+        u = polish(sur, gen, ref.features[None, :], w, scale, recipe.validation.polish_iterations).best()[0][0]
     return u
 
 

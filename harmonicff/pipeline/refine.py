@@ -41,7 +41,7 @@ from ..progress import ProgressSink, SilentProgress
 from ..recipes import with_plant_overrides
 from ..results import RefineMetrics
 from ..schemas import Recipe
-from ..spectral import analyse, bin_amplitudes
+from ..spectral import analyse, bin_amplitudes, synthesise
 from ..store import Store
 from ..zarrio import label_coordinates
 from .common import holds_store
@@ -51,6 +51,7 @@ from .task import Task, TaskNames, reference_config, resolve_task, task_names
 
 MAX_TRIALS = 1000
 STAGE = "refine"
+MATCHES = ("input-bins", "grid")
 
 
 def measure(recipe: Recipe, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -73,6 +74,8 @@ def run_refine(
     plant_overrides: dict[str, float] | None = None,
     rig: RigAdapter | None = None,
     rig_periods: int = 4,
+    sets: int = 1,
+    match: str = "input-bins",
     progress: ProgressSink | None = None,
     **names: Unpack[TaskNames],
 ) -> StageResult:
@@ -87,6 +90,11 @@ def run_refine(
     rig : play the trials on this rig instead (`adapters`); each trial is an import artifact, and a
         killed refine replays none the rig recorded
     rig_periods : periods the rig logs per trial (>= 2) [-]
+    sets : refine this many component sets, those with the lowest J_FF through F, `trials` each, and
+        keep the one whose best trial has the lowest max |e| from its measured harmonics [-]
+    match : what the trials drive to zero: "input-bins", the error at the input's own bins (as many
+        equations as unknowns; the rest of the grid is left as it falls), or "grid", the J_FF measured on
+        the plant (weighted least squares over every bin of the grid, `generator.bin_weights`)
     **names : the task (`TaskNames`): `ref_name` or `ref_file`, and `from_key` (the generator whose
         polished input the trials start from; default the newest) or `plant`
 
@@ -104,6 +112,10 @@ def run_refine(
         raise UserError(
             f"--damping must be a finite number >= 0 (a relative Levenberg-Marquardt damping), got {damping}"
         )
+    if sets < 1:
+        raise UserError(f"--sets must be at least 1 (the component sets refined), got {sets}")
+    if match not in MATCHES:
+        raise UserError(f"--match {match!r}: give one of {', '.join(MATCHES)}")
     if rig is not None and plant_overrides:
         raise UserError("--plant-param changes the simulated plant; a rig is what it is: give one or the other")
     names = task_names(names, "refine")
@@ -116,6 +128,10 @@ def run_refine(
         "plant": played.plant.model_dump(mode="json"),
         "validation": task.recipe.validation.model_dump(mode="json"),
     }
+    if sets > 1:  # one set, matched at its bins, is the refine of every earlier version: its key stays
+        config["sets"] = sets
+    if match != "input-bins":
+        config["match"] = match
     if rig is not None:  # the trials are measurements: the rig and how it logs are what they depend on
         config["rig"] = {**rig.identity(), "periods": rig_periods}
     spec = StageSpec(
@@ -133,19 +149,21 @@ def run_refine(
         measure_fn = RigTrials(rig, task.recipe, store, root, periods=rig_periods, progress=progress)
 
     def build(tmp):
-        return _refine_into(tmp, task, played, trials, damping, overrides, progress, measure_fn)
+        return _refine_into(tmp, task, played, trials, damping, overrides, progress, measure_fn, sets, match)
 
     return run_stage(store, spec, build, t0)
 
 
 @dataclass
 class Trials:
-    """The trials of a refine run: the best input [input unit, packed features], every trial's record."""
+    """The trials of a refine run: the winning set's bins and best input [input unit, packed features],
+    its best trial's record, and every trial's record (each names its set)."""
 
     bins: list[int]
     best_u: np.ndarray
     best: dict  # the best trial's record
     history: list[dict]
+    set_results: list[dict]  # per set refined, in the order played: its bins, J_FF through F, best errors
 
 
 def physics_trials(played: Recipe):
@@ -172,44 +190,100 @@ def rig_trials(trials: RigTrials):
 
 
 def refine_trials(
-    task: Task, played: Recipe, gen, sur, scale: float, trials: int, damping: float, progress, measure_fn=None
+    task: Task,
+    played: Recipe,
+    gen,
+    sur,
+    scale: float,
+    trials: int,
+    damping: float,
+    progress,
+    measure_fn=None,
+    sets: int = 1,
+    match: str = "input-bins",
 ) -> Trials:
-    """Play `trials` corrected inputs on the plant `played` (damped Gauss-Newton with Broyden updates),
-    or on a rig through `measure_fn` (`rig_trials`)."""
+    """Refine the polished inputs of the `sets` component sets with the lowest J_FF through F, `trials`
+    corrected inputs each, on the plant `played` (damped Gauss-Newton with Broyden updates) or on a rig
+    through `measure_fn` (`rig_trials`); the set whose best trial has the lowest max |e| synthesised
+    from its measured harmonics wins.
+
+    Which set of ≤ N components tracks best is decided by what lies off the set, and the surrogate ranks
+    sets by J_FF only as well as it knows the plant there: refining a few sets on the plant itself
+    lets the plant decide.
+    """
     ref, h = task.reference, task.recipe.grid.harmonics
     weights = feature_weights(h, task.recipe.generator.bin_weights)
-    u0, _, sets = polish(sur, gen, ref.features[None, :], weights, scale, task.recipe.validation.polish_iterations)
-    u, bins = u0[0], sets[0]
-    mask = feature_mask(bins, h).numpy()
+    cand = polish(sur, gen, ref.features[None, :], weights, scale, task.recipe.validation.polish_iterations)
+    ranked = cand.ranked(0)
+    if sets > len(ranked):
+        raise UserError(
+            f"--sets {sets}: {ref.name} has {len(ranked)} candidate component set(s) on this grid "
+            f"(its own bins plus the others G may use); give --sets {len(ranked)} or fewer"
+        )
     measure_fn = measure_fn or physics_trials(played)
-    count = iter(range(trials + 1))
+    count = iter(range(sets * (trials + 1)))  # trial numbers run on across sets: one rig folder each
+    progress.start(sets * (trials + 1), f"refine {ref.name}", unit="trial")
+    runs = []
+    for i, c in enumerate(ranked[:sets]):
+        run = _refine_set(
+            task, sur, gen, scale, cand.u[c], cand.sets[c], (trials, damping, match), measure_fn, count, progress
+        )
+        for rec in run.history:
+            rec["set"] = i
+        runs.append((run, float(cand.j_ff[c])))
+    progress.stop()
+    # judged on the error the measured harmonics give: a rig's noise averages out of them, while the max
+    # over a noisy record's samples is mostly the noise (docs/results/eha/refine_rig.json)
+    win, _ = min(runs, key=lambda r: r[0].best["max_abs_error_from_harmonics"])  # the first set on a tie
+    keep = ("max_abs_error", "max_abs_error_from_harmonics", "max_error_at_input_bins")
+    summary = [{"bins": run.bins, "j_ff": j_ff, **{k: run.best[k] for k in keep}} for run, j_ff in runs]
+    history = [rec for run, _ in runs for rec in run.history]
+    return Trials(win.bins, win.best_u, win.best, history, summary)
+
+
+def _refine_set(task: Task, sur, gen, scale, u, bins, how, measure_fn, count, progress) -> Trials:
+    """`trials` corrections of input u on its component set `bins` (module docstring); `how` is
+    (trials, damping, match)."""
+    trials, damping, match = how
+    ref, h = task.reference, task.recipe.grid.harmonics
+    mask = feature_mask(bins, h).numpy()
+    sqrt_w = np.sqrt(feature_weights(h, task.recipe.generator.bin_weights).numpy())
+    rows = mask if match == "input-bins" else np.ones_like(mask)  # the residuals the step drives to zero
+    row_w = sqrt_w if match == "grid" else np.ones_like(sqrt_w)  # J_FF's weights where it is the objective
+    judged = "max_error_at_input_bins" if match == "input-bins" else "j_ff_measured"
 
     def record(u):
-        fy, y, t, extra = measure_fn(next(count), u)
+        trial = next(count)
+        fy, y, t, extra = measure_fn(trial, u)
         yr = ref.on_grid(task.recipe.grid, t)
         e_bins = bin_amplitudes(fy - ref.features) * scale
+        e_grid = synthesise((fy - ref.features)[None, :], h, len(t))[0]
         return fy, {
             "max_abs_error": float(np.max(np.abs(y - yr)) * scale),
+            "max_abs_error_from_harmonics": float(np.max(np.abs(e_grid)) * scale),
             "rms_error": float(np.sqrt(np.mean((y - yr) ** 2)) * scale),
             "max_error_at_input_bins": float(max(e_bins[k] for k in bins)),
+            "j_ff_measured": float(np.mean((sqrt_w * (fy - ref.features) * scale) ** 2)),
             "error_per_bin": e_bins.tolist(),
+            "input_bins": list(bins),
+            "trial": trial,
             **extra,
         }
 
     def jac(u):
-        return jacrev(lambda x: sur(x[None, :])[0])(torch.as_tensor(u)).detach().numpy()[np.ix_(mask, mask)]
+        J = jacrev(lambda x: sur(x[None, :])[0])(torch.as_tensor(u)).detach().numpy()
+        return J[np.ix_(rows, mask)] * row_w[rows, None]
 
-    progress.start(trials + 1, f"refine {ref.name}", unit="trial")
     fy, rec = record(u)
-    history = [dict(rec, trial=0, u_features=u.tolist(), step=0.0)]
+    history = [dict(rec, u_features=u.tolist(), step=0.0)]
     progress.advance(1, max_e=rec["max_abs_error"])
     best_u, best_fy, best = u, fy, rec
     step_scale = 1.0
     J = jac(best_u)  # the surrogate's Jacobian at the start ...
-    for trial in range(1, trials + 1):
-        e = (ref.features - best_fy)[mask]
+    for _ in range(trials):
+        e = ((ref.features - best_fy) * row_w)[rows]
         JtJ = J.T @ J
-        d = np.linalg.solve(JtJ + damping * np.diag(np.diag(JtJ)) + 1e-15 * np.eye(len(e)), J.T @ e)
+        d = np.linalg.solve(JtJ + damping * np.diag(np.diag(JtJ)) + 1e-15 * np.eye(len(JtJ)), J.T @ e)
         radius = 0.5 * max(float(np.linalg.norm(best_u[mask])), 1e-12)  # trust region: half the input
         if np.linalg.norm(d) > radius:
             d *= radius / np.linalg.norm(d)
@@ -218,11 +292,11 @@ def refine_trials(
         with torch.no_grad():
             cand = gen.constraint.clip(torch.as_tensor(cand[None, :]))[0].numpy() * mask
         fy, rec = record(cand)
-        du, dy = (cand - best_u)[mask], (fy - best_fy)[mask]
+        du, dy = (cand - best_u)[mask], ((fy - best_fy) * row_w)[rows]
         if float(du @ du) > 0:  # ... corrected by what the plant did (Broyden's secant update)
             J = J + np.outer(dy - J @ du, du) / float(du @ du)
-        improved = rec["max_error_at_input_bins"] < best["max_error_at_input_bins"]
-        history.append(dict(rec, trial=trial, u_features=cand.tolist(), step=step_scale, kept=improved))
+        improved = rec[judged] < best[judged]
+        history.append(dict(rec, u_features=cand.tolist(), step=step_scale, kept=improved))
         progress.advance(1, max_e=rec["max_abs_error"])
         if improved:
             best_u, best_fy, best = cand, fy, rec
@@ -230,20 +304,27 @@ def refine_trials(
         else:  # a worse trial: shorter step, and start the Jacobian afresh from the surrogate
             step_scale *= 0.5
             J = jac(best_u)
-    progress.stop()
-    return Trials(list(bins), best_u, best, history)
+    return Trials(list(bins), best_u, best, history, [])
 
 
 def _refine_into(
-    tmp, task: Task, played: Recipe, trials: int, damping: float, overrides, progress, rig: RigTrials | None = None
+    tmp,
+    task: Task,
+    played: Recipe,
+    trials: int,
+    damping: float,
+    overrides,
+    progress,
+    rig: RigTrials | None = None,
+    sets: int = 1,
+    match: str = "input-bins",
 ) -> RefineMetrics:
     gen, _ = load_generator(task.generator.file("model.pt"))
     sur, sp = load_surrogate(task.surrogate.file("model.pt"))
     scale, unit = float(sp["display_scale"]), sp["display_unit"]
     measure_fn = rig_trials(rig) if rig is not None else None
-    run = refine_trials(task, played, gen, sur, scale, trials, damping, progress, measure_fn)
-    first = run.history[0]
-    best = min((h for h in run.history if h["trial"] == 0 or h.get("kept")), key=lambda h: h["max_error_at_input_bins"])
+    run = refine_trials(task, played, gen, sur, scale, trials, damping, progress, measure_fn, sets, match)
+    first, best = run.history[0], run.best
     metrics = RefineMetrics(
         reference=task.reference.name,
         unit=unit,
@@ -251,12 +332,18 @@ def _refine_into(
         input_bins=run.bins,
         initial_max_abs_error=first["max_abs_error"],
         initial_max_error_at_input_bins=first["max_error_at_input_bins"],
+        initial_max_abs_error_from_harmonics=first["max_abs_error_from_harmonics"],
         max_abs_error=best["max_abs_error"],
+        max_abs_error_from_harmonics=best["max_abs_error_from_harmonics"],
         rms_error=best["rms_error"],
         max_error_at_input_bins=best["max_error_at_input_bins"],
         plant_overrides=overrides,
         rig_seconds=None if rig is None else rig.rig_seconds,
         adapter=None if rig is None else rig.adapter.name,
+        sets=run.set_results if sets > 1 else None,
+        match=match,
+        initial_j_ff_measured=first["j_ff_measured"],
+        j_ff_measured=best["j_ff_measured"],
     )
     (tmp / "figures").mkdir(parents=True)
     (tmp / "report.json").write_text(
@@ -273,8 +360,6 @@ def _refine_into(
 def _write_outputs(
     tmp, recipe: Recipe, u: np.ndarray, history: list[dict], unit: str, name: str, input_unit: str
 ) -> None:
-    from ..spectral import synthesise
-
     spp = recipe.solver.record_samples_per_period
     wave = synthesise(u[None, :], recipe.grid.harmonics, spp)[0]
     with open(tmp / "u.csv", "w", newline="") as fh:
@@ -292,10 +377,21 @@ def _write_outputs(
 
     plt = plain_pyplot()
     fig, ax = figure(plt, 1, 1, (8.5, 4))
-    tr = [h["trial"] for h in history]
-    errors = [[h[k] for h in history] for k in ("max_abs_error", "max_error_at_input_bins")]
-    ax.plot(tr, errors[0], "o-", label="max |e| (time domain)")
-    ax.plot(tr, errors[1], "s-", label="max |E_k| at the input's bins")
+    # on a rig the time-domain max is mostly the logger's noise: its harmonics' max |e| goes beside it
+    shown = [("max_abs_error", "o-", "max |e| (time domain)")]
+    if any("rig_seconds" in h for h in history):
+        shown.append(("max_abs_error_from_harmonics", "^-.", "max |e| from the measured harmonics"))
+    shown.append(("max_error_at_input_bins", "s--", "max |E_k| at the input's bins"))
+    errors = [[h[k] for h in history] for k, _, _ in shown]
+    played_sets = sorted({h.get("set", 0) for h in history})
+    for i in played_sets:
+        mine = [h for h in history if h.get("set", 0) == i]
+        tr = [h["trial"] for h in mine]
+        bins = f" (bins {', '.join(map(str, mine[0]['input_bins']))})" if len(played_sets) > 1 else ""
+        color = None
+        for key, style, label in shown:
+            line = ax.plot(tr, [h[key] for h in mine], style, color=color, label=label + bins)[0]
+            color = line.get_color() if bins else None  # several sets: one colour per set
     plain_log_axis(ax, np.array(errors))
     ax.set(xlabel="trial", ylabel=f"error [{unit}]", title=f"refine: {name}")
     ax.grid(True, which="both", alpha=0.3)

@@ -171,7 +171,7 @@ def candidate_inputs(task: Task, gen, sur, scale: float, unit: str) -> tuple[dic
     polish_info = {}
     if v.polish:
         weights = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
-        up, jp, sp_ = polish(sur, gen, ref.features[None, :], weights, scale, v.polish_iterations)
+        up, jp, sp_ = polish(sur, gen, ref.features[None, :], weights, scale, v.polish_iterations).best()
         rows["data_driven_polished"] = up[0]
         polish_info = {"bins": list(sp_[0]), f"jff_{unit}2": float(jp[0])}
     if task.refined is not None:
@@ -194,7 +194,7 @@ def class_errors(recipe: Recipe, gen, sur, scale: float, unit: str) -> ClassErro
         uv = gen(torch.as_tensor(vr)).numpy()
     if v.polish:
         weights = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
-        uv = polish(sur, gen, vr, weights, scale, v.polish_iterations)[0]
+        uv = polish(sur, gen, vr, weights, scale, v.polish_iterations).best()[0]
     pv = play_to_steady(recipe, uv)
     m = v.measure_periods * spp
     th = 2 * np.pi * recipe.grid.f0_hz * pv.t[-m:]
