@@ -224,10 +224,9 @@ def refine_trials(
     count = iter(range(sets * (trials + 1)))  # trial numbers run on across sets: one rig folder each
     progress.start(sets * (trials + 1), f"refine {ref.name}", unit="trial")
     runs = []
+    how = (trials, damping, match, weights)
     for i, c in enumerate(ranked[:sets]):
-        run = _refine_set(
-            task, sur, gen, scale, cand.u[c], cand.sets[c], (trials, damping, match), measure_fn, count, progress
-        )
+        run = _refine_set(task, sur, gen, scale, cand.u[c], cand.sets[c], how, measure_fn, count, progress)
         for rec in run.history:
             rec["set"] = i
         runs.append((run, float(cand.j_ff[c])))
@@ -243,11 +242,11 @@ def refine_trials(
 
 def _refine_set(task: Task, sur, gen, scale, u, bins, how, measure_fn, count, progress) -> Trials:
     """`trials` corrections of input u on its component set `bins` (module docstring); `how` is
-    (trials, damping, match)."""
-    trials, damping, match = how
+    (trials, damping, match, J_FF's feature weights)."""
+    trials, damping, match, weights = how
     ref, h = task.reference, task.recipe.grid.harmonics
     mask = feature_mask(bins, h).numpy()
-    sqrt_w = np.sqrt(feature_weights(h, task.recipe.generator.bin_weights).numpy())
+    sqrt_w = np.sqrt(weights.numpy())
     rows = mask if match == "input-bins" else np.ones_like(mask)  # the residuals the step drives to zero
     row_w = sqrt_w if match == "grid" else np.ones_like(sqrt_w)  # J_FF's weights where it is the objective
     judged = "max_error_at_input_bins" if match == "input-bins" else "j_ff_measured"
