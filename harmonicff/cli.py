@@ -236,8 +236,8 @@ def refine(
         int, typer.Option(help="refine the N component sets F ranks best, --trials each; the plant picks one")
     ] = 1,
     match: Annotated[
-        RefineMatch, typer.Option(help="zero the error at the input's bins, or least squares over the grid")
-    ] = RefineMatch.input_bins,
+        RefineMatch, typer.Option(help="least squares over the grid's bins, or zero error at the input's bins")
+    ] = RefineMatch.grid,
     recipe: PlantRecipeOpt = None,
     session: Session = Session(),
     json_: JsonOpt = False,

@@ -237,6 +237,10 @@ class RefineMetrics(StageMetrics):
     adapter: str | None = None
     # with sets > 1: each set refined, in the order played (lowest J_FF through F first); input_bins won
     sets: list[RefinedSet] | None = None
+    # on a rig: the best trial's measurement noise at the input's bins, the largest standard error of a
+    # bin's amplitude from the spread between the logged periods [unit]; warnings such as a noise floor
+    noise_at_input_bins: float | None = None
+    warnings: list[str] = []
 
     def headline(self) -> str:
         u = self.unit
@@ -251,6 +255,7 @@ class RefineMetrics(StageMetrics):
                 else f" ({self.rig_seconds:.0f} s on the {self.adapter} rig; from the measured harmonics "
                 f"{_g(self.initial_max_abs_error_from_harmonics)} -> {_g(self.max_abs_error_from_harmonics)} {u})"
             )
+            + "".join(f"\nwarning: {w}" for w in self.warnings)
         )
 
 

@@ -52,7 +52,7 @@ def test_nonlinear_custom_plant_pipeline_and_refine(tmp_path):
     ref.write_text(REF.replace("30.0", "20.0"))  # 20 mm needs ~0.5 N, inside the 0.8 N the excitation covered
     rec, _ = load_recipe(str(RECIPE), "quick")  # a python plant is built only from a recipe the user names
     m0 = run_validate(Store(st), recipe=rec, ref_file=ref).summary
-    r = run_refine(Store(st), recipe=rec, ref_file=ref, trials=5).summary
+    r = run_refine(Store(st), recipe=rec, ref_file=ref, trials=5, match="input-bins").summary
     assert r["max_error_at_input_bins"] < 0.01 * 20.0  # < 1 % of the amplitude at the input bins in 5 trials
     assert r["max_error_at_input_bins"] < r["initial_max_error_at_input_bins"] / 20
     assert r["max_abs_error"] < m0["max_abs_error"]

@@ -12,7 +12,7 @@ from harmonicff.integrate import simulate_periods
 from harmonicff.modelio import load_generator
 from harmonicff.periodic_input import SampledInput
 from harmonicff.pipeline.export import run_export
-from harmonicff.pipeline.refine import run_refine
+from harmonicff.pipeline.refine import refine_figure, run_refine
 from harmonicff.plants import build_plant
 from harmonicff.references import named_reference
 from harmonicff.spectral import synthesise
@@ -36,7 +36,7 @@ QUICK_TRIALS = 8
 )
 def test_refine_drives_input_bin_error_below_one_percent_of_paper(quick_runs, plant, ref):
     st, rec, _ = quick_runs[plant]
-    r = run_refine(st, ref_name=ref, trials=QUICK_TRIALS)
+    r = run_refine(st, ref_name=ref, trials=QUICK_TRIALS, match="input-bins")
     m = r.summary
     assert m["max_error_at_input_bins"] < 0.01 * PAPER[ref]
     assert m["max_error_at_input_bins"] < m["initial_max_error_at_input_bins"] / 10
@@ -55,7 +55,7 @@ def test_refine_drives_input_bin_error_below_one_percent_of_paper(quick_runs, pl
 )
 def test_refine_is_stable_on_a_perturbed_plant(quick_runs, plant, ref, params):
     st, _, _ = quick_runs[plant]
-    m = run_refine(st, ref_name=ref, trials=QUICK_TRIALS, plant_overrides=params).summary
+    m = run_refine(st, ref_name=ref, trials=QUICK_TRIALS, plant_overrides=params, match="input-bins").summary
     assert m["plant_overrides"] == params
     assert m["max_error_at_input_bins"] < 0.1 * m["initial_max_error_at_input_bins"]
     assert m["max_error_at_input_bins"] < 0.02 * PAPER[ref]
@@ -67,8 +67,8 @@ def test_refine_over_component_sets_keeps_the_set_the_plant_tracks_best(quick_ru
     measures that input's max |e| on the plant. (The EHA's quick grid leaves twoharm one set.)"""
     st, ref = quick_runs["friction"][0], "sin10deg"
     trials = 2
-    one = run_refine(st, ref_name=ref, trials=trials)
-    three = run_refine(st, ref_name=ref, trials=trials, sets=3)
+    one = run_refine(st, ref_name=ref, trials=trials, match="input-bins")
+    three = run_refine(st, ref_name=ref, trials=trials, sets=3, match="input-bins")
     assert three.artifact.key != one.artifact.key
     h1 = json.loads(one.artifact.file("report.json").read_text())["history"]
     h3 = json.loads(three.artifact.file("report.json").read_text())["history"]
@@ -119,8 +119,8 @@ def test_refine_matching_the_grid_lowers_the_plants_j_ff_below_matching_the_inpu
     every trial's J_FF is sum_k w_k |E_k|^2 / (2H+1) of its own error amplitudes, the kept trials lower
     it, and from the same start it ends below what --match input-bins leaves."""
     st, rec, _ = quick_runs[plant]
-    at_bins = run_refine(st, ref_name=ref, trials=5)
-    on_grid = run_refine(st, ref_name=ref, trials=5, match="grid")
+    at_bins = run_refine(st, ref_name=ref, trials=5, match="input-bins")
+    on_grid = run_refine(st, ref_name=ref, trials=5)  # the default
     assert on_grid.artifact.key != at_bins.artifact.key and on_grid.metrics.match == "grid"
     hist = json.loads(on_grid.artifact.file("report.json").read_text())["history"]
     w = np.array([rec.generator.bin_weights.get(k, 1.0) for k in range(rec.grid.harmonics + 1)])
@@ -132,6 +132,13 @@ def test_refine_matching_the_grid_lowers_the_plants_j_ff_below_matching_the_inpu
     assert on_grid.metrics.j_ff_measured == kept[-1] and on_grid.metrics.initial_j_ff_measured == kept[0]
     assert on_grid.metrics.initial_j_ff_measured == at_bins.metrics.initial_j_ff_measured  # the same start
     assert on_grid.metrics.j_ff_measured < at_bins.metrics.j_ff_measured
+    # the figure draws what the trials lowered, sqrt(J_FF) per trial in the unit; matching bins, it does not
+    drawn = {ln.get_label(): ln for ln in refine_figure(hist, "u", ref, "grid").axes[0].get_lines()}
+    rms = drawn["sqrt(J_FF) measured (what --match grid lowers)"]
+    np.testing.assert_array_equal(rms.get_xdata(), [h["trial"] for h in hist])
+    np.testing.assert_allclose(rms.get_ydata(), [math.sqrt(h["j_ff_measured"]) for h in hist], rtol=1e-12)
+    hist_bins = json.loads(at_bins.artifact.file("report.json").read_text())["history"]
+    assert not any("J_FF" in ln.get_label() for ln in refine_figure(hist_bins, "u", ref).axes[0].get_lines())
     p = cli("refine", "--ref", ref, "--trials", "1", "--match", "bins", store=st.root)
     assert p.returncode == 2 and "'bins' is not one of" in p.stderr
 
@@ -260,6 +267,41 @@ def test_export_refuses_a_rate_that_does_not_fit_the_period(quick_runs, tmp_path
         run_export(st, out=tmp_path / "x.csv", rate_hz=1234.5, ref_name="sin10deg")
 
 
+def test_a_rig_trial_measures_its_noise_from_the_spread_between_its_periods(quick_runs, tmp_path):
+    """A rig trial's standard error per feature is the spread of the logged periods' own spectra over
+    sqrt(periods), computed again here with numpy's FFT from the import's record; it is the rig's noise:
+    20 dB more SNR gives 10x less (within the spread of 8 periods' estimates). A refine whose error at
+    its bins is within 2x that noise says so; one well above it does not."""
+    from harmonicff.adapters import virtual_adapter
+    from harmonicff.pipeline.common import open_zarr
+    from harmonicff.pipeline.refine import noise_floor_warnings
+    from harmonicff.pipeline.rig_trial import RigTrials
+    from harmonicff.spectral import sine_features
+
+    st, rec, _ = quick_runs["friction"]
+    h, periods = rec.grid.harmonics, 8
+    u = sine_features(h, [(1, 0.1, 0.0), (3, 0.02, 0.5)])
+    se = {}
+    for snr in (30.0, 50.0):
+        trial = RigTrials(virtual_adapter(snr_db=snr, chains=None), rec, st, tmp_path / f"snr{snr:g}", periods=periods)
+        t = trial(0, u)
+        y = open_zarr(st.get("import", t.import_key))["y"][0].reshape(periods, -1)
+        c = np.fft.rfft(y, axis=1)[:, : h + 1] / y.shape[1]
+        per_period = np.concatenate(
+            [c[:, :1].real, np.stack([2 * c[:, 1:].real, 2 * c[:, 1:].imag], -1).reshape(periods, -1)], 1
+        )
+        np.testing.assert_allclose(t.features_se, per_period.std(0, ddof=1) / np.sqrt(periods), rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(t.features, per_period.mean(0), rtol=1e-9, atol=1e-15)
+        se[snr] = t.features_se
+    ratio = np.sqrt(np.mean(se[30.0] ** 2) / np.mean(se[50.0] ** 2))
+    assert 7 < ratio < 14, ratio
+    best = {"max_error_at_input_bins": 0.03, "noise_at_input_bins": 0.02}
+    (w,) = noise_floor_warnings(best, "deg", 4)
+    assert "0.03 deg" in w and "0.02 deg" in w and "--rig-periods 16" in w
+    assert noise_floor_warnings(dict(best, max_error_at_input_bins=0.05), "deg", 4) == []
+    assert noise_floor_warnings({"max_error_at_input_bins": 0.0}, "deg", 4) == []  # on the plant: no noise
+
+
 @pytest.mark.slow  # 20 s: four rig processes and two validates
 def test_refine_on_a_rig_plays_each_trial_once_and_its_input_tracks_better_on_the_plant(quick_runs, tmp_path):
     """refine --rig: every trial is a batch the virtual rig process plays (30 dB noise) and an import
@@ -275,12 +317,17 @@ def test_refine_on_a_rig_plays_each_trial_once_and_its_input_tracks_better_on_th
 
     st, rec, _ = quick_runs["friction"]
     rig = virtual_adapter(snr_db=30.0, chains=None)
-    r = run_refine(st, ref_name="sin10deg", trials=3, rig=rig)
+    r = run_refine(st, ref_name="sin10deg", trials=3, rig=rig, match="input-bins")
     m = r.metrics
     hist = json.loads(r.artifact.file("report.json").read_text())["history"]
     assert m.adapter == "virtual" and m.rig_seconds == pytest.approx(sum(h["rig_seconds"] for h in hist))
     assert r.artifact.manifest["config"]["rig"]["adapter"] == "virtual" and len(hist) == 4
     assert len({h["import"] for h in hist}) == 4 and not any(h["recorded_before"] for h in hist)
+    for h in hist:  # each trial's noise at its bins: the largest of its bins' standard errors
+        assert h["noise_at_input_bins"] == max(h["noise_per_bin"][k] for k in h["input_bins"]) > 0
+    kept = [h for h in hist if h["step"] == 0.0 or h.get("kept")][-1]
+    assert m.noise_at_input_bins == kept["noise_at_input_bins"]
+    assert bool(m.warnings) == (m.max_error_at_input_bins <= 2 * m.noise_at_input_bins)
     start = run_validate(st, ref_name="sin10deg").metrics.max_error_at_input_bins
     refined = run_validate(st, ref_name="sin10deg", from_key=r.artifact.key).metrics.max_error_at_input_bins
     assert refined < 0.5 * start

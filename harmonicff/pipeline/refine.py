@@ -6,11 +6,14 @@ coefficients (on its own bins, inside the envelope) with a damped Gauss-Newton s
 
     dU = (J^T J + lam diag(J^T J))^-1 J^T (Y_r - Y_measured)     J = dF/dU at the current input,
 
-restricted to the residuals at the input's bins (as many equations as unknowns, so their error can go
-to zero). J starts as the surrogate's Jacobian and is corrected after every trial by Broyden's secant
-update with the measured change (dU -> dY), so an inexact surrogate slows the first steps only. A trial
-that makes the error worse is not kept: the next one halves the step from the best input so far and
-restarts J from the surrogate there. No step is longer than half the current input (a trust region).
+over the residuals at every bin of the grid, weighted as J_FF weights them (`match="grid"`, the default:
+the least squares the grid's limits are defined by), or at the input's own bins only
+(`match="input-bins"`: as many equations as unknowns, so their error can go to zero while the bins
+outside the input's set fall where they do). J starts as the surrogate's Jacobian and is corrected after
+every trial by Broyden's secant update with the measured change (dU -> dY), so an inexact surrogate
+slows the first steps only. A trial that makes the error worse (J_FF measured, or the error at the
+input's bins) is not kept: the next one halves the step from the best input so far and restarts J from
+the surrogate there. No step is longer than half the current input (a trust region).
 
 The plant can differ from the one the surrogate was trained on (`plant_overrides`): that is what the
 method must survive on a real rig.
@@ -39,6 +42,7 @@ from ..playback import play_to_steady
 from ..polish import feature_mask, polish
 from ..progress import ProgressSink, SilentProgress
 from ..recipes import with_plant_overrides
+from ..report import figure, legend_outside, plain_log_axis, plain_pyplot, save
 from ..results import RefineMetrics
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes, synthesise
@@ -52,6 +56,7 @@ from .task import Task, TaskNames, reference_config, resolve_task, task_names
 MAX_TRIALS = 1000
 STAGE = "refine"
 MATCHES = ("input-bins", "grid")
+NOISE_FLOOR = 2.0  # a rig trial's error at its bins within this many standard errors of its noise: a warning
 
 
 def measure(recipe: Recipe, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -75,7 +80,7 @@ def run_refine(
     rig: RigAdapter | None = None,
     rig_periods: int = 4,
     sets: int = 1,
-    match: str = "input-bins",
+    match: str = "grid",
     progress: ProgressSink | None = None,
     **names: Unpack[TaskNames],
 ) -> StageResult:
@@ -92,9 +97,10 @@ def run_refine(
     rig_periods : periods the rig logs per trial (>= 2) [-]
     sets : refine this many component sets, those with the lowest J_FF through F, `trials` each, and
         keep the one whose best trial has the lowest max |e| from its measured harmonics [-]
-    match : what the trials drive to zero: "input-bins", the error at the input's own bins (as many
-        equations as unknowns; the rest of the grid is left as it falls), or "grid", the J_FF measured on
-        the plant (weighted least squares over every bin of the grid, `generator.bin_weights`)
+    match : what the trials drive down: "grid" (default), the J_FF measured on the plant (weighted least
+        squares over every bin of the grid, `generator.bin_weights`), or "input-bins", the error at the
+        input's own bins (as many equations as unknowns, so it can reach zero; the rest of the grid is
+        left as it falls)
     **names : the task (`TaskNames`): `ref_name` or `ref_file`, and `from_key` (the generator whose
         polished input the trials start from; default the newest) or `plant`
 
@@ -104,18 +110,7 @@ def run_refine(
     """
     progress = progress or SilentProgress()
     t0 = time.perf_counter()
-    if trials < 1:
-        raise UserError(f"--trials must be at least 1, got {trials}")
-    if trials > MAX_TRIALS:
-        raise UserError(f"--trials {trials}: at most {MAX_TRIALS} trials per run (refine again from the result)")
-    if not (math.isfinite(damping) and damping >= 0):
-        raise UserError(
-            f"--damping must be a finite number >= 0 (a relative Levenberg-Marquardt damping), got {damping}"
-        )
-    if sets < 1:
-        raise UserError(f"--sets must be at least 1 (the component sets refined), got {sets}")
-    if match not in MATCHES:
-        raise UserError(f"--match {match!r}: give one of {', '.join(MATCHES)}")
+    how = Correction(trials, damping, sets, match)
     if rig is not None and plant_overrides:
         raise UserError("--plant-param changes the simulated plant; a rig is what it is: give one or the other")
     names = task_names(names, "refine")
@@ -123,15 +118,10 @@ def run_refine(
     played = with_plant_overrides(task.recipe, plant_overrides or {})
     config = {
         **reference_config(task.reference, names.get("ref_file")),
-        "trials": trials,
-        "damping": damping,
+        **how.config(),
         "plant": played.plant.model_dump(mode="json"),
         "validation": task.recipe.validation.model_dump(mode="json"),
     }
-    if sets > 1:  # one set, matched at its bins, is the refine of every earlier version: its key stays
-        config["sets"] = sets
-    if match != "input-bins":
-        config["match"] = match
     if rig is not None:  # the trials are measurements: the rig and how it logs are what they depend on
         config["rig"] = {**rig.identity(), "periods": rig_periods}
     spec = StageSpec(
@@ -149,9 +139,45 @@ def run_refine(
         measure_fn = RigTrials(rig, task.recipe, store, root, periods=rig_periods, progress=progress)
 
     def build(tmp):
-        return _refine_into(tmp, task, played, trials, damping, overrides, progress, measure_fn, sets, match)
+        return _refine_into(tmp, task, played, how, overrides, progress, measure_fn)
 
     return run_stage(store, spec, build, t0)
+
+
+@dataclass(frozen=True)
+class Correction:
+    """How refine corrects an input: `trials` corrected inputs per component set after the first, the
+    relative Levenberg-Marquardt `damping`, how many `sets` are refined, and what the trials `match`
+    ("input-bins" or "grid", `run_refine`). Constructing one checks every value (UserError)."""
+
+    trials: int = 5
+    damping: float = 1e-3
+    sets: int = 1
+    match: str = "grid"
+
+    def __post_init__(self):
+        if self.trials < 1:
+            raise UserError(f"--trials must be at least 1, got {self.trials}")
+        if self.trials > MAX_TRIALS:
+            raise UserError(
+                f"--trials {self.trials}: at most {MAX_TRIALS} trials per run (refine again from the result)"
+            )
+        if not (math.isfinite(self.damping) and self.damping >= 0):
+            raise UserError(
+                f"--damping must be a finite number >= 0 (a relative Levenberg-Marquardt damping), got {self.damping}"
+            )
+        if self.sets < 1:
+            raise UserError(f"--sets must be at least 1 (the component sets refined), got {self.sets}")
+        if self.match not in MATCHES:
+            raise UserError(f"--match {self.match!r}: give one of {', '.join(MATCHES)}")
+
+    def config(self) -> dict:
+        """What the key records: one set matched at its bins is the refine of every version before --sets
+        and --match, so `sets` and `match` appear only when they differ from that and its key stays."""
+        extra = {"sets": self.sets} if self.sets > 1 else {}
+        if self.match != "input-bins":
+            extra["match"] = self.match
+        return {"trials": self.trials, "damping": self.damping, **extra}
 
 
 @dataclass
@@ -184,26 +210,16 @@ def rig_trials(trials: RigTrials):
     def record(trial: int, u: np.ndarray):
         r = trials(trial, u)
         extra = {"rig_seconds": r.rig_seconds, "import": r.import_key, "recorded_before": r.replayed}
-        return r.features, r.y_period, r.t_s, extra
+        return r.features, r.y_period, r.t_s, dict(extra, features_se=r.features_se)
 
     return record
 
 
 def refine_trials(
-    task: Task,
-    played: Recipe,
-    gen,
-    sur,
-    scale: float,
-    trials: int,
-    damping: float,
-    progress,
-    measure_fn=None,
-    sets: int = 1,
-    match: str = "input-bins",
+    task: Task, played: Recipe, gen, sur, scale: float, how: Correction, progress, measure_fn=None
 ) -> Trials:
-    """Refine the polished inputs of the `sets` component sets with the lowest J_FF through F, `trials`
-    corrected inputs each, on the plant `played` (damped Gauss-Newton with Broyden updates) or on a rig
+    """Refine the polished inputs of the `how.sets` component sets with the lowest J_FF through F,
+    `how.trials` corrected inputs each, on the plant `played` (damped Gauss-Newton with Broyden updates) or on a rig
     through `measure_fn` (`rig_trials`); the set whose best trial has the lowest max |e| synthesised
     from its measured harmonics wins.
 
@@ -214,19 +230,18 @@ def refine_trials(
     ref, h = task.reference, task.recipe.grid.harmonics
     weights = feature_weights(h, task.recipe.generator.bin_weights)
     cand = polish(sur, gen, ref.features[None, :], weights, scale, task.recipe.validation.polish_iterations)
-    ranked = cand.ranked(0)
+    ranked, sets = cand.ranked(0), how.sets
     if sets > len(ranked):
         raise UserError(
             f"--sets {sets}: {ref.name} has {len(ranked)} candidate component set(s) on this grid "
             f"(its own bins plus the others G may use); give --sets {len(ranked)} or fewer"
         )
     measure_fn = measure_fn or physics_trials(played)
-    count = iter(range(sets * (trials + 1)))  # trial numbers run on across sets: one rig folder each
-    progress.start(sets * (trials + 1), f"refine {ref.name}", unit="trial")
+    count = iter(range(sets * (how.trials + 1)))  # trial numbers run on across sets: one rig folder each
+    progress.start(sets * (how.trials + 1), f"refine {ref.name}", unit="trial")
     runs = []
-    how = (trials, damping, match, weights)
     for i, c in enumerate(ranked[:sets]):
-        run = _refine_set(task, sur, gen, scale, cand.u[c], cand.sets[c], how, measure_fn, count, progress)
+        run = _refine_set(task, (sur, gen, scale), cand.u[c], cand.sets[c], how, weights, measure_fn, count, progress)
         for rec in run.history:
             rec["set"] = i
         runs.append((run, float(cand.j_ff[c])))
@@ -240,10 +255,11 @@ def refine_trials(
     return Trials(win.bins, win.best_u, win.best, history, summary)
 
 
-def _refine_set(task: Task, sur, gen, scale, u, bins, how, measure_fn, count, progress) -> Trials:
-    """`trials` corrections of input u on its component set `bins` (module docstring); `how` is
-    (trials, damping, match, J_FF's feature weights)."""
-    trials, damping, match, weights = how
+def _refine_set(task: Task, models, u, bins, how: Correction, weights, measure_fn, count, progress) -> Trials:
+    """`how.trials` corrections of input u on its component set `bins` (module docstring); `models` is
+    (F, G, the report unit's scale), `weights` J_FF's feature weights."""
+    sur, gen, scale = models
+    trials, damping, match = how.trials, how.damping, how.match
     ref, h = task.reference, task.recipe.grid.harmonics
     mask = feature_mask(bins, h).numpy()
     sqrt_w = np.sqrt(weights.numpy())
@@ -257,6 +273,9 @@ def _refine_set(task: Task, sur, gen, scale, u, bins, how, measure_fn, count, pr
         yr = ref.on_grid(task.recipe.grid, t)
         e_bins = bin_amplitudes(fy - ref.features) * scale
         e_grid = synthesise((fy - ref.features)[None, :], h, len(t))[0]
+        if "features_se" in extra:  # a rig's: the noise of each bin's measured amplitude [unit]
+            noise = bin_amplitudes(extra.pop("features_se")) * scale
+            extra |= {"noise_per_bin": noise.tolist(), "noise_at_input_bins": float(max(noise[k] for k in bins))}
         return fy, {
             "max_abs_error": float(np.max(np.abs(y - yr)) * scale),
             "max_abs_error_from_harmonics": float(np.max(np.abs(e_grid)) * scale),
@@ -307,27 +326,18 @@ def _refine_set(task: Task, sur, gen, scale, u, bins, how, measure_fn, count, pr
 
 
 def _refine_into(
-    tmp,
-    task: Task,
-    played: Recipe,
-    trials: int,
-    damping: float,
-    overrides,
-    progress,
-    rig: RigTrials | None = None,
-    sets: int = 1,
-    match: str = "input-bins",
+    tmp, task: Task, played: Recipe, how: Correction, overrides, progress, rig: RigTrials | None = None
 ) -> RefineMetrics:
     gen, _ = load_generator(task.generator.file("model.pt"))
     sur, sp = load_surrogate(task.surrogate.file("model.pt"))
     scale, unit = float(sp["display_scale"]), sp["display_unit"]
     measure_fn = rig_trials(rig) if rig is not None else None
-    run = refine_trials(task, played, gen, sur, scale, trials, damping, progress, measure_fn, sets, match)
+    run = refine_trials(task, played, gen, sur, scale, how, progress, measure_fn)
     first, best = run.history[0], run.best
     metrics = RefineMetrics(
         reference=task.reference.name,
         unit=unit,
-        trials=trials,
+        trials=how.trials,
         input_bins=run.bins,
         initial_max_abs_error=first["max_abs_error"],
         initial_max_error_at_input_bins=first["max_error_at_input_bins"],
@@ -339,10 +349,12 @@ def _refine_into(
         plant_overrides=overrides,
         rig_seconds=None if rig is None else rig.rig_seconds,
         adapter=None if rig is None else rig.adapter.name,
-        sets=run.set_results if sets > 1 else None,
-        match=match,
+        sets=run.set_results if how.sets > 1 else None,
+        match=how.match,
         initial_j_ff_measured=first["j_ff_measured"],
         j_ff_measured=best["j_ff_measured"],
+        noise_at_input_bins=best.get("noise_at_input_bins"),
+        warnings=[] if rig is None else noise_floor_warnings(best, unit, rig.periods),
     )
     (tmp / "figures").mkdir(parents=True)
     (tmp / "report.json").write_text(
@@ -352,12 +364,27 @@ def _refine_into(
         )
     )
     input_unit = build_plant(played.plant).input_unit
-    _write_outputs(tmp, played, run.best_u, run.history, unit, task.reference.name, input_unit)
+    _write_outputs(tmp, played, run.best_u, run.history, unit, task.reference.name, input_unit, how.match)
     return metrics
 
 
+def noise_floor_warnings(best: dict, unit: str, periods: int) -> list[str]:
+    """A warning when the error the best rig trial left at the input's bins is within NOISE_FLOOR times
+    the noise of its measurement there (`noise_at_input_bins`, [unit]): the trials then chase the
+    logger's noise, and only more logged periods let refine go lower."""
+    left, noise = best["max_error_at_input_bins"], best.get("noise_at_input_bins")
+    if noise is None or left > NOISE_FLOOR * noise:
+        return []
+    return [
+        f"the error left at the input's bins ({left:.3g} {unit}) is within {NOISE_FLOOR:g}x the rig's "
+        f"measurement noise there ({noise:.3g} {unit}, from the spread of the {periods} periods logged per "
+        f"trial): the noise, not the model, limits what refine corrects; --rig-periods {4 * periods} "
+        f"halves it, at about {4 * periods} periods of rig time a trial"
+    ]
+
+
 def _write_outputs(
-    tmp, recipe: Recipe, u: np.ndarray, history: list[dict], unit: str, name: str, input_unit: str
+    tmp, recipe: Recipe, u: np.ndarray, history: list[dict], unit: str, name: str, input_unit: str, match: str
 ) -> None:
     spp = recipe.solver.record_samples_per_period
     wave = synthesise(u[None, :], recipe.grid.harmonics, spp)[0]
@@ -370,9 +397,16 @@ def _write_outputs(
     g.create_array("u_features", data=u, dimension_names=("feature",)).attrs["unit"] = input_unit
     label_coordinates(g, recipe.grid.f0_hz)
     g.attrs.update(unit=input_unit, packing="[DC, Re1, Im1, ..., ReH, ImH]")
-    from matplotlib.ticker import MaxNLocator
+    fig = refine_figure(history, unit, name, match)
+    save(plain_pyplot(), fig, tmp / "figures" / "refine.png")
+    plain_pyplot().close(fig)
 
-    from ..report import figure, legend_outside, plain_log_axis, plain_pyplot, save
+
+def refine_figure(history: list[dict], unit: str, name: str, match: str = "input-bins"):
+    """The refine figure: each trial's errors [unit], a colour per component set when several were
+    refined; with `match` "grid" also sqrt(J_FF) measured, the weighted rms the trials lower [unit].
+    Returns the matplotlib figure (the caller saves and closes it)."""
+    from matplotlib.ticker import MaxNLocator
 
     plt = plain_pyplot()
     fig, ax = figure(plt, 1, 1, (8.5, 4))
@@ -381,6 +415,9 @@ def _write_outputs(
     if any("rig_seconds" in h for h in history):
         shown.append(("max_abs_error_from_harmonics", "^-.", "max |e| from the measured harmonics"))
     shown.append(("max_error_at_input_bins", "s--", "max |E_k| at the input's bins"))
+    if match == "grid":  # what the trials lower, and so which trial is kept
+        history = [dict(h, rms_j_ff=math.sqrt(h["j_ff_measured"])) for h in history]
+        shown.append(("rms_j_ff", "d:", "sqrt(J_FF) measured (what --match grid lowers)"))
     errors = [[h[k] for h in history] for k, _, _ in shown]
     played_sets = sorted({h.get("set", 0) for h in history})
     for i in played_sets:
@@ -396,5 +433,4 @@ def _write_outputs(
     ax.grid(True, which="both", alpha=0.3)
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # trials are whole numbers
     legend_outside(ax)
-    save(plt, fig, tmp / "figures" / "refine.png")
-    plt.close(fig)
+    return fig

@@ -31,10 +31,12 @@ RECORDING_FILES = (RIG_JSON, RECORDING_JSON, "recordings.zarr", "recordings")
 
 @dataclass
 class RigTrial:
-    """What a trial measured: the output spectrum [SI], one period of y averaged over the analysed
-    periods [SI] with its times [s], and the rig's account."""
+    """What a trial measured: the output spectrum [SI] and each feature's standard error from the
+    spread between the analysed periods [SI], one period of y averaged over those periods [SI] with its
+    times [s], and the rig's account."""
 
     features: np.ndarray
+    features_se: np.ndarray
     y_period: np.ndarray
     t_s: np.ndarray
     rig_seconds: float
@@ -98,10 +100,15 @@ class RigTrials:
             )
         g = open_zarr(imp.artifact)
         h, n = self.recipe.grid.harmonics, int(m.samples_per_period)
-        y = g["y"][0].reshape(self.periods, n).mean(axis=0)
+        periods = g["y"][0].reshape(self.periods, n)
+        # the record's spectrum is the mean of its periods' spectra, so their spread gives its noise
+        se = analyse(periods, h, 1).std(axis=0, ddof=1) / np.sqrt(self.periods)
         self.rig_seconds += run.rig_seconds
         t = np.arange(n) * self.recipe.grid.period_s / n
-        return RigTrial(analyse(g["y"][:1], h, self.periods)[0], y, t, run.rig_seconds, imp.artifact.key, recorded)
+        return RigTrial(
+            analyse(g["y"][:1], h, self.periods)[0], se, periods.mean(axis=0), t, run.rig_seconds,
+            imp.artifact.key, recorded,
+        )  # fmt: skip
 
 
 def _exported(folder: Path) -> str | None:
