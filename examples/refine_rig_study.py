@@ -38,16 +38,8 @@ def refine_row(
     t0 = time.perf_counter()
     before = run_validate(store, ref_name=ref, from_key=gen_key).metrics
     rig = virtual_adapter(snr_db=30.0, seed=seed)
-    refined = run_refine(
-        store,
-        ref_name=ref,
-        from_key=gen_key,
-        trials=trials,
-        rig=rig,
-        sets=sets,
-        match=match,
-        rig_periods=rig_periods,
-    )
+    how = {"trials": trials, "sets": sets, "match": match, "rig_periods": rig_periods}
+    refined = run_refine(store, ref_name=ref, from_key=gen_key, rig=rig, **how)
     after = run_validate(store, ref_name=ref, from_key=refined.artifact.key).metrics
     return {
         "seed": seed,

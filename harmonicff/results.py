@@ -226,8 +226,9 @@ class RefineMetrics(StageMetrics):
     # the time-domain max is mostly the logger's noise, the estimate of what a noise-free record shows
     initial_max_abs_error_from_harmonics: float | None = None
     max_abs_error_from_harmonics: float | None = None
-    # what the trials drove to zero ("input-bins" or "grid": refine --match), and J_FF measured on the
-    # plant (weighted mean square of the output's error over the grid's features) [unit^2]
+    # what the trials drove down ("grid" or "input-bins": refine --match; a manifest from before --match
+    # names none, and matched the input's bins), and J_FF measured on the plant (weighted mean square of
+    # the output's error over the grid's features) [unit^2]
     match: str = "input-bins"
     initial_j_ff_measured: float | None = None
     j_ff_measured: float | None = None
