@@ -138,7 +138,9 @@ def test_refine_matching_the_grid_lowers_the_plants_j_ff_below_matching_the_inpu
     np.testing.assert_array_equal(rms.get_xdata(), [h["trial"] for h in hist])
     np.testing.assert_allclose(rms.get_ydata(), [math.sqrt(h["j_ff_measured"]) for h in hist], rtol=1e-12)
     hist_bins = json.loads(at_bins.artifact.file("report.json").read_text())["history"]
-    assert not any("J_FF" in ln.get_label() for ln in refine_figure(hist_bins, "u", ref).axes[0].get_lines())
+    assert not any(
+        "J_FF" in ln.get_label() for ln in refine_figure(hist_bins, "u", ref, "input-bins").axes[0].get_lines()
+    )
     p = cli("refine", "--ref", ref, "--trials", "1", "--match", "bins", store=st.root)
     assert p.returncode == 2 and "'bins' is not one of" in p.stderr
 

@@ -402,7 +402,7 @@ def _write_outputs(
     plain_pyplot().close(fig)
 
 
-def refine_figure(history: list[dict], unit: str, name: str, match: str = "input-bins"):
+def refine_figure(history: list[dict], unit: str, name: str, match: str):
     """The refine figure: each trial's errors [unit], a colour per component set when several were
     refined; with `match` "grid" also sqrt(J_FF) measured, the weighted rms the trials lower [unit].
     Returns the matplotlib figure (the caller saves and closes it)."""
