@@ -249,6 +249,11 @@ class RefineMetrics(StageMetrics):
             f"refine {self.reference}: max |e| {self.initial_max_abs_error:.4g} -> {self.max_abs_error:.4g} {u}, "
             f"at the input bins {self.initial_max_error_at_input_bins:.4g} -> {self.max_error_at_input_bins:.4g} "
             f"{u} in {self.trials} trials"
+            + (
+                f", J_FF {_g(self.initial_j_ff_measured)} -> {_g(self.j_ff_measured)} {u}^2 (what --match grid lowers)"
+                if self.match == "grid" and self.j_ff_measured is not None
+                else ""
+            )
             + ("" if not self.sets else f" on each of {len(self.sets)} component sets, bins {self.input_bins} best")
             + (
                 ""

@@ -132,6 +132,9 @@ def test_refine_matching_the_grid_lowers_the_plants_j_ff_below_matching_the_inpu
     assert on_grid.metrics.j_ff_measured == kept[-1] and on_grid.metrics.initial_j_ff_measured == kept[0]
     assert on_grid.metrics.initial_j_ff_measured == at_bins.metrics.initial_j_ff_measured  # the same start
     assert on_grid.metrics.j_ff_measured < at_bins.metrics.j_ff_measured
+    m = on_grid.metrics  # the headline says what the trials lowered; matching bins, it says nothing of it
+    assert f"J_FF {m.initial_j_ff_measured:.3g} -> {m.j_ff_measured:.3g} {m.unit}^2" in m.headline()
+    assert "J_FF" not in at_bins.metrics.headline()
     # the figure draws what the trials lowered, sqrt(J_FF) per trial in the unit; matching bins, it does not
     drawn = {ln.get_label(): ln for ln in refine_figure(hist, "u", ref, "grid").axes[0].get_lines()}
     rms = drawn["sqrt(J_FF) measured (what --match grid lowers)"]
