@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from .errors import UserError
+from .results import REFINE_MATCHES
 from .store import STAGES
 
 if TYPE_CHECKING:
@@ -34,11 +35,8 @@ class RigKind(StrEnum):
     opcua = "opcua"
 
 
-class RefineMatch(StrEnum):
-    """What refine's trials drive to zero (`run_refine(match=...)`)."""
-
-    input_bins = "input-bins"
-    grid = "grid"
+# what refine's trials drive down (`run_refine(match=...)`): the members are `results.REFINE_MATCHES`
+RefineMatch = StrEnum("RefineMatch", {m.replace("-", "_"): m for m in REFINE_MATCHES})
 
 
 DURATION_UNITS = {"s": 1.0, "sec": 1.0, "min": 60.0, "m": 60.0, "h": 3600.0, "hr": 3600.0, "d": 86400.0}

@@ -57,16 +57,23 @@ class Candidates:
         best_u = np.zeros((self.refs, self.u.shape[1]))
         best_j = np.full(self.refs, np.inf)
         best_s: list[tuple[int, ...]] = [()] * self.refs
-        for i in range(self.refs):
-            c = self.ranked(i)[0]
-            if self.j_ff[c] < np.inf:  # a reference whose every set diverged keeps no input (J_FF inf)
-                best_u[i], best_j[i], best_s[i] = self.u[c], self.j_ff[c], self.sets[c]
+        rows, j = np.asarray(self.rows, dtype=np.int64), self._sortable_j_ff()
+        order = np.lexsort((j, rows))  # by reference, then J_FF; stable, so a tie keeps the first set
+        first = order[np.r_[True, rows[order][1:] != rows[order][:-1]]] if len(order) else order
+        for c in first[j[first] < np.inf]:  # a reference whose every set diverged keeps no input (J_FF inf)
+            i = int(rows[c])
+            best_u[i], best_j[i], best_s[i] = self.u[c], self.j_ff[c], self.sets[c]
         return best_u, best_j, best_s
 
     def ranked(self, i: int) -> list[int]:
         """Reference i's candidate rows, lowest J_FF first (ties keep the order of `candidate_sets`)."""
-        mine = [c for c, r in enumerate(self.rows) if r == i]
-        return sorted(mine, key=lambda c: float(np.nan_to_num(self.j_ff[c], nan=np.inf)))
+        j = self._sortable_j_ff()
+        return sorted((c for c, r in enumerate(self.rows) if r == i), key=lambda c: float(j[c]))
+
+    def _sortable_j_ff(self) -> np.ndarray:
+        """J_FF with a diverged candidate's NaN read as inf, so that it sorts last."""
+        j = np.asarray(self.j_ff, dtype=np.float64)
+        return np.where(np.isnan(j), np.inf, j)
 
 
 def polish(

@@ -10,6 +10,9 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict
 
+# what refine's trials can match (refine --match): every bin of the grid, or the input's own bins
+REFINE_MATCHES = ("input-bins", "grid")
+
 
 class StageMetrics(BaseModel):
     """Base of every stage's metrics."""

@@ -272,6 +272,18 @@ def test_export_refuses_a_rate_that_does_not_fit_the_period(quick_runs, tmp_path
         run_export(st, out=tmp_path / "x.csv", rate_hz=1234.5, ref_name="sin10deg")
 
 
+def test_refine_on_a_rig_refuses_fewer_than_two_logged_periods(quick_runs):
+    """--rig-periods 1 (or 0, or negative): exit 2 naming what is needed, before the rig plays anything."""
+    st = quick_runs["friction"][0]
+    before = {a.key for a in st.artifacts("import")}
+    for periods in ("1", "0", "-3"):
+        p = cli(
+            "refine", "--ref", "sin10deg", "--trials", "1", "--rig", "virtual", "--rig-periods", periods, store=st.root
+        )
+        assert p.returncode == 2 and "--rig-periods must be at least 2" in p.stderr, p.stderr
+    assert {a.key for a in st.artifacts("import")} == before  # no trial was played or imported
+
+
 def test_a_rig_trial_measures_its_noise_from_the_spread_between_its_periods(quick_runs, tmp_path):
     """A rig trial's standard error per feature is the spread of the logged periods' own spectra over
     sqrt(periods), computed again here with numpy's FFT from the import's record; it is the rig's noise:

@@ -36,14 +36,14 @@ from torch.func import jacrev
 from ..adapters import RigAdapter
 from ..errors import UserError
 from ..modelio import load_generator, load_surrogate
-from ..objective import feature_weights
+from ..objective import feature_weights, j_ff
 from ..plants import build_plant
 from ..playback import play_to_steady
 from ..polish import feature_mask, polish
 from ..progress import ProgressSink, SilentProgress
 from ..recipes import with_plant_overrides
 from ..report import figure, legend_outside, plain_log_axis, plain_pyplot, save
-from ..results import RefineMetrics
+from ..results import REFINE_MATCHES, RefineMetrics
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes, synthesise
 from ..store import Store
@@ -55,7 +55,6 @@ from .task import Task, TaskNames, reference_config, resolve_task, task_names
 
 MAX_TRIALS = 1000
 STAGE = "refine"
-MATCHES = ("input-bins", "grid")
 NOISE_FLOOR = 2.0  # a rig trial's error at its bins within this many standard errors of its noise: a warning
 
 
@@ -168,8 +167,8 @@ class Correction:
             )
         if self.sets < 1:
             raise UserError(f"--sets must be at least 1 (the component sets refined), got {self.sets}")
-        if self.match not in MATCHES:
-            raise UserError(f"--match {self.match!r}: give one of {', '.join(MATCHES)}")
+        if self.match not in REFINE_MATCHES:
+            raise UserError(f"--match {self.match!r}: give one of {', '.join(REFINE_MATCHES)}")
 
     def config(self) -> dict:
         """What the key records: one set matched at its bins is the refine of every version before --sets
@@ -281,7 +280,7 @@ def _refine_set(task: Task, models, u, bins, how: Correction, weights, measure_f
             "max_abs_error_from_harmonics": float(np.max(np.abs(e_grid)) * scale),
             "rms_error": float(np.sqrt(np.mean((y - yr) ** 2)) * scale),
             "max_error_at_input_bins": float(max(e_bins[k] for k in bins)),
-            "j_ff_measured": float(np.mean((sqrt_w * (fy - ref.features) * scale) ** 2)),
+            "j_ff_measured": float(j_ff(torch.as_tensor(ref.features), torch.as_tensor(fy), weights)) * scale**2,
             "error_per_bin": e_bins.tolist(),
             "input_bins": list(bins),
             "trial": trial,
