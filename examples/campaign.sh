@@ -7,17 +7,17 @@
 #   --rig command --rig-command 'your_rig_script {folder}'   or   --rig opcua --endpoint opc.tcp://HOST:4840
 # SCALE=quick (a smoke test: minutes, rough numbers) | rig (default: the scale the README's study uses)
 # PLANT=friction|eha; BUDGET=rig time (default 1h; quick: 500s); STORE=folder; OUT=waveform folder;
-# START=share of the budget for the space-filling start (friction 0.3, the campaign's default; EHA 0.5,
-# the fraction that came closest to its 1 h goals in the README's rig-time study).
+# START=share of the budget for the space-filling start (default: the recipe's [campaign] table, so
+# friction 0.3 and EHA 0.5, the fractions the README's rig-time study measured best).
 set -euo pipefail
 SCALE=${SCALE:-rig}
 PLANT=${PLANT:-friction}
 STORE=${STORE:-.harmonicff}
 OUT=${OUT:-feedforward}
 if [ "$SCALE" = quick ]; then BUDGET=${BUDGET:-500s}; ROUNDS=${ROUNDS:-1}; else BUDGET=${BUDGET:-1h}; ROUNDS=${ROUNDS:-5}; fi
-if [ "$PLANT" = friction ]; then REFS="sin10deg sin7deg"; START=${START:-0.3}; else REFS="twoharm threeharm square45mm"; START=${START:-0.5}; fi
+if [ "$PLANT" = friction ]; then REFS="sin10deg sin7deg"; else REFS="twoharm threeharm square45mm"; fi
 harmonicff acquire --plant "$PLANT" --scale "$SCALE" --rig virtual --budget "$BUDGET" --rounds "$ROUNDS" \
-  --start-fraction "$START" --store "$STORE"
+  ${START:+--start-fraction "$START"} --store "$STORE"
 harmonicff fit-generator --plant "$PLANT" --store "$STORE"
 for ref in $REFS; do
   harmonicff validate --plant "$PLANT" --ref "$ref" --store "$STORE"

@@ -273,7 +273,8 @@ def acquire(
         int, typer.Option(help="campaign: class references drawn per signal, the uncertain ones played", min=1)
     ] = 1,
     start_fraction: Annotated[
-        float | None, typer.Option(help="campaign: share of the budget for the space-filling start (default 0.3)")
+        float | None,
+        typer.Option(help="campaign: share of the budget for the space-filling start (default: the recipe's)"),
     ] = None,
     folder: Annotated[Path | None, typer.Option(help="batch folder (default: under the store)")] = None,
     session: Session = Session(),
@@ -298,6 +299,7 @@ def acquire(
         rounds,
         plant_params(prior_param),
         prior_samples,
+        recipe=rec,
         polish_proposals=polish_proposals,
         reference_pool=reference_pool,
         **({} if start_fraction is None else {"start_fraction": start_fraction}),

@@ -7,7 +7,7 @@ Units are SI inside (rad, m, A, Pa, s, Hz); each field's description names its u
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import (
     AfterValidator,
@@ -17,6 +17,7 @@ from pydantic import (
     PrivateAttr,
     SerializerFunctionWrapHandler,
     Strict,
+    ValidationError,
     ValidationInfo,
     field_validator,
     model_serializer,
@@ -469,6 +470,30 @@ class Recipe(Schema):
     surrogate: Network
     generator: Generator
     validation: Validation = Validation()
+    # The recipe file's [campaign] table: what `acquire --budget` plans with where its flags say nothing.
+    # A campaign's folder and keys record the whole plan it ran, so the table is left out of the recipe's
+    # dump (and so of every stage's key): no artifact depends on a default, only on the plan.
+    campaign: dict[str, Any] = Field(
+        default_factory=dict,
+        exclude=True,
+        description="defaults of the campaign plan (any Campaign setting but the budget and the prior)",
+    )
+
+    @field_validator("campaign")
+    @classmethod
+    def _campaign_defaults(cls, v: dict) -> dict:
+        per_run = sorted(set(v) & {"budget_s", "prior_params", "prior_samples"})
+        if per_run:
+            raise ValueError(
+                f"{', '.join(per_run)} belong to one campaign (acquire --budget, --prior-param, --prior-samples), "
+                "not to the recipe: remove them from [campaign]"
+            )
+        try:
+            Campaign(budget_s=1.0, **v)
+        except ValidationError as exc:
+            e = exc.errors()[0]
+            raise ValueError(f"{'.'.join(map(str, e['loc']))}: {e['msg']}") from None
+        return v
 
     @model_validator(mode="after")
     def _cross(self) -> Recipe:

@@ -7,6 +7,7 @@ import shlex
 import signal
 import sys
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,15 +17,15 @@ from harmonicff.adapters import RIG_JSON, CommandAdapter, virtual_adapter
 from harmonicff.cli_options import duration_s
 from harmonicff.errors import IntegrityError, UserError
 from harmonicff.modelio import load_surrogate
-from harmonicff.pipeline.campaign import campaign_plan, round_size, run_campaign
+from harmonicff.pipeline.campaign import campaign_folder, campaign_plan, round_size, run_campaign
 from harmonicff.pipeline.common import open_zarr
 from harmonicff.pipeline.excite import feature_table
 from harmonicff.recipes import load_recipe
-from harmonicff.schemas import Campaign
+from harmonicff.schemas import Campaign, Recipe
 from harmonicff.sequential import cap_to_excitation, start_design
 from harmonicff.spectral import bin_amplitudes
-from harmonicff.store import Store
-from tests.conftest import cli
+from harmonicff.store import Store, canonical_json
+from tests.conftest import REPO, cli
 
 BUDGET = {"friction": 500.0, "eha": 80.0}  # quick scale: ~12 + ~80 signals
 PLAN = {"rounds": 1}
@@ -369,9 +370,18 @@ def test_a_reference_pool_plays_the_references_the_ensemble_is_least_sure_of(qui
     assert plan_config(Campaign(budget_s=100.0, reference_pool=4))["reference_pool"] == 4
 
 
-@pytest.mark.parametrize(("args", "expected"), [([], 0.3), (["--start-fraction", "0.55"], 0.55)])
-def test_acquire_plans_the_space_filling_start_it_is_given(tmp_path, monkeypatch, args, expected):
-    """--start-fraction reaches the campaign's plan (and so its folder and keys); without it, the default."""
+@pytest.mark.parametrize(
+    ("plant", "args", "expected"),
+    [
+        ("friction", [], 0.3),
+        ("friction", ["--start-fraction", "0.55"], 0.55),
+        ("eha", [], 0.5),
+        ("eha", ["--start-fraction", "0.3"], 0.3),
+    ],
+)
+def test_acquire_plans_the_space_filling_start_it_is_given(tmp_path, monkeypatch, plant, args, expected):
+    """--start-fraction reaches the campaign's plan (and so its folder and keys); without it, the recipe's
+    [campaign] table (the EHA's: 0.5), else the schema's default."""
     from typer.testing import CliRunner
 
     import harmonicff.pipeline.campaign as campaign
@@ -384,7 +394,51 @@ def test_acquire_plans_the_space_filling_start_it_is_given(tmp_path, monkeypatch
         raise UserError("captured")
 
     monkeypatch.setattr(campaign, "run_campaign", capture)
-    cmd = ["acquire", "--plant", "friction", "--scale", "quick", "--budget", "1h", *args, "--store", str(tmp_path)]
+    cmd = ["acquire", "--plant", plant, "--scale", "quick", "--budget", "1h", *args, "--store", str(tmp_path)]
     p = CliRunner().invoke(app, cmd)
     assert p.exit_code == 2 and "captured" in p.output, p.output
     assert [pl.start_fraction for pl in planned] == [expected]
+
+
+@pytest.mark.parametrize("kind", ["friction", "eha"])
+def test_a_recipes_campaign_table_is_in_no_key(kind):
+    """The [campaign] table only plans: the recipe's dump, which every stage key records, is the same
+    with or without it, and a campaign's folder changes exactly when the plan it gives changes."""
+    rec, _ = load_recipe(kind, "quick")
+    bare = rec.model_copy(update={"campaign": {}})
+    assert canonical_json(rec.model_dump(mode="json")) == canonical_json(bare.model_dump(mode="json"))
+    assert "campaign" not in rec.model_dump() and Recipe.model_validate(rec.model_dump()).campaign == {}
+    store = Store(Path("/nonexistent-store"))
+    from_table, bare_plan = campaign_plan(600.0, recipe=rec), campaign_plan(600.0, recipe=bare)
+    assert bare_plan == Campaign(budget_s=600.0)
+    same_plan = from_table == bare_plan
+    assert same_plan == (kind == "friction")  # the EHA's table moves its start to 0.5
+    folders = [campaign_folder(store, r, p, 1000.0) for r, p in [(rec, from_table), (bare, bare_plan)]]
+    assert (folders[0] == folders[1]) == same_plan
+    # a flag beats the table
+    assert campaign_plan(600.0, recipe=rec, start_fraction=0.3) == bare_plan
+
+
+@pytest.mark.parametrize(
+    ("table", "message"),
+    [
+        ("start_fraction = 1.5", "campaign: start_fraction: Input should be less than or equal to 1"),
+        ("start_fractoin = 0.5", "campaign: start_fractoin: Extra inputs are not permitted"),
+        ("budget_s = 3600", "budget_s belong to one campaign"),
+        ("prior_samples = 10", "prior_samples belong to one campaign"),
+        ('rounds = "five"', "campaign: rounds: Input should be"),
+    ],
+)
+def test_a_campaign_table_the_schema_refuses_is_exit_2_naming_the_file(tmp_path, table, message):
+    from typer.testing import CliRunner
+
+    from harmonicff.cli import app
+
+    path = tmp_path / "r.toml"
+    path.write_text((REPO / "stages" / "friction.toml").read_text() + f"\n[campaign]\n{table}\n")
+    store = tmp_path / "store"
+    cmd = ["acquire", "--plant-spec", str(path), "--scale", "quick", "--budget", "1h", "--store", str(store)]
+    p = CliRunner().invoke(app, cmd)
+    out = " ".join(p.output.split())
+    assert p.exit_code == 2 and str(path.name) in out and message in out, out
+    assert not store.exists() or not list(store.rglob("manifest.json"))

@@ -21,8 +21,10 @@ from typer.testing import CliRunner
 
 from harmonicff.cli import app
 from harmonicff.errors import UserError
+from harmonicff.pipeline.campaign import campaign_plan
 from harmonicff.recipes import load_recipe
 from harmonicff.references import reference_from_file
+from harmonicff.schemas import Campaign
 
 from .conftest import REPO, dump_toml, tree_snapshot
 
@@ -94,6 +96,37 @@ def test_recipe_fields(field, value):
             pass
         store = Path(d) / "s"
         code, out, crash = invoke("simulate", "--recipe", path, "--quiet", "--store", store)
+        assert crash is None and code == 2, out
+        assert "r.toml" in out
+        assert not store.exists() or not list(store.rglob("manifest.json"))
+
+
+CAMPAIGN_KEYS = st.one_of(st.sampled_from(sorted(Campaign.model_fields)), st.text(max_size=8))
+
+
+@given(table=st.one_of(HOSTILE, st.dictionaries(CAMPAIGN_KEYS, HOSTILE, max_size=3)))
+def test_recipe_campaign_tables(table):
+    """A recipe's [campaign] table (acquire --budget's defaults): refused with exit 2 naming the file
+    before anything is played, or a plan the schema accepts."""
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "r.toml"
+        # a top-level key: before the file's first table
+        path.write_text(f"campaign = {toml_value(table)}\n" + (REPO / "stages" / "friction.toml").read_text())
+        try:
+            tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError:
+            return  # keys toml cannot spell: the TOML reader's own tests cover malformed files
+        try:
+            rec, _ = load_recipe(str(path), "quick")
+        except UserError as exc:
+            assert "r.toml" in str(exc) and "campaign" in str(exc)
+        else:
+            assert isinstance(campaign_plan(600.0, recipe=rec), Campaign)
+            return
+        store = Path(d) / "s"
+        code, out, crash = invoke(
+            "acquire", "--plant-spec", path, "--scale", "quick", "--budget", "1h", "--store", store
+        )
         assert crash is None and code == 2, out
         assert "r.toml" in out
         assert not store.exists() or not list(store.rglob("manifest.json"))

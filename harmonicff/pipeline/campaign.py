@@ -86,10 +86,27 @@ class CampaignResult:
 
 
 def campaign_plan(
-    budget_s: float, rounds: int | None = None, prior_params: dict | None = None, prior_samples: int = 0, **more
+    budget_s: float,
+    rounds: int | None = None,
+    prior_params: dict | None = None,
+    prior_samples: int = 0,
+    *,
+    recipe: Recipe | None = None,
+    **more,
 ) -> Campaign:
-    """The campaign of `acquire --budget` (UserError for values the schema refuses)."""
-    raw = {"budget_s": budget_s, "prior_params": prior_params or {}, "prior_samples": prior_samples, **more}
+    """The campaign of `acquire --budget` (UserError for values the schema refuses).
+
+    Parameters
+    ----------
+    budget_s : rig time the campaign may use [s]
+    rounds : rounds planned (None: the recipe's [campaign] table, else the schema's default)
+    prior_params, prior_samples : the prior model (the recipe's plant with these parameters [SI]) and how
+        many signals are simulated on it (0: no prior)
+    recipe : whose [campaign] table (`Recipe.campaign`) gives what neither `rounds` nor `more` sets
+    **more : other `Campaign` settings; they override the recipe's table
+    """
+    given = {"budget_s": budget_s, "prior_params": prior_params or {}, "prior_samples": prior_samples, **more}
+    raw = {**(recipe.campaign if recipe is not None else {}), **given}
     if rounds is not None:
         raw["rounds"] = rounds
     if raw["prior_params"] and not prior_samples:
