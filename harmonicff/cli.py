@@ -231,7 +231,9 @@ def refine(
     ] = None,
     rig: TrialRigOpt = None,
     rig_settings: RigSettings = RigSettings(),
-    rig_periods: Annotated[int, typer.Option(help="with --rig: periods the rig logs per trial")] = 4,
+    rig_periods: Annotated[
+        int | None, typer.Option(help="with --rig: periods the rig logs per trial [default: 4]")
+    ] = None,
     sets: Annotated[
         int, typer.Option(help="refine the N component sets F ranks best, --trials each; the plant picks one")
     ] = 1,
@@ -246,9 +248,12 @@ def refine(
     """Iterative learning on the plant or a rig: correct the input with the surrogate's Jacobian, trial by trial."""
     from .pipeline.refine import run_refine
 
+    rig_only = rig_settings.given() + ([] if rig_periods is None else ["--rig-periods"])
+    if rig is None and rig_only:
+        raise UserError(f"{', '.join(rig_only)} set how refine reaches a rig: give --rig too, or leave them out")
     adapter = rig_settings.adapter(rig) if rig else None
     trial = {"trials": trials, "damping": damping, "plant_overrides": plant_params(plant_param), "rig": adapter}
-    how = {"rig_periods": rig_periods, "sets": sets, "match": match.value}
+    how = {"sets": sets, "match": match.value, **({} if rig_periods is None else {"rig_periods": rig_periods})}
     res = run_refine(**task_args(session, design, recipe), **trial, **how)
     print_metrics("refine", res, json_, res.metrics.headline())
     gate(res.metrics, max_error)

@@ -177,6 +177,12 @@ class RigSettings:
     timeout: TimeoutOpt = 3600.0
     snr: SnrOpt = 30.0
 
+    def given(self) -> list[str]:
+        """The options set to other than their defaults: on a command run without --rig they do nothing."""
+        defaults = RigSettings()
+        names = {"rig_command": "--rig-command", "endpoint": "--endpoint", "timeout": "--timeout", "snr": "--snr"}
+        return [flag for name, flag in names.items() if getattr(self, name) != getattr(defaults, name)]
+
     def adapter(self, kind: RigKind) -> RigAdapter:
         """The adapter for `--rig KIND` with these settings (`rig_adapter`)."""
         return rig_adapter(

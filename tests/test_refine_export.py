@@ -284,6 +284,24 @@ def test_refine_on_a_rig_refuses_fewer_than_two_logged_periods(quick_runs):
     assert {a.key for a in st.artifacts("import")} == before  # no trial was played or imported
 
 
+@pytest.mark.parametrize(
+    ("args", "named"),
+    [
+        (["--rig-periods", "16"], "--rig-periods"),
+        (["--endpoint", "opc.tcp://127.0.0.1:4840"], "--endpoint"),
+        (["--snr", "20", "--rig-periods", "8"], "--snr, --rig-periods"),
+    ],
+)
+def test_refine_refuses_rig_options_without_a_rig(quick_runs, args, named):
+    """A rig's options on a refine that plays the physics plant would do nothing: exit 2 naming them,
+    before any trial is played (no refine artifact), instead of a refine that ignored them."""
+    st = quick_runs["friction"][0]
+    before = {a.key for a in st.artifacts("refine")}
+    p = cli("refine", "--ref", "sin10deg", "--trials", "1", *args, store=st.root)
+    assert p.returncode == 2 and f"{named} set how refine reaches a rig: give --rig too" in p.stderr, p.stderr
+    assert {a.key for a in st.artifacts("refine")} == before
+
+
 def test_a_rig_trial_measures_its_noise_from_the_spread_between_its_periods(quick_runs, tmp_path):
     """A rig trial's standard error per feature is the spread of the logged periods' own spectra over
     sqrt(periods), computed again here with numpy's FFT from the import's record; it is the rig's noise:
