@@ -66,3 +66,28 @@ def test_campaign_script_quick(tmp_path):
     val = st.latest("validate", "friction").manifest["metrics"]
     assert val["data"]["source"] == "campaign" and val["data"]["rig_seconds"] == camp["rig_seconds"]
     assert {p.name for p in (tmp_path / "ff").glob("*.csv")} == {"sin10deg.csv", "sin7deg.csv"}
+
+
+@pytest.mark.slow  # ~1 min: the study's LM and refine, each on the physics plant
+def test_the_class_limit_studys_plant_lm_finds_the_limit_refine_and_limits_md_find(quick_runs):
+    """examples/class_limit_study.py: its Levenberg-Marquardt on the plant's steady state (finite
+    differences, the virtual rig's settling pool) reaches the max |e| that refine reaches on the physics
+    plant from the same generator by another method (the surrogate's Jacobian with Broyden updates,
+    played through playback), and the one ../shared/limits.md gives for sin10deg (0.127 deg, bins zeroed),
+    from an open loop that the quick scale leaves 20x above it."""
+    import importlib.util
+
+    from harmonicff.pipeline.refine import run_refine
+
+    spec = importlib.util.spec_from_file_location("class_limit_study", REPO / "examples" / "class_limit_study.py")
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    st = quick_runs["friction"][0]
+    res = study.study(st, 1, ["sin10deg"], 1, 8)
+    row = res["rows"][-1]
+    refined = run_refine(st, ref_name="sin10deg", trials=10).metrics
+    assert row["open_loop"] > 10 * row["limit"]
+    assert row["open_loop"] == pytest.approx(refined.initial_max_abs_error, rel=1e-3)  # the same input
+    assert row["limit"] == pytest.approx(refined.max_abs_error, rel=1e-3)
+    assert row["limit"] == pytest.approx(0.127, rel=0.02)
+    assert res["class_references"] == 1 and res["rows"][0]["limit"] <= res["rows"][0]["open_loop"]
