@@ -185,6 +185,10 @@ class RigSettings:
 
     def adapter(self, kind: RigKind) -> RigAdapter:
         """The adapter for `--rig KIND` with these settings (`rig_adapter`)."""
+        if kind is not RigKind.virtual and "--snr" in self.given():
+            raise UserError(
+                "--snr sets the virtual rig's output noise; a command or OPC UA rig has its own: leave it out"
+            )
         return rig_adapter(
             kind.value, command=self.rig_command, endpoint=self.endpoint, timeout_s=self.timeout, snr_db=self.snr
         )

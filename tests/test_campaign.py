@@ -265,6 +265,11 @@ def test_a_budget_that_is_not_a_duration_is_refused(text):
         (["--prior-samples", "100"], "give --budget"),
         (["--budget", "1h", "--rig", "opcua"], "--endpoint"),
         (["--budget", "1h", "--rig-command", "x"], "--rig command"),
+        (
+            ["--budget", "1h", "--rig", "command", "--rig-command", "x {folder}", "--snr", "20"],
+            "--snr sets the virtual",
+        ),
+        (["--rig", "opcua", "--endpoint", "opc.tcp://127.0.0.1:1", "--snr", "40"], "--snr sets the virtual"),
         (["--budget", "1h", "--prior-param", "nope=3", "--prior-samples", "10"], "unknown plant parameter"),
         (["--budget", "30s"], "fewer than 10 signals"),
         (["--budget", "1h", "--start-fraction", "0"], "start_fraction: Input should be greater than 0"),

@@ -195,7 +195,9 @@ def run_campaign(
     ----------
     recipe : the plant spec (a rig or a plant harmonicff simulates), grid, excitation, networks
     adapter : the rig (`adapters.CommandAdapter`, `adapters.virtual_adapter()`, `opcua.OpcUaAdapter`)
-    plan : the campaign: budget [s], rounds, ensemble, candidates, prior model
+    plan : the campaign: budget [s], rounds, ensemble, candidates, prior model (`campaign_plan(budget_s,
+        recipe=recipe)` applies the recipe's [campaign] table, as `acquire --budget` does; a `Campaign`
+        made by hand has the schema's defaults)
     rate_hz : the rig's sample rate for the exported signals [Hz] (default: the recipe's)
 
     Returns
