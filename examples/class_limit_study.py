@@ -31,7 +31,7 @@ from harmonicff.objective import feature_weights
 from harmonicff.pipeline.task import resolve_task
 from harmonicff.polish import polish
 from harmonicff.references import reference_class_features
-from harmonicff.spectral import analyse, synthesis_matrix
+from harmonicff.spectral import analyse, synthesise
 from harmonicff.store import Store
 from harmonicff.virtual_rig import steady_state
 
@@ -55,8 +55,7 @@ def steady_spectra(recipe, u: np.ndarray, x0=None) -> tuple[np.ndarray, np.ndarr
 
 def max_errors(recipe, refs: np.ndarray, y: np.ndarray) -> np.ndarray:
     """max |e| of each steady period (B, M) against its reference's part on the grid [SI]."""
-    th = 2 * np.pi * np.arange(y.shape[1]) / y.shape[1]
-    return np.max(np.abs(y - refs @ synthesis_matrix(recipe.grid.harmonics, th).T), axis=1)
+    return np.max(np.abs(y - synthesise(refs, recipe.grid.harmonics, y.shape[1])), axis=1)
 
 
 def plant_lm(recipe, refs, u0, masks, weights, iterations: int, step: float) -> tuple[np.ndarray, np.ndarray]:
@@ -94,18 +93,15 @@ def plant_lm(recipe, refs, u0, masks, weights, iterations: int, step: float) -> 
 
 def study(store: Store, n_refs: int, named: list[str], sets: int, iterations: int) -> dict:
     gen_art = store.latest("generator")
-    task = resolve_task(store, {"ref_name": named[0] if named else None, "from_key": gen_art.key}, stage="validate")
-    recipe = task.recipe
+    tasks = [resolve_task(store, {"ref_name": r, "from_key": gen_art.key}, stage="validate") for r in named]
+    task, recipe = tasks[0], tasks[0].recipe
     gen, _ = load_generator(task.generator.file("model.pt"))
     sur, sp = load_surrogate(task.surrogate.file("model.pt"))
     scale, unit = float(sp["display_scale"]), sp["display_unit"]
     h, rc = recipe.grid.harmonics, recipe.generator.references
     weights = feature_weights(h, recipe.generator.bin_weights)
     class_refs = reference_class_features(recipe.grid, rc, n_refs, seed=rc.seed + 2000)
-    named_refs = [
-        resolve_task(store, {"ref_name": r, "from_key": gen_art.key}, stage="validate").reference for r in named
-    ]
-    refs = np.concatenate([class_refs, np.stack([r.features for r in named_refs])]) if named else class_refs
+    refs = np.concatenate([class_refs, np.stack([t.reference.features for t in tasks])])
     names = [f"class {i}" for i in range(n_refs)] + named
     cand = polish(sur, gen, refs, weights, scale, recipe.validation.polish_iterations)
     u_open, _, set_open = cand.best()
@@ -187,12 +183,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--store", type=Path, required=True)
     ap.add_argument("--refs", type=int, default=20, help="class references drawn with validate's seed")
-    ap.add_argument("--named", nargs="*", default=[], help="named references, to check the LM against limits.md")
+    ap.add_argument("--named", nargs="+", required=True, help="named references, to check the LM against limits.md")
     ap.add_argument("--sets", type=int, default=3, help="component sets per reference (F's lowest J_FF first)")
     ap.add_argument("--iterations", type=int, default=12, help="Levenberg-Marquardt iterations on the plant")
     ap.add_argument("--out", type=Path, default=None, help="a JSON list of results to add to")
     ap.add_argument("--figure", type=Path, default=None, help="with --out: plot every result in it (PNG)")
     a = ap.parse_args()
+    if a.refs < 1:  # reference_class_features reads 0 as "the recipe's whole draw"
+        ap.error("--refs must be at least 1")
     res = study(Store(a.store), a.refs, a.named, a.sets, a.iterations)
     for r in res["rows"]:
         what = f"open loop {r['open_loop']:.4g}, limit {r['limit']:.4g} {res['unit']}"

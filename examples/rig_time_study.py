@@ -44,13 +44,6 @@ PRIOR_SAMPLES = {"friction": 20000, "eha": 40000}
 # drawn beside the points: the issue's goal at 1 h, and the grid's limit (../shared/limits.md: the best
 # input on the grid, bins zeroed; the EHA's with at most 4 components)
 DEFAULT_START = Campaign.model_fields["start_fraction"].default  # a row names its start only when it is another
-
-
-def start_of(start_fraction: float | None) -> dict:
-    """campaign_plan's argument for a start asked on the command line (none: the recipe's, else the default)."""
-    return {} if start_fraction is None else {"start_fraction": start_fraction}
-
-
 GOALS = {"sin10deg": 0.15, "sin7deg": 0.15, "twoharm": 1.8, "threeharm": 1.4}
 LIMITS = {"sin10deg": 0.127, "sin7deg": 0.105, "twoharm": 1.35, "threeharm": 1.13}
 
@@ -79,9 +72,19 @@ def one_case(
     # an ensemble surrogate changes no round of a campaign: on the same store it refits, replaying nothing
     rec, scale = load_recipe(plant, "rig", {} if members is None else {"surrogate": {"members": members}})
     name = f"{kind}-{int(budget_s)}s-seed{seed}" + ("" if judge == "model" else f"-{judge}-judge")
-    if kind != "one-shot":  # the plan's start: the flag, else the recipe's [campaign] table, else 0.3
-        start_fraction = campaign_plan(budget_s, recipe=rec, **start_of(start_fraction)).start_fraction
-        start_fraction = None if start_fraction == DEFAULT_START else start_fraction
+    plan = None
+    if kind != "one-shot":  # the start: the flag, else the recipe's [campaign] table, else the schema's
+        prior = PRIOR[plant](rec.plant) if kind == "prior" else {}
+        plan = campaign_plan(
+            budget_s,
+            prior_params=prior,
+            prior_samples=PRIOR_SAMPLES[plant] if prior else 0,
+            seed=seed,
+            recipe=rec,
+            reference_pool=pool,
+            **({} if start_fraction is None else {"start_fraction": start_fraction}),
+        )
+        start_fraction = None if plan.start_fraction == DEFAULT_START else plan.start_fraction
     start = "" if start_fraction is None else f"-start{start_fraction:g}"
     store = Store(root / (name + ("" if pool == 1 else f"-pool{pool}") + start))
     adapter = virtual_adapter(snr_db=30.0, seed=seed, chains="auto", judge=judge)
@@ -95,16 +98,6 @@ def one_case(
         sur = run_fit_surrogate(store, from_key=spec.artifact.key, recipe=one)
         rig_s, signals = imp.metrics.rig_seconds, imp.metrics.signals
     else:
-        prior = PRIOR[plant](rec.plant) if kind == "prior" else {}
-        plan = campaign_plan(
-            budget_s,
-            prior_params=prior,
-            prior_samples=PRIOR_SAMPLES[plant] if prior else 0,
-            seed=seed,
-            recipe=rec,
-            reference_pool=pool,
-            **start_of(start_fraction),
-        )
         res = run_campaign(rec, store, adapter, plan, scale=scale)
         sur, rig_s, signals = res.surrogate, res.campaign.metrics.rig_seconds, res.campaign.metrics.signals
     t1 = time.perf_counter()

@@ -253,7 +253,7 @@ def refine(
         raise UserError(f"{', '.join(rig_only)} set how refine reaches a rig: give --rig too, or leave them out")
     adapter = rig_settings.adapter(rig) if rig else None
     trial = {"trials": trials, "damping": damping, "plant_overrides": plant_params(plant_param), "rig": adapter}
-    how = {"sets": sets, "match": match.value, **({} if rig_periods is None else {"rig_periods": rig_periods})}
+    how = {"rig_periods": rig_periods, "sets": sets, "match": match.value}
     res = run_refine(**task_args(session, design, recipe), **trial, **how)
     print_metrics("refine", res, json_, res.metrics.headline())
     gate(res.metrics, max_error)

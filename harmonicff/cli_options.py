@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from enum import Enum, StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -179,9 +179,7 @@ class RigSettings:
 
     def given(self) -> list[str]:
         """The options set to other than their defaults: on a command run without --rig they do nothing."""
-        defaults = RigSettings()
-        names = {"rig_command": "--rig-command", "endpoint": "--endpoint", "timeout": "--timeout", "snr": "--snr"}
-        return [flag for name, flag in names.items() if getattr(self, name) != getattr(defaults, name)]
+        return [f"--{f.name.replace('_', '-')}" for f in fields(self) if getattr(self, f.name) != f.default]
 
     def adapter(self, kind: RigKind) -> RigAdapter:
         """The adapter for `--rig KIND` with these settings (`rig_adapter`)."""

@@ -53,6 +53,12 @@ Range = Annotated[tuple[Float, Float], AfterValidator(_ordered)]
 AmplitudeRange = Annotated[tuple[Float, Float], AfterValidator(_ordered), AfterValidator(_amplitudes)]
 
 
+def first_error(exc: ValidationError) -> str:
+    """The first thing a schema refused, as `dotted.field: what is wrong`."""
+    e = exc.errors()[0]
+    return f"{'.'.join(map(str, e['loc']))}: {e['msg']}"
+
+
 class Schema(BaseModel):
     """Base of every schema: immutable, no unknown keys, no inf or NaN in any number."""
 
@@ -491,8 +497,7 @@ class Recipe(Schema):
         try:
             Campaign(budget_s=1.0, **v)
         except ValidationError as exc:
-            e = exc.errors()[0]
-            raise ValueError(f"{'.'.join(map(str, e['loc']))}: {e['msg']}") from None
+            raise ValueError(first_error(exc)) from None
         return v
 
     @model_validator(mode="after")

@@ -302,6 +302,18 @@ def test_refine_refuses_rig_options_without_a_rig(quick_runs, args, named):
     assert {a.key for a in st.artifacts("refine")} == before
 
 
+def test_run_refine_refuses_rig_periods_without_a_rig(quick_runs):
+    """The library refuses what the CLI does: logged periods for a refine that plays the physics plant."""
+    from harmonicff.errors import UserError
+    from harmonicff.pipeline.refine import run_refine
+
+    st = quick_runs["friction"][0]
+    before = {a.key for a in st.artifacts("refine")}
+    with pytest.raises(UserError, match="--rig-periods sets how many periods a rig logs per trial: give --rig"):
+        run_refine(st, ref_name="sin10deg", trials=1, rig_periods=8)
+    assert {a.key for a in st.artifacts("refine")} == before
+
+
 def test_a_rig_trial_measures_its_noise_from_the_spread_between_its_periods(quick_runs, tmp_path):
     """A rig trial's standard error per feature is the spread of the logged periods' own spectra over
     sqrt(periods), computed again here with numpy's FFT from the import's record; it is the rig's noise:

@@ -33,7 +33,7 @@ from ..modelio import load_surrogate
 from ..progress import ProgressSink, SilentProgress
 from ..results import CampaignMetrics
 from ..rigfiles import EXCITATION_JSON, read_json_object
-from ..schemas import Campaign, Recipe
+from ..schemas import Campaign, Recipe, first_error
 from ..sequential import (
     Proposal,
     envelope,
@@ -114,8 +114,7 @@ def campaign_plan(
     try:
         return Campaign(**raw)
     except ValidationError as exc:
-        e = exc.errors()[0]
-        raise UserError(f"campaign {'.'.join(map(str, e['loc']))}: {e['msg']}") from None
+        raise UserError(f"campaign {first_error(exc)}") from None
 
 
 OPT_IN = {"polish_proposals": False, "reference_pool": 1}  # options added later, and their defaults

@@ -50,7 +50,7 @@ from ..store import Store
 from ..zarrio import label_coordinates
 from .common import holds_store
 from .lifecycle import StageResult, StageSpec, run_stage
-from .rig_trial import RigTrials
+from .rig_trial import DEFAULT_PERIODS, RigTrials
 from .task import Task, TaskNames, reference_config, resolve_task, task_names
 
 MAX_TRIALS = 1000
@@ -77,7 +77,7 @@ def run_refine(
     damping: float = 1e-3,
     plant_overrides: dict[str, float] | None = None,
     rig: RigAdapter | None = None,
-    rig_periods: int = 4,
+    rig_periods: int | None = None,
     sets: int = 1,
     match: str = "grid",
     progress: ProgressSink | None = None,
@@ -93,7 +93,8 @@ def run_refine(
     plant_overrides : plant parameters of the played plant that differ from the recipe's [SI]
     rig : play the trials on this rig instead (`adapters`); each trial is an import artifact, and a
         killed refine replays none the rig recorded
-    rig_periods : periods the rig logs per trial (>= 2) [-]
+    rig_periods : periods the rig logs per trial (>= 2; default `rig_trial.DEFAULT_PERIODS`, 4); only with
+        `rig` [-]
     sets : refine this many component sets, those with the lowest J_FF through F, `trials` each, and
         keep the one whose best trial has the lowest max |e| from its measured harmonics [-]
     match : what the trials drive down: "grid" (default), the J_FF measured on the plant (weighted least
@@ -112,6 +113,9 @@ def run_refine(
     how = Correction(trials, damping, sets, match)
     if rig is not None and plant_overrides:
         raise UserError("--plant-param changes the simulated plant; a rig is what it is: give one or the other")
+    if rig is None and rig_periods is not None:
+        raise UserError("--rig-periods sets how many periods a rig logs per trial: give --rig too, or leave it out")
+    rig_periods = DEFAULT_PERIODS if rig_periods is None else rig_periods
     names = task_names(names, "refine")
     task = resolve_task(store, names, recipe=recipe, stage=None if rig is not None else STAGE, allow_refined=False)
     played = with_plant_overrides(task.recipe, plant_overrides or {})

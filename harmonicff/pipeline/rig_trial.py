@@ -27,6 +27,7 @@ from .excite import default_rate_hz, export_features, feature_table
 from .importing import run_import
 
 RECORDING_FILES = (RIG_JSON, RECORDING_JSON, "recordings.zarr", "recordings")
+DEFAULT_PERIODS = 4  # periods a rig logs per trial unless told: two for drift and noise, two more to average
 
 
 @dataclass
@@ -60,7 +61,7 @@ class RigTrials:
         store: Store,
         root: Path,
         *,
-        periods: int = 4,
+        periods: int = DEFAULT_PERIODS,
         rate_hz: float | None = None,
         progress: ProgressSink | None = None,
     ):
