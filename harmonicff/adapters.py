@@ -152,6 +152,13 @@ def read_rig_run(folder: Path, adapter: str, wall_seconds: float) -> RigRun:
     return RigRun(adapter, float(seconds), signals, description, wall_seconds, tuple(float(x) for x in per))
 
 
+def require_finite_snr(snr_db: float | None) -> None:
+    """UserError unless the output noise's SNR [dB] is a finite number (or None: no noise); NaN made every
+    recording NaN, and infinity is no noise, which is None."""
+    if snr_db is not None and not math.isfinite(snr_db):
+        raise UserError(f"--snr must be a finite number of dB (the output's signal-to-noise ratio), got {snr_db}")
+
+
 def virtual_adapter(
     snr_db: float | None = 30.0,
     rate_hz: float | None = None,
@@ -163,6 +170,7 @@ def virtual_adapter(
     """The virtual rig in its own process (`python -m harmonicff.rig_process`), driven like a real rig:
     back to back in `chains` chains (None: each signal from rest), each judged settled from the model's
     output (`judge="model"`) or from the noisy output a rig sees (`"noisy"`)."""
+    require_finite_snr(snr_db)  # here, and in the rig's process: nothing is exported for a rig that refuses it
     argv = [sys.executable, "-m", "harmonicff.rig_process", "{folder}", "--seed", str(seed)]
     if judge != "model":
         argv += ["--judge", judge]

@@ -45,14 +45,23 @@ def excite_needs(signals: int, features: int, bins: int, samples_per_period: int
     return design + signals * samples_per_period * 8, signals * (samples_per_period * 50 + bins * 80)
 
 
-def require_resources(memory: int, disk: int | None, where: Path, what: str) -> None:
+def campaign_round_memory(signals: int, features: int, bins: int, samples_per_period: int, periods: int) -> int:
+    """Memory one campaign round needs [bytes], an upper bound: its export (`excite_needs`' memory) and
+    the u and y it reads back, `periods` logged periods per signal."""
+    design = signals * (bins * 17 + features * 8 * 2 + 64)
+    return design + signals * samples_per_period * 8 * (1 + 2 * periods)
+
+
+def require_resources(
+    memory: int, disk: int | None, where: Path, what: str, fix: str = "lower the number of signals (--samples)"
+) -> None:
     """UserError naming both figures if `memory` exceeds the free memory or `disk` (if given) the free
-    disk at `where`."""
+    disk at `where`; `fix` says what the user lowers."""
     free_mem = available_memory_bytes()
     if memory > free_mem:
         raise UserError(
-            f"{what} needs about {memory / 1e9:.3g} GB of memory and {free_mem / 1e9:.3g} GB is free: lower the "
-            f"number of signals (--samples) or run on a larger machine; nothing was written"
+            f"{what} needs about {memory / 1e9:.3g} GB of memory and {free_mem / 1e9:.3g} GB is free: {fix} "
+            f"or run on a larger machine; nothing was written"
         )
     if disk is None:
         return

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from .adapters import RIG_FORMAT, RIG_JSON
+from .adapters import RIG_FORMAT, RIG_JSON, require_finite_snr
 from .errors import UserError
 from .recipes import plant_params, validate_recipe, with_plant_overrides
 from .rigfiles import read_excitation, read_numeric_csv, regular_file
@@ -102,6 +102,7 @@ def play_folder(
     export_rate, periods = logging_plan(meta, periods)
     if rate_hz is not None and not (math.isfinite(rate_hz) and rate_hz > 0):
         raise UserError(f"--rate must be a finite number > 0 [Hz], got {rate_hz}")
+    require_finite_snr(snr_db)
     rate = rate_hz or export_rate
     settle_s = float(meta["settle_s"])
     chains = chain_count(chains, len(feats))

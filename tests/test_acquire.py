@@ -224,6 +224,28 @@ def test_the_virtual_rig_refuses_a_damaged_excitation_folder(tmp_path, damage, m
         play_folder(folder)
 
 
+@pytest.mark.parametrize("snr", ["nan", "inf", "-inf"])
+def test_a_non_finite_snr_is_refused_by_the_rig_process_and_by_acquire(tmp_path, snr):
+    """NaN noise made every recording NaN (acquire exit 0, 0 of 800 usable): both refuse it, naming --snr."""
+    from typer.testing import CliRunner
+
+    from harmonicff.cli import app
+    from harmonicff.pipeline.excite import run_excite
+    from harmonicff.rig_process import main
+
+    rec, scale = small("friction")
+    folder = tmp_path / "run"
+    run_excite(rec, folder, scale=scale, fmt="zarr")
+    assert main([str(folder), f"--snr={snr}"]) == 2
+    assert not (folder / RIG_JSON).exists() and not (folder / "recording.json").exists()
+    st = tmp_path / "s"
+    p = CliRunner().invoke(
+        app, ["acquire", "--plant", "friction", "--scale", "quick", "--rig", "virtual", "--snr", snr, "--store", st]
+    )
+    assert p.exit_code == 2 and "--snr must be a finite number of dB" in p.output, p.output
+    assert not st.exists() or not list(st.rglob("recording.json"))
+
+
 def test_a_rerun_at_another_rate_plays_the_batch_again(tmp_path):
     rec, scale = small("friction")
     store = Store(tmp_path / "store")

@@ -289,6 +289,27 @@ def test_acquire_refuses_a_campaign_it_cannot_run(tmp_path, args, message):
     assert not list((tmp_path / "s").glob("campaigns/*/round_*/rig.json"))
 
 
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--budget", "1e9h"], "campaign round 0 of 85,500,000,000 signals"),
+        (["--budget", "5min", "--prior-param", "a1=480", "--prior-samples", str(10**11)], "lower --prior-samples"),
+    ],
+)
+def test_a_campaign_too_large_for_the_machine_is_refused_before_writing(tmp_path, args, message):
+    """A budget or a prior a thousand times too large: exit 2 with what it needs and what to lower, before any
+    folder is made (it was MemoryError in the start's design)."""
+    from typer.testing import CliRunner
+
+    from harmonicff.cli import app
+
+    st = tmp_path / "s"
+    p = CliRunner().invoke(app, ["acquire", "--plant", "friction", "--scale", "quick", *args, "--store", str(st)])
+    assert p.exit_code == 2 and message in p.output and "GB of memory" in p.output, p.output
+    assert "nothing was written" in p.output and "Traceback" not in p.output, p.output
+    assert not list(st.glob("campaigns/*")) and not list(st.glob("simulate/*")), list(st.rglob("*"))
+
+
 def test_the_play_order_visits_every_signal_once_nearest_first():
     from harmonicff.sequential import neighbour_order
 

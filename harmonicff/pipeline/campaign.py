@@ -31,6 +31,7 @@ from ..adapters import RIG_JSON, RigAdapter, read_rig_run
 from ..errors import IntegrityError, UserError
 from ..modelio import load_surrogate
 from ..progress import ProgressSink, SilentProgress
+from ..resources import campaign_round_memory, require_resources
 from ..results import CampaignMetrics
 from ..rigfiles import EXCITATION_JSON, read_json_object
 from ..schemas import Campaign, Recipe, first_error
@@ -207,10 +208,12 @@ def run_campaign(
     progress = progress or SilentProgress()
     final, recipe = recipe, one_network(recipe)  # the rounds, and every key of theirs, do not depend on it
     rate = float(rate_hz) if rate_hz is not None else default_rate_hz(recipe)
-    export_samples_per_period(recipe, rate)
+    samples = export_samples_per_period(recipe, rate)
     root = campaign_folder(store, recipe, plan, rate)
-    root.mkdir(parents=True, exist_ok=True)
+    if not (root / "round_000" / EXCITATION_JSON).is_file():  # the largest round, before anything is written
+        _require_round_fits(recipe, plan, 0, round_size(0, plan, 0.0, signal_cost_s([], recipe, plan)), samples)
     prior = _prior_surrogate(recipe, plan, store, scale, progress) if plan.prior_samples else None
+    root.mkdir(parents=True, exist_ok=True)
     prior_state = load_surrogate(prior.artifact.file("model.pt"))[0].state_dict() if prior else None
     display_scale = None
     rounds: list[RoundRecord] = []
@@ -227,6 +230,7 @@ def run_campaign(
             if n < MIN_ROUND:
                 stopped = f"budget spent ({spent:.0f} of {plan.budget_s:.0f} s)"
                 break
+            _require_round_fits(recipe, plan, r, n, samples)
             models, proposal = _proposal(recipe, plan, r, n, data, prior, prior_state, display_scale, progress)
             export_features(
                 recipe, folder, proposal.features, feature_table(proposal.features, recipe.grid.bins),
@@ -260,6 +264,15 @@ def run_campaign(
             f"{signal_cost_s([], recipe, plan):.3g} s each): raise --budget"
         )
     return _finish(store, final, result, rounds, stopped, prior, progress)
+
+
+def _require_round_fits(recipe: Recipe, plan: Campaign, r: int, n: int, samples_per_period: int) -> None:
+    """UserError, before round r is proposed, if its n signals (at samples_per_period exported samples)
+    cannot be held in memory: a budget typed a thousand times too large says so, not MemoryError."""
+    grid = recipe.grid
+    memory = campaign_round_memory(n, grid.n_features, len(grid.bins), samples_per_period, plan.record_periods)
+    what = f"campaign round {r} of {n:,} signals (--budget {plan.budget_s:g} s)"
+    require_resources(memory, None, Path("."), what, fix="lower --budget")
 
 
 def one_network(recipe: Recipe) -> Recipe:
@@ -431,7 +444,7 @@ def _prior_surrogate(recipe: Recipe, plan: Campaign, store: Store, scale: str, p
     """The prior: a surrogate trained on `prior_samples` signals simulated on the rough model (the
     recipe's plant with `prior_params`), cached like any simulate/spectra/surrogate chain."""
     from ..recipes import with_plant_overrides
-    from .simulate import run_simulate
+    from .simulate import run_simulate, simulate_needs
     from .spectra import run_spectra
     from .surrogate import run_fit_surrogate
 
@@ -444,6 +457,8 @@ def _prior_surrogate(recipe: Recipe, plan: Campaign, store: Store, scale: str, p
             "surrogate": rough.surrogate.model_copy(update=pre),
         }
     )
+    what = f"the prior ({plan.prior_samples:,} simulated signals)"
+    require_resources(simulate_needs(rough), None, store.root, what, fix="lower --prior-samples")
     progress.log(f"prior: simulating {plan.prior_samples} signals on the rough model {dict(plan.prior_params)}")
     sim = run_simulate(rough, store, scale=scale, progress=progress)
     spec = run_spectra(store, from_key=sim.artifact.key, progress=progress)

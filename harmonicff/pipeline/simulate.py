@@ -97,6 +97,19 @@ def _create_arrays(path: str, recipe: Recipe, design, n_rec: int, plant) -> zarr
     return g
 
 
+def simulate_needs(recipe: Recipe) -> int:
+    """Memory simulating the recipe's excitation design needs [bytes], an upper bound (`simulate_memory`)."""
+    sol = recipe.solver
+    return simulate_memory(
+        recipe.excitation.samples,
+        recipe.grid.n_features,
+        len(recipe.grid.bins),
+        sol.record_periods * sol.record_samples_per_period,
+        sol.chunk_size,
+        16,  # states per trajectory: above the built-in plants'; the pool's share is small beside the design
+    )
+
+
 @holds_store
 def run_simulate(
     recipe: Recipe,
@@ -121,16 +134,7 @@ def run_simulate(
     require_simulator(recipe.plant, "simulate")
     require_device(recipe.solver.device)
     t0 = time.perf_counter()
-    sol = recipe.solver
-    mem = simulate_memory(
-        recipe.excitation.samples,
-        recipe.grid.n_features,
-        len(recipe.grid.bins),
-        sol.record_periods * sol.record_samples_per_period,
-        sol.chunk_size,
-        16,  # states per trajectory: above the built-in plants'; the pool's share is small beside the design
-    )
-    require_resources(mem, None, store.root, f"simulate of {recipe.excitation.samples:,} signals")
+    require_resources(simulate_needs(recipe), None, store.root, f"simulate of {recipe.excitation.samples:,} signals")
     spec = StageSpec(
         STAGE, simulate_config(recipe), {}, recipe.name, scale, recipe.model_dump(mode="json"), resumable=True
     )
