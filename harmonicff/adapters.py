@@ -28,6 +28,7 @@ from .rigfiles import RECORDING_JSON, read_json_object
 
 RIG_JSON = "rig.json"
 RIG_FORMAT = "harmonicff-rig-run/1"
+MAX_RECORD_PERIODS = 1000  # periods a rig logs per signal; more is not a recording plan
 
 
 @dataclass(frozen=True)

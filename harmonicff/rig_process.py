@@ -23,14 +23,13 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from .adapters import RIG_FORMAT, RIG_JSON, require_finite_snr
+from .adapters import MAX_RECORD_PERIODS, RIG_FORMAT, RIG_JSON, require_finite_snr
 from .errors import UserError
 from .recipes import plant_params, validate_recipe, with_plant_overrides
 from .rigfiles import read_excitation, read_numeric_csv, regular_file
 from .spectral import analyse
 from .virtual_rig import record_to_zarr
 
-MAX_RECORD_PERIODS = 1000  # periods logged per signal; more is not a recording plan
 DEFAULT_LOGGED_PERIODS = 4
 
 

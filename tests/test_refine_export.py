@@ -272,6 +272,19 @@ def test_export_refuses_a_rate_that_does_not_fit_the_period(quick_runs, tmp_path
         run_export(st, out=tmp_path / "x.csv", rate_hz=1234.5, ref_name="sin10deg")
 
 
+def test_refine_on_a_rig_refuses_more_logged_periods_than_a_rig_logs(quick_runs):
+    """--rig-periods 1e9: exit 2 naming the bound, before a trial is exported (the rig process refused it after)."""
+    st = quick_runs["friction"][0]
+    before = {a.key for a in st.artifacts("import")}
+    exported = set(st.root.glob("rig-runs/refine-*/trial_*/excitation.json"))
+    p = cli(
+        "refine", "--ref", "sin10deg", "--trials", "1", "--rig", "virtual", "--rig-periods", "1000000000", store=st.root
+    )
+    assert p.returncode == 2 and "--rig-periods must be at most 1000 per trial" in p.stderr, p.stderr
+    assert {a.key for a in st.artifacts("import")} == before
+    assert set(st.root.glob("rig-runs/refine-*/trial_*/excitation.json")) == exported
+
+
 def test_refine_on_a_rig_refuses_fewer_than_two_logged_periods(quick_runs):
     """--rig-periods 1 (or 0, or negative): exit 2 naming what is needed, before the rig plays anything."""
     st = quick_runs["friction"][0]

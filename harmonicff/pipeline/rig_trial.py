@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..adapters import RIG_JSON, RigAdapter, read_rig_run
+from ..adapters import MAX_RECORD_PERIODS, RIG_JSON, RigAdapter, read_rig_run
 from ..errors import UserError
 from ..progress import ProgressSink, SilentProgress
 from ..rigfiles import RECORDING_JSON, read_excitation
@@ -67,6 +67,8 @@ class RigTrials:
     ):
         if periods < 2:
             raise UserError(f"--rig-periods must be at least 2 (drift and noise need two), got {periods}")
+        if periods > MAX_RECORD_PERIODS:  # the rig's process refuses it too, after the trial was exported
+            raise UserError(f"--rig-periods must be at most {MAX_RECORD_PERIODS} per trial, got {periods}")
         self.adapter, self.recipe, self.store, self.root = adapter, recipe, store, Path(root)
         self.periods = periods
         self.rate_hz = float(rate_hz) if rate_hz is not None else default_rate_hz(recipe)
