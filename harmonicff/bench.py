@@ -21,16 +21,19 @@ import math
 import resource
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 from scipy.integrate import LSODA
 
 from .devices import require_device
+from .errors import UserError
 from .excitation import design
 from .integrate import DTYPES, rk4_period
 from .periodic_input import MultisineInput, synthesises_input
 from .plants import build_plant, require_simulator
+from .resources import require_resources, simulate_memory
 from .schemas import Recipe
 from .settling import SettleRule, settle
 from .spectral import synthesis_matrix
@@ -194,9 +197,15 @@ def bench_plant(
     """
     require_simulator(recipe.plant, "bench")
     require_device(recipe.solver.device)
+    sizes = {"--batch": min(batches, default=0), "--settle-batch": settle_batch, "--numpy-batch": numpy_batch}
+    for flag, size in {**sizes, "--ivp-samples": ivp_samples}.items():
+        if size < 1:
+            raise UserError(f"{flag} must be a whole number of trajectories >= 1, got {size}")
     plant = build_plant(recipe.plant)
     sol, n, h = recipe.solver, recipe.steps_per_period, recipe.grid.harmonics
     big = max(batches + [settle_batch, numpy_batch, ivp_samples])
+    memory = simulate_memory(big, recipe.grid.n_features, len(recipe.grid.bins), sol.record_samples_per_period, big, 16)
+    require_resources(memory, None, Path("."), f"bench at {big:,} trajectories", fix="lower the batch sizes")
     feats = design(recipe.grid, recipe.excitation.model_copy(update={"samples": big})).features(h)
     ours = f"harmonicff ({sol.dtype}, {sol.backend}, {sol.device})"
     pool = min(sol.chunk_size, settle_batch)

@@ -31,3 +31,23 @@ def test_solve_ivp_baseline_settles_where_our_kernel_does(kind):
         assert abs(periods - (ours.settle_periods[i] + rec.solver.record_periods)) <= 1
         # RK4 at the quick step against LSODA at rtol 1e-8: well inside the settling tolerance
         assert np.abs(y - ours.y[i]).max() < 0.5 * rec.solver.settle_tol
+
+
+@pytest.mark.parametrize("kind", ["friction", "eha"])
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--batch", "0"], "--batch must be a whole number of trajectories >= 1, got 0"),
+        (["--batch", "10000", "--batch", "-5"], "--batch must be a whole number of trajectories >= 1, got -5"),
+        (["--ivp-samples", "0"], "--ivp-samples must be a whole number of trajectories >= 1"),
+        (["--settle-batch", str(10**12)], "bench at 1,000,000,000,000 trajectories needs about"),
+    ],
+)
+def test_bench_refuses_sizes_it_cannot_run(kind, args, message):
+    """A batch of 0 or less ran and timed nothing; 1e12 trajectories died with MemoryError (exit 1)."""
+    from typer.testing import CliRunner
+
+    from harmonicff.cli import app
+
+    p = CliRunner().invoke(app, ["bench", "--plant", kind, "--scale", "quick", *args])
+    assert p.exit_code == 2 and message in p.output and "Traceback" not in p.output, p.output
