@@ -65,8 +65,11 @@ def fit_surrogate(
     -------
     SurrogateFit : `.model`, `.predict(U)`, `.metrics` (MSEs in the plant's report unit²), `.envelope`
     """
-    U = np.asarray(U, dtype=np.float64)
-    Y = np.asarray(Y, dtype=np.float64)
+    try:
+        U = np.asarray(U, dtype=np.float64)
+        Y = np.asarray(Y, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise UserError(f"U and Y must be arrays of numbers (packed spectra): {exc}") from None
     nf = recipe.grid.n_features
     if U.ndim != 2 or Y.shape != U.shape or U.shape[1] != nf:
         raise UserError(

@@ -60,6 +60,10 @@ def test_fit_surrogate_refuses_arrays_that_do_not_fit(quick_runs):
         hff.fit_surrogate(bad, U, rec)
     with pytest.raises(hff.UserError, match="at least 10"):
         hff.fit_surrogate(U[:5], U[:5], rec)
+    with pytest.raises(hff.UserError, match="U and Y must be arrays of numbers"):  # was numpy's ValueError
+        hff.fit_surrogate(np.full((20, nf), "a", dtype=object), U, rec)
+    with pytest.raises(hff.UserError, match="U and Y must be arrays of numbers"):
+        hff.fit_surrogate(U, [[1.0], [1.0, 2.0]], rec)  # ragged
 
 
 @pytest.mark.parametrize("plant", PLANTS)
