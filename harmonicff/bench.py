@@ -197,8 +197,8 @@ def bench_plant(
     """
     require_simulator(recipe.plant, "bench")
     require_device(recipe.solver.device)
-    sizes = {"--batch": min(batches, default=0), "--settle-batch": settle_batch, "--numpy-batch": numpy_batch}
-    for flag, size in {**sizes, "--ivp-samples": ivp_samples}.items():
+    sizes = {"--batch": min(batches), "--settle-batch": settle_batch, "--numpy-batch": numpy_batch}
+    for flag, size in (sizes | {"--ivp-samples": ivp_samples}).items():
         if size < 1:
             raise UserError(f"{flag} must be a whole number of trajectories >= 1, got {size}")
     plant = build_plant(recipe.plant)

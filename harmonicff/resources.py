@@ -29,27 +29,32 @@ def available_memory_bytes() -> int:
         return 1 << 62
 
 
+def design_memory(signals: int, features: int, bins: int) -> int:
+    """Memory an excitation design of `signals` signals takes [bytes]: active, amplitude and phase per bin,
+    and the packed features, twice while they are built."""
+    return signals * (bins * 17 + features * 8 * 2 + 64)
+
+
 def simulate_memory(signals: int, features: int, bins: int, recorded: int, pool: int, states: int) -> int:
     """Memory a simulate run needs [bytes], an upper bound: the design (active, amplitude, phase per bin;
     packed features, twice while they are built) for every signal, plus one pool's state, stage and output
     tensors. Its disk is not estimated: zarr compresses, so an uncompressed bound would refuse runs that
     fit, and a disk that fills is caught as it happens (Store.guard_disk keeps the finished blocks)."""
-    design = signals * (bins * 17 + features * 8 * 2 + 64)
-    return design + pool * (states * 8 * 12 + recorded * 8 * 3 + features * 8)
+    return design_memory(signals, features, bins) + pool * (states * 8 * 12 + recorded * 8 * 3 + features * 8)
 
 
 def excite_needs(signals: int, features: int, bins: int, samples_per_period: int) -> tuple[int, int]:
     """(memory, disk) an excite export needs [bytes], upper bounds: the design and one period of u per
     signal in memory; the CSV text of (t, u) per sample, at most 50 characters a row, and design.csv."""
-    design = signals * (bins * 17 + features * 8 * 2 + 64)
-    return design + signals * samples_per_period * 8, signals * (samples_per_period * 50 + bins * 80)
+    memory = design_memory(signals, features, bins) + signals * samples_per_period * 8
+    return memory, signals * (samples_per_period * 50 + bins * 80)
 
 
 def campaign_round_memory(signals: int, features: int, bins: int, samples_per_period: int, periods: int) -> int:
     """Memory one campaign round needs [bytes], an upper bound: its export (`excite_needs`' memory) and
     the u and y it reads back, `periods` logged periods per signal."""
-    design = signals * (bins * 17 + features * 8 * 2 + 64)
-    return design + signals * samples_per_period * 8 * (1 + 2 * periods)
+    export, _ = excite_needs(signals, features, bins, samples_per_period)
+    return export + signals * samples_per_period * 8 * 2 * periods
 
 
 def require_resources(

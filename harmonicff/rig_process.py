@@ -93,6 +93,7 @@ def play_folder(
     that many chains, each signal recorded as soon as it has settled (the rig's own judgement, checked
     by import's drift test): it costs its own settling, not the worst case. `judge`: that judgement
     from the model's output ("model") or from the noisy output the logger sees ("noisy")."""
+    require_finite_snr(snr_db)  # before the folder is read
     meta = read_excitation(folder)
     if meta is None:
         raise UserError(f"{folder} has no excitation.json: give a folder `harmonicff excite --export` wrote")
@@ -101,7 +102,6 @@ def play_folder(
     export_rate, periods = logging_plan(meta, periods)
     if rate_hz is not None and not (math.isfinite(rate_hz) and rate_hz > 0):
         raise UserError(f"--rate must be a finite number > 0 [Hz], got {rate_hz}")
-    require_finite_snr(snr_db)
     rate = rate_hz or export_rate
     settle_s = float(meta["settle_s"])
     chains = chain_count(chains, len(feats))
