@@ -4,7 +4,10 @@ A batch is an excitation folder as `excite --export` writes it (excitation.json,
 signals). An adapter has the rig play it and leaves in the same folder what a data logger writes
 (recording.json and recordings/ or recordings.zarr, read by `import` with all its checks) and
 `rig.json`: how many seconds of rig time the batch took, and the rig's own description. harmonicff
-never trusts either file: both are read as data, size-limited and validated.
+never trusts either file: both are read as data, size-limited and validated. Before a rig plays a folder,
+harmonicff writes there which rig plays it (`played_by.json`): recordings are read back instead of played
+again only by the same rig, so another rig, or the virtual rig at another --snr, never passes off
+recordings it did not make as its own.
 
 - `CommandAdapter` runs the user's command (a dSPACE, LabVIEW, Simulink Real-Time or Python-DAQ
   script) with the folder as argument and waits for it, with a timeout.
@@ -15,8 +18,11 @@ never trusts either file: both are read as data, size-limited and validated.
 from __future__ import annotations
 
 import abc
+import hashlib
+import json
 import math
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -28,6 +34,9 @@ from .rigfiles import RECORDING_JSON, read_json_object
 
 RIG_JSON = "rig.json"
 RIG_FORMAT = "harmonicff-rig-run/1"
+PLAYED_BY_JSON = "played_by.json"
+RECORDING_FILES = (RIG_JSON, RECORDING_JSON, "recordings.zarr", "recordings")  # what a rig leaves in a folder
+PLAYED_BY_FORMAT = "harmonicff-played-by/1"
 MAX_RECORD_PERIODS = 1000  # periods a rig logs per signal; more is not a recording plan
 
 
@@ -151,6 +160,55 @@ def read_rig_run(folder: Path, adapter: str, wall_seconds: float) -> RigRun:
     if not isinstance(description, dict):
         raise UserError(f"{path}: rig must be an object describing the rig")
     return RigRun(adapter, float(seconds), signals, description, wall_seconds, tuple(float(x) for x in per))
+
+
+def play_on(adapter: RigAdapter, folder: Path) -> RigRun:
+    """Have `adapter` play `folder`: first remove what an earlier play left there (its recordings must not
+    outlive it: a rig that then writes nothing has recorded nothing), then write which rig plays it (read
+    by `recorded_on`). Both happen before the rig starts, and a rig writes its rig.json last, so a kill at
+    any point leaves no finished recording beside another rig's name."""
+    folder.mkdir(parents=True, exist_ok=True)
+    clear_recordings(folder)
+    note = {"format": PLAYED_BY_FORMAT, "rig": adapter.identity()}
+    (folder / PLAYED_BY_JSON).write_text(json.dumps(note, indent=2))
+    return adapter.play(folder)
+
+
+def clear_recordings(folder: Path) -> None:
+    """Remove the recordings and the rig's account that a play left in `folder` (links are removed, not
+    followed); the exported batch stays."""
+    for name in RECORDING_FILES:
+        p = folder / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()
+
+
+def played_by(folder: Path) -> dict | None:
+    """The identity of the rig harmonicff had play `folder`, or None when the folder does not say (no
+    played_by.json, or one that is not harmonicff's: it is read as data, never trusted)."""
+    path = folder / PLAYED_BY_JSON
+    if not path.is_file():
+        return None
+    try:
+        meta = read_json_object(path, "which rig played the folder")
+    except UserError:
+        return None
+    rig = meta.get("rig")
+    return rig if meta.get("format") == PLAYED_BY_FORMAT and isinstance(rig, dict) else None
+
+
+def recorded_on(folder: Path, adapter: RigAdapter) -> bool:
+    """Whether `folder` holds a finished recording (its rig.json) that `adapter`'s rig made: only then is
+    it read back instead of played. A recording by another rig, or by a rig not named, is not this one's."""
+    return (folder / RIG_JSON).is_file() and played_by(folder) == adapter.identity()
+
+
+def rig_digest(adapter: RigAdapter) -> str:
+    """A short name for the rig in folder names [16 hex digits]: different rigs never share a batch folder."""
+    text = json.dumps(adapter.identity(), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def require_finite_snr(snr_db: float | None) -> None:

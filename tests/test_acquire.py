@@ -31,9 +31,10 @@ def test_virtual_rig_process_is_played_imported_and_timed_by_its_own_clock(kind,
     settling: less rig time for the same data (the same spectra but for the noise-free steady state)."""
     rec, scale = small(kind)
     rest_store, chain_store = Store(tmp_path / "rest"), Store(tmp_path / "chain")
-    rest = run_acquire(rec, rest_store, virtual_adapter(snr_db=30.0, chains=None), scale=scale)
-    chain = run_acquire(rec, chain_store, virtual_adapter(snr_db=30.0, chains=4), scale=scale)
-    meta = json.loads((batch_folder(rest_store, rec) / "excitation.json").read_text())
+    rest_rig, chain_rig = virtual_adapter(snr_db=30.0, chains=None), virtual_adapter(snr_db=30.0, chains=4)
+    rest = run_acquire(rec, rest_store, rest_rig, scale=scale)
+    chain = run_acquire(rec, chain_store, chain_rig, scale=scale)
+    meta = json.loads((batch_folder(rest_store, rec, rest_rig) / "excitation.json").read_text())
     per_signal = meta["settle_s"] + 4 * rec.grid.period_s
     rig = rest.artifact.manifest["rig"]
     assert rig["adapter"] == "virtual" and rig["signals"] == SIGNALS
@@ -49,7 +50,8 @@ def test_virtual_rig_process_is_played_imported_and_timed_by_its_own_clock(kind,
         assert (res.metrics.rig_unsettled > 0) == (kind == "eha")
     crig = chain.artifact.manifest["rig"]
     # back to back: whole periods of its own settling (at least min_settle_periods) plus the 4 logged
-    periods = np.asarray(json.loads((batch_folder(chain_store, rec) / "rig.json").read_text())["per_signal_s"])
+    account = json.loads((batch_folder(chain_store, rec, chain_rig) / "rig.json").read_text())
+    periods = np.asarray(account["per_signal_s"])
     periods = periods / rec.grid.period_s - 4
     assert np.allclose(periods, np.round(periods)) and periods.min() >= rec.solver.min_settle_periods
     # from rest the plan is the worst case, max_settle_periods for every signal; back to back each pays
@@ -69,14 +71,37 @@ def test_virtual_rig_process_is_played_imported_and_timed_by_its_own_clock(kind,
 def test_a_rerun_imports_what_the_rig_recorded_and_plays_nothing(tmp_path):
     rec, scale = small("friction")
     store = Store(tmp_path / "store")
-    first = run_acquire(rec, store, virtual_adapter(snr_db=30.0), scale=scale)
-    never = CommandAdapter(shlex.join([sys.executable, "-c", "raise SystemExit(7)"]))  # would fail if run
-    again = run_acquire(rec, store, never, scale=scale)
+    script = tmp_path / "rig.py"  # the user's rig script: the same command, edited between the runs
+    script.write_text("import sys\nfrom harmonicff.rig_process import main\nraise SystemExit(main([sys.argv[1]]))\n")
+    rig = CommandAdapter(shlex.join([sys.executable, str(script)]))
+    first = run_acquire(rec, store, rig, scale=scale)
+    script.write_text("raise SystemExit(7)\n")  # the same rig now fails if it is asked to play
+    again = run_acquire(rec, store, rig, scale=scale)
     assert again.cached and again.artifact.key == first.artifact.key
     # another recipe (more signals) in the same folder is exported and played anew
     more, _ = load_recipe("friction", "quick", {"excitation": {"samples": SIGNALS + 1}})
     with pytest.raises(UserError, match="exit code 7"):
-        run_acquire(more, store, never, folder=batch_folder(store, rec))
+        run_acquire(more, store, rig, folder=batch_folder(store, rec, rig))
+
+
+def test_recordings_are_read_back_only_by_the_rig_that_made_them(tmp_path):
+    """The virtual rig at 20 dB is another rig than at 30 dB: it plays the batch itself (its own folder,
+    its own noise, another import), and a rig pointed at a folder another rig recorded plays it anew;
+    one that then records nothing has recorded nothing (the old recordings are not passed off as its)."""
+    rec, scale = small("friction")
+    store = Store(tmp_path / "store")
+    rig30, rig20 = virtual_adapter(snr_db=30.0), virtual_adapter(snr_db=20.0)
+    at30 = run_acquire(rec, store, rig30, scale=scale)
+    at20 = run_acquire(rec, store, rig20, scale=scale)
+    assert not at20.cached and at20.artifact.key != at30.artifact.key
+    assert batch_folder(store, rec, rig20) != batch_folder(store, rec, rig30)
+    assert at20.artifact.manifest["rig"]["description"]["snr_db"] == 20.0
+    assert at20.metrics.snr_db_y_median == pytest.approx(20.0, abs=1.0)
+    assert run_acquire(rec, store, rig30, scale=scale).artifact.key == at30.artifact.key  # its folder is intact
+    silent = CommandAdapter(_command("pass"))  # exits 0 and writes nothing
+    with pytest.raises(UserError, match="left no recording.json"):
+        run_acquire(rec, store, silent, folder=batch_folder(store, rec, rig30), scale=scale)
+    assert len(store.artifacts("import")) == 2
 
 
 def _command(code: str) -> str:

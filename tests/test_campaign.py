@@ -154,6 +154,12 @@ def test_a_rig_that_fails_or_lies_mid_campaign_is_an_error_and_the_rounds_stay(t
     record.write_text(json.dumps({**json.loads(record.read_text()), "new_data_mse": "low"}))
     with pytest.raises(IntegrityError, match="round_000/round.json: new_data_mse"):
         run_campaign(rec, store, CommandAdapter(slow, timeout_s=2), plan, scale=scale)
+    # a round whose recordings name another rig (a folder copied between rigs): refused, not imported
+    played = record.parent / "played_by.json"
+    played.write_text(json.dumps({**json.loads(played.read_text()), "rig": {"adapter": "command", "command": "x"}}))
+    with pytest.raises(UserError, match=r"campaign round 0: .*on another rig .*does not mix rigs"):
+        run_campaign(rec, store, CommandAdapter(slow, timeout_s=2), plan, scale=scale)
+    assert plays(tmp_path).count("round_000") == 1
 
 
 def test_an_ensemble_asked_of_a_campaign_already_played_refits_only_the_final_surrogate(tmp_path):
@@ -439,8 +445,12 @@ def test_a_recipes_campaign_table_is_in_no_key(kind):
     assert bare_plan == Campaign(budget_s=600.0)
     same_plan = from_table == bare_plan
     assert same_plan == (kind == "friction")  # the EHA's table moves its start to 0.5
-    folders = [campaign_folder(store, r, p, 1000.0) for r, p in [(rec, from_table), (bare, bare_plan)]]
+    rig = virtual_adapter(snr_db=30.0)
+    folders = [campaign_folder(store, r, p, 1000.0, rig) for r, p in [(rec, from_table), (bare, bare_plan)]]
     assert (folders[0] == folders[1]) == same_plan
+    # and exactly when the rig changes: the virtual rig at another --snr is another rig
+    assert campaign_folder(store, rec, from_table, 1000.0, virtual_adapter(snr_db=30.0)) == folders[0]
+    assert campaign_folder(store, rec, from_table, 1000.0, virtual_adapter(snr_db=20.0)) != folders[0]
     # a flag beats the table
     assert campaign_plan(600.0, recipe=rec, start_fraction=0.3) == bare_plan
 

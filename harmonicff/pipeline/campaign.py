@@ -11,7 +11,9 @@ Every round is an artifact: its folder under the campaign's (proposal, recording
 import artifact; after each round the recordings so far are committed as one `campaign` artifact (the
 data stage spectra reads). A campaign killed at any point and started again with the same command
 replays nothing the rig recorded: a round whose rig.json exists is imported, not played; a round
-proposed but not played is played as proposed. At the end the campaign's spectra and surrogate are
+proposed but not played is played as proposed. The campaign's folder is named by its rig too, so the
+same command on another rig (or the virtual rig at another --snr) runs its own campaign and never
+imports what the first rig recorded. At the end the campaign's spectra and surrogate are
 made, so `fit-generator`, `validate` and `export` follow as on simulated data.
 """
 
@@ -27,7 +29,7 @@ import numpy as np
 import zarr
 from pydantic import ValidationError
 
-from ..adapters import RIG_JSON, RigAdapter, read_rig_run
+from ..adapters import RIG_JSON, RigAdapter, play_on, played_by, read_rig_run, recorded_on, rig_digest
 from ..errors import IntegrityError, UserError
 from ..modelio import load_surrogate
 from ..progress import ProgressSink, SilentProgress
@@ -127,11 +129,18 @@ def plan_config(plan: Campaign) -> dict:
     return plan.model_dump(mode="json", exclude={k for k, off in OPT_IN.items() if getattr(plan, k) == off})
 
 
-def campaign_folder(store: Store, recipe: Recipe, plan: Campaign, rate_hz: float) -> Path:
-    """Where a campaign keeps its rounds: under the store, named by the recipe, the plan and the rate."""
+def campaign_folder(store: Store, recipe: Recipe, plan: Campaign, rate_hz: float, adapter: RigAdapter) -> Path:
+    """Where a campaign keeps its rounds: under the store, named by the recipe, the plan and the rate, then
+    by the rig (`adapters.rig_digest`): a campaign on another rig is another campaign, never a resume."""
     what = {"recipe": recipe.model_dump(mode="json"), "plan": plan_config(plan), "rate_hz": rate_hz}
     digest = hashlib.sha256(canonical_json(what).encode()).hexdigest()[:16]
-    return store.root / "campaigns" / f"{recipe.name}-{digest}"
+    return store.root / "campaigns" / f"{recipe.name}-{digest}-rig{rig_digest(adapter)}"
+
+
+def _other_rigs(root: Path) -> list[Path]:
+    """The same campaign's folders on other rigs (same recipe, plan and rate), which this one does not read."""
+    stem = root.name.rsplit("-rig", 1)[0]
+    return sorted(p for p in root.parent.glob(f"{stem}-rig*") if p != root and p.is_dir())
 
 
 def round_spectra(art) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -209,7 +218,12 @@ def run_campaign(
     final, recipe = recipe, one_network(recipe)  # the rounds, and every key of theirs, do not depend on it
     rate = float(rate_hz) if rate_hz is not None else default_rate_hz(recipe)
     samples = export_samples_per_period(recipe, rate)
-    root = campaign_folder(store, recipe, plan, rate)
+    root = campaign_folder(store, recipe, plan, rate, adapter)
+    if not root.is_dir() and (others := _other_rigs(root)):
+        progress.log(
+            f"campaign: {len(others)} folder(s) hold this campaign on another rig ({others[0]}); "
+            f"this rig starts its own in {root}"
+        )
     if not (root / "round_000" / EXCITATION_JSON).is_file():  # the largest round, before anything is written
         _require_round_fits(recipe, plan, 0, round_size(0, plan, 0.0, signal_cost_s([], recipe, plan)), samples)
     prior = _prior_surrogate(recipe, plan, store, scale, progress) if plan.prior_samples else None
@@ -326,12 +340,20 @@ def _play_and_import(folder, adapter, store, recipe, scale, plan, progress, r):
 
 
 def _play(folder: Path, adapter: RigAdapter, progress: ProgressSink, r: int):
-    """The rig's account of the round: read back if it was played (nothing is replayed), else played now."""
-    if (folder / RIG_JSON).is_file():
+    """The rig's account of the round: read back if this rig played it (nothing is replayed), else played
+    now. A round recorded by a rig that is not this one is refused: a campaign does not mix rigs."""
+    if recorded_on(folder, adapter):
         progress.log(f"round {r}: recorded already ({folder}); importing, playing nothing")
         return read_rig_run(folder, adapter.name, 0.0)
+    if (folder / RIG_JSON).is_file():
+        who = played_by(folder)
+        raise UserError(
+            f"{folder} was recorded "
+            + ("by a rig it does not name (no valid played_by.json)" if who is None else f"on another rig ({who})")
+            + f", not on this one ({adapter.identity()}): a campaign does not mix rigs' recordings"
+        )
     progress.log(f"round {r}: playing on the {adapter.name} rig ({folder})")
-    return adapter.play(folder)
+    return play_on(adapter, folder)
 
 
 def _write_round_note(folder: Path, proposal: Proposal) -> None:

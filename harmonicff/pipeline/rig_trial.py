@@ -2,23 +2,22 @@
 check, and read back as the measured output spectrum and period. refine's trials on a rig run here.
 
 Each trial keeps its folder (trial_NNN under the refine's run folder) and its import artifact. A
-refine killed and started again finds the trials the rig recorded (the same input, rig.json written)
-and imports them instead of playing them again.
+refine killed and started again finds the trials the rig recorded (the same input on the same rig,
+rig.json written) and imports them instead of playing them again.
 """
 
 from __future__ import annotations
 
 import hashlib
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..adapters import MAX_RECORD_PERIODS, RIG_JSON, RigAdapter, read_rig_run
+from ..adapters import MAX_RECORD_PERIODS, RigAdapter, clear_recordings, play_on, read_rig_run, recorded_on
 from ..errors import UserError
 from ..progress import ProgressSink, SilentProgress
-from ..rigfiles import RECORDING_JSON, read_excitation
+from ..rigfiles import read_excitation
 from ..schemas import Recipe
 from ..spectral import analyse
 from ..store import Store
@@ -26,7 +25,6 @@ from .common import open_zarr
 from .excite import default_rate_hz, export_features, feature_table
 from .importing import run_import
 
-RECORDING_FILES = (RIG_JSON, RECORDING_JSON, "recordings.zarr", "recordings")
 DEFAULT_PERIODS = 4  # periods a rig logs per trial unless told: two for drift and noise, two more to average
 
 
@@ -80,17 +78,17 @@ class RigTrials:
         folder = self.root / f"trial_{trial:03d}"
         feats = np.ascontiguousarray(np.atleast_2d(u), dtype=np.float64)
         digest = hashlib.sha256(feats.tobytes()).hexdigest()
-        recorded = (folder / RIG_JSON).is_file() and _exported(folder) == digest
+        recorded = recorded_on(folder, self.adapter) and _exported(folder) == digest
         if recorded:
             run = read_rig_run(folder, self.adapter.name, 0.0)
         else:
-            _clear(folder)
+            clear_recordings(folder)
             table = feature_table(feats, self.recipe.grid.bins)
             export_features(
                 self.recipe, folder, feats, table, rate_hz=self.rate_hz, record_periods=self.periods,
                 note=f"refine trial {trial}",
             )  # fmt: skip
-            run = self.adapter.play(folder)
+            run = play_on(self.adapter, folder)
         imp = run_import(
             folder, self.store, recipe=self.recipe, periods=self.periods, progress=self.progress, rig=run.manifest()
         )
@@ -121,13 +119,3 @@ def _exported(folder: Path) -> str | None:
     except UserError:
         return None
     return None if meta is None else meta.get("design_sha256")
-
-
-def _clear(folder: Path) -> None:
-    """Remove an earlier trial's recordings from `folder` (its account must not outlive its input)."""
-    for name in RECORDING_FILES:
-        p = folder / name
-        if p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p)
-        elif p.exists() or p.is_symlink():
-            p.unlink()
