@@ -176,6 +176,11 @@ def fit_on_arrays(
     def mse(p, rows):
         return float(np.mean(((p[rows] - Y[rows]) * scale) ** 2)) if len(rows) else None
 
+    # per test signal: a mean over signals can be held by a few (large DC-only outputs), which the median
+    # and the worst tenth's share of the sum show
+    by_signal = np.sort(np.mean(((pred[te] - Y[te]) * scale) ** 2, axis=1))
+    worst = by_signal[len(by_signal) - max(1, len(by_signal) // 10) :]
+
     amps = bin_amplitudes(U[tr])
     envelope = {"amp_max": amps.max(axis=0).tolist(), "dc_range": [float(U[tr, 0].min()), float(U[tr, 0].max())]}
     metrics = SurrogateMetrics(
@@ -184,6 +189,8 @@ def fit_on_arrays(
         val_mse=mse(pred, va),
         test_mse=mse(pred, te),
         linear_only_test_mse=mse(lin, te),
+        test_mse_median_signal=float(np.median(by_signal)) if len(te) else None,
+        test_worst_tenth_share=float(worst.sum() / by_signal.sum()) if len(te) and by_signal.sum() > 0 else None,
         signals_used=int(U.shape[0]),
         excluded=0,
         train=len(tr),

@@ -123,6 +123,10 @@ class SurrogateMetrics(TrainedMetrics):
     val_mse: float | None
     test_mse: float | None
     linear_only_test_mse: float | None  # the network's linear part alone, on the test split
+    # the test signals one by one: the median signal's MSE [unit²], and the share of the test split's
+    # summed error that its worst tenth of signals holds [-] (near 1: a few signals make test_mse)
+    test_mse_median_signal: float | None = None
+    test_worst_tenth_share: float | None = None
 
     # signals: those used and those the spectra excluded; the split of those used
     signals_used: int
@@ -134,7 +138,8 @@ class SurrogateMetrics(TrainedMetrics):
     def headline(self) -> str:
         return (
             f"MSE train {self.mse(self.train_mse)}, val {self.mse(self.val_mse)}, test {self.mse(self.test_mse)} "
-            f"(linear part alone {self.mse(self.linear_only_test_mse)}); {self.signals_used} signals"
+            f"(median test signal {self.mse(self.test_mse_median_signal)}, linear part alone "
+            f"{self.mse(self.linear_only_test_mse)}); {self.signals_used} signals"
         )
 
 

@@ -34,6 +34,14 @@ def test_fit_surrogate_on_arrays_is_the_stage_bit_for_bit(quick_runs, plant):
     m = stage.manifest["metrics"]
     assert fit.metrics.test_mse == m["test_mse"] and fit.metrics.train_mse == m["train_mse"]
     assert fit.metrics.unit == {"friction": "deg", "eha": "mm"}[plant]
+    # the test signals one by one, recomputed from the held-out rows: the mean of them is test_mse
+    scale = float(g.attrs["display_scale"])
+    each = np.mean(((fit.test_prediction - g["Y"][:][ok][fit.test_rows]) * scale) ** 2, axis=1)
+    assert np.mean(each) == pytest.approx(fit.metrics.test_mse, rel=1e-12)
+    assert fit.metrics.test_mse_median_signal == pytest.approx(np.median(each), rel=1e-12)
+    tenth = np.sort(each)[-(len(each) // 10) :]
+    assert fit.metrics.test_worst_tenth_share == pytest.approx(tenth.sum() / each.sum(), rel=1e-12)
+    assert m["test_mse_median_signal"] == fit.metrics.test_mse_median_signal
     from harmonicff.modelio import load_surrogate
 
     model, _ = load_surrogate(stage.file("model.pt"))
