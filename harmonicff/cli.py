@@ -302,7 +302,7 @@ def acquire(
     plan = campaign_plan(
         duration_s(budget),
         rounds,
-        plant_params(prior_param),
+        plant_params(prior_param, "--prior-param"),
         prior_samples,
         recipe=rec,
         polish_proposals=polish_proposals,

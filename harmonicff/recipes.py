@@ -193,32 +193,36 @@ def validate_recipe(raw: dict, source: str = "recipe") -> Recipe:
         raise UserError(format_validation_error(exc, source)) from None
 
 
-def with_plant_overrides(recipe: Recipe, overrides: dict[str, float]) -> Recipe:
-    """The recipe with some plant parameters changed (refused if a name is not a plant parameter)."""
+def with_plant_overrides(recipe: Recipe, overrides: dict[str, float], flag: str = "--plant-param") -> Recipe:
+    """The recipe with some plant parameters changed (refused if a name is not a plant parameter, or a
+    value not one the plant takes: the message names `flag`, the option the user typed them with)."""
     if not overrides:
         return recipe
     fields = set(type(recipe.plant).model_fields) - {"kind"}
     bad = sorted(set(overrides) - fields)
     if bad:
-        raise UserError(f"unknown plant parameter(s) {bad} for plant {recipe.plant.kind!r}; valid: {sorted(fields)}")
+        raise UserError(
+            f"{flag}: unknown plant parameter(s) {bad} for plant {recipe.plant.kind!r}; valid: {sorted(fields)}"
+        )
     raw = recipe.model_dump(mode="json")
     raw["plant"].update(overrides)
-    out = validate_recipe(raw, "refine --plant-param")
+    out = validate_recipe(raw, flag)
     if getattr(recipe.plant, "_user_named", False):
         out.plant._user_named = True
-    check_step_limits(out, "refine --plant-param")
+    check_step_limits(out, flag)
     return out
 
 
-def plant_params(items: list[str] | None) -> dict[str, float]:
-    """--plant-param NAME=VALUE (repeatable) as a dict; UserError for anything else."""
+def plant_params(items: list[str] | None, flag: str = "--plant-param") -> dict[str, float]:
+    """NAME=VALUE items of a repeatable option (`flag`: --plant-param, --prior-param) as a dict; UserError
+    for anything else."""
     params = {}
     for item in items or []:
         name, sep, val = item.partition("=")
         try:
             params[name.strip()] = float(val)
         except ValueError:
-            raise UserError(f"--plant-param {item!r}: give NAME=NUMBER, e.g. P_s=8e6") from None
+            raise UserError(f"{flag} {item!r}: give NAME=NUMBER, e.g. P_s=8e6") from None
         if not sep or not math.isfinite(params[name.strip()]):
-            raise UserError(f"--plant-param {item!r}: give NAME=NUMBER with a finite number")
+            raise UserError(f"{flag} {item!r}: give NAME=NUMBER with a finite number")
     return params

@@ -277,6 +277,9 @@ def test_a_budget_that_is_not_a_duration_is_refused(text):
         ),
         (["--rig", "opcua", "--endpoint", "opc.tcp://127.0.0.1:1", "--snr", "40"], "--snr sets the virtual"),
         (["--budget", "1h", "--prior-param", "nope=3", "--prior-samples", "10"], "unknown plant parameter"),
+        # the messages name the option typed, not refine's --plant-param
+        (["--budget", "1h", "--prior-param", "a1=abc", "--prior-samples", "10"], "--prior-param 'a1=abc': give"),
+        (["--budget", "1h", "--prior-param", "a1=-5", "--prior-samples", "10"], "--prior-param: invalid recipe"),
         (["--budget", "30s"], "fewer than 10 signals"),
         (["--budget", "1h", "--start-fraction", "0"], "start_fraction: Input should be greater than 0"),
         (["--budget", "1h", "--start-fraction", "1.5"], "start_fraction: Input should be less than or equal to 1"),

@@ -470,7 +470,7 @@ def _prior_surrogate(recipe: Recipe, plan: Campaign, store: Store, scale: str, p
     from .spectra import run_spectra
     from .surrogate import run_fit_surrogate
 
-    rough = with_plant_overrides(recipe, dict(plan.prior_params))
+    rough = with_plant_overrides(recipe, dict(plan.prior_params), "--prior-param")
     # pre-trained like a laptop-scale run: the rig's network (to fine-tune it), on many cheap signals
     pre = {"epochs": plan.prior_epochs, "patience": plan.prior_epochs, "batch_size": plan.prior_batch_size}
     rough = rough.model_copy(
