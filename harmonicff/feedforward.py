@@ -30,6 +30,12 @@ def c_comment_text(text: str, limit: int = 120) -> str:
     return SAFE.sub("_", str(text))[:limit]
 
 
+def require_sample_rate(rate_hz: float) -> None:
+    """UserError unless `rate_hz` (--rate) is a finite sample rate > 0 [Hz]."""
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise UserError(f"--rate must be a finite sample rate > 0 [Hz], got {rate_hz}")
+
+
 @dataclass
 class Feedforward:
     """The feedforward input for one reference [SI inside].
@@ -60,8 +66,7 @@ class Feedforward:
     def samples_per_period(self, rate_hz: float) -> int:
         """Samples in one period at `rate_hz` [Hz]; UserError unless a whole number between twice the
         highest grid frequency and MAX_SAMPLES."""
-        if not (math.isfinite(rate_hz) and rate_hz > 0):
-            raise UserError(f"--rate must be a finite sample rate > 0 [Hz], got {rate_hz}")
+        require_sample_rate(rate_hz)
         g = self.grid
         n = rate_hz * g.period_s
         if n > MAX_SAMPLES:

@@ -77,7 +77,7 @@ def require_resources(
     if disk > free_disk:
         raise UserError(
             f"{what} writes up to {disk / 1e9:.3g} GB and the disk holding {where} has {free_disk / 1e9:.3g} GB "
-            f"free: free space, use another --store, or lower --samples; nothing was written"
+            f"free: free space, write elsewhere, or {fix}; nothing was written"
         )
 
 

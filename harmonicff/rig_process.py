@@ -25,10 +25,12 @@ import zarr
 
 from .adapters import MAX_RECORD_PERIODS, RIG_FORMAT, RIG_JSON, require_finite_snr
 from .errors import UserError
+from .feedforward import require_sample_rate
 from .recipes import plant_params, validate_recipe, with_plant_overrides
+from .resources import require_resources
 from .rigfiles import read_excitation, read_numeric_csv, regular_file
 from .spectral import analyse
-from .virtual_rig import record_to_zarr
+from .virtual_rig import RECORD_CHUNK, record_to_zarr
 
 DEFAULT_LOGGED_PERIODS = 4
 
@@ -100,11 +102,16 @@ def play_folder(
     recipe = with_plant_overrides(validate_recipe(meta["recipe"], "excitation.json"), plant_params or {})
     feats = analyse(exported_inputs(folder), recipe.grid.harmonics, 1)
     export_rate, periods = logging_plan(meta, periods)
-    if rate_hz is not None and not (math.isfinite(rate_hz) and rate_hz > 0):
-        raise UserError(f"--rate must be a finite number > 0 [Hz], got {rate_hz}")
+    if rate_hz is not None:
+        require_sample_rate(rate_hz)
     rate = rate_hz or export_rate
     settle_s = float(meta["settle_s"])
     chains = chain_count(chains, len(feats))
+    per_signal = rate * recipe.grid.period_s * periods  # samples in a signal's log
+    batch = min(len(feats), RECORD_CHUNK)  # signals held at once: u, y, the noise and the model's run
+    what = f"the rig's log of {len(feats):,} signals, {periods} periods each at {rate:g} Hz ({per_signal:.3g} samples)"
+    memory, disk = (int(min(n * per_signal * b, 2**62)) for n, b in ((batch, 48), (len(feats), 16)))
+    require_resources(memory, disk, folder, what, fix="lower --rate or --periods")
     logged = record_to_zarr(
         folder,
         recipe,

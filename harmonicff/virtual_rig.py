@@ -176,6 +176,9 @@ def record(recipe: Recipe, u_features: np.ndarray, **logger) -> VirtualRecording
     return log(recipe, steady_state(recipe, u_features), **logger)
 
 
+RECORD_CHUNK = 8192  # signals logged per block: memory stays bounded
+
+
 def record_to_zarr(
     folder,
     recipe: Recipe,
@@ -186,7 +189,7 @@ def record_to_zarr(
     start_s: float,
     snr_db: float | None = None,
     seed: int = 0,
-    chunk: int = 8192,
+    chunk: int = RECORD_CHUNK,
     on_chunk=None,
     chains: int | None = None,
     judge: str = "model",

@@ -213,6 +213,8 @@ def test_a_recording_json_whose_unsettled_list_is_malformed_is_refused(tmp_path,
         ("periods", "record_periods must be a whole number"),
         ("inputs", "must be a finite numeric table"),
         ("no_inputs", "holds neither inputs.zarr nor signals"),
+        # a rate no logger holds: refused with what it needs (it was a MemoryError with a traceback)
+        ("huge_rate", r"4e\+15 samples\) needs about .* GB of memory .*: lower --rate or --periods"),
     ],
 )
 def test_the_virtual_rig_refuses_a_damaged_excitation_folder(tmp_path, damage, message):
@@ -231,6 +233,8 @@ def test_the_virtual_rig_refuses_a_damaged_excitation_folder(tmp_path, damage, m
     meta = json.loads(meta_path.read_text())
     if damage == "rate":
         meta["sample_rate_hz"] = "fast"
+    elif damage == "huge_rate":
+        meta["sample_rate_hz"] = 1e15
     elif damage == "periods":
         meta["record_periods"] = 10**9
     elif damage == "inputs":
@@ -269,6 +273,21 @@ def test_a_non_finite_snr_is_refused_by_the_rig_process_and_by_acquire(tmp_path,
     )
     assert p.exit_code == 2 and "--snr must be a finite number of dB" in p.output, p.output
     assert not st.exists() or not list(st.rglob("recording.json"))
+
+
+@pytest.mark.parametrize("rate", [math.inf, math.nan, -5.0, 0.0])
+def test_a_rate_that_is_no_sample_rate_is_refused_by_excite_and_the_rig_process(tmp_path, rate):
+    """excite --rate inf was an OverflowError while it wrote its message; the rig's --rate the same check."""
+    from harmonicff.pipeline.excite import run_excite
+    from harmonicff.rig_process import main
+
+    rec, scale = small("friction")
+    with pytest.raises(UserError, match="--rate must be a finite sample rate > 0"):
+        run_excite(rec, tmp_path / "bad", scale=scale, rate_hz=rate)
+    assert not (tmp_path / "bad").exists()
+    run_excite(rec, tmp_path / "run", scale=scale, fmt="zarr")
+    assert main([str(tmp_path / "run"), f"--rate={rate}"]) == 2
+    assert not (tmp_path / "run" / "recording.json").exists()
 
 
 def test_a_rerun_at_another_rate_plays_the_batch_again(tmp_path):

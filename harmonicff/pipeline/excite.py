@@ -19,6 +19,7 @@ import numpy as np
 from .. import excitation as excitation_mod
 from .._version import __version__
 from ..errors import UserError
+from ..feedforward import require_sample_rate
 from ..plants import build_plant
 from ..resources import excite_needs, require_resources
 from ..rigfiles import EXCITATION_FORMAT, write_excitation
@@ -97,6 +98,7 @@ def remove_previous_export(folder: Path) -> None:
 
 def export_samples_per_period(recipe: Recipe, rate_hz: float) -> int:
     """Samples per period at the rig's rate [-]; UserError unless whole and above Nyquist."""
+    require_sample_rate(rate_hz)
     grid, rate = recipe.grid, float(rate_hz)
     n = rate * grid.period_s
     if not math.isfinite(n) or abs(n - round(n)) > 1e-9 * max(n, 1.0):
@@ -136,7 +138,7 @@ def run_excite(
     if folder.exists() and any(folder.iterdir()) and not force:
         raise UserError(f"{folder} is not empty: choose a new folder for the export, or pass --force to overwrite")
     mem, disk = excite_needs(recipe.excitation.samples, grid.n_features, len(grid.bins), n)
-    require_resources(mem, disk, folder, "excite")
+    require_resources(mem, disk, folder, "excite", fix="lower --samples or --rate")
     des = excitation_mod.design(grid, recipe.excitation)
     return export_features(
         recipe,

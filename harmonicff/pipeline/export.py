@@ -6,7 +6,6 @@ without harmonicff."""
 from __future__ import annotations
 
 import json
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +15,7 @@ import numpy as np
 import torch
 
 from ..errors import UserError
-from ..feedforward import Feedforward, c_comment_text  # noqa: F401  (c_comment_text: re-exported)
+from ..feedforward import Feedforward, c_comment_text, require_sample_rate  # noqa: F401  (c_comment_text: re-exported)
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
 from ..polish import polish
@@ -145,8 +144,7 @@ def run_export(
     -------
     Exported : the files written and the input [input unit, packed features]"""
     names = task_names(names, "export")
-    if not (math.isfinite(rate_hz) and rate_hz > 0):
-        raise UserError(f"--rate must be a finite sample rate > 0 [Hz], got {rate_hz}")
+    require_sample_rate(rate_hz)
     if fmt not in FORMATS:
         raise UserError(f"--format {fmt!r} is not one of {', '.join(FORMATS)}")
     path = check_out_path(out, fmt)
