@@ -29,6 +29,7 @@ from .cli_options import (
     PlantRecipeOpt,
     PriorParamOpt,
     PriorSamplesOpt,
+    QuietOpt,
     RecipeOpt,
     RefineMatch,
     RigKind,
@@ -106,18 +107,20 @@ def excite(
     ] = SignalFormat.csv,
     samples: SamplesOpt = None,
     force: Annotated[bool, typer.Option(help="overwrite a non-empty export folder")] = False,
+    quiet: QuietOpt = False,
 ):
     """Write the excitation design as signal files a test rig can play, with the settling time."""
     rec, sc = recipe_from(plant, plant_spec, scale, samples=samples)
     from .pipeline.excite import run_excite
 
     res = run_excite(rec, export, scale=sc, rate_hz=rate, fmt=fmt.value, force=force)
-    err.print(
-        f"[bold]excite[/] {res.signals} signals at {res.rate_hz:g} Hz ({res.samples_per_period} samples per "
-        f"period) -> {res.folder}: play each for {res.play_periods} periods, record after "
-        f"{res.settle_s:g} s settling",
-        highlight=False,
-    )
+    if not quiet:
+        err.print(
+            f"[bold]excite[/] {res.signals} signals at {res.rate_hz:g} Hz ({res.samples_per_period} samples per "
+            f"period) -> {res.folder}: play each for {res.play_periods} periods, record after "
+            f"{res.settle_s:g} s settling",
+            highlight=False,
+        )
     out.print(str(res.folder), highlight=False)
 
 

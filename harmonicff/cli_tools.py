@@ -13,6 +13,7 @@ from .cli_options import (
     DeviceOpt,
     ExportFormat,
     JsonOpt,
+    QuietOpt,
     ScaleOpt,
     StageName,
     StoreOpt,
@@ -90,18 +91,21 @@ def bench(
     dtype: Annotated[str | None, typer.Option(help="float32 or float64 (default: the recipe's)")] = None,
     device: DeviceOpt = None,
     out_file: Annotated[Path | None, typer.Option("--out", help="also write the markdown table here")] = None,
+    quiet: QuietOpt = False,
 ):
     """Simulation throughput side by side with numpy RK4 and solve_ivp; projected paper data-set times."""
     from .bench import bench_plant, format_report
+
+    def log(message: str) -> None:
+        if not quiet:
+            err.print(message)
 
     rows, sums = [], []
     for p in plant or ["friction", "eha"]:
         solver = {k: v for k, v in (("dtype", dtype), ("device", device)) if v}
         rec, _ = load_recipe(p, scale, {"solver": solver})
-        err.print(f"[bold]bench[/] {p} ({scale})")
-        r, s = bench_plant(
-            rec, batch or [10_000, 100_000], settle_batch, ivp_samples, numpy_batch, log=lambda m: err.print(m)
-        )
+        log(f"[bold]bench[/] {p} ({scale})")
+        r, s = bench_plant(rec, batch or [10_000, 100_000], settle_batch, ivp_samples, numpy_batch, log=log)
         rows += r
         sums.append(s)
     text = format_report(rows, sums)
@@ -118,6 +122,7 @@ def gc(
     dry_run: Annotated[bool, typer.Option(help="only print what would be removed")] = False,
     store: StoreOpt = None,
     json_: JsonOpt = False,
+    quiet: QuietOpt = False,
 ):
     """Remove abandoned temporary folders (and, with a flag, unreferenced old artifacts)."""
     freed = Store(store).gc(unreferenced=unreferenced, keep_days=keep_days, dry_run=dry_run)
@@ -127,7 +132,8 @@ def gc(
         return
     for p, n in freed:
         out.print(f"{verb} {p} ({n / 1e6:.2f} MB)", highlight=False)
-    err.print(f"gc: {verb} {len(freed)} item(s), {sum(n for _, n in freed) / 1e6:.2f} MB", highlight=False)
+    if not quiet:
+        err.print(f"gc: {verb} {len(freed)} item(s), {sum(n for _, n in freed) / 1e6:.2f} MB", highlight=False)
 
 
 def schema(
@@ -155,6 +161,7 @@ def export(
         ExportFormat, typer.Option("--format", help="waveform file: csv (t_s,u) or mat (MATLAB)")
     ] = ExportFormat.csv,
     store: StoreOpt = None,
+    quiet: QuietOpt = False,
 ):
     """Write the feedforward waveform (CSV or .mat, and a C lookup table) and optionally G (.pt2 or .onnx)."""
     from .pipeline.export import run_export
@@ -162,7 +169,8 @@ def export(
     where = {"out": out_file, "rate_hz": rate, "generator_out": generator, "fmt": fmt.value}
     r = run_export(Store(store), **where, **design.selection())
     also = f", generator -> {r.generator}" if r.generator else ""
-    err.print(f"export: {r.samples} samples from {r.source} -> {r.waveform}, {r.header}{also}", highlight=False)
+    if not quiet:
+        err.print(f"export: {r.samples} samples from {r.source} -> {r.waveform}, {r.header}{also}", highlight=False)
     out.print(str(r.waveform), highlight=False)
 
 

@@ -184,6 +184,22 @@ def test_json_of_ls_verify_gc_and_run(quick_runs):
     assert {r["reference"]: r["max_abs_error"] for r in run} == {r["reference"]: val[r["reference"]] for r in run}
 
 
+def test_quiet_commands_print_their_result_and_nothing_else(quick_runs, tmp_path):
+    """--quiet on the commands that make no stage artifact too: a CI script passes it to every command."""
+    st, _, _ = quick_runs["friction"]
+    u = tmp_path / "u.csv"
+    p = cli("export", "--ref", "sin10deg", "--out", u, "--quiet", store=st.root, check=0)
+    assert (p.stdout.strip(), p.stderr) == (str(u), "") and u.is_file()
+    loud = cli("export", "--ref", "sin10deg", "--out", tmp_path / "v.csv", store=st.root, check=0)
+    assert loud.stderr.startswith("export: ") and loud.stdout.strip() == str(tmp_path / "v.csv")
+    assert (tmp_path / "v.csv").read_bytes() == u.read_bytes()
+    ex = tmp_path / "rig_run"
+    p = cli("excite", "--plant", "friction", "--scale", "quick", "--export", ex, "--quiet", check=0)
+    assert (p.stdout.strip(), p.stderr) == (str(ex), "") and (ex / "excitation.json").is_file()
+    p = cli("gc", "--dry-run", "--quiet", store=st.root, check=0)
+    assert (p.stdout, p.stderr) == ("", "")
+
+
 def test_threads_come_from_the_cores_that_are_free(monkeypatch):
     """With one of two cores busy, torch gets one thread (a second would wait on the busy core)."""
     from harmonicff import resources
