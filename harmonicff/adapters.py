@@ -225,20 +225,34 @@ def virtual_adapter(
     timeout_s: float = 3600,
     chains: int | str | None = 64,
     judge: str = "model",
-) -> CommandAdapter:
+) -> VirtualRigAdapter:
     """The virtual rig in its own process (`python -m harmonicff.rig_process`), driven like a real rig:
     back to back in `chains` chains (None: each signal from rest), each judged settled from the model's
     output (`judge="model"`) or from the noisy output a rig sees (`"noisy"`)."""
     require_finite_snr(snr_db)  # here, and in the rig's process: nothing is exported for a rig that refuses it
-    argv = [sys.executable, "-m", "harmonicff.rig_process", "{folder}", "--seed", str(seed)]
+    options = ["--seed", str(seed)]
     if judge != "model":
-        argv += ["--judge", judge]
+        options += ["--judge", judge]
     if chains is not None:
-        argv += ["--chains", str(chains)]
+        options += ["--chains", str(chains)]
     if snr_db is not None:
-        argv += ["--snr", repr(float(snr_db))]
+        options += ["--snr", repr(float(snr_db))]
     if rate_hz is not None:
-        argv += ["--rate", repr(float(rate_hz))]
-    adapter = CommandAdapter(shlex.join(argv), timeout_s)
-    adapter.name = "virtual"
-    return adapter
+        options += ["--rate", repr(float(rate_hz))]
+    return VirtualRigAdapter(options, timeout_s)
+
+
+class VirtualRigAdapter(CommandAdapter):
+    """The virtual rig's process, run by this interpreter with `options` (rig_process's flags). Its
+    identity is those options: what the rig records depends on them, not on where Python is installed,
+    so a store moved to another machine resumes its campaigns and finds its refine trials."""
+
+    name = "virtual"
+
+    def __init__(self, options: list[str], timeout_s: float = 3600.0):
+        argv = [sys.executable, "-m", "harmonicff.rig_process", "{folder}", *options]
+        super().__init__(shlex.join(argv), timeout_s)
+        self.options = list(options)
+
+    def identity(self) -> dict:
+        return {"adapter": self.name, "rig_process": self.options}

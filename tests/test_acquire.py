@@ -84,6 +84,18 @@ def test_a_rerun_imports_what_the_rig_recorded_and_plays_nothing(tmp_path):
         run_acquire(more, store, rig, folder=batch_folder(store, rec, rig))
 
 
+def test_the_virtual_rigs_identity_is_its_options_not_the_interpreter(monkeypatch):
+    """A store moved to a machine whose Python lives elsewhere resumes its campaigns: the identity (the
+    folders' names, refine's key) is the rig's options; the command that runs it is this interpreter's."""
+    here = virtual_adapter(snr_db=30.0)
+    monkeypatch.setattr(sys, "executable", "/elsewhere/bin/python3")
+    there = virtual_adapter(snr_db=30.0)
+    assert there.identity() == here.identity() and there.command != here.command
+    assert "/elsewhere" in there.command and "/elsewhere" not in json.dumps(there.identity())
+    assert here.identity() != virtual_adapter(snr_db=20.0).identity()
+    assert here.identity()["rig_process"] == ["--seed", "0", "--chains", "64", "--snr", "30.0"]
+
+
 def test_recordings_are_read_back_only_by_the_rig_that_made_them(tmp_path):
     """The virtual rig at 20 dB is another rig than at 30 dB: it plays the batch itself (its own folder,
     its own noise, another import), and a rig pointed at a folder another rig recorded plays it anew;
