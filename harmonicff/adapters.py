@@ -35,8 +35,8 @@ from .rigfiles import RECORDING_JSON, read_json_object
 RIG_JSON = "rig.json"
 RIG_FORMAT = "harmonicff-rig-run/1"
 PLAYED_BY_JSON = "played_by.json"
-RECORDING_FILES = (RIG_JSON, RECORDING_JSON, "recordings.zarr", "recordings")  # what a rig leaves in a folder
 PLAYED_BY_FORMAT = "harmonicff-played-by/1"
+RECORDING_FILES = (RIG_JSON, RECORDING_JSON, "recordings.zarr", "recordings")  # what a rig leaves in a folder
 MAX_RECORD_PERIODS = 1000  # periods a rig logs per signal; more is not a recording plan
 
 
@@ -218,6 +218,22 @@ def require_finite_snr(snr_db: float | None) -> None:
         raise UserError(f"--snr must be a finite number of dB (the output's signal-to-noise ratio), got {snr_db}")
 
 
+class VirtualRigAdapter(CommandAdapter):
+    """The virtual rig's process, run by this interpreter with `options` (rig_process's flags). Its
+    identity is those options: what the rig records depends on them, not on where Python is installed,
+    so a store moved to another machine resumes its campaigns and finds its refine trials."""
+
+    name = "virtual"
+
+    def __init__(self, options: list[str], timeout_s: float = 3600.0):
+        argv = [sys.executable, "-m", "harmonicff.rig_process", "{folder}", *options]
+        super().__init__(shlex.join(argv), timeout_s)
+        self.options = list(options)
+
+    def identity(self) -> dict:
+        return {"adapter": self.name, "rig_process": self.options}
+
+
 def virtual_adapter(
     snr_db: float | None = 30.0,
     rate_hz: float | None = None,
@@ -240,19 +256,3 @@ def virtual_adapter(
     if rate_hz is not None:
         options += ["--rate", repr(float(rate_hz))]
     return VirtualRigAdapter(options, timeout_s)
-
-
-class VirtualRigAdapter(CommandAdapter):
-    """The virtual rig's process, run by this interpreter with `options` (rig_process's flags). Its
-    identity is those options: what the rig records depends on them, not on where Python is installed,
-    so a store moved to another machine resumes its campaigns and finds its refine trials."""
-
-    name = "virtual"
-
-    def __init__(self, options: list[str], timeout_s: float = 3600.0):
-        argv = [sys.executable, "-m", "harmonicff.rig_process", "{folder}", *options]
-        super().__init__(shlex.join(argv), timeout_s)
-        self.options = list(options)
-
-    def identity(self) -> dict:
-        return {"adapter": self.name, "rig_process": self.options}
