@@ -82,7 +82,7 @@ class RigTrials:
         if recorded:
             run = read_rig_run(folder, self.adapter.name, 0.0)
         else:
-            clear_recordings(folder)
+            clear_recordings(folder)  # before the export: a kill before the play leaves no old rig.json by it
             table = feature_table(feats, self.recipe.grid.bins)
             export_features(
                 self.recipe, folder, feats, table, rate_hz=self.rate_hz, record_periods=self.periods,
