@@ -14,6 +14,9 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     # then share the machine instead of four threads spinning for two cores
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 PLANTS = ["friction", "eha"]
+# both plants, the EHA's case marked slow: for tests whose EHA case takes 20-50 s and runs the same code
+# as the friction case (the default run stays under 10 minutes; `pytest -m slow` runs the EHA's)
+PLANTS_EHA_SLOW = ["friction", pytest.param("eha", marks=pytest.mark.slow)]
 
 
 @pytest.fixture
@@ -42,18 +45,36 @@ def tree_snapshot(path: Path) -> dict:
 
 
 @pytest.fixture(scope="session")
-def quick_runs(tmp_path_factory):
-    """The whole pipeline on the quick scale, once per test session, for both plants."""
+def quick_runs(tmp_path_factory, worker_id):
+    """The whole pipeline on the quick scale for both plants, once per test session.
+
+    Under xdist the workers share the building: each builds, under a lock per plant, the plants no worker
+    has built yet into a folder they share, starting with a different plant (so two workers build both
+    at once), and copies every plant's store into a folder of its own. A store is content-addressed, so
+    the copy holds the same artifacts; the results are read back from the copy (every stage a cache hit),
+    and what a test adds to its store no other worker sees."""
+    from filelock import FileLock
+
     from harmonicff.pipeline.run import run_all
     from harmonicff.recipes import load_recipe
     from harmonicff.store import Store
 
+    shared = tmp_path_factory.getbasetemp().parent / "quick_runs_built"
+    shared.mkdir(exist_ok=True)
+    first = int(worker_id[2:]) % len(PLANTS) if worker_id.startswith("gw") else 0
     out = {}
-    for plant in PLANTS:
-        st = Store(tmp_path_factory.mktemp(plant))
+    for plant in PLANTS[first:] + PLANTS[:first]:
         rec, _ = load_recipe(plant, "quick")
+        built = shared / plant
+        with FileLock(str(shared / f"{plant}.lock")):
+            if not (shared / f"{plant}.done").is_file():
+                run_all(rec, Store(built), scale="quick")
+                (shared / f"{plant}.done").touch()
+        mine = tmp_path_factory.mktemp(plant)
+        shutil.copytree(built, mine, symlinks=True, dirs_exist_ok=True)
+        st = Store(mine)
         out[plant] = (st, rec, run_all(rec, st, scale="quick"))
-    return out
+    return {plant: out[plant] for plant in PLANTS}
 
 
 def dump_toml(d: dict, prefix: str = "") -> str:

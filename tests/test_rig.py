@@ -22,7 +22,7 @@ from harmonicff.rigfiles import write_recordings
 from harmonicff.spectral import analyse, sine_features, synthesise
 from harmonicff.store import Store
 
-from .conftest import PLANTS, cli, tree_snapshot
+from .conftest import PLANTS, PLANTS_EHA_SLOW, cli, tree_snapshot
 
 SAMPLES = {"friction": 60, "eha": 60}
 # a logger rate that does not divide the period, and one that does (samples per period)
@@ -343,7 +343,7 @@ def test_the_noise_allowance_is_what_noise_alone_gives():
     np.testing.assert_allclose(_coefficients(torch.sin(theta)[None, :], 2)[0].numpy(), [0, -1j, 0], atol=1e-12)
 
 
-@pytest.mark.parametrize("plant", PLANTS)
+@pytest.mark.parametrize("plant", PLANTS_EHA_SLOW)
 def test_settling_judged_from_the_noisy_output_ends_within_the_noise(direct, plant):
     """A rig sees only its noisy output: judged that way, each signal settles sooner on average (the
     noise hides changes below it), and what it records is the model-judged steady state to within a few
@@ -382,7 +382,7 @@ def test_a_settling_judgement_the_rig_cannot_make_is_refused(direct, tmp_path):
 SHORT_ALLOWANCE = {"friction": 3, "eha": 10}
 
 
-@pytest.mark.parametrize("plant", PLANTS)
+@pytest.mark.parametrize("plant", PLANTS_EHA_SLOW)
 def test_a_signal_the_virtual_rig_did_not_see_settle_is_listed_unsettled_and_not_used(direct, plant, tmp_path):
     """The virtual rig logs one settled period over and over, so its log cannot show the drift a real
     rig's would: a signal not judged settled within the allowance is named in recording.json's

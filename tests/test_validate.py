@@ -10,7 +10,7 @@ import zarr
 from harmonicff.recipes import load_recipe
 from harmonicff.references import named_reference, reference_from_file
 
-from .conftest import PLANTS, cli
+from .conftest import PLANTS, PLANTS_EHA_SLOW, cli
 
 
 @pytest.mark.parametrize("plant", PLANTS)
@@ -171,7 +171,7 @@ def test_the_html_report_embeds_the_figures_and_escapes_a_hostile_name(quick_run
     assert f"{art.manifest['metrics']['max_abs_error']:.4g} deg" in page
 
 
-@pytest.mark.parametrize("plant", PLANTS)
+@pytest.mark.parametrize("plant", PLANTS_EHA_SLOW)
 def test_figures_keep_legends_off_the_data_and_draw_phase_beside_magnitude(quick_runs, plant, tmp_path, monkeypatch):
     from harmonicff import report
     from harmonicff.pipeline.task import resolve_task, task_names
@@ -252,7 +252,7 @@ def test_validate_says_when_its_figures_are_not_of_a_steady_state(quick_runs, pl
     assert steadiness_warnings(short, 0.5 * tol, None, scale, unit) == []
 
 
-@pytest.mark.parametrize("plant", PLANTS)
+@pytest.mark.parametrize("plant", PLANTS_EHA_SLOW)
 def test_validate_plays_on_until_the_output_is_steady_as_one_run_would(plant):
     """play(..., until_steady=True) goes on, STEADY_CHUNK periods at a time, to the first chunk where
     every output's last two periods agree within settle_tol, never past steady_limit; its record is
