@@ -162,6 +162,7 @@ def test_a_rig_that_fails_or_lies_mid_campaign_is_an_error_and_the_rounds_stay(t
     assert plays(tmp_path).count("round_000") == 1
 
 
+@pytest.mark.slow  # 22-28 s; the default run stays under 10 minutes
 def test_an_ensemble_asked_of_a_campaign_already_played_refits_only_the_final_surrogate(tmp_path):
     """surrogate.members changes no round: the same campaign with a surrogate of 2 plays nothing, imports
     nothing and keeps the campaign's and the spectra's keys; only the final surrogate is new, an ensemble

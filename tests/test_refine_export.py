@@ -61,6 +61,7 @@ def test_refine_is_stable_on_a_perturbed_plant(quick_runs, plant, ref, params):
     assert m["max_error_at_input_bins"] < 0.02 * PAPER[ref]
 
 
+@pytest.mark.slow  # 22-28 s; the default run stays under 10 minutes
 def test_refine_over_component_sets_keeps_the_set_the_plant_tracks_best(quick_runs):
     """--sets 3: the first set refined is the refine of one set, bit for bit; the sets are F's three
     lowest J_FF in order; the winner is the set whose best trial has the lowest max |e|, and validate
