@@ -59,7 +59,10 @@ def quick_runs(tmp_path_factory, worker_id):
     from harmonicff.recipes import load_recipe
     from harmonicff.store import Store
 
-    shared = tmp_path_factory.getbasetemp().parent / "quick_runs_built"
+    # the workers' base folders share a parent that is this session's alone; without xdist, the parent
+    # is shared by every session (pytest-of-USER), so the session's own base folder holds the builds
+    base = tmp_path_factory.getbasetemp()
+    shared = (base.parent if worker_id.startswith("gw") else base) / "quick_runs_built"
     shared.mkdir(exist_ok=True)
     first = int(worker_id[2:]) % len(PLANTS) if worker_id.startswith("gw") else 0
     out = {}
