@@ -31,6 +31,7 @@ from pathlib import Path
 
 from .errors import UserError
 from .rigfiles import RECORDING_JSON, read_json_object
+from .store import canonical_json
 
 RIG_JSON = "rig.json"
 RIG_FORMAT = "harmonicff-rig-run/1"
@@ -207,8 +208,7 @@ def recorded_on(folder: Path, adapter: RigAdapter) -> bool:
 
 def rig_digest(adapter: RigAdapter) -> str:
     """A short name for the rig in folder names [16 hex digits]: different rigs never share a batch folder."""
-    text = json.dumps(adapter.identity(), sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    return hashlib.sha256(canonical_json(adapter.identity()).encode()).hexdigest()[:16]
 
 
 def require_finite_snr(snr_db: float | None) -> None:

@@ -50,11 +50,22 @@ def excite_needs(signals: int, features: int, bins: int, samples_per_period: int
     return memory, signals * (samples_per_period * 50 + bins * 80)
 
 
+LOGGED_SAMPLE_BYTES = 16  # u and y, float64, per logged sample
+
+
 def campaign_round_memory(signals: int, features: int, bins: int, samples_per_period: int, periods: int) -> int:
     """Memory one campaign round needs [bytes], an upper bound: its export (`excite_needs`' memory) and
     the u and y it reads back, `periods` logged periods per signal."""
     export, _ = excite_needs(signals, features, bins, samples_per_period)
-    return export + signals * samples_per_period * 8 * 2 * periods
+    return export + signals * samples_per_period * periods * LOGGED_SAMPLE_BYTES
+
+
+def rig_log_needs(signals: int, samples_per_signal: float, block: int) -> tuple[int, int]:
+    """(memory, disk) the virtual rig's log needs [bytes], an order of magnitude: u, y, the noise and the
+    model's run for a block of `block` signals held at once, and u and y of every signal on disk."""
+    return int(block * samples_per_signal * 3 * LOGGED_SAMPLE_BYTES), int(
+        signals * samples_per_signal * LOGGED_SAMPLE_BYTES
+    )
 
 
 def require_resources(

@@ -27,7 +27,7 @@ from .adapters import MAX_RECORD_PERIODS, RIG_FORMAT, RIG_JSON, require_finite_s
 from .errors import UserError
 from .feedforward import require_sample_rate
 from .recipes import plant_params, validate_recipe, with_plant_overrides
-from .resources import require_resources
+from .resources import require_resources, rig_log_needs
 from .rigfiles import read_excitation, read_numeric_csv, regular_file
 from .spectral import analyse
 from .virtual_rig import RECORD_CHUNK, record_to_zarr
@@ -108,9 +108,8 @@ def play_folder(
     settle_s = float(meta["settle_s"])
     chains = chain_count(chains, len(feats))
     per_signal = rate * recipe.grid.period_s * periods  # samples in a signal's log
-    batch = min(len(feats), RECORD_CHUNK)  # signals held at once: u, y, the noise and the model's run
+    memory, disk = rig_log_needs(len(feats), per_signal, min(len(feats), RECORD_CHUNK))
     what = f"the rig's log of {len(feats):,} signals, {periods} periods each at {rate:g} Hz ({per_signal:.3g} samples)"
-    memory, disk = (int(min(n * per_signal * b, 2**62)) for n, b in ((batch, 48), (len(feats), 16)))
     require_resources(memory, disk, folder, what, fix="lower --rate or --periods")
     logged = record_to_zarr(
         folder,

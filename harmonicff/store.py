@@ -66,6 +66,14 @@ STORE_LOCK = ".store-lock"
 MAX_MANIFEST_BYTES = 64 * 2**20
 
 
+def folder_label(name: str) -> str:
+    """A recipe's name as part of a folder name under the store: only letters, digits, '.', '_' and '-'
+    (anything else, '/' and '..' included, becomes '_'), at most 64 characters, never starting with '.'.
+    A recipe is a user's file: its name must not place a folder outside the store."""
+    label = "".join(c if c.isascii() and (c.isalnum() or c in "._-") else "_" for c in name)[:64]
+    return ("_" + label[1:] if label.startswith(".") else label) or "_"
+
+
 def canonical_json(obj) -> str:
     """JSON with sorted keys and no spaces: the bytes a key is the sha256 of."""
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)

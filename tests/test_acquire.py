@@ -309,3 +309,46 @@ def test_a_rerun_at_another_rate_plays_the_batch_again(tmp_path):
     never = CommandAdapter(shlex.join([sys.executable, "-c", "raise SystemExit(7)"]))
     with pytest.raises(UserError, match="exit code 7"):  # the recorded batch was at 200 Hz, not 400 Hz
         run_acquire(rec, store, never, scale=scale, rate_hz=400.0)
+
+
+PLAYED_BY_GARBAGE = [
+    b"not json",
+    b"\xff\xfe binary",
+    b"[1, 2, 3]",
+    json.dumps({"format": "other/1", "rig": {"adapter": "virtual"}}).encode(),
+    json.dumps({"format": "harmonicff-played-by/1", "rig": "virtual"}).encode(),
+    json.dumps({"format": "harmonicff-played-by/1"}).encode(),
+    b"{" * 100_000,
+]
+
+
+@pytest.mark.parametrize("garbage", PLAYED_BY_GARBAGE, ids=range(len(PLAYED_BY_GARBAGE)))
+def test_a_played_by_file_that_is_not_one_names_no_rig(tmp_path, garbage):
+    """played_by.json is read as data: anything but harmonicff's own names no rig, so the recordings
+    beside it are never read back as this rig's (acquire plays anew, a campaign refuses the round)."""
+    from harmonicff.adapters import PLAYED_BY_JSON, played_by, recorded_on
+
+    rig = virtual_adapter(snr_db=30.0)
+    (tmp_path / RIG_JSON).write_text("{}")
+    mine = {"format": "harmonicff-played-by/1", "rig": rig.identity()}
+    (tmp_path / PLAYED_BY_JSON).write_text(json.dumps(mine))
+    assert played_by(tmp_path) == rig.identity() and recorded_on(tmp_path, rig)  # the file harmonicff writes
+    (tmp_path / PLAYED_BY_JSON).write_bytes(garbage)
+    assert played_by(tmp_path) is None and not recorded_on(tmp_path, rig)
+
+
+@pytest.mark.parametrize("name", ["../../outside", "/etc/x", "a/b/../..", "[x]*?", ".hidden", ""])
+def test_a_recipe_name_places_no_folder_outside_the_store(tmp_path, name):
+    """A recipe is a user's file: its name is part of the batch and campaign folders' names, and with
+    `../..` in it a batch was exported beside the store. Now both folders are one name under the store."""
+    from harmonicff.pipeline.campaign import campaign_folder
+    from harmonicff.schemas import Campaign
+
+    rec = small("friction")[0].model_copy(update={"name": name})
+    store, rig = Store(tmp_path / "store"), virtual_adapter(snr_db=30.0)
+    for parent, folder in [
+        (store.root / "rig-runs", batch_folder(store, rec, rig)),
+        (store.root / "campaigns", campaign_folder(store, rec, Campaign(budget_s=600.0), 1000.0, rig)),
+    ]:
+        assert folder.parent == parent and folder.resolve().parent == parent.resolve()
+        assert "/" not in folder.name and not folder.name.startswith(".")

@@ -13,12 +13,12 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from ..adapters import RIG_JSON, RigAdapter, play_on, read_rig_run, recorded_on, rig_digest
+from ..adapters import RIG_JSON, RigAdapter, clear_recordings, play_on, read_rig_run, recorded_on, rig_digest
 from ..errors import UserError
 from ..progress import ProgressSink, SilentProgress
 from ..rigfiles import read_excitation
 from ..schemas import Recipe
-from ..store import Store, canonical_json
+from ..store import Store, canonical_json, folder_label
 from .excite import default_rate_hz, run_excite
 from .importing import run_import
 from .lifecycle import StageResult
@@ -28,7 +28,7 @@ def batch_folder(store: Store, recipe: Recipe, adapter: RigAdapter) -> Path:
     """Where a recipe's batch is played on a rig by default: under the store, named by what the batch is
     and by the rig (`adapters.rig_digest`)."""
     digest = hashlib.sha256(canonical_json(recipe.model_dump(mode="json")).encode()).hexdigest()[:16]
-    return store.root / "rig-runs" / f"{recipe.name}-{digest}-rig{rig_digest(adapter)}"
+    return store.root / "rig-runs" / f"{folder_label(recipe.name)}-{digest}-rig{rig_digest(adapter)}"
 
 
 def run_acquire(
@@ -69,7 +69,7 @@ def run_acquire(
     else:
         if same:
             progress.log(f"acquire: {folder} holds this batch recorded on another rig; this rig plays it anew")
-        done.unlink(missing_ok=True)  # a stale account of another batch or rig must not survive the export
+        clear_recordings(folder)  # before the export: a kill before the play leaves no old rig.json by it
         run_excite(recipe, folder, scale=scale, rate_hz=rate_hz, fmt="zarr", force=True)
         progress.log(f"acquire: playing {recipe.excitation.samples} signals on the {adapter.name} rig ({folder})")
         run = play_on(adapter, folder)

@@ -46,7 +46,7 @@ from ..sequential import (
     start_design,
     train_ensemble,
 )
-from ..store import Store, canonical_json
+from ..store import Store, canonical_json, folder_label
 from ..zarrio import DERIVED_COORDINATES, label_coordinates
 from .common import holds_store, open_zarr
 from .excite import default_rate_hz, export_features, export_samples_per_period, feature_table
@@ -134,7 +134,7 @@ def campaign_folder(store: Store, recipe: Recipe, plan: Campaign, rate_hz: float
     by the rig (`adapters.rig_digest`): a campaign on another rig is another campaign, never a resume."""
     what = {"recipe": recipe.model_dump(mode="json"), "plan": plan_config(plan), "rate_hz": rate_hz}
     digest = hashlib.sha256(canonical_json(what).encode()).hexdigest()[:16]
-    return store.root / "campaigns" / f"{recipe.name}-{digest}-rig{rig_digest(adapter)}"
+    return store.root / "campaigns" / f"{folder_label(recipe.name)}-{digest}-rig{rig_digest(adapter)}"
 
 
 def _other_rigs(root: Path) -> list[Path]:
