@@ -48,6 +48,11 @@ GOALS = {"sin10deg": 0.15, "sin7deg": 0.15, "twoharm": 1.8, "threeharm": 1.4}
 LIMITS = {"sin10deg": 0.127, "sin7deg": 0.105, "twoharm": 1.35, "threeharm": 1.13}
 
 
+def members_of_prior(n: int | None) -> str:
+    """The store name's part for a prior of several networks (none for one, as before they existed)."""
+    return "" if not n or n == 1 else f"-prior{n}"
+
+
 def tracking(store: Store, rec, gen_key: str, plant: str) -> dict:
     row = {}
     for ref in REFS[plant]:
@@ -68,6 +73,7 @@ def one_case(
     pool: int = 1,
     start_fraction: float | None = None,
     members: int | None = None,  # None: the rig scale's own
+    prior_members: int | None = None,  # None: the recipe's [campaign] table, else one
 ) -> dict:
     # an ensemble surrogate changes no round of a campaign: on the same store it refits, replaying nothing
     rec, scale = load_recipe(plant, "rig", {} if members is None else {"surrogate": {"members": members}})
@@ -83,10 +89,12 @@ def one_case(
             recipe=rec,
             reference_pool=pool,
             **({} if start_fraction is None else {"start_fraction": start_fraction}),
+            **({} if prior_members is None or kind != "prior" else {"prior_members": prior_members}),
         )
+        prior_members = plan.prior_members if kind == "prior" else 1
         start_fraction = None if plan.start_fraction == DEFAULT_START else plan.start_fraction
     start = "" if start_fraction is None else f"-start{start_fraction:g}"
-    store = Store(root / (name + ("" if pool == 1 else f"-pool{pool}") + start))
+    store = Store(root / (name + ("" if pool == 1 else f"-pool{pool}") + start + members_of_prior(prior_members)))
     adapter = virtual_adapter(snr_db=30.0, seed=seed, chains="auto", judge=judge)
     t0, wall0 = time.perf_counter(), time.time()
     if kind == "one-shot":  # the recipe's design, as many signals as the campaign's rig time buys
@@ -107,7 +115,9 @@ def one_case(
     label += "" if pool == 1 else f", reference pool {pool}"
     label += "" if start_fraction is None or kind == "one-shot" else f", start {start_fraction:g}"
     label += "" if rec.surrogate.members == 1 else f", surrogate of {rec.surrogate.members}"
+    label += "" if not prior_members or prior_members == 1 else f", prior of {prior_members}"
     row = {"kind": label, "reference_pool": pool, "start_fraction": start_fraction, "members": rec.surrogate.members}
+    row["prior_members"] = prior_members or 1
     row |= {"budget_s": budget_s, "seed": seed, "rig_seconds": rig_s, "signals": signals, "judge": judge}
     row |= {"surrogate_test_mse": sur.metrics.test_mse, "compute_s": {"acquire": t1 - t0, "generator": t2 - t1}}
     row |= tracking(store, rec, gen.artifact.key, plant)
@@ -207,6 +217,13 @@ def main() -> None:
     ap.add_argument(
         "--members", type=int, default=None, help="the final surrogate's ensemble members (default: the rig scale's)"
     )
+    ap.add_argument(
+        "--prior-members",
+        type=int,
+        default=None,
+        help="prior cases: networks the prior pre-trains, member k fine-tuned from member k (default: the "
+        "recipe's [campaign] table, else 1)",
+    )
     ap.add_argument("--work", default=".harmonicff-study", help="stores of the cases (cached between runs)")
     ap.add_argument("--out", default="docs/results")
     a = ap.parse_args()
@@ -214,7 +231,16 @@ def main() -> None:
     cases += [("one-shot", b) for b in a.one_shot]
     rows = [
         one_case(
-            a.plant, k, duration_s(b), s, Path(a.work) / a.plant, a.judge, a.reference_pool, a.start_fraction, a.members
+            a.plant,
+            k,
+            duration_s(b),
+            s,
+            Path(a.work) / a.plant,
+            a.judge,
+            a.reference_pool,
+            a.start_fraction,
+            a.members,
+            a.prior_members,
         )
         for k, b in cases
         for s in a.seeds

@@ -459,6 +459,14 @@ class Campaign(Schema):
     prior_samples: Int = Field(0, ge=0, description="signals simulated on the prior model to pre-train on (0: none)")
     prior_epochs: Int = Field(200, ge=1, description="epochs of the prior's pre-training [-]")
     prior_batch_size: Int = Field(512, ge=1, description="minibatch of the prior's pre-training [-]")
+    prior_members: Int = Field(
+        1,
+        ge=1,
+        le=16,
+        description="networks the prior pre-trains, each from its own seed; member k of every ensemble "
+        "fine-tuned from the prior (a round's, the final surrogate's) starts from prior member k, so the "
+        "ensemble's members differ as they would without a prior (1: every member starts from one) [-]",
+    )
     prior_params: dict[str, Float] = Field(
         default_factory=dict, description="the prior model: the recipe's plant with these parameters [SI]"
     )

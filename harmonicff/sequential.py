@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from . import excitation
-from .learning import TrainingRun, fit_generator, split_indices, train_surrogate
+from .learning import TrainingRun, fit_generator, member_state, split_indices, train_surrogate
 from .nets import Surrogate
 from .objective import feature_weights
 from .polish import polish
@@ -78,15 +78,17 @@ def train_ensemble(
     epochs: int | None = None,
 ) -> list[Surrogate]:
     """`members` surrogates on (U, Y), each with its own split and initial weights (seed + member), all
-    fine-tuned from `init_state` when given (a prior's weights); `epochs` overrides the recipe's (a
-    round's ensemble only ranks candidates: it may train shorter than the final surrogate)."""
+    fine-tuned from `init_state` when given (a prior's weights: member k from the prior's member k, the
+    prior's first where it has fewer); `epochs` overrides the recipe's (a round's ensemble only ranks
+    candidates: it may train shorter than the final surrogate)."""
     progress = progress or SilentProgress()
     out = []
     for k in range(members):
         short = {"epochs": epochs, "patience": min(recipe.surrogate.patience, epochs)} if epochs else {}
         cfg = recipe.surrogate.model_copy(update={"seed": seed + k, "test_fraction": 0.0, "members": 1, **short})
         tr, va, _ = split_indices(len(U), cfg.val_fraction, 0.0, cfg.seed)
-        model, _res = train_surrogate(U, Y, tr, va, cfg, TrainingRun(progress, init_state=init_state))
+        init = None if init_state is None else member_state(init_state, k)
+        model, _res = train_surrogate(U, Y, tr, va, cfg, TrainingRun(progress, init_state=init))
         out.append(model.eval())
     return out
 

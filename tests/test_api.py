@@ -39,7 +39,8 @@ def test_fit_surrogate_on_arrays_is_the_stage_bit_for_bit(quick_runs, plant):
     each = np.mean(((fit.test_prediction - g["Y"][:][ok][fit.test_rows]) * scale) ** 2, axis=1)
     assert np.mean(each) == pytest.approx(fit.metrics.test_mse, rel=1e-12)
     assert fit.metrics.test_mse_median_signal == pytest.approx(np.median(each), rel=1e-12)
-    tenth = np.sort(each)[-(len(each) // 10) :]
+    assert len(each) >= 10  # else [-0:] below would be every signal: the tenth is at least one signal
+    tenth = np.sort(each)[-max(1, len(each) // 10) :]
     assert fit.metrics.test_worst_tenth_share == pytest.approx(tenth.sum() / each.sum(), rel=1e-12)
     assert m["test_mse_median_signal"] == fit.metrics.test_mse_median_signal
     from harmonicff.modelio import load_surrogate

@@ -210,6 +210,44 @@ def test_with_a_prior_the_first_round_is_g_of_the_rough_model_and_the_surrogate_
     assert not tuned.net[0].weight.equal(prior.net[0].weight)
 
 
+@pytest.mark.parametrize("kind", ["friction", "eha"])
+def test_a_prior_of_several_networks_starts_each_member_from_its_own(kind, monkeypatch):
+    """prior_members: member k of an ensemble fine-tuned from a prior starts from the prior's member k, the
+    first where the prior has fewer (a one-network prior starts them all from one, as before); the plan's
+    key records prior_members only when it is not one."""
+    from harmonicff import learning, sequential
+    from harmonicff.pipeline.campaign import plan_config
+    from harmonicff.progress import SilentProgress
+
+    rec, _ = quick(kind)
+    U = start_design(rec, 60, seed=2)
+    Y = 0.5 * U + 0.1 * U**2  # any smooth map: only where training starts is asserted
+    cfg = rec.surrogate.model_copy(update={"members": 3, "epochs": 2, "patience": 2, "test_fraction": 0.0})
+    tr, va, _ = learning.split_indices(len(U), cfg.val_fraction, 0.0, cfg.seed)
+    prior, _ = learning.train_surrogate(U, Y, tr, va, cfg, learning.TrainingRun(SilentProgress()))
+    state = prior.state_dict()
+    starts = []
+    real = sequential.train_surrogate
+
+    def recording(U, Y, tr, va, cfg, run):
+        starts.append(run.init_state)
+        return real(U, Y, tr, va, cfg, run)
+
+    monkeypatch.setattr(sequential, "train_surrogate", recording)
+    sequential.train_ensemble(U, Y, rec, 4, 0, state, epochs=1)
+    nets = [prior.net, *prior.extra]
+    for k, start in enumerate(starts):  # the fourth member: the prior has three, so the first's
+        own = nets[k if k < 3 else 0].state_dict()
+        assert all(torch.equal(start["net." + n], v) for n, v in own.items())
+        assert torch.equal(start["bla.gain"], state["bla.gain"])
+    assert not torch.equal(starts[0]["net.0.weight"], starts[1]["net.0.weight"])
+    single = learning.member_state(learning.member_state(state, 0), 2)  # one network: every member from it
+    assert all(torch.equal(single[n], v) for n, v in learning.member_state(state, 0).items())
+    assert "prior_members" not in plan_config(Campaign(budget_s=100.0))
+    assert plan_config(Campaign(budget_s=100.0, prior_samples=10, prior_members=4))["prior_members"] == 4
+    assert plan_config(Campaign(budget_s=100.0, prior_members=4)) == plan_config(Campaign(budget_s=100.0))
+
+
 def test_proposals_are_capped_into_the_excitation_ranges_and_counted():
     rec, _ = quick("friction")
     top = rec.excitation.ac_amplitude[1]

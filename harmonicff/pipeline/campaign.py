@@ -120,13 +120,15 @@ def campaign_plan(
         raise UserError(f"campaign {first_error(exc)}") from None
 
 
-OPT_IN = {"polish_proposals": False, "reference_pool": 1}  # options added later, and their defaults
+OPT_IN = {"polish_proposals": False, "reference_pool": 1, "prior_members": 1}  # options added later, and their defaults
 
 
 def plan_config(plan: Campaign) -> dict:
     """The plan as its keys record it: the options added later (`OPT_IN`) only when they differ from
-    their defaults, so a campaign planned before they existed keeps its folder and its key."""
-    return plan.model_dump(mode="json", exclude={k for k, off in OPT_IN.items() if getattr(plan, k) == off})
+    their defaults, so a campaign planned before they existed keeps its folder and its key; the prior's
+    networks only with a prior (a recipe's [campaign] table may set them for campaigns that have none)."""
+    off = {k for k, default in OPT_IN.items() if getattr(plan, k) == default}
+    return plan.model_dump(mode="json", exclude=off | (set() if plan.prior_samples else {"prior_members"}))
 
 
 def campaign_folder(store: Store, recipe: Recipe, plan: Campaign, rate_hz: float, adapter: RigAdapter) -> Path:
@@ -473,6 +475,7 @@ def _prior_surrogate(recipe: Recipe, plan: Campaign, store: Store, scale: str, p
     rough = with_plant_overrides(recipe, dict(plan.prior_params), "--prior-param")
     # pre-trained like a laptop-scale run: the rig's network (to fine-tune it), on many cheap signals
     pre = {"epochs": plan.prior_epochs, "patience": plan.prior_epochs, "batch_size": plan.prior_batch_size}
+    pre |= {"members": plan.prior_members}
     rough = rough.model_copy(
         update={
             "excitation": rough.excitation.model_copy(update={"samples": plan.prior_samples}),
