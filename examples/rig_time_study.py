@@ -48,11 +48,6 @@ GOALS = {"sin10deg": 0.15, "sin7deg": 0.15, "twoharm": 1.8, "threeharm": 1.4}
 LIMITS = {"sin10deg": 0.127, "sin7deg": 0.105, "twoharm": 1.35, "threeharm": 1.13}
 
 
-def members_of_prior(n: int | None) -> str:
-    """The store name's part for a prior of several networks (none for one, as before they existed)."""
-    return "" if not n or n == 1 else f"-prior{n}"
-
-
 def tracking(store: Store, rec, gen_key: str, plant: str) -> dict:
     row = {}
     for ref in REFS[plant]:
@@ -91,10 +86,13 @@ def one_case(
             **({} if start_fraction is None else {"start_fraction": start_fraction}),
             **({} if prior_members is None or kind != "prior" else {"prior_members": prior_members}),
         )
-        prior_members = plan.prior_members if kind == "prior" else 1
         start_fraction = None if plan.start_fraction == DEFAULT_START else plan.start_fraction
+    # the prior's networks: the plan's, for a prior case only (a one-shot or plain campaign has no prior)
+    prior_members = plan.prior_members if kind == "prior" else 1
     start = "" if start_fraction is None else f"-start{start_fraction:g}"
-    store = Store(root / (name + ("" if pool == 1 else f"-pool{pool}") + start + members_of_prior(prior_members)))
+    # a prior of one names no store or row differently: as before prior_members existed
+    of_prior = "" if prior_members == 1 else f"-prior{prior_members}"
+    store = Store(root / (name + ("" if pool == 1 else f"-pool{pool}") + start + of_prior))
     adapter = virtual_adapter(snr_db=30.0, seed=seed, chains="auto", judge=judge)
     t0, wall0 = time.perf_counter(), time.time()
     if kind == "one-shot":  # the recipe's design, as many signals as the campaign's rig time buys
@@ -115,9 +113,9 @@ def one_case(
     label += "" if pool == 1 else f", reference pool {pool}"
     label += "" if start_fraction is None or kind == "one-shot" else f", start {start_fraction:g}"
     label += "" if rec.surrogate.members == 1 else f", surrogate of {rec.surrogate.members}"
-    label += "" if not prior_members or prior_members == 1 else f", prior of {prior_members}"
+    label += "" if prior_members == 1 else f", prior of {prior_members}"
     row = {"kind": label, "reference_pool": pool, "start_fraction": start_fraction, "members": rec.surrogate.members}
-    row["prior_members"] = prior_members or 1
+    row["prior_members"] = prior_members
     row |= {"budget_s": budget_s, "seed": seed, "rig_seconds": rig_s, "signals": signals, "judge": judge}
     row |= {"surrogate_test_mse": sur.metrics.test_mse, "compute_s": {"acquire": t1 - t0, "generator": t2 - t1}}
     row |= tracking(store, rec, gen.artifact.key, plant)

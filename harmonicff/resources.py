@@ -63,9 +63,8 @@ def campaign_round_memory(signals: int, features: int, bins: int, samples_per_pe
 def rig_log_needs(signals: int, samples_per_signal: float, block: int) -> tuple[int, int]:
     """(memory, disk) the virtual rig's log needs [bytes], an order of magnitude: u, y, the noise and the
     model's run for a block of `block` signals held at once, and u and y of every signal on disk."""
-    return int(block * samples_per_signal * 3 * LOGGED_SAMPLE_BYTES), int(
-        signals * samples_per_signal * LOGGED_SAMPLE_BYTES
-    )
+    per_signal = samples_per_signal * LOGGED_SAMPLE_BYTES
+    return int(block * per_signal * 3), int(signals * per_signal)
 
 
 def require_resources(

@@ -475,7 +475,7 @@ def _prior_surrogate(recipe: Recipe, plan: Campaign, store: Store, scale: str, p
     rough = with_plant_overrides(recipe, dict(plan.prior_params), "--prior-param")
     # pre-trained like a laptop-scale run: the rig's network (to fine-tune it), on many cheap signals
     pre = {"epochs": plan.prior_epochs, "patience": plan.prior_epochs, "batch_size": plan.prior_batch_size}
-    pre |= {"members": plan.prior_members}
+    pre["members"] = plan.prior_members  # each member of a later ensemble starts from its own
     rough = rough.model_copy(
         update={
             "excitation": rough.excitation.model_copy(update={"samples": plan.prior_samples}),
