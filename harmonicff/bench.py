@@ -211,7 +211,7 @@ def bench_plant(
     pool = min(sol.chunk_size, settle_batch)
     rows: list[BenchRow] = []
     one_period: dict[int, float] = {}
-    with torch.no_grad():
+    with torch.inference_mode():
         for b in sorted(set(batches) | {pool}):
             one_period[b] = one_period_rate(recipe, plant, feats[:b])
             rows.append(BenchRow(recipe.name, ours, b, one_period[b], None, "one period"))

@@ -22,7 +22,12 @@ DTYPES = {"float64": torch.float64, "float32": torch.float32}
 def fault_masks_of_parts(plant: BatchedPlant) -> Callable:
     """The plant's fault masks on the state's components, as a tuple in `plant.fault_names` order."""
     names = plant.fault_names
-    return lambda s: tuple(plant.fault_masks_parts(s)[n] for n in names)
+
+    def masks(s):
+        every = plant.fault_masks_parts(s)  # once per state, not once per name (eager runs every call)
+        return tuple(every[n] for n in names)
+
+    return masks
 
 
 def make_step(plant: BatchedPlant, dt: float, components: bool):
@@ -62,7 +67,7 @@ def make_step(plant: BatchedPlant, dt: float, components: bool):
         k4 = rate(each(lambda a, b: a + dt * b, x, k3), u1)
         x = each(lambda a, b1, b2, b3, b4: a + sixth * (b1 + 2.0 * b2 + 2.0 * b3 + b4), x, k1, k2, k3, k4)
         if counts:  # empty when the caller does not count faults
-            counts = tuple(c + m.to(c.dtype) for c, m in zip(counts, masks_of(rows_of(x)), strict=True))
+            counts = tuple(c + m for c, m in zip(counts, masks_of(rows_of(x)), strict=True))
         return x, counts
 
     return step

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -26,6 +26,17 @@ class Played:
     input_unit: str = ""
     output_unit: str = ""
     periods: int = 0  # periods played from rest
+
+    def rows(self, part: slice) -> Played:
+        """The inputs `part` of this batch, as if played alone for the same periods (the plant's
+        trajectories do not interact, so their rows are what a batch of them only would record)."""
+        return replace(
+            self,
+            u_features=self.u_features[part],
+            y=self.y[part],
+            u=self.u[part],
+            faults={k: c[part] for k, c in self.faults.items()},
+        )
 
 
 STEADY_CHUNK = 5  # periods played at a time past the minimum while an output still changes
@@ -73,7 +84,8 @@ def play(
     inp = MultisineInput(u_features, recipe.grid.harmonics, n, torch.float64, "cpu")
     run = {"dt_s": dt, "steps_per_period": n, "samples_per_period": samples_per_period}
     limit = max(periods, steady_limit(recipe)) if until_steady else periods
-    with torch.no_grad():
+    # inference mode, not no_grad: no autograd state at all, so the kernel's many small ops dispatch faster
+    with torch.inference_mode():
         y, x, faults = simulate_periods(plant, inp, periods=periods, **run)
         played = periods
         while played < limit and not np.all(last_period_change(y, samples_per_period) < recipe.solver.settle_tol):

@@ -87,7 +87,7 @@ def steady_state(
     rule = SettleRule.from_solver(sol, n, check_every=every if every % (n // m) == 0 else None)
     if judge_snr_db is not None:
         rule = replace(rule, judge_snr_db=judge_snr_db, judge_harmonics=recipe.grid.harmonics, judge_seed=judge_seed)
-    with torch.no_grad():
+    with torch.inference_mode():
         res = settle(plant, inp, rule, x0=x0)
     # the time played before the recorded period: the coarse presettling periods are periods of the rig too
     return SteadyState(

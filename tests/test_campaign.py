@@ -88,13 +88,21 @@ def test_a_campaign_stays_in_budget_and_its_artifact_is_its_rounds(kind, tmp_pat
 
 
 @pytest.mark.parametrize(
-    "when", ["after the rig recorded", pytest.param("before the rig played", marks=pytest.mark.slow)]
+    "when",
+    [
+        "after the rig recorded",
+        pytest.param("before the rig played", marks=pytest.mark.slow),
+        pytest.param("after the rig recorded, resumed with another thread count", marks=pytest.mark.slow),
+    ],
 )
 def test_a_campaign_killed_mid_round_resumes_and_replays_nothing(tmp_path, when):
     """kill -9 of harmonicff while the rig plays round 1: once after the rig wrote its recordings, once
     before it played anything. The rerun plays each round exactly once, and ends where an uninterrupted
-    campaign ends (the same surrogate key: the same proposals, recordings and rounds)."""
-    kill = "    play()\n" if when == "after the rig recorded" else ""
+    campaign ends (the same surrogate key: the same proposals, recordings and rounds), also when the rerun
+    starts with another torch thread count than the killed run had (the CLI takes the cores free)."""
+    kill = "    play()\n" if when.startswith("after the rig recorded") else ""
+    threads = {"OMP_NUM_THREADS": "2"} if when.endswith("thread count") else None
+    resumed_threads = {"OMP_NUM_THREADS": "1"} if threads else None
     body = (
         "marker = folder.parent / 'killed'\n"
         "if folder.name == 'round_001' and not marker.exists():\n"
@@ -106,25 +114,32 @@ def test_a_campaign_killed_mid_round_resumes_and_replays_nothing(tmp_path, when)
     args = ["acquire", "--plant", "friction", "--scale", "quick", "--rig", "command", "--rig-command", command]
     args += ["--budget", "500s", "--rounds", "1", "--quiet"]
     store = tmp_path / "store"
-    killed = cli(*args, store=store)
+    killed = cli(*args, store=store, env=threads)
     assert killed.returncode == -signal.SIGKILL
     proposal = next(store.glob("campaigns/*/round_001/inputs.zarr"))
     before = {p.name: p.read_bytes() for p in proposal.rglob("*") if p.is_file()}
-    done = cli(*args, store=store, check=0)
+    done = cli(*args, store=store, check=0, env=resumed_threads)
     # after the rig recorded, round 1 is imported, not played again; before it played, the rig was asked
     # twice for round 1 and recorded it once. Every round of the campaign was played, once.
     rounds = sorted(p.name for p in store.glob("campaigns/*/round_*"))
     asked = Counter(plays(tmp_path))
     assert len(rounds) >= 2 and asked == {
-        r: 1 + (r == "round_001" and when != "after the rig recorded") for r in rounds
+        r: 1 + (r == "round_001" and not when.startswith("after the rig recorded")) for r in rounds
     }
     assert {p.name: p.read_bytes() for p in proposal.rglob("*") if p.is_file()} == before  # played as proposed
     if when == "before the rig played":
         return
     (tmp_path / "clean").mkdir()
     plain = rig_wrapper(tmp_path / "clean", "play()\n")
-    clean = cli(*[plain if a == command else a for a in args], store=tmp_path / "clean" / "store", check=0)
+    clean = cli(*[plain if a == command else a for a in args], store=tmp_path / "clean" / "store", check=0, env=threads)
     assert clean.stdout.split()[-1] == done.stdout.split()[-1]
+    # and every round's record, the error the earlier rounds' ensemble made on it included, bit for bit
+    # (the resumed run trained that ensemble again: the killed run's was lost with it)
+    records = [
+        [json.loads(p.read_text()) for p in sorted(s.glob("campaigns/*/round_*/round.json"))]
+        for s in (store, tmp_path / "clean" / "store")
+    ]
+    assert [r["new_data_mse"] for r in records[0]] == [r["new_data_mse"] for r in records[1]]
 
 
 def test_a_rig_that_fails_or_lies_mid_campaign_is_an_error_and_the_rounds_stay(tmp_path):
@@ -520,3 +535,29 @@ def test_a_campaign_table_the_schema_refuses_is_exit_2_naming_the_file(tmp_path,
     out = " ".join(p.output.split())
     assert p.exit_code == 2 and str(path.name) in out and message in out, out
     assert not store.exists() or not list(store.rglob("manifest.json"))
+
+
+def test_a_campaign_keeps_the_torch_thread_count_it_started_with(tmp_path):
+    """campaign_threads: the first call records torch's count in the campaign folder and trains with it;
+    a later one (a resumed campaign) trains with the recorded count whatever its process has, and gives
+    the process its own back after. A threads.json edited into something else is an integrity error."""
+    from harmonicff.pipeline.campaign import THREADS_JSON, campaign_threads
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        with campaign_threads(tmp_path) as n:
+            assert n == 2 == torch.get_num_threads()
+        assert json.loads((tmp_path / THREADS_JSON).read_text()) == {"torch_threads": 2}
+        torch.set_num_threads(1)
+        with campaign_threads(tmp_path) as n:
+            assert n == 2 == torch.get_num_threads()
+        assert torch.get_num_threads() == 1
+        for bad in ('{"torch_threads": 0}', '{"torch_threads": true}', '{"torch_threads": "2"}', "{}", "[2]", "{"):
+            (tmp_path / THREADS_JSON).write_text(bad)
+            with pytest.raises((IntegrityError, UserError), match=THREADS_JSON):
+                with campaign_threads(tmp_path):
+                    pass
+            assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)

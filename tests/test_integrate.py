@@ -608,3 +608,28 @@ def test_the_pool_flags_a_row_with_any_nan_or_inf_and_measures_change_as_the_ele
     got = largest_change(y, prev)
     assert torch.equal(got[~torch.isnan(want)], want[~torch.isnan(want)]) and torch.isnan(got[7])
     assert torch.equal(torch.isnan(got), torch.isnan(want))
+
+
+@pytest.mark.parametrize("plant_cls,spec", [(Friction, FrictionPlant), (EHA, EHAPlant)], ids=["friction", "eha"])
+def test_the_eager_step_evaluates_the_fault_masks_once_a_step_and_counts_each(plant_cls, spec, monkeypatch):
+    """Eager runs every call it is given: the masks of one state are evaluated once per step, not once
+    per fault name (never for a plant without faults), and each fault's count is the number of steps its
+    mask held, in int32: the saturating EHA input leaves [P_r, P_s] on some steps, the zero input on none."""
+    plant = plant_cls(spec())
+    calls = []
+    every = plant.fault_masks_parts
+
+    def counted(s):
+        calls.append(1)
+        return every(s)
+
+    monkeypatch.setattr(plant, "fault_masks_parts", counted)
+    n, f0 = (200, 1.0) if plant_cls is Friction else (2000, 5.0)  # RK4-stable steps: 5 ms, 100 us
+    feats = np.stack([sine_features(6, [(1, 0.5, 0.0)]), np.zeros(13)])
+    inp = MultisineInput(feats, 6, n, torch.float64, "cpu")
+    _, _, faults = simulate_periods(plant, inp, dt_s=1 / (n * f0), steps_per_period=n, periods=1, samples_per_period=10)
+    assert len(calls) == (n if plant.fault_names else 0)
+    assert set(faults) == set(plant.fault_names) and all(c.dtype == np.int32 for c in faults.values())
+    assert all(0 <= c[0] <= n and c[1] == 0 for c in faults.values())
+    if plant.fault_names:
+        assert 0 < faults["pressure_out_of_range"][0] < n

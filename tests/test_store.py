@@ -84,7 +84,10 @@ def test_simulate_artifact_contents(tmp_path, plant):
 def test_latest_parent_of_same_plant(tmp_path):
     st = Store(tmp_path)
     f = run_simulate(small("friction"), st).artifact
-    e = run_simulate(small("eha"), st).artifact
+    # four signals in one chunk: the EHA's eager steps are slow, and how many signals makes no odds here
+    e = run_simulate(
+        small("eha").model_copy(update={"excitation": small("eha").excitation.model_copy(update={"samples": 4})}), st
+    ).artifact
     assert st.latest("simulate", "friction").key == f.key
     assert st.latest("simulate").key == e.key
     assert run_spectra(st, plant="friction").artifact.manifest["parents"]["simulate"] == f.key

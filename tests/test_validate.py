@@ -274,3 +274,30 @@ def test_validate_plays_on_until_the_output_is_steady_as_one_run_would(plant):
     assert np.array_equal(one.y, p.y) and all(np.array_equal(one.faults[k], p.faults[k]) for k in one.faults)
     never = rec.model_copy(update={"solver": rec.solver.model_copy(update={"settle_tol": 0.0})})  # even 0 change fails
     assert play(never, u[:1], 1, spp, until_steady=True).periods == steady_limit(never)
+
+
+def test_validate_measures_the_same_with_or_without_its_figures(quick_runs, tmp_path):
+    """figures=False draws nothing and measures what figures=True measured, bit for bit: the candidates,
+    the Bode view's perturbations and the class are played as one key always plays them (a key does not
+    hold the figures flag, so its artifact must not depend on it)."""
+    import shutil
+
+    from harmonicff.pipeline.validate import run_validate
+    from harmonicff.store import Store
+
+    st, _, results = quick_runs["friction"]
+    drawn = results[0].artifact
+    copy = tmp_path / "store"
+    shutil.copytree(st.root, copy, ignore=shutil.ignore_patterns("validate"))
+    plain = run_validate(
+        Store(copy),
+        ref_name=drawn.manifest["metrics"]["reference"],
+        from_key=drawn.manifest["parents"]["generator"],
+        figures=False,
+    ).artifact
+    assert (
+        plain.key == drawn.key and not list(plain.path.glob("figures/*.png")) and not plain.file("report.md").exists()
+    )
+    assert plain.manifest["metrics"] == drawn.manifest["metrics"]
+    both = [json.loads(a.file("report.json").read_text()) for a in (drawn, plain)]
+    assert both[0]["local_gains"] == both[1]["local_gains"] and both[0]["results"] == both[1]["results"]

@@ -19,13 +19,16 @@ made, so `fit-generator`, `validate` and `export` follow as on simulated data.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 import zarr
 from pydantic import ValidationError
 
@@ -55,6 +58,7 @@ from .lifecycle import StageResult, StageSpec, run_stage
 
 STAGE = "campaign"
 ROUND_JSON = "round.json"
+MAX_THREADS = 4096  # a torch thread count no machine exceeds: a larger one in threads.json is not a count
 MIN_ROUND = 10  # a round of fewer signals does not move a surrogate: the budget is spent
 SAFETY = 0.95  # share of a round's budget planned: what is left after it carries the next round
 
@@ -230,56 +234,92 @@ def run_campaign(
         _require_round_fits(recipe, plan, 0, round_size(0, plan, 0.0, signal_cost_s([], recipe, plan)), samples)
     prior = _prior_surrogate(recipe, plan, store, scale, progress) if plan.prior_samples else None
     root.mkdir(parents=True, exist_ok=True)
-    prior_state = load_surrogate(prior.artifact.file("model.pt"))[0].state_dict() if prior else None
-    display_scale = None
-    rounds: list[RoundRecord] = []
-    data: list[tuple[np.ndarray, np.ndarray]] = []
-    imports: list[StageResult] = []
-    result, stopped = None, f"all {plan.rounds} rounds and {TOP_UPS} top-ups played"
-    for r in range(plan.rounds + TOP_UPS):
-        folder = root / f"round_{r:03d}"
-        models = None
-        if not (folder / EXCITATION_JSON).is_file():
-            spent = sum(x.rig_seconds for x in rounds)
-            like = bool(rounds) and rounds[-1].targeted > 0
-            n = round_size(r, plan, spent, signal_cost_s(rounds, recipe, plan), like)
-            if n < MIN_ROUND:
-                stopped = f"budget spent ({spent:.0f} of {plan.budget_s:.0f} s)"
-                break
-            _require_round_fits(recipe, plan, r, n, samples)
-            models, proposal = _proposal(recipe, plan, r, n, data, prior, prior_state, display_scale, progress)
-            export_features(
-                recipe, folder, proposal.features, feature_table(proposal.features, recipe.grid.bins),
-                scale=scale, rate_hz=rate, force=True, note=f"campaign round {r}", record_periods=plan.record_periods,
-            )  # fmt: skip
-            _write_round_note(folder, proposal)
-        run, imp = _play_and_import(folder, adapter, store, recipe, scale, plan, progress, r)
-        display_scale = float(open_zarr(imp.artifact).attrs["display_scale"])
-        U, Y, ok = round_spectra(imp.artifact)
-        record = _round_record(r, folder, imp, run, U, Y, ok, data, models, recipe, plan, prior_state, display_scale)
-        rounds.append(record)
-        imports.append(imp)
-        data.append((U[ok], Y[ok]))
-        result = _commit(store, recipe, plan, scale, imports, rounds)
-        progress.log(
-            f"round {r}: {record.signals} signals, {record.rig_seconds:.0f} s of rig time "
-            f"({sum(x.rig_seconds for x in rounds) / 3600:.3g} h in all)"
-            + (
-                ""
-                if record.new_data_mse is None
-                else f", surrogate MSE on it before training {record.new_data_mse:.3g}"
+    with campaign_threads(root):  # every round trains as the campaign's first process did
+        prior_state = load_surrogate(prior.artifact.file("model.pt"))[0].state_dict() if prior else None
+        display_scale = None
+        rounds: list[RoundRecord] = []
+        data: list[tuple[np.ndarray, np.ndarray]] = []
+        imports: list[StageResult] = []
+        result, stopped = None, f"all {plan.rounds} rounds and {TOP_UPS} top-ups played"
+        for r in range(plan.rounds + TOP_UPS):
+            folder = root / f"round_{r:03d}"
+            models = None
+            if not (folder / EXCITATION_JSON).is_file():
+                spent = sum(x.rig_seconds for x in rounds)
+                like = bool(rounds) and rounds[-1].targeted > 0
+                n = round_size(r, plan, spent, signal_cost_s(rounds, recipe, plan), like)
+                if n < MIN_ROUND:
+                    stopped = f"budget spent ({spent:.0f} of {plan.budget_s:.0f} s)"
+                    break
+                _require_round_fits(recipe, plan, r, n, samples)
+                models, proposal = _proposal(recipe, plan, r, n, data, prior, prior_state, display_scale, progress)
+                export_features(
+                    recipe, folder, proposal.features, feature_table(proposal.features, recipe.grid.bins),
+                    scale=scale, rate_hz=rate, force=True, note=f"campaign round {r}",
+                    record_periods=plan.record_periods,
+                )  # fmt: skip
+                _write_round_note(folder, proposal)
+            run, imp = _play_and_import(folder, adapter, store, recipe, scale, plan, progress, r)
+            display_scale = float(open_zarr(imp.artifact).attrs["display_scale"])
+            U, Y, ok = round_spectra(imp.artifact)
+            record = _round_record(
+                r, folder, imp, run, U, Y, ok, data, models, recipe, plan, prior_state, display_scale
             )
-        )
-        errs = [x.new_data_mse for x in rounds if x.new_data_mse is not None]
-        if plan.stop_improvement and len(errs) >= 2 and errs[-1] > (1 - plan.stop_improvement) * errs[-2]:
-            stopped = f"the surrogate's error on new rounds stopped improving ({errs[-2]:.3g} -> {errs[-1]:.3g})"
-            break
-    if result is None:
-        raise UserError(
-            f"a budget of {plan.budget_s:g} s buys fewer than {MIN_ROUND} signals here (about "
-            f"{signal_cost_s([], recipe, plan):.3g} s each): raise --budget"
-        )
-    return _finish(store, final, result, rounds, stopped, prior, progress)
+            rounds.append(record)
+            imports.append(imp)
+            data.append((U[ok], Y[ok]))
+            result = _commit(store, recipe, plan, scale, imports, rounds)
+            progress.log(
+                f"round {r}: {record.signals} signals, {record.rig_seconds:.0f} s of rig time "
+                f"({sum(x.rig_seconds for x in rounds) / 3600:.3g} h in all)"
+                + (
+                    ""
+                    if record.new_data_mse is None
+                    else f", surrogate MSE on it before training {record.new_data_mse:.3g}"
+                )
+            )
+            errs = [x.new_data_mse for x in rounds if x.new_data_mse is not None]
+            if plan.stop_improvement and len(errs) >= 2 and errs[-1] > (1 - plan.stop_improvement) * errs[-2]:
+                stopped = f"the surrogate's error on new rounds stopped improving ({errs[-2]:.3g} -> {errs[-1]:.3g})"
+                break
+        if result is None:
+            raise UserError(
+                f"a budget of {plan.budget_s:g} s buys fewer than {MIN_ROUND} signals here (about "
+                f"{signal_cost_s([], recipe, plan):.3g} s each): raise --budget"
+            )
+        return _finish(store, final, result, rounds, stopped, prior, progress)
+
+
+THREADS_JSON = "threads.json"
+
+
+@contextlib.contextmanager
+def campaign_threads(root: Path) -> Iterator[int]:
+    """torch's thread count while a campaign trains and proposes: the one its first process used, kept in
+    the campaign folder. Another count sums in another order, so a round's ensemble differs in the last
+    bits and can rank the candidates differently; the CLI gives torch the cores free when it starts, so
+    without this a campaign resumed on a busier or idler machine would propose other signals from then on
+    than the uninterrupted campaign (each still recorded once). The count before is restored after."""
+    path = root / THREADS_JSON
+    if path.is_file():
+        n = read_json_object(path, "a campaign's torch thread count").get("torch_threads")
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_THREADS:
+            raise IntegrityError(
+                f"{path}: torch_threads must be a whole number from 1 to {MAX_THREADS}, got {n!r}; remove the "
+                f"file to train with this process's count (the later rounds may then differ from an "
+                f"uninterrupted campaign's)"
+            )
+    else:
+        n = torch.get_num_threads()
+        tmp = path.with_name(f".{THREADS_JSON}.tmp")
+        tmp.write_text(json.dumps({"torch_threads": n}))
+        tmp.replace(path)  # a kill leaves no half-written file
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield n
+    finally:
+        torch.set_num_threads(before)
 
 
 def _require_round_fits(recipe: Recipe, plan: Campaign, r: int, n: int, samples_per_period: int) -> None:

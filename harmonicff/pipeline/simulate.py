@@ -224,7 +224,7 @@ def write_block(zpath: str, recipe: Recipe, des, features: np.ndarray, blocks, b
     hi = min((blocks[bi][-1] + 1) * sol.chunk_size, des.size)
     dtype = DTYPES[sol.dtype]
     inp = MultisineInput(features[lo:hi], recipe.grid.harmonics, recipe.steps_per_period, dtype, sol.device)
-    with torch.no_grad():
+    with torch.inference_mode():
         res = settle(plant, inp, SettleRule.from_solver(sol, recipe.steps_per_period), on_period=on_period)
     g = zarr.open_group(zpath, mode="r+")
     u = synthesise(features[lo:hi], recipe.grid.harmonics, sol.record_samples_per_period, sol.record_periods)

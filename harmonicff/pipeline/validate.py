@@ -135,7 +135,8 @@ def run_validate(
     Parameters
     ----------
     recipe : the recipe file that authorises a python plant recorded in the store (None otherwise)
-    figures : also write the figures and report.md
+    figures : also write the figures, report.md and report.html (report.json and the metrics are the same
+        either way)
     **names : the task (`TaskNames`): `ref_name` or `ref_file`, and `from_key` (a generator, or a refine
         artifact whose input is validated; default the newest generator) or `plant`
 
@@ -182,12 +183,13 @@ def candidate_inputs(task: Task, gen, sur, scale: float, unit: str) -> tuple[dic
     return rows, polish_info
 
 
-def class_errors(recipe: Recipe, gen, sur, scale: float, unit: str) -> ClassErrors | None:
-    """Tracking over the validation references of the training class, played on the plant."""
+def class_inputs(recipe: Recipe, gen, sur, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """The validation references of the training class (F-features, SI) and G's inputs for them (polished
+    through F where validation.polish asks): (R, F) each, R = validation.validation_references."""
     v = recipe.validation
     if not v.validation_references:
-        return None
-    spp = recipe.solver.record_samples_per_period
+        empty = np.zeros((0, recipe.grid.n_features))
+        return empty, empty
     rc = recipe.generator.references
     vr = reference_class_features(recipe.grid, rc, v.validation_references, seed=rc.seed + 2000)
     with torch.no_grad():
@@ -195,7 +197,14 @@ def class_errors(recipe: Recipe, gen, sur, scale: float, unit: str) -> ClassErro
     if v.polish:
         weights = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
         uv = polish(sur, gen, vr, weights, scale, v.polish_iterations).best()[0]
-    pv = play_to_steady(recipe, uv)
+    return vr, uv
+
+
+def class_errors(recipe: Recipe, vr: np.ndarray, pv: Played, scale: float, unit: str) -> ClassErrors:
+    """Tracking over the validation references `vr` of the training class, from their inputs played on
+    the plant (`pv`, one row per reference)."""
+    v = recipe.validation
+    spp = recipe.solver.record_samples_per_period
     m = v.measure_periods * spp
     th = 2 * np.pi * recipe.grid.f0_hz * pv.t[-m:]
     yr = vr @ synthesis_matrix(recipe.grid.harmonics, th).T
@@ -252,13 +261,16 @@ _CLASS_ERRORS: dict[tuple[str, str, str], ClassErrors | None] = {}  # the last f
 
 
 def class_errors_of(task: Task, gen, sur, scale: float, unit: str) -> ClassErrors | None:
-    """`class_errors` of a task's generator: they depend on its generator, surrogate and recipe, not on
-    the reference, so validating several references of one generator plays the class once."""
+    """The class errors of a task's generator, its class inputs played in a batch of their own: they depend
+    on its generator, surrogate and recipe, not on the reference, so validating several references of one
+    generator plays the class once."""
     key = (task.generator.key, task.surrogate.key, canonical_json(task.recipe.model_dump(mode="json")))
     if key not in _CLASS_ERRORS:
         if len(_CLASS_ERRORS) >= 8:
             _CLASS_ERRORS.pop(next(iter(_CLASS_ERRORS)))
-        _CLASS_ERRORS[key] = class_errors(task.recipe, gen, sur, scale, unit)
+        vr, uv = class_inputs(task.recipe, gen, sur, scale)
+        played = play_to_steady(task.recipe, uv) if len(vr) else None
+        _CLASS_ERRORS[key] = None if played is None else class_errors(task.recipe, vr, played, scale, unit)
     return _CLASS_ERRORS[key]
 
 
@@ -274,14 +286,19 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
     spp = recipe.solver.record_samples_per_period
     rows, polish_info = candidate_inputs(task, gen, sur, scale, unit)
     names = list(rows)
-    played = play_to_steady(recipe, np.stack([rows[n] for n in names]))
+    primary = "refined" if task.refined is not None else ("data_driven_polished" if v.polish else "data_driven")
+    # the candidates and the headline's finite-difference perturbations in one batch, whether or not the
+    # figures are drawn: an artifact of a key always plays the same batch, for the same periods
+    step = gain_step(rows[primary])
+    candidates = np.stack([rows[n] for n in names])
+    both = play_to_steady(recipe, np.vstack([candidates, perturbed_inputs(rows[primary], step)]))
+    played, perturbed = both.rows(slice(0, len(names))), both.rows(slice(len(names), None))
     results = {}
     for i, n in enumerate(names):
         r = tracking_metrics(recipe, ref, played, i, spp, scale)
         with torch.no_grad():
             r["surrogate_y_features"] = sur(torch.as_tensor(rows[n][None, :])).numpy()[0].tolist()
         results[n] = r
-    primary = "refined" if task.refined is not None else ("data_driven_polished" if v.polish else "data_driven")
     dd, an = results[primary], results.get("analytic_truncated")
     classes = class_errors_of(task, gen, sur, scale, unit)
     unsteady = steadiness_warnings(recipe, dd["steady_state_change"] / scale, classes, scale, unit)
@@ -309,7 +326,8 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
         data=data_lineage(task.root),
     )
     (tmp / "figures").mkdir(parents=True)
-    gains = local_gains(task, rows[primary], primary, sur) if figures else None
+    head = names.index(primary)
+    gains = local_gains(task, played.rows(slice(head, head + 1)), perturbed, step, primary, sur)
     report = {
         "reference": {"name": ref.name, "description": ref.description, "features": ref.features.tolist()},
         "unit": unit,
@@ -318,11 +336,10 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
         "metrics": metrics.model_dump(mode="json"),
         "generator": task.generator.key,
         "surrogate": task.surrogate.key,
+        "local_gains": gains.to_json(scale),
     }
-    if gains is not None:
-        report["local_gains"] = gains.to_json(scale)
     (tmp / "report.json").write_text(json.dumps(report, indent=2))
-    _write_signals(tmp, recipe, played, names, ref, names.index(primary))
+    _write_signals(tmp, recipe, played, names, ref, head)
     if figures:
         from ..report import write_figures, write_html, write_markdown
 
@@ -339,15 +356,22 @@ FD_STEP = 0.01  # finite-difference step of the plant's local gain, as a share o
 BLA_BLOCK = 65536  # spectra rows read at a time for the BLA
 
 
-def local_gains(task: Task, u: np.ndarray, name: str, sur) -> LocalGains:
-    """The Bode view of a designed input `u` (packed, input unit): the BLA of the surrogate's training
-    data, and the local gain dY_k/dU_k at `u` of the surrogate (autograd) and of the plant (one-sided
-    finite differences, `FD_STEP` of the input's largest harmonic, all perturbations in one batch)."""
+def gain_step(u: np.ndarray) -> float:
+    """The finite-difference step of the plant's local gain at the packed input `u`: `FD_STEP` of its
+    largest harmonic amplitude [input unit]."""
+    return FD_STEP * max(float(bin_amplitudes(u)[1:].max()), 1e-12)
+
+
+def local_gains(task: Task, base: Played, perturbed: Played, step: float, name: str, sur) -> LocalGains:
+    """The Bode view of a designed input (`base`, one row, played on the plant): the BLA of the
+    surrogate's training data, and the local gain dY_k/dU_k at that input of the surrogate (autograd) and
+    of the plant (one-sided finite differences from `perturbed`, `perturbed_inputs` of it by `step`,
+    played in the same batch)."""
     recipe, v = task.recipe, task.recipe.validation
     h, spp = recipe.grid.harmonics, recipe.solver.record_samples_per_period
-    step = FD_STEP * max(float(bin_amplitudes(u)[1:].max()), 1e-12)
-    pl = play_to_steady(recipe, np.vstack([u, perturbed_inputs(u, step)]))
-    ys = analyse(pl.y[:, -v.measure_periods * spp :], h, v.measure_periods)
+    window = slice(-v.measure_periods * spp, None)
+    y0 = analyse(base.y[:, window], h, v.measure_periods)[0]
+    ys = analyse(perturbed.y[:, window], h, v.measure_periods)
     if task.spectra is not None:
         bla, n = _bla_of(task.spectra.key, str(task.spectra.file("data.zarr")))
     else:  # a surrogate made from arrays in memory: no data set to take a BLA of
@@ -356,8 +380,8 @@ def local_gains(task: Task, u: np.ndarray, name: str, sur) -> LocalGains:
         frequency_hz=np.arange(1, h + 1) * recipe.grid.f0_hz,
         bla=bla,
         bla_signals=n,
-        plant=finite_difference_gain(ys[0], ys[1:], step),
-        surrogate=surrogate_local_gain(sur, u),
+        plant=finite_difference_gain(y0, ys, step),
+        surrogate=surrogate_local_gain(sur, base.u_features[0]),
         step=step,
         input_name=name,
     )
