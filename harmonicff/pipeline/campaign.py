@@ -302,8 +302,8 @@ def campaign_threads(root: Path) -> Iterator[int]:
     than the uninterrupted campaign (each still recorded once). The count before is restored after."""
     path = root / THREADS_JSON
     if path.is_file():
-        n = read_json_object(path, "a campaign's torch thread count").get("torch_threads")
-        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_THREADS:
+        n = _numbers_of(path, ("torch_threads",), int).get("torch_threads")
+        if n is None or not 1 <= n <= MAX_THREADS:
             raise IntegrityError(
                 f"{path}: torch_threads must be a whole number from 1 to {MAX_THREADS}, got {n!r}; remove the "
                 f"file to train with this process's count (the later rounds may then differ from an "
@@ -425,11 +425,11 @@ def _round_record(r, folder, imp, run, U, Y, ok, data, models, recipe, plan, pri
 
 
 def _numbers_of(path: Path, names: tuple[str, ...], kind: type) -> dict:
-    """The named numbers of a round's own record (absent file: none), checked: a round.json or
-    proposal.json that was edited into something else is an integrity error naming it."""
+    """The named numbers of a campaign's own record (absent file: none), checked: a round.json,
+    proposal.json or threads.json that was edited into something else is an integrity error naming it."""
     if not path.is_file():
         return {}
-    raw = read_json_object(path, "a campaign round's record")
+    raw = read_json_object(path, "a campaign's own record")
     out = {}
     for name in names:
         v = raw.get(name)

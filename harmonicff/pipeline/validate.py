@@ -269,8 +269,9 @@ def class_errors_of(task: Task, gen, sur, scale: float, unit: str) -> ClassError
         if len(_CLASS_ERRORS) >= 8:
             _CLASS_ERRORS.pop(next(iter(_CLASS_ERRORS)))
         vr, uv = class_inputs(task.recipe, gen, sur, scale)
-        played = play_to_steady(task.recipe, uv) if len(vr) else None
-        _CLASS_ERRORS[key] = None if played is None else class_errors(task.recipe, vr, played, scale, unit)
+        _CLASS_ERRORS[key] = (
+            class_errors(task.recipe, vr, play_to_steady(task.recipe, uv), scale, unit) if len(vr) else None
+        )
     return _CLASS_ERRORS[key]
 
 
@@ -327,7 +328,7 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
     )
     (tmp / "figures").mkdir(parents=True)
     head = names.index(primary)
-    gains = local_gains(task, played.rows(slice(head, head + 1)), perturbed, step, primary, sur)
+    gains = local_gains(task, rows[primary], np.asarray(dd["y_features"]), perturbed, step, primary, sur)
     report = {
         "reference": {"name": ref.name, "description": ref.description, "features": ref.features.tolist()},
         "unit": unit,
@@ -362,16 +363,14 @@ def gain_step(u: np.ndarray) -> float:
     return FD_STEP * max(float(bin_amplitudes(u)[1:].max()), 1e-12)
 
 
-def local_gains(task: Task, base: Played, perturbed: Played, step: float, name: str, sur) -> LocalGains:
-    """The Bode view of a designed input (`base`, one row, played on the plant): the BLA of the
-    surrogate's training data, and the local gain dY_k/dU_k at that input of the surrogate (autograd) and
-    of the plant (one-sided finite differences from `perturbed`, `perturbed_inputs` of it by `step`,
-    played in the same batch)."""
+def local_gains(task: Task, u: np.ndarray, y: np.ndarray, perturbed: Played, step: float, name: str, sur) -> LocalGains:
+    """The Bode view of a designed input `u` (packed, input unit) whose steady output on the plant has the
+    grid features `y` [SI]: the BLA of the surrogate's training data, and the local gain dY_k/dU_k at `u`
+    of the surrogate (autograd) and of the plant (one-sided finite differences from `perturbed`,
+    `perturbed_inputs(u, step)` played in the same batch as `u`)."""
     recipe, v = task.recipe, task.recipe.validation
     h, spp = recipe.grid.harmonics, recipe.solver.record_samples_per_period
-    window = slice(-v.measure_periods * spp, None)
-    y0 = analyse(base.y[:, window], h, v.measure_periods)[0]
-    ys = analyse(perturbed.y[:, window], h, v.measure_periods)
+    ys = analyse(perturbed.y[:, -v.measure_periods * spp :], h, v.measure_periods)
     if task.spectra is not None:
         bla, n = _bla_of(task.spectra.key, str(task.spectra.file("data.zarr")))
     else:  # a surrogate made from arrays in memory: no data set to take a BLA of
@@ -380,8 +379,8 @@ def local_gains(task: Task, base: Played, perturbed: Played, step: float, name: 
         frequency_hz=np.arange(1, h + 1) * recipe.grid.f0_hz,
         bla=bla,
         bla_signals=n,
-        plant=finite_difference_gain(y0, ys, step),
-        surrogate=surrogate_local_gain(sur, base.u_features[0]),
+        plant=finite_difference_gain(y, ys, step),
+        surrogate=surrogate_local_gain(sur, u),
         step=step,
         input_name=name,
     )
