@@ -538,25 +538,27 @@ def test_a_campaign_table_the_schema_refuses_is_exit_2_naming_the_file(tmp_path,
 
 
 def test_a_campaign_keeps_the_torch_thread_count_it_started_with(tmp_path):
-    """campaign_threads: the first call records torch's count in the campaign folder and trains with it;
-    a later one (a resumed campaign) trains with the recorded count whatever its process has, and gives
-    the process its own back after. A threads.json edited into something else is an integrity error."""
-    from harmonicff.pipeline.campaign import THREADS_JSON, campaign_threads
+    """pinned_threads (the campaign's folder, fit-surrogate's temporary folder): the first call records
+    torch's count in the folder and trains with it; a later one (a resumed campaign) trains with the
+    recorded count whatever its process has, and gives the process its own back after. A threads.json
+    edited into something else is an integrity error."""
+    from harmonicff.pipeline.lifecycle import THREADS_JSON, pinned_threads
 
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
-        with campaign_threads(tmp_path) as n:
+        with pinned_threads(tmp_path) as n:
             assert n == 2 == torch.get_num_threads()
         assert json.loads((tmp_path / THREADS_JSON).read_text()) == {"torch_threads": 2}
         torch.set_num_threads(1)
-        with campaign_threads(tmp_path) as n:
+        with pinned_threads(tmp_path) as n:
             assert n == 2 == torch.get_num_threads()
         assert torch.get_num_threads() == 1
-        for bad in ('{"torch_threads": 0}', '{"torch_threads": true}', '{"torch_threads": "2"}', "{}", "[2]", "{"):
+        bads = ("0", "true", '"2"', "2.0", "5000")
+        for bad in [*(f'{{"torch_threads": {b}}}' for b in bads), "{}", "[2]", "{"]:
             (tmp_path / THREADS_JSON).write_text(bad)
             with pytest.raises((IntegrityError, UserError), match=THREADS_JSON):
-                with campaign_threads(tmp_path):
+                with pinned_threads(tmp_path):
                     pass
             assert torch.get_num_threads() == 1
     finally:

@@ -29,13 +29,14 @@ def chunked_recipe(tmp_path: Path, chunk: int = 300) -> Path:
     return friction_quick_recipe(tmp_path, chunk_size=chunk, block_chunks=2)
 
 
-def _spawn(args, store):
+def _spawn(args, store, env=None):
     return subprocess.Popen(
         [sys.executable, "-m", "harmonicff", *map(str, args), "--store", str(store)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         cwd=REPO,
+        env=dict(os.environ, **(env or {})),
     )
 
 
@@ -91,7 +92,10 @@ def test_fit_surrogate_killed_mid_training_resumes_from_its_checkpoint_to_the_sa
     rec = tmp_path / "long.toml"
     rec.write_text(dump_toml(raw))
     args = ["fit-surrogate", "--recipe", rec, "--scale", "quick"]
-    p = _spawn(args, a)
+    # killed while training with two threads, resumed with one: the resumed run computes with the two its
+    # first process used (another count sums in another order and ends in other last bits)
+    two, one = {"OMP_NUM_THREADS": "2"}, {"OMP_NUM_THREADS": "1"}
+    p = _spawn(args, a, env=two)
     t0 = time.time()
     while not list(a.glob("surrogate/.tmp-*/checkpoint.pt")):
         assert p.poll() is None, f"fit-surrogate ended before its first checkpoint: {p.stderr.read()}"
@@ -102,9 +106,9 @@ def test_fit_surrogate_killed_mid_training_resumes_from_its_checkpoint_to_the_sa
     assert not list(a.glob("surrogate/*/manifest.json")) or len(list(a.glob("surrogate/*/manifest.json"))) == len(
         list(src.root.glob("surrogate/*/manifest.json"))
     )  # nothing half-written is visible
-    resumed = cli(*args, store=a, check=0)
+    resumed = cli(*args, store=a, check=0, env=one)
     assert "resuming training from the checkpoint at epoch " in resumed.stderr
-    clean = cli(*args, store=b, check=0)
+    clean = cli(*args, store=b, check=0, env=two)
     ka, kb = resumed.stdout.split()[-1], clean.stdout.split()[-1]
     assert ka == kb
     sa, sb = Store(a).resolve(ka, "surrogate"), Store(b).resolve(kb, "surrogate")
@@ -112,7 +116,8 @@ def test_fit_surrogate_killed_mid_training_resumes_from_its_checkpoint_to_the_sa
     mb, _ = load_surrogate(sb.file("model.pt"))
     assert all(torch.equal(x, y) for x, y in zip(ma.state_dict().values(), mb.state_dict().values(), strict=True))
     assert sa.manifest["metrics"]["test_mse"] == sb.manifest["metrics"]["test_mse"]
-    assert "checkpoint.pt" not in sa.manifest["files"] and not list(a.glob("surrogate/.tmp-*"))
+    assert "checkpoint.pt" not in sa.manifest["files"] and "threads.json" not in sa.manifest["files"]
+    assert not list(a.glob("surrogate/.tmp-*"))
 
 
 def test_sigint_stops_cleanly_and_says_how_to_resume(tmp_path):

@@ -19,16 +19,13 @@ made, so `fit-generator`, `validate` and `export` follow as on simulated data.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import math
-from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 import zarr
 from pydantic import ValidationError
 
@@ -54,11 +51,10 @@ from ..zarrio import DERIVED_COORDINATES, label_coordinates
 from .common import holds_store, open_zarr
 from .excite import default_rate_hz, export_features, export_samples_per_period, feature_table
 from .importing import run_import
-from .lifecycle import StageResult, StageSpec, run_stage
+from .lifecycle import StageResult, StageSpec, pinned_threads, run_stage
 
 STAGE = "campaign"
 ROUND_JSON = "round.json"
-MAX_THREADS = 4096  # a torch thread count no machine exceeds: a larger one in threads.json is not a count
 MIN_ROUND = 10  # a round of fewer signals does not move a surrogate: the budget is spent
 SAFETY = 0.95  # share of a round's budget planned: what is left after it carries the next round
 
@@ -234,7 +230,7 @@ def run_campaign(
         _require_round_fits(recipe, plan, 0, round_size(0, plan, 0.0, signal_cost_s([], recipe, plan)), samples)
     prior = _prior_surrogate(recipe, plan, store, scale, progress) if plan.prior_samples else None
     root.mkdir(parents=True, exist_ok=True)
-    with campaign_threads(root):  # every round trains as the campaign's first process did
+    with pinned_threads(root):  # every round trains as the campaign's first process did
         prior_state = load_surrogate(prior.artifact.file("model.pt"))[0].state_dict() if prior else None
         display_scale = None
         rounds: list[RoundRecord] = []
@@ -288,38 +284,6 @@ def run_campaign(
                 f"{signal_cost_s([], recipe, plan):.3g} s each): raise --budget"
             )
         return _finish(store, final, result, rounds, stopped, prior, progress)
-
-
-THREADS_JSON = "threads.json"
-
-
-@contextlib.contextmanager
-def campaign_threads(root: Path) -> Iterator[int]:
-    """torch's thread count while a campaign trains and proposes: the one its first process used, kept in
-    the campaign folder. Another count sums in another order, so a round's ensemble differs in the last
-    bits and can rank the candidates differently; the CLI gives torch the cores free when it starts, so
-    without this a campaign resumed on a busier or idler machine would propose other signals from then on
-    than the uninterrupted campaign (each still recorded once). The count before is restored after."""
-    path = root / THREADS_JSON
-    if path.is_file():
-        n = _numbers_of(path, ("torch_threads",), int).get("torch_threads")
-        if n is None or not 1 <= n <= MAX_THREADS:
-            raise IntegrityError(
-                f"{path}: torch_threads must be a whole number from 1 to {MAX_THREADS}, got {n!r}; remove the "
-                f"file to train with this process's count (the later rounds may then differ from an "
-                f"uninterrupted campaign's)"
-            )
-    else:
-        n = torch.get_num_threads()
-        tmp = path.with_name(f".{THREADS_JSON}.tmp")
-        tmp.write_text(json.dumps({"torch_threads": n}))
-        tmp.replace(path)  # a kill leaves no half-written file
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield n
-    finally:
-        torch.set_num_threads(before)
 
 
 def _require_round_fits(recipe: Recipe, plan: Campaign, r: int, n: int, samples_per_period: int) -> None:
@@ -426,7 +390,7 @@ def _round_record(r, folder, imp, run, U, Y, ok, data, models, recipe, plan, pri
 
 def _numbers_of(path: Path, names: tuple[str, ...], kind: type) -> dict:
     """The named numbers of a campaign's own record (absent file: none), checked: a round.json,
-    proposal.json or threads.json that was edited into something else is an integrity error naming it."""
+    or proposal.json that was edited into something else is an integrity error naming it."""
     if not path.is_file():
         return {}
     raw = read_json_object(path, "a campaign's own record")

@@ -5,20 +5,25 @@ and gives a `build(tmp) -> metrics` that writes the payload into `tmp`. `run_sta
 holds the store shared (so `gc --unreferenced` never removes a parent in use), takes the key's lock,
 returns the artifact if it exists, else builds it under the disk guard, writes the manifest and renames
 the folder into place. A build that fails leaves nothing behind, unless the stage is `resumable`
-(simulate), whose finished chunks are kept for the next run of the same key.
+(simulate, fit-surrogate), whose finished chunks or training checkpoint are kept for the next run of the
+same key; `pinned_threads` makes that next run compute with the torch thread count the first one used.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import torch
 from pydantic import ValidationError
 
 from ..errors import IntegrityError
 from ..results import StageMetrics, metrics_of
+from ..rigfiles import read_json_object
 from ..store import STAGE_FORMATS, Artifact, Store, artifact_key
 
 
@@ -112,3 +117,44 @@ def run_stage(
                 store.discard(tmp)
             raise
     return StageResult(art, False, time.perf_counter() - t0, metrics)
+
+
+THREADS_JSON = "threads.json"
+MAX_THREADS = 4096  # a torch thread count no machine exceeds: a larger one in threads.json is not a count
+
+
+@contextlib.contextmanager
+def pinned_threads(folder: Path) -> Iterator[int]:
+    """torch's thread count while a resumable build computes in `folder`: the one the first process that
+    built there used, kept in `folder/threads.json`. Another count sums in another order, so a training
+    resumed from its checkpoint (or a campaign's next round) on a busier or idler machine would end in
+    other last bits than the uninterrupted run, and a campaign would then propose other signals; the CLI
+    gives torch the cores free when it starts, so the count does change between runs. The process's own
+    count is restored after.
+
+    Raises
+    ------
+    IntegrityError : threads.json holds anything but a whole number from 1 to MAX_THREADS
+    UserError : threads.json is not a JSON object
+    """
+    path = folder / THREADS_JSON
+    if path.is_file():
+        n = read_json_object(path, "the torch thread count a build started with").get("torch_threads")
+        if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= MAX_THREADS:
+            raise IntegrityError(
+                f"{path}: torch_threads must be a whole number from 1 to {MAX_THREADS}, got {n!r:.40}; remove "
+                f"the file to compute with this process's count (what is computed from then on may differ in "
+                f"the last bits from an uninterrupted run)"
+            )
+    else:
+        n = torch.get_num_threads()
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{THREADS_JSON}.tmp")
+        tmp.write_text(json.dumps({"torch_threads": n}))
+        tmp.replace(path)  # a kill leaves no half-written file
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield n
+    finally:
+        torch.set_num_threads(before)
