@@ -278,8 +278,9 @@ def test_validate_plays_on_until_the_output_is_steady_as_one_run_would(plant):
 
 def test_validate_measures_the_same_with_or_without_its_figures(quick_runs, tmp_path):
     """figures=False draws nothing and measures what figures=True measured, bit for bit: the candidates,
-    the Bode view's perturbations and the class are played as one key always plays them (a key does not
-    hold the figures flag, so its artifact must not depend on it)."""
+    the Bode view's perturbations and the class are played the same way either way. Its artifact has
+    another key (its files differ), so a validate that wants the figures, later in the same store, makes
+    the artifact with them instead of finding the one without."""
     import shutil
 
     from harmonicff.pipeline.validate import run_validate
@@ -296,8 +297,18 @@ def test_validate_measures_the_same_with_or_without_its_figures(quick_runs, tmp_
         figures=False,
     ).artifact
     assert (
-        plain.key == drawn.key and not list(plain.path.glob("figures/*.png")) and not plain.file("report.md").exists()
+        plain.key != drawn.key and not list(plain.path.glob("figures/*.png")) and not plain.file("report.md").exists()
     )
+    assert plain.manifest["config"] == {**drawn.manifest["config"], "figures": False}
     assert plain.manifest["metrics"] == drawn.manifest["metrics"]
     both = [json.loads(a.file("report.json").read_text()) for a in (drawn, plain)]
     assert both[0]["local_gains"] == both[1]["local_gains"] and both[0]["results"] == both[1]["results"]
+    again = run_validate(
+        Store(copy),
+        ref_name=drawn.manifest["metrics"]["reference"],
+        from_key=drawn.manifest["parents"]["generator"],
+    )
+    assert not again.cached and again.artifact.key == drawn.key and list(drawn.path.glob("figures/*.png"))
+    assert sorted(p.name for p in again.artifact.path.glob("figures/*.png")) == sorted(
+        p.name for p in drawn.path.glob("figures/*.png")
+    )

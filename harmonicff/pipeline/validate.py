@@ -136,7 +136,8 @@ def run_validate(
     ----------
     recipe : the recipe file that authorises a python plant recorded in the store (None otherwise)
     figures : also write the figures, report.md and report.html (report.json and the metrics are the same
-        either way)
+        either way). Without them the artifact is another one, keyed `figures = false`: a later validate
+        that wants the figures never finds an artifact without them
     **names : the task (`TaskNames`): `ref_name` or `ref_file`, and `from_key` (a generator, or a refine
         artifact whose input is validated; default the newest generator) or `plant`
 
@@ -151,7 +152,7 @@ def run_validate(
     config = {
         **reference_config(task.reference, names.get("ref_file")),
         "validation": task.recipe.validation.model_dump(mode="json"),
-    }
+    } | ({} if figures else {"figures": False})  # the default's keys as before the flag
     spec = StageSpec(
         STAGE,
         config,
@@ -289,7 +290,7 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
     names = list(rows)
     primary = "refined" if task.refined is not None else ("data_driven_polished" if v.polish else "data_driven")
     # the candidates and the headline's finite-difference perturbations in one batch, whether or not the
-    # figures are drawn: an artifact of a key always plays the same batch, for the same periods
+    # figures are drawn: the two artifacts of a task, with and without figures, measure the same
     step = gain_step(rows[primary])
     candidates = np.stack([rows[n] for n in names])
     both = play_to_steady(recipe, np.vstack([candidates, perturbed_inputs(rows[primary], step)]))
