@@ -92,10 +92,10 @@ def test_fit_surrogate_killed_mid_training_resumes_from_its_checkpoint_to_the_sa
     rec = tmp_path / "long.toml"
     rec.write_text(dump_toml(raw))
     args = ["fit-surrogate", "--recipe", rec, "--scale", "quick"]
-    # killed while training with two threads, resumed with one: the resumed run computes with the two its
+    # killed while training with one thread, resumed with two: the resumed run computes with the one its
     # first process used (another count sums in another order and ends in other last bits)
-    two, one = {"OMP_NUM_THREADS": "2"}, {"OMP_NUM_THREADS": "1"}
-    p = _spawn(args, a, env=two)
+    one, two = {"OMP_NUM_THREADS": "1"}, {"OMP_NUM_THREADS": "2"}
+    p = _spawn(args, a, env=one)
     t0 = time.time()
     while not list(a.glob("surrogate/.tmp-*/checkpoint.pt")):
         assert p.poll() is None, f"fit-surrogate ended before its first checkpoint: {p.stderr.read()}"
@@ -106,9 +106,9 @@ def test_fit_surrogate_killed_mid_training_resumes_from_its_checkpoint_to_the_sa
     assert not list(a.glob("surrogate/*/manifest.json")) or len(list(a.glob("surrogate/*/manifest.json"))) == len(
         list(src.root.glob("surrogate/*/manifest.json"))
     )  # nothing half-written is visible
-    resumed = cli(*args, store=a, check=0, env=one)
+    resumed = cli(*args, store=a, check=0, env=two)
     assert "resuming training from the checkpoint at epoch " in resumed.stderr
-    clean = cli(*args, store=b, check=0, env=two)
+    clean = cli(*args, store=b, check=0, env=one)
     ka, kb = resumed.stdout.split()[-1], clean.stdout.split()[-1]
     assert ka == kb
     sa, sb = Store(a).resolve(ka, "surrogate"), Store(b).resolve(kb, "surrogate")
