@@ -1,6 +1,7 @@
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -24,18 +25,53 @@ def store(tmp_path):
     return tmp_path / "store"
 
 
-def cli(*args, store=None, check=None, env=None):
-    """Run the installed console script; returns CompletedProcess."""
-    exe = shutil.which("harmonicff")
-    cmd = [exe] if exe else [sys.executable, "-m", "harmonicff"]
-    cmd += [str(a) for a in args]
-    if store is not None:
-        cmd += ["--store", str(store)]
-    e = dict(os.environ, **(env or {}))
-    p = subprocess.run(cmd, capture_output=True, text=True, env=e, cwd=REPO)
+# Commands a test may run inside its own process (typer's CliRunner, the same app the console script
+# runs): each heavy command's process spends ~2.5 s importing torch and zarr, ~100 times a test run. The
+# rest run as processes: a rig command may kill its parent, dask starts workers, bench times itself, and
+# a test that changes PYTHONPATH or OMP_NUM_THREADS means a fresh interpreter. The console script itself
+# is run by every test that asks for a process, the example scripts, the kill tests and those below.
+IN_PROCESS = {"run", "simulate", "spectra", "fit-surrogate", "fit-generator", "validate", "refine", "export",
+              "excite", "import", "show", "ls", "verify", "gc", "schema"}  # fmt: skip
+IN_PROCESS_ENV = {"COLUMNS", "HARMONICFF_STORE"}  # what os.environ carries into the command as it is
+PROCESS_ONLY_OPTIONS = {"--workers", "--scheduler", "--rig-command", "--rig"}
+_SESSION_ENV = {k: os.environ.get(k) for k in ("PYTHONPATH", "OMP_NUM_THREADS")}
+
+
+def cli(*args, store=None, check=None, env=None, process=False):
+    """Run harmonicff with these arguments (and `--store store`); returns a CompletedProcess (returncode,
+    stdout, stderr). `process=True`, a command outside IN_PROCESS, an option of PROCESS_ONLY_OPTIONS or an
+    environment a fresh interpreter would read otherwise run the installed console script."""
+    argv = [str(a) for a in args] + (["--store", str(store)] if store is not None else [])
+    fresh = process or not argv or argv[0] not in IN_PROCESS or PROCESS_ONLY_OPTIONS & set(argv)
+    fresh = fresh or set(env or {}) - IN_PROCESS_ENV
+    fresh = fresh or any(os.environ.get(k) != v for k, v in _SESSION_ENV.items())
+    p = _console_script(argv, env) if fresh else _in_process(argv, env)
     if check is not None:
         assert p.returncode == check, f"exit {p.returncode}\nstdout:\n{p.stdout}\nstderr:\n{p.stderr}"
     return p
+
+
+def _console_script(argv, env):
+    exe = shutil.which("harmonicff")
+    cmd = ([exe] if exe else [sys.executable, "-m", "harmonicff"]) + argv
+    return subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, **(env or {})), cwd=REPO)
+
+
+def _in_process(argv, env):
+    from typer.testing import CliRunner
+
+    from harmonicff.cli import app
+
+    here, on_sigint = os.getcwd(), signal.getsignal(signal.SIGINT)
+    os.chdir(REPO)  # as the console script runs: paths in a test are relative to the repository
+    try:
+        r = CliRunner().invoke(app, argv, env=env)
+    finally:
+        os.chdir(here)
+        signal.signal(signal.SIGINT, on_sigint)  # a command installs its own Ctrl-C handler
+    if r.exception is not None and not isinstance(r.exception, SystemExit):
+        raise r.exception  # a crash shows its own traceback, as the process would print it
+    return subprocess.CompletedProcess(["harmonicff", *argv], r.exit_code, r.stdout, r.stderr)
 
 
 def tree_snapshot(path: Path) -> dict:
