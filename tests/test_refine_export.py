@@ -392,14 +392,20 @@ def test_refine_on_a_rig_plays_each_trial_once_and_its_input_tracks_better_on_th
     start = run_validate(st, ref_name="sin10deg").metrics.max_error_at_input_bins
     refined = run_validate(st, ref_name="sin10deg", from_key=r.artifact.key).metrics.max_error_at_input_bins
     assert refined < 0.5 * start
-    # the same trials again: all recorded, nothing played (this rig would fail if it were asked)
+    # the same trials again on the same rig: all recorded, nothing played (its process would fail if it
+    # were asked). The rig is the one that recorded them: another rig's recordings are never its own.
     root = next((st.root / "rig-runs").glob(f"refine-{r.artifact.key[:16]}"))
-    never = CommandAdapter(shlex.join([sys.executable, "-c", "raise SystemExit(7)"]))
+    never = virtual_adapter(snr_db=30.0, chains=None)
+    never.argv, never.command = [sys.executable, "-c", "raise SystemExit(7)"], "a rig that fails if asked"
+    assert never.identity() == rig.identity()
     again = RigTrials(never, rec, st, root, periods=4)
     for h in hist:
         t = again(h["trial"], np.asarray(h["u_features"]))
         assert t.replayed and t.import_key == h["import"]
     with pytest.raises(UserError, match="exit code 7"):  # a new input is played: the rig is asked
         again(len(hist), np.asarray(hist[0]["u_features"]) * 1.01)
+    elsewhere = CommandAdapter(shlex.join([sys.executable, "-c", "raise SystemExit(7)"]))
+    with pytest.raises(UserError, match="exit code 7"):  # another rig: the recordings are not its own
+        RigTrials(elsewhere, rec, st, root, periods=4)(hist[0]["trial"], np.asarray(hist[0]["u_features"]))
     with pytest.raises(UserError, match="a rig is what it is"):
         run_refine(st, ref_name="sin10deg", trials=1, rig=rig, plant_overrides={"a1": 300.0})
