@@ -187,15 +187,24 @@ def validate(
     session: Session = Session(),
     json_: JsonOpt = False,
     max_error: MaxErrorOpt = None,
+    figures: Annotated[
+        bool,
+        typer.Option(
+            "--figures/--no-figures",
+            help="draw the figures, report.md and report.html; --no-figures: report.json and the metrics only "
+            "(the same numbers, in an artifact of its own: a CI gate that reads no figures)",
+        ),
+    ] = True,
 ):
     """Play G's input on the physics plant and report tracking after steady state."""
     from .pipeline.validate import run_validate
 
-    res = run_validate(**task_args(session, design, recipe))
+    res = run_validate(**task_args(session, design, recipe), figures=figures)
     if not json_:
         tracking_table([(res.metrics, res.artifact.key)]).show(err)
         smoke_note([res])
-    print_metrics("validate", res, json_, f"report: {res.artifact.path / 'report.md'}")
+    report = res.artifact.path / ("report.md" if figures else "report.json")
+    print_metrics("validate", res, json_, f"report: {report}")
     gate(res.metrics, max_error)
 
 

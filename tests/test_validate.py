@@ -76,6 +76,12 @@ def test_validate_cli_json_and_ref_file(quick_runs, tmp_path):
     assert m2["max_abs_error"] == pytest.approx(m["max_abs_error"], rel=1e-9)
     bad = cli("validate", "--ref", "sin99deg", store=st.root)
     assert bad.returncode == 2 and "valid: sin7deg, sin10deg" in bad.stderr
+    # --no-figures: the same numbers, in an artifact of its own that holds no figure
+    p3 = cli("validate", "--ref", "sin10deg", "--no-figures", "--json", "--quiet", store=st.root, check=0)
+    m3 = json.loads(p3.stdout)
+    plain = st.resolve(m3.pop("key"), "validate")
+    assert m3 == {k: v for k, v in m.items() if k != "key"} and plain.key != m["key"] and "built" in p3.stderr
+    assert not list(plain.path.glob("figures/*.png")) and not plain.file("report.html").exists()
 
 
 @pytest.mark.parametrize(
