@@ -37,12 +37,12 @@ PROCESS_ONLY_OPTIONS = {"--workers", "--scheduler", "--rig-command", "--rig"}
 _SESSION_ENV = {k: os.environ.get(k) for k in ("PYTHONPATH", "OMP_NUM_THREADS")}
 
 
-def cli(*args, store=None, check=None, env=None, process=False):
+def cli(*args, store=None, check=None, env=None):
     """Run harmonicff with these arguments (and `--store store`); returns a CompletedProcess (returncode,
-    stdout, stderr). `process=True`, a command outside IN_PROCESS, an option of PROCESS_ONLY_OPTIONS or an
-    environment a fresh interpreter would read otherwise run the installed console script."""
+    stdout, stderr). A command outside IN_PROCESS, an option of PROCESS_ONLY_OPTIONS or an environment a
+    fresh interpreter would read otherwise run the installed console script."""
     argv = [str(a) for a in args] + (["--store", str(store)] if store is not None else [])
-    fresh = process or not argv or argv[0] not in IN_PROCESS or PROCESS_ONLY_OPTIONS & set(argv)
+    fresh = not argv or argv[0] not in IN_PROCESS or PROCESS_ONLY_OPTIONS & set(argv)
     fresh = fresh or set(env or {}) - IN_PROCESS_ENV
     fresh = fresh or any(os.environ.get(k) != v for k, v in _SESSION_ENV.items())
     p = _console_script(argv, env) if fresh else _in_process(argv, env)

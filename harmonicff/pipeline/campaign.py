@@ -389,11 +389,11 @@ def _round_record(r, folder, imp, run, U, Y, ok, data, models, recipe, plan, pri
 
 
 def _numbers_of(path: Path, names: tuple[str, ...], kind: type) -> dict:
-    """The named numbers of a campaign's own record (absent file: none), checked: a round.json,
-    or proposal.json that was edited into something else is an integrity error naming it."""
+    """The named numbers of a round's own record (absent file: none), checked: a round.json or
+    proposal.json that was edited into something else is an integrity error naming it."""
     if not path.is_file():
         return {}
-    raw = read_json_object(path, "a campaign's own record")
+    raw = read_json_object(path, "a campaign round's record")
     out = {}
     for name in names:
         v = raw.get(name)

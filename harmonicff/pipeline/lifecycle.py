@@ -124,13 +124,14 @@ MAX_THREADS = 4096  # a torch thread count no machine exceeds: a larger one in t
 
 
 @contextlib.contextmanager
-def pinned_threads(folder: Path) -> Iterator[int]:
+def pinned_threads(folder: Path, *, keep: bool = True) -> Iterator[int]:
     """torch's thread count while a resumable build computes in `folder`: the one the first process that
     built there used, kept in `folder/threads.json`. Another count sums in another order, so a training
     resumed from its checkpoint (or a campaign's next round) on a busier or idler machine would end in
     other last bits than the uninterrupted run, and a campaign would then propose other signals; the CLI
     gives torch the cores free when it starts, so the count does change between runs. The process's own
-    count is restored after.
+    count is restored after. With `keep` off the file is removed once the build finished (a temporary
+    folder about to be committed); a build that raised or was killed keeps it for the run that resumes.
 
     Raises
     ------
@@ -158,3 +159,5 @@ def pinned_threads(folder: Path) -> Iterator[int]:
         yield n
     finally:
         torch.set_num_threads(before)
+    if not keep:
+        path.unlink()

@@ -16,7 +16,7 @@ from ..results import SurrogateMetrics
 from ..schemas import Recipe
 from ..store import Store
 from .common import learning_stage, open_zarr
-from .lifecycle import THREADS_JSON, pinned_threads
+from .lifecycle import pinned_threads
 
 STAGE = "surrogate"
 
@@ -37,9 +37,9 @@ def _fit_into(
     scale = float(g.attrs["display_scale"])
     unit = g.attrs["display_unit"]
     checkpoint = tmp / "checkpoint.pt"  # a killed run resumes from it; it is not part of the artifact
-    with pinned_threads(tmp):  # the resumed run's scales and steps sum as the killed run's did
+    with pinned_threads(tmp, keep=False):  # the resumed run's scales and steps sum as the killed run's did
         fit = fit_on_arrays(U, Y, cfg, scale, unit, TrainingRun(progress, device, init_state, checkpoint))
-    for ck in [*tmp.glob("checkpoint*.pt"), tmp / THREADS_JSON]:  # every member's checkpoint
+    for ck in tmp.glob("checkpoint*.pt"):  # every member's
         ck.unlink()
     te = fit.test_rows
     if len(te):  # a recipe may hold no test split back

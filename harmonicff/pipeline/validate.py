@@ -328,7 +328,6 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
         data=data_lineage(task.root),
     )
     (tmp / "figures").mkdir(parents=True)
-    head = names.index(primary)
     gains = local_gains(task, rows[primary], np.asarray(dd["y_features"]), perturbed, step, primary, sur)
     report = {
         "reference": {"name": ref.name, "description": ref.description, "features": ref.features.tolist()},
@@ -341,7 +340,7 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
         "local_gains": gains.to_json(scale),
     }
     (tmp / "report.json").write_text(json.dumps(report, indent=2))
-    _write_signals(tmp, recipe, played, names, ref, head)
+    _write_signals(tmp, recipe, played, names, ref, names.index(primary))
     if figures:
         from ..report import write_figures, write_html, write_markdown
 
