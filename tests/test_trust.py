@@ -184,6 +184,36 @@ def test_export_refuses_a_refined_input_for_another_reference(quick_runs, tmp_pa
     assert not (tmp_path / "u.csv").exists()
 
 
+@pytest.mark.parametrize("plant", ["friction", "eha"])
+def test_an_export_carries_the_validate_of_its_own_reference_only(quick_runs, tmp_path, plant):
+    """A reference file named like a built-in reference (0.8x its waveform), validated after the built-in,
+    lends its figures neither to the built-in's export nor, once the file is edited, to the file's."""
+    import numpy as np
+    import scipy.io
+
+    from harmonicff.api import design
+    from harmonicff.pipeline.export import run_export
+    from harmonicff.references import named_reference
+
+    st = copy_store(quick_runs, tmp_path, plant)
+    name = {"friction": "sin10deg", "eha": "twoharm"}[plant]
+    grid = quick_runs[plant][1].grid
+    samples = 0.8 * named_reference(plant, name, grid).on_grid(grid, np.arange(200) / (200 * grid.f0_hz))
+    unit = {"friction": "rad", "eha": "m"}[plant]
+    fake = tmp_path / "fake.toml"
+    fake.write_text(f'name = "{name}"\n[samples]\nunit = "{unit}"\nvalues = {[float(v) for v in samples]}\n')
+    named = run_validate(st, ref_name=name, figures=False).metrics.max_abs_error
+    other = run_validate(st, ref_file=fake, figures=False).metrics.max_abs_error
+    assert abs(other - named) > 1e-6 * named  # two tasks, two figures: which one an export shows matters
+
+    assert design(st, ref_name=name).metrics["max_abs_error"] == named
+    mat = scipy.io.loadmat(run_export(st, out=tmp_path / "ff.mat", rate_hz=1000, ref_name=name, fmt="mat").waveform)
+    assert float(mat["metrics"]["max_abs_error"][0, 0].item()) == named
+    assert design(st, ref_file=fake).metrics["max_abs_error"] == other
+    fake.write_text(fake.read_text().replace("values = [", "values = [1e-9, "))  # another reference now
+    assert design(st, ref_file=fake).metrics == {}  # never validated: no figure rather than another's
+
+
 # ------------------------------------------------------------------------- 5. C header injection
 def test_hostile_recipe_name_cannot_inject_into_the_c_header(quick_runs, tmp_path):
     st = copy_store(quick_runs, tmp_path)

@@ -114,7 +114,7 @@ def feedforward_of(store: Store, task: Task) -> Feedforward:
         display_scale=float(attrs["display_scale"]),
         plant=task.recipe.name,
         source=f"{src.stage} {src.short}",
-        metrics=validated_metrics(store, validate_parents(task), task.reference.name),
+        metrics=validated_metrics(store, task),
     )
 
 
@@ -164,15 +164,21 @@ def run_export(
     return Exported(path, header, gpath, n, ff.source.replace(" ", "/"), ff.u_features)
 
 
-def validated_metrics(store: Store, parents: dict[str, str], reference: str) -> dict:
-    """The metrics of the newest validate artifact of exactly this input (its parents: the generator,
-    and the refine artifact when the input is refined) and reference; {} when it was never validated."""
-    found = [
-        a
-        for a in store.artifacts("validate")
-        if a.manifest.get("parents") == parents and a.manifest.get("metrics", {}).get("reference") == reference
-    ]
-    return found[0].manifest["metrics"] if found else {}
+def validated_metrics(store: Store, task: Task) -> dict:
+    """The metrics of the newest validate artifact of exactly this task; {} when it was never validated.
+
+    Exactly: the same input (the parents, the generator and the refine artifact of a refined input), the
+    same reference (name, features and file digest: a file named like a built-in reference, or the same
+    file edited since, is another reference) and the same validation settings (they decide the input
+    played). A validate with or without figures measured the same numbers, so either one is it.
+    """
+    parents = validate_parents(task)
+    wanted = {**task.reference_config, "validation": task.recipe.validation.model_dump(mode="json")}
+    for art in store.artifacts("validate"):
+        config = {k: v for k, v in art.manifest.get("config", {}).items() if k != "figures"}
+        if art.manifest.get("parents") == parents and config == wanted:
+            return art.manifest["metrics"]
+    return {}
 
 
 GENERATOR_SUFFIXES = (".pt2", ".onnx")

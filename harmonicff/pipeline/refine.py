@@ -51,7 +51,7 @@ from ..zarrio import label_coordinates
 from .common import holds_store
 from .lifecycle import StageResult, StageSpec, run_stage
 from .rig_trial import DEFAULT_PERIODS, RigTrials
-from .task import Task, TaskNames, reference_config, resolve_task, task_names
+from .task import Task, TaskNames, resolve_task, task_names
 
 MAX_TRIALS = 1000
 STAGE = "refine"
@@ -120,7 +120,7 @@ def run_refine(
     task = resolve_task(store, names, recipe=recipe, stage=None if rig is not None else STAGE, allow_refined=False)
     played = with_plant_overrides(task.recipe, plant_overrides or {})
     config = {
-        **reference_config(task.reference, names.get("ref_file")),
+        **task.reference_config,
         **how.config(),
         "plant": played.plant.model_dump(mode="json"),
         "validation": task.recipe.validation.model_dump(mode="json"),

@@ -26,6 +26,12 @@ class Task:
     reference: Reference
     refined: Artifact | None = None
     spectra: Artifact | None = None  # the surrogate's training spectra (its BLA is drawn beside the design)
+    reference_file: Path | None = None  # the TOML file the reference was read from (None: a named one)
+
+    @property
+    def reference_config(self) -> dict:
+        """The reference as a validate key covers it (`reference_config`): name, features, file digest."""
+        return reference_config(self.reference, self.reference_file)
 
 
 class TaskNames(TypedDict, total=False):
@@ -79,7 +85,7 @@ def resolve_task(
         check_reference(refined, ref)
     spec_key = sur.manifest["parents"].get("spectra")
     spectra = store.get("spectra", spec_key) if spec_key else None
-    return Task(gen, sur, recipe, root, ref, refined, spectra)
+    return Task(gen, sur, recipe, root, ref, refined, spectra, None if ref_file is None else Path(ref_file))
 
 
 def reference_config(ref: Reference, ref_file: Path | None) -> dict:

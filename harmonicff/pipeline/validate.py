@@ -43,7 +43,7 @@ from ..store import Store, canonical_json
 from ..zarrio import label_coordinates
 from .common import data_lineage, holds_store
 from .lifecycle import StageResult, StageSpec, run_stage
-from .task import Task, TaskNames, reference_config, resolve_task, task_names
+from .task import Task, TaskNames, resolve_task, task_names
 
 STAGE = "validate"
 
@@ -150,7 +150,7 @@ def run_validate(
     names = task_names(names, "validate")
     task = resolve_task(store, names, recipe=recipe, stage=STAGE)
     config = {
-        **reference_config(task.reference, names.get("ref_file")),
+        **task.reference_config,
         "validation": task.recipe.validation.model_dump(mode="json"),
     } | ({} if figures else {"figures": False})  # the default's keys as before the flag
     spec = StageSpec(
