@@ -43,8 +43,12 @@ def ls_(
         out.print_json(json.dumps(rows))
     else:
         artifacts_table(arts).show(out)
-    for path, why in st.broken(name):
+    broken = st.broken(name)
+    for path, why in broken:
         err.print(f"[red]CORRUPT[/] {path}: {why} (`harmonicff verify --all`)", highlight=False, markup=True)
+    if not arts and not broken:
+        where = "" if st.exists() else " (no such folder: nothing was run with this --store yet)"
+        err.print(f"no {name + ' ' if name else ''}artifacts in store {st.root}{where}", highlight=False)
 
 
 def show(key: str, store: StoreOpt = None):
@@ -63,6 +67,9 @@ def verify(
     whole = all_ or key is None
     arts = st.artifacts() if whole else [st.resolve(key)]
     report = [{"path": str(path), "ok": False, "problems": [why]} for path, why in (st.broken() if whole else [])]
+    if whole and not arts and not report:  # a gate that checked nothing must not pass: a mistyped --store
+        where = "is empty" if st.exists() else "does not exist"
+        raise UserError(f"store {st.root} {where}: nothing was verified; check --store or HARMONICFF_STORE")
     for a in arts:
         problems = st.verify(a)
         report.append({"stage": a.stage, "key": a.key, "ok": not problems, "problems": problems,

@@ -143,6 +143,14 @@ def digest_tree(folder: Path) -> dict[str, str]:
     return out
 
 
+FOUND_PREFIX = ".found-"  # <stage>/.found-<key16>: when a stage last found that artifact as its cache hit
+MAX_FOUND_BYTES = 64
+
+
+def _utc_now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="microseconds")
+
+
 @dataclass(frozen=True)
 class Artifact:
     """A committed artifact: its stage, key, folder and manifest."""
@@ -198,8 +206,20 @@ class Store:
             )
         return Artifact(stage, key, path, manifest)
 
+    def exists(self) -> bool:
+        """Whether the store's folder exists; UserError when its path is something other than a folder."""
+        if self.root.is_dir():
+            return True
+        if self.root.exists() or self.root.is_symlink():
+            raise UserError(
+                f"store {self.root} is not a folder: pass --store DIR or set HARMONICFF_STORE to the store's folder"
+            )
+        return False
+
     def _scan(self, stage: str | None) -> tuple[list[Artifact], list[tuple[Path, str]]]:
         good, broken = [], []
+        if not self.exists():
+            return good, broken
         for st in [stage] if stage else STAGES:
             d = self.root / st
             if not d.is_dir():
@@ -261,10 +281,12 @@ class Store:
         return art
 
     def latest(self, stage: str | tuple[str, ...], plant: str | None = None) -> Artifact:
-        """Newest artifact of a stage, or of any of several stages (for the plant, if given)."""
+        """Newest artifact of a stage, or of any of several stages (for the plant, if given): the one made or
+        found as a cache hit last (`made_or_found`), so a stage run without --from reads the artifact the
+        user's last command of the stage before made or found, not one made in between."""
         stages = (stage,) if isinstance(stage, str) else stage
         found = [a for st in stages for a in self.artifacts(st)]
-        found.sort(key=lambda a: a.manifest.get("created", ""), reverse=True)
+        found.sort(key=self.made_or_found, reverse=True)
         for a in found:
             if plant is None or a.plant == plant:
                 return a
@@ -274,6 +296,47 @@ class Store:
             f"no {what} in store {self.root}: run {make or 'the stage that makes it'} first (or `harmonicff "
             f"run`), or pass --from KEY"
         )
+
+    def _found_marker(self, art: Artifact) -> Path:
+        return self.root / art.stage / f"{FOUND_PREFIX}{art.short}"
+
+    @staticmethod
+    def _stale_marker(stage_dir: Path, marker: Path) -> bool:
+        """A found-marker whose artifact is gone, or the temporary file of a marker's write that was cut
+        short (left an hour: a write in progress takes microseconds and must not lose its file)."""
+        name = marker.name[len(FOUND_PREFIX) :]
+        if len(name) == 16:
+            return not (stage_dir / name).is_dir()
+        try:
+            return marker.lstat().st_mtime < _dt.datetime.now(_dt.UTC).timestamp() - 3600
+        except OSError:
+            return False
+
+    def mark_found(self, art: Artifact) -> None:
+        """Record that a stage found `art` as its cache hit now (the time `made_or_found` reads)."""
+        marker = self._found_marker(art)
+        tmp = marker.with_name(f"{marker.name}.{os.getpid()}")
+        tmp.write_text(_utc_now())
+        os.replace(tmp, marker)  # a marker is replaced whole, never read half written
+
+    def made_or_found(self, art: Artifact) -> str:
+        """When `art` was made or last found as a cache hit, whichever is later (UTC, ISO 8601)."""
+        made = str(art.manifest.get("created", ""))
+        marker = self._found_marker(art)
+        if not marker.exists() and not marker.is_symlink():
+            return made
+        try:
+            if marker.is_symlink() or not marker.is_file() or marker.stat().st_size > MAX_FOUND_BYTES:
+                raise ValueError("not a small file")
+            found = _dt.datetime.fromisoformat(marker.read_bytes().decode("ascii"))
+            if found.utcoffset() != _dt.timedelta(0):
+                raise ValueError("not a UTC time")
+        except (OSError, ValueError) as exc:
+            raise IntegrityError(
+                f"{marker}: not a time harmonicff wrote ({exc}); remove it (artifact {art.stage}/{art.short} is "
+                f"intact and counts as made at {made or 'an unknown time'} again)"
+            ) from None
+        return max(made, found.isoformat(timespec="microseconds"))
 
     def verify(self, art: Artifact) -> list[str]:
         """Problems found when recomputing every digest of the manifest (empty list = intact)."""
@@ -386,7 +449,7 @@ class Store:
         manifest.update(
             stage=stage,
             key=key,
-            created=_dt.datetime.now(_dt.UTC).isoformat(timespec="microseconds"),
+            created=_utc_now(),
             files=digest_tree(tmp),
         )
         manifest.setdefault("harmonicff_version", __version__)
@@ -449,7 +512,7 @@ class Store:
         """
         if not math.isfinite(keep_days) or keep_days < 0:
             raise UserError(f"--keep-days must be a finite number >= 0, got {keep_days}")
-        if not self.root.is_dir():
+        if not self.exists():
             return []
         if not unreferenced:
             return self._gc_temps(dry_run)
@@ -487,6 +550,8 @@ class Store:
                     and self._lock_free(st, sub.name[6:])
                 ):
                     freed.append((sub, 0))
+                elif sub.name.startswith(FOUND_PREFIX) and self._stale_marker(d, sub):
+                    freed.append((sub, 0))
         return freed if dry_run else _remove(freed)
 
     def _gc_unreferenced(self, alive: list[Artifact], keep_days: float, dry_run: bool) -> list[tuple[Path, int]]:
@@ -505,6 +570,7 @@ class Store:
             if not gone:
                 break
             gone_all += [(a.path, _size(a.path)) for a in gone]
+            gone_all += [(m, 0) for a in gone if (m := self._found_marker(a)).is_file() or m.is_symlink()]
             alive = [a for a in alive if a not in gone]
         return gone_all if dry_run else _remove(gone_all)
 

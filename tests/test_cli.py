@@ -184,6 +184,29 @@ def test_json_of_ls_verify_gc_and_run(quick_runs):
     assert {r["reference"]: r["max_abs_error"] for r in run} == {r["reference"]: val[r["reference"]] for r in run}
 
 
+@pytest.mark.parametrize("kind", ["a file", "a link to a file", "empty", "missing"])
+def test_a_store_path_that_holds_no_store_is_said_so(tmp_path, kind):
+    """ls, verify and gc on a mistyped --store: a file is exit 2 naming it; an empty or missing folder is
+    said so by ls, and verify, the CI gate, exits 2 rather than pass having checked nothing."""
+    path = tmp_path / "store"
+    if kind in ("a file", "a link to a file"):
+        (tmp_path / "notes.txt").write_text("not a store")
+        path.symlink_to(tmp_path / "notes.txt") if kind == "a link to a file" else path.write_text("x")
+    elif kind == "empty":
+        path.mkdir()
+    ls, ver, gc = (cli(c, store=path) for c in ("ls", "verify", "gc"))
+    if kind in ("a file", "a link to a file"):
+        for p in (ls, ver, gc):
+            assert p.returncode == 2 and f"store {path} is not a folder" in p.stderr, p.stderr
+        return
+    assert ls.returncode == 0 and ls.stdout.strip() == "" and f"no artifacts in store {path}" in ls.stderr
+    assert ("no such folder" in ls.stderr) == (kind == "missing")
+    where = "is empty" if kind == "empty" else "does not exist"
+    assert ver.returncode == 2 and f"store {path} {where}: nothing was verified" in ver.stderr, ver.stderr
+    assert gc.returncode == 0 and "removed 0 item(s)" in gc.stderr
+    assert path.exists() == (kind == "empty")  # none of them made a store where there was none
+
+
 def test_quiet_commands_print_their_result_and_nothing_else(quick_runs, tmp_path):
     """--quiet on the commands that make no stage artifact too: a CI script passes it to every command."""
     st, _, _ = quick_runs["friction"]

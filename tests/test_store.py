@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import zarr
 
+from harmonicff.errors import IntegrityError
 from harmonicff.pipeline.simulate import run_simulate, simulate_config
 from harmonicff.pipeline.spectra import run_spectra
 from harmonicff.recipes import load_recipe
@@ -91,6 +92,42 @@ def test_latest_parent_of_same_plant(tmp_path):
     assert st.latest("simulate", "friction").key == f.key
     assert st.latest("simulate").key == e.key
     assert run_spectra(st, plant="friction").artifact.manifest["parents"]["simulate"] == f.key
+
+
+@pytest.mark.parametrize("plant", ["friction", "eha"])
+def test_a_stage_without_from_reads_what_the_last_command_made_or_found(tmp_path, plant):
+    """simulate A, simulate B, simulate A again (a cache hit): spectra without --from reads A, the
+    artifact the last command showed, not B, made in between. The marker of a cache hit is data: an
+    edited or linked one is an integrity error naming it, and gc removes it with its artifact."""
+    st = Store(tmp_path)
+    rec = small(plant)
+    if plant == "eha":  # the EHA's eager steps are slow: four signals make no odds here
+        rec = rec.model_copy(update={"excitation": rec.excitation.model_copy(update={"samples": 4})})
+    a = run_simulate(rec, st).artifact
+    other = rec.model_copy(update={"excitation": rec.excitation.model_copy(update={"seed": rec.excitation.seed + 1})})
+    b = run_simulate(other, st).artifact
+    assert st.latest("simulate", plant).key == b.key
+    again = run_simulate(rec, st)
+    assert again.cached and again.artifact.key == a.key
+    assert st.latest("simulate", plant).key == a.key
+    assert run_spectra(st, plant=plant).artifact.manifest["parents"]["simulate"] == a.key
+    assert st.made_or_found(a) > st.made_or_found(b) == b.manifest["created"] > a.manifest["created"]
+
+    marker = tmp_path / "simulate" / f".found-{a.short}"
+    for hostile in (b"yesterday", b"2026-12-22T13:00:00", b"\xff" * 8, b"9" * 65):
+        marker.write_bytes(hostile)
+        with pytest.raises(IntegrityError, match=f"{marker.name}.*remove it"):
+            st.latest("simulate", plant)
+    marker.unlink()
+    marker.symlink_to("/dev/zero")
+    with pytest.raises(IntegrityError, match=marker.name):
+        st.latest("simulate", plant)
+    marker.unlink()
+    assert st.latest("simulate", plant).key == b.key  # without its marker, A counts as made before B
+
+    run_simulate(rec, st)  # found again: marked again
+    st.gc(unreferenced=True, keep_days=0)
+    assert not list((tmp_path / "simulate").glob(".found-*")) and not st.artifacts()
 
 
 @pytest.mark.parametrize("plant", ["friction", "eha"])

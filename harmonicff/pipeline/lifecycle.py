@@ -94,7 +94,9 @@ def run_stage(
     with store.in_use(), store.lock(spec.stage, key):
         hit = store.get(spec.stage, key)
         if hit is not None:
-            return StageResult(hit, True, time.perf_counter() - t0, stored_metrics(hit))
+            metrics = stored_metrics(hit)
+            store.mark_found(hit)  # the next stage without --from reads this one, not one made before now
+            return StageResult(hit, True, time.perf_counter() - t0, metrics)
         tmp = store.temp_folder(spec.stage, key)
         if not spec.resumable:
             store.discard(tmp)
