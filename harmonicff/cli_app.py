@@ -19,7 +19,7 @@ from .errors import UserError
 from .recipes import load_recipe
 from .store import Store
 from .terminal import RichProgress as _RichProgress
-from .terminal import err, out
+from .terminal import err, made_from, out
 
 app = typer.Typer(
     name="harmonicff",
@@ -165,7 +165,10 @@ def print_metrics(command_name: str, res, as_json: bool, text) -> None:
     else:
         err.print(text, highlight=False)
     status = "cache hit" if res.cached else "built"
-    err.print(f"[bold]{command_name}[/] {res.artifact.short} ({status}) in {res.seconds:.1f} s", highlight=False)
+    err.print(
+        f"[bold]{command_name}[/] {res.artifact.short} ({status}) in {res.seconds:.1f} s{made_from(res.artifact)}",
+        highlight=False,
+    )
     if not as_json:
         out.print(res.artifact.key, highlight=False)
 

@@ -178,6 +178,21 @@ def export(
     also = f", generator -> {r.generator}" if r.generator else ""
     if not quiet:
         err.print(f"export: {r.samples} samples from {r.source} -> {r.waveform}, {r.header}{also}", highlight=False)
+        v = r.validated
+        if v:
+            err.print(f"validated on the plant: max |e| {v['max_abs_error']:.4g} {v['unit']}", highlight=False)
+        elif r.simulated:
+            err.print(
+                "[yellow]warning:[/] this input was never validated on the plant: `harmonicff validate` with the "
+                "same --ref/--ref-file and --from shows how it tracks before it drives the actuator",
+                highlight=False,
+            )
+        else:
+            err.print(
+                "[yellow]note:[/] a rig has no simulator to validate this input on: `harmonicff refine --rig` plays "
+                "it on the rig and measures how it tracks there",
+                highlight=False,
+            )
     out.print(str(r.waveform), highlight=False)
 
 

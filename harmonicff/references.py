@@ -96,6 +96,8 @@ NAMED = {
 def named_reference(plant_kind: str, name: str, grid: FrequencyGrid) -> Reference:
     """A named reference of a plant kind (sin10deg, square45mm, ...) on a grid."""
     refs = NAMED.get(plant_kind, {})
+    if not refs:
+        raise UserError(f"plant kind {plant_kind!r} has no named references ({name!r} given): use --ref-file FILE")
     if name not in refs:
         raise UserError(
             f"unknown reference {name!r} for plant {plant_kind!r}; valid: {', '.join(refs)} (or --ref-file FILE)"

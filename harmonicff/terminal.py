@@ -146,11 +146,20 @@ class _PlainProgress:
         self.console.print(", ".join(parts), highlight=False, markup=False)
 
 
+def made_from(art: Artifact) -> str:
+    """ ", from <parent stage> <key16> (<plant>, <scale>)": what an artifact was made from, which a stage run
+    without --from chose itself (the newest), so the line says which one it was; "" for no parent."""
+    m = art.manifest
+    source = ", ".join(f"{stage} {key[:16]}" for stage, key in sorted(m.get("parents", {}).items()))
+    return f", from {source} ({m.get('plant', '')}, {m.get('scale', '') or 'no scale'})" if source else ""
+
+
 def stage_line(command: str, res) -> None:
-    """`<command> <key> (built|cache hit) <headline> in <s> s` on stderr, and the full key on stdout."""
+    """`<command> <key> (built|cache hit) <headline> in <s> s, from <parents>` on stderr, the key on stdout."""
     status = "cache hit" if res.cached else "built"
     err.print(
-        f"[bold]{command}[/] {res.artifact.short} ({status}) {res.metrics.headline()} in {res.seconds:.1f} s",
+        f"[bold]{command}[/] {res.artifact.short} ({status}) {res.metrics.headline()} in {res.seconds:.1f} s"
+        + made_from(res.artifact),
         highlight=False,
     )
     out.print(res.artifact.key, highlight=False)

@@ -21,6 +21,7 @@ def test_simulate_then_spectra_quick(store, plant):
     skey = s.stdout.strip().splitlines()[-1]
     man = json.loads(cli("show", skey[:10], store=store, check=0).stdout)
     assert man["parents"]["simulate"] == key and man["stage"] == "spectra"
+    assert f"from simulate {key[:16]} ({plant}, quick)" in s.stderr  # which one the newest was, said
     assert man["metrics"]["samples"] == 60
     assert "ok simulate/" in cli("verify", "--all", store=store, check=0).stdout
 
@@ -215,6 +216,14 @@ def test_quiet_commands_print_their_result_and_nothing_else(quick_runs, tmp_path
     assert (p.stdout.strip(), p.stderr) == (str(u), "") and u.is_file()
     loud = cli("export", "--ref", "sin10deg", "--out", tmp_path / "v.csv", store=st.root, check=0)
     assert loud.stderr.startswith("export: ") and loud.stdout.strip() == str(tmp_path / "v.csv")
+    gen = st.latest("generator").key
+    val = next(a for a in st.artifacts("validate") if a.manifest["config"]["reference"] == "sin10deg"
+               and a.manifest["parents"] == {"generator": gen})  # fmt: skip
+    assert f"validated on the plant: max |e| {val.manifest['metrics']['max_abs_error']:.4g} deg" in loud.stderr
+    ref = tmp_path / "never.toml"
+    ref.write_text('name = "never"\n[[component]]\namplitude = 6.0\nunit = "deg"\nfrequency_hz = 1.0\n')
+    never = cli("export", "--ref-file", ref, "--out", tmp_path / "w.csv", store=st.root, check=0)
+    assert "warning: this input was never validated on the plant" in never.stderr, never.stderr
     assert (tmp_path / "v.csv").read_bytes() == u.read_bytes()
     ex = tmp_path / "rig_run"
     p = cli("excite", "--plant", "friction", "--scale", "quick", "--export", ex, "--quiet", check=0)

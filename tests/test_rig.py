@@ -321,6 +321,12 @@ def test_a_rig_without_a_simulator_runs_excite_import_spectra_surrogate(tmp_path
     cli("fit-generator", store=store, check=0)
     p = cli("validate", "--ref", "sin10deg", store=store)
     assert p.returncode == 2 and "no simulator" in p.stderr
+    p = cli("export", "--ref", "sin10deg", "--out", tmp_path / "ff.csv", store=store)
+    assert p.returncode == 2 and "plant kind 'rig' has no named references" in p.stderr and "--ref-file" in p.stderr
+    ref = tmp_path / "task.toml"
+    ref.write_text('name = "task"\n[[component]]\namplitude = 8.0\nunit = "deg"\nfrequency_hz = 1.0\n')
+    p = cli("export", "--ref-file", ref, "--out", tmp_path / "ff.csv", store=store, check=0)
+    assert "no simulator to validate this input on: `harmonicff refine --rig`" in p.stderr, p.stderr
 
 
 def test_the_noise_allowance_is_what_noise_alone_gives():

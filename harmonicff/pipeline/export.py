@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Unpack
 
@@ -36,6 +36,8 @@ class Exported:
     samples: int
     source: str
     u_features: np.ndarray
+    validated: dict = field(default_factory=dict)  # validate's metrics of this very task ({}: never validated)
+    simulated: bool = True  # whether harmonicff can validate it (False: a rig without a simulator)
 
     @property
     def waveform_csv(self) -> Path:
@@ -161,7 +163,8 @@ def run_export(
     gpath = None
     if generator_out is not None:
         gpath = export_generator(task.generator, Path(generator_out))
-    return Exported(path, header, gpath, n, ff.source.replace(" ", "/"), ff.u_features)
+    source = ff.source.replace(" ", "/")
+    return Exported(path, header, gpath, n, source, ff.u_features, ff.metrics, task.recipe.plant.kind != "rig")
 
 
 def validated_metrics(store: Store, task: Task) -> dict:
