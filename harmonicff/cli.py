@@ -46,16 +46,18 @@ from .cli_options import (
 from .errors import UserError
 from .recipes import plant_params
 from .resources import free_cores
-from .terminal import campaign_lines, err, out, scale_note, stage_line, tracking_table
+from .terminal import campaign_lines, err, model_note, out, scale_note, stage_line, tracking_table
 
 HEAVY_COMMANDS = {"simulate", "fit-surrogate", "fit-generator", "validate", "run", "refine", "acquire", "bench"}
 
 
 def smoke_note(results) -> None:
-    """Under validated figures of a smoke-test scale, say that they are one (on stderr)."""
-    note = scale_note({r.artifact.manifest.get("scale", "") for r in results})
-    if note:
-        err.print(note, highlight=False, style="yellow")
+    """Under validated figures, say it when they are of a smoke-test scale, or of the recipe's model while
+    the data came from a rig (on stderr)."""
+    sources = {(getattr(r.metrics, "data", None) or {}).get("source", "") for r in results}
+    for note in (scale_note({r.artifact.manifest.get("scale", "") for r in results}), model_note(sources)):
+        if note:
+            err.print(note, highlight=False, style="yellow")
 
 
 # ---------------------------------------------------------------------------------------- stages

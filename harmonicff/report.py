@@ -327,7 +327,8 @@ def data_line(d: dict) -> str:
         + (", ".join(defects) + " excluded; " if defects else "")
         + (f"{d['filled_samples']} missing samples filled; " if d.get("filled_samples") else "")
         + ("resampled onto whole periods; " if d.get("resampled") else "")
-        + f"{snr_text}), artifact {d['key'][:16]}."
+        + f"{snr_text}), artifact {d['key'][:16]}. The tracking above is of the recipe's plant model, "
+        "simulated, not of the rig the recordings came from: `harmonicff refine --rig` measures it there."
     )
 
 

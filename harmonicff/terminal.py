@@ -246,6 +246,20 @@ def scale_note(scales: set[str]) -> str | None:
     )
 
 
+MEASURED_DATA = ("import", "campaign")  # lineage roots of recordings (a rig), not of simulation
+
+
+def model_note(data_sources: set[str]) -> str | None:
+    """What to print under validated figures of a generator trained on a rig's recordings: validate plays
+    the recipe's plant model in simulation, which the rig may not follow."""
+    if not data_sources & set(MEASURED_DATA):
+        return None
+    return (
+        "note: these errors are of the recipe's plant model, simulated; the training data came from a rig, "
+        "which may differ from the model: `harmonicff refine --rig` measures the tracking on the rig itself"
+    )
+
+
 def artifacts_table(arts: list[Artifact]) -> Rows:
     """`ls`: stage, key, plant, scale, creation time and each artifact's headline."""
     t = Rows(("stage", "key", "plant", "scale", "created", "summary"))

@@ -45,6 +45,9 @@ def test_rig_workflow_script_quick(tmp_path):
     val = st.latest("validate", "friction")
     assert val.manifest["metrics"]["data"]["source"] == "import"
     assert "estimated SNR of y" in val.file("report.md").read_text()
+    # validate played the recipe's model, not the rig: the report and the command say so
+    assert "of the recipe's plant model, simulated, not of the rig" in val.file("report.md").read_text()
+    assert "these errors are of the recipe's plant model" in p.stderr
     assert (tmp_path / "run" / "feedforward" / "sin10deg.csv").is_file()
 
 

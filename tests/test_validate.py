@@ -26,6 +26,8 @@ def test_validate_report_files_and_numbers(quick_runs, plant):
             assert a.file(f).is_file(), f
         rep = json.loads(a.file("report.json").read_text())
         m = r.summary
+        # simulated data: the plant played is the one the data came from, so no note that it may not be
+        assert m["data"]["source"] == "simulate" and "not of the rig" not in a.file("report.md").read_text()
         dd = rep["results"][m["input"]]
         # the constraint layer held on the plant input: at most N components, the reference's own among them
         ref = named_reference(plant, m["reference"], rec.grid)
