@@ -82,6 +82,19 @@ class RigAdapter(abc.ABC):
         """What names this rig in a key (a refine on it depends on its measurements)."""
 
 
+MAX_TIMEOUT_S = 366 * 86400.0  # a year: longer than any rig batch, and within what the OS can wait for
+
+
+def check_timeout(timeout_s: float) -> float:
+    """`timeout_s` [s] if a rig can be waited for that long, else a UserError naming --timeout."""
+    if not (math.isfinite(timeout_s) and 0 < timeout_s <= MAX_TIMEOUT_S):
+        raise UserError(
+            f"--timeout must be a finite number of seconds > 0 and at most {MAX_TIMEOUT_S:g} (a year), "
+            f"got {timeout_s:g}"
+        )
+    return float(timeout_s)
+
+
 class CommandAdapter(RigAdapter):
     """Runs `command` (a string; `{folder}` is replaced by the folder, else the folder is appended) and
     waits at most `timeout_s` for it. A nonzero exit, a timeout or missing recordings is a UserError
@@ -92,8 +105,7 @@ class CommandAdapter(RigAdapter):
     def __init__(self, command: str, timeout_s: float = 3600.0):
         if not command.strip():
             raise UserError("--rig-command is empty: give the command that plays a folder on your rig")
-        if not (math.isfinite(timeout_s) and timeout_s > 0):
-            raise UserError(f"--timeout must be a finite number of seconds > 0, got {timeout_s}")
+        check_timeout(timeout_s)
         try:
             self.argv = shlex.split(command)
         except ValueError as exc:

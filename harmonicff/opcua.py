@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .adapters import RIG_FORMAT, RIG_JSON, RigAdapter, RigRun, read_rig_run
+from .adapters import RIG_FORMAT, RIG_JSON, RigAdapter, RigRun, check_timeout, read_rig_run
 from .errors import UserError
 from .rigfiles import read_excitation, write_recording_meta
 
@@ -114,8 +114,7 @@ class OpcUaAdapter(RigAdapter):
     def __init__(self, endpoint: str, timeout_s: float = 3600.0, connect_timeout_s: float = 10.0):
         if not endpoint.startswith("opc.tcp://"):
             raise UserError(f"--endpoint {endpoint!r}: give an OPC UA endpoint, opc.tcp://HOST:PORT")
-        if not (math.isfinite(timeout_s) and timeout_s > 0):
-            raise UserError(f"--timeout must be a finite number of seconds > 0, got {timeout_s}")
+        check_timeout(timeout_s)
         self.endpoint = endpoint
         self.timeout_s = timeout_s
         self.connect_timeout_s = connect_timeout_s

@@ -143,6 +143,7 @@ def digest_tree(folder: Path) -> dict[str, str]:
     return out
 
 
+MAX_KEEP_DAYS = 36525.0  # gc --keep-days: a cutoff older than this predates every artifact (and the calendar's range)
 FOUND_PREFIX = ".found-"  # <stage>/.found-<key16>: when a stage last found that artifact as its cache hit
 MAX_FOUND_BYTES = 64
 
@@ -510,8 +511,11 @@ class Store:
         from before it reads its parents until it commits) it refuses rather than remove a parent in use.
         A symbolic link is removed as a link, never followed. UserError lists what could not be removed.
         """
-        if not math.isfinite(keep_days) or keep_days < 0:
-            raise UserError(f"--keep-days must be a finite number >= 0, got {keep_days}")
+        if not (math.isfinite(keep_days) and 0 <= keep_days <= MAX_KEEP_DAYS):
+            raise UserError(
+                f"--keep-days must be a finite number of days from 0 to {MAX_KEEP_DAYS:g} (a century), "
+                f"got {keep_days:g}"
+            )
         if not self.exists():
             return []
         if not unreferenced:

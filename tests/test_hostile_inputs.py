@@ -332,6 +332,43 @@ def test_numeric_options(quick_runs, option, value):
         assert tree_snapshot(st_.root) == before
 
 
+HUGE_NUMBERS = st.one_of(
+    st.sampled_from(["1e19", "1e30", "1e300", str(10**20)]),
+    st.floats(min_value=1e15, max_value=1e300).map(repr),
+    st.integers(min_value=10**15, max_value=10**40).map(str),
+)
+
+
+@settings(suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(
+    option=st.sampled_from(
+        ["export --rate", "refine --trials", "gc --keep-days", "import --periods", "simulate --samples"]
+        + ["acquire --timeout"]
+    ),
+    value=HUGE_NUMBERS,
+)
+def test_huge_numeric_options_are_refused_not_crashed(quick_runs, option, value):
+    """A finite number too large for what it counts (1e30 days, a timeout the OS cannot wait for): exit 2
+    naming the option, never an OverflowError, and the store unchanged."""
+    st_, _, _ = quick_runs["friction"]
+    cmd, opt = option.split()
+    with tempfile.TemporaryDirectory() as d:
+        extra = {
+            "export": ["--ref", "sin10deg", "--out", Path(d) / "u.csv"],
+            "refine": ["--ref", "sin10deg", "--quiet"],
+            "gc": ["--unreferenced", "--dry-run"],
+            "import": [rig_folder(Path(d)), "--plant-spec", REPO / "stages" / "friction.toml", "--quiet"],
+            "simulate": ["--plant", "friction", "--quiet"],
+            "acquire": ["--plant", "friction", "--scale", "quick", "--rig", "command", "--rig-command", "false"],
+        }[cmd]
+        before = tree_snapshot(st_.root)
+        code, out, crash = invoke(cmd, *extra, opt, value, "--store", st_.root)
+        assert crash is None and code == 2, out
+        names = {"--samples": ("--samples", "signals"), "--periods": ("--periods", "periods")}.get(opt, (opt,))
+        assert any(n in out for n in names) or "Invalid value" in out, out
+        assert tree_snapshot(st_.root) == before
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("n", [1_000_000])
 def test_a_long_sampled_reference_is_inside_its_class(quick_runs, tmp_path, n):
