@@ -81,7 +81,7 @@ def simulate(
     from .pipeline.simulate import run_simulate  # after the recipe: a bad one is refused without torch
 
     runner = None
-    if workers or scheduler:
+    if workers is not None or scheduler:
         from .distributed import dask_chunk_runner
 
         runner = dask_chunk_runner(workers=workers, scheduler=scheduler, connect_timeout_s=scheduler_timeout)

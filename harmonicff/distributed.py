@@ -8,6 +8,7 @@ run because each chunk is computed and encoded the same way wherever it runs.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 
 from .errors import UserError
@@ -28,8 +29,15 @@ def dask_chunk_runner(workers: int | None = None, scheduler: str | None = None, 
         from dask.distributed import Client, LocalCluster, as_completed
     except ImportError:  # pragma: no cover - depends on the environment
         raise UserError("--workers/--scheduler need dask.distributed: pip install 'harmonicff[dist]'") from None
-    if workers is not None and workers < 1:
-        raise UserError(f"--workers must be at least 1, got {workers}")
+    if workers is not None and scheduler:
+        raise UserError("--workers starts a local cluster and --scheduler uses a running one: give one of them")
+    cores = os.cpu_count() or 1
+    if workers is not None and not 1 <= workers <= cores:
+        # each worker is a process with its own torch: more than the cores only slows the run and fills memory
+        raise UserError(
+            f"--workers must be from 1 to this machine's {cores} cores, got {workers}; for more machines "
+            "start a dask scheduler and workers there and pass --scheduler ADDRESS"
+        )
 
     remote = None
     if scheduler:  # connect now, before the stage writes anything: a wrong address is refused up front

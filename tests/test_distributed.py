@@ -59,3 +59,18 @@ def test_existing_scheduler_matches_serial(tmp_path):
     ms = json.loads((tmp_path / "serial" / "simulate" / key[:16] / "manifest.json").read_text())
     mr = json.loads((tmp_path / "remote" / "simulate" / key[:16] / "manifest.json").read_text())
     assert ms["files"] == mr["files"]
+
+
+@pytest.mark.parametrize(
+    "extra", [["--workers", "0"], ["--workers", "cores+1"], ["--workers", "1", "--scheduler", "tcp://127.0.0.1:1"]]
+)
+def test_a_cluster_the_machine_cannot_hold_is_refused_before_it_starts(tmp_path, extra):
+    """--workers 0 (it ran serially, as if not given), more workers than cores (100 000 processes started
+    until the machine gave out), both --workers and --scheduler (the workers were dropped): exit 2."""
+    import os
+
+    extra = [str((os.cpu_count() or 1) + 1) if a == "cores+1" else a for a in extra]
+    p = cli("simulate", "--plant", "friction", "--scale", "quick", "--samples", "20", *extra, store=tmp_path / "s")
+    assert p.returncode == 2, p.stderr
+    assert ("give one of them" if "--scheduler" in extra else f"got {extra[1]}") in p.stderr, p.stderr
+    assert not (tmp_path / "s").exists()
