@@ -313,6 +313,11 @@ def acquire(
             )
         res = run_acquire(rec, session.open(), adapter, scale=sc, folder=folder, progress=session.progress())
         return stage_line(f"acquire ({adapter.name} rig)", res)
+    if samples is not None or folder is not None:  # a campaign sizes and files its rounds itself
+        raise UserError(
+            "--samples and --folder are one batch's size and folder; a campaign sizes its rounds from --budget and "
+            "keeps them under the store's campaigns/: leave them out"
+        )
     plan = campaign_plan(
         duration_s(budget),
         rounds,

@@ -66,7 +66,10 @@ class SignalFormat(StrEnum):
 
 PlantOpt = Annotated[str | None, typer.Option("--plant", "-p", help="case study: friction or eha")]
 RecipeOpt = Annotated[Path | None, typer.Option("--recipe", help="recipe TOML file (instead of --plant)")]
-ScaleOpt = Annotated[str | None, typer.Option("--scale", "-s", help="recipe scale: quick, laptop, paper")]
+ScaleOpt = Annotated[
+    str | None,
+    typer.Option("--scale", "-s", help="recipe scale: paper or the recipe's [scales.NAME] (quick, laptop, rig, …)"),
+]
 StoreOpt = Annotated[
     Path | None,
     typer.Option(

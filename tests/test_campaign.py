@@ -338,6 +338,9 @@ def test_a_budget_that_is_not_a_duration_is_refused(text):
         (["--budget", "1h", "--start-fraction", "0"], "start_fraction: Input should be greater than 0"),
         (["--budget", "1h", "--start-fraction", "1.5"], "start_fraction: Input should be less than or equal to 1"),
         (["--start-fraction", "0.5"], "give --budget"),
+        # one batch's options: a campaign ignored them (and --samples gave it another key, so another campaign)
+        (["--budget", "1h", "--samples", "50"], "--samples and --folder are one batch's"),
+        (["--budget", "1h", "--folder", "elsewhere"], "--samples and --folder are one batch's"),
     ],
 )
 def test_acquire_refuses_a_campaign_it_cannot_run(tmp_path, args, message):
