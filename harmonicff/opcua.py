@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .adapters import RIG_FORMAT, RIG_JSON, RigAdapter, RigRun, check_timeout, read_rig_run
+from .adapters import RIG_FORMAT, RIG_JSON, RigAdapter, RigRun, check_timeout, read_rig_run, require_finite_snr
 from .errors import UserError
 from .rigfiles import read_excitation, write_recording_meta
 
@@ -373,10 +373,25 @@ def virtual_player(recipe, *, snr_db: float | None = 30.0, seed: int = 0, chains
     return play
 
 
+def _port(text: str) -> int:
+    """A TCP port to listen on (argparse type): 1..65535; 0, an OS-chosen one, could not be printed as
+    the endpoint to connect to."""
+    import argparse
+
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{port} is not a TCP port: give 1..65535")
+    return port
+
+
 def main(argv: list[str] | None = None) -> int:
     """`python -m harmonicff.opcua --plant friction [--scale quick] [--port 4840] [--snr 30]`: the virtual
     rig behind an OPC UA server on 127.0.0.1 (prints its endpoint when it listens)."""
     import argparse
+    import logging
     import sys
 
     from .recipes import load_recipe, plant_params, with_plant_overrides
@@ -385,15 +400,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plant", required=True, help="case study or recipe file the rig's plant comes from")
     ap.add_argument("--scale", default=None)
     ap.add_argument("--host", default="127.0.0.1")
-    ap.add_argument("--port", type=int, default=4840)
+    ap.add_argument("--port", type=_port, default=4840, help="TCP port to listen on, 1..65535")
     ap.add_argument("--snr", type=float, default=30.0, help="white noise on y [dB]")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--plant-param", action="append", default=[], help="NAME=VALUE: the rig's plant differs")
     a = ap.parse_args(argv)
     try:
+        require_finite_snr(a.snr)
+        # asyncua logs a failed start as a traceback before it raises; the error below says it in one line
+        logging.getLogger("asyncua.server.server").setLevel(logging.CRITICAL)
         recipe = with_plant_overrides(load_recipe(a.plant, a.scale, {})[0], plant_params(a.plant_param))
         player = virtual_player(recipe, snr_db=a.snr, seed=a.seed)
-        asyncio.run(serve(player, a.host, a.port, ready=lambda e: print(f"listening on {e}", flush=True)))
+        try:
+            asyncio.run(serve(player, a.host, a.port, ready=lambda e: print(f"listening on {e}", flush=True)))
+        except OSError as exc:  # the port is taken, the host is not this machine's or cannot be resolved
+            raise UserError(
+                f"cannot listen on opc.tcp://{a.host}:{a.port} ({exc.strerror or exc}): choose another --port, "
+                "or a --host that names this machine"
+            ) from None
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

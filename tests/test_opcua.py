@@ -221,3 +221,33 @@ def test_signals_an_opc_ua_rig_did_not_see_settle_are_not_used(tmp_path):
     unsettled = [i for i in range(SIGNALS) if i % 5 == 2]
     assert res.metrics.rig_unsettled == len(unsettled) and res.metrics.usable == SIGNALS - len(unsettled)
     assert np.flatnonzero(~open_zarr(res.artifact)["converged"][:]).tolist() == unsettled
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--port", "99999"], "99999 is not a TCP port: give 1..65535"),
+        (["--port", "0"], "0 is not a TCP port"),  # an OS-chosen port: the endpoint printed would be :0
+        (["--snr", "nan"], "--snr must be a finite number of dB"),
+        (["--host", "no-such-host.invalid"], "cannot listen on opc.tcp://no-such-host.invalid:"),
+        (["--port", "TAKEN"], "address already in use"),
+    ],
+)
+def test_the_virtual_rig_server_refuses_what_it_cannot_serve(args, message, capsys):
+    """`python -m harmonicff.opcua` (its `main`) with a port out of range, a NaN noise level, an unknown
+    host or a port another process holds: exit 2 and a message naming it (they were tracebacks, or a
+    server on :0)."""
+    from harmonicff.opcua import main
+
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        args = [str(holder.getsockname()[1]) if a == "TAKEN" else a for a in args]
+        if "--port" not in args:
+            args += ["--port", str(free_port())]
+        try:
+            code = main(["--plant", "friction", "--scale", "quick", *args])
+        except SystemExit as exc:  # argparse refuses an argument so
+            code = exc.code
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and "Traceback" not in err, err
