@@ -184,7 +184,8 @@ def test_export_refuses_a_refined_input_for_another_reference(quick_runs, tmp_pa
     assert not (tmp_path / "u.csv").exists()
 
 
-@pytest.mark.parametrize("plant", ["friction", "eha"])
+# the EHA twin (two eager EHA validates, ~19 s) checks no path the friction one does not: slow
+@pytest.mark.parametrize("plant", ["friction", pytest.param("eha", marks=pytest.mark.slow)])
 def test_an_export_carries_the_validate_of_its_own_reference_only(quick_runs, tmp_path, plant):
     """A reference file named like a built-in reference (0.8x its waveform), validated after the built-in,
     lends its figures neither to the built-in's export nor, once the file is edited, to the file's."""
