@@ -233,6 +233,13 @@ def run(
     else:
         tracking_table([(r.metrics, r.artifact.key) for r in results]).show(out)
         smoke_note(results)
+    if not results:
+        err.print(
+            f"note: nothing validated: plant kind {rec.plant.kind!r} has no named references; "
+            "`harmonicff validate --recipe RECIPE --ref-file FILE` measures how the generator tracks yours",
+            highlight=False,
+            style="yellow",
+        )
 
 
 @command(epilog="Example: harmonicff refine --plant eha --ref twoharm --trials 5 --plant-param P_s=8e6")

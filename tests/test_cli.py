@@ -172,6 +172,16 @@ def test_tables_in_a_log_are_records_nothing_cut(quick_runs):
     assert all(len(x) <= 80 for x in ls.splitlines())
 
 
+def test_run_refuses_a_reference_name_before_it_simulates(tmp_path):
+    """`run --ref` a name the plant kind lacks: exit 2 at once, nothing simulated or trained (it ran
+    every stage, minutes at the laptop scale, and failed at validate)."""
+    p = cli(
+        "run", "--plant", "friction", "--scale", "quick", "--ref", "sin10deg", "--ref", "sin7dg", store=tmp_path / "s"
+    )
+    assert p.returncode == 2 and "unknown reference 'sin7dg'" in p.stderr and "sin7deg, sin10deg" in p.stderr
+    assert not (tmp_path / "s").exists()
+
+
 def test_json_of_ls_verify_gc_and_run(quick_runs):
     st, _, _ = quick_runs["friction"]
     arts = json.loads(cli("ls", "--json", store=st.root, check=0).stdout)

@@ -48,6 +48,7 @@ def test_nonlinear_custom_plant_pipeline_and_refine(tmp_path):
     st = tmp_path / "s"
     p = cli("run", "--recipe", RECIPE, "--scale", "quick", "--quiet", store=st, check=0)
     assert "fit-generator" in p.stderr
+    assert "nothing validated: plant kind 'python' has no named references" in p.stderr  # said, not left out
     ref = tmp_path / "r.toml"
     ref.write_text(REF.replace("30.0", "20.0"))  # 20 mm needs ~0.5 N, inside the 0.8 N the excitation covered
     rec, _ = load_recipe(str(RECIPE), "quick")  # a python plant is built only from a recipe the user names

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from ..progress import ProgressSink
-from ..references import NAMED
+from ..references import NAMED, named_reference
 from ..schemas import Recipe
 from ..store import Store
 from .generator import run_fit_generator
@@ -26,13 +26,17 @@ def run_all(
     device: str = "cpu",
     on_stage: Callable[[str, StageResult], None] | None = None,
 ) -> list[StageResult]:
-    """Simulate -> spectra -> fit-surrogate -> fit-generator -> validate (each named reference)."""
+    """Simulate -> spectra -> fit-surrogate -> fit-generator -> validate (each of `refs`, default every named
+    reference of the plant kind; a name the kind lacks is refused before anything runs)."""
 
     def note(name, r):
         if on_stage:
             on_stage(name, r)
         return r
 
+    names = refs or list(NAMED.get(recipe.plant.kind, {}))
+    for n in names:  # a mistyped name is refused before the simulation and training, not hours after
+        named_reference(recipe.plant.kind, n, recipe.grid)
     sim = note("simulate", run_simulate(recipe, store, scale=scale, progress=progress))
     spec = note("spectra", run_spectra(store, from_key=sim.artifact.key, progress=progress))
     sur = note(
@@ -43,7 +47,6 @@ def run_all(
         "fit-generator",
         run_fit_generator(store, from_key=sur.artifact.key, recipe=recipe, progress=progress, device=device),
     )
-    names = refs or list(NAMED.get(recipe.plant.kind, {}))
     return [
         note("validate", run_validate(store, recipe=recipe, ref_name=n, from_key=gen.artifact.key, progress=progress))
         for n in names
