@@ -81,6 +81,10 @@ class RigAdapter(abc.ABC):
     def identity(self) -> dict:
         """What names this rig in a key (a refine on it depends on its measurements)."""
 
+    def check_reachable(self) -> None:  # noqa: B027 (a rig with nothing to check passes: not abstract)
+        """UserError now if the rig cannot be reached, before the computing a first play waits for (a
+        campaign's prior takes minutes); a rig with nothing to check passes."""
+
 
 MAX_TIMEOUT_S = 366 * 86400.0  # a year: longer than any rig batch, and within what the OS can wait for
 
@@ -115,6 +119,14 @@ class CommandAdapter(RigAdapter):
 
     def identity(self) -> dict:
         return {"adapter": self.name, "command": self.command}
+
+    def check_reachable(self) -> None:
+        program = self.argv[0] if self.argv else ""
+        if "{folder}" not in program and shutil.which(program) is None:
+            raise UserError(
+                f"--rig-command {self.command!r}: {program!r} is not a program on PATH or an executable file; "
+                f"nothing was played: fix the command"
+            )
 
     def arguments(self, folder: Path) -> list[str]:
         if any("{folder}" in a for a in self.argv):

@@ -122,6 +122,19 @@ class OpcUaAdapter(RigAdapter):
     def identity(self) -> dict:
         return {"adapter": self.name, "endpoint": self.endpoint}
 
+    def check_reachable(self) -> None:
+        async def look() -> None:
+            async with _asyncua().Client(self.endpoint, timeout=self.connect_timeout_s) as client:
+                await _nodes(client, self.endpoint)  # the rig's object and variables, not just a server
+
+        try:
+            asyncio.run(look())
+        except (OSError, TimeoutError) as exc:
+            raise UserError(
+                f"OPC UA rig at {self.endpoint}: {type(exc).__name__}: {exc or 'no answer'}; nothing was played. "
+                f"Is the server running and reachable?"
+            ) from None
+
     def play(self, folder: Path) -> RigRun:
         from .rig_process import exported_inputs, logging_plan
 

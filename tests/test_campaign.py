@@ -356,6 +356,27 @@ def test_acquire_refuses_a_campaign_it_cannot_run(tmp_path, args, message):
 
 
 @pytest.mark.parametrize(
+    ("rig", "message"),
+    [
+        (["--rig", "opcua", "--endpoint", "opc.tcp://127.0.0.1:1"], "nothing was played. Is the server running"),
+        (["--rig", "command", "--rig-command", "no_such_rig_player {folder}"], "is not a program on PATH"),
+    ],
+)
+def test_a_rig_that_cannot_be_reached_is_said_before_the_prior_is_computed(tmp_path, rig, message):
+    """A campaign whose rig is not there (nothing listening, a mistyped program) fails at once, before the
+    prior's signals are simulated and trained on (minutes at the rig scale), with nothing written."""
+    from typer.testing import CliRunner
+
+    from harmonicff.cli import app
+
+    args = ["acquire", "--plant", "friction", "--scale", "quick", "--budget", "15min", *rig]
+    args += ["--prior-samples", "200", "--prior-param", "a1=480", "--store", str(tmp_path / "s")]
+    p = CliRunner().invoke(app, args)
+    assert p.exit_code == 2 and message in p.output and "Traceback" not in p.output, p.output
+    assert not (tmp_path / "s" / "simulate").exists() and not (tmp_path / "s" / "campaigns").exists()
+
+
+@pytest.mark.parametrize(
     ("args", "message"),
     [
         (["--budget", "1e9h"], "campaign round 0 of 85,500,000,000 signals"),

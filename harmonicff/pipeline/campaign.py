@@ -228,6 +228,8 @@ def run_campaign(
         )
     if not (root / "round_000" / EXCITATION_JSON).is_file():  # the largest round, before anything is written
         _require_round_fits(recipe, plan, 0, round_size(0, plan, 0.0, signal_cost_s([], recipe, plan)), samples)
+    if not (root / "round_000" / RIG_JSON).is_file():  # the rig is needed: a wrong one is said before the prior
+        adapter.check_reachable()
     prior = _prior_surrogate(recipe, plan, store, scale, progress) if plan.prior_samples else None
     root.mkdir(parents=True, exist_ok=True)
     with pinned_threads(root):  # every round trains as the campaign's first process did
