@@ -298,6 +298,27 @@ BAD_NUMBERS = st.one_of(
 )
 
 
+def assert_option_refused(store: Path, option: str, value: str) -> None:
+    """`harmonicff <command> <its other arguments> <option> <value>` on `store`: exit 2 naming the option (or
+    the field it sets), no crash, and the store unchanged."""
+    cmd, opt = option.split()
+    with tempfile.TemporaryDirectory() as d:
+        extra = {
+            "export": ["--ref", "sin10deg", "--out", Path(d) / "u.csv"],
+            "refine": ["--ref", "sin10deg", "--quiet"],
+            "gc": ["--unreferenced", "--dry-run"],
+            "import": [rig_folder(Path(d)), "--plant-spec", REPO / "stages" / "friction.toml", "--quiet"],
+            "simulate": ["--plant", "friction", "--quiet"],
+            "acquire": ["--plant", "friction", "--scale", "quick", "--rig", "command", "--rig-command", "false"],
+        }[cmd]
+        before = tree_snapshot(store)
+        code, out, crash = invoke(cmd, *extra, opt, value, "--store", store)
+        assert crash is None and code == 2, out
+        names = {"--samples": ("--samples", "excitation.samples", "signals"), "--periods": ("--periods", "periods")}
+        assert any(n in out for n in names.get(opt, (opt,))) or "Invalid value" in out, out
+        assert tree_snapshot(store) == before
+
+
 @settings(suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(
     option=st.sampled_from(
@@ -314,22 +335,7 @@ BAD_NUMBERS = st.one_of(
     value=BAD_NUMBERS,
 )
 def test_numeric_options(quick_runs, option, value):
-    st_, _, _ = quick_runs["friction"]
-    cmd, opt = option.split()
-    with tempfile.TemporaryDirectory() as d:
-        extra = {
-            "export": ["--ref", "sin10deg", "--out", Path(d) / "u.csv"],
-            "refine": ["--ref", "sin10deg", "--quiet"],
-            "gc": ["--unreferenced", "--dry-run"],
-            "import": [rig_folder(Path(d)), "--plant-spec", REPO / "stages" / "friction.toml", "--quiet"],
-            "simulate": ["--plant", "friction", "--quiet"],
-        }[cmd]
-        before = tree_snapshot(st_.root)
-        code, out, crash = invoke(cmd, *extra, opt, value, "--store", st_.root)
-        assert crash is None and code == 2, out
-        names = {"--samples": ("--samples", "excitation.samples")}.get(opt, (opt,))  # the option or its field
-        assert any(n in out for n in names) or "Invalid value" in out, out
-        assert tree_snapshot(st_.root) == before
+    assert_option_refused(quick_runs["friction"][0].root, option, value)
 
 
 HUGE_NUMBERS = st.one_of(
@@ -350,23 +356,7 @@ HUGE_NUMBERS = st.one_of(
 def test_huge_numeric_options_are_refused_not_crashed(quick_runs, option, value):
     """A finite number too large for what it counts (1e30 days, a timeout the OS cannot wait for): exit 2
     naming the option, never an OverflowError, and the store unchanged."""
-    st_, _, _ = quick_runs["friction"]
-    cmd, opt = option.split()
-    with tempfile.TemporaryDirectory() as d:
-        extra = {
-            "export": ["--ref", "sin10deg", "--out", Path(d) / "u.csv"],
-            "refine": ["--ref", "sin10deg", "--quiet"],
-            "gc": ["--unreferenced", "--dry-run"],
-            "import": [rig_folder(Path(d)), "--plant-spec", REPO / "stages" / "friction.toml", "--quiet"],
-            "simulate": ["--plant", "friction", "--quiet"],
-            "acquire": ["--plant", "friction", "--scale", "quick", "--rig", "command", "--rig-command", "false"],
-        }[cmd]
-        before = tree_snapshot(st_.root)
-        code, out, crash = invoke(cmd, *extra, opt, value, "--store", st_.root)
-        assert crash is None and code == 2, out
-        names = {"--samples": ("--samples", "signals"), "--periods": ("--periods", "periods")}.get(opt, (opt,))
-        assert any(n in out for n in names) or "Invalid value" in out, out
-        assert tree_snapshot(st_.root) == before
+    assert_option_refused(quick_runs["friction"][0].root, option, value)
 
 
 @pytest.mark.slow
