@@ -181,6 +181,14 @@ def test_validate_accepts_a_refined_input(quick_runs):
     assert m["max_abs_error"] == pytest.approx(r.summary["max_abs_error"], rel=1e-9)
     wrong = cli("validate", "--ref", "sin7deg", "--from", r.artifact.key[:12], store=st.root)
     assert wrong.returncode == 2 and "was made for reference 'sin10deg'" in wrong.stderr
+    assert not any("was refined on" in w for w in m["warnings"])  # refined on the plant validated: no warning
+    # refined on a perturbed plant, validated on the recipe's: its trials' errors are not validate's, and it says so
+    off = run_refine(st, ref_name="sin10deg", trials=1, plant_overrides={"a1": 300.0})
+    p = cli(
+        "validate", "--ref", "sin10deg", "--from", off.artifact.key[:12], "--json", "--quiet", store=st.root, check=0
+    )
+    said = [w for w in json.loads(p.stdout)["warnings"] if "was refined on the plant with a1=300.0" in w]
+    assert len(said) == 1 and "validated here on the recipe's plant model" in said[0], p.stdout
 
 
 @pytest.mark.parametrize("plant,ref", [("friction", "sin10deg"), ("eha", "threeharm")])

@@ -276,6 +276,27 @@ def class_errors_of(task: Task, gen, sur, scale: float, unit: str) -> ClassError
     return _CLASS_ERRORS[key]
 
 
+def refined_elsewhere(task: Task) -> list[str]:
+    """A warning when the refined input validated here was refined on another plant than the one validate
+    plays (a rig, or the recipe's plant with --plant-param): its trials' errors are not these."""
+    if task.refined is None:
+        return []
+    config = task.refined.manifest.get("config", {})
+    if "rig" in config:
+        where = f"on the {config['rig'].get('adapter', '')} rig"
+    else:
+        played = config.get("plant", {})
+        ours = task.recipe.plant.model_dump(mode="json")
+        changed = sorted(k for k in set(played) | set(ours) if played.get(k) != ours.get(k))
+        if not changed:
+            return []
+        where = "on the plant with " + ", ".join(f"{k}={played.get(k)}" for k in changed[:6])
+    return [
+        f"the input of refine {task.refined.short} was refined {where}; it is validated here on the recipe's "
+        f"plant model, which its trials did not play"
+    ]
+
+
 def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool) -> ValidateMetrics:
     recipe, ref = task.recipe, task.reference
     warnings = envelope_check(recipe, ref)
@@ -304,6 +325,7 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
     dd, an = results[primary], results.get("analytic_truncated")
     classes = class_errors_of(task, gen, sur, scale, unit)
     unsteady = steadiness_warnings(recipe, dd["steady_state_change"] / scale, classes, scale, unit)
+    unsteady += refined_elsewhere(task)
     for w in unsteady:
         progress.log(f"[yellow]warning:[/] {w}")
     metrics = ValidateMetrics(
