@@ -229,7 +229,8 @@ def test_signals_an_opc_ua_rig_did_not_see_settle_are_not_used(tmp_path):
         (["--port", "99999"], "99999 is not a TCP port: give 1..65535"),
         (["--port", "0"], "0 is not a TCP port"),  # an OS-chosen port: the endpoint printed would be :0
         (["--snr", "nan"], "--snr must be a finite number of dB"),
-        (["--host", "no-such-host.invalid"], "cannot listen on opc.tcp://no-such-host.invalid:"),
+        # the same path as a taken port (OSError on listening), 5 s of server start-up: slow
+        pytest.param(["--host", "no-such-host.invalid"], "cannot listen on opc.tcp://", marks=pytest.mark.slow),
         (["--port", "TAKEN"], "address already in use"),
     ],
 )

@@ -94,7 +94,8 @@ def test_latest_parent_of_same_plant(tmp_path):
     assert run_spectra(st, plant="friction").artifact.manifest["parents"]["simulate"] == f.key
 
 
-@pytest.mark.parametrize("plant", ["friction", "eha"])
+# the EHA twin (two eager EHA simulates) checks no path the friction one does not: slow
+@pytest.mark.parametrize("plant", ["friction", pytest.param("eha", marks=pytest.mark.slow)])
 def test_a_stage_without_from_reads_what_the_last_command_made_or_found(tmp_path, plant):
     """simulate A, simulate B, simulate A again (a cache hit): spectra without --from reads A, the
     artifact the last command showed, not B, made in between. The marker of a cache hit is data: an
