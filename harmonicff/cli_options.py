@@ -78,10 +78,20 @@ StoreOpt = Annotated[
 ]
 FromOpt = Annotated[str | None, typer.Option("--from", help="parent artifact key (prefix); default: newest")]
 QuietOpt = Annotated[bool, typer.Option(help="no progress output")]
+
+
+def _gate_value(value: float | None) -> float | None:
+    """--max-error: a finite number >= 0 (NaN failed the old `min` with "greater than or equal to 0", and
+    inf made a gate that can never fail)."""
+    if value is not None and not (math.isfinite(value) and value >= 0):
+        raise typer.BadParameter(f"give a finite number >= 0 in the reference's unit (deg, mm), got {value}")
+    return value
+
+
 MaxErrorOpt = Annotated[
     float | None,
     typer.Option(
-        min=0.0,
+        callback=_gate_value,
         help="CI gate: exit 1 when the steady-state max |e| exceeds this, in the reference's unit (deg, mm)",
     ),
 ]

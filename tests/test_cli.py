@@ -123,7 +123,9 @@ def test_validate_max_error_is_a_ci_gate(quick_runs):
     assert 0 < e < 90
     bad = cli("validate", "--ref", "sin10deg", "--max-error", f"{e / 2}", store=st.root)
     assert bad.returncode == 1 and "gate failed" in bad.stderr and f"{e:.4g} deg" in bad.stderr
-    assert cli("validate", "--ref", "sin10deg", "--max-error", "-1", store=st.root).returncode == 2
+    for value in ("-1", "nan", "inf"):  # inf: a gate that cannot fail; nan: one that compares false
+        p = cli("validate", "--ref", "sin10deg", "--max-error", value, store=st.root)
+        assert p.returncode == 2 and "give a finite number >= 0" in p.stderr, p.stderr
 
 
 def test_quick_scale_figures_are_called_a_smoke_test(quick_runs):
