@@ -127,11 +127,16 @@ class OpcUaAdapter(RigAdapter):
             async with _asyncua().Client(self.endpoint, timeout=self.connect_timeout_s) as client:
                 await _nodes(client, self.endpoint)  # the rig's object and variables, not just a server
 
+        self._talk(look(), "nothing was played")
+
+    def _talk(self, session, outcome: str):
+        """Run one asyncua session with the rig; a server that refuses or does not answer is a UserError
+        saying `outcome` (what was not done)."""
         try:
-            asyncio.run(look())
+            return asyncio.run(session)
         except (OSError, TimeoutError) as exc:
             raise UserError(
-                f"OPC UA rig at {self.endpoint}: {type(exc).__name__}: {exc or 'no answer'}; nothing was played. "
+                f"OPC UA rig at {self.endpoint}: {type(exc).__name__}: {exc or 'no answer'}; {outcome}. "
                 f"Is the server running and reachable?"
             ) from None
 
@@ -149,13 +154,7 @@ class OpcUaAdapter(RigAdapter):
                 f"play it in smaller batches"
             )
         t0 = time.monotonic()
-        try:
-            logs = asyncio.run(self._play(table, rate_hz, logged))
-        except (OSError, TimeoutError) as exc:
-            raise UserError(
-                f"OPC UA rig at {self.endpoint}: {type(exc).__name__}: {exc or 'no answer'}; nothing was imported. "
-                f"Is the server running and reachable?"
-            ) from None
+        logs = self._talk(self._play(table, rate_hz, logged), "nothing was imported")
         write_logs(folder, logs, self.endpoint)
         return read_rig_run(folder, self.name, time.monotonic() - t0)
 

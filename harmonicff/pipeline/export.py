@@ -22,7 +22,7 @@ from ..polish import polish
 from ..store import Store
 from .common import holds_store, open_zarr
 from .task import Task, TaskNames, resolve_task, task_names
-from .validate import validate_parents
+from .validate import validate_config, validate_parents
 
 
 @dataclass
@@ -176,10 +176,9 @@ def validated_metrics(store: Store, task: Task) -> dict:
     played). A validate with or without figures measured the same numbers, so either one is it.
     """
     parents = validate_parents(task)
-    wanted = {**task.reference_config, "validation": task.recipe.validation.model_dump(mode="json")}
+    either = (validate_config(task, figures=True), validate_config(task, figures=False))
     for art in store.artifacts("validate"):
-        config = {k: v for k, v in art.manifest.get("config", {}).items() if k != "figures"}
-        if art.manifest.get("parents") == parents and config == wanted:
+        if art.manifest.get("parents") == parents and art.manifest.get("config") in either:
             return art.manifest["metrics"]
     return {}
 

@@ -149,19 +149,23 @@ def run_validate(
     t0 = time.perf_counter()
     names = task_names(names, "validate")
     task = resolve_task(store, names, recipe=recipe, stage=STAGE)
-    config = {
-        **task.reference_config,
-        "validation": task.recipe.validation.model_dump(mode="json"),
-    } | ({} if figures else {"figures": False})  # the default's keys as before the flag
     spec = StageSpec(
         STAGE,
-        config,
+        validate_config(task, figures),
         validate_parents(task),
         task.generator.plant,
         task.generator.manifest.get("scale", ""),
         task.recipe.model_dump(mode="json"),
     )
     return run_stage(store, spec, lambda tmp: _validate_into(tmp, task, progress, figures), t0)
+
+
+def validate_config(task: Task, figures: bool = True) -> dict:
+    """What a validate artifact of `task` depends on besides its parents: the reference as a key covers it
+    (name, features, file digest), the validation settings, and `figures = false` when the figures are
+    off (the default's keys as before the flag)."""
+    config = {**task.reference_config, "validation": task.recipe.validation.model_dump(mode="json")}
+    return config | ({} if figures else {"figures": False})
 
 
 def candidate_inputs(task: Task, gen, sur, scale: float, unit: str) -> tuple[dict[str, np.ndarray], dict]:
