@@ -235,11 +235,19 @@ def rig_digest(adapter: RigAdapter) -> str:
     return hashlib.sha256(canonical_json(adapter.identity()).encode()).hexdigest()[:16]
 
 
-def require_finite_snr(snr_db: float | None) -> None:
-    """UserError unless the output noise's SNR [dB] is a finite number (or None: no noise); NaN made every
-    recording NaN, and infinity is no noise, which is None."""
-    if snr_db is not None and not math.isfinite(snr_db):
-        raise UserError(f"--snr must be a finite number of dB (the output's signal-to-noise ratio), got {snr_db}")
+SNR_RANGE_DB = (-100.0, 300.0)  # below, the noise is 1e5 times the signal; above, under float64's rounding of y
+
+
+def check_snr(snr_db: float | None) -> None:
+    """UserError unless the output noise's SNR [dB] is a finite number in `SNR_RANGE_DB` (or None: no
+    noise). NaN made every recording NaN, infinity is no noise (which is None), and a huge negative SNR
+    overflowed the noise to inf, which the rig then recorded."""
+    lo, hi = SNR_RANGE_DB
+    if snr_db is not None and not (math.isfinite(snr_db) and lo <= snr_db <= hi):
+        raise UserError(
+            f"--snr must be a finite number of dB from {lo:g} to {hi:g} (the output's signal-to-noise ratio), "
+            f"got {snr_db}"
+        )
 
 
 class VirtualRigAdapter(CommandAdapter):
@@ -269,7 +277,7 @@ def virtual_adapter(
     """The virtual rig in its own process (`python -m harmonicff.rig_process`), driven like a real rig:
     back to back in `chains` chains (None: each signal from rest), each judged settled from the model's
     output (`judge="model"`) or from the noisy output a rig sees (`"noisy"`)."""
-    require_finite_snr(snr_db)  # here, and in the rig's process: nothing is exported for a rig that refuses it
+    check_snr(snr_db)  # here, and in the rig's process: nothing is exported for a rig that refuses it
     options = ["--seed", str(seed)]
     if judge != "model":
         options += ["--judge", judge]

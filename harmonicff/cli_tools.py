@@ -155,7 +155,9 @@ def schema(
 
 
 def export(
-    out_file: Annotated[Path, typer.Option("--out", help="waveform CSV path (a .h C header is written beside it)")],
+    out_file: Annotated[
+        Path, typer.Option("--out", help="waveform file, .csv or .mat (a .h C header is written beside it)")
+    ],
     rate: Annotated[float, typer.Option("--rate", help="sample rate of the waveform [Hz]")] = 1000.0,
     design: Design = Design(),
     generator: Annotated[
@@ -165,15 +167,16 @@ def export(
         ),
     ] = None,
     fmt: Annotated[
-        ExportFormat, typer.Option("--format", help="waveform file: csv (t_s,u) or mat (MATLAB)")
-    ] = ExportFormat.csv,
+        ExportFormat | None,
+        typer.Option("--format", help="waveform file: csv (t_s,u) or mat (MATLAB); default: --out's suffix, else csv"),
+    ] = None,
     store: StoreOpt = None,
     quiet: QuietOpt = False,
 ):
     """Write the feedforward waveform (CSV or .mat, and a C lookup table) and optionally G (.pt2 or .onnx)."""
     from .pipeline.export import run_export
 
-    where = {"out": out_file, "rate_hz": rate, "generator_out": generator, "fmt": fmt.value}
+    where = {"out": out_file, "rate_hz": rate, "generator_out": generator, "fmt": fmt and fmt.value}
     r = run_export(Store(store), **where, **design.selection())
     also = f", generator -> {r.generator}" if r.generator else ""
     if not quiet:

@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .adapters import RIG_FORMAT, RIG_JSON, RigAdapter, RigRun, check_timeout, read_rig_run, require_finite_snr
+from .adapters import RIG_FORMAT, RIG_JSON, RigAdapter, RigRun, check_snr, check_timeout, read_rig_run
 from .errors import UserError
 from .rigfiles import read_excitation, write_recording_meta
 
@@ -418,7 +418,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plant-param", action="append", default=[], help="NAME=VALUE: the rig's plant differs")
     a = ap.parse_args(argv)
     try:
-        require_finite_snr(a.snr)
+        check_snr(a.snr)
         # asyncua logs a failed start as a traceback before it raises; the error below says it in one line
         logging.getLogger("asyncua.server.server").setLevel(logging.CRITICAL)
         recipe = with_plant_overrides(load_recipe(a.plant, a.scale, {})[0], plant_params(a.plant_param))

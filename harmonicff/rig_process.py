@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from .adapters import MAX_RECORD_PERIODS, RIG_FORMAT, RIG_JSON, require_finite_snr
+from .adapters import MAX_RECORD_PERIODS, RIG_FORMAT, RIG_JSON, check_snr
 from .errors import UserError
 from .feedforward import require_sample_rate
 from .recipes import plant_params, validate_recipe, with_plant_overrides
@@ -95,7 +95,7 @@ def play_folder(
     that many chains, each signal recorded as soon as it has settled (the rig's own judgement, checked
     by import's drift test): it costs its own settling, not the worst case. `judge`: that judgement
     from the model's output ("model") or from the noisy output the logger sees ("noisy")."""
-    require_finite_snr(snr_db)  # before the folder is read
+    check_snr(snr_db)  # before the folder is read
     meta = read_excitation(folder)
     if meta is None:
         raise UserError(f"{folder} has no excitation.json: give a folder `harmonicff excite --export` wrote")

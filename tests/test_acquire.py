@@ -265,9 +265,10 @@ def test_the_virtual_rig_refuses_a_damaged_excitation_folder(tmp_path, damage, m
         play_folder(folder)
 
 
-@pytest.mark.parametrize("snr", ["nan", "inf", "-inf"])
+@pytest.mark.parametrize("snr", ["nan", "inf", "-inf", "-1e9", "-100.5", "300.5"])
 def test_a_non_finite_snr_is_refused_by_the_rig_process_and_by_acquire(tmp_path, snr):
-    """NaN noise made every recording NaN (acquire exit 0, 0 of 800 usable): both refuse it, naming --snr."""
+    """NaN noise made every recording NaN (acquire exit 0, 0 of 800 usable), -1e9 dB made it inf (the rig
+    played, then the import failed): both refuse it, naming --snr."""
     from typer.testing import CliRunner
 
     from harmonicff.cli import app
@@ -283,7 +284,7 @@ def test_a_non_finite_snr_is_refused_by_the_rig_process_and_by_acquire(tmp_path,
     p = CliRunner().invoke(
         app, ["acquire", "--plant", "friction", "--scale", "quick", "--rig", "virtual", "--snr", snr, "--store", st]
     )
-    assert p.exit_code == 2 and "--snr must be a finite number of dB" in p.output, p.output
+    assert p.exit_code == 2 and "--snr must be a finite number of dB from -100 to 300" in p.output, p.output
     assert not st.exists() or not list(st.rglob("recording.json"))
 
 

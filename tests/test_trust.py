@@ -6,6 +6,7 @@ import shutil
 import subprocess
 import tomllib
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -389,6 +390,41 @@ def test_export_out_must_be_a_writable_file(quick_runs, tmp_path, out_kind):
         target = target / "u.csv"
     code, out, crash = invoke("export", "--ref", "sin10deg", "--out", target, "--store", st.root)
     assert crash is None and code == 2 and "--out" in out, out
+
+
+@pytest.mark.parametrize(
+    ("name", "args", "needle"),
+    [
+        ("u.mat", ["--format", "csv"], "names a .mat file, --format csv writes .csv"),
+        ("u.csv", ["--format", "mat"], "names a .csv file, --format mat writes .mat"),
+        ("u.txt", [], "not .txt: give e.g."),
+        ("u.h", [], "not .h: give e.g."),
+        ("v1.2", [], "v1.2.csv"),
+    ],
+)
+def test_export_writes_the_file_it_was_named_or_refuses(quick_runs, tmp_path, name, args, needle):
+    """`--out u.mat` wrote u.csv (the default format), `--out u.txt` wrote u.csv: a script then read a file
+    that was never written, or an old one. A contradicting or unknown suffix is exit 2, nothing written."""
+    st = copy_store(quick_runs, tmp_path)
+    target = tmp_path / "ff" / name
+    code, out, crash = invoke("export", "--ref", "sin10deg", "--out", target, *args, "--store", st.root)
+    assert crash is None and code == 2 and needle in out, out
+    assert not (tmp_path / "ff").exists() or not list((tmp_path / "ff").iterdir())
+
+
+def test_export_takes_its_format_from_the_suffix(quick_runs, tmp_path):
+    """`--out u.mat` without --format writes MATLAB at that path (the same numbers as the CSV of `--out u`)."""
+    import scipy.io
+
+    st = copy_store(quick_runs, tmp_path)
+    code, out, crash = invoke("export", "--ref", "sin10deg", "--out", tmp_path / "u.mat", "--store", st.root)
+    assert crash is None and code == 0, out
+    code, out, crash = invoke("export", "--ref", "sin10deg", "--out", tmp_path / "u", "--store", st.root)
+    assert crash is None and code == 0 and out.strip().endswith("u.csv"), out
+    m = scipy.io.loadmat(tmp_path / "u.mat", squeeze_me=True)
+    data = np.loadtxt(tmp_path / "u.csv", delimiter=",", skiprows=1)
+    np.testing.assert_allclose(m["u"], data[:, 1], rtol=0, atol=1e-15 * np.abs(data[:, 1]).max())
+    assert float(m["rate_hz"]) == 1000.0
 
 
 def test_excite_force_leaves_no_stale_signals(tmp_path):

@@ -64,13 +64,24 @@ def headline_input(task: Task) -> np.ndarray:
     return u
 
 
-def check_out_path(out: Path, fmt: str = "csv") -> Path:
-    """The waveform path to write (suffix `.csv` or `.mat` for `fmt`); UserError for a directory or a
-    folder that cannot be written."""
+def check_out_path(out: Path, fmt: str | None = None) -> tuple[Path, str]:
+    """The waveform path to write and its format; UserError for a directory, a folder that cannot be
+    written, or a name that says another format.
+
+    `fmt` None takes the format from the suffix (`.csv`, `.mat`); a name without a suffix gets `.csv`
+    (or `fmt`'s). Any other suffix, or one that contradicts `fmt`, is refused: writing `u.csv` for
+    `--out u.mat` (or `u.txt`) left the user's script reading a file that was never written."""
     out = Path(out)
     if out.is_dir() or str(out).endswith(os.sep):
-        raise UserError(f"--out {out} is a directory: give a file name, e.g. {out / ('u.' + fmt)}")
-    path = out if out.suffix == f".{fmt}" else out.with_suffix(f".{fmt}")
+        raise UserError(f"--out {out} is a directory: give a file name, e.g. {out / ('u.' + (fmt or 'csv'))}")
+    said = out.suffix[1:].lower()
+    if said and said not in FORMATS:
+        hint = out.with_suffix(".csv") if said.isalpha() else out.with_name(out.name + ".csv")  # v1.2 -> v1.2.csv
+        raise UserError(f"--out {out}: the waveform is a .csv or .mat file, not .{said}: give e.g. {hint}")
+    if said and fmt is not None and said != fmt:
+        raise UserError(f"--out {out} names a .{said} file, --format {fmt} writes .{fmt}: make them agree")
+    fmt = fmt or said or "csv"
+    path = out if said else out.with_suffix(f".{fmt}")
     for p in (path, path.with_suffix(".h")):
         if p.is_dir():
             raise UserError(f"--out: {p} is a directory: give another file name")
@@ -80,7 +91,7 @@ def check_out_path(out: Path, fmt: str = "csv") -> Path:
         raise UserError(f"--out {out}: cannot create folder {path.parent} ({exc.strerror})") from None
     if not os.access(path.parent, os.W_OK):
         raise UserError(f"--out {out}: folder {path.parent} is not writable")
-    return path
+    return path, fmt
 
 
 @holds_store
@@ -127,7 +138,7 @@ def run_export(
     out: Path,
     rate_hz: float,
     generator_out: Path | None = None,
-    fmt: str = "csv",
+    fmt: str | None = None,
     **names: Unpack[TaskNames],
 ) -> Exported:
     """Write one period of the feedforward input for a reference as a CSV (or .mat) and a C header.
@@ -138,7 +149,8 @@ def run_export(
     rate_hz : the controller's sample rate [Hz]; must give a whole number of samples per period
     generator_out : also write G here: `.pt2` a torch.export program, `.onnx` an ONNX model (checked
         with onnxruntime against G before it is kept)
-    fmt : "csv" (t_s,u) or "mat" (MATLAB: t, u, y_ref, units, rate, the validate metrics of the task)
+    fmt : "csv" (t_s,u) or "mat" (MATLAB: t, u, y_ref, units, rate, the validate metrics of the task);
+        None: from `out`'s suffix (`.csv`, `.mat`; none: csv). A suffix that says otherwise is refused
     **names : the task (`TaskNames`): `ref_name` or `ref_file`, and `from_key` (a generator, or a refine
         artifact whose input is exported; default the newest generator) or `plant`
 
@@ -147,9 +159,9 @@ def run_export(
     Exported : the files written and the input [input unit, packed features]"""
     names = task_names(names, "export")
     require_sample_rate(rate_hz)
-    if fmt not in FORMATS:
+    if fmt is not None and fmt not in FORMATS:
         raise UserError(f"--format {fmt!r} is not one of {', '.join(FORMATS)}")
-    path = check_out_path(out, fmt)
+    path, fmt = check_out_path(out, fmt)
     task = resolve_task(store, names)
     ff = feedforward_of(store, task)
     n = ff.samples_per_period(rate_hz)
