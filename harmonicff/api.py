@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._exports import API as _API
+from .devices import require_device
 from .errors import UserError
 from .feedforward import Feedforward
 from .learning import SurrogateFit, TrainingRun, fit_on_arrays
@@ -81,6 +82,7 @@ def fit_surrogate(
         raise UserError(f"{bad} row(s) of U or Y hold NaN or inf: drop them first (nothing is dropped for you)")
     if U.shape[0] < 10:
         raise UserError(f"only {U.shape[0]} rows: a surrogate needs at least 10 (train, validation and test)")
+    require_device(device)  # torch's AssertionError for an absent CUDA said nothing of what to do
     plant = build_plant(recipe.plant)
     run = TrainingRun(progress or SilentProgress(), device)
     return fit_on_arrays(U, Y, recipe.surrogate, float(plant.display_scale), plant.display_unit, run)

@@ -8,8 +8,12 @@ from .errors import UserError
 
 
 def require_device(name: str) -> torch.device:
-    """torch.device for 'cpu' or 'cuda[:n]'; UserError (exit 2) when CUDA is asked for but absent."""
-    dev = torch.device(name)
+    """torch.device for 'cpu' or 'cuda[:n]'; UserError (exit 2) when CUDA is asked for but absent, or the
+    name is no device at all (torch's own error lists two dozen back ends harmonicff does not run on)."""
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise UserError(f"--device {name!r}: use cpu or cuda[:n]") from None
     if dev.type == "cuda":
         if not torch.cuda.is_available():
             raise UserError(

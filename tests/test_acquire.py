@@ -303,6 +303,22 @@ def test_a_rate_that_is_no_sample_rate_is_refused_by_excite_and_the_rig_process(
     assert not (tmp_path / "run" / "recording.json").exists()
 
 
+def test_a_mistyped_huge_rate_is_refused_before_anything_is_written(tmp_path):
+    """excite --rate 1e8 (for 1e3) passed the disk check and wrote 12 GB of CSV for 5 signals, for minutes."""
+    from harmonicff.pipeline.excite import MAX_SAMPLES_PER_PERIOD, run_excite
+
+    rec, scale = small("friction")
+    rate = 1e8 / rec.grid.period_s  # whole samples per period, 100x the bound
+    with pytest.raises(UserError, match=f"more than {MAX_SAMPLES_PER_PERIOD:,}: is the rate mistyped"):
+        run_excite(rec, tmp_path / "big", scale=scale, rate_hz=rate)
+    assert not (tmp_path / "big").exists()
+    one = rec.model_copy(update={"excitation": rec.excitation.model_copy(update={"samples": 1})})
+    at_bound = run_excite(
+        one, tmp_path / "ok", scale=scale, rate_hz=MAX_SAMPLES_PER_PERIOD / rec.grid.period_s, fmt="zarr"
+    )
+    assert at_bound is not None and (tmp_path / "ok" / "excitation.json").is_file()
+
+
 def test_a_rerun_at_another_rate_plays_the_batch_again(tmp_path):
     rec, scale = small("friction")
     store = Store(tmp_path / "store")

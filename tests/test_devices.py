@@ -75,3 +75,22 @@ def test_cuda_asked_without_cuda_is_a_clear_error(plant, tmp_path):
     p = cli("simulate", "--plant", plant, "--scale", "quick", "--samples", "4", "--device", "cuda", store=store)
     assert p.returncode == 2 and "no CUDA device" in p.stderr and "drop --device" in p.stderr
     assert tree_snapshot(store) == {}
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+@pytest.mark.parametrize("device", ["tpu", "cuda:x", ""])
+def test_a_name_that_is_no_device_is_a_clear_error(plant, device, tmp_path):
+    """`--device tpu` and `fit_surrogate(device="tpu")` were torch's RuntimeError listing two dozen back ends;
+    the API's fit_surrogate(device="cuda") on a CPU torch was an AssertionError: exit 2 / UserError naming it."""
+    from harmonicff.api import fit_surrogate
+    from harmonicff.errors import UserError
+
+    store = tmp_path / "s"
+    p = cli("simulate", "--plant", plant, "--scale", "quick", "--samples", "4", "--device", device, store=store)
+    assert p.returncode == 2 and "cuda[:n]" in p.stderr and repr(device) in p.stderr, p.stderr
+    assert tree_snapshot(store) == {}
+    rec, _ = load_recipe(plant, "quick")
+    spectra = np.zeros((10, rec.grid.n_features))
+    for bad in (device, *(["cuda"] if not torch.cuda.is_available() else [])):
+        with pytest.raises(UserError, match="--device"):
+            fit_surrogate(spectra, spectra, rec, device=bad)

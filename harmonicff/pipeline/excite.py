@@ -96,8 +96,14 @@ def remove_previous_export(folder: Path) -> None:
             shutil.rmtree(p)
 
 
+# A period logged at more samples than this is a mistyped rate (1e8 for 1e3 Hz), not a rig: at the
+# friction recipe's 21 periods a signal, 5 signals were 12 GB of CSV written for minutes before anything said so.
+MAX_SAMPLES_PER_PERIOD = 1_000_000
+
+
 def export_samples_per_period(recipe: Recipe, rate_hz: float) -> int:
-    """Samples per period at the rig's rate [-]; UserError unless whole and above Nyquist."""
+    """Samples per period at the rig's rate [-]; UserError unless whole, above Nyquist and at most
+    `MAX_SAMPLES_PER_PERIOD`."""
     require_sample_rate(rate_hz)
     grid, rate = recipe.grid, float(rate_hz)
     n = rate * grid.period_s
@@ -109,6 +115,12 @@ def export_samples_per_period(recipe: Recipe, rate_hz: float) -> int:
             f"{(lo + 1) * grid.f0_hz:g} Hz"
         )
     n = round(n)
+    if n > MAX_SAMPLES_PER_PERIOD:
+        raise UserError(
+            f"--rate {rate:g} Hz gives {n:,} samples per period of {grid.period_s:g} s, more than "
+            f"{MAX_SAMPLES_PER_PERIOD:,}: is the rate mistyped? The grid needs at least "
+            f"{(2 * grid.harmonics + 2) * grid.f0_hz:g} Hz"
+        )
     if n < 2 * grid.harmonics + 2:
         raise UserError(
             f"--rate {rate:g} Hz gives {n} samples per period: too few for {grid.harmonics} harmonics "
