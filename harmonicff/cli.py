@@ -46,14 +46,25 @@ from .cli_options import (
 from .errors import UserError
 from .recipes import plant_params
 from .resources import free_cores
-from .terminal import campaign_lines, err, model_note, out, scale_note, stage_line, tracking_table
+from .terminal import (
+    campaign_lines,
+    err,
+    model_note,
+    out,
+    recorded_warnings,
+    scale_note,
+    stage_line,
+    tracking_table,
+)
 
 HEAVY_COMMANDS = {"simulate", "fit-surrogate", "fit-generator", "validate", "run", "refine", "acquire", "bench"}
 
 
 def smoke_note(results) -> None:
     """Under validated figures, say it when they are of a smoke-test scale, or of the recipe's model while
-    the data came from a rig (on stderr)."""
+    the data came from a rig, and repeat what a cache hit's validate warned of when it was built (on stderr)."""
+    for line in recorded_warnings(results):
+        err.print(line, highlight=False, style="yellow")
     sources = {(getattr(r.metrics, "data", None) or {}).get("source", "") for r in results}
     for note in (scale_note({r.artifact.manifest.get("scale", "") for r in results}), model_note(sources)):
         if note:

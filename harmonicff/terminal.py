@@ -260,6 +260,18 @@ def model_note(data_sources: set[str]) -> str | None:
     )
 
 
+def recorded_warnings(results) -> list[str]:
+    """The warnings a validate recorded when it was built, for the results that are cache hits: the build
+    printed them as it ran, a hit ran nothing, and its table's "(!)" (outside the training class) would
+    otherwise stand unexplained."""
+    lines = []
+    for r in results:
+        if r.cached:
+            for w in getattr(r.metrics, "warnings", []):
+                lines.append(f"warning: {r.metrics.reference}: {w} (recorded by validate {r.artifact.short})")
+    return lines
+
+
 def artifacts_table(arts: list[Artifact]) -> Rows:
     """`ls`: stage, key, plant, scale, creation time and each artifact's headline."""
     t = Rows(("stage", "key", "plant", "scale", "created", "summary"))

@@ -124,6 +124,11 @@ def test_reference_outside_training_class_is_warned_and_marked(quick_runs, tmp_p
     m = json.loads(p.stdout)
     assert "warning" in p.stderr and "outside the trained range" in p.stderr and "0.349" in p.stderr
     assert m["outside_training_class"] is True and any("0.349" in w for w in m["warnings"])
+    # a cache hit ran nothing that warned: its "(!)" was unexplained; the recorded warnings are repeated
+    again = cli("validate", "--ref-file", f, store=st.root, check=0)
+    assert again.returncode == 0 and "(cache hit)" in again.stderr and "big (!)" in again.stderr, again.stderr
+    assert "outside the trained range" in again.stderr and "0.349" in again.stderr
+    assert "recorded by validate" in again.stderr and "recorded by" not in p.stderr
     inside = json.loads(cli("validate", "--ref", "sin10deg", "--json", "--quiet", store=st.root, check=0).stdout)
     assert inside["outside_training_class"] is False
 
