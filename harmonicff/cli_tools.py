@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -107,10 +108,13 @@ def bench(
         if not quiet:
             err.print(message)
 
+    if out_file is not None:
+        _check_report_path(out_file)
+    solver = {k: v for k, v in (("dtype", dtype), ("device", device)) if v}
+    # every plant's recipe first: a mistyped second plant failed after the first one's minutes of timing
+    recipes = {p: load_recipe(p, scale, {"solver": solver})[0] for p in plant or ["friction", "eha"]}
     rows, sums = [], []
-    for p in plant or ["friction", "eha"]:
-        solver = {k: v for k, v in (("dtype", dtype), ("device", device)) if v}
-        rec, _ = load_recipe(p, scale, {"solver": solver})
+    for p, rec in recipes.items():
         log(f"[bold]bench[/] {p} ({scale})")
         r, s = bench_plant(rec, batch or [10_000, 100_000], settle_batch, ivp_samples, numpy_batch, log=log)
         rows += r
@@ -118,7 +122,20 @@ def bench(
     text = format_report(rows, sums)
     out.print(text, highlight=False)
     if out_file:
-        out_file.write_text(text + "\n")
+        try:
+            out_file.write_text(text + "\n")
+        except OSError as exc:
+            raise UserError(f"--out {out_file}: cannot write it ({exc.strerror}); the table is printed above") from None
+
+
+def _check_report_path(path: Path) -> None:
+    """UserError unless `path` can be written as a file: checked before the bench runs, not after it."""
+    if path.is_dir():
+        raise UserError(f"--out {path} is a directory: give a file name, e.g. {path / 'bench.md'}")
+    if not path.parent.is_dir():
+        raise UserError(f"--out {path}: folder {path.parent} does not exist: create it or write elsewhere")
+    if not os.access(path.parent, os.W_OK):
+        raise UserError(f"--out {path}: folder {path.parent} is not writable")
 
 
 def gc(

@@ -51,3 +51,23 @@ def test_bench_refuses_sizes_it_cannot_run(kind, args, message):
 
     p = CliRunner().invoke(app, ["bench", "--plant", kind, "--scale", "quick", *args])
     assert p.exit_code == 2 and message in p.output and "Traceback" not in p.output, p.output
+
+
+@pytest.mark.parametrize("kind", ["friction", "eha"])
+@pytest.mark.parametrize("case", ["out-is-a-folder", "out-folder-missing", "second-plant-mistyped"])
+def test_bench_refuses_before_it_times_anything(kind, case, tmp_path):
+    """`--out FOLDER` was an IsADirectoryError traceback after the whole bench (7 min at the README's
+    settings); `--plant friction --plant eah` timed friction, then failed on the name. Exit 2, nothing timed."""
+    from typer.testing import CliRunner
+
+    from harmonicff.cli import app
+
+    args = {
+        "out-is-a-folder": (["--out", tmp_path], "is a directory"),
+        "out-folder-missing": (["--out", tmp_path / "no" / "b.md"], "does not exist"),
+        "second-plant-mistyped": (["--plant", "eah"], "unknown plant 'eah'"),
+    }[case]
+    p = CliRunner().invoke(app, ["bench", "--plant", kind, "--scale", "quick", "--batch", "8", *map(str, args[0])])
+    assert p.exit_code == 2 and args[1] in p.output and "Traceback" not in p.output, p.output
+    assert "traj-steps/s" not in p.output and "bench " not in p.output  # nothing was timed, or announced
+    assert list(tmp_path.iterdir()) == []
