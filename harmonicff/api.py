@@ -37,7 +37,7 @@ from .pipeline.refine import run_refine
 from .pipeline.run import run_all
 from .pipeline.simulate import run_simulate
 from .pipeline.spectra import run_spectra
-from .pipeline.surrogate import run_fit_surrogate
+from .pipeline.surrogate import MIN_USABLE, run_fit_surrogate
 from .pipeline.validate import run_validate
 from .plants import build_plant
 from .progress import ProgressSink, SilentProgress
@@ -80,8 +80,8 @@ def fit_surrogate(
     bad = int((~np.isfinite(U).all(axis=1) | ~np.isfinite(Y).all(axis=1)).sum())
     if bad:
         raise UserError(f"{bad} row(s) of U or Y hold NaN or inf: drop them first (nothing is dropped for you)")
-    if U.shape[0] < 10:
-        raise UserError(f"only {U.shape[0]} rows: a surrogate needs at least 10 (train, validation and test)")
+    if U.shape[0] < MIN_USABLE:
+        raise UserError(f"only {U.shape[0]} rows: a surrogate needs at least {MIN_USABLE} (train, validation and test)")
     require_device(device)  # torch's AssertionError for an absent CUDA said nothing of what to do
     plant = build_plant(recipe.plant)
     run = TrainingRun(progress or SilentProgress(), device)

@@ -476,7 +476,7 @@ def _prior_surrogate(recipe: Recipe, plan: Campaign, store: Store, scale: str, p
     from ..recipes import with_plant_overrides
     from .simulate import run_simulate, simulate_needs
     from .spectra import run_spectra
-    from .surrogate import run_fit_surrogate
+    from .surrogate import MIN_USABLE, run_fit_surrogate
 
     rough = with_plant_overrides(recipe, dict(plan.prior_params), "--prior-param")
     # pre-trained like a laptop-scale run: the rig's network (to fine-tune it), on many cheap signals
@@ -493,6 +493,12 @@ def _prior_surrogate(recipe: Recipe, plan: Campaign, store: Store, scale: str, p
     progress.log(f"prior: simulating {plan.prior_samples} signals on the rough model {dict(plan.prior_params)}")
     sim = run_simulate(rough, store, scale=scale, progress=progress)
     spec = run_spectra(store, from_key=sim.artifact.key, progress=progress)
+    if spec.metrics.usable < MIN_USABLE:  # the surrogate's own message says "simulate more signals"
+        raise UserError(
+            f"the prior: only {spec.metrics.usable} of its {plan.prior_samples:,} simulated signals are usable "
+            f"(the rest did not settle or diverged on the rough model {dict(plan.prior_params)}); a surrogate "
+            f"needs {MIN_USABLE}: raise --prior-samples (a prior is cheap: thousands of signals take minutes)"
+        )
     return run_fit_surrogate(store, from_key=spec.artifact.key, recipe=rough, progress=progress)
 
 

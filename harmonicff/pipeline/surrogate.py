@@ -19,6 +19,7 @@ from .common import learning_stage, open_zarr
 from .lifecycle import pinned_threads
 
 STAGE = "surrogate"
+MIN_USABLE = 10  # usable signals a surrogate is fitted on: train, validation and test each need some
 
 
 def _fit_into(
@@ -32,7 +33,7 @@ def _fit_into(
     excluded = int((~ok).sum())
     if excluded:
         progress.log(f"fit-surrogate: {excluded} flagged sample(s) (not converged or diverged) excluded")
-    if U.shape[0] < 10:
+    if U.shape[0] < MIN_USABLE:
         raise UserError(f"only {U.shape[0]} usable samples in spectra {parent.short}: simulate more signals")
     scale = float(g.attrs["display_scale"])
     unit = g.attrs["display_unit"]
