@@ -83,8 +83,8 @@ def simulate(
     workers: Annotated[int | None, typer.Option(help="run chunks on a local dask cluster of N workers")] = None,
     scheduler: Annotated[str | None, typer.Option(help="address of a dask.distributed scheduler")] = None,
     scheduler_timeout: Annotated[
-        float, typer.Option(help="seconds to wait for the --scheduler before giving up", min=0.1)
-    ] = 10.0,
+        float | None, typer.Option(help="seconds to wait for the --scheduler before giving up (default 10)")
+    ] = None,
     session: Session = Session(),
 ):
     """Excite the plant with multisines and record its periodic steady state."""
@@ -92,7 +92,7 @@ def simulate(
     from .pipeline.simulate import run_simulate  # after the recipe: a bad one is refused without torch
 
     runner = None
-    if workers is not None or scheduler:
+    if workers is not None or scheduler or scheduler_timeout is not None:
         from .distributed import dask_chunk_runner
 
         runner = dask_chunk_runner(workers=workers, scheduler=scheduler, connect_timeout_s=scheduler_timeout)

@@ -74,3 +74,20 @@ def test_a_cluster_the_machine_cannot_hold_is_refused_before_it_starts(tmp_path,
     assert p.returncode == 2, p.stderr
     assert ("give one of them" if "--scheduler" in extra else f"got {extra[1]}") in p.stderr, p.stderr
     assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--scheduler-timeout", "30"], "give --scheduler too"),  # was ignored: the run went serial
+        (["--scheduler", "tcp://127.0.0.1:9", "--scheduler-timeout", "1e30"], "at most 86400 (a day)"),
+        (["--scheduler", "tcp://127.0.0.1:9", "--scheduler-timeout", "0"], "> 0"),
+        (["--scheduler", "garbage", "--scheduler-timeout", "2"], "is not a scheduler address"),  # a traceback
+    ],
+)
+def test_a_scheduler_option_that_cannot_be_used_is_refused(tmp_path, extra, message):
+    """--scheduler-timeout without --scheduler was dropped; an address without a port was dask's
+    ValueError traceback (exit 1). Exit 2, nothing simulated."""
+    p = cli("simulate", "--plant", "friction", "--scale", "quick", "--samples", "20", *extra, store=tmp_path / "s")
+    assert p.returncode == 2 and message in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert not (tmp_path / "s").exists() or not any((tmp_path / "s").rglob("manifest.json"))
