@@ -39,6 +39,7 @@ import math
 import time
 from collections.abc import Callable
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import numpy as np
 
@@ -99,6 +100,22 @@ def _variant(ua, name: str, value):
     return ua.Variant(value, kind)
 
 
+def check_endpoint(endpoint: str) -> None:
+    """UserError unless `endpoint` is opc.tcp://HOST:PORT[/path] with a port 1..65535: asyncua's own
+    ValueErrors for a missing host, a port out of range or not a number were tracebacks, and only after
+    the store was opened."""
+    bad = f"--endpoint {endpoint!r}: give an OPC UA endpoint, opc.tcp://HOST:PORT"
+    if not endpoint.startswith("opc.tcp://"):
+        raise UserError(bad)
+    try:
+        url = urlsplit(endpoint)
+        port = url.port
+    except ValueError as exc:  # "Port out of range", "Port could not be cast", "Invalid IPv6 URL"
+        raise UserError(f"{bad} ({exc})") from None
+    if not url.hostname or port is None or not 1 <= port <= 65535:
+        raise UserError(f"{bad} (a host and a port 1..65535)")
+
+
 class OpcUaAdapter(RigAdapter):
     """A rig behind an OPC UA server with the `HarmonicffRig` object (module docstring).
 
@@ -112,8 +129,7 @@ class OpcUaAdapter(RigAdapter):
     name = "opcua"
 
     def __init__(self, endpoint: str, timeout_s: float = 3600.0, connect_timeout_s: float = 10.0):
-        if not endpoint.startswith("opc.tcp://"):
-            raise UserError(f"--endpoint {endpoint!r}: give an OPC UA endpoint, opc.tcp://HOST:PORT")
+        check_endpoint(endpoint)
         check_timeout(timeout_s)
         self.endpoint = endpoint
         self.timeout_s = timeout_s

@@ -212,6 +212,31 @@ def test_an_endpoint_with_nothing_behind_it_or_not_a_rig_is_an_error(tmp_path):
         OpcUaAdapter("http://127.0.0.1:4840")
 
 
+@pytest.mark.parametrize(
+    ("endpoint", "detail"),
+    [
+        ("opc.tcp://", "a host and a port"),
+        ("opc.tcp://127.0.0.1", "a host and a port"),
+        ("opc.tcp://127.0.0.1:0", "a host and a port"),
+        ("opc.tcp://127.0.0.1:99999", "Port out of range"),
+        ("opc.tcp://127.0.0.1:abc", "Port could not be cast"),
+        ("opc.tcp://[::1", "Invalid IPv6 URL"),
+    ],
+)
+def test_an_endpoint_that_is_no_address_is_refused_before_the_store_is_touched(tmp_path, endpoint, detail):
+    """asyncua's ValueErrors for these were tracebacks (exit 1) after acquire had opened the store."""
+    from typer.testing import CliRunner
+
+    from harmonicff.cli import app
+
+    with pytest.raises(UserError, match="give an OPC UA endpoint"):
+        OpcUaAdapter(endpoint)
+    args = ["acquire", "--plant", "friction", "--scale", "quick", "--rig", "opcua", "--endpoint", endpoint]
+    p = CliRunner().invoke(app, [*args, "--store", str(tmp_path / "s")])
+    assert p.exit_code == 2 and detail in p.output and "Traceback" not in p.output, p.output
+    assert not (tmp_path / "s").exists()
+
+
 def test_signals_an_opc_ua_rig_did_not_see_settle_are_not_used(tmp_path):
     """SignalSettled False for a signal: recording.json names it unsettled and import leaves it out."""
     rec, scale = small()
