@@ -140,6 +140,11 @@ class CommandAdapter(RigAdapter):
             done = subprocess.run(argv, capture_output=True, text=True, timeout=self.timeout_s)
         except FileNotFoundError:
             raise UserError(f"rig command {argv[0]!r} not found: give its full path, or put it on PATH") from None
+        except OSError as exc:  # not executable, a folder, not a program the OS can run: nothing was played
+            raise UserError(
+                f"rig command {argv[0]!r} could not be started ({exc.strerror}); nothing was played: give a program "
+                "you can run, e.g. a script with a #! line and its executable bit set"
+            ) from None
         except subprocess.TimeoutExpired:
             raise UserError(
                 f"rig command {self.command!r} did not finish within {self.timeout_s:g} s: it was stopped, "

@@ -127,9 +127,17 @@ def _command(code: str) -> str:
         (_command("import time; time.sleep(30)"), 0.5, "did not finish within 0.5 s"),
         (_command("pass"), 60, "left no recording.json"),
         ("no-such-rig-command-xyz {folder}", 60, "not found"),
+        # a PermissionError / "Exec format error" traceback (exit 1): a folder, a file that is no program
+        ("{folder}", 60, r"could not be started \(Permission denied\); nothing was played"),
+        ("NOT_A_PROGRAM {folder}", 60, r"could not be started \(Exec format error\)"),
     ],
 )
 def test_a_failing_slow_or_silent_rig_is_an_error_and_nothing_is_imported(tmp_path, command, timeout, message):
+    if command.startswith("NOT_A_PROGRAM"):
+        fake = tmp_path / "play.sh"
+        fake.write_text("no #! line, not a program")
+        fake.chmod(0o755)
+        command = command.replace("NOT_A_PROGRAM", str(fake))
     rec, scale = small("friction")
     store = Store(tmp_path / "store")
     with pytest.raises(UserError, match=message):
