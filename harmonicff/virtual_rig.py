@@ -177,6 +177,9 @@ def record(recipe: Recipe, u_features: np.ndarray, **logger) -> VirtualRecording
 
 
 RECORD_CHUNK = 8192  # signals logged per block: memory stays bounded
+# zarr writes a whole chunk even for a few rows: 8192 rows of a long log (1 MHz, 4 periods) was a 262 GB
+# buffer for 3 signals. Below this size a chunk keeps its 8192 rows, so the usual logs' bytes are as before.
+MAX_CHUNK_BYTES = 256 * 2**20
 
 
 def record_to_zarr(
@@ -226,9 +229,10 @@ def record_to_zarr(
         vr = log(recipe, steady, rate_hz=rate_hz, periods=periods, snr_db=snr_db, seed=seed + lo, start_s=start_s)
         if g is None:
             m = len(vr.t_s[0])
+            rows = max(1, min(chunk, MAX_CHUNK_BYTES // (8 * m)))
             g = zarr.open_group(str(folder / "recordings.zarr"), mode="w")
             for name in ("u", "y"):
-                g.create_array(name, shape=(s, m), dtype="float64", chunks=(chunk, m))
+                g.create_array(name, shape=(s, m), dtype="float64", chunks=(rows, m))
             g.create_array("t_s", shape=(m,), dtype="float64")[:] = vr.t_s[0]
         g["u"][lo:hi] = np.stack(vr.u)
         g["y"][lo:hi] = np.stack(vr.y)

@@ -408,3 +408,25 @@ def test_a_signal_the_virtual_rig_did_not_see_settle_is_listed_unsettled_and_not
     assert imp.metrics.rig_unsettled == len(expected) and imp.metrics.usable == len(u) - len(expected)
     converged = open_zarr(imp.artifact)["converged"][:]
     assert np.array_equal(np.flatnonzero(~converged), expected)
+
+
+@pytest.mark.parametrize("plant", PLANTS_EHA_SLOW)
+def test_a_long_log_of_few_signals_is_chunked_by_bytes_not_by_8192_rows(direct, plant, tmp_path, monkeypatch):
+    """zarr writes whole chunks: 8192 rows of a long log (3 signals at 1 MHz, 4 periods) asked for a 262 GB
+    buffer and died with MemoryError. A chunk is now at most MAX_CHUNK_BYTES; a usual log keeps its 8192
+    rows (the same bytes as before), and the values do not depend on the chunking."""
+    import zarr
+
+    _, rec, _, spec = direct[plant]
+    u = spec["U"][:5]
+    kw = {"rate_hz": EVEN_RATE[plant], "periods": 2, "start_s": 0.0, "snr_db": 40.0}
+    virtual_rig.record_to_zarr(tmp_path / "usual", rec, u, **kw)
+    usual = zarr.open_group(str(tmp_path / "usual" / "recordings.zarr"), mode="r")
+    m = usual["u"].shape[1]
+    assert usual["u"].chunks == (virtual_rig.RECORD_CHUNK, m)
+    monkeypatch.setattr(virtual_rig, "MAX_CHUNK_BYTES", 2 * 8 * m + 7)  # room for two rows of a signal
+    virtual_rig.record_to_zarr(tmp_path / "long", rec, u, **kw)
+    long = zarr.open_group(str(tmp_path / "long" / "recordings.zarr"), mode="r")
+    assert long["u"].chunks == (2, m) and long["y"].chunks == (2, m)
+    for name in ("u", "y"):
+        assert np.array_equal(long[name][:], usual[name][:])
