@@ -50,6 +50,40 @@ def excite_needs(signals: int, features: int, bins: int, samples_per_period: int
     return memory, signals * (samples_per_period * 50 + bins * 80)
 
 
+def mlp_weights(widths: list[int]) -> int:
+    """Weights and biases of an MLP with these layer widths (input, hidden..., output) [-]."""
+    return sum((a + 1) * b for a, b in zip(widths, widths[1:], strict=False))
+
+
+def training_memory(
+    widths: list[int], batch: int, rows: int, members: int = 1, through: list[int] = (), through_members: int = 1
+) -> int:
+    """Memory training an MLP with these layer widths (input, hidden..., output) needs [bytes], an upper
+    bound: per member its weights, their gradients and Adam's two moments (float64); a minibatch's
+    activations forward and backward through it and through a frozen network `through` behind it (G trains
+    through F, an ensemble of `through_members`); and the training rows, inputs and targets, four copies
+    while they are split and scaled."""
+    params, frozen = mlp_weights(widths), through_members * mlp_weights(through)
+    activations = min(batch, max(rows, 1)) * (sum(widths) + through_members * sum(through)) * 8 * 3
+    return members * params * 8 * 4 + frozen * 8 + activations + rows * (widths[0] + widths[-1]) * 8 * 4
+
+
+def require_training_fits(
+    widths: list[int], batch: int, rows: int, what: str, members: int = 1, through=(), through_members: int = 1
+) -> None:
+    """UserError (before a weight is allocated) if training `what` cannot fit in the free memory: a
+    surrogate of hidden = [1e8] was killed by the OS for memory, and 1e9 generator references died with
+    a MemoryError traceback."""
+    params = mlp_weights(widths)
+    require_resources(
+        training_memory(widths, batch, rows, members, through, through_members),
+        None,
+        Path("."),
+        f"training {what} ({members} x {params:,} weights on {rows:,} rows, minibatch {batch:,})",
+        fix="lower the network's hidden widths, its batch_size or the rows it trains on",
+    )
+
+
 LOGGED_SAMPLE_BYTES = 16  # u and y, float64, per logged sample
 
 

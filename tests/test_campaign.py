@@ -589,3 +589,22 @@ def test_a_campaign_keeps_the_torch_thread_count_it_started_with(tmp_path):
             assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_a_campaign_whose_surrogates_cannot_fit_in_memory_is_refused_before_the_rig_plays(tmp_path):
+    """Its rounds' ensembles train on everything recorded: a surrogate of hidden = [1e8] was an OS kill at
+    round 1, after round 0 had been played on the rig. Exit 2 before anything is exported or played."""
+    from typer.testing import CliRunner
+
+    from harmonicff.cli import app
+
+    from .conftest import REPO
+
+    text = (REPO / "stages" / "friction.toml").read_text()
+    assert "surrogate = { hidden = [64, 64]," in text
+    spec = tmp_path / "huge.toml"
+    spec.write_text(text.replace("surrogate = { hidden = [64, 64],", "surrogate = { hidden = [100000000],"))
+    args = ["acquire", "--plant-spec", str(spec), "--scale", "quick", "--budget", "15min"]
+    p = CliRunner().invoke(app, [*args, "--store", str(tmp_path / "s")])
+    assert p.exit_code == 2 and "training the campaign's surrogates" in p.output, p.output
+    assert not list((tmp_path / "s").rglob("excitation.json")) and not list((tmp_path / "s").rglob("rig.json"))

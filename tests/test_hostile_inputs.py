@@ -386,3 +386,38 @@ def test_a_zarr_recording_of_strings_is_refused(tmp_path):
     code, out, crash = invoke("import", f, "--plant-spec", spec, "--scale", "quick", "--store", tmp_path / "s")
     assert crash is None and code == 2 and "recordings.zarr/u" in out and "numeric" in out, out
     assert not (tmp_path / "s").exists() or not list((tmp_path / "s").rglob("manifest.json"))
+
+
+@pytest.mark.parametrize("plant", ["friction", "eha"])
+def test_a_network_or_data_set_that_cannot_fit_in_memory_is_refused_before_training(quick_runs, tmp_path, plant):
+    """A recipe with surrogate hidden = [1e8] was killed by the OS for memory (exit 137, the machine
+    stalled); 1e9 generator references died with a MemoryError traceback. Each is a UserError naming the
+    network before a weight is allocated, the store unchanged; the count of weights is a real network's."""
+    from harmonicff.api import fit_surrogate
+    from harmonicff.nets import Surrogate
+    from harmonicff.pipeline.generator import run_fit_generator
+    from harmonicff.pipeline.surrogate import run_fit_surrogate
+    from harmonicff.resources import mlp_weights
+    from harmonicff.store import Store
+
+    st0, rec, _ = quick_runs[plant]
+    shutil.copytree(st0.root, tmp_path / "s", symlinks=True)
+    st = Store(tmp_path / "s")
+    before = tree_snapshot(st.root)
+    nf = rec.grid.n_features
+    huge_f = rec.model_copy(update={"surrogate": rec.surrogate.model_copy(update={"hidden": [10**8]})})
+    refs = rec.generator.references.model_copy(update={"samples": 10**9})
+    huge_g = rec.model_copy(update={"generator": rec.generator.model_copy(update={"references": refs})})
+    spectra, surrogate = st.latest("spectra", plant=plant).key, st.latest("surrogate", plant=plant).key
+    with pytest.raises(UserError, match=rf"training the surrogate \(1 x {mlp_weights([nf, 10**8, nf]):,} weights"):
+        run_fit_surrogate(st, from_key=spectra, recipe=huge_f)
+    with pytest.raises(UserError, match=r"training the generator .* on 1,100,000,000 rows"):
+        run_fit_generator(st, from_key=surrogate, recipe=huge_g)
+    with pytest.raises(UserError, match="training the surrogate"):
+        fit_surrogate(np.zeros((20, nf)), np.zeros((20, nf)), huge_f)
+    after = tree_snapshot(st.root)
+    locks = {k for k in after if "/.lock-" in k}  # each stage's lock, taken before it knows whether to build
+    assert {k: v for k, v in after.items() if k not in locks} == {k: v for k, v in before.items() if k not in locks}
+    # the estimate counts the weights of the residual MLP harmonicff builds
+    net = Surrogate(nf, rec.surrogate.hidden, rec.surrogate.activation)
+    assert sum(p.numel() for p in net.net.parameters()) == mlp_weights([nf, *rec.surrogate.hidden, nf])

@@ -33,7 +33,7 @@ from ..adapters import RIG_JSON, RigAdapter, play_on, played_by, read_rig_run, r
 from ..errors import IntegrityError, UserError
 from ..modelio import load_surrogate
 from ..progress import ProgressSink, SilentProgress
-from ..resources import campaign_round_memory, require_resources
+from ..resources import campaign_round_memory, require_resources, require_training_fits
 from ..results import CampaignMetrics
 from ..rigfiles import EXCITATION_JSON, read_json_object
 from ..schemas import Campaign, Recipe, first_error
@@ -228,6 +228,7 @@ def run_campaign(
         )
     if not (root / "round_000" / EXCITATION_JSON).is_file():  # the largest round, before anything is written
         _require_round_fits(recipe, plan, 0, round_size(0, plan, 0.0, signal_cost_s([], recipe, plan)), samples)
+    _require_training_fits(final, plan, signal_cost_s([], recipe, plan))
     if not (root / "round_000" / RIG_JSON).is_file():  # the rig is needed: a wrong one is said before the prior
         adapter.check_reachable()
     prior = _prior_surrogate(recipe, plan, store, scale, progress) if plan.prior_samples else None
@@ -295,6 +296,15 @@ def _require_round_fits(recipe: Recipe, plan: Campaign, r: int, n: int, samples_
     memory = campaign_round_memory(n, grid.n_features, len(grid.bins), samples_per_period, plan.record_periods)
     what = f"campaign round {r} of {n:,} signals (--budget {plan.budget_s:g} s)"
     require_resources(memory, None, Path("."), what, fix="lower --budget")
+
+
+def _require_training_fits(final: Recipe, plan: Campaign, cost_s: float) -> None:
+    """UserError, before the rig plays, if the surrogates the campaign trains (each round's ensemble, the
+    final surrogate) cannot fit in memory on the signals its budget buys: not an OS kill at round 1."""
+    nf, net = final.grid.n_features, final.surrogate
+    signals = int(plan.budget_s / max(cost_s, 1e-9)) + 1
+    members = max(net.members, plan.ensemble)
+    require_training_fits([nf, *net.hidden, nf], net.batch_size, signals, "the campaign's surrogates", members)
 
 
 def one_network(recipe: Recipe) -> Recipe:

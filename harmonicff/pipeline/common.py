@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import zarr
 
@@ -168,13 +169,16 @@ def learning_stage(
     doc: str,
     options: Callable | None = None,
     resumable: bool = False,
+    preflight: Callable | None = None,
 ) -> Callable:
     """The entry point of a learning stage: `run_fit_<stage>(store, *, from_key, plant, recipe, progress,
     device, **more)` trains on the parent (--from, else the newest of `parent_stage` for the plant) with
     the recipe `learning_recipe` gives, keyed by `config_of(recipe)` and the parent, and built by
     `fit_into(tmp, parent, recipe, progress, device) -> metrics`. A stage with `options(store, **more)
     -> (config, fit keywords)` takes further keywords: their config joins the key, their keywords go to
-    `fit_into`. A `resumable` stage keeps its temporary folder across a kill (a training checkpoint)."""
+    `fit_into`. A `resumable` stage keeps its temporary folder across a kill (a training checkpoint).
+    `preflight(parent, recipe)` runs only when the artifact is built, before its temporary folder exists
+    (the memory the training needs)."""
 
     @holds_store
     def run(
@@ -195,6 +199,8 @@ def learning_stage(
         extra, kw = options(store, **more) if options else ({}, {})
         parent, rec = learning_parent(store, stage, parent_stage, from_key, plant, recipe, progress.log)
         spec = learning_spec(stage, parent, rec, {**config_of(rec), **extra}, resumable)
+        if preflight is not None:
+            spec = replace(spec, preflight=lambda: preflight(parent, rec))
         return run_stage(store, spec, lambda tmp: fit_into(tmp, parent, rec, progress, device, **kw), t0)
 
     run.__name__ = run.__qualname__ = f"run_fit_{stage}"

@@ -9,6 +9,7 @@ import torch
 from ..learning import fit_generator, generator_model_config
 from ..modelio import load_surrogate, save_model
 from ..progress import ProgressSink
+from ..resources import require_training_fits
 from ..results import GeneratorMetrics
 from ..schemas import Recipe
 from .common import learning_stage
@@ -49,6 +50,17 @@ def _fit_into(tmp, parent, recipe: Recipe, progress: ProgressSink, device: str) 
     return metrics
 
 
+def _require_fits(parent, recipe: Recipe) -> None:
+    """UserError unless training G on the recipe's references, through F, fits in memory."""
+    cfg = recipe.generator
+    nf, net, f_net = recipe.grid.n_features, cfg.network, recipe.surrogate
+    rows = cfg.references.samples + max(10, round(cfg.references.samples * net.val_fraction))
+    require_training_fits(
+        [nf, *net.hidden, nf], net.batch_size, rows, "the generator", through=[nf, *f_net.hidden, nf],
+        through_members=f_net.members,
+    )  # fmt: skip
+
+
 run_fit_generator = learning_stage(
     STAGE,
     "surrogate",
@@ -69,4 +81,5 @@ run_fit_generator = learning_stage(
     -------
     StageResult : the generator artifact, with `GeneratorMetrics` (J_FF through F in the report unit²)
     """,
+    preflight=_require_fits,
 )

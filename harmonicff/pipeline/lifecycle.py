@@ -40,6 +40,8 @@ class StageSpec:
     recipe : the resolved recipe the artifact was made with (JSON), or None to copy nothing
     resumable : keep the temporary folder when the build fails (its finished chunks are resumed)
     extra : further manifest fields (import: the folder the recordings came from)
+    preflight : called when the artifact must be built, before its temporary folder exists: a check
+        that refuses a build that cannot succeed (memory) without refusing a cache hit
     """
 
     stage: str
@@ -50,6 +52,7 @@ class StageSpec:
     recipe: dict | None
     resumable: bool = False
     extra: dict = field(default_factory=dict)
+    preflight: Callable[[], None] | None = field(default=None, compare=False)
 
     @property
     def key(self) -> str:
@@ -97,6 +100,8 @@ def run_stage(
             metrics = stored_metrics(hit)
             store.mark_found(hit)  # the next stage without --from reads this one, not one made before now
             return StageResult(hit, True, time.perf_counter() - t0, metrics)
+        if spec.preflight is not None:
+            spec.preflight()
         tmp = store.temp_folder(spec.stage, key)
         if not spec.resumable:
             store.discard(tmp)

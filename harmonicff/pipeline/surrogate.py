@@ -12,6 +12,7 @@ from ..learning import TrainingRun, fit_on_arrays
 from ..modelio import load_surrogate, save_model
 from ..progress import ProgressSink
 from ..report import write_surrogate_figures
+from ..resources import require_training_fits
 from ..results import SurrogateMetrics
 from ..schemas import Recipe
 from ..store import Store
@@ -69,6 +70,13 @@ def _prior(store: Store, prior_key: str | None = None) -> tuple[dict, dict]:
     return {"prior": prior.key}, {"init_state": load_surrogate(prior.file("model.pt"))[0].state_dict()}
 
 
+def _require_fits(parent, recipe: Recipe) -> None:
+    """UserError unless training the recipe's surrogate on the parent's usable signals fits in memory."""
+    nf, cfg = recipe.grid.n_features, recipe.surrogate
+    rows = int(parent.manifest.get("metrics", {}).get("usable", 0))
+    require_training_fits([nf, *cfg.hidden, nf], cfg.batch_size, rows, "the surrogate", cfg.members)
+
+
 run_fit_surrogate = learning_stage(
     STAGE,
     "spectra",
@@ -93,4 +101,5 @@ run_fit_surrogate = learning_stage(
     """,
     options=_prior,
     resumable=True,
+    preflight=lambda parent, recipe: _require_fits(parent, recipe),
 )
