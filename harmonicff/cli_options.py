@@ -70,10 +70,25 @@ ScaleOpt = Annotated[
     str | None,
     typer.Option("--scale", "-s", help="recipe scale: paper or the recipe's [scales.NAME] (quick, laptop, rig, …)"),
 ]
+
+
+def _store_folder(value: str | None) -> Path | None:
+    """--store: a folder; an empty value is refused, not read as the current folder (`--store "$STORE"`
+    with STORE unset wrote every stage's folder into the working directory)."""
+    if value is not None and not value.strip():
+        raise typer.BadParameter("is empty: give the store's folder (is a variable in your script unset?)")
+    return None if value is None else Path(value)
+
+
 StoreOpt = Annotated[
-    Path | None,
+    str | None,
     typer.Option(
-        "--store", envvar="HARMONICFF_STORE", show_envvar=True, help="artifact store folder (default ./.harmonicff)"
+        "--store",
+        envvar="HARMONICFF_STORE",
+        show_envvar=True,
+        callback=_store_folder,
+        metavar="<path>",
+        help="artifact store folder (default ./.harmonicff)",
     ),
 ]
 FromOpt = Annotated[str | None, typer.Option("--from", help="parent artifact key (prefix); default: newest")]

@@ -220,6 +220,21 @@ def test_a_store_path_that_holds_no_store_is_said_so(tmp_path, kind):
     assert path.exists() == (kind == "empty")  # none of them made a store where there was none
 
 
+@pytest.mark.parametrize("blank", ["", "  "])
+@pytest.mark.parametrize("command", [["ls"], ["simulate", "--plant", "friction", "--scale", "quick", "--samples", "4"]])
+def test_an_empty_store_option_is_refused_not_read_as_this_folder(tmp_path, monkeypatch, command, blank):
+    """`--store "$STORE"` with STORE unset was `--store ""`, the current folder: simulate wrote its stage
+    folders into the working directory. Exit 2 naming --store; nothing written."""
+    from typer.testing import CliRunner
+
+    from harmonicff.cli import app
+
+    monkeypatch.chdir(tmp_path)
+    p = CliRunner().invoke(app, [*command, "--store", blank])
+    assert p.exit_code == 2 and "--store" in p.output and "is empty" in p.output, p.output
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_quiet_commands_print_their_result_and_nothing_else(quick_runs, tmp_path):
     """--quiet on the commands that make no stage artifact too: a CI script passes it to every command."""
     st, _, _ = quick_runs["friction"]
