@@ -42,6 +42,7 @@ from .cli_options import (
     SpecOpt,
     TrialRigOpt,
     duration_s,
+    folder_option,
 )
 from .errors import UserError
 from .recipes import plant_params
@@ -110,7 +111,7 @@ def spectra(from_: FromOpt = None, plant: PlantOpt = None, session: Session = Se
 
 @command(epilog="Example: harmonicff excite --plant-spec my_rig.toml --export rig_run/ --rate 1000")
 def excite(
-    export: Annotated[Path, typer.Option("--export", help="folder to write the signal files into")],
+    export: Annotated[str, folder_option("--export", "folder to write the signal files into")],
     plant_spec: SpecOpt = None,
     plant: PlantOpt = None,
     scale: ScaleOpt = None,
@@ -313,7 +314,7 @@ def acquire(
         float | None,
         typer.Option(help="campaign: share of the budget for the space-filling start (default: the recipe's)"),
     ] = None,
-    folder: Annotated[Path | None, typer.Option(help="batch folder (default: under the store)")] = None,
+    folder: Annotated[str | None, folder_option("--folder", "batch folder (default: under the store)")] = None,
     session: Session = Session(),
 ):
     """Have the rig play the excitation (or, with --budget, a sequential campaign) and import it."""

@@ -72,23 +72,24 @@ ScaleOpt = Annotated[
 ]
 
 
-def _store_folder(value: str | None) -> Path | None:
-    """--store: a folder; an empty value is refused, not read as the current folder (`--store "$STORE"`
-    with STORE unset wrote every stage's folder into the working directory)."""
+def _folder(value: str | None) -> Path | None:
+    """A folder harmonicff writes into (--store, excite --export, acquire --folder): an empty value is
+    refused, not read as the current folder (`--store "$STORE"` with STORE unset wrote every stage's
+    folder into the working directory)."""
     if value is not None and not value.strip():
-        raise typer.BadParameter("is empty: give the store's folder (is a variable in your script unset?)")
+        raise typer.BadParameter("is empty: give a folder (is a variable in your script unset?)")
     return None if value is None else Path(value)
+
+
+def folder_option(name: str, help: str, **more) -> typer.models.OptionInfo:
+    """A typer option for a folder harmonicff writes into, refusing an empty value (`_folder`)."""
+    return typer.Option(name, callback=_folder, metavar="<path>", help=help, **more)
 
 
 StoreOpt = Annotated[
     str | None,
-    typer.Option(
-        "--store",
-        envvar="HARMONICFF_STORE",
-        show_envvar=True,
-        callback=_store_folder,
-        metavar="<path>",
-        help="artifact store folder (default ./.harmonicff)",
+    folder_option(
+        "--store", "artifact store folder (default ./.harmonicff)", envvar="HARMONICFF_STORE", show_envvar=True
     ),
 ]
 FromOpt = Annotated[str | None, typer.Option("--from", help="parent artifact key (prefix); default: newest")]

@@ -220,18 +220,25 @@ def test_a_store_path_that_holds_no_store_is_said_so(tmp_path, kind):
     assert path.exists() == (kind == "empty")  # none of them made a store where there was none
 
 
+QUICK_FRICTION = ["--plant", "friction", "--scale", "quick", "--samples", "4"]
+
+
 @pytest.mark.parametrize("blank", ["", "  "])
-@pytest.mark.parametrize("command", [["ls"], ["simulate", "--plant", "friction", "--scale", "quick", "--samples", "4"]])
-def test_an_empty_store_option_is_refused_not_read_as_this_folder(tmp_path, monkeypatch, command, blank):
+@pytest.mark.parametrize(
+    ("command", "option"),
+    [(["ls"], "--store"), (["simulate", *QUICK_FRICTION], "--store"), (["excite", *QUICK_FRICTION], "--export")]
+    + [(["acquire", *QUICK_FRICTION, "--store", "s"], "--folder")],
+)
+def test_an_empty_folder_option_is_refused_not_read_as_this_folder(tmp_path, monkeypatch, command, option, blank):
     """`--store "$STORE"` with STORE unset was `--store ""`, the current folder: simulate wrote its stage
-    folders into the working directory. Exit 2 naming --store; nothing written."""
+    folders into the working directory, excite and acquire their signals. Exit 2 naming the option."""
     from typer.testing import CliRunner
 
     from harmonicff.cli import app
 
     monkeypatch.chdir(tmp_path)
-    p = CliRunner().invoke(app, [*command, "--store", blank])
-    assert p.exit_code == 2 and "--store" in p.output and "is empty" in p.output, p.output
+    p = CliRunner().invoke(app, [*command, option, blank])
+    assert p.exit_code == 2 and option in p.output and "is empty" in p.output, p.output
     assert list(tmp_path.iterdir()) == []
 
 
