@@ -438,6 +438,31 @@ def test_excite_force_leaves_no_stale_signals(tmp_path):
     assert len(list((d / "signals").glob("signal_*.csv"))) == 20
 
 
+@pytest.mark.parametrize("whose", ["signals/notes.txt", "signals/sub/", "design.csv", "cut short"])
+def test_excite_force_deletes_only_what_excite_wrote(tmp_path, whose):
+    """`--force` removed signals/ and design.csv wholesale: pointed at the wrong folder (a project's own
+    signals/, or `--export .`), it deleted the user's files. Files excite did not write are refused, exit
+    2 and untouched; an export cut short before its excitation.json is still replaced."""
+    d = tmp_path / "x"
+    args = ["excite", "--plant", "friction", "--scale", "quick", "--export", d]
+    if whose == "cut short":
+        assert invoke(*args, "--samples", 30)[0] == 0
+        (d / "excitation.json").unlink()  # killed before its last file
+        code, out, _ = invoke(*args, "--samples", 20, "--force")
+        assert code == 0 and len(list((d / "signals").glob("signal_*.csv"))) == 20, out
+        return
+    target = d / whose
+    if whose.endswith("/"):
+        target.mkdir(parents=True)
+    else:
+        target.parent.mkdir(parents=True)
+        target.write_text("x,y\n1,2\n")
+    before = tree_snapshot(d)
+    code, out, crash = invoke(*args, "--samples", 20, "--force")
+    assert crash is None and code == 2 and "which excite did not write" in out, out
+    assert tree_snapshot(d) == before
+
+
 def test_a_store_lock_that_is_not_a_lock_database_is_exit_2(tmp_path):
     """A store handed over with a damaged `.store-lock` (filelock's SQLite lock): every stage and gc
     refuse it with a message, no sqlite traceback, and nothing is written."""

@@ -22,7 +22,7 @@ from ..errors import UserError
 from ..feedforward import require_sample_rate
 from ..plants import build_plant
 from ..resources import excite_needs, require_resources
-from ..rigfiles import EXCITATION_FORMAT, write_excitation
+from ..rigfiles import EXCITATION_FORMAT, NAME, write_excitation
 from ..schemas import Recipe
 from ..spectral import bin_amplitudes, synthesise
 
@@ -87,7 +87,21 @@ EXPORT_FILES = ("signals", "inputs.zarr", "design.csv", "excitation.json")
 
 def remove_previous_export(folder: Path) -> None:
     """Remove what an earlier excite wrote into `folder` (so no stale signal of a larger design is left);
-    other files are kept."""
+    other files are kept. An export cut short (no excitation.json yet) is removed too, but a `signals/`
+    holding anything not named signal_NNNNNN.csv, or a design.csv without excite's header, is not
+    excite's and is refused: `--force` on the wrong folder (a project's own `signals/`) deleted it."""
+    foreign = []
+    sig = folder / "signals"
+    if sig.is_dir() and not sig.is_symlink():
+        foreign += [f"signals/{p.name}" for p in sig.iterdir() if not (p.is_file() and NAME.fullmatch(p.name))]
+    design = folder / "design.csv"
+    if design.is_file() and not design.read_text(errors="replace")[:30].startswith("signal,combination"):
+        foreign.append("design.csv")
+    if foreign:
+        raise UserError(
+            f"{folder} holds {', '.join(foreign[:3])}{' …' if len(foreign) > 3 else ''}, which excite did not "
+            "write: --force would delete it; choose another folder for the export"
+        )
     for name in EXPORT_FILES:
         p = folder / name
         if p.is_symlink() or p.is_file():
