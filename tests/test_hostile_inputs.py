@@ -421,3 +421,17 @@ def test_a_network_or_data_set_that_cannot_fit_in_memory_is_refused_before_train
     # the estimate counts the weights of the residual MLP harmonicff builds
     net = Surrogate(nf, rec.surrogate.hidden, rec.surrogate.activation)
     assert sum(p.numel() for p in net.net.parameters()) == mlp_weights([nf, *rec.surrogate.hidden, nf])
+
+
+@pytest.mark.parametrize(("gap", "ok"), [(20, True), (21, False), (10**8, False)])
+def test_import_fills_gaps_of_at_most_a_tenth_of_a_period(tmp_path, gap, ok):
+    """--max-gap 1e8 let a cubic spline bridge gaps longer than a period (200 samples at 200 Hz): the
+    "filled" samples were invented. At most a tenth of a period (20 here); more is exit 2 naming it."""
+    f = rig_folder(tmp_path)
+    spec = REPO / "stages" / "friction.toml"
+    store = tmp_path / "s"
+    code, out, crash = invoke("import", f, "--plant-spec", spec, "--scale", "quick", "--max-gap", gap, "--store", store)
+    assert crash is None and code == (0 if ok else 2), out
+    if not ok:
+        assert "--max-gap" in out and "more than a tenth of a period (20 of 200 samples" in out, out
+        assert not store.exists() or not list(store.rglob("manifest.json"))

@@ -159,6 +159,9 @@ def run_import(
     )
 
 
+MAX_GAP_FRACTION = 0.1  # of a period: the longest run of missing samples a spline may bridge
+
+
 def _layout(recs, recipe: Recipe, periods: int | None, max_gap: int | None) -> Layout:
     grid = recipe.grid
     rate = recs.rate_hz
@@ -171,6 +174,13 @@ def _layout(recs, recipe: Recipe, periods: int | None, max_gap: int | None) -> L
             f"{(2 * grid.harmonics + 2) * grid.f0_hz:g} Hz"
         )
     gap = max_gap if max_gap is not None else max(1, int(0.01 * n_native))
+    longest = max(1, int(MAX_GAP_FRACTION * n_native))
+    if gap > longest:
+        raise UserError(
+            f"--max-gap {gap} samples is more than a tenth of a period ({longest} of {n_native:g} samples at "
+            f"{rate:g} Hz): a cubic spline across a gap that long invents the signal instead of filling it; give "
+            f"at most {longest}, or record again"
+        )
     idx = []
     for i, t, u in zip(recs.ids, recs.t_s, recs.u, strict=True):
         try:
