@@ -89,6 +89,28 @@ def test_from_key_of_wrong_stage_or_missing(store):
     assert s2.returncode == 2 and "is a 'spectra' artifact" in " ".join(s2.stderr.split())
 
 
+@pytest.mark.parametrize("plant", ["friction", "eha"])
+def test_from_and_plant_must_name_the_same_plant(quick_runs, plant, tmp_path):
+    """`validate --plant eha --from <a friction generator>` validated the friction generator as if --plant
+    had not been given (and fit-generator trained on it): exit 2 naming both, nothing written."""
+    import shutil
+
+    from harmonicff.store import Store
+
+    shutil.copytree(quick_runs[plant][0].root, tmp_path / "s", symlinks=True)
+    st = Store(tmp_path / "s")
+    other = {"friction": "eha", "eha": "friction"}[plant]
+    before = tree_snapshot(st.root)
+    gen, sur = st.latest("generator", plant=plant), st.latest("surrogate", plant=plant)
+    ref = {"friction": "sin7deg", "eha": "twoharm"}[plant]
+    for args in (["validate", "--ref", ref, "--from", gen.key[:10]], ["fit-generator", "--from", sur.key[:10]]):
+        p = cli(*args, "--plant", other, store=st.root)
+        assert p.returncode == 2 and f"of plant '{plant}', but --plant says '{other}'" in p.stderr, p.stderr
+    assert tree_snapshot(st.root) == before
+    same = cli("validate", "--ref", ref, "--from", gen.key[:10], "--plant", plant, "--quiet", store=st.root)
+    assert same.returncode == 0, same.stderr
+
+
 def test_schema_command_prints_json_schema():
     p = cli("schema", "eha", check=0)
     sch = json.loads(p.stdout)
