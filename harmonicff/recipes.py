@@ -85,8 +85,11 @@ def recipe_source(plant_or_path: str) -> Path:
         return p  # read_toml refuses a directory or anything else that is not a regular file
     cand = stages_dir() / f"{plant_or_path}.toml"
     if not cand.is_file():
+        # the commands name the option that takes a file differently: excite, import and acquire said
+        # "give --recipe FILE", an option they do not have
         raise UserError(
-            f"unknown plant {plant_or_path!r}: valid plants are {', '.join(builtin_recipes())}, or give --recipe FILE"
+            f"unknown plant {plant_or_path!r}: valid plants are {', '.join(builtin_recipes())}; for your own, give "
+            "its recipe TOML file (--recipe; excite, import and acquire: --plant-spec)"
         )
     return cand
 

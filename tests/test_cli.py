@@ -111,6 +111,20 @@ def test_from_and_plant_must_name_the_same_plant(quick_runs, plant, tmp_path):
     assert same.returncode == 0, same.stderr
 
 
+@pytest.mark.parametrize("command", [["excite", "--export", "x"], ["acquire"], ["import", "x"], ["simulate"]])
+def test_an_unknown_plant_names_the_option_that_takes_a_file(command, tmp_path):
+    """excite, import and acquire said "or give --recipe FILE", an option they do not have."""
+    from typer.testing import CliRunner
+
+    from harmonicff.cli import app
+
+    (tmp_path / "x").mkdir()
+    store = [] if command[0] == "excite" else ["--store", str(tmp_path / "s")]
+    p = CliRunner().invoke(app, [*command, "--plant", "nope", *store])
+    assert p.exit_code == 2 and "valid plants are eha, friction" in p.output, p.output
+    assert "--plant-spec" in p.output and "--recipe" in p.output
+
+
 def test_schema_command_prints_json_schema():
     p = cli("schema", "eha", check=0)
     sch = json.loads(p.stdout)
