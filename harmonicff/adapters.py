@@ -245,8 +245,8 @@ SNR_RANGE_DB = (-100.0, 300.0)  # below, the noise is 1e5 times the signal; abov
 
 def check_snr(snr_db: float | None) -> None:
     """UserError unless the output noise's SNR [dB] is a finite number in `SNR_RANGE_DB` (or None: no
-    noise). NaN made every recording NaN, infinity is no noise (which is None), and a huge negative SNR
-    overflowed the noise to inf, which the rig then recorded."""
+    noise). NaN makes every recording NaN, infinity is no noise (which is None), and a huge negative SNR
+    overflows the noise to inf, which the rig would record."""
     lo, hi = SNR_RANGE_DB
     if snr_db is not None and not (math.isfinite(snr_db) and lo <= snr_db <= hi):
         raise UserError(

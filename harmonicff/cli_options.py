@@ -74,8 +74,8 @@ ScaleOpt = Annotated[
 
 def _folder(value: str | None) -> Path | None:
     """A folder harmonicff writes into (--store, excite --export, acquire --folder): an empty value is
-    refused, not read as the current folder (`--store "$STORE"` with STORE unset wrote every stage's
-    folder into the working directory)."""
+    refused, not read as the current folder: it is what `--store "$STORE"` gives with STORE unset, and
+    the stages would write their folders into the working directory."""
     if value is not None and not value.strip():
         raise typer.BadParameter("is empty: give a folder (is a variable in your script unset?)")
     return None if value is None else Path(value)

@@ -24,7 +24,7 @@ def _run_task(task: Callable[[int], None], i: int) -> int:
 
 
 DEFAULT_CONNECT_TIMEOUT_S = 10.0
-MAX_CONNECT_TIMEOUT_S = 86_400.0  # a day: longer is a typo, and 1e30 s overflowed the event loop's timer
+MAX_CONNECT_TIMEOUT_S = 86_400.0  # a day: a longer wait for a scheduler to answer is a typo
 
 
 def dask_chunk_runner(workers: int | None = None, scheduler: str | None = None, connect_timeout_s: float | None = None):

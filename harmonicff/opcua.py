@@ -101,9 +101,8 @@ def _variant(ua, name: str, value):
 
 
 def check_endpoint(endpoint: str) -> None:
-    """UserError unless `endpoint` is opc.tcp://HOST:PORT[/path] with a port 1..65535: asyncua's own
-    ValueErrors for a missing host, a port out of range or not a number were tracebacks, and only after
-    the store was opened."""
+    """UserError unless `endpoint` is opc.tcp://HOST:PORT[/path] with a port 1..65535: asyncua raises a
+    bare ValueError for a missing host or a port out of range or not a number, and only once it connects."""
     bad = f"--endpoint {endpoint!r}: give an OPC UA endpoint, opc.tcp://HOST:PORT"
     if not endpoint.startswith("opc.tcp://"):
         raise UserError(bad)

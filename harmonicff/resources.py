@@ -71,9 +71,8 @@ def training_memory(
 def require_training_fits(
     widths: list[int], batch: int, rows: int, what: str, members: int = 1, through=(), through_members: int = 1
 ) -> None:
-    """UserError (before a weight is allocated) if training `what` cannot fit in the free memory: a
-    surrogate of hidden = [1e8] was killed by the OS for memory, and 1e9 generator references died with
-    a MemoryError traceback."""
+    """UserError (before a weight is allocated) if training `what` cannot fit in the free memory: the OS
+    kills a process that outgrows it without a word, and numpy's MemoryError names no setting."""
     params = mlp_weights(widths)
     require_resources(
         training_memory(widths, batch, rows, members, through, through_members),

@@ -177,8 +177,8 @@ def record(recipe: Recipe, u_features: np.ndarray, **logger) -> VirtualRecording
 
 
 RECORD_CHUNK = 8192  # signals logged per block: memory stays bounded
-# zarr writes a whole chunk even for a few rows: 8192 rows of a long log (1 MHz, 4 periods) was a 262 GB
-# buffer for 3 signals. Below this size a chunk keeps its 8192 rows, so the usual logs' bytes are as before.
+# zarr allocates a whole chunk even for a few rows: 8192 rows of a long log (1 MHz, 4 periods) would be a
+# 262 GB buffer for 3 signals. Below this size a chunk keeps its 8192 rows, so the usual logs' bytes stay.
 MAX_CHUNK_BYTES = 256 * 2**20
 
 

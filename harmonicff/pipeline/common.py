@@ -20,8 +20,8 @@ from .lifecycle import StageResult, StageSpec, run_stage
 
 def parent_artifact(store: Store, stage: str | tuple[str, ...], from_key: str | None, plant: str | None) -> Artifact:
     """The parent named by --from, else the newest of its stage(s) (for the plant); verified intact. Both
-    --from and --plant must name the same plant: `--plant eha --from <a friction key>` trained or
-    validated the friction artifact as if --plant had not been given."""
+    --from and --plant must name the same plant: with `--plant eha --from <a friction key>` the user
+    expects the EHA and would get the friction artifact."""
     art = store.resolve(from_key, stage) if from_key else store.latest(stage, plant)
     if from_key and plant and art.plant != plant:
         raise UserError(

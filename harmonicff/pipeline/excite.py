@@ -89,7 +89,7 @@ def remove_previous_export(folder: Path) -> None:
     """Remove what an earlier excite wrote into `folder` (so no stale signal of a larger design is left);
     other files are kept. An export cut short (no excitation.json yet) is removed too, but a `signals/`
     holding anything not named signal_NNNNNN.csv, or a design.csv without excite's header, is not
-    excite's and is refused: `--force` on the wrong folder (a project's own `signals/`) deleted it."""
+    excite's and is refused: `--force` on the wrong folder (a project's own `signals/`) would delete it."""
     foreign = []
     sig = folder / "signals"
     if sig.is_dir() and not sig.is_symlink():
@@ -110,8 +110,8 @@ def remove_previous_export(folder: Path) -> None:
             shutil.rmtree(p)
 
 
-# A period logged at more samples than this is a mistyped rate (1e8 for 1e3 Hz), not a rig: at the
-# friction recipe's 21 periods a signal, 5 signals were 12 GB of CSV written for minutes before anything said so.
+# A period logged at more samples than this is a mistyped rate (1e8 for 1e3 Hz), not a rig: the disk
+# check lets it through while there is room, and the CSVs then take minutes and gigabytes to write.
 MAX_SAMPLES_PER_PERIOD = 1_000_000
 
 

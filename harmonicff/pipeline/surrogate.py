@@ -101,5 +101,5 @@ run_fit_surrogate = learning_stage(
     """,
     options=_prior,
     resumable=True,
-    preflight=lambda parent, recipe: _require_fits(parent, recipe),
+    preflight=_require_fits,
 )
