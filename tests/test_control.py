@@ -96,3 +96,35 @@ def test_an_exported_feedforward_played_through_python_control_tracks_as_validat
     # linearly interpolated with RK45: the two agree to a few thousandths of a degree
     assert np.max(np.abs(e_deg)) == pytest.approx(val.max_abs_error, abs=5e-3)
     assert val.max_abs_error > 0.02  # the quick scale's error is far above that agreement
+
+
+@pytest.mark.parametrize(
+    ("case", "message"),
+    [
+        ("reversed", "evenly spaced and increasing from 0"),  # played as if in order: another signal, exit 0
+        ("uneven", "evenly spaced and increasing from 0"),
+        ("short u", "1-D of one length"),
+        ("nan", "NaN or inf"),
+        ("periods 0", "whole number >= 1"),  # was python-control's "State vector is the wrong shape"
+    ],
+)
+def test_play_periodic_refuses_what_is_not_one_sampled_period(case, message):
+    """play_periodic reads only t_s[1] - t_s[0]: times out of order or uneven played another input than
+    the file's without a word; a short u, NaN or periods = 0 were python-control's or scipy's errors."""
+    from control_plant import friction_system
+
+    from harmonicff.errors import UserError
+
+    t = np.arange(100) / 100.0
+    u = 0.3 * np.sin(2 * np.pi * t)
+    args = {
+        "reversed": (t[::-1], u, 2),
+        "uneven": (t**2, u, 2),
+        "short u": (t, u[:50], 2),
+        "nan": (t, np.where(t > 0.5, np.nan, u), 2),
+        "periods 0": (t, u, 0),
+    }[case]
+    with pytest.raises(UserError, match=message):
+        play_periodic(friction_system(), *args)
+    tt, y = play_periodic(friction_system(), t, u, 2)  # the same period, in order, plays
+    assert np.allclose(tt, t, rtol=0, atol=1e-12) and y.shape == u.shape and np.isfinite(y).all()

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..errors import UserError
 from .base import BatchedPlant
 
 
@@ -151,6 +152,26 @@ class NonlinearIOPlant(BatchedPlant):
         return jac
 
 
+def _one_period(t_s, u, periods) -> tuple[np.ndarray, np.ndarray]:
+    """(t_s, u) as float arrays; UserError unless they are one evenly sampled period from 0 of finite
+    values and `periods` is a whole number >= 1. play_periodic uses only t_s[1] - t_s[0]: times out of
+    order or unevenly spaced played another signal than the file's, without a word."""
+    try:
+        t_s, u = np.asarray(t_s, dtype=np.float64), np.asarray(u, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise UserError(f"play_periodic: t_s and u must be arrays of numbers ({exc})") from None
+    if t_s.ndim != 1 or u.shape != t_s.shape or len(t_s) < 2:
+        raise UserError(f"play_periodic: t_s and u must be 1-D of one length >= 2, got {t_s.shape} and {u.shape}")
+    if not (np.isfinite(t_s).all() and np.isfinite(u).all()):
+        raise UserError("play_periodic: t_s and u hold NaN or inf")
+    dt = np.diff(t_s)
+    if t_s[0] != 0 or not (dt > 0).all() or np.ptp(dt) > 1e-9 * dt.mean():
+        raise UserError("play_periodic: t_s must be evenly spaced and increasing from 0 (the CSV's t_s column)")
+    if isinstance(periods, bool) or not isinstance(periods, int | np.integer) or periods < 1:
+        raise UserError(f"play_periodic: periods must be a whole number >= 1, got {periods!r}")
+    return t_s, u
+
+
 def play_periodic(system, t_s: np.ndarray, u: np.ndarray, periods: int, params: dict | None = None, **solve_ivp):
     """Play one period of an input (as `harmonicff export` writes it) `periods` times back to back through
     `control.input_output_response`, from rest, and return the last period's (t [s], y).
@@ -165,7 +186,7 @@ def play_periodic(system, t_s: np.ndarray, u: np.ndarray, periods: int, params: 
     """
     import control
 
-    t_s, u = np.asarray(t_s, dtype=np.float64), np.asarray(u, dtype=np.float64)
+    t_s, u = _one_period(t_s, u, periods)
     n = len(t_s)
     dt = t_s[1] - t_s[0]
     t_all = np.arange(periods * n + 1) * dt
