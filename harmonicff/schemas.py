@@ -493,6 +493,14 @@ class Recipe(Schema):
         description="defaults of the campaign plan (any Campaign setting but the budget and the prior)",
     )
 
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        # the label `--plant` finds artifacts by and `ls` shows: a blank one is found by no --plant
+        if not v.strip():
+            raise ValueError("name must be a non-empty label, e.g. 'my_motor' (--plant finds artifacts by it)")
+        return v
+
     @field_validator("campaign")
     @classmethod
     def _campaign_defaults(cls, v: dict) -> dict:

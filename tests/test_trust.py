@@ -313,6 +313,8 @@ RECIPE_CASES = [
     ({"excitation": {"samples": "800"}}, "excitation.samples"),
     ({"scales": 5}, "scales"),
     ({"default_scale": 5}, "default_scale"),
+    ({"name": ""}, "name must be a non-empty label"),  # was simulated, under a label no --plant finds
+    ({"name": "  "}, "name must be a non-empty label"),
 ]
 
 
