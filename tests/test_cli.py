@@ -220,6 +220,17 @@ def test_run_refuses_a_reference_name_before_it_simulates(tmp_path):
     assert not (tmp_path / "s").exists()
 
 
+def test_run_of_a_python_plant_with_ref_names_the_command_that_takes_a_file(tmp_path):
+    """`run --recipe duffing.toml --ref x` said "use --ref-file FILE", an option run does not have."""
+    from .conftest import REPO
+
+    env = {"PYTHONPATH": str(REPO / "examples")}
+    p = cli("run", "--recipe", REPO / "examples" / "duffing.toml", "--scale", "quick", "--ref", "x",
+            store=tmp_path / "s", env=env)  # fmt: skip
+    assert p.returncode == 2 and "run without --ref, then `harmonicff validate" in p.stderr, p.stderr
+    assert not (tmp_path / "s").exists()
+
+
 def test_json_of_ls_verify_gc_and_run(quick_runs):
     st, _, _ = quick_runs["friction"]
     arts = json.loads(cli("ls", "--json", store=st.root, check=0).stdout)

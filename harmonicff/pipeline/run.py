@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from ..errors import UserError
 from ..progress import ProgressSink
 from ..references import NAMED, named_reference
 from ..schemas import Recipe
@@ -35,6 +36,11 @@ def run_all(
         return r
 
     names = refs or list(NAMED.get(recipe.plant.kind, {}))
+    if refs and recipe.plant.kind not in NAMED:  # run takes no --ref-file, which the general message names
+        raise UserError(
+            f"plant kind {recipe.plant.kind!r} has no named references ({', '.join(map(repr, refs))} given): run "
+            "without --ref, then `harmonicff validate --recipe RECIPE --ref-file FILE` for your references"
+        )
     for n in names:  # a mistyped name is refused before the simulation and training, not hours after
         named_reference(recipe.plant.kind, n, recipe.grid)
     sim = note("simulate", run_simulate(recipe, store, scale=scale, progress=progress))
