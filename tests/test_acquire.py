@@ -377,3 +377,19 @@ def test_a_recipe_name_places_no_folder_outside_the_store(tmp_path, name):
     ]:
         assert folder.parent == parent and folder.resolve().parent == parent.resolve()
         assert "/" not in folder.name and not folder.name.startswith(".")
+
+
+def test_too_few_recordings_for_a_surrogate_name_the_options_that_record_more(tmp_path):
+    """3 signals acquired on the rig, then fit-surrogate: the message said "simulate more signals" for data
+    that no simulation made; it names acquire's options too."""
+    from typer.testing import CliRunner
+
+    from harmonicff.cli import app
+
+    store = str(tmp_path / "s")
+    runner = CliRunner()
+    p = runner.invoke(app, ["acquire", "--plant", "friction", "--scale", "quick", "--samples", "3", "--store", store])
+    assert p.exit_code == 0, p.output
+    assert runner.invoke(app, ["spectra", "--store", store]).exit_code == 0
+    p = runner.invoke(app, ["fit-surrogate", "--store", store])
+    assert p.exit_code == 2 and "only 3 usable samples" in p.output and "acquire --samples" in p.output, p.output

@@ -334,7 +334,7 @@ def test_a_budget_that_is_not_a_duration_is_refused(text):
         # the messages name the option typed, not refine's --plant-param
         (["--budget", "1h", "--prior-param", "a1=abc", "--prior-samples", "10"], "--prior-param 'a1=abc': give"),
         (["--budget", "1h", "--prior-param", "a1=-5", "--prior-samples", "10"], "--prior-param: invalid recipe"),
-        # 3 of 10 prior signals do not settle on this rough model: "simulate more signals" named no option
+        # 3 of 10 prior signals do not settle on this rough model: the surrogate's message named no prior option
         (["--budget", "1h", "--prior-param", "a1=1", "--prior-samples", "10"], "usable (the rest did not settle"),
         (["--budget", "30s"], "fewer than 10 signals"),
         (["--budget", "1h", "--start-fraction", "0"], "start_fraction: Input should be greater than 0"),

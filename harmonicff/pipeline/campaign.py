@@ -503,7 +503,7 @@ def _prior_surrogate(recipe: Recipe, plan: Campaign, store: Store, scale: str, p
     progress.log(f"prior: simulating {plan.prior_samples} signals on the rough model {dict(plan.prior_params)}")
     sim = run_simulate(rough, store, scale=scale, progress=progress)
     spec = run_spectra(store, from_key=sim.artifact.key, progress=progress)
-    if spec.metrics.usable < MIN_USABLE:  # the surrogate's own message says "simulate more signals"
+    if spec.metrics.usable < MIN_USABLE:  # the surrogate's own message names no prior option
         raise UserError(
             f"the prior: only {spec.metrics.usable} of its {plan.prior_samples:,} simulated signals are usable "
             f"(the rest did not settle or diverged on the rough model {dict(plan.prior_params)}); a surrogate "

@@ -35,7 +35,10 @@ def _fit_into(
     if excluded:
         progress.log(f"fit-surrogate: {excluded} flagged sample(s) (not converged or diverged) excluded")
     if U.shape[0] < MIN_USABLE:
-        raise UserError(f"only {U.shape[0]} usable samples in spectra {parent.short}: simulate more signals")
+        raise UserError(
+            f"only {U.shape[0]} usable samples in spectra {parent.short}, a surrogate needs {MIN_USABLE}: simulate "
+            "or record more signals (simulate or acquire --samples, a longer acquire --budget)"
+        )
     scale = float(g.attrs["display_scale"])
     unit = g.attrs["display_unit"]
     checkpoint = tmp / "checkpoint.pt"  # a killed run resumes from it; it is not part of the artifact
