@@ -50,6 +50,7 @@ from .resources import free_cores
 from .terminal import (
     campaign_lines,
     err,
+    labelled,
     model_note,
     out,
     recorded_warnings,
@@ -130,9 +131,12 @@ def excite(
     res = run_excite(rec, export, scale=sc, rate_hz=rate, fmt=fmt.value, force=force)
     if not quiet:
         err.print(
-            f"[bold]excite[/] {res.signals} signals at {res.rate_hz:g} Hz ({res.samples_per_period} samples per "
-            f"period) -> {res.folder}: play each for {res.play_periods} periods, record after "
-            f"{res.settle_s:g} s settling",
+            labelled(
+                "excite",
+                "bold",
+                f" {res.signals} signals at {res.rate_hz:g} Hz ({res.samples_per_period} samples per period) -> "
+                f"{res.folder}: play each for {res.play_periods} periods, record after {res.settle_s:g} s settling",
+            ),
             highlight=False,
         )
     out.print(str(res.folder), highlight=False)

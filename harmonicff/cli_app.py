@@ -19,7 +19,7 @@ from .errors import UserError
 from .recipes import load_recipe
 from .store import Store
 from .terminal import RichProgress as _RichProgress
-from .terminal import err, made_from, out
+from .terminal import err, labelled, made_from, out
 
 app = typer.Typer(
     name="harmonicff",
@@ -93,10 +93,14 @@ def command(name: str | None = None, epilog: str | None = None):
             try:
                 return fn(**kwargs)
             except UserError as exc:
-                err.print(f"[bold red]error:[/] {exc}", highlight=False)
+                err.print(labelled("error:", "bold red", f" {exc}"), highlight=False)
                 raise typer.Exit(exc.exit_code) from None
             except KeyboardInterrupt:
-                err.print("[bold yellow]interrupted:[/] finished chunks are kept; rerun the same command to resume")
+                err.print(
+                    labelled(
+                        "interrupted:", "bold yellow", " finished chunks are kept; rerun the same command to resume"
+                    )
+                )
                 raise typer.Exit(130) from None
 
         guarded.__signature__ = signature
@@ -166,7 +170,9 @@ def print_metrics(command_name: str, res, as_json: bool, text) -> None:
         err.print(text, highlight=False)
     status = "cache hit" if res.cached else "built"
     err.print(
-        f"[bold]{command_name}[/] {res.artifact.short} ({status}) in {res.seconds:.1f} s{made_from(res.artifact)}",
+        labelled(
+            command_name, "bold", f" {res.artifact.short} ({status}) in {res.seconds:.1f} s{made_from(res.artifact)}"
+        ),
         highlight=False,
     )
     if not as_json:
@@ -177,8 +183,12 @@ def gate(metrics, max_error: float | None) -> None:
     """`--max-error`: exit 1 (tracking worse than the gate) after the result was printed and stored."""
     if max_error is not None and metrics.max_abs_error > max_error:
         err.print(
-            f"[bold red]gate failed:[/] max |e| {metrics.max_abs_error:.4g} {metrics.unit} on {metrics.reference} "
-            f"exceeds --max-error {max_error:g} {metrics.unit}",
+            labelled(
+                "gate failed:",
+                "bold red",
+                f" max |e| {metrics.max_abs_error:.4g} {metrics.unit} on {metrics.reference} "
+                f"exceeds --max-error {max_error:g} {metrics.unit}",
+            ),
             highlight=False,
         )
         raise typer.Exit(1)

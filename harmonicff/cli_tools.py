@@ -22,7 +22,7 @@ from .cli_options import (
 from .errors import UserError
 from .recipes import load_recipe
 from .store import Store
-from .terminal import artifacts_table, err, out, summary_of
+from .terminal import artifacts_table, err, labelled, out, summary_of
 
 
 def ls_(
@@ -46,7 +46,7 @@ def ls_(
         artifacts_table(arts).show(out)
     broken = st.broken(name)
     for path, why in broken:
-        err.print(f"[red]CORRUPT[/] {path}: {why} (`harmonicff verify --all`)", highlight=False, markup=True)
+        err.print(labelled("CORRUPT", "red", f" {path}: {why} (`harmonicff verify --all`)"), highlight=False)
     if not arts and not broken:
         where = "" if st.exists() else " (no such folder: nothing was run with this --store yet)"
         err.print(f"no {name + ' ' if name else ''}artifacts in store {st.root}{where}", highlight=False)
@@ -84,7 +84,7 @@ def verify(
             if r["ok"]:
                 out.print(f"ok {name} ({r['files']} files)", highlight=False)
             else:
-                err.print(f"[red]CORRUPT[/] {name}: " + "; ".join(r["problems"]), highlight=False)
+                err.print(labelled("CORRUPT", "red", f" {name}: " + "; ".join(r["problems"])), highlight=False)
     if bad:
         raise UserError(f"{bad} of {len(report)} artifact(s) failed verification")
 
@@ -104,7 +104,7 @@ def bench(
     """Simulation throughput side by side with numpy RK4 and solve_ivp; projected paper data-set times."""
     from .bench import bench_plant, format_report
 
-    def log(message: str) -> None:
+    def log(message) -> None:
         if not quiet:
             err.print(message)
 
@@ -115,7 +115,7 @@ def bench(
     recipes = {p: load_recipe(p, scale, {"solver": solver})[0] for p in plant or ["friction", "eha"]}
     rows, sums = [], []
     for p, rec in recipes.items():
-        log(f"[bold]bench[/] {p} ({scale})")
+        log(labelled("bench", "bold", f" {p} ({scale})"))
         r, s = bench_plant(rec, batch or [10_000, 100_000], settle_batch, ivp_samples, numpy_batch, log=log)
         rows += r
         sums.append(s)
@@ -203,14 +203,22 @@ def export(
             err.print(f"validated on the plant: max |e| {v['max_abs_error']:.4g} {v['unit']}", highlight=False)
         elif r.simulated:
             err.print(
-                "[yellow]warning:[/] this input was never validated on the plant: `harmonicff validate` with the "
-                "same --ref/--ref-file and --from shows how it tracks before it drives the actuator",
+                labelled(
+                    "warning:",
+                    "yellow",
+                    " this input was never validated on the plant: `harmonicff validate` with the same "
+                    "--ref/--ref-file and --from shows how it tracks before it drives the actuator",
+                ),
                 highlight=False,
             )
         else:
             err.print(
-                "[yellow]note:[/] a rig has no simulator to validate this input on: `harmonicff refine --rig` plays "
-                "it on the rig and measures how it tracks there",
+                labelled(
+                    "note:",
+                    "yellow",
+                    " a rig has no simulator to validate this input on: `harmonicff refine --rig` plays it on the "
+                    "rig and measures how it tracks there",
+                ),
                 highlight=False,
             )
     out.print(str(r.waveform), highlight=False)

@@ -21,13 +21,21 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 from rich.table import Table
+from rich.text import Text
 
 from .progress import ProgressSink
 from .results import ValidateMetrics, metrics_of
 from .store import Artifact
 
-err = Console(stderr=True, soft_wrap=True)
-out = Console(soft_wrap=True)
+# No string printed is parsed as rich markup: messages carry names, paths and errors from users' files (a
+# reference named "[/]x" was a MarkupError traceback). harmonicff's own styling goes through `labelled`.
+err = Console(stderr=True, soft_wrap=True, markup=False)
+out = Console(soft_wrap=True, markup=False)
+
+
+def labelled(label: str, style: str, rest: str = "") -> Text:
+    """`label` in `style` followed by `rest` as plain text (neither is read as markup)."""
+    return Text.assemble((label, style), rest)
 
 
 class RichProgress(ProgressSink):
@@ -64,14 +72,14 @@ class RichProgress(ProgressSink):
             self._plain = _PlainProgress(self.console, label, total, unit, self.every_s)
             return
         self._p = Progress(
-            TextColumn("[bold]{task.description}"),
+            TextColumn("{task.description}", style="bold", markup=False),
             BarColumn(),
             MofNCompleteColumn(),
-            TextColumn("{task.fields[rate]}"),
+            TextColumn("{task.fields[rate]}", markup=False),
             TimeElapsedColumn(),
             TextColumn("ETA"),
             TimeRemainingColumn(),
-            TextColumn("{task.fields[info]}"),
+            TextColumn("{task.fields[info]}", markup=False),
             console=self.console,
             transient=False,
         )
@@ -100,7 +108,7 @@ class RichProgress(ProgressSink):
             self._plain = None
 
     def log(self, message: str) -> None:
-        self.console.print(message)
+        self.console.print(message, markup=False, style="yellow" if message.startswith("warning:") else None)
 
 
 class _PlainProgress:
@@ -158,8 +166,9 @@ def stage_line(command: str, res) -> None:
     """`<command> <key> (built|cache hit) <headline> in <s> s, from <parents>` on stderr, the key on stdout."""
     status = "cache hit" if res.cached else "built"
     err.print(
-        f"[bold]{command}[/] {res.artifact.short} ({status}) {res.metrics.headline()} in {res.seconds:.1f} s"
-        + made_from(res.artifact),
+        labelled(
+            command, "bold", f" {res.artifact.short} ({status}) {res.metrics.headline()} in {res.seconds:.1f} s"
+        ).append(made_from(res.artifact)),
         highlight=False,
     )
     out.print(res.artifact.key, highlight=False)
@@ -169,7 +178,7 @@ def campaign_lines(res) -> None:
     """What a campaign made (prior, data, spectra), why it stopped, then its surrogate as a stage line."""
     for name, r in (("prior", res.prior), ("campaign", res.campaign), ("spectra", res.spectra)):
         if r is not None:
-            err.print(f"[bold]{name}[/] {r.artifact.short} {r.metrics.headline()}", highlight=False)
+            err.print(labelled(name, "bold", f" {r.artifact.short} {r.metrics.headline()}"), highlight=False)
     err.print(f"campaign: {res.stopped}", highlight=False)
     stage_line("acquire (campaign surrogate)", res.surrogate)
 

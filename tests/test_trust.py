@@ -477,3 +477,27 @@ def test_a_store_lock_that_is_not_a_lock_database_is_exit_2(tmp_path):
         p = cli(*args, store=st)
         assert p.returncode == 2 and "is not harmonicff's store lock" in p.stderr and "Traceback" not in p.stderr
     assert tree_snapshot(st) == before
+
+
+MARKUP = "[/]x[bold red]y"  # rich markup: "[/]" closing nothing was a MarkupError traceback
+
+
+@pytest.mark.parametrize("plant", ["friction", pytest.param("eha", marks=pytest.mark.slow)])
+def test_names_and_paths_from_users_files_are_printed_as_text_not_markup(quick_runs, tmp_path, plant):
+    """A reference or recipe named with rich markup, or a path holding it, crashed the command that printed
+    it (MarkupError): the consoles read no markup. Each prints as typed, and the commands end as they would."""
+    st = copy_store(quick_runs, tmp_path, plant)
+    unit, amp, f0 = {"friction": ("deg", 20.0, 1.0), "eha": ("mm", 60.0, 5.0)}[plant]
+    ref = tmp_path / "r.toml"
+    ref.write_text(f'name = "{MARKUP}"\n[[component]]\namplitude = {amp}\nunit = "{unit}"\nfrequency_hz = {f0}\n')
+    for _ in range(2):  # built (its warnings as it runs), then a cache hit (the recorded ones)
+        code, out, crash = invoke("validate", "--ref-file", ref, "--no-figures", "--store", st.root)
+        assert crash is None and code == 0, out
+        assert out.count(MARKUP) >= 1 and "warning:" in out, out  # the table's row, as typed
+    code, out, crash = invoke("validate", "--ref-file", tmp_path / f"{MARKUP}.toml", "--store", st.root)
+    assert crash is None and code == 2 and f"error: reference file {tmp_path / MARKUP}.toml" in out, out
+    recipe = (REPO / "stages" / f"{plant}.toml").read_text().replace(f'name = "{plant}"', f'name = "{MARKUP}"')
+    (tmp_path / "m.toml").write_text(recipe)
+    code, out, crash = invoke("simulate", "--recipe", tmp_path / "m.toml", "--scale", "quick", "--samples", 4,
+                              "--store", tmp_path / "s")  # fmt: skip
+    assert crash is None and code == 0 and f"simulate ({MARKUP}, quick)" in out, out

@@ -305,7 +305,7 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
     recipe, ref = task.recipe, task.reference
     warnings = envelope_check(recipe, ref)
     for w in warnings:
-        progress.log(f"[yellow]warning:[/] reference {ref.name}: {w}")
+        progress.log(f"warning: reference {ref.name}: {w}")
     gen, _ = load_generator(task.generator.file("model.pt"))
     sur, sp = load_surrogate(task.surrogate.file("model.pt"))
     scale, unit = float(sp["display_scale"]), sp["display_unit"]
@@ -331,7 +331,7 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
     unsteady = steadiness_warnings(recipe, dd["steady_state_change"] / scale, classes, scale, unit)
     unsteady += refined_elsewhere(task)
     for w in unsteady:
-        progress.log(f"[yellow]warning:[/] {w}")
+        progress.log(f"warning: {w}")
     metrics = ValidateMetrics(
         reference=ref.name,
         input=primary,
