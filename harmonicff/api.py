@@ -37,11 +37,10 @@ from .pipeline.refine import run_refine
 from .pipeline.run import run_all
 from .pipeline.simulate import run_simulate
 from .pipeline.spectra import run_spectra
-from .pipeline.surrogate import MIN_USABLE, run_fit_surrogate
+from .pipeline.surrogate import MIN_USABLE, require_surrogate_fits, run_fit_surrogate
 from .pipeline.validate import run_validate
 from .plants import build_plant
 from .progress import ProgressSink, SilentProgress
-from .resources import require_training_fits
 from .schemas import Recipe
 
 
@@ -84,8 +83,7 @@ def fit_surrogate(
     if U.shape[0] < MIN_USABLE:
         raise UserError(f"only {U.shape[0]} rows: a surrogate needs at least {MIN_USABLE} (train, validation and test)")
     require_device(device)  # torch's AssertionError for an absent CUDA said nothing of what to do
-    net = recipe.surrogate
-    require_training_fits([nf, *net.hidden, nf], net.batch_size, U.shape[0], "the surrogate", net.members)
+    require_surrogate_fits(recipe, U.shape[0])
     plant = build_plant(recipe.plant)
     run = TrainingRun(progress or SilentProgress(), device)
     return fit_on_arrays(U, Y, recipe.surrogate, float(plant.display_scale), plant.display_unit, run)

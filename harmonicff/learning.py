@@ -216,6 +216,11 @@ def generator_model_config(grid: FrequencyGrid, cfg: GeneratorCfg, envelope: dic
     }
 
 
+def validation_references(n: int, net) -> int:
+    """How many class references G's training holds out for validation beside `n` training ones [-]."""
+    return max(10, int(round(n * net.val_fraction)))
+
+
 def fit_generator(
     surrogate,
     grid: FrequencyGrid,
@@ -228,7 +233,7 @@ def fit_generator(
     """Train G through the frozen F; returns (G, F, train result, train refs, val refs)."""
     net = cfg.network
     refs = reference_class_features(grid, cfg.references)
-    n_val = max(10, int(round(len(refs) * net.val_fraction)))
+    n_val = validation_references(len(refs), net)
     val_refs = reference_class_features(grid, cfg.references, n_val, seed=cfg.references.seed + 1000)
     allr = torch.as_tensor(np.concatenate([refs, val_refs]))
     torch.manual_seed(net.seed)  # the initial weights too: same key, same model

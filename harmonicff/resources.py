@@ -68,17 +68,22 @@ def training_memory(
     return members * params * 8 * 4 + frozen * 8 + activations + rows * (widths[0] + widths[-1]) * 8 * 4
 
 
-def require_training_fits(
-    widths: list[int], batch: int, rows: int, what: str, members: int = 1, through=(), through_members: int = 1
-) -> None:
-    """UserError (before a weight is allocated) if training `what` cannot fit in the free memory: the OS
-    kills a process that outgrows it without a word, and numpy's MemoryError names no setting."""
-    params = mlp_weights(widths)
+def require_training_fits(net, features: int, rows: int, what: str, members: int | None = None, through=None) -> None:
+    """UserError (before a weight is allocated) if training `net` (a `schemas.Network`: features in and
+    out, `members` networks, default its own) on `rows` rows, through the frozen network `through` if
+    given (G through F), cannot fit in the free memory: the OS kills a process that outgrows it without a
+    word, and numpy's MemoryError names no setting."""
+    members = net.members if members is None else members
+    widths = [features, *net.hidden, features]
+    behind = [] if through is None else [features, *through.hidden, features]
+    memory = training_memory(
+        widths, net.batch_size, rows, members, behind, 1 if through is None else through.members
+    )  # fmt: skip
     require_resources(
-        training_memory(widths, batch, rows, members, through, through_members),
+        memory,
         None,
         Path("."),
-        f"training {what} ({members} x {params:,} weights on {rows:,} rows, minibatch {batch:,})",
+        f"training {what} ({members} x {mlp_weights(widths):,} weights on {rows:,} rows, minibatch {net.batch_size:,})",
         fix="lower the network's hidden widths, its batch_size or the rows it trains on",
     )
 

@@ -226,9 +226,10 @@ def run_campaign(
             f"campaign: {len(others)} folder(s) hold this campaign on another rig ({others[0]}); "
             f"this rig starts its own in {root}"
         )
+    first_cost_s = signal_cost_s([], recipe, plan)
     if not (root / "round_000" / EXCITATION_JSON).is_file():  # the largest round, before anything is written
-        _require_round_fits(recipe, plan, 0, round_size(0, plan, 0.0, signal_cost_s([], recipe, plan)), samples)
-    _require_training_fits(final, plan, signal_cost_s([], recipe, plan))
+        _require_round_fits(recipe, plan, 0, round_size(0, plan, 0.0, first_cost_s), samples)
+    _require_training_fits(final, plan, first_cost_s)
     if not (root / "round_000" / RIG_JSON).is_file():  # the rig is needed: a wrong one is said before the prior
         adapter.check_reachable()
     prior = _prior_surrogate(recipe, plan, store, scale, progress) if plan.prior_samples else None
@@ -301,10 +302,9 @@ def _require_round_fits(recipe: Recipe, plan: Campaign, r: int, n: int, samples_
 def _require_training_fits(final: Recipe, plan: Campaign, cost_s: float) -> None:
     """UserError, before the rig plays, if the surrogates the campaign trains (each round's ensemble, the
     final surrogate) cannot fit in memory on the signals its budget buys: not an OS kill at round 1."""
-    nf, net = final.grid.n_features, final.surrogate
     signals = int(plan.budget_s / max(cost_s, 1e-9)) + 1
-    members = max(net.members, plan.ensemble)
-    require_training_fits([nf, *net.hidden, nf], net.batch_size, signals, "the campaign's surrogates", members)
+    members = max(final.surrogate.members, plan.ensemble)
+    require_training_fits(final.surrogate, final.grid.n_features, signals, "the campaign's surrogates", members)
 
 
 def one_network(recipe: Recipe) -> Recipe:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable
-from dataclasses import replace
 
 import zarr
 
@@ -205,9 +204,8 @@ def learning_stage(
         t0 = time.perf_counter()
         extra, kw = options(store, **more) if options else ({}, {})
         parent, rec = learning_parent(store, stage, parent_stage, from_key, plant, recipe, progress.log)
-        spec = learning_spec(stage, parent, rec, {**config_of(rec), **extra}, resumable)
-        if preflight is not None:
-            spec = replace(spec, preflight=lambda: preflight(parent, rec))
+        check = None if preflight is None else lambda: preflight(parent, rec)
+        spec = learning_spec(stage, parent, rec, {**config_of(rec), **extra}, resumable, check)
         return run_stage(store, spec, lambda tmp: fit_into(tmp, parent, rec, progress, device, **kw), t0)
 
     run.__name__ = run.__qualname__ = f"run_fit_{stage}"
@@ -215,8 +213,16 @@ def learning_stage(
     return run
 
 
-def learning_spec(stage: str, parent: Artifact, recipe: Recipe, config: dict, resumable: bool = False) -> StageSpec:
-    """The StageSpec of a learning stage: its own config on one parent, the recipe it trained with."""
+def learning_spec(
+    stage: str,
+    parent: Artifact,
+    recipe: Recipe,
+    config: dict,
+    resumable: bool = False,
+    preflight: Callable[[], None] | None = None,
+) -> StageSpec:
+    """The StageSpec of a learning stage: its own config on one parent, the recipe it trained with, and the
+    check run before it builds (`StageSpec.preflight`)."""
     return StageSpec(
         stage,
         config,
@@ -225,6 +231,7 @@ def learning_spec(stage: str, parent: Artifact, recipe: Recipe, config: dict, re
         parent.manifest.get("scale", ""),
         recipe.model_dump(mode="json"),
         resumable=resumable,
+        preflight=preflight,
     )
 
 

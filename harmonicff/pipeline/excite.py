@@ -55,9 +55,12 @@ def default_rate_hz(recipe: Recipe) -> float:
     return recipe.solver.record_samples_per_period * recipe.grid.f0_hz
 
 
+LEADING_COLUMNS = ("signal", "combination")  # every design.csv excite writes begins with these
+
+
 def design_table(des, bins) -> dict[str, np.ndarray]:
     """The excitation design as columns per bin (active, amplitude [input unit], phase [rad]), one row per signal."""
-    cols: dict[str, np.ndarray] = {"signal": np.arange(des.size), "combination": des.combination}
+    cols: dict[str, np.ndarray] = dict(zip(LEADING_COLUMNS, (np.arange(des.size), des.combination), strict=True))
     for j, k in enumerate(bins):
         cols[f"active_{k}"] = des.active[:, j].astype(np.int64)
         cols[f"amplitude_{k}"] = des.amplitude[:, j]
@@ -70,7 +73,9 @@ def feature_table(features: np.ndarray, bins: list[int]) -> dict[str, np.ndarray
     amplitude; amplitude [input unit] and phase [rad] of A sin(k w0 t + phi); DC signed."""
     s = len(features)
     amps = bin_amplitudes(features)
-    cols: dict[str, np.ndarray] = {"signal": np.arange(s), "combination": np.full(s, -1, dtype=np.int64)}
+    cols: dict[str, np.ndarray] = dict(
+        zip(LEADING_COLUMNS, (np.arange(s), np.full(s, -1, dtype=np.int64)), strict=True)
+    )
     for k in bins:
         if k == 0:
             amp, ph = features[:, 0], np.zeros(s)
@@ -95,8 +100,10 @@ def remove_previous_export(folder: Path) -> None:
     if sig.is_dir() and not sig.is_symlink():
         foreign += [f"signals/{p.name}" for p in sig.iterdir() if not (p.is_file() and NAME.fullmatch(p.name))]
     design = folder / "design.csv"
-    if design.is_file() and not design.read_text(errors="replace")[:30].startswith("signal,combination"):
-        foreign.append("design.csv")
+    if design.is_file():
+        with design.open("rb") as fh:  # its header only: a paper-scale design.csv is hundreds of MB
+            if not fh.read(64).startswith(",".join(LEADING_COLUMNS).encode()):
+                foreign.append("design.csv")
     if foreign:
         raise UserError(
             f"{folder} holds {', '.join(foreign[:3])}{' …' if len(foreign) > 3 else ''}, which excite did not "

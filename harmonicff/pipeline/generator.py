@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import torch
 
-from ..learning import fit_generator, generator_model_config
+from ..learning import fit_generator, generator_model_config, validation_references
 from ..modelio import load_surrogate, save_model
 from ..progress import ProgressSink
 from ..resources import require_training_fits
@@ -53,12 +53,8 @@ def _fit_into(tmp, parent, recipe: Recipe, progress: ProgressSink, device: str) 
 def _require_fits(parent, recipe: Recipe) -> None:
     """UserError unless training G on the recipe's references, through F, fits in memory."""
     cfg = recipe.generator
-    nf, net, f_net = recipe.grid.n_features, cfg.network, recipe.surrogate
-    rows = cfg.references.samples + max(10, round(cfg.references.samples * net.val_fraction))
-    require_training_fits(
-        [nf, *net.hidden, nf], net.batch_size, rows, "the generator", through=[nf, *f_net.hidden, nf],
-        through_members=f_net.members,
-    )  # fmt: skip
+    rows = cfg.references.samples + validation_references(cfg.references.samples, cfg.network)
+    require_training_fits(cfg.network, recipe.grid.n_features, rows, "the generator", through=recipe.surrogate)
 
 
 run_fit_generator = learning_stage(

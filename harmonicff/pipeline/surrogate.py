@@ -73,11 +73,14 @@ def _prior(store: Store, prior_key: str | None = None) -> tuple[dict, dict]:
     return {"prior": prior.key}, {"init_state": load_surrogate(prior.file("model.pt"))[0].state_dict()}
 
 
+def require_surrogate_fits(recipe: Recipe, rows: int) -> None:
+    """UserError unless training the recipe's surrogate on `rows` signals fits in memory."""
+    require_training_fits(recipe.surrogate, recipe.grid.n_features, rows, "the surrogate")
+
+
 def _require_fits(parent, recipe: Recipe) -> None:
-    """UserError unless training the recipe's surrogate on the parent's usable signals fits in memory."""
-    nf, cfg = recipe.grid.n_features, recipe.surrogate
-    rows = int(parent.manifest.get("metrics", {}).get("usable", 0))
-    require_training_fits([nf, *cfg.hidden, nf], cfg.batch_size, rows, "the surrogate", cfg.members)
+    """The stage's preflight: the surrogate on the parent's usable signals (its manifest's count)."""
+    require_surrogate_fits(recipe, int(parent.manifest.get("metrics", {}).get("usable", 0)))
 
 
 run_fit_surrogate = learning_stage(
