@@ -201,6 +201,11 @@ def bench_plant(
     for flag, size in (sizes | {"--ivp-samples": ivp_samples}).items():
         if size < 1:
             raise UserError(f"{flag} must be a whole number of trajectories >= 1, got {size}")
+    if ivp_samples > settle_batch:  # its rows are drawn from that batch: more were cut to it, unsaid
+        raise UserError(
+            f"--ivp-samples {ivp_samples} is more than the --settle-batch ({settle_batch}) its trajectories are "
+            f"drawn from; LSODA takes about a second a trajectory, so the default 10 is enough for its ratio"
+        )
     plant = build_plant(recipe.plant)
     sol, n, h = recipe.solver, recipe.steps_per_period, recipe.grid.harmonics
     big = max(batches + [settle_batch, numpy_batch, ivp_samples])
@@ -239,7 +244,7 @@ def bench_plant(
         )
     )
     log(f"  {recipe.name}: numpy RK4: {np_steps:.3g} traj-steps/s")
-    t_ivp, ivp_periods = _solve_ivp_cost(recipe, plant, feats[:settle_batch], ivp_samples)
+    t_ivp, ivp_periods = _solve_ivp_cost(recipe, plant, feats[:settle_batch], ivp_samples, log)
     rows.append(
         BenchRow(
             recipe.name,
@@ -293,13 +298,19 @@ def _numpy_rate(recipe: Recipe, plant, feats: np.ndarray) -> float:
     return len(feats) * n / (time.perf_counter() - t0)
 
 
-def _solve_ivp_cost(recipe: Recipe, plant, feats: np.ndarray, samples: int) -> tuple[float, list[int]]:
+def _solve_ivp_cost(recipe: Recipe, plant, feats: np.ndarray, samples: int, log=print) -> tuple[float, list[int]]:
     """(seconds per trajectory, periods each) of LSODA to steady state on `samples` rows spread over
     `feats`: its rows are ordered by combination, and the first ones (one component) settle slower."""
     f = numpy_derivative(recipe.plant)
     rows = np.unique(np.linspace(0, len(feats) - 1, samples).round().astype(int))
     t0 = time.perf_counter()
-    periods = [solve_ivp_to_steady_state(recipe, plant, f, feats[i])[0] for i in rows]
+    periods = []
+    for j, i in enumerate(rows):
+        periods.append(solve_ivp_to_steady_state(recipe, plant, f, feats[i])[0])
+        if j == 0 and len(rows) > 1:  # a large --ivp-samples takes hours: say so before it does
+            took = time.perf_counter() - t0
+            log(f"  {recipe.name}: solve_ivp: the first trajectory took {took:.3g} s; {len(rows)} take about "
+                f"{took * len(rows) / 60:.3g} min")  # fmt: skip
     return (time.perf_counter() - t0) / len(rows), periods
 
 

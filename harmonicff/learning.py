@@ -181,8 +181,7 @@ def fit_on_arrays(
     by_signal = np.sort(np.mean(((pred[te] - Y[te]) * scale) ** 2, axis=1))
     worst = by_signal[len(by_signal) - max(1, len(by_signal) // 10) :]
 
-    amps = bin_amplitudes(U[tr])
-    envelope = {"amp_max": amps.max(axis=0).tolist(), "dc_range": [float(U[tr, 0].min()), float(U[tr, 0].max())]}
+    envelope = training_envelope(U[tr], Y[tr])
     metrics = SurrogateMetrics(
         unit=unit,
         train_mse=mse(pred, tr),
@@ -199,6 +198,68 @@ def fit_on_arrays(
         **res.figures(),
     )
     return SurrogateFit(model, res.history, envelope, metrics, test_rows=te, test_prediction=pred[te])
+
+
+def training_envelope(U: np.ndarray, Y: np.ndarray | None = None) -> dict:
+    """The training envelope of inputs U [input unit]: per-bin amplitude maxima (`amp_max`) and the DC range
+    (`dc_range`), which bound G's inputs; with outputs Y [SI output unit], also the largest AC output
+    amplitude (`output_amp_max`), which `reference_coverage` sets the reference class against."""
+    env = {"amp_max": bin_amplitudes(U).max(axis=0).tolist(), "dc_range": [float(U[:, 0].min()), float(U[:, 0].max())]}
+    if Y is not None:
+        env["output_amp_max"] = float(bin_amplitudes(Y)[:, 1:].max())
+    return env
+
+
+# the class's largest output amplitude over the data's: above the first G must extrapolate F and is warned;
+# above the second it cannot work (its inputs stay inside the data's envelope) and is refused; below the
+# last the class uses a sliver of what F was trained on (a unit mix-up the other way, or a wasteful design)
+COVERAGE_WARNED = 1.5
+COVERAGE_REFUSED = 4.0
+COVERAGE_NARROW = 1 / 20
+
+
+def reference_coverage(envelope: dict, refs: np.ndarray) -> float | None:
+    """The reference class's largest AC amplitude over the largest AC output amplitude of the surrogate's
+    training data [-]; None for a surrogate whose envelope predates `output_amp_max`.
+
+    Parameters
+    ----------
+    envelope : the surrogate's `training_envelope`
+    refs : the class's references, packed features (N, 2H+1) [SI output unit]
+    """
+    data = envelope.get("output_amp_max")
+    if data is None or not len(refs):
+        return None
+    return float(bin_amplitudes(refs)[:, 1:].max()) / max(data, 1e-300)
+
+
+def coverage_warnings(coverage: float | None, envelope: dict, scale: float, unit: str) -> list[str]:
+    """UserError where the reference class lies far outside the surrogate's outputs; the warnings where it
+    lies partly outside, or within a sliver of them (amplitudes in `unit` = SI * `scale`)."""
+    if coverage is None:
+        return []
+    data = envelope["output_amp_max"] * scale
+    cls = coverage * data
+    if coverage > COVERAGE_REFUSED:
+        raise UserError(
+            f"the reference class reaches an output amplitude of {cls:.4g} {unit}, {coverage:.3g}x the largest "
+            f"in the surrogate's data ({data:.4g} {unit}): G cannot reach it, its inputs stay inside the data's "
+            f"envelope. Are the recordings' units right (recording.json's output_unit; 57.3: degrees read as "
+            f"radians, 1000: millimetres as metres)? Else record larger outputs (the excitation's ac_amplitude) "
+            f"or narrow [generator.references] amplitude"
+        )
+    if coverage > COVERAGE_WARNED:
+        return [
+            f"the reference class reaches {cls:.4g} {unit}, {coverage:.3g}x the largest output in the surrogate's "
+            f"data ({data:.4g} {unit}): G extrapolates F there; record larger outputs to trust it"
+        ]
+    if coverage < COVERAGE_NARROW:
+        return [
+            f"the reference class reaches only {cls:.4g} {unit}, {coverage:.3g} of the largest output in the "
+            f"surrogate's data ({data:.4g} {unit}): F is fitted mostly where G never goes (are the recordings' "
+            f"units right?)"
+        ]
+    return []
 
 
 def generator_model_config(grid: FrequencyGrid, cfg: GeneratorCfg, envelope: dict) -> dict:

@@ -85,11 +85,11 @@ def recipe_source(plant_or_path: str) -> Path:
         return p  # read_toml refuses a directory or anything else that is not a regular file
     cand = stages_dir() / f"{plant_or_path}.toml"
     if not cand.is_file():
-        # the commands name the option that takes a file differently: excite, import and acquire said
-        # "give --recipe FILE", an option they do not have
+        # the commands name the option that takes a file differently (excite, import and acquire said
+        # "give --recipe FILE", an option they do not have); every --plant takes the file's path
         raise UserError(
             f"unknown plant {plant_or_path!r}: valid plants are {', '.join(builtin_recipes())}; for your own, give "
-            "its recipe TOML file (--recipe; excite, import and acquire: --plant-spec)"
+            "the path of its recipe TOML file (here, or as --recipe; excite, import and acquire: --plant-spec)"
         )
     return cand
 

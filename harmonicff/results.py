@@ -63,6 +63,10 @@ class ImportMetrics(StageMetrics):
     rejected_clipped: int  # the input or the output sits at its range
     rejected_short: int  # the recording holds fewer whole periods than asked for
     rig_seconds: float | None = None  # rig time the recordings took, when harmonicff drove the rig [s]
+    # the recorded input over design.csv's at the excited harmonics, median [-] (None: no design.csv), and
+    # whether it is off enough to be reported (importing.INPUT_GAIN_REPORTED)
+    input_gain: float | None = None
+    input_gain_off: bool = False
 
     def headline(self) -> str:
         rig = "" if self.rig_seconds is None else f", {self.rig_seconds / 3600:.3g} h of rig time"
@@ -150,6 +154,10 @@ class GeneratorMetrics(TrainedMetrics):
     val_mse: float
     references: int
     val_references: int
+    # the class's largest output amplitude over the largest in the surrogate's data [-] (None: a surrogate
+    # from before it was recorded), and what training warned of
+    reference_coverage: float | None = None
+    warnings: list[str] = []
 
     def headline(self) -> str:
         return f"MSE train {self.mse(self.train_mse)}, val {self.mse(self.val_mse)}; {self.references} references"

@@ -24,7 +24,7 @@ from .polish import polish
 from .progress import ProgressSink, SilentProgress
 from .references import reference_class_features
 from .schemas import Campaign, Recipe
-from .spectral import bin_amplitudes, synthesis_matrix, to_complex
+from .spectral import synthesis_matrix, to_complex
 
 
 @dataclass
@@ -60,11 +60,6 @@ def start_design(recipe: Recipe, n: int, seed: int) -> np.ndarray:
     """n space-filling signals from the recipe's excitation (its Latin Hypercube, drawn with `seed`)."""
     exc = recipe.excitation.model_copy(update={"samples": int(n), "seed": int(seed)})
     return excitation.design(recipe.grid, exc).features(recipe.grid.harmonics)
-
-
-def envelope(U: np.ndarray) -> dict:
-    """The training envelope of inputs U: per-bin amplitude maxima and the DC range (as fit-surrogate)."""
-    return {"amp_max": bin_amplitudes(U).max(axis=0).tolist(), "dc_range": [float(U[:, 0].min()), float(U[:, 0].max())]}
 
 
 def train_ensemble(

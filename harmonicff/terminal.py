@@ -171,6 +171,8 @@ def stage_line(command: str, res) -> None:
         ).append(made_from(res.artifact)),
         highlight=False,
     )
+    for line in recorded_warnings([res]):
+        err.print(line, highlight=False, style="yellow")
     out.print(res.artifact.key, highlight=False)
 
 
@@ -270,14 +272,17 @@ def model_note(data_sources: set[str]) -> str | None:
 
 
 def recorded_warnings(results) -> list[str]:
-    """The warnings a validate recorded when it was built, for the results that are cache hits: the build
-    printed them as it ran, a hit ran nothing, and its table's "(!)" (outside the training class) would
-    otherwise stand unexplained."""
+    """The warnings a stage recorded when it was built, for the results that are cache hits: the build
+    printed them as it ran, a hit ran nothing, and a validate table's "(!)" (outside the training class)
+    would otherwise stand unexplained."""
     lines = []
     for r in results:
         if r.cached:
+            about = getattr(r.metrics, "reference", None)
             for w in getattr(r.metrics, "warnings", []):
-                lines.append(f"warning: {r.metrics.reference}: {w} (recorded by validate {r.artifact.short})")
+                lines.append(
+                    f"warning: {about + ': ' if about else ''}{w} (recorded by {r.artifact.stage} {r.artifact.short})"
+                )
     return lines
 
 

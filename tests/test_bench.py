@@ -40,6 +40,8 @@ def test_solve_ivp_baseline_settles_where_our_kernel_does(kind):
         (["--batch", "0"], "--batch must be a whole number of trajectories >= 1, got 0"),
         (["--batch", "10000", "--batch", "-5"], "--batch must be a whole number of trajectories >= 1, got -5"),
         (["--ivp-samples", "0"], "--ivp-samples must be a whole number of trajectories >= 1"),
+        # drawn from the settle batch: 10**6 were cut to its 4096 unsaid, which LSODA took over an hour for
+        (["--ivp-samples", str(10**6)], "--ivp-samples 1000000 is more than the --settle-batch (4096)"),
         (["--settle-batch", str(10**12)], "bench at 1,000,000,000,000 trajectories needs about"),
     ],
 )

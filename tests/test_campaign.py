@@ -419,7 +419,7 @@ def test_polished_proposals_centre_on_the_input_validate_plays(quick_runs, monke
     plays), which J_FF through F scores better than G's own; off, nothing is polished."""
     import torch
 
-    from harmonicff import sequential
+    from harmonicff import learning, sequential
     from harmonicff.objective import feature_weights
 
     st, rec, _ = quick_runs["friction"]
@@ -427,7 +427,7 @@ def test_polished_proposals_centre_on_the_input_validate_plays(quick_runs, monke
     ok = g["usable"][:]
     U, Y = g["U"][:][ok], g["Y"][:][ok]
     models = sequential.train_ensemble(U, Y, rec, 2, 0, None, epochs=10)
-    env = sequential.envelope(U)
+    env = learning.training_envelope(U)
     calls = []
     real = sequential.polish
 
@@ -457,7 +457,7 @@ def test_a_reference_pool_plays_the_references_the_ensemble_is_least_sure_of(qui
     """--reference-pool N: N class references are drawn per targeted signal and those played are drawn in
     proportion to the ensemble's disagreement on G's input, so they are more uncertain than the pool on
     average; the default (1) plays every reference drawn and keeps the campaign's key."""
-    from harmonicff import sequential
+    from harmonicff import learning, sequential
     from harmonicff.pipeline.campaign import plan_config
 
     st, rec, _ = quick_runs["friction"]
@@ -476,7 +476,7 @@ def test_a_reference_pool_plays_the_references_the_ensemble_is_least_sure_of(qui
     # the same seed draws the same rows; another seed other ones
     assert np.array_equal(keep, sequential.uncertain_rows(models, pool, 100, scale, [0, 1, 11]))
     assert not np.array_equal(keep, sequential.uncertain_rows(models, pool, 100, scale, [0, 2, 11]))
-    env = sequential.envelope(U)
+    env = learning.training_envelope(U)
     base = dict(budget_s=100.0, candidates=1, explore_fraction=0.0)
     one = sequential.propose(models, env, rec, Campaign(**base), 6, 1, scale)
     four = sequential.propose(models, env, rec, Campaign(**base, reference_pool=4), 6, 1, scale)

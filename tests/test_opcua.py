@@ -257,6 +257,8 @@ def test_signals_an_opc_ua_rig_did_not_see_settle_are_not_used(tmp_path):
         # the same path as a taken port (OSError on listening), 5 s of server start-up: slow
         pytest.param(["--host", "no-such-host.invalid"], "cannot listen on opc.tcp://", marks=pytest.mark.slow),
         (["--port", "TAKEN"], "address already in use"),
+        # --plant (the last one given) takes a recipe file's path: the message named --recipe, which it lacks
+        (["--plant", "frcition"], "give the path of its recipe TOML file (here, or as --recipe"),
     ],
 )
 def test_the_virtual_rig_server_refuses_what_it_cannot_serve(args, message, capsys):

@@ -11,11 +11,13 @@ import numpy as np
 import pytest
 
 from harmonicff import virtual_rig
+from harmonicff.errors import UserError
 from harmonicff.pipeline.common import open_zarr
 from harmonicff.pipeline.excite import run_excite
 from harmonicff.pipeline.importing import run_import
 from harmonicff.pipeline.simulate import run_simulate
 from harmonicff.pipeline.spectra import run_spectra
+from harmonicff.progress import SilentProgress
 from harmonicff.recipes import load_recipe
 from harmonicff.recording import condition
 from harmonicff.rigfiles import write_recordings
@@ -78,6 +80,51 @@ def test_round_trip_simulate_files_import_is_exact(direct, plant, tmp_path):
     assert imp.summary["drift_max"] is None and got["usable"][:].all()
     # same files again: cache hit, nothing recomputed
     assert run_import(tmp_path, st, recipe=rec).cached
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_a_recorded_input_that_is_not_the_designed_one_is_reported_or_refused(direct, plant, tmp_path):
+    """recording.json naming the input in milli-units while the column holds units imported the signals
+    1000x small with nothing said: the surrogate learnt a gain 1000x off, and G's feedforward drives the
+    actuator 1000x too hard. design.csv holds what was played: the recorded input is checked against it."""
+    st, rec, sim, _ = direct[plant]
+    g = open_zarr(sim)
+    n = rec.solver.record_samples_per_period
+    rate = n * rec.grid.f0_hz
+    u, y, settle = g["u"][:], g["y"][:], g["settle_periods"][:]
+    t = [(settle[i] * n + np.arange(u.shape[1])) / rate for i in range(len(u))]
+    iu, iy = UNITS[plant]
+
+    def folder_with(name, gain, unit):
+        f = tmp_path / name
+        run_excite(rec, f, rate_hz=rate)
+        write_recordings(f, ids=range(len(u)), t_s=t, u=u * gain, y=y, rate_hz=rate, input_unit=unit, output_unit=iy)
+        return f
+
+    exact = run_import(folder_with("exact", 1.0, iu), st, recipe=rec)
+    assert exact.metrics.input_gain == pytest.approx(1.0, abs=1e-9) and not exact.metrics.input_gain_off
+    wrong = (("milli", 1.0, "m" + iu, 1e-3), ("fifth", 0.2, iu, 0.2), ("x57", 180 / np.pi, iu, 180 / np.pi))
+    for name, gain, unit, factor in wrong:
+        before = [a.key for a in st.artifacts("import")]
+        with pytest.raises(UserError, match=rf"recorded input u is {factor:.4g}x the designed one") as err:
+            run_import(folder_with(name, gain, unit), st, recipe=rec)
+        assert "input_unit" in str(err.value) and [a.key for a in st.artifacts("import")] == before
+        assert not st.broken() and not list(st.root.rglob("*.tmp*"))
+    # a rig that plays 1.5x what was designed is no unit mistake: imported, measured and said
+    logs = []
+    off = run_import(folder_with("amplified", 1.5, iu), st, recipe=rec, progress=_Log(logs))
+    assert off.metrics.input_gain == pytest.approx(1.5, abs=1e-9) and off.metrics.input_gain_off
+    assert any(line.startswith("warning: the recorded input is 1.5x the designed one") for line in logs)
+    p = cli("import", tmp_path / "milli", store=tmp_path / "cli")
+    assert p.returncode == 2 and "0.001x the designed one" in p.stderr and "Traceback" not in p.stderr
+
+
+class _Log(SilentProgress):
+    def __init__(self, lines):
+        self.lines = lines
+
+    def log(self, message):
+        self.lines.append(message)
 
 
 @pytest.mark.parametrize("plant", PLANTS)

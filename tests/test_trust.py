@@ -19,7 +19,7 @@ from harmonicff.recipes import load_recipe
 from harmonicff.store import MANIFEST, Store, manifest_digest
 from harmonicff.units import factor
 
-from .conftest import REPO, cli, dump_toml, tree_snapshot
+from .conftest import PLANTS, REPO, cli, dump_toml, tree_snapshot
 
 runner = CliRunner()
 
@@ -501,3 +501,51 @@ def test_names_and_paths_from_users_files_are_printed_as_text_not_markup(quick_r
     code, out, crash = invoke("simulate", "--recipe", tmp_path / "m.toml", "--scale", "quick", "--samples", 4,
                               "--store", tmp_path / "s")  # fmt: skip
     assert crash is None and code == 0 and f"simulate ({MARKUP}, quick)" in out, out
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_a_reference_class_outside_the_surrogates_outputs_is_refused_or_warned(quick_runs, plant, tmp_path):
+    """Recordings whose output_unit said degrees while they held radians imported 57x small, and
+    fit-generator trained G for a class 57x beyond every output F had seen, exit 0: its J_FF and the
+    validate that followed were figures of nothing. The class is set against the surrogate's outputs."""
+    from harmonicff.learning import COVERAGE_WARNED, coverage_warnings, split_indices
+    from harmonicff.modelio import load_surrogate
+    from harmonicff.pipeline.common import open_zarr
+    from harmonicff.pipeline.generator import run_fit_generator
+    from harmonicff.references import reference_class_features
+    from harmonicff.spectral import bin_amplitudes
+
+    st = copy_store(quick_runs, tmp_path, plant)
+    rec = quick_runs[plant][1]
+    sur = st.artifacts("surrogate")[0]
+    spec = open_zarr(st.artifacts("spectra")[0])
+    Y = spec["Y"][:][spec["usable"][:]]
+    cfg = rec.surrogate
+    tr, _, _ = split_indices(len(Y), cfg.val_fraction, cfg.test_fraction, cfg.seed)
+    _, payload = load_surrogate(sur.file("model.pt"))
+    # the largest AC output amplitude F was trained on, and the built generator's coverage of the class
+    assert payload["envelope"]["output_amp_max"] == pytest.approx(bin_amplitudes(Y[tr])[:, 1:].max(), rel=1e-12)
+    refs = reference_class_features(rec.grid, rec.generator.references)
+    gen = st.artifacts("generator")[0]
+    coverage = gen.manifest["metrics"]["reference_coverage"]
+    assert coverage == pytest.approx(bin_amplitudes(refs)[:, 1:].max() / bin_amplitudes(Y[tr])[:, 1:].max())
+    assert coverage < COVERAGE_WARNED and gen.manifest["metrics"]["warnings"] == []
+
+    rc = rec.generator.references
+    wide = rec.model_copy(
+        update={"generator": rec.generator.model_copy(update={"references": rc.model_copy(
+            update={"amplitude": tuple(a * 180 / np.pi for a in rc.amplitude)})})}
+    )  # fmt: skip
+    before = [a.key for a in st.artifacts("generator")]
+    with pytest.raises(UserError, match="reference class reaches an output amplitude of") as err:
+        run_fit_generator(st, from_key=sur.key, recipe=wide)
+    assert "output_unit" in str(err.value) and [a.key for a in st.artifacts("generator")] == before
+    spec_file = tmp_path / "wide.toml"
+    spec_file.write_text(dump_toml(wide.model_dump(mode="json", exclude_none=True)))
+    code, text, crash = invoke("fit-generator", "--store", st.root, "--from", sur.key, "--recipe", spec_file)
+    assert code == 2 and crash is None and "x the largest in the surrogate's data" in text
+    # partly outside, or a sliver of the data: trained, and said
+    env = {"output_amp_max": 0.2}
+    assert coverage_warnings(1.2, env, 1.0, "u") == []
+    assert "2x the largest output" in coverage_warnings(2.0, env, 1.0, "u")[0]
+    assert "only 0.002 u, 0.01 of the largest" in coverage_warnings(0.01, env, 1.0, "u")[0]

@@ -31,6 +31,7 @@ from pydantic import ValidationError
 
 from ..adapters import RIG_JSON, RigAdapter, play_on, played_by, read_rig_run, recorded_on, rig_digest
 from ..errors import IntegrityError, UserError
+from ..learning import training_envelope
 from ..modelio import load_surrogate
 from ..progress import ProgressSink, SilentProgress
 from ..resources import campaign_round_memory, require_resources, require_training_fits
@@ -39,7 +40,6 @@ from ..rigfiles import EXCITATION_JSON, read_json_object
 from ..schemas import Campaign, Recipe, first_error
 from ..sequential import (
     Proposal,
-    envelope,
     neighbour_order,
     new_data_error,
     propose,
@@ -325,7 +325,7 @@ def _proposal(recipe, plan, r, n, data, prior, prior_state, display_scale, progr
     else:
         progress.log(f"round {r}: training {plan.ensemble} surrogates on {sum(len(d[0]) for d in data)} recordings")
         models = round_ensemble(data, recipe, plan, r, prior_state)
-        env, scale = envelope(np.concatenate([d[0] for d in data])), display_scale
+        env, scale = training_envelope(np.concatenate([d[0] for d in data])), display_scale
     progress.log(f"round {r}: proposing {n} signals near G's inputs")
     return models, propose(models, env, recipe, plan, n, r, scale, progress)
 

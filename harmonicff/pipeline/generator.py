@@ -6,9 +6,16 @@ from __future__ import annotations
 
 import torch
 
-from ..learning import fit_generator, generator_model_config, validation_references
+from ..learning import (
+    coverage_warnings,
+    fit_generator,
+    generator_model_config,
+    reference_coverage,
+    validation_references,
+)
 from ..modelio import load_surrogate, save_model
 from ..progress import ProgressSink
+from ..references import reference_class_features
 from ..resources import require_training_fits
 from ..results import GeneratorMetrics
 from ..schemas import Recipe
@@ -23,6 +30,10 @@ def _fit_into(tmp, parent, recipe: Recipe, progress: ProgressSink, device: str) 
     env = payload["envelope"]
     scale = float(payload["display_scale"])
     unit = payload["display_unit"]
+    coverage = reference_coverage(env, reference_class_features(recipe.grid, cfg.references))
+    warnings = coverage_warnings(coverage, env, scale, unit)
+    for w in warnings:
+        progress.log(f"warning: {w}")
     gen, surrogate, res, refs, val_refs = fit_generator(surrogate, recipe.grid, cfg, env, scale, progress, device)
     with torch.no_grad():
 
@@ -36,6 +47,8 @@ def _fit_into(tmp, parent, recipe: Recipe, progress: ProgressSink, device: str) 
             val_mse=mse(val_refs),
             references=len(refs),
             val_references=len(val_refs),
+            reference_coverage=coverage,
+            warnings=warnings,
             **res.figures(),
         )
     save_model(

@@ -33,6 +33,10 @@ from .lifecycle import StageResult, StageSpec, run_stage
 STAGE = "import"
 DRIFT_SIGMA = 5.0  # noise standard deviations a period-to-period change must exceed to count as drift
 PLATEAU_FRACTION = 0.01  # a flat top this long (share of a period) at the extreme is clipping
+# the recorded input over the designed one at the excited harmonics (median): outside the first band the
+# recording is reported; outside the second it is refused, as a unit or channel mistake no rig makes
+INPUT_GAIN_REPORTED = (0.8, 1.25)
+INPUT_GAIN_REFUSED = (1 / 3, 3.0)
 
 
 def import_recipe(folder: Path, recipe: Recipe | None) -> tuple[Recipe, dict | None]:
@@ -230,17 +234,57 @@ def _import_into(tmp, folder, recipe: Recipe, plant, recs, lay: Layout, meta, pr
     flagged_by_rig = np.isin(np.asarray(recs.ids, dtype=np.int64), recs.unsettled) & ~rejected
     settled = np.array([c.settled for c in res]) & ~rejected & ~flagged_by_rig
     rows = _design_rows(read_design(folder), recs.ids, grid.bins)
+    gain = None
     if rows is None:  # no design.csv: read the design off the measured input (spectra redoes this DFT)
         rows = _measured_design(analyse(u_out, grid.harmonics, p), grid.bins)
+    else:
+        gain = input_gain(analyse(u_out[~rejected], grid.harmonics, p), rows, ~rejected, grid.bins)
+        _require_plausible_gain(gain, recs.units["u"], plant.input_unit)
     start_s = np.array([(ix[-1] + 1) / lay.rate_hz - p * grid.period_s for ix in lay.lattices])
     settle_s = float(meta["settle_s"]) if meta else getattr(plant, "settle_s", 0.0)
     metrics = _metrics(res, rejected, settled, flagged_by_rig, lay, start_s, settle_s, recs)
     if rig_seconds is not None:
         metrics["rig_seconds"] = rig_seconds
+    metrics["input_gain"] = gain
+    metrics["input_gain_off"] = gain is not None and not INPUT_GAIN_REPORTED[0] <= gain <= INPUT_GAIN_REPORTED[1]
     for line in _messages(metrics, lay.rate_hz):
         progress.log(line)
     _write(tmp / "data.zarr", recipe, plant, p, n_out, u_out, y_out, rows, res, rejected, settled, recs, metrics)
     return ImportMetrics(**metrics)
+
+
+def input_gain(fu: np.ndarray, design_rows, used: np.ndarray, bins: list[int]) -> float | None:
+    """The recorded input's amplitude over the designed one, median over the used recordings' excited AC
+    bins [-]; None where no recording excites one.
+
+    Parameters
+    ----------
+    fu : packed input spectra of the used recordings [input unit]
+    design_rows : `_design_rows` for every recording (active, amplitude, phase, combination)
+    used : which recordings `fu` holds [bool]
+    bins : the grid's bins [-]
+    """
+    active, amp = design_rows[0][used], design_rows[1][used]
+    ac = np.array(bins) > 0
+    measured = bin_amplitudes(fu)[:, bins]
+    excited = active & ac & (amp > 0)
+    if not excited.any():
+        return None
+    return float(np.median(measured[excited] / amp[excited]))
+
+
+def _require_plausible_gain(gain: float | None, recorded_unit: str, plant_unit: str) -> None:
+    lo, hi = INPUT_GAIN_REFUSED
+    if gain is None or lo <= gain <= hi:
+        return
+    raise UserError(
+        f"the recorded input u is {gain:.4g}x the designed one at the excited harmonics (median over the "
+        f"recordings; design.csv has the designed amplitudes): a factor like that is a unit or channel mistake "
+        f"(57.3: degrees read as radians; 1000: milli-units), not a rig. recording.json says input_unit "
+        f"{recorded_unit!r} (the plant's is {plant_unit!r}): correct it or the u column, and import again. "
+        f"Imported as it is, the surrogate would learn a gain {gain:.4g}x off and the feedforward it leads to "
+        f"would drive the actuator {1 / gain:.4g}x too hard or too softly"
+    )
 
 
 def _q(x: np.ndarray, q: float):
@@ -295,6 +339,9 @@ def _messages(m: dict, rate: float) -> list[str]:
          f"{m['recordings_with_filled_samples']} recording(s)"),
         *((f"rejected_{w}", lambda w=w: f"rejected {m[f'rejected_{w}']} recording(s): {w}")
           for w in ("missing", "clipped", "short")),
+        ("input_gain_off", lambda: f"warning: the recorded input is {m['input_gain']:.4g}x the designed one at "
+         "the excited harmonics (median): the rig does not play what was designed (amplifier gain, clipping, "
+         "saturation?); the surrogate learns from what was recorded"),
         ("drifting", lambda: f"{m['drifting']} recording(s) still drift between the first and last period (max "
          f"{m['drift_max']:.3g}): excluded; wait longer before recording"),
         ("rig_unsettled", lambda: f"{m['rig_unsettled']} recording(s) the rig played to its allowance without "
