@@ -319,6 +319,7 @@ def acquire(
         typer.Option(help="campaign: share of the budget for the space-filling start (default: the recipe's)"),
     ] = None,
     folder: Annotated[str | None, folder_option("--folder", "batch folder (default: under the store)")] = None,
+    rate: Annotated[float | None, typer.Option(help="the rig's sample rate [Hz]; default: the recipe's")] = None,
     session: Session = Session(),
 ):
     """Have the rig play the excitation (or, with --budget, a sequential campaign) and import it."""
@@ -334,7 +335,9 @@ def acquire(
                 "--rounds, --start-fraction, --prior-param, --prior-samples, --polish-proposals and "
                 "--reference-pool plan a campaign: give --budget too"
             )
-        res = run_acquire(rec, session.open(), adapter, scale=sc, folder=folder, progress=session.progress())
+        res = run_acquire(
+            rec, session.open(), adapter, scale=sc, folder=folder, rate_hz=rate, progress=session.progress()
+        )
         return stage_line(f"acquire ({adapter.name} rig)", res)
     if samples is not None or folder is not None:  # a campaign sizes and files its rounds itself
         raise UserError(
@@ -351,7 +354,7 @@ def acquire(
         reference_pool=reference_pool,
         **({} if start_fraction is None else {"start_fraction": start_fraction}),
     )
-    res = run_campaign(rec, session.open(), adapter, plan, scale=sc, progress=session.progress())
+    res = run_campaign(rec, session.open(), adapter, plan, scale=sc, rate_hz=rate, progress=session.progress())
     campaign_lines(res)
 
 

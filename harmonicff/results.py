@@ -179,18 +179,25 @@ class ClassErrors(StageMetrics):
     unsettled: int = 0
 
 
-class ValidateMetrics(StageMetrics):
-    """Tracking of one reference after steady state, errors in `unit`."""
+class TrackingErrors(StageMetrics):
+    """How one input tracked one reference on the plant after steady state, errors in `unit`: what
+    validate and refine both measure, so a table or a script reads them the same way from either."""
 
     reference: str
-    input: str  # what was played: G's input, polished through F, or a refined one
     unit: str
-
-    # the plant's steady state against the reference [unit]
     max_abs_error: float  # against the reference's part on the grid
     rms_error: float
-    max_abs_error_full_reference: float  # against the whole reference, its content off the grid included
     max_error_at_input_bins: float  # the error's largest harmonic amplitude at the bins the input uses
+
+    def headline(self) -> str:
+        return f"{self.reference}: max |e| {self.max_abs_error:.4g} {self.unit}, RMS {self.rms_error:.4g} {self.unit}"
+
+
+class ValidateMetrics(TrackingErrors):
+    """Tracking of one reference after steady state, errors in `unit`."""
+
+    input: str  # what was played: G's input, polished through F, or a refined one
+    max_abs_error_full_reference: float  # against the whole reference, its content off the grid included
     steady_state_change: float | None = None  # largest change between the last two periods played
     settle_periods_played: int | None = None  # before the measured window: at least validation.settle_periods
 
@@ -207,9 +214,6 @@ class ValidateMetrics(StageMetrics):
     analytic_rms_error: float | None = None
     validation_references: ClassErrors | None = None
 
-    def headline(self) -> str:
-        return f"{self.reference}: max |e| {self.max_abs_error:.4g} {self.unit}, RMS {self.rms_error:.4g} {self.unit}"
-
 
 class RefinedSet(BaseModel):
     """One component set refine played: its bins, its J_FF through F, its best trial's errors [unit]."""
@@ -223,20 +227,14 @@ class RefinedSet(BaseModel):
     max_error_at_input_bins: float
 
 
-class RefineMetrics(StageMetrics):
-    """The best trial against the first, errors in `unit`."""
+class RefineMetrics(TrackingErrors):
+    """The best trial (its tracking errors) against the first, errors in `unit`."""
 
-    reference: str
-    unit: str
     trials: int
     input_bins: list[int]  # the harmonics the input may use [-]
-
-    # [unit]: the first trial, then the best
+    # the first trial [unit]
     initial_max_abs_error: float
     initial_max_error_at_input_bins: float
-    max_abs_error: float
-    rms_error: float
-    max_error_at_input_bins: float
 
     # max |e| of the error synthesised from the measured output's grid harmonics [unit]: on a rig, where
     # the time-domain max is mostly the logger's noise, the estimate of what a noise-free record shows

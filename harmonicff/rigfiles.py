@@ -148,6 +148,17 @@ def read_design(folder: Path) -> dict[str, np.ndarray] | None:
     return cols
 
 
+def design_digests(folder: Path) -> dict[str, str]:
+    """sha256 of the folder's excitation.json and design.csv, those it has: import writes the design
+    table into its artifact and checks the recorded input against it, so they are part of its key."""
+    out = {}
+    for name in (EXCITATION_JSON, "design.csv"):
+        p = folder / name
+        if p.exists() or p.is_symlink():
+            out[name] = file_digest(regular_file(p, folder))
+    return out
+
+
 # -------------------------------------------------------------------------------------- recordings
 @dataclass
 class Recordings:

@@ -49,7 +49,7 @@ REGISTRY: dict[str, StageInfo] = {
     s.name: s
     for s in (
         StageInfo("simulate", 2, (), "simulate"),
-        StageInfo("import", 2, (), "import"),
+        StageInfo("import", 3, (), "import"),
         StageInfo("campaign", 1, (), "acquire --budget"),
         StageInfo("spectra", 2, ("simulate", "import", "campaign"), "spectra"),
         StageInfo("surrogate", 4, ("spectra",), "fit-surrogate"),

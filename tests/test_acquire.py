@@ -393,3 +393,29 @@ def test_too_few_recordings_for_a_surrogate_name_the_options_that_record_more(tm
     assert runner.invoke(app, ["spectra", "--store", store]).exit_code == 0
     p = runner.invoke(app, ["fit-surrogate", "--store", store])
     assert p.exit_code == 2 and "only 3 usable samples" in p.output and "acquire --samples" in p.output, p.output
+
+
+@pytest.mark.parametrize("kind", ["friction", pytest.param("eha", marks=pytest.mark.slow)])
+def test_acquire_plays_at_the_rate_it_is_given_and_refuses_one_the_rig_cannot_play(kind, tmp_path):
+    """acquire had no --rate (excite has): a rig whose logger runs at another rate than the recipe's record
+    rate could not be driven from the command line. And run_acquire cleared the batch folder's recordings
+    before the export refused a rate off the period's whole samples."""
+    from harmonicff.pipeline.excite import default_rate_hz
+
+    from .conftest import cli
+
+    rec, scale = small(kind)
+    store = tmp_path / "s"
+    rate = 2 * default_rate_hz(rec)
+    cli("acquire", "--plant", kind, "--scale", scale, "--samples", SIGNALS, "--rate", rate, store=store, check=0)
+    (imp,) = Store(store).artifacts("import")
+    assert imp.manifest["metrics"]["sample_rate_hz"] == rate
+    assert imp.manifest["metrics"]["samples_per_period"] == 2 * rec.solver.record_samples_per_period
+    (account,) = (store / "rig-runs").glob(f"*/{RIG_JSON}")
+    played = account.read_bytes()
+    bad = rate + 0.5 * rec.grid.f0_hz  # half a sample per period off
+    for how in (["--samples", SIGNALS], ["--budget", "10min"]):  # one batch; a campaign (its rounds sized by it)
+        p = cli("acquire", "--plant", kind, "--scale", scale, "--rate", bad, *how, store=store)
+        assert p.returncode == 2 and "samples per period" in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert account.read_bytes() == played and Store(store).artifacts("import") == [imp]
+    assert not (Store(store).root / "campaigns").exists()

@@ -119,6 +119,51 @@ def test_a_recorded_input_that_is_not_the_designed_one_is_reported_or_refused(di
     assert p.returncode == 2 and "0.001x the designed one" in p.stderr and "Traceback" not in p.stderr
 
 
+@pytest.mark.parametrize("plant", PLANTS)
+def test_the_import_key_covers_the_design_table_and_the_excitation_file(direct, plant, tmp_path):
+    """The key hashed recording.json and the recordings only: the same recordings beside another
+    design.csv (whose table import writes into its artifact and checks the input against) or another
+    excitation.json were a cache hit of the first import, found when a folder without design.csv had
+    been imported first (input_gain None for a folder that has one)."""
+    import shutil
+
+    st, rec, sim, _ = direct[plant]
+    g = open_zarr(sim)
+    n = rec.solver.record_samples_per_period
+    rate = n * rec.grid.f0_hz
+    u, y, settle = g["u"][:], g["y"][:], g["settle_periods"][:]
+    t = [(settle[i] * n + np.arange(u.shape[1])) / rate for i in range(len(u))]
+    iu, iy = UNITS[plant]
+    bare = tmp_path / "bare"
+    write_recordings(bare, ids=range(len(u)), t_s=t, u=u, y=y, rate_hz=rate, input_unit=iu, output_unit=iy)
+    without = run_import(bare, st, recipe=rec)
+    full = tmp_path / "full"
+    run_excite(rec, full, rate_hz=rate)
+    shutil.copytree(bare, full, dirs_exist_ok=True)
+    designed = run_import(full, st, recipe=rec)
+    assert not designed.cached and designed.artifact.key != without.artifact.key
+    assert without.metrics.input_gain is None and designed.metrics.input_gain == pytest.approx(1.0, abs=1e-9)
+    # the design table says 1.25x larger amplitudes than were played: another artifact, another gain
+    d = (full / "design.csv").read_text().splitlines()
+    head = d[0].split(",")
+    amp = [j for j, c in enumerate(head) if c.startswith("amplitude_") and c != "amplitude_0"]
+    rows = [r.split(",") for r in d[1:]]
+    for r in rows:
+        for j in amp:
+            r[j] = repr(float(r[j]) * 1.25)
+    (full / "design.csv").write_text("\n".join([d[0]] + [",".join(r) for r in rows]) + "\n")
+    edited = run_import(full, st, recipe=rec)
+    assert not edited.cached and edited.metrics.input_gain == pytest.approx(0.8, rel=1e-9)
+    meta = json.loads((full / "excitation.json").read_text())
+    meta["settle_s"] += 1.0
+    (full / "excitation.json").write_text(json.dumps(meta))
+    again = run_import(full, st, recipe=rec)
+    assert (
+        not again.cached
+        and len({without.artifact.key, designed.artifact.key, edited.artifact.key, again.artifact.key}) == 4
+    )
+
+
 class _Log(SilentProgress):
     def __init__(self, lines):
         self.lines = lines

@@ -19,7 +19,7 @@ from ..progress import ProgressSink, SilentProgress
 from ..rigfiles import read_excitation
 from ..schemas import Recipe
 from ..store import Store, canonical_json, folder_label
-from .excite import default_rate_hz, run_excite
+from .excite import default_rate_hz, export_samples_per_period, run_excite
 from .importing import run_import
 from .lifecycle import StageResult
 
@@ -62,6 +62,7 @@ def run_acquire(
     folder = Path(folder) if folder is not None else batch_folder(store, recipe, adapter)
     done = folder / RIG_JSON
     rate = float(rate_hz) if rate_hz is not None else default_rate_hz(recipe)
+    export_samples_per_period(recipe, rate)  # a rate the rig cannot play is refused before the folder is cleared
     same = done.is_file() and _same_batch(folder, recipe, rate)
     if same and recorded_on(folder, adapter):
         progress.log(f"acquire: {folder} holds this batch's recordings already; importing them, playing nothing")

@@ -22,7 +22,7 @@ from ..progress import ProgressSink, SilentProgress
 from ..recipes import validate_recipe
 from ..recording import condition, lattice
 from ..results import ImportMetrics
-from ..rigfiles import read_design, read_excitation, read_recordings
+from ..rigfiles import design_digests, read_design, read_excitation, read_recordings
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes
 from ..store import Store
@@ -146,7 +146,7 @@ def run_import(
     lay = _layout(recs, recipe, periods, max_gap)
     config = {
         "recipe": recipe.model_dump(mode="json"),
-        "files": recs.digests,
+        "files": recs.digests | design_digests(folder),
         # every setting that changes what import writes is in the key (a changed threshold is a new artifact)
         "options": {
             "periods": lay.periods,
