@@ -148,15 +148,14 @@ def read_design(folder: Path) -> dict[str, np.ndarray] | None:
     return cols
 
 
-def design_digests(folder: Path) -> dict[str, str]:
-    """sha256 of the folder's excitation.json and design.csv, those it has: import writes the design
-    table into its artifact and checks the recorded input against it, so they are part of its key."""
-    out = {}
-    for name in (EXCITATION_JSON, "design.csv"):
-        p = folder / name
-        if p.exists() or p.is_symlink():
-            out[name] = file_digest(regular_file(p, folder))
-    return out
+def design_digest(folder: Path) -> str | None:
+    """sha256 of the folder's design.csv (None without one): import writes its table into the artifact and
+    checks the recorded input against it, so it is part of the key. (excitation.json is not hashed whole:
+    it records when it was written; import keys the settling time it reads from it.)"""
+    p = folder / "design.csv"
+    if not (p.exists() or p.is_symlink()):
+        return None
+    return file_digest(regular_file(p, folder))
 
 
 # -------------------------------------------------------------------------------------- recordings

@@ -62,16 +62,27 @@ def _import_spectra(st, folder, rec, **kw):
     return imp, open_zarr(spec.artifact)
 
 
-@pytest.mark.parametrize("plant", PLANTS)
-def test_round_trip_simulate_files_import_is_exact(direct, plant, tmp_path):
-    st, rec, sim, spec = direct[plant]
+def _simulated_recordings(direct, plant, folder, input_gain=1.0, input_unit=None):
+    """The simulate artifact's u(t), y(t) written as recordings at its own rate (u times `input_gain`, its
+    unit named `input_unit`, default the plant's); returns that rate [Hz]."""
+    _, rec, sim, _ = direct[plant]
     g = open_zarr(sim)
     n = rec.solver.record_samples_per_period
     rate = n * rec.grid.f0_hz
     u, y, settle = g["u"][:], g["y"][:], g["settle_periods"][:]
     t = [(settle[i] * n + np.arange(u.shape[1])) / rate for i in range(len(u))]
     iu, iy = UNITS[plant]
-    write_recordings(tmp_path, ids=range(len(u)), t_s=t, u=u, y=y, rate_hz=rate, input_unit=iu, output_unit=iy)
+    write_recordings(
+        folder, ids=range(len(u)), t_s=t, u=u * input_gain, y=y, rate_hz=rate, input_unit=input_unit or iu,
+        output_unit=iy,
+    )  # fmt: skip
+    return rate
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_round_trip_simulate_files_import_is_exact(direct, plant, tmp_path):
+    st, rec, _, spec = direct[plant]
+    _simulated_recordings(direct, plant, tmp_path)
     imp, got = _import_spectra(st, tmp_path, rec)
     assert imp.summary["resampled"] is False
     np.testing.assert_array_equal(got["U"][:], spec["U"][:])
@@ -87,18 +98,13 @@ def test_a_recorded_input_that_is_not_the_designed_one_is_reported_or_refused(di
     """recording.json naming the input in milli-units while the column holds units imported the signals
     1000x small with nothing said: the surrogate learnt a gain 1000x off, and G's feedforward drives the
     actuator 1000x too hard. design.csv holds what was played: the recorded input is checked against it."""
-    st, rec, sim, _ = direct[plant]
-    g = open_zarr(sim)
-    n = rec.solver.record_samples_per_period
-    rate = n * rec.grid.f0_hz
-    u, y, settle = g["u"][:], g["y"][:], g["settle_periods"][:]
-    t = [(settle[i] * n + np.arange(u.shape[1])) / rate for i in range(len(u))]
-    iu, iy = UNITS[plant]
+    st, rec, _, _ = direct[plant]
+    iu = UNITS[plant][0]
 
     def folder_with(name, gain, unit):
         f = tmp_path / name
-        run_excite(rec, f, rate_hz=rate)
-        write_recordings(f, ids=range(len(u)), t_s=t, u=u * gain, y=y, rate_hz=rate, input_unit=unit, output_unit=iy)
+        run_excite(rec, f, rate_hz=rec.solver.record_samples_per_period * rec.grid.f0_hz)
+        _simulated_recordings(direct, plant, f, gain, unit)
         return f
 
     exact = run_import(folder_with("exact", 1.0, iu), st, recipe=rec)
@@ -127,21 +133,15 @@ def test_the_import_key_covers_the_design_table_and_the_excitation_file(direct, 
     been imported first (input_gain None for a folder that has one)."""
     import shutil
 
-    st, rec, sim, _ = direct[plant]
-    g = open_zarr(sim)
-    n = rec.solver.record_samples_per_period
-    rate = n * rec.grid.f0_hz
-    u, y, settle = g["u"][:], g["y"][:], g["settle_periods"][:]
-    t = [(settle[i] * n + np.arange(u.shape[1])) / rate for i in range(len(u))]
-    iu, iy = UNITS[plant]
+    st, rec, _, _ = direct[plant]
     bare = tmp_path / "bare"
-    write_recordings(bare, ids=range(len(u)), t_s=t, u=u, y=y, rate_hz=rate, input_unit=iu, output_unit=iy)
+    rate = _simulated_recordings(direct, plant, bare)
     without = run_import(bare, st, recipe=rec)
     full = tmp_path / "full"
     run_excite(rec, full, rate_hz=rate)
     shutil.copytree(bare, full, dirs_exist_ok=True)
     designed = run_import(full, st, recipe=rec)
-    assert not designed.cached and designed.artifact.key != without.artifact.key
+    assert designed.artifact.key != without.artifact.key
     assert without.metrics.input_gain is None and designed.metrics.input_gain == pytest.approx(1.0, abs=1e-9)
     # the design table says 1.25x larger amplitudes than were played: another artifact, another gain
     d = (full / "design.csv").read_text().splitlines()
@@ -153,8 +153,11 @@ def test_the_import_key_covers_the_design_table_and_the_excitation_file(direct, 
             r[j] = repr(float(r[j]) * 1.25)
     (full / "design.csv").write_text("\n".join([d[0]] + [",".join(r) for r in rows]) + "\n")
     edited = run_import(full, st, recipe=rec)
-    assert not edited.cached and edited.metrics.input_gain == pytest.approx(0.8, rel=1e-9)
+    assert edited.metrics.input_gain == pytest.approx(0.8, rel=1e-9)
     meta = json.loads((full / "excitation.json").read_text())
+    meta["created"] = "2001-01-01T00:00:00+00:00"  # when it was written is no part of what import reads
+    (full / "excitation.json").write_text(json.dumps(meta))
+    assert run_import(full, st, recipe=rec).artifact.key == edited.artifact.key
     meta["settle_s"] += 1.0
     (full / "excitation.json").write_text(json.dumps(meta))
     again = run_import(full, st, recipe=rec)

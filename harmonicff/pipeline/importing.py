@@ -22,7 +22,7 @@ from ..progress import ProgressSink, SilentProgress
 from ..recipes import validate_recipe
 from ..recording import condition, lattice
 from ..results import ImportMetrics
-from ..rigfiles import design_digests, read_design, read_excitation, read_recordings
+from ..rigfiles import design_digest, read_design, read_excitation, read_recordings
 from ..schemas import Recipe
 from ..spectral import analyse, bin_amplitudes
 from ..store import Store
@@ -146,7 +146,10 @@ def run_import(
     lay = _layout(recs, recipe, periods, max_gap)
     config = {
         "recipe": recipe.model_dump(mode="json"),
-        "files": recs.digests | design_digests(folder),
+        "files": recs.digests,
+        # what import reads besides the recordings: the design table, and excitation.json's settling time
+        "design_csv": design_digest(folder),
+        "settle_s": _settle_s(meta, plant),
         # every setting that changes what import writes is in the key (a changed threshold is a new artifact)
         "options": {
             "periods": lay.periods,
@@ -161,6 +164,11 @@ def run_import(
     return run_stage(
         store, spec, lambda tmp: _import_into(tmp, folder, recipe, plant, recs, lay, meta, progress, rig_seconds), t0
     )
+
+
+def _settle_s(meta: dict | None, plant) -> float:
+    """The settling time recordings are checked against [s]: excitation.json's, else the rig plant's."""
+    return float(meta["settle_s"]) if meta else float(getattr(plant, "settle_s", 0.0))
 
 
 MAX_GAP_FRACTION = 0.1  # of a period: the longest run of missing samples a spline may bridge
@@ -241,7 +249,7 @@ def _import_into(tmp, folder, recipe: Recipe, plant, recs, lay: Layout, meta, pr
         gain = input_gain(analyse(u_out[~rejected], grid.harmonics, p), rows, ~rejected, grid.bins)
         _require_plausible_gain(gain, recs.units["u"], plant.input_unit)
     start_s = np.array([(ix[-1] + 1) / lay.rate_hz - p * grid.period_s for ix in lay.lattices])
-    settle_s = float(meta["settle_s"]) if meta else getattr(plant, "settle_s", 0.0)
+    settle_s = _settle_s(meta, plant)
     metrics = _metrics(res, rejected, settled, flagged_by_rig, lay, start_s, settle_s, recs)
     if rig_seconds is not None:
         metrics["rig_seconds"] = rig_seconds
