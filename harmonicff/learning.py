@@ -233,9 +233,16 @@ def reference_coverage(envelope: dict, refs: np.ndarray) -> float | None:
     return float(bin_amplitudes(refs)[:, 1:].max()) / max(data, 1e-300)
 
 
-def coverage_warnings(coverage: float | None, envelope: dict, scale: float, unit: str) -> list[str]:
-    """UserError where the reference class lies far outside the surrogate's outputs; the warnings where it
-    lies partly outside, or within a sliver of them (amplitudes in `unit` = SI * `scale`)."""
+def check_reference_coverage(coverage: float | None, envelope: dict, scale: float, unit: str) -> list[str]:
+    """Refuse (UserError) a reference class far outside the surrogate's outputs; return the warnings for one
+    partly outside them, or within a sliver of them, else none.
+
+    Parameters
+    ----------
+    coverage : `reference_coverage` [-] (None: not known, nothing is checked)
+    envelope : the surrogate's `training_envelope`
+    scale, unit : the report unit the messages are in (`unit` = SI * `scale`)
+    """
     if coverage is None:
         return []
     data = envelope["output_amp_max"] * scale

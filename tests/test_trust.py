@@ -508,7 +508,7 @@ def test_a_reference_class_outside_the_surrogates_outputs_is_refused_or_warned(q
     """Recordings whose output_unit said degrees while they held radians imported 57x small, and
     fit-generator trained G for a class 57x beyond every output F had seen, exit 0: its J_FF and the
     validate that followed were figures of nothing. The class is set against the surrogate's outputs."""
-    from harmonicff.learning import COVERAGE_WARNED, coverage_warnings, split_indices
+    from harmonicff.learning import COVERAGE_WARNED, check_reference_coverage, split_indices
     from harmonicff.modelio import load_surrogate
     from harmonicff.pipeline.common import open_zarr
     from harmonicff.pipeline.generator import run_fit_generator
@@ -546,6 +546,6 @@ def test_a_reference_class_outside_the_surrogates_outputs_is_refused_or_warned(q
     assert code == 2 and crash is None and "x the largest in the surrogate's data" in text
     # partly outside, or a sliver of the data: trained, and said
     env = {"output_amp_max": 0.2}
-    assert coverage_warnings(1.2, env, 1.0, "u") == []
-    assert "2x the largest output" in coverage_warnings(2.0, env, 1.0, "u")[0]
-    assert "only 0.002 u, 0.01 of the largest" in coverage_warnings(0.01, env, 1.0, "u")[0]
+    assert check_reference_coverage(1.2, env, 1.0, "u") == []
+    assert "2x the largest output" in check_reference_coverage(2.0, env, 1.0, "u")[0]
+    assert "only 0.002 u, 0.01 of the largest" in check_reference_coverage(0.01, env, 1.0, "u")[0]

@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 
 from ..learning import (
-    coverage_warnings,
+    check_reference_coverage,
     fit_generator,
     generator_model_config,
     reference_coverage,
@@ -31,7 +31,7 @@ def _fit_into(tmp, parent, recipe: Recipe, progress: ProgressSink, device: str) 
     scale = float(payload["display_scale"])
     unit = payload["display_unit"]
     coverage = reference_coverage(env, reference_class_features(recipe.grid, cfg.references))
-    warnings = coverage_warnings(coverage, env, scale, unit)
+    warnings = check_reference_coverage(coverage, env, scale, unit)
     for w in warnings:
         progress.log(f"warning: {w}")
     gen, surrogate, res, refs, val_refs = fit_generator(surrogate, recipe.grid, cfg, env, scale, progress, device)

@@ -290,8 +290,8 @@ def _require_plausible_gain(gain: float | None, recorded_unit: str, plant_unit: 
         f"recordings; design.csv has the designed amplitudes): a factor like that is a unit or channel mistake "
         f"(57.3: degrees read as radians; 1000: milli-units), not a rig. recording.json says input_unit "
         f"{recorded_unit!r} (the plant's is {plant_unit!r}): correct it or the u column, and import again. "
-        f"Imported as it is, the surrogate would learn a gain {gain:.4g}x off and the feedforward it leads to "
-        f"would drive the actuator {1 / gain:.4g}x too hard or too softly"
+        f"Imported as it is, the surrogate would learn a gain {gain:.4g}x off, and the feedforward it leads to "
+        f"would drive the actuator at {1 / gain:.4g}x what it needs"
     )
 
 
