@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -23,6 +23,9 @@ from .errors import UserError
 from .recipes import load_recipe
 from .store import Store
 from .terminal import artifacts_table, err, labelled, out, summary_of
+
+if TYPE_CHECKING:
+    from rich.text import Text
 
 
 def ls_(
@@ -104,7 +107,7 @@ def bench(
     """Simulation throughput side by side with numpy RK4 and solve_ivp; projected paper data-set times."""
     from .bench import bench_plant, format_report
 
-    def log(message) -> None:
+    def log(message: str | Text) -> None:  # bench's lines, and a styled label (`labelled`)
         if not quiet:
             err.print(message)
 

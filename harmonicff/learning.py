@@ -297,10 +297,12 @@ def fit_generator(
     display_scale: float,
     progress: ProgressSink,
     device: str = "cpu",
+    refs: np.ndarray | None = None,
 ):
-    """Train G through the frozen F; returns (G, F, train result, train refs, val refs)."""
+    """Train G through the frozen F on `refs` (default: the class's draw, `reference_class_features`);
+    returns (G, F, train result, train refs, val refs)."""
     net = cfg.network
-    refs = reference_class_features(grid, cfg.references)
+    refs = reference_class_features(grid, cfg.references) if refs is None else refs
     n_val = validation_references(len(refs), net)
     val_refs = reference_class_features(grid, cfg.references, n_val, seed=cfg.references.seed + 1000)
     allr = torch.as_tensor(np.concatenate([refs, val_refs]))

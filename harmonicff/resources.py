@@ -10,8 +10,12 @@ from __future__ import annotations
 import os
 import shutil
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .errors import UserError
+
+if TYPE_CHECKING:
+    from .schemas import Network
 
 
 def available_memory_bytes() -> int:
@@ -68,7 +72,9 @@ def training_memory(
     return members * params * 8 * 4 + frozen * 8 + activations + rows * (widths[0] + widths[-1]) * 8 * 4
 
 
-def require_training_fits(net, features: int, rows: int, what: str, members: int | None = None, through=None) -> None:
+def require_training_fits(
+    net: Network, features: int, rows: int, what: str, members: int | None = None, through: Network | None = None
+) -> None:
     """UserError (before a weight is allocated) if training `net` (a `schemas.Network`: features in and
     out, `members` networks, default its own) on `rows` rows, through the frozen network `through` if
     given (G through F), cannot fit in the free memory: the OS kills a process that outgrows it without a

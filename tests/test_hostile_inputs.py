@@ -273,6 +273,28 @@ def test_recording_folders(case):
             assert not store.exists() or not list(store.rglob("manifest.json"))
 
 
+@pytest.mark.parametrize("target", ["/dev/zero", "a folder", "itself", "a file outside"])
+def test_a_design_table_that_is_no_file_of_the_folder_is_refused(target, tmp_path):
+    """design.csv is read (hashed for the key) before any recording is imported: a link to a device, a
+    folder, a loop or a file outside the folder is refused with exit 2 naming it, and nothing is stored."""
+    f = rig_folder(tmp_path)
+    design = f / "design.csv"
+    outside = tmp_path / "elsewhere.csv"
+    outside.write_text("signal,combination\n0,1\n")
+    to = {
+        "/dev/zero": "/dev/zero",
+        "a folder": str(f / "recordings"),
+        "itself": str(design),
+        "a file outside": str(outside),
+    }
+    design.symlink_to(to[target])
+    store = tmp_path / "s"
+    spec = REPO / "stages" / "friction.toml"
+    code, out, crash = invoke("import", f, "--plant-spec", spec, "--scale", "quick", "--store", store, "--quiet")
+    assert crash is None and code == 2 and "design.csv" in out, out
+    assert not store.exists() or not list(store.rglob("manifest.json"))
+
+
 @settings(suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(key=st.sampled_from(["format", "recipe", "settle_s"]), value=HOSTILE)
 def test_excitation_json(key, value):

@@ -30,11 +30,14 @@ def _fit_into(tmp, parent, recipe: Recipe, progress: ProgressSink, device: str) 
     env = payload["envelope"]
     scale = float(payload["display_scale"])
     unit = payload["display_unit"]
-    coverage = reference_coverage(env, reference_class_features(recipe.grid, cfg.references))
+    refs = reference_class_features(recipe.grid, cfg.references)
+    coverage = reference_coverage(env, refs)
     warnings = check_reference_coverage(coverage, env, scale, unit)
     for w in warnings:
         progress.log(f"warning: {w}")
-    gen, surrogate, res, refs, val_refs = fit_generator(surrogate, recipe.grid, cfg, env, scale, progress, device)
+    gen, surrogate, res, refs, val_refs = fit_generator(
+        surrogate, recipe.grid, cfg, env, scale, progress, device, refs=refs
+    )
     with torch.no_grad():
 
         def mse(x):

@@ -144,12 +144,13 @@ def run_import(
             + ", ".join(recs.ignored[:5])
         )
     lay = _layout(recs, recipe, periods, max_gap)
+    settle_s = _settle_s(meta, plant)
     config = {
         "recipe": recipe.model_dump(mode="json"),
         "files": recs.digests,
         # what import reads besides the recordings: the design table, and excitation.json's settling time
         "design_csv": design_digest(folder),
-        "settle_s": _settle_s(meta, plant),
+        "settle_s": settle_s,
         # every setting that changes what import writes is in the key (a changed threshold is a new artifact)
         "options": {
             "periods": lay.periods,
@@ -162,7 +163,10 @@ def run_import(
     spec = StageSpec(STAGE, config, {}, recipe.name, scale, recipe.model_dump(mode="json"), extra=extra)
     rig_seconds = rig.get("rig_seconds") if rig else None
     return run_stage(
-        store, spec, lambda tmp: _import_into(tmp, folder, recipe, plant, recs, lay, meta, progress, rig_seconds), t0
+        store,
+        spec,
+        lambda tmp: _import_into(tmp, folder, recipe, plant, recs, lay, settle_s, progress, rig_seconds),
+        t0,
     )
 
 
@@ -209,7 +213,9 @@ def _layout(recs, recipe: Recipe, periods: int | None, max_gap: int | None) -> L
     return Layout(rate, n_native, integer, n_out, gap, idx, p)
 
 
-def _import_into(tmp, folder, recipe: Recipe, plant, recs, lay: Layout, meta, progress, rig_seconds) -> ImportMetrics:
+def _import_into(
+    tmp, folder, recipe: Recipe, plant, recs, lay: Layout, settle_s: float, progress, rig_seconds
+) -> ImportMetrics:
     """Condition every recording, write data.zarr into `tmp` and return the metrics."""
     grid, sol, p, n_out = recipe.grid, recipe.solver, lay.periods, lay.samples_per_period
     s = len(recs.ids)
@@ -241,15 +247,16 @@ def _import_into(tmp, folder, recipe: Recipe, plant, recs, lay: Layout, meta, pr
     rejected = np.array([c.rejected != "" for c in res])
     flagged_by_rig = np.isin(np.asarray(recs.ids, dtype=np.int64), recs.unsettled) & ~rejected
     settled = np.array([c.settled for c in res]) & ~rejected & ~flagged_by_rig
+    fu = analyse(u_out, grid.harmonics, p)  # the measured input's spectra (spectra redoes this DFT)
     rows = _design_rows(read_design(folder), recs.ids, grid.bins)
     gain = None
-    if rows is None:  # no design.csv: read the design off the measured input (spectra redoes this DFT)
-        rows = _measured_design(analyse(u_out, grid.harmonics, p), grid.bins)
+    if rows is None:  # no design.csv: read the design off the measured input
+        rows = _measured_design(fu, grid.bins)
     else:
-        gain = input_gain(analyse(u_out[~rejected], grid.harmonics, p), rows, ~rejected, grid.bins)
+        used = ~rejected
+        gain = input_gain(fu[used], rows[0][used], rows[1][used], grid.bins)
         _require_plausible_gain(gain, recs.units["u"], plant.input_unit)
     start_s = np.array([(ix[-1] + 1) / lay.rate_hz - p * grid.period_s for ix in lay.lattices])
-    settle_s = _settle_s(meta, plant)
     metrics = _metrics(res, rejected, settled, flagged_by_rig, lay, start_s, settle_s, recs)
     if rig_seconds is not None:
         metrics["rig_seconds"] = rig_seconds
@@ -261,24 +268,21 @@ def _import_into(tmp, folder, recipe: Recipe, plant, recs, lay: Layout, meta, pr
     return ImportMetrics(**metrics)
 
 
-def input_gain(fu: np.ndarray, design_rows, used: np.ndarray, bins: list[int]) -> float | None:
-    """The recorded input's amplitude over the designed one, median over the used recordings' excited AC
-    bins [-]; None where no recording excites one.
+def input_gain(fu: np.ndarray, active: np.ndarray, amplitude: np.ndarray, bins: list[int]) -> float | None:
+    """The recorded input's amplitude over the designed one, median over the recordings' excited AC bins
+    [-]; None where no recording excites one.
 
     Parameters
     ----------
-    fu : packed input spectra of the used recordings [input unit]
-    design_rows : `_design_rows` for every recording (active, amplitude, phase, combination)
-    used : which recordings `fu` holds [bool]
+    fu : packed input spectra of the recordings (S, 2H+1) [input unit]
+    active, amplitude : design.csv's per recording and grid bin (S, len(bins)) [bool, input unit]
     bins : the grid's bins [-]
     """
-    active, amp = design_rows[0][used], design_rows[1][used]
-    ac = np.array(bins) > 0
     measured = bin_amplitudes(fu)[:, bins]
-    excited = active & ac & (amp > 0)
+    excited = active & (np.array(bins) > 0) & (amplitude > 0)
     if not excited.any():
         return None
-    return float(np.median(measured[excited] / amp[excited]))
+    return float(np.median(measured[excited] / amplitude[excited]))
 
 
 def _require_plausible_gain(gain: float | None, recorded_unit: str, plant_unit: str) -> None:
