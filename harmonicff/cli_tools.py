@@ -201,6 +201,9 @@ def export(
     also = f", generator -> {r.generator}" if r.generator else ""
     if not quiet:
         err.print(f"export: {r.samples} samples from {r.source} -> {r.waveform}, {r.header}{also}", highlight=False)
+        reach = r.data_peak_input
+        data = f" (the surrogate's training inputs reach {reach:.4g} {r.input_unit})" if reach is not None else ""
+        err.print(f"peak |u| {r.peak_input:.4g} {r.input_unit}{data}", highlight=False)
         v = r.validated
         if v:
             err.print(f"validated on the plant: max |e| {v['max_abs_error']:.4g} {v['unit']}", highlight=False)
@@ -224,6 +227,8 @@ def export(
                 ),
                 highlight=False,
             )
+    if r.peak_warning:  # said with --quiet too: it is about the actuator, not progress
+        err.print(labelled("warning:", "yellow", " " + r.peak_warning), highlight=False)
     out.print(str(r.waveform), highlight=False)
 
 

@@ -36,6 +36,11 @@ def require_sample_rate(rate_hz: float) -> None:
         raise UserError(f"--rate must be a finite sample rate > 0 [Hz], got {rate_hz}")
 
 
+# the input's peak over the training inputs' largest above which export warns: the 0.12 % by which
+# spectral.peak_amplitudes may read a peak low, and a margin, are not a plant driven beyond its data
+PEAK_BEYOND_DATA_WARNED = 1.01
+
+
 @dataclass
 class Feedforward:
     """The feedforward input for one reference [SI inside].
@@ -50,6 +55,8 @@ class Feedforward:
     plant : the recipe's name
     source : the artifact the input comes from, 'stage key' (a generator, or a refine)
     metrics : validate's figures for this input and reference ({} if it was never validated)
+    data_peak_input : the largest peak |u(t)| among the inputs the surrogate was trained on [input unit]
+        (None: a surrogate made before it was recorded): how hard the plant was driven while it was learnt
     """
 
     reference: Reference
@@ -62,6 +69,20 @@ class Feedforward:
     plant: str
     source: str
     metrics: dict = field(default_factory=dict)
+    data_peak_input: float | None = None
+
+    def peak_input(self, rate_hz: float) -> float:
+        """max |u| of one period sampled at `rate_hz` [input unit]: the largest value a controller playing
+        the table at that rate sends to the actuator."""
+        return float(np.max(np.abs(self.waveform(rate_hz)[1])))
+
+    def peak_beyond_data(self, rate_hz: float) -> float | None:
+        """The input's peak |u| at `rate_hz` over the largest peak among the surrogate's training inputs
+        [-]; above 1 the actuator is driven harder than anything the model was learnt from (None: not
+        known)."""
+        if self.data_peak_input is None:
+            return None
+        return self.peak_input(rate_hz) / max(self.data_peak_input, 1e-300)
 
     def samples_per_period(self, rate_hz: float) -> int:
         """Samples in one period at `rate_hz` [Hz]; UserError unless a whole number between twice the
@@ -149,12 +170,33 @@ class Feedforward:
             f"/* Feedforward input from harmonicff ({source}), plant {plant}.\n"
             f" * One period of u(t) [{c_comment_text(self.input_unit, 20)}], {n} samples at {rate_hz:g} Hz "
             f"(period {self.grid.period_s:g} s).\n"
-            f" * Play it cyclically, sample k at t = k / {rate_hz:g} s. */\n"
+            f" * Play it cyclically, sample k at t = k / {rate_hz:g} s.\n"
+            f" * {c_comment_text(self._peak_comment(rate_hz), 200)} */\n"
             f"#ifndef HARMONICFF_U_H\n#define HARMONICFF_U_H\n"
             f"#define HARMONICFF_U_LEN {n}\n#define HARMONICFF_SAMPLE_RATE_HZ {rate_hz:.17g}\n"
             f"static const float harmonicff_u[HARMONICFF_U_LEN] = {{\n  {body}\n}};\n#endif\n"
         )
         return Path(path)
+
+    def peak_warning(self, rate_hz: float) -> str | None:
+        """What to say when the input's peak at `rate_hz` is beyond every training input's
+        (`PEAK_BEYOND_DATA_WARNED`), else None."""
+        ratio = self.peak_beyond_data(rate_hz)
+        if ratio is None or ratio <= PEAK_BEYOND_DATA_WARNED:
+            return None
+        return (
+            f"this input's peak |u| ({self.peak_input(rate_hz):.4g} {self.input_unit}) is {ratio:.3g}x the largest "
+            f"among the inputs the surrogate was trained on ({self.data_peak_input:.4g} {self.input_unit}): the "
+            f"plant was never driven this hard while harmonicff learnt it. Check the peak against the actuator's "
+            f"limit before playing it; generator.peak_input_limit caps G's inputs (fit-generator --recipe)"
+        )
+
+    def _peak_comment(self, rate_hz: float) -> str:
+        ratio = self.peak_beyond_data(rate_hz)
+        said = f"Peak abs(u) {self.peak_input(rate_hz):.6g} {self.input_unit}"
+        if ratio is None:
+            return said + "."
+        return said + f", {ratio:.3g} x the largest among the surrogate training inputs ({self.data_peak_input:.6g})."
 
     def plot(self, rate_hz: float | None = None):
         """A matplotlib Figure: the input over one period (left axis) and the reference (right axis, in

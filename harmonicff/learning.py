@@ -19,7 +19,7 @@ from .references import reference_class_features
 from .results import SurrogateMetrics
 from .schemas import FrequencyGrid, Network
 from .schemas import Generator as GeneratorCfg  # the schema; the network is nets.GeneratorNet
-from .spectral import bin_amplitudes
+from .spectral import bin_amplitudes, peak_amplitudes
 from .training import TrainResult, train
 
 
@@ -202,9 +202,14 @@ def fit_on_arrays(
 
 def training_envelope(U: np.ndarray, Y: np.ndarray | None = None) -> dict:
     """The training envelope of inputs U [input unit]: per-bin amplitude maxima (`amp_max`) and the DC range
-    (`dc_range`), which bound G's inputs; with outputs Y [SI output unit], also the largest AC output
+    (`dc_range`), which bound G's inputs, and the largest peak |u(t)| of one input (`input_peak_max`), which
+    export sets the feedforward's peak against; with outputs Y [SI output unit], also the largest AC output
     amplitude (`output_amp_max`), which `reference_coverage` sets the reference class against."""
-    env = {"amp_max": bin_amplitudes(U).max(axis=0).tolist(), "dc_range": [float(U[:, 0].min()), float(U[:, 0].max())]}
+    env = {
+        "amp_max": bin_amplitudes(U).max(axis=0).tolist(),
+        "dc_range": [float(U[:, 0].min()), float(U[:, 0].max())],
+        "input_peak_max": float(peak_amplitudes(U, (U.shape[1] - 1) // 2).max()),
+    }
     if Y is not None:
         env["output_amp_max"] = float(bin_amplitudes(Y)[:, 1:].max())
     return env

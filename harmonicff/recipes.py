@@ -56,8 +56,11 @@ def format_validation_error(exc: ValidationError, source: str) -> str:
 MAX_FILE_BYTES = 16 * 2**20  # a recipe or reference is a few kB; a larger "file" is not one
 
 
-def read_toml(path: Path, what: str = "recipe", max_bytes: int = MAX_FILE_BYTES) -> dict:
-    """A user's TOML file as a dict; UserError naming the file for anything unreadable."""
+def read_toml(path: Path, what: str = "recipe", max_bytes: int = MAX_FILE_BYTES, looks_like: str = "") -> dict:
+    """A user's TOML file as a dict; UserError naming the file for anything unreadable.
+
+    `looks_like`, if given, is a short example of the file, added to the message when it is no TOML (a
+    CSV of samples given where a TOML reference is wanted, say)."""
     path = Path(path)
     if path.is_dir():
         raise UserError(f"{what} {path} is a directory, not a TOML file: give the file's path")
@@ -69,7 +72,8 @@ def read_toml(path: Path, what: str = "recipe", max_bytes: int = MAX_FILE_BYTES)
         with open(path, "rb") as fh:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{path}: malformed TOML ({exc}); fix the file and rerun") from None
+        example = f"; a {what} is TOML, e.g. {looks_like}" if looks_like else ""
+        raise UserError(f"{path}: malformed TOML ({exc}){example}; fix the file and rerun") from None
     except UnicodeDecodeError as exc:
         raise UserError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}); save it as UTF-8") from None
     except OSError as exc:

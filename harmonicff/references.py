@@ -137,13 +137,19 @@ def reference_name(raw: dict, path: Path) -> str:
     return name
 
 
+REFERENCE_FILE_EXAMPLE = (
+    'name = "my_task", [samples] unit = "deg", values = [0.0, 0.31, ...] (one period, evenly sampled), '
+    'or [[component]] amplitude = 7.0, unit = "deg", frequency_hz = 1.0, phase_rad = 0.0'
+)
+
+
 def reference_from_file(path: Path, grid: FrequencyGrid, output_unit: str = "rad") -> Reference:
     """A TOML reference: `[[component]] amplitude, unit, frequency_hz, phase_rad` or `[samples] unit, values`.
 
     Amplitudes and samples are converted from their unit to the plant's `output_unit` (same dimension
     only). Every malformed value is refused with a UserError naming the file and the field.
     """
-    raw = read_toml(Path(path), "reference file", MAX_REFERENCE_BYTES)
+    raw = read_toml(Path(path), "reference file", MAX_REFERENCE_BYTES, REFERENCE_FILE_EXAMPLE)
     name = reference_name(raw, path)
     unknown = set(raw) - {"name", "component", "samples", "description"}
     if unknown:

@@ -4,6 +4,7 @@ import shutil
 import signal
 import subprocess
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 
 import pytest
@@ -80,40 +81,58 @@ def tree_snapshot(path: Path) -> dict:
     return {str(p.relative_to(path)): p.stat().st_size for p in sorted(path.rglob("*"))}
 
 
+class QuickRuns(Mapping):
+    """The whole pipeline on the quick scale, per plant, built the first time a test asks for that plant.
+
+    Under xdist the workers share the building: a worker builds, under a lock per plant, a plant no worker
+    has built yet into a folder they share, and copies its store into a folder of its own. Built on first
+    use, a worker whose first tests need only the friction plant runs them while another builds the EHA's
+    (about 90 s against 25), instead of waiting for both. A store is content-addressed, so the copy holds
+    the same artifacts; the results are read back from the copy (every stage a cache hit), and what a test
+    adds to its store no other worker sees."""
+
+    def __init__(self, tmp_path_factory, shared: Path):
+        self._factory, self._shared, self._runs = tmp_path_factory, shared, {}
+
+    def __getitem__(self, plant):
+        if plant not in PLANTS:
+            raise KeyError(plant)
+        if plant not in self._runs:
+            from filelock import FileLock
+
+            from harmonicff.pipeline.run import run_all
+            from harmonicff.recipes import load_recipe
+            from harmonicff.store import Store
+
+            rec, _ = load_recipe(plant, "quick")
+            built = self._shared / plant
+            with FileLock(str(self._shared / f"{plant}.lock")):
+                if not (self._shared / f"{plant}.done").is_file():
+                    run_all(rec, Store(built), scale="quick")
+                    (self._shared / f"{plant}.done").touch()
+            mine = self._factory.mktemp(plant)
+            shutil.copytree(built, mine, symlinks=True, dirs_exist_ok=True)
+            st = Store(mine)
+            self._runs[plant] = (st, rec, run_all(rec, st, scale="quick"))
+        return self._runs[plant]
+
+    def __iter__(self):
+        return iter(PLANTS)
+
+    def __len__(self):
+        return len(PLANTS)
+
+
 @pytest.fixture(scope="session")
 def quick_runs(tmp_path_factory, worker_id):
-    """The whole pipeline on the quick scale for both plants, once per test session.
-
-    Under xdist the workers share the building: each builds, under a lock per plant, the plants no worker
-    has built yet into a folder they share, starting with a different plant (so two workers build both
-    at once), and copies every plant's store into a folder of its own. A store is content-addressed, so
-    the copy holds the same artifacts; the results are read back from the copy (every stage a cache hit),
-    and what a test adds to its store no other worker sees."""
-    from filelock import FileLock
-
-    from harmonicff.pipeline.run import run_all
-    from harmonicff.recipes import load_recipe
-    from harmonicff.store import Store
-
+    """The quick pipeline of both plants (`QuickRuns`): quick_runs[plant] is (store, recipe, run_all's
+    results), the plant built on its first use in the session."""
     # the workers' base folders share a parent that is this session's alone; without xdist, the parent
     # is shared by every session (pytest-of-USER), so the session's own base folder holds the builds
     base = tmp_path_factory.getbasetemp()
     shared = (base.parent if worker_id.startswith("gw") else base) / "quick_runs_built"
     shared.mkdir(exist_ok=True)
-    first = int(worker_id[2:]) % len(PLANTS) if worker_id.startswith("gw") else 0
-    out = {}
-    for plant in PLANTS[first:] + PLANTS[:first]:
-        rec, _ = load_recipe(plant, "quick")
-        built = shared / plant
-        with FileLock(str(shared / f"{plant}.lock")):
-            if not (shared / f"{plant}.done").is_file():
-                run_all(rec, Store(built), scale="quick")
-                (shared / f"{plant}.done").touch()
-        mine = tmp_path_factory.mktemp(plant)
-        shutil.copytree(built, mine, symlinks=True, dirs_exist_ok=True)
-        st = Store(mine)
-        out[plant] = (st, rec, run_all(rec, st, scale="quick"))
-    return {plant: out[plant] for plant in PLANTS}
+    return QuickRuns(tmp_path_factory, shared)
 
 
 def dump_toml(d: dict, prefix: str = "") -> str:

@@ -549,3 +549,51 @@ def test_a_reference_class_outside_the_surrogates_outputs_is_refused_or_warned(q
     assert check_reference_coverage(1.2, env, 1.0, "u") == []
     assert "2x the largest output" in check_reference_coverage(2.0, env, 1.0, "u")[0]
     assert "only 0.002 u, 0.01 of the largest" in check_reference_coverage(0.01, env, 1.0, "u")[0]
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_an_export_says_its_peak_and_warns_beyond_the_training_inputs(quick_runs, plant, tmp_path, monkeypatch):
+    """The exported table drives an actuator, and nothing said how hard: a G asked for a reference at the
+    class's edge can combine its bins into a peak no recording had. export gives the table's peak |u| and
+    the largest among the surrogate's training inputs, and warns (also with --quiet) beyond it."""
+    import harmonicff.pipeline.export as export_module
+    from harmonicff.learning import split_indices
+    from harmonicff.modelio import load_surrogate
+    from harmonicff.pipeline.common import open_zarr
+
+    st = copy_store(quick_runs, tmp_path, plant)
+    rec = quick_runs[plant][1]
+    spec = open_zarr(st.artifacts("spectra")[0])
+    U = spec["U"][:][spec["usable"][:]]
+    tr, _, _ = split_indices(len(U), rec.surrogate.val_fraction, rec.surrogate.test_fraction, rec.surrogate.seed)
+    # the training inputs' largest peak, independently: each synthesised at 4096 points per period
+    th = 2 * np.pi * np.arange(4096) / 4096
+    H = rec.grid.harmonics
+    X = U[tr]
+    u = X[:, :1] + sum(X[:, [2 * k - 1]] * np.cos(k * th) - X[:, [2 * k]] * np.sin(k * th) for k in range(1, H + 1))
+    true_peak = np.abs(u).max()
+    recorded = load_surrogate(st.artifacts("surrogate")[0].file("model.pt"))[1]["envelope"]["input_peak_max"]
+    assert true_peak * (1 - 2e-3) <= recorded <= true_peak * (1 + 1e-12)
+
+    ref = {"friction": "sin10deg", "eha": "twoharm"}[plant]
+    out = tmp_path / "u.csv"
+    code, text, crash = invoke("export", "--store", st.root, "--ref", ref, "--rate", 2000, "--out", out)
+    table = np.loadtxt(out, delimiter=",", skiprows=1)[:, 1]
+    peak = np.abs(table).max()
+    assert code == 0 and crash is None, text
+    assert f"peak |u| {peak:.4g}" in text and f"training inputs reach {recorded:.4g}" in text and "warning" not in text
+    assert f"Peak abs(u) {peak:.6g}" in out.with_suffix(".h").read_text()
+
+    # the same table, the surrogate's data said to reach only half its peak: written, and warned
+    real = export_module.load_payload
+
+    def halved(path, kind):
+        payload = real(path, kind)
+        payload["envelope"]["input_peak_max"] = peak / 2
+        return payload
+
+    monkeypatch.setattr(export_module, "load_payload", halved)
+    code, text, crash = invoke("export", "--store", st.root, "--ref", ref, "--rate", 2000, "--out", out, "--quiet")
+    assert code == 0 and crash is None and np.array_equal(np.loadtxt(out, delimiter=",", skiprows=1)[:, 1], table)
+    assert "warning: this input's peak |u|" in text and "is 2x the largest among the inputs" in text
+    assert "generator.peak_input_limit" in text

@@ -93,6 +93,8 @@ def test_validate_cli_json_and_ref_file(quick_runs, tmp_path):
         ('[[component]]\namplitude = 1.0\nunit = "deg"\nfrequency_hz = 1.5\n', "k = 1.5"),
         ('[samples]\nunit = "deg"\nvalues = []\n', "at least 12 samples"),
         ('[samples]\nunit = "deg"\nvalues = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, inf]\n', "NaN or inf"),
+        # a CSV of samples, what a motion-profile tool writes: the message shows what a reference file is
+        ("t_s,y_deg\n0,0\n0.001,0.0628\n", r"malformed TOML .*a reference file is TOML, e\.g\. .*\[samples\] unit"),
     ],
 )
 def test_bad_reference_files_are_refused(tmp_path, body, needle):

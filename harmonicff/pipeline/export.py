@@ -16,7 +16,7 @@ import torch
 
 from ..errors import UserError
 from ..feedforward import Feedforward, c_comment_text, require_sample_rate  # noqa: F401  (c_comment_text: re-exported)
-from ..modelio import load_generator, load_surrogate
+from ..modelio import load_generator, load_payload, load_surrogate
 from ..objective import feature_weights
 from ..polish import polish
 from ..store import Store
@@ -38,6 +38,10 @@ class Exported:
     u_features: np.ndarray
     validated: dict = field(default_factory=dict)  # validate's metrics of this very task ({}: never validated)
     simulated: bool = True  # whether harmonicff can validate it (False: a rig without a simulator)
+    input_unit: str = ""
+    peak_input: float = 0.0  # max |u| of the table written [input unit]
+    data_peak_input: float | None = None  # the surrogate's training inputs' largest peak |u| (None: not recorded)
+    peak_warning: str | None = None  # `Feedforward.peak_warning`: said when the peak is beyond the data's
 
     @property
     def waveform_csv(self) -> Path:
@@ -128,6 +132,7 @@ def feedforward_of(store: Store, task: Task) -> Feedforward:
         plant=task.recipe.name,
         source=f"{src.stage} {src.short}",
         metrics=validated_metrics(store, task),
+        data_peak_input=load_payload(task.surrogate.file("model.pt"), "surrogate")["envelope"].get("input_peak_max"),
     )
 
 
@@ -176,7 +181,20 @@ def run_export(
     if generator_out is not None:
         gpath = export_generator(task.generator, Path(generator_out))
     source = ff.source.replace(" ", "/")
-    return Exported(path, header, gpath, n, source, ff.u_features, ff.metrics, task.recipe.plant.kind != "rig")
+    return Exported(
+        path,
+        header,
+        gpath,
+        n,
+        source,
+        ff.u_features,
+        ff.metrics,
+        task.recipe.plant.kind != "rig",
+        ff.input_unit,
+        ff.peak_input(rate_hz),
+        ff.data_peak_input,
+        ff.peak_warning(rate_hz),
+    )
 
 
 def validated_metrics(store: Store, task: Task) -> dict:
