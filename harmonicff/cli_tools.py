@@ -201,9 +201,11 @@ def export(
     also = f", generator -> {r.generator}" if r.generator else ""
     if not quiet:
         err.print(f"export: {r.samples} samples from {r.source} -> {r.waveform}, {r.header}{also}", highlight=False)
-        reach = r.data_peak_input
-        data = f" (the surrogate's training inputs reach {reach:.4g} {r.input_unit})" if reach is not None else ""
-        err.print(f"peak |u| {r.peak_input:.4g} {r.input_unit}{data}", highlight=False)
+        said = [f"generator.peak_input_limit {r.peak_limit:.4g} {r.input_unit}"] if r.peak_limit is not None else []
+        if r.data_peak_input is not None:
+            said.append(f"the surrogate's training inputs reach {r.data_peak_input:.4g} {r.input_unit}")
+        also_said = f" ({'; '.join(said)})" if said else ""
+        err.print(f"peak |u| {r.peak_input:.4g} {r.input_unit}{also_said}", highlight=False)
         v = r.validated
         if v:
             err.print(f"validated on the plant: max |e| {v['max_abs_error']:.4g} {v['unit']}", highlight=False)

@@ -39,6 +39,9 @@ def require_sample_rate(rate_hz: float) -> None:
 # the input's peak over the training inputs' largest above which export warns: the 0.12 % by which
 # spectral.peak_amplitudes may read a peak low, and a margin, are not a plant driven beyond its data
 PEAK_BEYOND_DATA_WARNED = 1.01
+# the actuator limit is kept on 256 samples a period (nets.ConstraintLayer); between them a waveform can
+# reach higher, by about 1 - cos(pi k / 256) for harmonic k, and export says so above this share
+PEAK_LIMIT_TOLERANCE = 1e-4
 
 
 @dataclass
@@ -57,6 +60,8 @@ class Feedforward:
     metrics : validate's figures for this input and reference ({} if it was never validated)
     data_peak_input : the largest peak |u(t)| among the inputs the surrogate was trained on [input unit]
         (None: a surrogate made before it was recorded): how hard the plant was driven while it was learnt
+    peak_limit : the generator's actuator limit on peak |u(t)| [input unit] (None: none given); G, the
+        polish and refine keep to it on 256 samples a period
     """
 
     reference: Reference
@@ -70,6 +75,7 @@ class Feedforward:
     source: str
     metrics: dict = field(default_factory=dict)
     data_peak_input: float | None = None
+    peak_limit: float | None = None
 
     def peak_input(self, rate_hz: float) -> float:
         """max |u| of one period sampled at `rate_hz` [input unit]: the largest value a controller playing
@@ -181,14 +187,22 @@ class Feedforward:
     def peak_warning(self, rate_hz: float) -> str | None:
         """What to say when the input's peak at `rate_hz` is beyond every training input's
         (`PEAK_BEYOND_DATA_WARNED`), else None."""
+        peak, unit = self.peak_input(rate_hz), self.input_unit
+        if self.peak_limit is not None and peak > self.peak_limit * (1 + PEAK_LIMIT_TOLERANCE):
+            return (
+                f"this input's peak |u| at {rate_hz:g} Hz ({peak:.6g} {unit}) is {peak / self.peak_limit:.6g}x "
+                f"generator.peak_input_limit ({self.peak_limit:.6g} {unit}): the limit is kept on 256 samples a "
+                f"period, and between them the waveform reaches a little higher. Lower the limit by that factor "
+                f"(fit-generator --recipe) if the actuator's limit is hard"
+            )
         ratio = self.peak_beyond_data(rate_hz)
         if ratio is None or ratio <= PEAK_BEYOND_DATA_WARNED:
             return None
         return (
-            f"this input's peak |u| ({self.peak_input(rate_hz):.4g} {self.input_unit}) is {ratio:.3g}x the largest "
-            f"among the inputs the surrogate was trained on ({self.data_peak_input:.4g} {self.input_unit}): the "
-            f"plant was never driven this hard while harmonicff learnt it. Check the peak against the actuator's "
-            f"limit before playing it; generator.peak_input_limit caps G's inputs (fit-generator --recipe)"
+            f"this input's peak |u| ({peak:.4g} {unit}) is {ratio:.3g}x the largest among the inputs the surrogate "
+            f"was trained on ({self.data_peak_input:.4g} {unit}): the plant was never driven this hard while "
+            f"harmonicff learnt it. Check the peak against the actuator's limit before playing it; "
+            f"generator.peak_input_limit caps G's inputs (fit-generator --recipe)"
         )
 
     def _peak_comment(self, rate_hz: float) -> str:

@@ -252,16 +252,27 @@ class ConstraintLayer(nn.Module):
         scale = torch.clamp(self.amp_max[1:].to(u) / amp, max=1.0)
         return torch.cat([dc, u[..., 1:] * scale.repeat_interleave(2, dim=-1)], dim=-1)
 
+    def limit_peak(self, u):
+        """u scaled down, the whole signal, where its peak |u(t)| exceeds the actuator limit (unchanged
+        without one, or below it)."""
+        if self.peak_limit is None:
+            return u
+        peak = (u @ self.synth.to(u).T).abs().amax(-1, keepdim=True)
+        return u * torch.clamp(self.peak_limit / peak.clamp(min=1e-30), max=1.0)
+
+    def project(self, u):
+        """u into the envelope (`clip`), then under the actuator limit (`limit_peak`): what any input
+        harmonicff plays or exports for G, polished or refined, must satisfy; the component set is the
+        caller's."""
+        return self.limit_peak(self.clip(u))
+
     def forward(self, u, ref, select: bool = True):
         out = self.clip(u)
         if select:
             keep = self.selection(out, ref)
             fmask = torch.cat([keep[..., :1], keep[..., 1:].repeat_interleave(2, dim=-1)], dim=-1).to(out)
             out = out * fmask
-        if self.peak_limit is not None:
-            peak = (out @ self.synth.to(out).T).abs().amax(-1, keepdim=True)
-            out = out * torch.clamp(self.peak_limit / peak.clamp(min=1e-30), max=1.0)
-        return out
+        return self.limit_peak(out)
 
 
 class GeneratorNet(nn.Module):

@@ -3,7 +3,8 @@
 For every candidate set of input bins (the reference's own plus any N - n_ref others), a damped
 Gauss-Newton (Levenberg-Marquardt) iteration on the coefficients of that set minimises the weighted
 J_FF between the reference and F(u), starting from G's output masked to the set, with amplitudes
-projected into the surrogate's training envelope after every step. The set with the lowest J_FF wins.
+projected into the surrogate's training envelope, and under the actuator's peak limit where the
+generator has one, after every step. The set with the lowest J_FF wins.
 This uses only the learned surrogate, never the plant: it is the data-driven counterpart of solving
 the regulator equations numerically, with G's answer as the starting point.
 
@@ -116,10 +117,10 @@ def polish(
     idx = torch.as_tensor(rows)
     mask = torch.stack(masks).to(torch.float64)  # (C, F)
     target = r[idx]
-    u = layer.clip(u_free[idx] * mask)
+    u = layer.project(u_free[idx] * mask)
 
     def residual(u1, m1, t1):
-        return sw * (surrogate(layer.clip((u1 * m1)[None, :]))[0] - t1)
+        return sw * (surrogate(layer.project((u1 * m1)[None, :]))[0] - t1)
 
     jac = vmap(jacrev(residual), in_dims=(0, 0, 0))
     res = vmap(residual, in_dims=(0, 0, 0))
@@ -136,7 +137,7 @@ def polish(
         A = JtJ + lam[:, None, None] * (torch.diag_embed(diag) + 1e-12 * eye) + (1 - mask)[:, :, None] * eye
         step = -torch.linalg.solve(A, g[..., None])[..., 0] * mask
         with torch.no_grad():
-            trial = layer.clip(u + step)
+            trial = layer.project(u + step)
             c_new = (res(trial, mask, target) ** 2).sum(-1)
         better = c_new < cost
         u = torch.where(better[:, None], trial, u)

@@ -417,3 +417,51 @@ def test_refine_on_a_rig_plays_each_trial_once_and_its_input_tracks_better_on_th
         RigTrials(elsewhere, rec, st, root, periods=4)(hist[0]["trial"], np.asarray(hist[0]["u_features"]))
     with pytest.raises(UserError, match="a rig is what it is"):
         run_refine(st, ref_name="sin10deg", trials=1, rig=rig, plant_overrides={"a1": 300.0})
+
+
+def peak_of(u_features: np.ndarray, harmonics: int) -> np.ndarray:
+    """max |u(t)| of packed features, each synthesised at 8192 points a period (within 1e-6 of the peak)."""
+    return np.abs(synthesise(np.atleast_2d(u_features), harmonics, 8192)).max(axis=-1)
+
+
+@pytest.mark.parametrize("plant", ["friction", pytest.param("eha", marks=pytest.mark.slow)])
+def test_the_actuator_limit_holds_for_the_polished_the_refined_and_the_exported_input(quick_runs, plant, tmp_path):
+    """generator.peak_input_limit capped G's own output only: the polish (on by default) moved the input
+    within the envelope alone, so what validate played, export wrote and refine tried on the plant (or a
+    rig) went past the actuator limit the user gave, 1.33x here. Every one of them now keeps to it."""
+    import shutil
+
+    import zarr
+
+    from harmonicff.pipeline.generator import run_fit_generator
+    from harmonicff.pipeline.validate import run_validate
+    from harmonicff.store import Store
+
+    st = Store(tmp_path / "s")
+    shutil.copytree(quick_runs[plant][0].root, st.root, symlinks=True)
+    rec = quick_runs[plant][1]
+    H, ref = rec.grid.harmonics, NAMED_REFS[plant]
+    free = zarr.open_group(str(run_validate(st, ref_name=ref).artifact.path / "signals.zarr"), mode="r")
+    limit = 0.75 * float(peak_of(free["u_features"][list(free.attrs["inputs"]).index("data_driven_polished")], H)[0])
+    limited = rec.model_copy(update={"generator": rec.generator.model_copy(update={"peak_input_limit": limit})})
+    gen = run_fit_generator(st, from_key=st.artifacts("surrogate")[0].key, recipe=limited).artifact
+
+    art = run_validate(st, ref_name=ref, from_key=gen.key).artifact
+    played = zarr.open_group(str(art.path / "signals.zarr"), mode="r")
+    names = list(played.attrs["inputs"])
+    ours = [i for i, n in enumerate(names) if n in ("data_driven", "data_driven_polished")]
+    assert len(ours) == 2 and played.attrs["headline"] == "data_driven_polished"
+    # on 256 samples a period the limit holds exactly; between them a harmonic-k waveform reaches at most
+    # 1 - cos(pi k / 256) higher
+    slack = 1 + (1 - math.cos(math.pi * H / 256))
+    assert (peak_of(played["u_features"][ours], H) <= limit * slack).all()
+
+    r = run_refine(st, ref_name=ref, from_key=gen.key, trials=3)
+    tried = np.array([h["u_features"] for h in json.loads(r.artifact.file("report.json").read_text())["history"]])
+    assert len(tried) == 4 and (peak_of(tried, H) <= limit * slack).all()
+
+    out = tmp_path / "u.csv"
+    ex = run_export(st, out=out, rate_hz=1000.0 * rec.grid.f0_hz, ref_name=ref, from_key=gen.key)
+    table = np.loadtxt(out, delimiter=",", skiprows=1)[:, 1]
+    assert ex.peak_limit == limit and ex.peak_input == np.abs(table).max() <= limit * slack
+    assert ex.peak_warning is None

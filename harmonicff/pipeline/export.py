@@ -41,6 +41,7 @@ class Exported:
     input_unit: str = ""
     peak_input: float = 0.0  # max |u| of the table written [input unit]
     data_peak_input: float | None = None  # the surrogate's training inputs' largest peak |u| (None: not recorded)
+    peak_limit: float | None = None  # generator.peak_input_limit [input unit] (None: none given)
     peak_warning: str | None = None  # `Feedforward.peak_warning`: said when the peak is beyond the data's
 
     @property
@@ -133,6 +134,7 @@ def feedforward_of(store: Store, task: Task) -> Feedforward:
         source=f"{src.stage} {src.short}",
         metrics=validated_metrics(store, task),
         data_peak_input=load_payload(task.surrogate.file("model.pt"), "surrogate")["envelope"].get("input_peak_max"),
+        peak_limit=task.recipe.generator.peak_input_limit,
     )
 
 
@@ -193,6 +195,7 @@ def run_export(
         ff.input_unit,
         ff.peak_input(rate_hz),
         ff.data_peak_input,
+        ff.peak_limit,
         ff.peak_warning(rate_hz),
     )
 

@@ -51,7 +51,7 @@ from ..zarrio import label_coordinates
 from .common import holds_store
 from .lifecycle import StageResult, StageSpec, run_stage
 from .rig_trial import DEFAULT_PERIODS, RigTrials
-from .task import Task, TaskNames, resolve_task, task_names
+from .task import Task, TaskNames, input_limit_config, resolve_task, task_names
 
 MAX_TRIALS = 1000
 STAGE = "refine"
@@ -127,6 +127,7 @@ def run_refine(
     }
     if rig is not None:  # the trials are measurements: the rig and how it logs are what they depend on
         config["rig"] = {**rig.identity(), "periods": rig_periods}
+    config |= input_limit_config(task.recipe)
     spec = StageSpec(
         STAGE,
         config,
@@ -311,7 +312,8 @@ def _refine_set(task: Task, models, u, bins, how: Correction, weights, measure_f
         cand = best_u.copy()
         cand[mask] += step_scale * d
         with torch.no_grad():
-            cand = gen.constraint.clip(torch.as_tensor(cand[None, :]))[0].numpy() * mask
+            layer = gen.constraint
+            cand = layer.limit_peak(layer.clip(torch.as_tensor(cand[None, :])) * torch.as_tensor(mask))[0].numpy()
         fy, rec = record(cand)
         du, dy = (cand - best_u)[mask], ((fy - best_fy) * row_w)[rows]
         if float(du @ du) > 0:  # ... corrected by what the plant did (Broyden's secant update)

@@ -111,3 +111,11 @@ def check_reference(art: Artifact, ref: Reference) -> None:
             f"{art.stage} artifact {art.short} was made for reference {art.manifest['config'].get('reference')!r}, "
             f"not {ref.name!r}: give that reference, or --from a generator to design an input for {ref.name!r}"
         )
+
+
+def input_limit_config(recipe: Recipe) -> dict:
+    """`input_peak_limit` [input unit] where the generator has an actuator limit, which the polished and
+    refined inputs keep to since it went into their keys (before, only G's own output did); nothing
+    without one, so those keys are as before."""
+    limit = recipe.generator.peak_input_limit
+    return {} if limit is None else {"input_peak_limit": limit}

@@ -43,7 +43,7 @@ from ..store import Store, canonical_json
 from ..zarrio import label_coordinates
 from .common import data_lineage, holds_store
 from .lifecycle import StageResult, StageSpec, run_stage
-from .task import Task, TaskNames, resolve_task, task_names
+from .task import Task, TaskNames, input_limit_config, resolve_task, task_names
 
 STAGE = "validate"
 
@@ -165,7 +165,7 @@ def validate_config(task: Task, figures: bool = True) -> dict:
     (name, features, file digest), the validation settings, and `figures = false` when the figures are
     off (the default's keys as before the flag)."""
     config = {**task.reference_config, "validation": task.recipe.validation.model_dump(mode="json")}
-    return config | ({} if figures else {"figures": False})
+    return config | input_limit_config(task.recipe) | ({} if figures else {"figures": False})
 
 
 def candidate_inputs(task: Task, gen, sur, scale: float, unit: str) -> tuple[dict[str, np.ndarray], dict]:
