@@ -115,7 +115,9 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="print the metrics as JSON
 SamplesOpt = Annotated[int | None, typer.Option(help="number of signals (overrides the recipe)")]
 DeviceOpt = Annotated[str | None, typer.Option("--device", help="torch device: cpu or cuda")]
 RefOpt = Annotated[str | None, typer.Option("--ref", help="named reference, e.g. sin10deg, square45mm")]
-RefFileOpt = Annotated[Path | None, typer.Option("--ref-file", help="reference TOML file")]
+RefFileOpt = Annotated[
+    Path | None, typer.Option("--ref-file", help="reference file: TOML, or a t_s,y_<unit> CSV of one period")
+]
 SpecOpt = Annotated[
     Path | None, typer.Option("--plant-spec", help="recipe TOML describing the plant (or rig), grid and excitation")
 ]

@@ -56,28 +56,35 @@ def format_validation_error(exc: ValidationError, source: str) -> str:
 MAX_FILE_BYTES = 16 * 2**20  # a recipe or reference is a few kB; a larger "file" is not one
 
 
-def read_toml(path: Path, what: str = "recipe", max_bytes: int = MAX_FILE_BYTES, looks_like: str = "") -> dict:
-    """A user's TOML file as a dict; UserError naming the file for anything unreadable.
-
-    `looks_like`, if given, is a short example of the file, added to the message when it is no TOML (a
-    CSV of samples given where a TOML reference is wanted, say)."""
+def read_text_file(path: Path, what: str, max_bytes: int = MAX_FILE_BYTES) -> str:
+    """A user's text file; UserError naming the file for a folder, a device or link to one, a file larger
+    than `max_bytes`, text that is not UTF-8, or one that cannot be read."""
     path = Path(path)
     if path.is_dir():
-        raise UserError(f"{what} {path} is a directory, not a TOML file: give the file's path")
+        raise UserError(f"{what} {path} is a directory, not a file: give the file's path")
     try:
         if not path.is_file():
             raise UserError(f"{what} {path} does not exist or is not a regular file")
         if path.stat().st_size > max_bytes:
             raise UserError(f"{what} {path} is larger than {max_bytes >> 20} MiB: not a {what}")
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        example = f"; a {what} is TOML, e.g. {looks_like}" if looks_like else ""
-        raise UserError(f"{path}: malformed TOML ({exc}){example}; fix the file and rerun") from None
+        return path.read_bytes().decode("utf-8")
     except UnicodeDecodeError as exc:
         raise UserError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}); save it as UTF-8") from None
     except OSError as exc:
         raise UserError(f"cannot read {what} {path}: {exc.strerror}") from None
+
+
+def read_toml(path: Path, what: str = "recipe", max_bytes: int = MAX_FILE_BYTES, looks_like: str = "") -> dict:
+    """A user's TOML file as a dict; UserError naming the file for anything unreadable (`read_text_file`).
+
+    `looks_like`, if given, is a short example of the file, added to the message when it is no TOML (a
+    CSV of samples given where a TOML reference is wanted, say)."""
+    text = read_text_file(path, what, max_bytes)
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        example = f"; a {what} is TOML, e.g. {looks_like}" if looks_like else ""
+        raise UserError(f"{path}: malformed TOML ({exc}){example}; fix the file and rerun") from None
 
 
 def recipe_source(plant_or_path: str) -> Path:

@@ -1,4 +1,4 @@
-"""References: the named ones of the paper, user files (TOML), and the training class G learns on.
+"""References: the named ones of the paper, user files (TOML or CSV), and the training class G learns on.
 
 A reference is periodic in T0 = 1/f0; on the grid it is a packed feature vector (spectral.py). Named
 references are given in display units (deg, mm) and converted to SI here, at the edge.
@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import UserError
-from .recipes import read_toml
+from .recipes import read_text_file, read_toml
 from .schemas import FrequencyGrid, ReferenceClass
 from .spectral import analyse, sine_features, synthesis_matrix
 from .units import factor
@@ -106,7 +107,7 @@ def named_reference(plant_kind: str, name: str, grid: FrequencyGrid) -> Referenc
 
 
 def task_reference(plant_kind: str, grid: FrequencyGrid, output_unit: str, ref_name: str | None, ref_file) -> Reference:
-    """The reference a stage designs for: a named one of the plant kind, else the user's TOML file."""
+    """The reference a stage designs for: a named one of the plant kind, else the user's file (TOML or CSV)."""
     if ref_name is not None:
         return named_reference(plant_kind, ref_name, grid)
     return reference_from_file(ref_file, grid, output_unit)
@@ -139,16 +140,20 @@ def reference_name(raw: dict, path: Path) -> str:
 
 REFERENCE_FILE_EXAMPLE = (
     'name = "my_task", [samples] unit = "deg", values = [0.0, 0.31, ...] (one period, evenly sampled), '
-    'or [[component]] amplitude = 7.0, unit = "deg", frequency_hz = 1.0, phase_rad = 0.0'
+    'or [[component]] amplitude = 7.0, unit = "deg", frequency_hz = 1.0, phase_rad = 0.0; or a CSV file '
+    "t_s,y_deg of one period"
 )
 
 
 def reference_from_file(path: Path, grid: FrequencyGrid, output_unit: str = "rad") -> Reference:
-    """A TOML reference: `[[component]] amplitude, unit, frequency_hz, phase_rad` or `[samples] unit, values`.
+    """A user's reference file: TOML (`[[component]] amplitude, unit, frequency_hz, phase_rad` or
+    `[samples] unit, values`), or a `.csv` of one period (`reference_from_csv`).
 
     Amplitudes and samples are converted from their unit to the plant's `output_unit` (same dimension
     only). Every malformed value is refused with a UserError naming the file and the field.
     """
+    if Path(path).suffix.lower() == ".csv":
+        return reference_from_csv(Path(path), grid, output_unit)
     raw = read_toml(Path(path), "reference file", MAX_REFERENCE_BYTES, REFERENCE_FILE_EXAMPLE)
     name = reference_name(raw, path)
     unknown = set(raw) - {"name", "component", "samples", "description"}
@@ -157,32 +162,7 @@ def reference_from_file(path: Path, grid: FrequencyGrid, output_unit: str = "rad
     if "component" in raw and "samples" in raw:
         raise UserError(f"{path}: give [[component]] entries or a [samples] table, not both")
     if "component" in raw:
-        comps_raw = raw["component"]
-        if not isinstance(comps_raw, list) or not all(isinstance(c, dict) for c in comps_raw):
-            raise UserError(f"{path}: component must be an array of tables ([[component]] entries)")
-        comps = []
-        for i, c in enumerate(comps_raw):
-            where = f"{path}: component {i}"
-            extra = set(c) - {"amplitude", "unit", "frequency_hz", "phase_rad"}
-            if extra or "amplitude" not in c or "frequency_hz" not in c:
-                raise UserError(
-                    f"{where} needs amplitude, unit, frequency_hz, phase_rad"
-                    + (f" (unknown: {sorted(extra)})" if extra else "")
-                )
-            a = _number(c["amplitude"], f"{where}: amplitude")
-            f = _number(c["frequency_hz"], f"{where}: frequency_hz")
-            ph = _number(c.get("phase_rad", 0.0), f"{where}: phase_rad")
-            k = factor(c.get("unit", output_unit), output_unit, f"{where}: unit")
-            if abs(a * k) > MAX_AMPLITUDE_SI:
-                raise UserError(f"{where}: amplitude {a:g} is beyond {MAX_AMPLITUDE_SI:g} {output_unit}")
-            try:
-                grid.bin_of(f)
-            except ValueError as exc:
-                raise UserError(f"{where}: {exc}") from None
-            comps.append((a * k, f, ph))
-        if not comps:
-            raise UserError(f"{path}: no components given")
-        return _sines(grid, name, comps, 1.0, "SI", f"{len(comps)} components from {path}")
+        return _components_reference(raw["component"], name, grid, output_unit, path)
     if "samples" in raw:
         s = raw["samples"]
         if not isinstance(s, dict):
@@ -193,29 +173,137 @@ def reference_from_file(path: Path, grid: FrequencyGrid, output_unit: str = "rad
         values = s.get("values")
         if not isinstance(values, list) or any(isinstance(v, bool) or not isinstance(v, int | float) for v in values):
             raise UserError(f"{path}: samples.values must be a flat list of numbers (one period, evenly sampled)")
-        vals = np.asarray(values, dtype=float)
         k = factor(s.get("unit", output_unit), output_unit, f"{path}: samples.unit")
-        if vals.size < 2 * grid.harmonics + 2:
-            raise UserError(
-                f"{path}: one period needs at least {2 * grid.harmonics + 2} samples to resolve "
-                f"{grid.harmonics} harmonics; got {vals.size}"
-            )
-        if not np.isfinite(vals).all():
-            raise UserError(f"{path}: samples contain NaN or inf at index {int(np.flatnonzero(~np.isfinite(vals))[0])}")
-        if np.max(np.abs(vals)) * k > MAX_AMPLITUDE_SI:
-            raise UserError(
-                f"{path}: samples.values reach {np.max(np.abs(vals)):g}, beyond {MAX_AMPLITUDE_SI:g} {output_unit}"
-            )
-        vals = vals * k
-        feats = analyse(vals[None, :], grid.harmonics, 1)[0]
-        n = vals.size
-
-        def wave(t):
-            idx = np.floor(np.mod(t * grid.f0_hz, 1.0) * n).astype(int) % n
-            return vals[idx]
-
-        return Reference(name, feats, wave, f"one period of {n} samples from {path}")
+        return _sampled_reference(np.asarray(values, dtype=float), k, name, grid, output_unit, path)
     raise UserError(f"{path}: give [[component]] entries or a [samples] table")
+
+
+def _components_reference(comps_raw, name: str, grid: FrequencyGrid, output_unit: str, path) -> Reference:
+    """A reference of `[[component]]` entries (amplitude, unit, frequency_hz, phase_rad)."""
+    if not isinstance(comps_raw, list) or not all(isinstance(c, dict) for c in comps_raw):
+        raise UserError(f"{path}: component must be an array of tables ([[component]] entries)")
+    comps = []
+    for i, c in enumerate(comps_raw):
+        where = f"{path}: component {i}"
+        extra = set(c) - {"amplitude", "unit", "frequency_hz", "phase_rad"}
+        if extra or "amplitude" not in c or "frequency_hz" not in c:
+            raise UserError(
+                f"{where} needs amplitude, unit, frequency_hz, phase_rad"
+                + (f" (unknown: {sorted(extra)})" if extra else "")
+            )
+        a = _number(c["amplitude"], f"{where}: amplitude")
+        f = _number(c["frequency_hz"], f"{where}: frequency_hz")
+        ph = _number(c.get("phase_rad", 0.0), f"{where}: phase_rad")
+        k = factor(c.get("unit", output_unit), output_unit, f"{where}: unit")
+        if abs(a * k) > MAX_AMPLITUDE_SI:
+            raise UserError(f"{where}: amplitude {a:g} is beyond {MAX_AMPLITUDE_SI:g} {output_unit}")
+        try:
+            grid.bin_of(f)
+        except ValueError as exc:
+            raise UserError(f"{where}: {exc}") from None
+        comps.append((a * k, f, ph))
+    if not comps:
+        raise UserError(f"{path}: no components given")
+    return _sines(grid, name, comps, 1.0, "SI", f"{len(comps)} components from {path}")
+
+
+def _sampled_reference(
+    vals: np.ndarray, k: float, name: str, grid: FrequencyGrid, output_unit: str, path, what: str = "samples"
+) -> Reference:
+    """A reference of one period of evenly spaced samples `vals` [their unit], `k` their unit's factor to
+    `output_unit`; the waveform holds each sample until the next."""
+    if vals.size < 2 * grid.harmonics + 2:
+        raise UserError(
+            f"{path}: one period needs at least {2 * grid.harmonics + 2} samples to resolve "
+            f"{grid.harmonics} harmonics; got {vals.size}"
+        )
+    if not np.isfinite(vals).all():
+        raise UserError(f"{path}: {what} contain NaN or inf at index {int(np.flatnonzero(~np.isfinite(vals))[0])}")
+    if np.max(np.abs(vals)) * k > MAX_AMPLITUDE_SI:
+        raise UserError(f"{path}: {what} reach {np.max(np.abs(vals)):g}, beyond {MAX_AMPLITUDE_SI:g} {output_unit}")
+    vals = vals * k
+    feats = analyse(vals[None, :], grid.harmonics, 1)[0]
+    n = vals.size
+
+    def wave(t):
+        idx = np.floor(np.mod(t * grid.f0_hz, 1.0) * n).astype(int) % n
+        return vals[idx]
+
+    return Reference(name, feats, wave, f"one period of {n} samples from {path}")
+
+
+# a plain decimal number: float() alone also takes "nan", "inf", "1_000" and surrounding blanks
+CSV_NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
+CSV_HEADER = re.compile(r"y_(.+)")
+CSV_TIME_TOL = 1e-6  # relative: times written to 12 digits keep far inside it, a wrong step does not
+
+
+def reference_from_csv(path: Path, grid: FrequencyGrid, output_unit: str = "rad") -> Reference:
+    """A reference as a CSV of one period: a header `t_s,y_<unit>` (e.g. `t_s,y_deg`, `t_s,y_mm`), then rows
+    of time [s] and value, evenly spaced from t = 0, the period's end (t = 1/f0) left out; named after the file.
+
+    Parameters
+    ----------
+    path : the .csv file (UTF-8, at most MAX_REFERENCE_BYTES)
+    grid : the harmonic grid the reference must be periodic on (its period 1/f0 [s])
+    output_unit : the plant's output unit, which the values are converted to [e.g. 'rad', 'm']
+
+    Returns
+    -------
+    Reference : as a TOML `[samples]` file of the same values gives, bit for bit
+    """
+    text = read_text_file(path, "reference file", MAX_REFERENCE_BYTES)
+    lines = [ln.strip() for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln]
+    if not lines:
+        raise UserError(f"{path}: empty; a CSV reference is a header t_s,y_<unit> and one period of rows")
+    head = [c.strip() for c in lines[0].split(",")]
+    unit_match = CSV_HEADER.fullmatch(head[1]) if len(head) == 2 and head[0] == "t_s" else None
+    if unit_match is None:
+        raise UserError(
+            f"{path}: the header is {lines[0][:80]!r}; a CSV reference starts with t_s,y_<unit>, e.g. t_s,y_deg"
+        )
+    k = factor(unit_match.group(1), output_unit, f"{path}: the unit of {head[1]}")
+    rows = []
+    for i, ln in enumerate(lines[1:], start=2):
+        cells = [c.strip() for c in ln.split(",")]
+        if len(cells) != 2 or not all(CSV_NUMBER.fullmatch(c) for c in cells):
+            raise UserError(f"{path}: line {i} is {ln[:80]!r}; each row is two plain numbers, t_s and the value")
+        rows.append((float(cells[0]), float(cells[1])))
+    t = np.array([r[0] for r in rows])
+    vals = np.array([r[1] for r in rows])
+    if not np.isfinite(t).all():
+        raise UserError(f"{path}: a time overflows at line {int(np.flatnonzero(~np.isfinite(t))[0]) + 2}")
+    _check_one_period(t, grid.period_s, path)
+    return _sampled_reference(vals, k, Path(path).stem, grid, output_unit, path, "the values")
+
+
+def _check_one_period(t: np.ndarray, period_s: float, path) -> None:
+    """UserError unless the times t [s] are evenly spaced from 0 and cover one period of `period_s`."""
+    if t.size < 2:
+        raise UserError(f"{path}: {t.size} row(s); one period of evenly spaced rows is needed")
+    dt = t[1] - t[0]
+    if abs(t[0]) > CSV_TIME_TOL * period_s or dt <= 0:
+        raise UserError(f"{path}: the times must rise evenly from t_s = 0; they start {t[0]:g}, {t[1]:g}")
+    steps = np.diff(t)
+    bad = np.flatnonzero(np.abs(steps - dt) > CSV_TIME_TOL * dt)
+    if bad.size:
+        j = int(bad[0])
+        raise UserError(
+            f"{path}: the times are not evenly spaced: {t[j]:.12g} to {t[j + 1]:.12g} s at line {j + 3} against a "
+            f"step of {dt:.12g} s; resample the reference onto an even step"
+        )
+    n = t.size
+    if abs((n - 1) * dt - period_s) <= CSV_TIME_TOL * period_s:
+        raise UserError(
+            f"{path}: the last row is t_s = {t[-1]:.12g}, the period's end ({period_s:g} s), which is the first "
+            f"row again: leave it out"
+        )
+    if abs(n * dt - period_s) > CSV_TIME_TOL * period_s:
+        raise UserError(
+            f"{path}: {n} rows {dt:.12g} s apart span {n * dt:.12g} s; the grid's period is {period_s:g} s "
+            f"(f0 = {1 / period_s:g} Hz): give one period"
+        )
 
 
 def reference_class_features(

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import re
 
 import numpy as np
 import pytest
@@ -107,15 +108,107 @@ def test_bad_reference_files_are_refused(tmp_path, body, needle):
         reference_from_file(f, rec.grid)
 
 
+def write_toml_samples(path, vals):
+    path.write_text('[samples]\nunit = "deg"\nvalues = [' + ", ".join(f"{v:.17g}" for v in vals) + "]\n")
+    return path
+
+
 def test_sampled_reference_file_matches_components(tmp_path):
     rec, _ = load_recipe("friction", "quick")
     t = np.arange(64) / 64
     vals = 10 * np.sin(2 * np.pi * t) + 2 * np.sin(2 * np.pi * 3 * t + 0.5)
-    f = tmp_path / "s.toml"
-    f.write_text('[samples]\nunit = "deg"\nvalues = [' + ", ".join(f"{v:.17g}" for v in vals) + "]\n")
-    r = reference_from_file(f, rec.grid)
+    r = reference_from_file(write_toml_samples(tmp_path / "s.toml", vals), rec.grid)
     assert np.hypot(r.features[1], r.features[2]) == pytest.approx(np.radians(10), rel=1e-12)
     assert np.hypot(r.features[5], r.features[6]) == pytest.approx(np.radians(2), rel=1e-12)
+
+
+def write_csv_reference(path, t, vals, header="t_s,y_deg"):
+    path.write_text(header + "\n" + "".join(f"{a:.12g},{b:.17g}\n" for a, b in zip(t, vals, strict=True)))
+    return path
+
+
+def test_a_csv_reference_is_the_toml_samples_bit_for_bit(tmp_path):
+    """A motion-profile tool writes one period as t_s,y_deg rows: read as the same [samples] in a TOML file."""
+    rec, _ = load_recipe("friction", "quick")
+    t = np.arange(64) / 64
+    vals = 10 * np.sin(2 * np.pi * t) + 2 * np.sin(2 * np.pi * 3 * t + 0.5)
+    toml = write_toml_samples(tmp_path / "task.toml", vals)
+    r_csv = reference_from_file(write_csv_reference(tmp_path / "task.csv", t, vals), rec.grid)
+    r_toml = reference_from_file(toml, rec.grid)
+    assert r_csv.name == "task" and np.array_equal(r_csv.features, r_toml.features)
+    tt = np.linspace(0, 3, 1001)
+    assert np.array_equal(r_csv.waveform(tt), r_toml.waveform(tt))
+    assert np.hypot(r_csv.features[1], r_csv.features[2]) == pytest.approx(np.radians(10), rel=1e-12)
+    # the unit in the header converts: the same motion in rad
+    r_rad = reference_from_file(write_csv_reference(tmp_path / "rad.csv", t, np.radians(vals), "t_s,y_rad"), rec.grid)
+    assert np.allclose(r_rad.features, r_csv.features, rtol=0, atol=1e-15)
+
+
+def test_validate_takes_a_csv_reference_as_its_toml_samples(quick_runs, tmp_path):
+    st = quick_runs["friction"][0]
+    t = np.arange(200) / 200
+    vals = 8 * np.sin(2 * np.pi * t) + 1.5 * np.cos(2 * np.pi * 2 * t)
+    toml = write_toml_samples(tmp_path / "task.toml", vals)
+    got = {}
+    for f in (write_csv_reference(tmp_path / "task.csv", t, vals), toml):
+        p = cli("validate", "--ref-file", f, "--no-figures", "--json", "--quiet", store=st.root, check=0)
+        assert p.returncode == 0, p.stderr
+        got[f.suffix] = json.loads(p.stdout)
+    # the same reference and waveform by either file: the same numbers, in artifacts of their own (the key
+    # covers the file's digest)
+    assert got[".csv"]["key"] != got[".toml"]["key"]
+    assert {k: v for k, v in got[".csv"].items() if k != "key"} == {k: v for k, v in got[".toml"].items() if k != "key"}
+
+
+def csv_rows(n=64, period=1.0, start=0.0, endpoint=False):
+    t = start + np.arange(n + endpoint) * period / n
+    return "".join(f"{a:.12g},{np.sin(2 * np.pi * a):.17g}\n" for a in t)
+
+
+@pytest.mark.parametrize(
+    "body,needle",
+    [
+        ("", "empty"),
+        ("t,y\n" + csv_rows(), "starts with t_s,y_<unit>"),
+        ("t_s,y_deg,extra\n" + csv_rows(), "starts with t_s,y_<unit>"),
+        ("t_s,y_furlong\n" + csv_rows(), "unknown unit 'furlong'"),
+        ("t_s,y_mm\n" + csv_rows(), "length cannot be converted to angle"),
+        ("t_s,y_deg\n0,nan\n" + csv_rows()[4:], "each row is two plain numbers"),
+        ("t_s,y_deg\n0,1_0\n", "each row is two plain numbers"),
+        ("t_s,y_deg\n0,1,2\n", "each row is two plain numbers"),
+        ("t_s,y_deg\n0,__import__('os')\n", "each row is two plain numbers"),
+        ("t_s,y_deg\n" + csv_rows().replace("0,0\n", "0,1e400\n", 1), "the values contain NaN or inf"),
+        ("t_s,y_deg\n1e400,0\n" + csv_rows()[4:], "a time overflows"),
+        ("t_s,y_deg\n" + csv_rows(start=0.5), "rise evenly from t_s = 0"),
+        ("t_s,y_deg\n" + csv_rows().replace("0.5,", "0.5001,", 1), "not evenly spaced"),
+        ("t_s,y_deg\n" + csv_rows(endpoint=True), "the period's end"),
+        ("t_s,y_deg\n" + csv_rows(period=2.0), "give one period"),
+        ("t_s,y_deg\n" + csv_rows(n=8), "at least 12 samples"),
+        ("t_s,y_deg\n0,1\n", "1 row(s)"),
+        ("t_s,y_deg\n" + csv_rows().replace("0,0\n", "0,1e9\n", 1), "beyond"),
+    ],
+)
+def test_bad_csv_references_are_refused(tmp_path, body, needle):
+    from harmonicff.errors import UserError
+
+    rec, _ = load_recipe("friction", "quick")
+    f = tmp_path / "r.csv"
+    f.write_text(body)
+    with pytest.raises(UserError, match=re.escape(needle)):
+        reference_from_file(f, rec.grid, "rad")
+
+
+def test_a_csv_reference_that_is_no_text_is_refused(tmp_path):
+    from harmonicff.errors import UserError
+
+    rec, _ = load_recipe("friction", "quick")
+    f = tmp_path / "r.csv"
+    f.write_bytes(b"t_s,y_deg\n\xff\xfe\n")
+    with pytest.raises(UserError, match="not UTF-8"):
+        reference_from_file(f, rec.grid, "rad")
+    (tmp_path / "dir.csv").mkdir()
+    with pytest.raises(UserError, match="is a directory"):
+        reference_from_file(tmp_path / "dir.csv", rec.grid, "rad")
 
 
 def test_reference_outside_training_class_is_warned_and_marked(quick_runs, tmp_path):

@@ -26,7 +26,7 @@ class Task:
     reference: Reference
     refined: Artifact | None = None
     spectra: Artifact | None = None  # the surrogate's training spectra (its BLA is drawn beside the design)
-    reference_file: Path | None = None  # the TOML file the reference was read from (None: a named one)
+    reference_file: Path | None = None  # the file (TOML or CSV) the reference was read from (None: a named one)
 
     @property
     def reference_config(self) -> dict:
@@ -36,7 +36,7 @@ class Task:
 
 class TaskNames(TypedDict, total=False):
     """The keywords that name a task (`design`, `run_validate`, `run_refine`, `run_export`): the reference,
-    by name or as a TOML file (exactly one), and the design that tracks it, `from_key` (a generator, or a
+    by name or as a file, TOML or CSV (exactly one), and the design that tracks it, `from_key` (a generator, or a
     refine artifact where the stage takes one) or else the newest generator, of `plant` when given."""
 
     ref_name: str | None
