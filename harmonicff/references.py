@@ -253,6 +253,7 @@ def reference_from_csv(path: Path, grid: FrequencyGrid, output_unit: str = "rad"
     Reference : as a TOML `[samples]` file of the same values gives, bit for bit
     """
     text = read_text_file(path, "reference file", MAX_REFERENCE_BYTES)
+    text = text.removeprefix("\ufeff")  # the byte-order mark spreadsheet programs put before UTF-8 CSV
     lines = [ln.strip() for ln in text.splitlines()]
     lines = [ln for ln in lines if ln]
     if not lines:

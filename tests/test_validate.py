@@ -139,6 +139,10 @@ def test_a_csv_reference_is_the_toml_samples_bit_for_bit(tmp_path):
     tt = np.linspace(0, 3, 1001)
     assert np.array_equal(r_csv.waveform(tt), r_toml.waveform(tt))
     assert np.hypot(r_csv.features[1], r_csv.features[2]) == pytest.approx(np.radians(10), rel=1e-12)
+    # as a spreadsheet saves it: a byte-order mark and CRLF line ends
+    excel = tmp_path / "excel.csv"
+    excel.write_bytes(b"\xef\xbb\xbf" + (tmp_path / "task.csv").read_bytes().replace(b"\n", b"\r\n"))
+    assert np.array_equal(reference_from_file(excel, rec.grid).features, r_toml.features)
     # the unit in the header converts: the same motion in rad
     r_rad = reference_from_file(write_csv_reference(tmp_path / "rad.csv", t, np.radians(vals), "t_s,y_rad"), rec.grid)
     assert np.allclose(r_rad.features, r_csv.features, rtol=0, atol=1e-15)
