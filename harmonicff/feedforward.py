@@ -185,8 +185,8 @@ class Feedforward:
         return Path(path)
 
     def peak_warning(self, rate_hz: float) -> str | None:
-        """What to say when the input's peak at `rate_hz` is beyond every training input's
-        (`PEAK_BEYOND_DATA_WARNED`), else None."""
+        """What to say when the input's peak at `rate_hz` is past the actuator limit (`PEAK_LIMIT_TOLERANCE`),
+        else when it is beyond every training input's (`PEAK_BEYOND_DATA_WARNED`), else None."""
         peak, unit = self.peak_input(rate_hz), self.input_unit
         if self.peak_limit is not None and peak > self.peak_limit * (1 + PEAK_LIMIT_TOLERANCE):
             return (
