@@ -82,14 +82,6 @@ class Feedforward:
         the table at that rate sends to the actuator."""
         return float(np.max(np.abs(self.waveform(rate_hz)[1])))
 
-    def peak_beyond_data(self, rate_hz: float) -> float | None:
-        """The input's peak |u| at `rate_hz` over the largest peak among the surrogate's training inputs
-        [-]; above 1 the actuator is driven harder than anything the model was learnt from (None: not
-        known)."""
-        if self.data_peak_input is None:
-            return None
-        return self.peak_input(rate_hz) / max(self.data_peak_input, 1e-300)
-
     def samples_per_period(self, rate_hz: float) -> int:
         """Samples in one period at `rate_hz` [Hz]; UserError unless a whole number between twice the
         highest grid frequency and MAX_SAMPLES."""
@@ -195,7 +187,7 @@ class Feedforward:
                 f"period, and between them the waveform reaches a little higher. Lower the limit by that factor "
                 f"(fit-generator --recipe) if the actuator's limit is hard"
             )
-        ratio = self.peak_beyond_data(rate_hz)
+        ratio = self._over_data(peak)
         if ratio is None or ratio <= PEAK_BEYOND_DATA_WARNED:
             return None
         return (
@@ -205,9 +197,17 @@ class Feedforward:
             f"generator.peak_input_limit caps G's inputs (fit-generator --recipe)"
         )
 
+    def _over_data(self, peak: float) -> float | None:
+        """`peak` [input unit] over the largest peak among the surrogate's training inputs (None: not known)."""
+        return None if self.data_peak_input is None else peak / max(self.data_peak_input, 1e-300)
+
     def _peak_comment(self, rate_hz: float) -> str:
-        ratio = self.peak_beyond_data(rate_hz)
-        said = f"Peak abs(u) {self.peak_input(rate_hz):.6g} {self.input_unit}"
+        """The C header's line on the peak: the table's, the actuator limit's, the training inputs'."""
+        peak = self.peak_input(rate_hz)
+        said = f"Peak abs(u) {peak:.6g} {self.input_unit}"
+        if self.peak_limit is not None:
+            said += f", generator.peak_input_limit {self.peak_limit:.6g}"
+        ratio = self._over_data(peak)
         if ratio is None:
             return said + "."
         return said + f", {ratio:.3g} x the largest among the surrogate training inputs ({self.data_peak_input:.6g})."

@@ -38,6 +38,11 @@ def load_payload(path: Path, kind: str) -> dict:
 def load_surrogate(path: Path) -> tuple[Surrogate, dict]:
     """The surrogate F of a model file (float64, eval mode) and the file's payload."""
     p = load_payload(path, "surrogate")
+    return surrogate_from_payload(p, path), p
+
+
+def surrogate_from_payload(p: dict, path: Path) -> Surrogate:
+    """The surrogate F (float64, eval mode) of a surrogate file's payload (`load_payload`), read from `path`."""
     c = p["config"]
     members = c.get("members", 1)
     if type(members) is not int or not 1 <= members <= 16:
@@ -45,7 +50,7 @@ def load_surrogate(path: Path) -> tuple[Surrogate, dict]:
     m = Surrogate(c["n_features"], c["hidden"], c["activation"], members).double()
     m.load_state_dict(p["state_dict"])
     m.eval()
-    return m, p
+    return m
 
 
 def build_generator(c: dict) -> GeneratorNet:

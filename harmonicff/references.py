@@ -240,7 +240,8 @@ CSV_TIME_TOL = 1e-6  # relative: times written to 12 digits keep far inside it, 
 
 def reference_from_csv(path: Path, grid: FrequencyGrid, output_unit: str = "rad") -> Reference:
     """A reference as a CSV of one period: a header `t_s,y_<unit>` (e.g. `t_s,y_deg`, `t_s,y_mm`), then rows
-    of time [s] and value, evenly spaced from t = 0, the period's end (t = 1/f0) left out; named after the file.
+    of time [s] and value, evenly spaced from t = 0, the period's end (t = 1/f0) left out; named after the
+    file (`reference_name`: printable, at most MAX_NAME characters).
 
     Parameters
     ----------
@@ -254,33 +255,34 @@ def reference_from_csv(path: Path, grid: FrequencyGrid, output_unit: str = "rad"
     """
     text = read_text_file(path, "reference file", MAX_REFERENCE_BYTES)
     text = text.removeprefix("\ufeff")  # the byte-order mark spreadsheet programs put before UTF-8 CSV
-    lines = [ln.strip() for ln in text.splitlines()]
-    lines = [ln for ln in lines if ln]
+    # blank lines are passed over; every message names the line of the file itself
+    lines = [(i, ln.strip()) for i, ln in enumerate(text.splitlines(), start=1) if ln.strip()]
     if not lines:
         raise UserError(f"{path}: empty; a CSV reference is a header t_s,y_<unit> and one period of rows")
-    head = [c.strip() for c in lines[0].split(",")]
+    head = [c.strip() for c in lines[0][1].split(",")]
     unit_match = CSV_HEADER.fullmatch(head[1]) if len(head) == 2 and head[0] == "t_s" else None
     if unit_match is None:
         raise UserError(
-            f"{path}: the header is {lines[0][:80]!r}; a CSV reference starts with t_s,y_<unit>, e.g. t_s,y_deg"
+            f"{path}: the header is {lines[0][1][:80]!r}; a CSV reference starts with t_s,y_<unit>, e.g. t_s,y_deg"
         )
     k = factor(unit_match.group(1), output_unit, f"{path}: the unit of {head[1]}")
     rows = []
-    for i, ln in enumerate(lines[1:], start=2):
+    for i, ln in lines[1:]:
         cells = [c.strip() for c in ln.split(",")]
         if len(cells) != 2 or not all(CSV_NUMBER.fullmatch(c) for c in cells):
             raise UserError(f"{path}: line {i} is {ln[:80]!r}; each row is two plain numbers, t_s and the value")
         rows.append((float(cells[0]), float(cells[1])))
-    t = np.array([r[0] for r in rows])
-    vals = np.array([r[1] for r in rows])
+    t, vals = np.array(rows, dtype=float).reshape(-1, 2).T
+    line_of = [i for i, _ in lines[1:]]
     if not np.isfinite(t).all():
-        raise UserError(f"{path}: a time overflows at line {int(np.flatnonzero(~np.isfinite(t))[0]) + 2}")
-    _check_one_period(t, grid.period_s, path)
-    return _sampled_reference(vals, k, Path(path).stem, grid, output_unit, path, "the values")
+        raise UserError(f"{path}: a time overflows at line {line_of[int(np.flatnonzero(~np.isfinite(t))[0])]}")
+    _check_one_period(t, grid.period_s, path, line_of)
+    return _sampled_reference(vals, k, reference_name({}, path), grid, output_unit, path, "the values")
 
 
-def _check_one_period(t: np.ndarray, period_s: float, path) -> None:
-    """UserError unless the times t [s] are evenly spaced from 0 and cover one period of `period_s`."""
+def _check_one_period(t: np.ndarray, period_s: float, path, line_of: list[int]) -> None:
+    """UserError unless the times t [s] (row r at the file's line line_of[r]) are evenly spaced from 0 and
+    cover one period of `period_s`."""
     if t.size < 2:
         raise UserError(f"{path}: {t.size} row(s); one period of evenly spaced rows is needed")
     dt = t[1] - t[0]
@@ -291,8 +293,8 @@ def _check_one_period(t: np.ndarray, period_s: float, path) -> None:
     if bad.size:
         j = int(bad[0])
         raise UserError(
-            f"{path}: the times are not evenly spaced: {t[j]:.12g} to {t[j + 1]:.12g} s at line {j + 3} against a "
-            f"step of {dt:.12g} s; resample the reference onto an even step"
+            f"{path}: the times are not evenly spaced: {t[j]:.12g} to {t[j + 1]:.12g} s at line {line_of[j + 1]} "
+            f"against a step of {dt:.12g} s; resample the reference onto an even step"
         )
     n = t.size
     if abs((n - 1) * dt - period_s) <= CSV_TIME_TOL * period_s:

@@ -33,18 +33,18 @@ def synthesise(features: np.ndarray, harmonics: int, samples_per_period: int, pe
     return np.asarray(features) @ synthesis_matrix(harmonics, th).T
 
 
-def peak_amplitudes(features: np.ndarray, harmonics: int, rows_per_chunk: int = 65536) -> np.ndarray:
+def peak_amplitudes(features: np.ndarray, harmonics: int) -> np.ndarray:
     """max_t |x(t)| of each periodic signal of packed features (N, 2H+1) [the features' unit].
 
-    Sampled at 64 (H + 1) points per period: the true peak is at most 1 - cos(pi / 64), 0.12 %, above it
-    (a sinusoid sampled 64 times per its own period), so the figure reads as the peak to three digits.
-    Chunked over the rows, so millions of signals take tens of MB."""
+    Sampled at 64 (H + 1) points per period (`synthesise`): the true peak is at most 1 - cos(pi / 64),
+    0.12 %, above it (a sinusoid sampled 64 times per its own period). Synthesised 32 MB at a time, so
+    millions of signals need no more memory than that."""
     features = np.atleast_2d(np.asarray(features, dtype=np.float64))
     n = 64 * (harmonics + 1)
-    basis = synthesis_matrix(harmonics, 2 * np.pi * np.arange(n) / n).T
+    rows = max(1, 2**22 // n)  # 4 Mi samples of float64 a chunk
     out = np.empty(features.shape[0])
-    for i in range(0, features.shape[0], rows_per_chunk):
-        out[i : i + rows_per_chunk] = np.abs(features[i : i + rows_per_chunk] @ basis).max(axis=1)
+    for i in range(0, features.shape[0], rows):
+        out[i : i + rows] = np.abs(synthesise(features[i : i + rows], harmonics, n)).max(axis=1)
     return out
 
 

@@ -202,6 +202,32 @@ def test_bad_csv_references_are_refused(tmp_path, body, needle):
         reference_from_file(f, rec.grid, "rad")
 
 
+def test_a_csv_reference_message_names_the_line_of_the_file(tmp_path):
+    """Blank lines are passed over, and the line a message names is the file's own (an editor's)."""
+    from harmonicff.errors import UserError
+
+    rec, _ = load_recipe("friction", "quick")
+    rows = csv_rows().splitlines()
+    rows[10] = "0.16,0"  # row 10 after the header and a blank line: line 13
+    f = tmp_path / "r.csv"
+    f.write_text("t_s,y_deg\n\n" + "\n".join(rows) + "\n")
+    with pytest.raises(UserError, match="0.16 s at line 13 against a step of 0.015625 s"):
+        reference_from_file(f, rec.grid, "rad")
+
+
+@pytest.mark.parametrize("stem", ["task\x1b[2J", "a" * 201])
+def test_a_csv_reference_whose_file_name_is_no_reference_name_is_refused(tmp_path, stem):
+    """A CSV reference is named after its file: the name goes into reports, the C header and manifests, so
+    it is held to what a TOML file's `name` is (printable, at most 200 characters)."""
+    from harmonicff.errors import UserError
+
+    rec, _ = load_recipe("friction", "quick")
+    f = tmp_path / f"{stem}.csv"
+    f.write_text("t_s,y_deg\n" + csv_rows())
+    with pytest.raises(UserError, match="name must be printable text of at most 200 characters"):
+        reference_from_file(f, rec.grid, "rad")
+
+
 def test_a_csv_reference_that_is_no_text_is_refused(tmp_path):
     from harmonicff.errors import UserError
 

@@ -16,7 +16,7 @@ import torch
 
 from ..errors import UserError
 from ..feedforward import Feedforward, c_comment_text, require_sample_rate  # noqa: F401  (c_comment_text: re-exported)
-from ..modelio import load_generator, load_payload, load_surrogate
+from ..modelio import load_generator, load_payload, surrogate_from_payload
 from ..objective import feature_weights
 from ..polish import polish
 from ..store import Store
@@ -53,8 +53,9 @@ class Exported:
 FORMATS = ("csv", "mat")
 
 
-def headline_input(task: Task) -> np.ndarray:
-    """The input validate reports for a task: its refine artifact's, else G polished through F."""
+def headline_input(task: Task, surrogate_payload: dict) -> np.ndarray:
+    """The input validate reports for a task: its refine artifact's, else G polished through F (the
+    surrogate file's payload, `load_payload`)."""
     if task.refined is not None:
         return np.asarray(json.loads(task.refined.file("report.json").read_text())["u_features"])
     recipe, ref = task.recipe, task.reference
@@ -62,7 +63,8 @@ def headline_input(task: Task) -> np.ndarray:
     with torch.no_grad():
         u = gen(torch.as_tensor(ref.features[None, :])).numpy()[0]
     if recipe.validation.polish:
-        sur, sp = load_surrogate(task.surrogate.file("model.pt"))
+        sp = surrogate_payload
+        sur = surrogate_from_payload(sp, task.surrogate.file("model.pt"))
         w = feature_weights(recipe.grid.harmonics, recipe.generator.bin_weights)
         scale = float(sp["display_scale"])
         u = polish(sur, gen, ref.features[None, :], w, scale, recipe.validation.polish_iterations).best()[0][0]
@@ -122,9 +124,10 @@ def feedforward_of(store: Store, task: Task) -> Feedforward:
     """The headline input of a resolved task as a Feedforward, with its units and validate's metrics."""
     src = task.refined or task.generator
     attrs = open_zarr(task.root).attrs  # units and report scale, read once
+    payload = load_payload(task.surrogate.file("model.pt"), "surrogate")  # F for the polish, its envelope
     return Feedforward(
         reference=task.reference,
-        u_features=headline_input(task),
+        u_features=headline_input(task, payload),
         grid=task.recipe.grid,
         input_unit=str(attrs["input_unit"]),
         output_unit=str(attrs["output_unit"]),
@@ -133,7 +136,7 @@ def feedforward_of(store: Store, task: Task) -> Feedforward:
         plant=task.recipe.name,
         source=f"{src.stage} {src.short}",
         metrics=validated_metrics(store, task),
-        data_peak_input=load_payload(task.surrogate.file("model.pt"), "surrogate")["envelope"].get("input_peak_max"),
+        data_peak_input=payload["envelope"].get("input_peak_max"),
         peak_limit=task.recipe.generator.peak_input_limit,
     )
 
@@ -191,12 +194,12 @@ def run_export(
         source,
         ff.u_features,
         ff.metrics,
-        task.recipe.plant.kind != "rig",
-        ff.input_unit,
-        ff.peak_input(rate_hz),
-        ff.data_peak_input,
-        ff.peak_limit,
-        ff.peak_warning(rate_hz),
+        simulated=task.recipe.plant.kind != "rig",
+        input_unit=ff.input_unit,
+        peak_input=ff.peak_input(rate_hz),
+        data_peak_input=ff.data_peak_input,
+        peak_limit=ff.peak_limit,
+        peak_warning=ff.peak_warning(rate_hz),
     )
 
 

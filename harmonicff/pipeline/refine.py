@@ -302,6 +302,7 @@ def _refine_set(task: Task, models, u, bins, how: Correction, weights, measure_f
     best_u, best_fy, best = u, fy, rec
     step_scale = 1.0
     J = jac(best_u)  # the surrogate's Jacobian at the start ...
+    layer = gen.constraint
     for _ in range(trials):
         e = ((ref.features - best_fy) * row_w)[rows]
         JtJ = J.T @ J
@@ -311,8 +312,7 @@ def _refine_set(task: Task, models, u, bins, how: Correction, weights, measure_f
             d *= radius / np.linalg.norm(d)
         cand = best_u.copy()
         cand[mask] += step_scale * d
-        with torch.no_grad():
-            layer = gen.constraint
+        with torch.no_grad():  # into the envelope, onto the input's bins, then under the actuator limit
             cand = layer.limit_peak(layer.clip(torch.as_tensor(cand[None, :])) * torch.as_tensor(mask))[0].numpy()
         fy, rec = record(cand)
         du, dy = (cand - best_u)[mask], ((fy - best_fy) * row_w)[rows]
