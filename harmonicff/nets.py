@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .spectral import bin_amplitudes, synthesis_matrix
+from .spectral import bin_amplitudes, sampled_peak_margin, synthesis_matrix
 
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "gelu": nn.GELU, "silu": nn.SiLU}
 
@@ -220,9 +220,11 @@ class ConstraintLayer(nn.Module):
         self.register_buffer("dc_range", torch.as_tensor(dc_range, dtype=torch.float64))
         self.peak_limit = peak_limit
         self.ref_threshold = ref_threshold
-        # 256 samples of one period, where the peak |u(t)| of the actuator limit is looked for
+        # 256 samples of one period, where the peak |u(t)| of the actuator limit is looked for; they are
+        # kept under the limit times a margin, so that u(t) between them is under the limit too
         th = np.arange(256) * (2 * np.pi / 256)
         self.register_buffer("synth", torch.as_tensor(synthesis_matrix(harmonics, th)))  # (256, F)
+        self.peak_margin = sampled_peak_margin(harmonics, 256)
 
     def bin_amplitudes(self, f):
         """|DC|, |c_k| per bin (..., H+1), differentiable at a zero component."""
@@ -253,12 +255,13 @@ class ConstraintLayer(nn.Module):
         return torch.cat([dc, u[..., 1:] * scale.repeat_interleave(2, dim=-1)], dim=-1)
 
     def limit_peak(self, u):
-        """u scaled down, the whole signal, where its peak |u(t)| exceeds the actuator limit (unchanged
-        without one, or below it)."""
+        """u scaled down, the whole signal, where its peak |u(t)| could exceed the actuator limit
+        (unchanged without one, or below it): its 256 samples a period are kept under the limit times
+        `spectral.sampled_peak_margin`, so u(t) is under the limit at every instant."""
         if self.peak_limit is None:
             return u
         peak = (u @ self.synth.to(u).T).abs().amax(-1, keepdim=True)
-        return u * torch.clamp(self.peak_limit / peak.clamp(min=1e-30), max=1.0)
+        return u * torch.clamp(self.peak_limit * self.peak_margin / peak.clamp(min=1e-30), max=1.0)
 
     def project(self, u):
         """u into the envelope (`clip`), then under the actuator limit (`limit_peak`): what any input

@@ -24,7 +24,7 @@ from .polish import polish
 from .progress import ProgressSink, SilentProgress
 from .references import reference_class_features
 from .schemas import Campaign, Recipe
-from .spectral import synthesis_matrix, to_complex
+from .spectral import scale_under_peak, to_complex
 
 
 @dataclass
@@ -115,12 +115,8 @@ def cap_to_excitation(features: np.ndarray, recipe: Recipe) -> tuple[np.ndarray,
     out[:, 0] = dc_new
     out[:, 1::2], out[:, 2::2] = ck.real, ck.imag
     changed = (factor < 1).any(axis=1) | (dc_new != dc)
-    if gen.peak_input_limit is not None:
-        h = recipe.grid.harmonics
-        wave = out @ synthesis_matrix(h, np.linspace(0, 2 * np.pi, 16 * h + 16, endpoint=False)).T
-        peak = np.abs(wave).max(axis=1)
-        over = peak > gen.peak_input_limit
-        out[over] *= (gen.peak_input_limit / peak[over])[:, None]
+    if gen.peak_input_limit is not None:  # the true peak, not a sampled one: the rig plays between samples
+        out, over = scale_under_peak(out, recipe.grid.harmonics, gen.peak_input_limit)
         changed |= over
     return out, int(changed.sum())
 

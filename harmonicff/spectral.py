@@ -48,6 +48,33 @@ def peak_amplitudes(features: np.ndarray, harmonics: int) -> np.ndarray:
     return out
 
 
+def sampled_peak_margin(harmonics: int, samples_per_period: int) -> float:
+    """The share of a periodic signal's true peak that its largest sample is sure to reach [-].
+
+    For any real signal of H harmonics, max_t |x(t)| <= max_i |x(t_i)| / margin on N evenly spaced samples
+    a period, margin = 1 - (pi H / N)^2 / 2: at the peak x' = 0 and |x''| <= H^2 max|x| (Bernstein's
+    inequality, twice), and a sample lies within half a spacing, pi / N of the fundamental's phase. So a
+    signal whose samples stay under margin * limit stays under the limit between them too, at any rate it
+    is played."""
+    x = np.pi * harmonics / samples_per_period
+    if x * x >= 1.0:
+        raise ValueError(f"{samples_per_period} samples a period are too few to bound {harmonics} harmonics' peak")
+    return 1.0 - 0.5 * x * x
+
+
+def scale_under_peak(features: np.ndarray, harmonics: int, limit: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each signal of packed features (N, 2H+1) whose peak |x(t)| could exceed `limit` [the features'
+    unit] scaled down, the whole signal, so that its true peak (not only a sampled one) is at most the
+    limit; the others unchanged. Returns the signals and a boolean mask (N,) of those scaled."""
+    features = np.atleast_2d(np.asarray(features, dtype=np.float64))
+    safe = limit * sampled_peak_margin(harmonics, 64 * (harmonics + 1))
+    peak = peak_amplitudes(features, harmonics)
+    over = peak > safe
+    out = features.copy()
+    out[over] *= (safe / peak[over])[:, None]
+    return out, over
+
+
 def analyse(x, harmonics: int, periods: int):
     """Packed features (..., 2H+1) of x (..., periods * N) recorded over whole periods; numpy, or torch
     (any device, x's dtype)."""

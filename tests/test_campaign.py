@@ -279,6 +279,55 @@ def test_proposals_are_capped_into_the_excitation_ranges_and_counted():
     assert np.allclose(amp[over], top, rtol=1e-12)
 
 
+def true_peak(features, harmonics: int) -> np.ndarray:
+    """max |u(t)| of each signal on 8192 points a period: an independent check of the limit."""
+    from harmonicff.spectral import synthesise
+
+    return np.abs(synthesise(features, harmonics, 8192)).max(axis=1)
+
+
+@pytest.mark.parametrize("kind", ["friction", "eha"])
+def test_what_a_campaign_plays_stays_under_the_actuator_limit_between_samples(kind):
+    """generator.peak_input_limit was looked for on 16 (H + 1) samples a period, so capped proposals
+    reached 1.2 % (friction) and 1.4 % (EHA) past the limit between them, and the space-filling start was
+    not held to it at all. Round 0 and the proposals now keep the true peak under it, counted."""
+    from harmonicff.pipeline.campaign import _proposal
+
+    rec, _ = load_recipe(kind, "rig", {})
+    H = rec.grid.harmonics
+    free = start_design(rec, 400, seed=0)
+    limit = 0.5 * float(np.median(true_peak(free, H)))
+    rec = rec.model_copy(update={"generator": rec.generator.model_copy(update={"peak_input_limit": limit})})
+    out, capped = cap_to_excitation(free, rec)
+    over = true_peak(free, H) > limit
+    assert capped >= over.sum() > 100 and true_peak(out, H).max() <= limit
+    # nothing it scaled is scaled by more than the sampled peak's margin of 0.12 % beyond need
+    assert true_peak(out[over], H).min() >= limit * (1 - 1.3e-3)
+    plan = Campaign(budget_s=100.0)
+    _, start = _proposal(rec, plan, 0, 400, [], None, None, 1.0, None)
+    played = start_design(rec, 400, seed=rec.excitation.seed + 1 + plan.seed)
+    assert start.capped == (true_peak(played, H) > limit * (1 - 1.3e-3)).sum() > 100
+    assert true_peak(start.features, H).max() <= limit
+
+
+def test_a_design_beyond_the_actuator_limit_is_refused_before_anything_is_written(tmp_path):
+    """excite (and acquire, which exports the same way) had the rig play the recipe's design whatever
+    generator.peak_input_limit said; now a design crossing the limit is exit 2 and an empty folder."""
+    rec, _ = quick("friction")
+    design = start_design(rec, rec.excitation.samples, seed=rec.excitation.seed)
+    peak = float(true_peak(design, rec.grid.harmonics).max())
+    recipe = tmp_path / "r.toml"
+    text = (REPO / "stages" / "friction.toml").read_text()
+    assert "[generator]\n" in text
+    recipe.write_text(text.replace("[generator]\n", f"[generator]\npeak_input_limit = {0.5 * peak!r}\n", 1))
+    r = cli("excite", "--plant-spec", str(recipe), "--scale", "quick", "--export", str(tmp_path / "x"))
+    assert r.returncode == 2 and "beyond generator.peak_input_limit" in r.stderr, r.stderr
+    assert not (tmp_path / "x").exists() or not any((tmp_path / "x").iterdir())
+    recipe.write_text(text.replace("[generator]\n", f"[generator]\npeak_input_limit = {1.01 * peak!r}\n", 1))
+    r = cli("excite", "--plant-spec", str(recipe), "--scale", "quick", "--export", str(tmp_path / "y"))
+    assert r.returncode == 0, r.stderr
+
+
 @pytest.mark.parametrize("kind", ["friction", "eha"])
 def test_the_design_table_of_arbitrary_inputs_rebuilds_them(kind):
     """design.csv of a campaign round: active bins, amplitudes and phases that excitation.Design turns

@@ -12,7 +12,7 @@ from harmonicff.learning import fit_generator
 from harmonicff.nets import ConstraintLayer, Surrogate
 from harmonicff.progress import SilentProgress
 from harmonicff.schemas import FrequencyGrid, Generator, Network, ReferenceClass
-from harmonicff.spectral import bin_amplitudes
+from harmonicff.spectral import bin_amplitudes, synthesise
 from harmonicff.training import train
 
 GRID = FrequencyGrid(f0_hz=1.0, harmonics=2)
@@ -135,6 +135,20 @@ def test_peak_input_limit():
     th = torch.linspace(0, 2 * math.pi, 4097, dtype=torch.float64)
     x = out[0, 0] + sum(out[0, 2 * k - 1] * torch.cos(k * th) - out[0, 2 * k] * torch.sin(k * th) for k in (1, 2, 3))
     assert float(x.abs().max()) == pytest.approx(0.5, rel=2e-3)
+
+
+def test_the_actuator_limit_holds_between_the_layers_samples():
+    """limit_peak looked for the peak on 256 samples a period only: a 6-harmonic input went up to 0.27 %
+    past the limit between them. It now keeps the samples under the limit times the sampled peak's
+    margin, so u(t) is under it at every instant, and is scaled no further than that margin."""
+    H, limit = 6, 1.0
+    layer = ConstraintLayer(H, H + 1, list(range(H + 1)), [0] + [10.0] * H, [-10, 10], peak_limit=limit).double()
+    u = torch.as_tensor(np.random.default_rng(5).normal(size=(2000, 2 * H + 1)))
+    u[:, -2:] *= 4.0  # the top harmonic large: where samples miss the peak most
+    with torch.no_grad():
+        out = layer.limit_peak(u).numpy()
+    dense = np.abs(synthesise(out, H, 16384)).max(axis=1)
+    assert dense.max() <= limit and dense.min() >= limit * (1 - 0.5 * (np.pi * H / 256) ** 2) * (1 - 1e-3)
 
 
 def test_nan_loss_stops_training_with_clear_error():

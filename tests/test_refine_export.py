@@ -451,17 +451,15 @@ def test_the_actuator_limit_holds_for_the_polished_the_refined_and_the_exported_
     names = list(played.attrs["inputs"])
     ours = [i for i, n in enumerate(names) if n in ("data_driven", "data_driven_polished")]
     assert len(ours) == 2 and played.attrs["headline"] == "data_driven_polished"
-    # on 256 samples a period the limit holds exactly; between them a harmonic-k waveform reaches at most
-    # 1 - cos(pi k / 256) higher
-    slack = 1 + (1 - math.cos(math.pi * H / 256))
-    assert (peak_of(played["u_features"][ours], H) <= limit * slack).all()
+    # at every instant, not only on the 256 samples a period the constraint layer looks at
+    assert (peak_of(played["u_features"][ours], H) <= limit).all()
 
     r = run_refine(st, ref_name=ref, from_key=gen.key, trials=3)
     tried = np.array([h["u_features"] for h in json.loads(r.artifact.file("report.json").read_text())["history"]])
-    assert len(tried) == 4 and (peak_of(tried, H) <= limit * slack).all()
+    assert len(tried) == 4 and (peak_of(tried, H) <= limit).all()
 
     out = tmp_path / "u.csv"
     ex = run_export(st, out=out, rate_hz=1000.0 * rec.grid.f0_hz, ref_name=ref, from_key=gen.key)
     table = np.loadtxt(out, delimiter=",", skiprows=1)[:, 1]
-    assert ex.peak_limit == limit and ex.peak_input == np.abs(table).max() <= limit * slack
+    assert ex.peak_limit == limit and ex.peak_input == np.abs(table).max() <= limit
     assert ex.peak_warning is None

@@ -5,7 +5,14 @@ import pytest
 
 from harmonicff.excitation import design
 from harmonicff.schemas import Excitation, FrequencyGrid
-from harmonicff.spectral import analyse, offgrid_energy_fraction, sine_features, synthesise
+from harmonicff.spectral import (
+    analyse,
+    offgrid_energy_fraction,
+    sampled_peak_margin,
+    scale_under_peak,
+    sine_features,
+    synthesise,
+)
 
 
 @pytest.mark.parametrize("h,periods,n", [(5, 1, 200), (6, 3, 100)])
@@ -68,3 +75,37 @@ def test_design_covers_every_combination_and_ranges(kind, h, dc):
     # the design's features are the spectra of its own multisines
     x = synthesise(d.features(h), h, 64)
     assert np.max(np.abs(analyse(x, h, 1) - d.features(h))) < 1e-12
+
+
+@pytest.mark.parametrize("h, n", [(1, 8), (5, 96), (6, 256), (6, 448), (20, 256)])
+def test_the_sampled_peak_margin_bounds_the_peak_between_samples(h, n):
+    """max_t |x(t)| <= max_i |x(t_i)| / margin for any signal of h harmonics: checked on the worst case
+    (the top harmonic alone, its peak halfway between two samples, where the samples reach cos(pi h / n)
+    of it) and on random signals against 65536 points a period."""
+    margin = sampled_peak_margin(h, n)
+    assert margin == pytest.approx(1 - 0.5 * (np.pi * h / n) ** 2, rel=1e-15) and margin <= np.cos(np.pi * h / n)
+    # the top harmonic alone, its peak of 1 halfway between two samples
+    th = 2 * np.pi * np.arange(n) / n
+    worst = np.abs(np.cos(h * (th - np.pi / n))).max()
+    assert margin <= worst <= 1.0
+    if n % (2 * h) == 0:  # no sample lands nearer a peak: the samples reach exactly cos(pi h / n)
+        assert worst == pytest.approx(np.cos(np.pi * h / n), rel=1e-14)
+    f = np.random.default_rng(h * 1000 + n).normal(size=(300, 2 * h + 1))
+    f[:, -2:] *= 3.0
+    sampled = np.abs(synthesise(f, h, n)).max(axis=1)
+    dense = np.abs(synthesise(f, h, 65536)).max(axis=1)
+    assert (dense <= sampled / margin).all()
+    with pytest.raises(ValueError, match="too few"):
+        sampled_peak_margin(h, h)
+
+
+@pytest.mark.parametrize("h", [5, 6])
+def test_scaled_under_the_peak_limit_the_true_peak_is_at_most_the_limit(h):
+    f = np.random.default_rng(h).normal(size=(500, 2 * h + 1))
+    dense = np.abs(synthesise(f, h, 16384)).max(axis=1)
+    limit = float(np.median(dense))
+    out, scaled = scale_under_peak(f, h, limit)
+    after = np.abs(synthesise(out, h, 16384)).max(axis=1)
+    assert after.max() <= limit and scaled.sum() >= (dense > limit).sum() > 200
+    assert np.array_equal(out[~scaled], f[~scaled])  # the others bit for bit
+    assert after[scaled].min() >= limit * (1 - 1.3e-3)  # scaled no further than the 0.12 % margin

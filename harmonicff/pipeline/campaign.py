@@ -40,6 +40,7 @@ from ..rigfiles import EXCITATION_JSON, read_json_object
 from ..schemas import Campaign, Recipe, first_error
 from ..sequential import (
     Proposal,
+    cap_to_excitation,
     neighbour_order,
     new_data_error,
     propose,
@@ -269,15 +270,7 @@ def run_campaign(
             imports.append(imp)
             data.append((U[ok], Y[ok]))
             result = _commit(store, recipe, plan, scale, imports, rounds)
-            progress.log(
-                f"round {r}: {record.signals} signals, {record.rig_seconds:.0f} s of rig time "
-                f"({sum(x.rig_seconds for x in rounds) / 3600:.3g} h in all)"
-                + (
-                    ""
-                    if record.new_data_mse is None
-                    else f", surrogate MSE on it before training {record.new_data_mse:.3g}"
-                )
-            )
+            progress.log(_round_line(record, rounds))
             errs = [x.new_data_mse for x in rounds if x.new_data_mse is not None]
             if plan.stop_improvement and len(errs) >= 2 and errs[-1] > (1 - plan.stop_improvement) * errs[-2]:
                 stopped = f"the surrogate's error on new rounds stopped improving ({errs[-2]:.3g} -> {errs[-1]:.3g})"
@@ -288,6 +281,19 @@ def run_campaign(
                 f"{signal_cost_s([], recipe, plan):.3g} s each): raise --budget"
             )
         return _finish(store, final, result, rounds, stopped, prior, progress)
+
+
+def _round_line(record: RoundRecord, rounds: list[RoundRecord]) -> str:
+    """What a round played, for the log: its signals and rig time, those it scaled, the surrogate on it."""
+    said = [
+        f"round {record.index}: {record.signals} signals, {record.rig_seconds:.0f} s of rig time "
+        f"({sum(x.rig_seconds for x in rounds) / 3600:.3g} h in all)"
+    ]
+    if record.capped:
+        said.append(f"{record.capped} scaled into the excitation's ranges or under the actuator limit")
+    if record.new_data_mse is not None:
+        said.append(f"surrogate MSE on it before training {record.new_data_mse:.3g}")
+    return ", ".join(said)
 
 
 def _require_round_fits(recipe: Recipe, plan: Campaign, r: int, n: int, samples_per_period: int) -> None:
@@ -317,8 +323,10 @@ def one_network(recipe: Recipe) -> Recipe:
 def _proposal(recipe, plan, r, n, data, prior, prior_state, display_scale, progress) -> tuple[list, Proposal]:
     """The ensemble trained on the rounds so far (None for a plain start) and round r's proposal."""
     if r == 0 and prior is None:
-        feats = start_design(recipe, n, seed=recipe.excitation.seed + 1 + plan.seed)
-        return None, Proposal(feats[neighbour_order(feats)], 0, n, 0, float("nan"))
+        feats, capped = start_design(recipe, n, seed=recipe.excitation.seed + 1 + plan.seed), 0
+        if recipe.generator.peak_input_limit is not None:  # the rig's limit holds for every round it plays
+            feats, capped = cap_to_excitation(feats, recipe)
+        return None, Proposal(feats[neighbour_order(feats)], 0, n, capped, float("nan"))
     if r == 0:  # the prior alone: G's inputs of the rough model, inside the envelope it was trained on
         model, payload = load_surrogate(prior.artifact.file("model.pt"))
         models, env, scale = [model], payload["envelope"], float(payload["display_scale"])

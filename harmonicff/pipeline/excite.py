@@ -185,6 +185,25 @@ def run_excite(
     )
 
 
+def refuse_beyond_actuator_limit(recipe: Recipe, u_period: np.ndarray, input_unit: str) -> None:
+    """UserError, before anything is written for a rig, if a signal's table (signals, samples) [input
+    unit] reaches beyond the generator's actuator limit on peak |u|: harmonicff never has a rig played
+    past the limit the user gave. A campaign's and refine's own signals are scaled under it beforehand
+    (counted); a design of the user's ranges that crosses it is theirs to change."""
+    limit = recipe.generator.peak_input_limit
+    if limit is None or len(u_period) == 0:
+        return
+    peak = np.abs(u_period).max(axis=1)
+    over = peak > limit * (1 + 1e-9)
+    if over.any():
+        raise UserError(
+            f"{int(over.sum())} of {len(peak)} signals would reach peak |u| up to {peak.max():.6g} {input_unit}, "
+            f"beyond generator.peak_input_limit ({limit:.6g} {input_unit}), the actuator's limit: nothing was "
+            f"written. Narrow excitation.ac_amplitude or excitation.max_components (or the DC range) so that "
+            f"their sum stays under the limit, or raise the limit if the actuator takes more"
+        )
+
+
 def export_features(
     recipe: Recipe,
     folder: Path,
@@ -209,6 +228,8 @@ def export_features(
     n = round(rate_hz * grid.period_s)
     plant = build_plant(recipe.plant)
     u = synthesise(features, grid.harmonics, n) if u_period is None else np.asarray(u_period, dtype=np.float64)
+    if u_period is None:
+        refuse_beyond_actuator_limit(recipe, u, plant.input_unit)
     settle = settle_time_s(recipe, plant)
     settle_periods = math.ceil(settle / grid.period_s - 1e-9)
     meta = {

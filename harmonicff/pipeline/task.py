@@ -115,7 +115,8 @@ def check_reference(art: Artifact, ref: Reference) -> None:
 
 def input_limit_config(recipe: Recipe) -> dict:
     """`input_peak_limit` [input unit] where the generator has an actuator limit, which the polished and
-    refined inputs keep to since it went into their keys (before, only G's own output did); nothing
-    without one, so those keys are as before."""
+    refined inputs keep to since it went into their keys (before, only G's own output did), and how:
+    at every instant (before, on 256 samples a period only, and up to 0.27 % past it between them for
+    six harmonics); nothing without a limit, so those keys are as before."""
     limit = recipe.generator.peak_input_limit
-    return {} if limit is None else {"input_peak_limit": limit}
+    return {} if limit is None else {"input_peak_limit": limit, "input_peak_kept": "at every instant"}
