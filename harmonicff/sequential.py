@@ -102,8 +102,9 @@ def new_data_error(models: list[Surrogate], U: np.ndarray, Y: np.ndarray, scale:
 
 def cap_to_excitation(features: np.ndarray, recipe: Recipe) -> tuple[np.ndarray, int]:
     """Scale each proposal into the excitation's declared input ranges (the user's safe region): every AC
-    bin amplitude at most ac_amplitude's top, DC inside dc_amplitude, |u| peak at most the generator's
-    actuator limit. Returns the proposals and how many were changed (counted, reported)."""
+    bin amplitude at most ac_amplitude's top, DC inside dc_amplitude, and |u(t)| at every instant at most
+    the generator's actuator limit (the AC part scaled, the DC kept: `spectral.scale_under_peak`).
+    Returns the proposals and how many were changed (counted, reported)."""
     exc, gen = recipe.excitation, recipe.generator
     out = features.copy()
     dc, ck = to_complex(out)

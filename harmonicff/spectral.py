@@ -64,15 +64,28 @@ def sampled_peak_margin(harmonics: int, samples_per_period: int) -> float:
 
 def scale_under_peak(features: np.ndarray, harmonics: int, limit: float) -> tuple[np.ndarray, np.ndarray]:
     """Each signal of packed features (N, 2H+1) whose peak |x(t)| could exceed `limit` [the features'
-    unit] scaled down, the whole signal, so that its true peak (not only a sampled one) is at most the
-    limit; the others unchanged. Returns the signals and a boolean mask (N,) of those scaled."""
+    unit] brought under it, its true peak (not only a sampled one) at most the limit; the others
+    unchanged. The AC part is scaled down, as little as that takes, and the DC kept (an offset such as a
+    vertical axis's gravity load is part of the safe region, not of the swing); a signal whose DC alone
+    is at the limit is scaled whole. Returns the signals and a boolean mask (N,) of those changed."""
     features = np.atleast_2d(np.asarray(features, dtype=np.float64))
-    safe = limit * sampled_peak_margin(harmonics, 64 * (harmonics + 1))
-    peak = peak_amplitudes(features, harmonics)
-    over = peak > safe
+    n = 64 * (harmonics + 1)
+    safe = limit * sampled_peak_margin(harmonics, n)
+    over = np.flatnonzero(peak_amplitudes(features, harmonics) > safe)
     out = features.copy()
-    out[over] *= (safe / peak[over])[:, None]
-    return out, over
+    rows = max(1, 2**22 // n)  # 4 Mi samples of float64 a chunk, as peak_amplitudes
+    for i in range(0, len(over), rows):
+        idx = over[i : i + rows]
+        dc = out[idx, :1]
+        ac = synthesise(np.concatenate([np.zeros_like(dc), out[idx, 1:]], axis=1), harmonics, n)
+        with np.errstate(divide="ignore", invalid="ignore"):  # a zero sample bounds nothing
+            room = np.where(ac > 0, (safe - dc) / ac, np.where(ac < 0, (safe + dc) / -ac, np.inf))
+        factor = np.minimum(room.min(axis=1), 1.0)
+        whole = np.abs(dc[:, 0]) >= safe
+        out[idx[~whole], 1:] *= factor[~whole, None]
+        peak = np.abs(synthesise(out[idx[whole]], harmonics, n)).max(axis=1)
+        out[idx[whole]] *= (safe / peak)[:, None]
+    return out, np.isin(np.arange(len(features)), over)
 
 
 def analyse(x, harmonics: int, periods: int):

@@ -109,3 +109,17 @@ def test_scaled_under_the_peak_limit_the_true_peak_is_at_most_the_limit(h):
     assert after.max() <= limit and scaled.sum() >= (dense > limit).sum() > 200
     assert np.array_equal(out[~scaled], f[~scaled])  # the others bit for bit
     assert after[scaled].min() >= limit * (1 - 1.3e-3)  # scaled no further than the 0.12 % margin
+    # the DC is kept (a vertical axis's offset is no swing to shrink), the AC part scaled alone
+    keep = np.abs(f[:, 0]) < 0.998 * limit
+    assert np.array_equal(out[keep, 0], f[keep, 0]) and keep[scaled].sum() > 200
+    offset = f.copy()
+    offset[:, 0] = 0.4 * limit
+    out, scaled = scale_under_peak(offset, h, limit)
+    after = np.abs(synthesise(out, h, 16384)).max(axis=1)
+    assert np.array_equal(out[:, 0], offset[:, 0]) and after.max() <= limit and after[scaled].min() >= limit * 0.998
+    ratio = out[scaled, 1:] / offset[scaled, 1:]  # one factor per signal over its harmonics
+    assert np.allclose(ratio, ratio[:, :1], rtol=1e-12) and (ratio < 1).all()
+    # a DC at the limit by itself: the signal is scaled whole, under the limit still
+    offset[:, 0] = 1.5 * limit
+    out, scaled = scale_under_peak(offset, h, limit)
+    assert scaled.all() and np.abs(synthesise(out, h, 16384)).max() <= limit
