@@ -24,7 +24,7 @@ from pydantic import (
     model_validator,
 )
 
-from .units import UNITS, known
+from .units import UNITS, check_display, display_scale_between, known
 
 TWO_PI = 2.0 * math.pi
 
@@ -217,17 +217,40 @@ class RigPlant(Schema):
     input_unit: str = Field(description="unit of the rig's input u, e.g. 'V' or 'A'")
     output_unit: str = Field(description="SI unit of the measured output y, e.g. 'rad' or 'm'")
     display_unit: str = Field("", description="unit of reports, e.g. 'deg' or 'mm' [default: output_unit]")
-    display_scale: Float = Field(1.0, gt=0, description="y[display] = y[SI] * display_scale")
+    display_scale: Float = Field(
+        1.0,
+        gt=0,
+        description="y[display] = y[SI] * display_scale; left out, it follows from output_unit and display_unit "
+        "(rad -> deg: 180 / pi); given, it must be that factor within 0.1 %",
+    )
     settle_s: Float = Field(gt=0, description="time to wait after the input starts before recording [s]")
 
-    @field_validator("input_unit", "output_unit")
+    @model_validator(mode="before")
+    @classmethod
+    def _derived_display_scale(cls, data: Any) -> Any:
+        """display_scale, when left out, follows from the units (rad -> deg: 180 / pi); before, it stayed
+        1 whatever display_unit said, and every report showed SI values under the display unit's name."""
+        if isinstance(data, dict) and "display_scale" not in data:
+            out, shown = data.get("output_unit"), data.get("display_unit") or data.get("output_unit")
+            if isinstance(out, str) and isinstance(shown, str):
+                scale = display_scale_between(out, shown)
+                if scale is not None:
+                    data = {**data, "display_scale": scale}
+        return data
+
+    @field_validator("input_unit", "output_unit", "display_unit")
     @classmethod
     def _unit(cls, v: str, info) -> str:
-        if v not in UNITS:
+        if v not in UNITS and not (info.field_name == "display_unit" and v == ""):
             raise ValueError(f"{info.field_name} {v!r:.40} is not a unit harmonicff knows; use one of {known()}")
         if info.field_name == "output_unit" and UNITS[v].to_si != 1.0:
             raise ValueError(f"output_unit must be an SI unit (rad, m, ...), got {v!r}; set display_unit for reports")
         return v
+
+    @model_validator(mode="after")
+    def _display(self) -> RigPlant:
+        check_display(self.output_unit, self.display_unit, self.display_scale)
+        return self
 
 
 Plant = Annotated[FrictionPlant | EHAPlant | PythonPlant | RigPlant, Field(discriminator="kind")]

@@ -81,3 +81,44 @@ def factor(from_unit, to_unit, what: str) -> float:
             f"{b.dimension} unit"
         )
     return a.to_si / b.to_si
+
+
+DISPLAY_SCALE_TOLERANCE = 1e-3  # relative: 57.3 for rad -> deg passes, a factor of 1000 or 57 does not
+
+
+def display_scale_between(output_unit: str, display_unit: str) -> float | None:
+    """y[display] / y[output] for two units of the table with the same dimension; None where either is
+    not in the table (a python plant's own unit) or their dimensions differ."""
+    a, b = UNITS.get(output_unit), UNITS.get(display_unit)
+    if a is None or b is None or a.dimension != b.dimension:
+        return None
+    return a.to_si / b.to_si
+
+
+def check_display(output_unit: str, display_unit: str, display_scale: float) -> None:
+    """ValueError unless a plant's reports are in the unit they say: the output in an SI unit, the
+    display unit of the output's dimension, and display_scale the factor between the two (within 0.1 %).
+    Units outside the table (a python plant's own) are taken as given."""
+    if not (isinstance(display_scale, int | float) and math.isfinite(display_scale) and display_scale > 0):
+        raise ValueError(f"display_scale must be a finite number > 0, got {display_scale!r}")
+    out, shown = UNITS.get(output_unit), UNITS.get(display_unit or output_unit)
+    if out is not None and out.to_si != 1.0:
+        si = next(u.name for u in UNITS.values() if u.dimension == out.dimension and u.to_si == 1.0)
+        raise ValueError(
+            f"output_unit must be the SI unit of its dimension ({si!r} for {out.dimension}), got "
+            f"{output_unit!r}: harmonicff computes in SI; set display_unit = {output_unit!r} for reports"
+        )
+    if out is None or shown is None:
+        return
+    if shown.dimension != out.dimension:
+        raise ValueError(
+            f"display_unit {shown.name!r} ({shown.dimension}) is not a unit of the output's dimension "
+            f"({output_unit!r}, {out.dimension})"
+        )
+    want = out.to_si / shown.to_si
+    if not math.isclose(display_scale, want, rel_tol=DISPLAY_SCALE_TOLERANCE):
+        raise ValueError(
+            f"display_scale {display_scale:.10g} does not turn {output_unit!r} into {shown.name!r}: that takes "
+            f"{want:.10g}. Every report would show values {display_scale / want:.4g} times the true ones in "
+            f"{shown.name!r}; leave display_scale out (it follows from the units) or set it to {want:.10g}"
+        )

@@ -5,6 +5,7 @@ import json
 import shutil
 import subprocess
 import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -276,6 +277,99 @@ def test_reference_in_mm_on_an_angle_plant_is_refused(quick_runs, tmp_path):
     ref.write_text('name = "x"\n[[component]]\namplitude = 10.0\nunit = "mm"\nfrequency_hz = 1.0\n')
     code, out, crash = invoke("validate", "--ref-file", ref, "--store", st.root, "--quiet")
     assert crash is None and code == 2 and "'mm'" in out and "'rad'" in out, out
+
+
+# the two plants' units: (output's SI unit, the unit reports use, y[display] / y[SI])
+DISPLAY = {"friction": ("rad", "deg", 180 / np.pi), "eha": ("m", "mm", 1e3)}
+
+
+def rig_recipe(tmp_path, plant: str, lines: str) -> Path:
+    """A kind = "rig" recipe with the plant's output unit and `lines` in its [plant] table."""
+    out = DISPLAY[plant][0]
+    text = (REPO / "tests" / "test_rig.py").read_text()
+    spec = text[text.index('RIG_SPEC = """') + 14 : text.index('"""', text.index('RIG_SPEC = """') + 14)]
+    head, rest = spec.split("[grid]", 1)
+    head = "\n".join(x for x in head.splitlines() if not x.startswith(("output_unit", "display_")))
+    path = tmp_path / "rig.toml"
+    path.write_text(f"{head}\noutput_unit = {out!r}\n{lines}\n[grid]{rest}")
+    return path
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_a_rigs_display_scale_follows_from_its_units_or_is_refused(tmp_path, plant):
+    """A rig's display_scale stayed 1 unless given, whatever display_unit said: a rig in m shown in mm
+    reported every figure (and judged every --max-error gate) 1000 times too small under the name mm.
+    Left out, it now follows from the units; given and wrong, or of another dimension, it is exit 2."""
+    out, shown, scale = DISPLAY[plant]
+    derived = load_recipe(str(rig_recipe(tmp_path, plant, f"display_unit = {shown!r}")), None)[0]
+    assert derived.plant.display_scale == pytest.approx(scale, rel=1e-15)
+    plain = load_recipe(str(rig_recipe(tmp_path, plant, "")), None)[0]
+    assert plain.plant.display_scale == 1.0 and plain.plant.model_dump()["display_scale"] == 1.0  # keys as before
+    rounded = f"display_unit = {shown!r}\ndisplay_scale = {scale:.4g}"
+    typed = load_recipe(str(rig_recipe(tmp_path, plant, rounded)), None)
+    assert typed[0].plant.display_scale == float(f"{scale:.4g}")  # rounded as people type it: accepted
+    other = DISPLAY["eha" if plant == "friction" else "friction"][1]
+    for lines, message in [
+        (f"display_unit = {shown!r}\ndisplay_scale = 1.0", f"does not turn '{out}' into '{shown}'"),
+        (f"display_unit = {shown!r}\ndisplay_scale = {1000 * scale!r}", "1000 times the true ones"),
+        (f"display_unit = {other!r}", "is not a unit of the output's dimension"),
+        ('display_unit = "furlong"', "not a unit harmonicff knows"),
+        (f"display_scale = {scale!r}", f"does not turn '{out}' into '{out}'"),
+    ]:
+        r = cli("excite", "--plant-spec", rig_recipe(tmp_path, plant, lines), "--export", tmp_path / "x")
+        assert r.returncode == 2 and message in r.stderr and not (tmp_path / "x").exists(), (lines, r.stderr)
+
+
+UNIT_PLANTS = {  # a python plant's units, and what is said of them
+    "output in deg": ("output_unit = 'deg'\n    display_unit = 'deg'\n    display_scale = 1.0", "must be the SI unit"),
+    "mm shown at 1": ("output_unit = 'm'\n    display_unit = 'mm'\n    display_scale = 1.0", "that takes 1000"),
+    "deg shown as mm": ("output_unit = 'rad'\n    display_unit = 'mm'\n    display_scale = 1.0", "output's dimension"),
+    "nan scale": ("output_unit = 'm'\n    display_unit = 'mm'\n    display_scale = float('nan')", "finite"),
+}
+
+
+@pytest.mark.parametrize("case", UNIT_PLANTS)
+def test_a_python_plants_units_are_what_its_reports_say(tmp_path, monkeypatch, case):
+    """The same for a python plant: its output in SI, its display_scale the units' factor. A plant of its
+    own units (outside harmonicff's table) is taken as it says."""
+    from harmonicff.plants import build_plant
+
+    def recipe(units: str) -> str:
+        mod = tmp_path / f"unit_plant_{abs(hash(units))}.py"
+        mod.write_text(
+            "import torch\n\n\nclass P:\n    state_names = ('x', 'v')\n    input_unit = 'N'\n    " + units + "\n\n"
+            "    def rest_state(self, b, dtype, device):\n"
+            "        return torch.zeros(b, 2, dtype=dtype, device=device)\n\n"
+            "    def output(self, x):\n        return x[:, 0]\n\n"
+            "    def derivative(self, x, u):\n        return torch.stack((x[:, 1], u - x[:, 0]), dim=1)\n"
+        )
+        txt = (REPO / "examples" / "duffing.toml").read_text()
+        txt = txt.replace('target = "custom_plant:Duffing"', f'target = "{mod.stem}:P"')
+        txt = txt.replace("params = { w0 = 45.9, zeta = 0.1, k3 = 1.5e6, b = 100.0 }", "params = {}")
+        (tmp_path / "r.toml").write_text(txt)
+        return str(tmp_path / "r.toml")
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    units, message = UNIT_PLANTS[case]
+    with pytest.raises(UserError, match=message):
+        load_recipe(recipe(units), "quick")
+    right = load_recipe(recipe("output_unit = 'm'\n    display_unit = 'mm'\n    display_scale = 1e3"), "quick")[0]
+    assert build_plant(right.plant).display_scale == 1e3
+    own = load_recipe(recipe("output_unit = 'furlong'\n    display_unit = 'fathom'\n    display_scale = 7.0"), "quick")
+    assert build_plant(own[0].plant).display_scale == 7.0
+
+
+def test_a_control_plants_display_scale_follows_from_its_units():
+    """python-control's NonlinearIOPlant took display_scale 1 unless given, whatever display_unit said."""
+    import control
+
+    from harmonicff.plants.control_io import NonlinearIOPlant
+
+    sys_ = control.nlsys(lambda t, x, u, p: -x + u, lambda t, x, u, p: x, inputs=1, outputs=1, states=1, name="lag")
+    assert NonlinearIOPlant(sys_, input_unit="V", output_unit="rad", display_unit="deg").display_scale == 180 / np.pi
+    assert NonlinearIOPlant(sys_, input_unit="V", output_unit="m").display_scale == 1.0
+    with pytest.raises(ValueError, match="that takes 1000"):
+        NonlinearIOPlant(sys_, input_unit="V", output_unit="m", display_unit="mm", display_scale=1.0)
 
 
 # ------------------------------------------------------------------- 9. tracebacks become exit 2

@@ -8,6 +8,7 @@ from collections.abc import Callable
 import torch
 
 from ..errors import UserError
+from ..units import check_display
 from .base import BatchedPlant, PlantProtocol, UserPlant, protocol_gaps
 from .eha import EHA
 from .friction import Friction
@@ -60,7 +61,12 @@ def load_python_plant(params) -> UserPlant:
     if not plant.state_names:
         raise ValueError(f"plant.target {params.target!r}: state_names is empty")
     probe_protocol(plant, params.target)
-    return UserPlant(plant)
+    wrapped = UserPlant(plant)
+    try:
+        check_display(wrapped.output_unit, wrapped.display_unit, wrapped.display_scale)
+    except ValueError as exc:
+        raise ValueError(f"plant.target {params.target!r}: {exc}") from None
+    return wrapped
 
 
 def probe_protocol(plant, target: str) -> None:
