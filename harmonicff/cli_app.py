@@ -14,7 +14,7 @@ from pathlib import Path
 import typer
 
 from ._version import __version__
-from .cli_options import QuietOpt, StoreOpt
+from .cli_options import ErrorGate, QuietOpt, StoreOpt
 from .errors import UserError
 from .recipes import load_recipe
 from .store import Store
@@ -179,16 +179,19 @@ def print_metrics(command_name: str, res, as_json: bool, text) -> None:
         out.print(res.artifact.key, highlight=False)
 
 
-def gate(metrics, max_error: float | None) -> None:
-    """`--max-error`: exit 1 (tracking worse than the gate) after the result was printed and stored."""
-    if max_error is not None and metrics.max_abs_error > max_error:
+def gate(metrics, max_error: ErrorGate | None) -> None:
+    """`--max-error`: exit 1 (tracking worse than the gate) after the result was printed and stored; a
+    passed gate says so too, in the report's unit, so a CI log shows what was checked."""
+    if max_error is None:
+        return
+    limit, u = max_error.in_unit(metrics.unit), metrics.unit
+    typed = "" if max_error.unit in (None, u) else f" ({max_error})"
+    said = f" max |e| {metrics.max_abs_error:.4g} {u} on {metrics.reference}"
+    if metrics.max_abs_error > limit:
         err.print(
-            labelled(
-                "gate failed:",
-                "bold red",
-                f" max |e| {metrics.max_abs_error:.4g} {metrics.unit} on {metrics.reference} "
-                f"exceeds --max-error {max_error:g} {metrics.unit}",
-            ),
-            highlight=False,
+            labelled("gate failed:", "bold red", f"{said} exceeds --max-error {limit:.6g} {u}{typed}"), highlight=False
         )
         raise typer.Exit(1)
+    err.print(
+        labelled("gate passed:", "bold green", f"{said} within --max-error {limit:.6g} {u}{typed}"), highlight=False
+    )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, fields
 from enum import Enum, StrEnum
 from pathlib import Path
@@ -13,6 +14,7 @@ import typer
 from .errors import UserError
 from .results import REFINE_MATCHES
 from .store import STAGES
+from .units import factor, unit
 
 if TYPE_CHECKING:
     from .adapters import RigAdapter
@@ -96,19 +98,51 @@ FromOpt = Annotated[str | None, typer.Option("--from", help="parent artifact key
 QuietOpt = Annotated[bool, typer.Option(help="no progress output")]
 
 
-def _gate_value(value: float | None) -> float | None:
-    """--max-error: a finite number >= 0 (NaN failed the old `min` with "greater than or equal to 0", and
-    inf made a gate that can never fail)."""
-    if value is not None and not (math.isfinite(value) and value >= 0):
-        raise typer.BadParameter(f"give a finite number >= 0 in the reference's unit (deg, mm), got {value}")
-    return value
+@dataclass(frozen=True)
+class ErrorGate:
+    """--max-error as given: a number and, if typed with it, its unit (None: the unit validate reports)."""
+
+    value: float
+    unit: str | None = None
+
+    def in_unit(self, report_unit: str) -> float:
+        """The gate in the report's unit; UserError for a unit of another dimension."""
+        return self.value if self.unit is None else self.value * factor(self.unit, report_unit, "--max-error")
+
+    def __str__(self) -> str:
+        return f"{self.value:g}" + ("" if self.unit is None else f" {self.unit}")
+
+
+_GATE = re.compile(r"\s*([+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)\s*(\S.*?)?\s*")
+
+
+def _gate_value(value: str | None) -> ErrorGate | None:
+    """--max-error: a finite number >= 0, with a unit or without (NaN failed the old `min` with "greater
+    than or equal to 0", and inf made a gate that can never fail)."""
+    if value is None:
+        return None
+    m = _GATE.fullmatch(value)
+    number = float(m.group(1)) if m else math.nan
+    if not (math.isfinite(number) and number >= 0):
+        raise typer.BadParameter(
+            f"give a finite number >= 0, in the unit validate reports (deg, mm) or with its unit (50um, 0.002rad), "
+            f"got {value!r}"
+        )
+    if m.group(2) is not None:
+        try:
+            unit(m.group(2), "--max-error")
+        except UserError as exc:
+            raise typer.BadParameter(str(exc)) from None
+    return ErrorGate(number, m.group(2))
 
 
 MaxErrorOpt = Annotated[
-    float | None,
+    ErrorGate | None,
     typer.Option(
-        callback=_gate_value,
-        help="CI gate: exit 1 when the steady-state max |e| exceeds this, in the reference's unit (deg, mm)",
+        parser=_gate_value,
+        metavar="X[UNIT]",
+        help="CI gate: exit 1 when the steady-state max |e| exceeds X, in the unit validate reports (deg, mm) "
+        "or in the unit typed with it (--max-error 50um)",
     ),
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="print the metrics as JSON on stdout")]

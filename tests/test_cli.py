@@ -1,11 +1,13 @@
 """The console script: stages chain on the quick scale; bad input exits 2, names the field, writes nothing."""
 
 import json
+import math
 import os
 
 import pytest
 
-from .conftest import cli, dump_toml, tree_snapshot
+from .conftest import PLANTS, cli, dump_toml, tree_snapshot
+from .test_refine_export import NAMED_REFS
 
 
 # the EHA twin (eager EHA, ~17 s) covers no CLI path the friction one does not: slow
@@ -162,6 +164,38 @@ def test_validate_max_error_is_a_ci_gate(quick_runs):
     for value in ("-1", "nan", "inf"):  # inf: a gate that cannot fail; nan: one that compares false
         p = cli("validate", "--ref", "sin10deg", "--max-error", value, store=st.root)
         assert p.returncode == 2 and "give a finite number >= 0" in p.stderr, p.stderr
+
+
+# each plant's report unit, another unit of its dimension, and how many of those make one report unit
+OTHER_UNIT = {"friction": ("deg", "rad", math.pi / 180), "eha": ("mm", "um", 1e3)}
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_a_max_error_gate_typed_with_its_unit_is_judged_in_it(quick_runs, plant):
+    """--max-error said "in the reference's unit" but compared the number with max |e| in the unit
+    validate reports: 50 meant for a reference in um was a 50 mm gate, which never fails. A gate may now
+    carry its unit (converted, or exit 2 for one of another dimension); a bare number is the report's
+    unit, as the help says; a passed gate is said too, so a CI log shows what was checked."""
+    st = quick_runs[plant][0]
+    shown, other, per = OTHER_UNIT[plant]
+    ref = NAMED_REFS[plant]
+    e = json.loads(cli("validate", "--ref", ref, "--json", store=st.root, check=0).stdout)["max_abs_error"]
+
+    def gate(value):
+        return cli("validate", "--ref", ref, "--max-error", value, store=st.root)
+
+    ok = gate(f"{2 * e * per!r}{other}")
+    assert ok.returncode == 0 and "gate passed" in ok.stderr
+    assert f"{2 * e:.6g} {shown} ({2 * e * per:g} {other})" in ok.stderr
+    bad = gate(f"{0.5 * e * per!r} {other}")
+    assert bad.returncode == 1 and "gate failed" in bad.stderr and f"{0.5 * e:.6g} {shown}" in bad.stderr
+    assert gate(f"{2 * e!r}").returncode == 0 and gate(f"{0.5 * e!r}").returncode == 1  # bare: the report's unit
+    wrong = OTHER_UNIT["eha" if plant == "friction" else "friction"][0]
+    p = gate(f"1{wrong}")
+    assert p.returncode == 2 and "cannot be converted" in p.stderr, p.stderr
+    for value in ("1furlong", "mm", "1e400mm", "-1mm"):
+        p = gate(value)
+        assert p.returncode == 2 and ("unknown unit" in p.stderr or "finite number" in p.stderr), (value, p.stderr)
 
 
 def test_quick_scale_figures_are_called_a_smoke_test(quick_runs):
