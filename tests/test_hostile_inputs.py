@@ -327,6 +327,7 @@ def assert_option_refused(store: Path, option: str, value: str) -> None:
     with tempfile.TemporaryDirectory() as d:
         extra = {
             "export": ["--ref", "sin10deg", "--out", Path(d) / "u.csv"],
+            "validate": ["--ref", "sin10deg", "--quiet"],
             "refine": ["--ref", "sin10deg", "--quiet"],
             "gc": ["--unreferenced", "--dry-run"],
             "import": [rig_folder(Path(d)), "--plant-spec", REPO / "stages" / "friction.toml", "--quiet"],
@@ -352,12 +353,31 @@ def assert_option_refused(store: Path, option: str, value: str) -> None:
             "import --max-gap",
             "import --periods",
             "simulate --samples",
+            "validate --max-error",
         ]
     ),
     value=BAD_NUMBERS,
 )
 def test_numeric_options(quick_runs, option, value):
     assert_option_refused(quick_runs["friction"][0].root, option, value)
+
+
+@given(text=st.one_of(st.text(max_size=30), st.builds(lambda x, u: f"{x!r}{u}", st.floats(), st.text(max_size=8))))
+def test_a_max_error_gate_is_a_finite_number_and_a_known_unit_or_refused(text):
+    """Whatever is typed after --max-error: a gate of a finite number >= 0 in a unit of the table (or in
+    the report's), or typer's BadParameter (exit 2 naming the option); never another exception."""
+    import math
+
+    import typer
+
+    from harmonicff.cli_options import _gate_value
+    from harmonicff.units import UNITS
+
+    try:
+        gate = _gate_value(text)
+    except typer.BadParameter:
+        return
+    assert math.isfinite(gate.value) and gate.value >= 0 and (gate.unit is None or gate.unit in UNITS)
 
 
 HUGE_NUMBERS = st.one_of(
