@@ -21,8 +21,10 @@ import abc
 import hashlib
 import json
 import math
+import os
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -137,7 +139,7 @@ class CommandAdapter(RigAdapter):
         argv = self.arguments(folder)
         t0 = time.monotonic()
         try:
-            done = subprocess.run(argv, capture_output=True, text=True, timeout=self.timeout_s)
+            done = run_rig_command(argv, self.timeout_s)
         except FileNotFoundError:
             raise UserError(f"rig command {argv[0]!r} not found: give its full path, or put it on PATH") from None
         except OSError as exc:  # not executable, a folder, not a program the OS can run: nothing was played
@@ -158,6 +160,55 @@ class CommandAdapter(RigAdapter):
                 f"Its last words: {' | '.join(tail) or '(none)'}"
             )
         return read_rig_run(folder, self.name, wall)
+
+
+STOP_GRACE_S = 5.0  # how long a rig command stopped by harmonicff has to stop its rig before it is killed
+
+
+def run_rig_command(argv: list[str], timeout_s: float) -> subprocess.CompletedProcess:
+    """Run a rig command in a process group of its own and wait at most `timeout_s` for it.
+
+    A timeout, a Ctrl-C or any other end of harmonicff's wait stops the whole group, not only the
+    command: a rig script's own children (the DAQ process a shell script starts) would otherwise go on
+    playing the rig and writing into the folder after harmonicff has reported the batch as failed. They
+    get SIGTERM (SIGINT for a Ctrl-C, as the terminal would have sent them), `STOP_GRACE_S` to stop the
+    rig, then SIGKILL. Raises subprocess.TimeoutExpired after stopping them."""
+    group = os.name == "posix"
+    proc = subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **({"process_group": 0} if group else {})
+    )
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except BaseException as exc:
+        _stop(proc, group, signal.SIGINT if isinstance(exc, KeyboardInterrupt) else signal.SIGTERM)
+        raise
+    return subprocess.CompletedProcess(argv, proc.returncode, out, err)
+
+
+def _stop(proc: subprocess.Popen, group: bool, first: int) -> None:
+    """`first` to the command's process group, then SIGKILL to what is left of it after the grace time
+    (without process groups, outside POSIX: the command alone, then terminated)."""
+
+    def send(sig: int) -> bool:
+        """Whether the group was there to take `sig` (0: only ask)."""
+        try:
+            os.killpg(proc.pid, sig)
+        except (ProcessLookupError, PermissionError):  # the group has ended
+            return False
+        return True
+
+    if not group:
+        proc.send_signal(first)
+    else:
+        send(first)
+    deadline = time.monotonic() + STOP_GRACE_S
+    while time.monotonic() < deadline and (proc.poll() is None or (group and send(0))):  # poll reaps the command
+        time.sleep(0.05)
+    if group:
+        send(signal.SIGKILL)
+    elif proc.poll() is None:
+        proc.kill()
+    proc.communicate()  # closes the pipes once every writer is gone
 
 
 def read_rig_run(folder: Path, adapter: str, wall_seconds: float) -> RigRun:

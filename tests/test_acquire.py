@@ -5,6 +5,7 @@ import json
 import math
 import shlex
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -143,6 +144,81 @@ def test_a_failing_slow_or_silent_rig_is_an_error_and_nothing_is_imported(tmp_pa
     with pytest.raises(UserError, match=message):
         run_acquire(rec, store, CommandAdapter(command, timeout), scale=scale)
     assert store.artifacts() == []
+
+
+def _daq_script(tmp_path) -> Path:
+    """A rig script's stand-in: starts a DAQ process of its own (as a shell script starts LabVIEW or a
+    Python logger), which marks that it runs, stops cleanly on SIGTERM or SIGINT (writing how), and would
+    write `late` into the folder 3 s later; the script itself then waits a minute."""
+    daq = tmp_path / "daq.py"
+    daq.write_text(
+        "import signal, sys, time\n"
+        "from pathlib import Path\n"
+        "out = Path(sys.argv[1])\n"
+        "def stop(sig, frame):\n"
+        "    (out / ('stopped_' + signal.Signals(sig).name)).write_text('')\n"
+        "    sys.exit(0)\n"
+        "signal.signal(signal.SIGTERM, stop)\n"
+        "signal.signal(signal.SIGINT, stop)\n"
+        "(out / 'running').write_text('')\n"
+        "time.sleep(3)\n"
+        "(out / 'late').write_text('')\n"
+    )
+    script = tmp_path / "play.py"
+    script.write_text(
+        f"import subprocess, sys, time\nsubprocess.Popen([sys.executable, {str(daq)!r}, sys.argv[1]])\ntime.sleep(60)\n"
+    )
+    return script
+
+
+def _wait_for(path: Path, seconds: float = 20.0) -> None:
+    import time
+
+    deadline = time.monotonic() + seconds
+    while not path.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
+def test_a_rig_command_that_times_out_is_stopped_with_the_processes_it_started(tmp_path):
+    """On a timeout harmonicff killed the command only: the DAQ process a rig script had started went on
+    playing the rig and wrote into the folder after harmonicff had called the batch failed. Now the
+    command's whole process group gets SIGTERM, time to stop the rig, then SIGKILL."""
+    import time
+
+    out = tmp_path / "out"
+    out.mkdir()
+    command = shlex.join([sys.executable, str(_daq_script(tmp_path)), str(out)])
+    with pytest.raises(UserError, match="did not finish within 1 s"):
+        CommandAdapter(command, 1.0).play(tmp_path / "batch")
+    assert (out / "running").exists() and (out / "stopped_SIGTERM").exists()
+    time.sleep(3.5)
+    assert not (out / "late").exists()  # nothing of the rig's went on after the error
+
+
+def test_a_ctrl_c_while_the_rig_plays_stops_the_rig_command_and_what_it_started(tmp_path):
+    """The rig command runs in a process group of its own, so the terminal's Ctrl-C reaches harmonicff
+    only: harmonicff passes it on (SIGINT to the group, as the terminal would have) and stops what is
+    left, then exits 130 as before."""
+    import os
+    import signal
+    import threading
+    import time
+
+    from harmonicff.adapters import run_rig_command
+
+    out = tmp_path / "out"
+    out.mkdir()
+
+    def ctrl_c():
+        _wait_for(out / "running")
+        os.kill(os.getpid(), signal.SIGINT)
+
+    threading.Thread(target=ctrl_c, daemon=True).start()
+    with pytest.raises(KeyboardInterrupt):
+        run_rig_command([sys.executable, str(_daq_script(tmp_path)), str(out)], 120.0)
+    assert (out / "stopped_SIGINT").exists()
+    time.sleep(3.5)
+    assert not (out / "late").exists()
 
 
 GARBAGE = [
