@@ -213,9 +213,15 @@ def test_a_ctrl_c_while_the_rig_plays_stops_the_rig_command_and_what_it_started(
         _wait_for(out / "running")
         os.kill(os.getpid(), signal.SIGINT)
 
-    threading.Thread(target=ctrl_c, daemon=True).start()
-    with pytest.raises(KeyboardInterrupt):
-        run_rig_command([sys.executable, str(_daq_script(tmp_path)), str(out)], 120.0)
+    # Python's own Ctrl-C handler for the test: the CLI's (which a command run in this worker may have
+    # left installed) would also mark the worker as interrupted for every later command
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        threading.Thread(target=ctrl_c, daemon=True).start()
+        with pytest.raises(KeyboardInterrupt):
+            run_rig_command([sys.executable, str(_daq_script(tmp_path)), str(out)], 120.0)
+    finally:
+        signal.signal(signal.SIGINT, before)
     assert (out / "stopped_SIGINT").exists()
     time.sleep(3.5)
     assert not (out / "late").exists()
