@@ -9,6 +9,7 @@ The default profile keeps CI short; `HYPOTHESIS_PROFILE=long pytest tests/test_h
 import json
 import os
 import shutil
+import signal
 import tempfile
 import tomllib
 from pathlib import Path
@@ -47,7 +48,11 @@ HOSTILE = st.one_of(
 
 
 def invoke(*args):
-    r = runner.invoke(app, [str(a) for a in args])
+    on_sigint = signal.getsignal(signal.SIGINT)
+    try:
+        r = runner.invoke(app, [str(a) for a in args])
+    finally:
+        signal.signal(signal.SIGINT, on_sigint)  # a command installs its own Ctrl-C handler
     crash = r.exception if r.exception is not None and not isinstance(r.exception, SystemExit) else None
     return r.exit_code, " ".join(r.output.split()), crash
 

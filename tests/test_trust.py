@@ -3,6 +3,7 @@ no silently wrong waveform or figure; every finding of issue 14 refused with exi
 
 import json
 import shutil
+import signal
 import subprocess
 import tomllib
 from pathlib import Path
@@ -27,7 +28,11 @@ runner = CliRunner()
 
 def invoke(*args):
     """The CLI in-process: (exit code, stdout + stderr, the exception if it was not a clean exit)."""
-    r = runner.invoke(app, [str(a) for a in args])
+    on_sigint = signal.getsignal(signal.SIGINT)
+    try:
+        r = runner.invoke(app, [str(a) for a in args])
+    finally:
+        signal.signal(signal.SIGINT, on_sigint)  # a command installs its own Ctrl-C handler
     crash = r.exception if r.exception is not None and not isinstance(r.exception, SystemExit) else None
     return r.exit_code, " ".join(r.output.split()), crash
 
