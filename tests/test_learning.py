@@ -151,6 +151,42 @@ def test_the_actuator_limit_holds_between_the_layers_samples():
     assert dense.max() <= limit and dense.min() >= limit * (1 - 0.5 * (np.pi * H / 256) ** 2) * (1 - 1e-3)
 
 
+def test_the_actuator_limit_keeps_the_dc_and_scales_the_swing():
+    """limit_peak scaled the whole signal, DC included: an offset that holds the load (a vertical axis's
+    gravity) was shrunk with the swing. It now scales the AC part alone, by one factor, as little as the
+    limit takes; without DC that is the whole-signal scaling of before (to rounding); a DC at the limit
+    by itself is scaled whole; the gradient G trains through stays finite where samples are zero."""
+    H, limit = 6, 1.0
+    layer = ConstraintLayer(H, H + 1, list(range(H + 1)), [0] + [10.0] * H, [-10, 10], peak_limit=limit).double()
+    u = torch.as_tensor(np.random.default_rng(7).normal(size=(1000, 2 * H + 1)))
+    u[:, 0] = 0.4 * limit
+    u[:5, 1:] = 0.0  # pure DC: every AC sample zero
+    u.requires_grad_(True)
+    out = layer.limit_peak(u)
+    out.sum().backward()
+    assert torch.isfinite(u.grad).all()
+    out, u = out.detach().numpy(), u.detach().numpy()
+    dense = np.abs(synthesise(out, H, 16384)).max(axis=1)
+    assert dense.max() <= limit and np.array_equal(out[:, 0], u[:, 0])
+    scaled = np.abs(synthesise(u, H, 16384)).max(axis=1) > limit
+    ratio = out[scaled, 1:] / u[scaled, 1:]
+    assert scaled.sum() > 500 and np.allclose(ratio, ratio[:, :1], rtol=1e-12) and (ratio < 1).all()
+    assert dense[scaled].min() >= limit * (1 - 0.5 * (np.pi * H / 256) ** 2) * (1 - 1e-3)  # as little as it takes
+    no_dc = u.copy()
+    no_dc[:, 0] = 0.0
+    with torch.no_grad():
+        got = layer.limit_peak(torch.as_tensor(no_dc)).numpy()
+    peak = np.abs(synthesise(no_dc, H, 256)).max(axis=1, keepdims=True)
+    np.testing.assert_allclose(
+        got, no_dc * np.minimum(limit * layer.peak_margin / np.maximum(peak, 1e-300), 1.0), rtol=1e-12, atol=1e-15
+    )
+    at_limit = u.copy()
+    at_limit[:, 0] = 1.5 * limit
+    with torch.no_grad():
+        whole = layer.limit_peak(torch.as_tensor(at_limit)).numpy()
+    assert np.abs(synthesise(whole, H, 16384)).max() <= limit
+
+
 def test_nan_loss_stops_training_with_clear_error():
     model = torch.nn.Linear(2, 2)
     cfg = Network(hidden=[], epochs=3, batch_size=4, patience=3)

@@ -246,6 +246,39 @@ def test_exported_generator_matches_artifact(quick_runs, tmp_path, plant):
 
 
 @pytest.mark.parametrize("plant", PLANTS)
+def test_a_generator_with_an_actuator_limit_exports_to_onnx_and_keeps_it(quick_runs, tmp_path, plant):
+    """A G with generator.peak_input_limit could not be exported to ONNX: the limit's Python-float
+    constants went into the ONNX graph as float32, and the model came out 1.3e-9 of G's scale off, so the
+    export's own check refused it. Now both exports give G (ONNX to 1e-12), under the limit."""
+    from harmonicff.pipeline.export import _Generator, check_onnx, export_onnx
+
+    st, rec, _ = quick_runs[plant]
+    g, _ = load_generator(st.latest("generator").file("model.pt"))
+    H, n = rec.grid.harmonics, rec.grid.n_features
+    mean, std = g.r_std.mean.numpy(), g.r_std.std.numpy()
+    refs = torch.as_tensor(mean + std * np.random.default_rng(2).normal(size=(64, n)))
+    with torch.no_grad():
+        free = peak_of(g(refs).numpy(), H)
+    g.constraint.peak_limit = limit = 0.5 * float(np.median(free))
+    module = _Generator(g).eval()
+    example = torch.zeros(3, n, dtype=torch.float64)
+    example[:, 1] = torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64)
+    dynamic = {"ref": {0: torch.export.Dim("batch", min=1)}}
+    with torch.no_grad():
+        export_onnx(module, example, dynamic, tmp_path / "g.onnx")
+        check_onnx(module, tmp_path / "g.onnx", mean, std)  # raised "differs from G" before
+        program = torch.export.export(module, (example,), dynamic_shapes=dynamic).module()
+        want = module(refs)
+        assert torch.equal(program(refs), want)
+    import onnxruntime
+
+    session = onnxruntime.InferenceSession(str(tmp_path / "g.onnx"), providers=["CPUExecutionProvider"])
+    got = session.run(None, {"ref": refs.numpy()})[0]
+    np.testing.assert_allclose(got, want.numpy(), rtol=0, atol=1e-12 * float(want.abs().max()))
+    assert (free > limit).sum() > 20 and (peak_of(want.numpy(), H) <= limit).all()
+
+
+@pytest.mark.parametrize("plant", PLANTS)
 def test_mat_export_holds_the_waveform_the_reference_and_the_metrics(quick_runs, tmp_path, plant):
     import scipy.io
 

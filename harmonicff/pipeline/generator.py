@@ -20,6 +20,7 @@ from ..resources import require_training_fits
 from ..results import GeneratorMetrics
 from ..schemas import Recipe
 from .common import learning_stage
+from .task import limit_rule_config
 
 STAGE = "generator"
 
@@ -76,7 +77,10 @@ def _require_fits(parent, recipe: Recipe) -> None:
 run_fit_generator = learning_stage(
     STAGE,
     "surrogate",
-    lambda recipe: {"generator": recipe.generator.model_dump(mode="json"), "grid": recipe.grid.model_dump(mode="json")},
+    lambda recipe: (
+        {"generator": recipe.generator.model_dump(mode="json"), "grid": recipe.grid.model_dump(mode="json")}
+        | limit_rule_config(recipe)
+    ),
     _fit_into,
     """Train the generator through a surrogate artifact (the newest for `plant`, or `from_key`).
 

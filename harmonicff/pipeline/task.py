@@ -115,8 +115,16 @@ def check_reference(art: Artifact, ref: Reference) -> None:
 
 def input_limit_config(recipe: Recipe) -> dict:
     """`input_peak_limit` [input unit] where the generator has an actuator limit, which the polished and
-    refined inputs keep to since it went into their keys (before, only G's own output did), and how:
-    at every instant (before, on 256 samples a period only, and up to 0.27 % past it between them for
-    six harmonics); nothing without a limit, so those keys are as before."""
+    refined inputs keep to since it went into their keys (before, only G's own output did), and how
+    (`limit_rule_config`); nothing without a limit, so those keys are as before."""
     limit = recipe.generator.peak_input_limit
-    return {} if limit is None else {"input_peak_limit": limit, "input_peak_kept": "at every instant"}
+    return {} if limit is None else {"input_peak_limit": limit} | limit_rule_config(recipe)
+
+
+def limit_rule_config(recipe: Recipe) -> dict:
+    """How the actuator limit is kept, in the keys of the artifacts it shapes (G, and the inputs validate
+    and refine play) where a limit is set: at every instant, by the AC part with the DC kept (before, on
+    256 samples a period only, and by scaling the whole signal); nothing without a limit."""
+    if recipe.generator.peak_input_limit is None:
+        return {}
+    return {"input_peak_kept": "at every instant, the AC part scaled, the DC kept"}
