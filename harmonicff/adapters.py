@@ -197,10 +197,10 @@ def _stop(proc: subprocess.Popen, group: bool, first: int) -> None:
             return False
         return True
 
-    if not group:
-        proc.send_signal(first)
-    else:
+    if group:
         send(first)
+    else:
+        proc.terminate()
     deadline = time.monotonic() + STOP_GRACE_S
     while time.monotonic() < deadline and (proc.poll() is None or (group and send(0))):  # poll reaps the command
         time.sleep(0.05)

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .spectral import bin_amplitudes, sampled_peak_margin, synthesis_matrix
+from .spectral import bin_amplitudes, limit_swing, sampled_peak_margin, synthesis_matrix
 
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "gelu": nn.GELU, "silu": nn.SiLU}
 
@@ -256,27 +256,14 @@ class ConstraintLayer(nn.Module):
 
     def limit_peak(self, u):
         """u brought under the actuator limit where its peak |u(t)| could exceed it (unchanged without
-        one, or below it): its AC part scaled down, as little as that takes, the DC kept (an offset such
-        as a vertical axis's gravity load is what holds the plant, not part of the swing), as
-        `spectral.scale_under_peak` does for a campaign's proposals; a u whose DC alone is at the limit is
-        scaled whole. The 256 samples a period are kept under the limit times
+        one, or below it): the AC part scaled, the DC kept (`spectral.limit_swing`, the rule a campaign's
+        proposals follow too), on 256 samples a period kept under the limit times
         `spectral.sampled_peak_margin`, so u(t) is under the limit at every instant."""
         if self.peak_limit is None:
             return u
         # a tensor of u's dtype: a Python float is exported to ONNX as a float32 constant, 2e-9 off
         safe = torch.as_tensor(self.peak_limit * self.peak_margin, dtype=u.dtype, device=u.device)
-        synth = self.synth.to(u)
-        dc = u[..., :1]
-        ac = u[..., 1:] @ synth[:, 1:].T  # (..., 256) the AC part's samples
-        # the largest factor s with |dc + s ac_i| <= safe at every sample; a divisor that is not used is
-        # 1, so no inf (and no NaN gradient) is made where a sample is zero or of the other sign
-        up = torch.where(ac > 0, (safe - dc) / torch.where(ac > 0, ac, torch.ones_like(ac)), torch.inf)
-        down = torch.where(ac < 0, (safe + dc) / torch.where(ac < 0, -ac, torch.ones_like(ac)), torch.inf)
-        factor = torch.clamp(torch.minimum(up, down).amin(-1, keepdim=True), max=1.0)
-        kept = torch.cat([dc, u[..., 1:] * factor], dim=-1)
-        peak = (u @ synth.T).abs().amax(-1, keepdim=True)
-        whole = u * torch.clamp(safe / peak.clamp(min=1e-30), max=1.0)
-        return torch.where(dc.abs() < safe, kept, whole)
+        return limit_swing(u, self.synth.to(u), safe)
 
     def project(self, u):
         """u into the envelope (`clip`), then under the actuator limit (`limit_peak`): what any input

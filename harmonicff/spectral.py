@@ -33,6 +33,13 @@ def synthesise(features: np.ndarray, harmonics: int, samples_per_period: int, pe
     return np.asarray(features) @ synthesis_matrix(harmonics, th).T
 
 
+CHUNK_SAMPLES = 2**22  # float64 samples synthesised at a time (32 MB), whatever the number of signals
+
+
+def _chunk_rows(samples_per_period: int) -> int:
+    return max(1, CHUNK_SAMPLES // samples_per_period)
+
+
 def peak_amplitudes(features: np.ndarray, harmonics: int) -> np.ndarray:
     """max_t |x(t)| of each periodic signal of packed features (N, 2H+1) [the features' unit].
 
@@ -41,7 +48,7 @@ def peak_amplitudes(features: np.ndarray, harmonics: int) -> np.ndarray:
     millions of signals need no more memory than that."""
     features = np.atleast_2d(np.asarray(features, dtype=np.float64))
     n = 64 * (harmonics + 1)
-    rows = max(1, 2**22 // n)  # 4 Mi samples of float64 a chunk
+    rows = _chunk_rows(n)
     out = np.empty(features.shape[0])
     for i in range(0, features.shape[0], rows):
         out[i : i + rows] = np.abs(synthesise(features[i : i + rows], harmonics, n)).max(axis=1)
@@ -62,30 +69,42 @@ def sampled_peak_margin(harmonics: int, samples_per_period: int) -> float:
     return 1.0 - 0.5 * x * x
 
 
+def limit_swing(u: torch.Tensor, basis: torch.Tensor, safe: torch.Tensor) -> torch.Tensor:
+    """Packed signals u (..., 2H+1) whose samples `basis @ u` (basis: `synthesis_matrix`, (N, 2H+1)) reach
+    past `safe` brought under it: the AC part scaled by one factor per signal, as little as that takes,
+    the DC kept (an offset such as a vertical axis's gravity load holds the plant; it is not part of the
+    swing); a signal whose DC alone is at `safe` is scaled whole. Differentiable (G trains through it): a
+    divisor that is not used is 1, so no inf, and no NaN gradient, is made where a sample is zero or of
+    the other sign. The one rule for G's constraint layer and a campaign's proposals."""
+    dc = u[..., :1]
+    ac = u[..., 1:] @ basis[:, 1:].T  # (..., N) the AC part's samples
+    one = torch.ones_like(ac)
+    up = torch.where(ac > 0, (safe - dc) / torch.where(ac > 0, ac, one), torch.inf)  # |dc + s ac| <= safe
+    down = torch.where(ac < 0, (safe + dc) / torch.where(ac < 0, -ac, one), torch.inf)
+    factor = torch.clamp(torch.minimum(up, down).amin(-1, keepdim=True), max=1.0)
+    kept = torch.cat([dc, u[..., 1:] * factor], dim=-1)
+    peak = (dc + ac).abs().amax(-1, keepdim=True)  # the samples themselves: basis' first column is ones
+    whole = u * torch.clamp(safe / peak.clamp(min=1e-30), max=1.0)
+    return torch.where(dc.abs() < safe, kept, whole)
+
+
 def scale_under_peak(features: np.ndarray, harmonics: int, limit: float) -> tuple[np.ndarray, np.ndarray]:
     """Each signal of packed features (N, 2H+1) whose peak |x(t)| could exceed `limit` [the features'
-    unit] brought under it, its true peak (not only a sampled one) at most the limit; the others
-    unchanged. The AC part is scaled down, as little as that takes, and the DC kept (an offset such as a
-    vertical axis's gravity load is part of the safe region, not of the swing); a signal whose DC alone
-    is at the limit is scaled whole. Returns the signals and a boolean mask (N,) of those changed."""
+    unit] brought under it, its true peak (not only a sampled one) at most the limit (`limit_swing` on
+    64 (H + 1) samples a period under limit times `sampled_peak_margin`); the others unchanged, bit for
+    bit. Returns the signals and a boolean mask (N,) of those changed."""
     features = np.atleast_2d(np.asarray(features, dtype=np.float64))
     n = 64 * (harmonics + 1)
-    safe = limit * sampled_peak_margin(harmonics, n)
-    over = np.flatnonzero(peak_amplitudes(features, harmonics) > safe)
+    safe = torch.tensor(limit * sampled_peak_margin(harmonics, n), dtype=torch.float64)
+    over = peak_amplitudes(features, harmonics) > float(safe)
+    basis = torch.as_tensor(synthesis_matrix(harmonics, 2 * np.pi * np.arange(n) / n))
     out = features.copy()
-    rows = max(1, 2**22 // n)  # 4 Mi samples of float64 a chunk, as peak_amplitudes
-    for i in range(0, len(over), rows):
-        idx = over[i : i + rows]
-        dc = out[idx, :1]
-        ac = synthesise(np.concatenate([np.zeros_like(dc), out[idx, 1:]], axis=1), harmonics, n)
-        with np.errstate(divide="ignore", invalid="ignore"):  # a zero sample bounds nothing
-            room = np.where(ac > 0, (safe - dc) / ac, np.where(ac < 0, (safe + dc) / -ac, np.inf))
-        factor = np.minimum(room.min(axis=1), 1.0)
-        whole = np.abs(dc[:, 0]) >= safe
-        out[idx[~whole], 1:] *= factor[~whole, None]
-        peak = np.abs(synthesise(out[idx[whole]], harmonics, n)).max(axis=1)
-        out[idx[whole]] *= (safe / peak)[:, None]
-    return out, np.isin(np.arange(len(features)), over)
+    idx = np.flatnonzero(over)
+    rows = _chunk_rows(n)
+    for i in range(0, len(idx), rows):
+        part = idx[i : i + rows]
+        out[part] = limit_swing(torch.as_tensor(out[part]), basis, safe).numpy()
+    return out, over
 
 
 def analyse(x, harmonics: int, periods: int):

@@ -115,7 +115,7 @@ def check_display(output_unit: str, display_unit: str, display_scale: float) -> 
             f"display_unit {shown.name!r} ({shown.dimension}) is not a unit of the output's dimension "
             f"({output_unit!r}, {out.dimension})"
         )
-    want = out.to_si / shown.to_si
+    want = display_scale_between(output_unit, shown.name)
     if not math.isclose(display_scale, want, rel_tol=DISPLAY_SCALE_TOLERANCE):
         raise ValueError(
             f"display_scale {display_scale:.10g} does not turn {output_unit!r} into {shown.name!r}: that takes "

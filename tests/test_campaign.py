@@ -26,6 +26,7 @@ from harmonicff.sequential import cap_to_excitation, start_design
 from harmonicff.spectral import bin_amplitudes
 from harmonicff.store import Store, canonical_json
 from tests.conftest import REPO, cli
+from tests.test_refine_export import peak_of
 
 BUDGET = {"friction": 500.0, "eha": 80.0}  # quick scale: ~12 + ~80 signals
 PLAN = {"rounds": 1}
@@ -279,13 +280,6 @@ def test_proposals_are_capped_into_the_excitation_ranges_and_counted():
     assert np.allclose(amp[over], top, rtol=1e-12)
 
 
-def true_peak(features, harmonics: int) -> np.ndarray:
-    """max |u(t)| of each signal on 8192 points a period: an independent check of the limit."""
-    from harmonicff.spectral import synthesise
-
-    return np.abs(synthesise(features, harmonics, 8192)).max(axis=1)
-
-
 @pytest.mark.parametrize("kind", ["friction", "eha"])
 def test_what_a_campaign_plays_stays_under_the_actuator_limit_between_samples(kind):
     """generator.peak_input_limit was looked for on 16 (H + 1) samples a period, so capped proposals
@@ -296,18 +290,18 @@ def test_what_a_campaign_plays_stays_under_the_actuator_limit_between_samples(ki
     rec, _ = load_recipe(kind, "rig", {})
     H = rec.grid.harmonics
     free = start_design(rec, 400, seed=0)
-    limit = 0.5 * float(np.median(true_peak(free, H)))
+    limit = 0.5 * float(np.median(peak_of(free, H)))
     rec = rec.model_copy(update={"generator": rec.generator.model_copy(update={"peak_input_limit": limit})})
     out, capped = cap_to_excitation(free, rec)
-    over = true_peak(free, H) > limit
-    assert capped >= over.sum() > 100 and true_peak(out, H).max() <= limit
+    over = peak_of(free, H) > limit
+    assert capped >= over.sum() > 100 and peak_of(out, H).max() <= limit
     # nothing it scaled is scaled by more than the sampled peak's margin of 0.12 % beyond need
-    assert true_peak(out[over], H).min() >= limit * (1 - 1.3e-3)
+    assert peak_of(out[over], H).min() >= limit * (1 - 1.3e-3)
     plan = Campaign(budget_s=100.0)
     _, start = _proposal(rec, plan, 0, 400, [], None, None, 1.0, None)
     played = start_design(rec, 400, seed=rec.excitation.seed + 1 + plan.seed)
-    assert start.capped == (true_peak(played, H) > limit * (1 - 1.3e-3)).sum() > 100
-    assert true_peak(start.features, H).max() <= limit
+    assert start.capped == (peak_of(played, H) > limit * (1 - 1.3e-3)).sum() > 100
+    assert peak_of(start.features, H).max() <= limit
 
 
 def test_a_design_beyond_the_actuator_limit_is_refused_before_anything_is_written(tmp_path):
@@ -315,7 +309,7 @@ def test_a_design_beyond_the_actuator_limit_is_refused_before_anything_is_writte
     generator.peak_input_limit said; now a design crossing the limit is exit 2 and an empty folder."""
     rec, _ = quick("friction")
     design = start_design(rec, rec.excitation.samples, seed=rec.excitation.seed)
-    peak = float(true_peak(design, rec.grid.harmonics).max())
+    peak = float(peak_of(design, rec.grid.harmonics).max())
     recipe = tmp_path / "r.toml"
     text = (REPO / "stages" / "friction.toml").read_text()
     assert "[generator]\n" in text

@@ -106,6 +106,27 @@ def test_recipe_fields(field, value):
         assert not store.exists() or not list(store.rglob("manifest.json"))
 
 
+RIG_PLANT_FIELDS = ["input_unit", "output_unit", "display_unit", "display_scale", "settle_s", "label"]
+
+
+@given(field=st.sampled_from(RIG_PLANT_FIELDS), value=HOSTILE, drop=st.booleans())
+def test_rig_plant_fields(field, value, drop):
+    """A kind = "rig" recipe's [plant] fields (the units and display scale its reports follow): a hostile
+    value, or the field left out, loads or is exit 2 naming the file; never another exception."""
+    from .test_rig import RIG_SPEC
+
+    head, rest = RIG_SPEC.split("[grid]", 1)
+    lines = [x for x in head.splitlines() if not x.startswith(field + " ")]
+    text = "\n".join(lines) + ("" if drop else f"\n{field} = {toml_value(value)}") + "\n[grid]" + rest
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "r.toml"
+        path.write_text(text)
+        code, out, crash = invoke("excite", "--plant-spec", path, "--export", Path(d) / "x", "--samples", "3")
+        assert crash is None and code in (0, 2), out
+        if code == 2:
+            assert "r.toml" in out or "--" in out, out
+
+
 CAMPAIGN_KEYS = st.one_of(st.sampled_from(sorted(Campaign.model_fields)), st.text(max_size=8))
 
 

@@ -291,9 +291,9 @@ DISPLAY = {"friction": ("rad", "deg", 180 / np.pi), "eha": ("m", "mm", 1e3)}
 def rig_recipe(tmp_path, plant: str, lines: str) -> Path:
     """A kind = "rig" recipe with the plant's output unit and `lines` in its [plant] table."""
     out = DISPLAY[plant][0]
-    text = (REPO / "tests" / "test_rig.py").read_text()
-    spec = text[text.index('RIG_SPEC = """') + 14 : text.index('"""', text.index('RIG_SPEC = """') + 14)]
-    head, rest = spec.split("[grid]", 1)
+    from .test_rig import RIG_SPEC
+
+    head, rest = RIG_SPEC.split("[grid]", 1)
     head = "\n".join(x for x in head.splitlines() if not x.startswith(("output_unit", "display_")))
     path = tmp_path / "rig.toml"
     path.write_text(f"{head}\noutput_unit = {out!r}\n{lines}\n[grid]{rest}")

@@ -28,6 +28,7 @@ class NonlinearIOPlant(BatchedPlant):
 
     kind = "python"
     system = None  # a subclass may set the nlsys here instead of passing it
+    display_scale = None  # a subclass or the constructor may set it; else it follows from the units
 
     def __init__(
         self,
@@ -66,7 +67,7 @@ class NonlinearIOPlant(BatchedPlant):
         if not self.input_unit or not self.output_unit:
             raise ValueError(f"{sys_.name}: give input_unit and output_unit (SI), e.g. 'V' and 'rad'")
         self.display_unit = self.display_unit or self.output_unit
-        if display_scale is None and not _declares(type(self), "display_scale"):  # follows from the units
+        if self.display_scale is None:
             self.display_scale = display_scale_between(self.output_unit, self.display_unit) or 1.0
         check_display(self.output_unit, self.display_unit, self.display_scale)
         self._check_no_feedthrough()
@@ -200,8 +201,3 @@ def play_periodic(system, t_s: np.ndarray, u: np.ndarray, periods: int, params: 
     )
     y = np.asarray(res.outputs).reshape(-1)
     return t_all[-n - 1 : -1] - t_all[-n - 1], y[-n - 1 : -1]
-
-
-def _declares(cls: type, name: str) -> bool:
-    """Whether a class below BatchedPlant (a user's subclass) sets the attribute `name`."""
-    return any(name in vars(c) for c in cls.__mro__ if c not in (BatchedPlant, NonlinearIOPlant, object))
