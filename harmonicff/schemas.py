@@ -7,6 +7,8 @@ Units are SI inside (rad, m, A, Pa, s, Hz); each field's description names its u
 from __future__ import annotations
 
 import math
+import tomllib
+from importlib import resources
 from typing import Annotated, Any, Literal
 
 from pydantic import (
@@ -19,6 +21,7 @@ from pydantic import (
     Strict,
     ValidationError,
     ValidationInfo,
+    create_model,
     field_validator,
     model_serializer,
     model_validator,
@@ -127,40 +130,47 @@ class FrequencyGrid(Schema):
 
 
 # ------------------------------------------------------------------------------------------- plants
-class FrictionPlant(Schema):
-    """DC-motor load with Coulomb + Stribeck + viscous friction (paper eqs. DC1-DC2, Table 1)."""
+def _parameter_fields(plant: str) -> dict[str, Any]:
+    """The fields of a built-in plant's physical parameters, from its table in plant_parameters.toml.
 
-    kind: Literal["friction"] = "friction"
-    a1: Float = Field(400.0, gt=0, description="input gain a1 [rad/(V s^2)]")
-    a2: Float = Field(355.0, gt=0, description="position stiffness a2 [1/s^2]")
-    alpha1: Float = Field(0.04, ge=0, description="Coulomb friction level alpha1 [V]")
-    alpha2: Float = Field(0.01, ge=0, description="Stribeck friction level alpha2 [V]")
-    alpha3: Float = Field(0.05, ge=0, description="viscous friction alpha3 [V s/rad]")
-    beta1: Float = Field(15.0, gt=0, description="Coulomb tanh slope beta1 [s/rad]")
-    beta2: Float = Field(15.0, gt=0, description="Stribeck tanh slope beta2 [s/rad]")
-    beta3: Float = Field(1.5, gt=0, description="Stribeck tanh slope beta3 [s/rad]")
+    Parameters
+    ----------
+    plant : the table's name, "friction" or "eha"
+
+    Returns
+    -------
+    dict
+        name -> (type, Field) for `pydantic.create_model`: the default, the bound and a description
+        that names the parameter's SI unit.
+    """
+    text = (resources.files(__package__) / "plant_parameters.toml").read_text(encoding="utf-8")
+    bounds = {"> 0": {"gt": 0}, ">= 0": {"ge": 0}}
+    fields: dict[str, Any] = {}
+    for name, row in tomllib.loads(text)[plant].items():
+        description = f"{row['meaning']} {name} [{row['unit']}]"
+        fields[name] = (Float, Field(float(row["default"]), **bounds[row["bound"]], description=description))
+    return fields
 
 
-class EHAPlant(Schema):
-    """Electrohydraulic actuator (paper eqs. EH1-spool2, Table 2)."""
+FrictionParameters = create_model(
+    "FrictionParameters", __base__=Schema, kind=(Literal["friction"], "friction"), **_parameter_fields("friction")
+)
+EHAParameters = create_model("EHAParameters", __base__=Schema, kind=(Literal["eha"], "eha"), **_parameter_fields("eha"))
 
-    kind: Literal["eha"] = "eha"
-    m_p: Float = Field(10.0, gt=0, description="piston mass m_p [kg]")
-    b_p: Float = Field(500.0, ge=0, description="piston damping b_p [N s/m]")
-    k_p: Float = Field(2e5, gt=0, description="spring stiffness k_p [N/m]")
-    A_p: Float = Field(1.5e-3, gt=0, description="piston area A_p [m^2]")
-    beta: Float = Field(7e8, gt=0, description="bulk modulus beta [Pa]")
-    V0: Float = Field(2.945e-4, gt=0, description="chamber volume at x=0, V0 [m^3]")
-    C_i: Float = Field(2e-12, ge=0, description="internal leakage C_i [m^3/(s Pa)]")
-    C_e: Float = Field(1e-12, ge=0, description="external leakage C_e [m^3/(s Pa)]")
-    C_d: Float = Field(0.61, gt=0, description="discharge coefficient C_d [-]")
-    zeta: Float = Field(0.707, gt=0, description="spool damping ratio zeta [-]")
-    omega_n: Float = Field(125.66, gt=0, description="spool natural frequency omega_n [rad/s]")
-    k_b: Float = Field(0.004, gt=0, description="voice-coil gain k_b [m/A]")
-    W: Float = Field(0.0785, gt=0, description="orifice area gradient W [m]")
-    rho: Float = Field(870.0, gt=0, description="oil density rho [kg/m^3]")
-    P_s: Float = Field(10e6, gt=0, description="supply pressure P_s [Pa]")
-    P_r: Float = Field(1e6, ge=0, description="return pressure P_r [Pa]")
+
+class FrictionPlant(FrictionParameters):
+    """DC-motor load with Coulomb + Stribeck + viscous friction (paper eqs. DC1-DC2, Table 1).
+
+    Its parameters (a1, a2, alpha1..3, beta1..3) are the table `[friction]` of plant_parameters.toml.
+    """
+
+
+class EHAPlant(EHAParameters):
+    """Electrohydraulic actuator (paper eqs. EH1-spool2, Table 2).
+
+    Its physical parameters (m_p, b_p, ..., P_s, P_r) are the table `[eha]` of plant_parameters.toml.
+    """
+
     orifice_law: Literal["clipped", "signed"] = Field(
         "clipped",
         description="'clipped': the paper's law, sqrt of max(arg, 0); "
