@@ -18,6 +18,7 @@ recordings it did not make as its own.
 from __future__ import annotations
 
 import abc
+import contextlib
 import hashlib
 import json
 import math
@@ -28,10 +29,12 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import UserError
+from .rig_lock import claim_folder, note_holder
 from .rigfiles import RECORDING_JSON, read_json_object
 from .store import canonical_json
 
@@ -87,6 +90,13 @@ class RigAdapter(abc.ABC):
         """UserError now if the rig cannot be reached, before the computing a first play waits for (a
         campaign's prior takes minutes); a rig with nothing to check passes."""
 
+    @contextlib.contextmanager
+    def claim(self, folder: Path) -> Iterator[None]:
+        """Hold `folder` while it is cleared and played (`play_on`). A rig whose play can outlive
+        harmonicff (a command in its own process group) refuses here a folder something still plays;
+        a rig without such plays holds nothing."""
+        yield
+
 
 MAX_TIMEOUT_S = 366 * 86400.0  # a year: longer than any rig batch, and within what the OS can wait for
 
@@ -118,6 +128,8 @@ class CommandAdapter(RigAdapter):
             raise UserError(f"--rig-command {command!r}: cannot be split into arguments ({exc})") from None
         self.command = command
         self.timeout_s = timeout_s
+        self._claimed: Path | None = None  # the folder claimed for a play, and its lock (rig_lock), which
+        self._held: int | None = None  # the command inherits
 
     def identity(self) -> dict:
         return {"adapter": self.name, "command": self.command}
@@ -130,16 +142,32 @@ class CommandAdapter(RigAdapter):
                 f"nothing was played: fix the command"
             )
 
+    @contextlib.contextmanager
+    def claim(self, folder: Path) -> Iterator[None]:
+        here = folder.resolve()
+        if self._claimed == here:  # play_on inside acquire's or a refine trial's claim of the same folder
+            yield
+            return
+        with claim_folder(folder) as fd:
+            self._held, self._claimed = fd, here
+            try:
+                yield
+            finally:
+                self._held, self._claimed = None, None
+
     def arguments(self, folder: Path) -> list[str]:
         if any("{folder}" in a for a in self.argv):
             return [a.replace("{folder}", str(folder)) for a in self.argv]
         return [*self.argv, str(folder)]
 
     def play(self, folder: Path) -> RigRun:
+        if self._claimed != folder.resolve():  # called directly, not through play_on: claim it for this play
+            with self.claim(folder):
+                return self.play(folder)
         argv = self.arguments(folder)
         t0 = time.monotonic()
         try:
-            done = run_rig_command(argv, self.timeout_s)
+            done = run_rig_command(argv, self.timeout_s, hold=self._held)
         except FileNotFoundError:
             raise UserError(f"rig command {argv[0]!r} not found: give its full path, or put it on PATH") from None
         except OSError as exc:  # not executable, a folder, not a program the OS can run: nothing was played
@@ -165,18 +193,24 @@ class CommandAdapter(RigAdapter):
 STOP_GRACE_S = 5.0  # how long a rig command stopped by harmonicff has to stop its rig before it is killed
 
 
-def run_rig_command(argv: list[str], timeout_s: float) -> subprocess.CompletedProcess:
+def run_rig_command(argv: list[str], timeout_s: float, hold: int | None = None) -> subprocess.CompletedProcess:
     """Run a rig command in a process group of its own and wait at most `timeout_s` for it.
 
     A timeout, a Ctrl-C or any other end of harmonicff's wait stops the whole group, not only the
     command: a rig script's own children (the DAQ process a shell script starts) would otherwise go on
     playing the rig and writing into the folder after harmonicff has reported the batch as failed. They
     get SIGTERM (SIGINT for a Ctrl-C, as the terminal would have sent them), `STOP_GRACE_S` to stop the
-    rig, then SIGKILL. Raises subprocess.TimeoutExpired after stopping them."""
+    rig, then SIGKILL. Raises subprocess.TimeoutExpired after stopping them.
+
+    `hold`, a folder's rig lock (`rig_lock.claim_folder`), is inherited by the command: held while any
+    of its processes lives, so a rerun after harmonicff was killed does not play the folder beside it."""
     group = os.name == "posix"
-    proc = subprocess.Popen(
-        argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **({"process_group": 0} if group else {})
-    )
+    options = {"process_group": 0} if group else {}
+    if hold is not None:
+        options["pass_fds"] = (hold,)
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **options)
+    if hold is not None:
+        note_holder(hold, proc.pid, argv)
     try:
         out, err = proc.communicate(timeout=timeout_s)
     except BaseException as exc:
@@ -249,10 +283,11 @@ def play_on(adapter: RigAdapter, folder: Path) -> RigRun:
     by `recorded_on`). Both happen before the rig starts, and a rig writes its rig.json last, so a kill at
     any point leaves no finished recording beside another rig's name."""
     folder.mkdir(parents=True, exist_ok=True)
-    clear_recordings(folder)
-    note = {"format": PLAYED_BY_FORMAT, "rig": adapter.identity()}
-    (folder / PLAYED_BY_JSON).write_text(json.dumps(note, indent=2))
-    return adapter.play(folder)
+    with adapter.claim(folder):  # refused while a command an earlier, killed run started still plays it
+        clear_recordings(folder)
+        note = {"format": PLAYED_BY_FORMAT, "rig": adapter.identity()}
+        (folder / PLAYED_BY_JSON).write_text(json.dumps(note, indent=2))
+        return adapter.play(folder)
 
 
 def clear_recordings(folder: Path) -> None:

@@ -227,6 +227,63 @@ def test_a_ctrl_c_while_the_rig_plays_stops_the_rig_command_and_what_it_started(
     assert not (out / "late").exists()
 
 
+def test_a_rig_command_a_killed_harmonicff_left_running_is_not_played_beside(tmp_path):
+    """kill -9 of harmonicff leaves its rig command running (in a process group of its own, nobody stops
+    it). The rerun played the same folder again beside it: two commands driving one rig, and the batch
+    cleared and exported anew under the one still playing it. Now the rerun refuses while the command
+    lives (exit 2, naming its process group; nothing cleared, exported or played), and once it has
+    finished reads its recording back instead of playing the batch again."""
+    import fcntl
+    import signal
+    import time
+
+    from harmonicff.rig_lock import RIG_LOCK
+
+    from .conftest import cli
+    from .test_campaign import plays, rig_wrapper
+
+    body = (
+        "import time\n"
+        f"here = Path({str(tmp_path)!r})\n"
+        "if not (here / 'killed').exists():\n"
+        "    (here / 'killed').write_text(str(os.getpgrp()))\n"
+        "    os.kill(os.getppid(), signal.SIGKILL)\n"
+        "    while not (here / 'release').exists():\n"
+        "        time.sleep(0.05)\n"
+        "play()\n"
+    )
+    command = rig_wrapper(tmp_path, body)
+    store = tmp_path / "store"
+    args = ["acquire", "--plant", "friction", "--scale", "quick", "--rig", "command", "--rig-command", command]
+    args += ["--samples", str(SIGNALS), "--quiet"]
+    assert cli(*args, store=store).returncode == -signal.SIGKILL
+    (folder,) = store.glob("rig-runs/*")
+    pgid = int((tmp_path / "killed").read_text())
+    before = {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file() and p.name != RIG_LOCK}
+    try:
+        again = cli(*args, store=store, check=2)
+        assert "still playing this folder" in again.stderr and f"process group {pgid}" in again.stderr
+        assert f"kill -TERM -- -{pgid}" in again.stderr
+        assert plays(tmp_path) == [folder.name]  # asked once: not played beside the one still running
+        after = {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file() and p.name != RIG_LOCK}
+        assert after == before  # nothing cleared or exported anew under it
+    finally:
+        (tmp_path / "release").write_text("")
+    deadline = time.monotonic() + 120
+    with open(folder / RIG_LOCK, "rb") as lock:
+        while True:  # the lock is free once every process of the left command has ended
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                assert time.monotonic() < deadline, "the left rig command did not finish"
+                time.sleep(0.1)
+        fcntl.flock(lock, fcntl.LOCK_UN)
+    done = cli(*args, store=store, check=0)
+    assert plays(tmp_path) == [folder.name]  # its recording read back, the batch not played again
+    assert done.stdout.strip()
+
+
 GARBAGE = [
     {"format": "other/1", "rig_seconds": 1.0, "signals": 1},
     {"format": RIG_FORMAT, "rig_seconds": "12", "signals": 1},

@@ -144,5 +144,9 @@ def test_every_module_imports_where_there_is_no_fcntl():
     )
     p = subprocess.run([sys.executable, "-W", "ignore", "-c", code], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0 and p.stdout.startswith("0 "), p.stdout + p.stderr
-    text = "\n".join(f.read_text() for f in PKG.rglob("*.py"))
-    assert "fcntl" not in text
+    # the store locks through filelock; the one flock is a rig folder's, which a rig command inherits
+    # (rig_lock: taken only where os.name is "posix", imported in the function that takes it)
+    naming = sorted(f.name for f in PKG.rglob("*.py") if "fcntl" in f.read_text())
+    assert naming == ["rig_lock.py"]
+    tree = ast.parse((PKG / "rig_lock.py").read_text())
+    assert not [n for n in tree.body if isinstance(n, ast.Import | ast.ImportFrom) and "fcntl" in ast.dump(n)]

@@ -70,10 +70,11 @@ def run_acquire(
     else:
         if same:
             progress.log(f"acquire: {folder} holds this batch recorded on another rig; this rig plays it anew")
-        clear_recordings(folder)  # before the export: a kill before the play leaves no old rig.json by it
-        run_excite(recipe, folder, scale=scale, rate_hz=rate_hz, fmt="zarr", force=True)
-        progress.log(f"acquire: playing {recipe.excitation.samples} signals on the {adapter.name} rig ({folder})")
-        run = play_on(adapter, folder)
+        with adapter.claim(folder):  # nothing cleared or exported under a rig command still playing the folder
+            clear_recordings(folder)  # before the export: a kill before the play leaves no old rig.json by it
+            run_excite(recipe, folder, scale=scale, rate_hz=rate_hz, fmt="zarr", force=True)
+            progress.log(f"acquire: playing {recipe.excitation.samples} signals on the {adapter.name} rig ({folder})")
+            run = play_on(adapter, folder)
     progress.log(f"acquire: {run.rig_seconds:.6g} s of rig time ({run.rig_seconds / 3600:.3g} h)")
     return run_import(folder, store, recipe=recipe, scale=scale, periods=periods, progress=progress, rig=run.manifest())
 

@@ -82,13 +82,14 @@ class RigTrials:
         if recorded:
             run = read_rig_run(folder, self.adapter.name, 0.0)
         else:
-            clear_recordings(folder)  # before the export: a kill before the play leaves no old rig.json by it
-            table = feature_table(feats, self.recipe.grid.bins)
-            export_features(
-                self.recipe, folder, feats, table, rate_hz=self.rate_hz, record_periods=self.periods,
-                note=f"refine trial {trial}",
-            )  # fmt: skip
-            run = play_on(self.adapter, folder)
+            with self.adapter.claim(folder):  # nothing cleared or exported under a command still playing it
+                clear_recordings(folder)  # before the export: a kill before the play leaves no old rig.json by it
+                table = feature_table(feats, self.recipe.grid.bins)
+                export_features(
+                    self.recipe, folder, feats, table, rate_hz=self.rate_hz, record_periods=self.periods,
+                    note=f"refine trial {trial}",
+                )  # fmt: skip
+                run = play_on(self.adapter, folder)
         imp = run_import(
             folder, self.store, recipe=self.recipe, periods=self.periods, progress=self.progress, rig=run.manifest()
         )

@@ -1,0 +1,85 @@
+"""One rig command at a time on a batch folder, also after harmonicff itself was killed.
+
+A rig command runs in a process group of its own, so that harmonicff can stop it and what it started
+(`adapters.run_rig_command`). When harmonicff is killed (kill -9, an OOM kill, a power cut of the PC
+but not of the rig's computer), nobody stops that group: the rig script goes on driving the actuator
+and writing into the folder. The rerun that resumes the campaign would play the same folder again, and
+two commands would drive one rig. So a command plays a folder only while it holds the folder's lock, an
+advisory `flock` on `.rig-command.lock` that the command's processes inherit: it is held as long as any
+of them lives, and a rerun that finds it held refuses to play (exit 2) and names the process group.
+
+POSIX only (`fcntl`); elsewhere the lock is not taken and a rerun cannot tell.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import json
+import os
+import shlex
+from collections.abc import Iterator
+from pathlib import Path
+
+from .errors import UserError
+
+RIG_LOCK = ".rig-command.lock"  # in the batch folder; never removed with a play's recordings
+MAX_NOTE_BYTES = 4096  # what the lock file says of its holder is read as data, at most this much
+
+
+@contextlib.contextmanager
+def claim_folder(folder: Path) -> Iterator[int | None]:
+    """Hold `folder`'s rig lock (the folder made if it is not there); yield the lock's file descriptor,
+    to pass to the rig command, or None outside POSIX.
+
+    Raises
+    ------
+    UserError
+        When a rig command still holds it (most likely one a killed harmonicff left running); nothing
+        was played or removed.
+    """
+    if os.name != "posix":
+        yield None
+        return
+    import fcntl  # POSIX only: imported here so the package imports everywhere
+
+    folder.mkdir(parents=True, exist_ok=True)
+    fd = os.open(folder / RIG_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise UserError(_held_message(folder, fd)) from None
+        yield fd
+    finally:
+        os.close(fd)
+
+
+def note_holder(fd: int | None, pgid: int, argv: list[str]) -> None:
+    """Write into the held lock which process group plays the folder, for a rerun's message."""
+    if fd is None:
+        return
+    started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    command = shlex.join(argv)[: MAX_NOTE_BYTES // 2]
+    note = json.dumps({"process_group": pgid, "command": command, "started_utc": started})
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, note.encode(), 0)
+
+
+def _held_message(folder: Path, fd: int) -> str:
+    """What a refused play says: the holder as the lock file describes it (data, checked field by field)."""
+    try:
+        note = json.loads(os.pread(fd, MAX_NOTE_BYTES, 0).decode("utf-8"))
+    except (UnicodeDecodeError, ValueError):
+        note = {}
+    note = note if isinstance(note, dict) else {}
+    pgid, started = note.get("process_group"), note.get("started_utc")
+    who = f"process group {pgid}" if isinstance(pgid, int) and not isinstance(pgid, bool) and pgid > 0 else None
+    when = f", started {started} UTC" if isinstance(started, str) and len(started) <= 40 else ""
+    stop = f"stop it (`kill -TERM -- -{pgid}`)" if who else f"stop the process that holds {folder / RIG_LOCK}"
+    return (
+        f"{folder}: a rig command is still playing this folder ({who or 'a process of unknown group'}{when}), "
+        "most likely one left running when an earlier harmonicff was killed. Nothing was played: two commands "
+        f"must not drive one rig. Once the rig is safe, {stop} or let it finish, then rerun: a recording it "
+        "finished is read back, not played again"
+    )
