@@ -43,13 +43,25 @@ def claim_folder(folder: Path) -> Iterator[int | None]:
         return
     import fcntl  # POSIX only: imported here so the package imports everywhere
 
-    folder.mkdir(parents=True, exist_ok=True)
-    fd = os.open(folder / RIG_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd = os.open(folder / RIG_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise UserError(
+            f"{folder / RIG_LOCK}: cannot be created ({exc.strerror}); nothing was played: the batch folder must "
+            "be a folder you can write to (the rig writes its recordings there)"
+        ) from None
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             raise UserError(_held_message(folder, fd)) from None
+        except OSError as exc:  # a file system without flock (an NFS mount without its lock service)
+            raise UserError(
+                f"{folder / RIG_LOCK}: cannot be locked ({exc.strerror}); nothing was played: put the store on a "
+                "local disk, where harmonicff can tell whether a rig command still plays a folder"
+            ) from None
+        _write_note(fd, {"harmonicff_pid": os.getpid()})  # the last play's note is not this one's
         yield fd
     finally:
         os.close(fd)
@@ -59,11 +71,14 @@ def note_holder(fd: int | None, pgid: int, argv: list[str]) -> None:
     """Write into the held lock which process group plays the folder, for a rerun's message."""
     if fd is None:
         return
-    started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    started = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M:%S")
     command = shlex.join(argv)[: MAX_NOTE_BYTES // 2]
-    note = json.dumps({"process_group": pgid, "command": command, "started_utc": started})
+    _write_note(fd, {"harmonicff_pid": os.getpid(), "process_group": pgid, "command": command, "started_utc": started})
+
+
+def _write_note(fd: int, note: dict) -> None:
     os.ftruncate(fd, 0)
-    os.pwrite(fd, note.encode(), 0)
+    os.pwrite(fd, json.dumps(note).encode(), 0)
 
 
 def _held_message(folder: Path, fd: int) -> str:
@@ -73,13 +88,21 @@ def _held_message(folder: Path, fd: int) -> str:
     except (UnicodeDecodeError, ValueError):
         note = {}
     note = note if isinstance(note, dict) else {}
-    pgid, started = note.get("process_group"), note.get("started_utc")
-    who = f"process group {pgid}" if isinstance(pgid, int) and not isinstance(pgid, bool) and pgid > 0 else None
+
+    def number(key: str) -> int | None:
+        v = note.get(key)
+        return v if isinstance(v, int) and not isinstance(v, bool) and v > 0 else None
+
+    pgid, pid, started = number("process_group"), number("harmonicff_pid"), note.get("started_utc")
     when = f", started {started} UTC" if isinstance(started, str) and len(started) <= 40 else ""
-    stop = f"stop it (`kill -TERM -- -{pgid}`)" if who else f"stop the process that holds {folder / RIG_LOCK}"
+    if pgid:
+        who, stop = f"the rig command in process group {pgid}{when}", f"stop it (`kill -TERM -- -{pgid}`)"
+    else:
+        who = f"harmonicff process {pid}, before its rig command started" if pid else "a process of unknown group"
+        stop = f"stop the process that holds {folder / RIG_LOCK}"
     return (
-        f"{folder}: a rig command is still playing this folder ({who or 'a process of unknown group'}{when}), "
-        "most likely one left running when an earlier harmonicff was killed. Nothing was played: two commands "
-        f"must not drive one rig. Once the rig is safe, {stop} or let it finish, then rerun: a recording it "
-        "finished is read back, not played again"
+        f"{folder}: a rig command is still playing this folder, or about to ({who}): one left running when an "
+        "earlier harmonicff was killed, or another harmonicff playing this batch now. Nothing was played: two "
+        f"commands must not drive one rig. Once the rig is safe, {stop} or let it finish, then rerun: a "
+        "recording it finished is read back, not played again"
     )

@@ -262,7 +262,7 @@ def test_a_rig_command_a_killed_harmonicff_left_running_is_not_played_beside(tmp
     before = {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file() and p.name != RIG_LOCK}
     try:
         again = cli(*args, store=store, check=2)
-        assert "still playing this folder" in again.stderr and f"process group {pgid}" in again.stderr
+        assert "still playing this folder" in again.stderr and f"process group {pgid}," in again.stderr
         assert f"kill -TERM -- -{pgid}" in again.stderr
         assert plays(tmp_path) == [folder.name]  # asked once: not played beside the one still running
         after = {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file() and p.name != RIG_LOCK}
