@@ -188,7 +188,9 @@ def export(
     ] = None,
     fmt: Annotated[
         ExportFormat | None,
-        typer.Option("--format", help="waveform file: csv (t_s,u) or mat (MATLAB); default: --out's suffix, else csv"),
+        typer.Option(
+            "--format", help="waveform file: csv (t_s,u_<unit>) or mat (MATLAB); default: --out's suffix, else csv"
+        ),
     ] = None,
     store: StoreOpt = None,
     quiet: QuietOpt = False,

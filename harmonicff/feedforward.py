@@ -44,6 +44,16 @@ PEAK_BEYOND_DATA_WARNED = 1.01
 PEAK_LIMIT_TOLERANCE = 1e-4
 
 
+def csv_column(name: str, unit: str) -> str:
+    """A CSV header cell naming a column and its unit, `name_unit` (u_V, y_mm), quoted as CSV quotes a
+    cell when the unit holds a comma or a quote; `name` alone for no unit, or one with a line break or
+    another character that is not printable (a python plant's own unit string)."""
+    if not unit or not unit.isprintable():
+        return name
+    cell = f"{name}_{unit}"
+    return '"' + cell.replace('"', '""') + '"' if any(c in cell for c in ',"') else cell
+
+
 @dataclass
 class Feedforward:
     """The feedforward input for one reference [SI inside].
@@ -121,10 +131,11 @@ class Feedforward:
         return t, basis @ self.reference.features
 
     def to_csv(self, path: Path, rate_hz: float) -> Path:
-        """Write `t_s,u` rows of one period (u to 17 significant digits)."""
+        """Write one period as rows of t [s] and u [input unit] (u to 17 significant digits) under the header
+        `t_s,u_<unit>` (`t_s,u_V`), as a CSV reference's `t_s,y_<unit>` names its unit (`csv_column`)."""
         t, u = self.waveform(rate_hz)
-        with open(path, "w") as fh:
-            fh.write("t_s,u\n")
+        with open(path, "w", encoding="utf-8") as fh:
+            fh.write(f"t_s,{csv_column('u', self.input_unit)}\n")
             for ti, x in zip(t, u, strict=True):
                 fh.write(f"{ti:.12g},{x:.17g}\n")
         return Path(path)

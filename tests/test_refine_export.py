@@ -1,13 +1,18 @@
 """refine (iterative learning on the plant) and export (waveform, C table, TorchScript generator)."""
 
+import csv
+import io
 import json
 import math
 
 import numpy as np
 import pytest
 import torch
+from hypothesis import given
+from hypothesis import strategies as hs
 
 from harmonicff.errors import UserError
+from harmonicff.feedforward import csv_column
 from harmonicff.integrate import simulate_periods
 from harmonicff.modelio import load_generator
 from harmonicff.periodic_input import SampledInput
@@ -191,12 +196,24 @@ def test_validate_accepts_a_refined_input(quick_runs):
     assert len(said) == 1 and "validated here on the recipe's plant model" in said[0], p.stdout
 
 
+@given(hs.text(max_size=12))
+def test_the_csv_header_names_any_printable_unit_as_a_csv_reader_reads_it(unit):
+    """A python plant's unit is its own string: whatever it holds, the header is one CSV row of two cells,
+    the second u_<unit> as written (quoted where it holds a comma or a quote), or u where it cannot be."""
+    header = f"t_s,{csv_column('u', unit)}"
+    assert "\n" not in header and "\r" not in header
+    cells = next(csv.reader(io.StringIO(header + "\n")))
+    assert cells == ["t_s", f"u_{unit}" if unit and unit.isprintable() else "u"]
+
+
 @pytest.mark.parametrize("plant,ref", [("friction", "sin10deg"), ("eha", "threeharm")])
 def test_exported_waveform_tracks_like_validate(quick_runs, tmp_path, plant, ref):
     st, rec, results = quick_runs[plant]
     val = next(r.summary for r in results if r.summary["reference"] == ref)
     rate = 2 / rec.solver.dt_s  # the integrator's half-step grid: the CSV samples are exactly what RK4 uses
     ex = run_export(st, out=tmp_path / "ff.csv", rate_hz=rate, ref_name=ref)
+    # the file that drives the actuator says what u is in: V for the motor, A for the valve's coil
+    assert ex.waveform_csv.read_text().splitlines()[0] == {"friction": "t_s,u_V", "eha": "t_s,u_A"}[plant]
     data = np.loadtxt(ex.waveform_csv, delimiter=",", skiprows=1)
     assert data.shape == (round(rate * rec.grid.period_s), 2)
     assert f"#define HARMONICFF_U_LEN {data.shape[0]}" in ex.header.read_text()

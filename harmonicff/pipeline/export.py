@@ -159,7 +159,7 @@ def run_export(
     rate_hz : the controller's sample rate [Hz]; must give a whole number of samples per period
     generator_out : also write G here: `.pt2` a torch.export program, `.onnx` an ONNX model (checked
         with onnxruntime against G before it is kept)
-    fmt : "csv" (t_s,u) or "mat" (MATLAB: t, u, y_ref, units, rate, the validate metrics of the task);
+    fmt : "csv" (t_s,u_<input unit>) or "mat" (MATLAB: t, u, y_ref, units, rate, the validate metrics of the task);
         None: from `out`'s suffix (`.csv`, `.mat`; none: csv). A suffix that says otherwise is refused
     **names : the task (`TaskNames`): `ref_name` or `ref_file`, and `from_key` (a generator, or a refine
         artifact whose input is exported; default the newest generator) or `plant`
