@@ -69,6 +69,7 @@ def one_case(
     start_fraction: float | None = None,
     members: int | None = None,  # None: the rig scale's own
     prior_members: int | None = None,  # None: the recipe's [campaign] table, else one
+    reference_density: str = "uniform",
 ) -> dict:
     # an ensemble surrogate changes no round of a campaign: on the same store it refits, replaying nothing
     rec, scale = load_recipe(plant, "rig", {} if members is None else {"surrogate": {"members": members}})
@@ -83,6 +84,7 @@ def one_case(
             seed=seed,
             recipe=rec,
             reference_pool=pool,
+            reference_density=reference_density,
             **({} if start_fraction is None else {"start_fraction": start_fraction}),
             **({} if prior_members is None or kind != "prior" else {"prior_members": prior_members}),
         )
@@ -92,7 +94,8 @@ def one_case(
     start = "" if start_fraction is None else f"-start{start_fraction:g}"
     # a prior of one names no store or row differently: as before prior_members existed
     of_prior = "" if prior_members == 1 else f"-prior{prior_members}"
-    store = Store(root / (name + ("" if pool == 1 else f"-pool{pool}") + start + of_prior))
+    density = "" if reference_density == "uniform" or kind == "one-shot" else f"-{reference_density}"
+    store = Store(root / (name + ("" if pool == 1 else f"-pool{pool}") + start + of_prior + density))
     adapter = virtual_adapter(snr_db=30.0, seed=seed, chains="auto", judge=judge)
     t0, wall0 = time.perf_counter(), time.time()
     if kind == "one-shot":  # the recipe's design, as many signals as the campaign's rig time buys
@@ -114,8 +117,10 @@ def one_case(
     label += "" if start_fraction is None or kind == "one-shot" else f", start {start_fraction:g}"
     label += "" if rec.surrogate.members == 1 else f", surrogate of {rec.surrogate.members}"
     label += "" if prior_members == 1 else f", prior of {prior_members}"
+    label += f", {reference_density} references" if density else ""
     row = {"kind": label, "reference_pool": pool, "start_fraction": start_fraction, "members": rec.surrogate.members}
     row["prior_members"] = prior_members
+    row["reference_density"] = reference_density
     row |= {"budget_s": budget_s, "seed": seed, "rig_seconds": rig_s, "signals": signals, "judge": judge}
     row |= {"surrogate_test_mse": sur.metrics.test_mse, "compute_s": {"acquire": t1 - t0, "generator": t2 - t1}}
     row |= tracking(store, rec, gen.artifact.key, plant)
@@ -222,6 +227,12 @@ def main() -> None:
         help="prior cases: networks the prior pre-trains, member k fine-tuned from member k (default: the "
         "recipe's [campaign] table, else 1)",
     )
+    ap.add_argument(
+        "--reference-density",
+        choices=("uniform", "arcsine"),
+        default="uniform",
+        help="campaigns: how a round draws the class references it targets (Campaign.reference_density)",
+    )
     ap.add_argument("--work", default=".harmonicff-study", help="stores of the cases (cached between runs)")
     ap.add_argument("--out", default="docs/results")
     a = ap.parse_args()
@@ -239,6 +250,7 @@ def main() -> None:
             a.start_fraction,
             a.members,
             a.prior_members,
+            a.reference_density,
         )
         for k, b in cases
         for s in a.seeds

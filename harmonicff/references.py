@@ -309,15 +309,30 @@ def _check_one_period(t: np.ndarray, period_s: float, path, line_of: list[int]) 
         )
 
 
+def arcsine_quantile(u: np.ndarray) -> np.ndarray:
+    """The arcsine law's quantile on [0, 1], (1 - cos(pi u)) / 2: uniform u in, points that crowd both ends
+    of the interval out, with density 1 / (pi sqrt(x (1 - x))) (the Chebyshev nodes' law)."""
+    return 0.5 * (1.0 - np.cos(np.pi * u))
+
+
 def reference_class_features(
-    grid: FrequencyGrid, rc: ReferenceClass, n: int | None = None, seed: int | None = None
+    grid: FrequencyGrid,
+    rc: ReferenceClass,
+    n: int | None = None,
+    seed: int | None = None,
+    density: str = "uniform",
 ) -> np.ndarray:
     """Latin Hypercube draw of the reference class: (n, 2H+1) SI features.
 
     References are spread evenly over every subset of at most `max_extra` extra harmonics; within a
     subset the fundamental amplitude and phase and each extra's amplitude (U(0, decay A1 k1/k) or the DC
-    range) and phase come from one Latin Hypercube.
+    range) and phase come from one Latin Hypercube. With `density = "arcsine"` every amplitude
+    coordinate (the fundamental's, each extra's share of its bound, the DC) goes through
+    `arcsine_quantile` first, so the class's edges (its largest and smallest references, each extra at
+    its bound) are drawn more often; phases stay uniform (a circle has no edge).
     """
+    if density not in ("uniform", "arcsine"):
+        raise ValueError(f"density must be 'uniform' or 'arcsine', got {density!r}")
     n = n or rc.samples
     seed = rc.seed if seed is None else seed
     subsets = [s for r in range(rc.max_extra + 1) for s in itertools.combinations(rc.extra_harmonics, r)]
@@ -332,6 +347,12 @@ def reference_class_features(
             continue
         d = 2 + sum(1 if k == 0 else 2 for k in sub)
         u = qmc.LatinHypercube(d=d, rng=np.random.default_rng(np.random.SeedSequence([seed, c]))).random(int(m))
+        if density == "arcsine":  # the amplitude coordinates: the fundamental's (0), then each extra's first
+            cols, j = [0], 2
+            for k in sub:
+                cols.append(j)
+                j += 1 if k == 0 else 2
+            u[:, cols] = arcsine_quantile(u[:, cols])
         a1 = rc.amplitude[0] + (rc.amplitude[1] - rc.amplitude[0]) * u[:, 0]
         ph = rc.phase[0] + (rc.phase[1] - rc.phase[0]) * u[:, 1]
         rows = slice(row, row + m)

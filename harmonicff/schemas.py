@@ -480,6 +480,13 @@ class Campaign(Schema):
         description="class references drawn per targeted signal; those played are drawn from them with "
         "probability proportional to the ensemble's disagreement on G's input (1: every one drawn is played) [-]",
     )
+    reference_density: Literal["uniform", "arcsine"] = Field(
+        "uniform",
+        description="how a round draws the class references it targets: 'uniform', the class's own Latin "
+        "Hypercube; 'arcsine', each amplitude coordinate of it through the arcsine (Chebyshev) law, so the "
+        "class's edges (its largest references, each extra harmonic at its bound), where its worst error is "
+        "decided and the data is thinnest, are drawn more often [-]",
+    )
     perturbation: Float = Field(
         0.15, ge=0, le=1, description="candidate perturbation around G's input, share of its bin rms [-]"
     )

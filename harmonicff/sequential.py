@@ -166,7 +166,8 @@ def propose(
         rc = recipe.generator.references
         gen, _, _, _, _ = fit_generator(models[0], recipe.grid, recipe.generator, env, display_scale, progress)
         drawn = targeted * plan.reference_pool
-        refs = reference_class_features(recipe.grid, rc, drawn, seed=rc.seed + 1009 * (round_index + 1) + plan.seed)
+        seed = rc.seed + 1009 * (round_index + 1) + plan.seed
+        refs = reference_class_features(recipe.grid, rc, drawn, seed=seed, density=plan.reference_density)
         polishing = plan.polish_proposals and recipe.validation.polish
         if plan.reference_pool > 1 or not polishing:  # polish runs G itself
             with torch.no_grad():

@@ -528,6 +528,53 @@ def test_a_reference_pool_plays_the_references_the_ensemble_is_least_sure_of(qui
     assert plan_config(Campaign(budget_s=100.0, reference_pool=4))["reference_pool"] == 4
 
 
+@pytest.mark.parametrize("kind", ["friction", "eha"])
+def test_arcsine_references_crowd_the_class_edges_and_keep_its_bounds_and_phases(kind, quick_runs):
+    """reference_density = "arcsine": the same class and hypercube, each amplitude coordinate through the
+    arcsine quantile, so its share at the top tenth of its range is P(x > 0.9) = 2 asin(sqrt(0.1)) / pi
+    (0.205; a uniform draw gives 0.1); phases and bounds unchanged; the default keeps every key."""
+    from harmonicff import learning, sequential
+    from harmonicff.pipeline.campaign import plan_config
+    from harmonicff.references import reference_class_features
+
+    rec, _ = load_recipe(kind, "rig")
+    rc = rec.generator.references
+    g, k1 = rec.grid, rc.fundamental
+    uniform, edges = (reference_class_features(g, rc, 6000, seed=5, density=d) for d in ("uniform", "arcsine"))
+    top = 2 * np.arcsin(np.sqrt(0.1)) / np.pi
+    for feats in (uniform, edges):
+        a1 = np.hypot(feats[:, 2 * k1 - 1], feats[:, 2 * k1])
+        assert a1.min() >= rc.amplitude[0] - 1e-12 and a1.max() <= rc.amplitude[1] + 1e-12
+    share = [np.mean((np.hypot(f[:, 2 * k1 - 1], f[:, 2 * k1]) - rc.amplitude[0]) / np.ptp(rc.amplitude) > 0.9)
+             for f in (uniform, edges)]  # fmt: skip
+    assert share[0] == pytest.approx(0.1, abs=0.01) and share[1] == pytest.approx(top, abs=0.01)
+    # an extra harmonic's amplitude as a share of its bound decay A1 k1 / k: the same law where it is drawn
+    extras = [h for h in rc.extra_harmonics if h != 0]  # the friction class has none
+    for feats, want in ((uniform, 0.1), (edges, top)) if extras else ():
+        k = extras[0]
+        a1, ak = np.hypot(feats[:, 2 * k1 - 1], feats[:, 2 * k1]), np.hypot(feats[:, 2 * k - 1], feats[:, 2 * k])
+        x = ak[ak > 0] / (rc.extra_decay * a1[ak > 0] * k1 / k)
+        assert x.max() <= 1 + 1e-12 and np.mean(x > 0.9) == pytest.approx(want, abs=0.02)
+    # phases: uniform either way (the fundamental's, over the whole circle)
+    phase = np.arctan2(edges[:, 2 * k1 - 1], -edges[:, 2 * k1]) % (2 * np.pi)
+    assert np.histogram(phase, bins=8, range=(0, 2 * np.pi))[0].min() > 0.9 * len(phase) / 8
+    with pytest.raises(ValueError, match="density"):
+        reference_class_features(g, rc, 10, density="edges")
+    assert "reference_density" not in plan_config(Campaign(budget_s=100.0))
+    assert plan_config(Campaign(budget_s=100.0, reference_density="arcsine"))["reference_density"] == "arcsine"
+    # a round's targeted proposals take it: other references, so other inputs
+    st, qrec, _ = quick_runs[kind]
+    data = open_zarr(st.latest("spectra", plant=kind))
+    ok = data["usable"][:]
+    U, Y = data["U"][:][ok], data["Y"][:][ok]
+    models = sequential.train_ensemble(U, Y, qrec, 2, 0, None, epochs=5)
+    env, scale = learning.training_envelope(U), float(data.attrs["display_scale"])
+    base = dict(budget_s=100.0, candidates=1, explore_fraction=0.0)
+    one = sequential.propose(models, env, qrec, Campaign(**base), 6, 1, scale)
+    arc = sequential.propose(models, env, qrec, Campaign(**base, reference_density="arcsine"), 6, 1, scale)
+    assert one.targeted == arc.targeted == 6 and not np.allclose(np.sort(one.features, 0), np.sort(arc.features, 0))
+
+
 @pytest.mark.parametrize(
     ("plant", "args", "expected"),
     [

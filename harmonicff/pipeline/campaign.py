@@ -121,7 +121,12 @@ def campaign_plan(
         raise UserError(f"campaign {first_error(exc)}") from None
 
 
-OPT_IN = {"polish_proposals": False, "reference_pool": 1, "prior_members": 1}  # options added later, and their defaults
+OPT_IN = {
+    "polish_proposals": False,
+    "reference_pool": 1,
+    "prior_members": 1,
+    "reference_density": "uniform",
+}  # options added later, and their defaults
 
 
 def plan_config(plan: Campaign) -> dict:
