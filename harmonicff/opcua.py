@@ -178,6 +178,12 @@ class OpcUaAdapter(RigAdapter):
         ua = asyncua.ua
         async with asyncua.Client(self.endpoint, timeout=self.connect_timeout_s) as client:
             nodes = await _nodes(client, self.endpoint)
+            if str(await nodes["Status"].read_value()) == "running":  # before a value of this batch is written
+                raise UserError(
+                    f"the OPC UA rig at {self.endpoint} reports 'running': a batch is still playing on it (one an "
+                    "earlier, killed harmonicff started, or another client's). Nothing was uploaded: two batches "
+                    "must not drive one rig. Let it finish or stop it on the rig, then rerun"
+                )
             batch = (int(await nodes["DoneBatchId"].read_value()) + 1) % 2**32
             for name, value in (
                 ("SampleRateHz", rate_hz),

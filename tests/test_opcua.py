@@ -190,6 +190,35 @@ def test_an_opc_ua_rig_that_lies_faults_or_stalls_is_an_error_and_nothing_is_imp
     assert not list((tmp_path / "store").rglob("rig.json"))  # no account of a batch that was not delivered
 
 
+def test_a_batch_is_not_uploaded_while_the_rig_still_plays_another(tmp_path):
+    """A rerun after a killed harmonicff (or a second client) found the rig running the batch it had
+    started and uploaded its own table over it and triggered it. Now it is refused before anything is
+    written, and the batch that plays finishes as it was uploaded."""
+    import threading
+
+    rec, scale = small()
+
+    def slow(table, rate_hz, periods):
+        time.sleep(6)
+        return honest(table, rate_hz, periods)
+
+    first: dict = {}
+    with server_in_thread(slow) as endpoint:
+
+        def play_first():
+            first["res"] = run_acquire(rec, Store(tmp_path / "a"), OpcUaAdapter(endpoint, timeout_s=60), scale=scale)
+
+        th = threading.Thread(target=play_first)
+        th.start()
+        time.sleep(3)  # the first batch uploaded and running
+        with pytest.raises(UserError, match="reports 'running': a batch is still playing on it.*Nothing was uploaded"):
+            run_acquire(rec, Store(tmp_path / "b"), OpcUaAdapter(endpoint, timeout_s=60), scale=scale)
+        th.join(60)
+    art = first["res"].artifact
+    assert np.allclose(open_zarr(art)["y"][:], 0.5 * open_zarr(art)["u"][:], atol=1e-12)  # its own table, whole
+    assert Store(tmp_path / "b").artifacts() == []
+
+
 def test_the_honest_test_server_is_imported(tmp_path):
     """The hostile cases above differ from this one only in what they change: this one is imported."""
     rec, scale = small()
