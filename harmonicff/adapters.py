@@ -29,7 +29,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -144,12 +144,8 @@ class CommandAdapter(RigAdapter):
 
     @contextlib.contextmanager
     def claim(self, folder: Path) -> Iterator[None]:
-        here = folder.resolve()
-        if self._claimed == here:  # play_on inside acquire's or a refine trial's claim of the same folder
-            yield
-            return
         with claim_folder(folder) as fd:
-            self._held, self._claimed = fd, here
+            self._held, self._claimed = fd, folder.resolve()
             try:
                 yield
             finally:
@@ -277,14 +273,18 @@ def read_rig_run(folder: Path, adapter: str, wall_seconds: float) -> RigRun:
     return RigRun(adapter, float(seconds), signals, description, wall_seconds, tuple(float(x) for x in per))
 
 
-def play_on(adapter: RigAdapter, folder: Path) -> RigRun:
+def play_on(adapter: RigAdapter, folder: Path, prepare: Callable[[], object] | None = None) -> RigRun:
     """Have `adapter` play `folder`: first remove what an earlier play left there (its recordings must not
     outlive it: a rig that then writes nothing has recorded nothing), then write which rig plays it (read
     by `recorded_on`). Both happen before the rig starts, and a rig writes its rig.json last, so a kill at
-    any point leaves no finished recording beside another rig's name."""
+    any point leaves no finished recording beside another rig's name. `prepare` (the batch's export) runs
+    between the two; all of it under the adapter's claim of the folder, so nothing is cleared or exported
+    under a rig command a killed harmonicff left playing there."""
     folder.mkdir(parents=True, exist_ok=True)
     with adapter.claim(folder):  # refused while a command an earlier, killed run started still plays it
         clear_recordings(folder)
+        if prepare is not None:  # the batch exported into the folder: under the claim, after the clearing
+            prepare()
         note = {"format": PLAYED_BY_FORMAT, "rig": adapter.identity()}
         (folder / PLAYED_BY_JSON).write_text(json.dumps(note, indent=2))
         return adapter.play(folder)

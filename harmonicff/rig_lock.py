@@ -17,13 +17,16 @@ import contextlib
 import datetime
 import json
 import os
+import re
 import shlex
+import stat
 from collections.abc import Iterator
 from pathlib import Path
 
 from .errors import UserError
 
 RIG_LOCK = ".rig-command.lock"  # in the batch folder; never removed with a play's recordings
+STARTED = re.compile(r"\d{4}-\d\d-\d\d \d\d:\d\d:\d\d")  # what note_holder writes; anything else is not shown
 MAX_NOTE_BYTES = 4096  # what the lock file says of its holder is read as data, at most this much
 
 
@@ -45,12 +48,17 @@ def claim_folder(folder: Path) -> Iterator[int | None]:
 
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        fd = os.open(folder / RIG_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        # never through a link (the note is written into the file: a link would truncate what it names),
+        # and no wait on a pipe of that name
+        fd = os.open(folder / RIG_LOCK, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o644)
     except OSError as exc:
         raise UserError(
             f"{folder / RIG_LOCK}: cannot be created ({exc.strerror}); nothing was played: the batch folder must "
-            "be a folder you can write to (the rig writes its recordings there)"
+            "be a folder you can write to (the rig writes its recordings there), and the lock not a link"
         ) from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise UserError(f"{folder / RIG_LOCK}: not a regular file (a pipe or device); nothing was played: remove it")
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -94,7 +102,7 @@ def _held_message(folder: Path, fd: int) -> str:
         return v if isinstance(v, int) and not isinstance(v, bool) and v > 0 else None
 
     pgid, pid, started = number("process_group"), number("harmonicff_pid"), note.get("started_utc")
-    when = f", started {started} UTC" if isinstance(started, str) and len(started) <= 40 else ""
+    when = f", started {started} UTC" if isinstance(started, str) and STARTED.fullmatch(started) else ""
     if pgid:
         who, stop = f"the rig command in process group {pgid}{when}", f"stop it (`kill -TERM -- -{pgid}`)"
     else:

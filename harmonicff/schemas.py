@@ -130,6 +130,9 @@ class FrequencyGrid(Schema):
 
 
 # ------------------------------------------------------------------------------------------- plants
+_PLANT_TABLES = tomllib.loads((resources.files(__package__) / "plant_parameters.toml").read_text(encoding="utf-8"))
+
+
 def _parameter_fields(plant: str) -> dict[str, Any]:
     """The fields of a built-in plant's physical parameters, from its table in plant_parameters.toml.
 
@@ -143,10 +146,9 @@ def _parameter_fields(plant: str) -> dict[str, Any]:
         name -> (type, Field) for `pydantic.create_model`: the default, the bound and a description
         that names the parameter's SI unit.
     """
-    text = (resources.files(__package__) / "plant_parameters.toml").read_text(encoding="utf-8")
     bounds = {"> 0": {"gt": 0}, ">= 0": {"ge": 0}}
     fields: dict[str, Any] = {}
-    for name, row in tomllib.loads(text)[plant].items():
+    for name, row in _PLANT_TABLES[plant].items():
         description = f"{row['meaning']} {name} [{row['unit']}]"
         fields[name] = (Float, Field(float(row["default"]), **bounds[row["bound"]], description=description))
     return fields

@@ -2,6 +2,7 @@
 is data (a hostile file gives a plain message, never its text). The kill -9 case end to end is
 test_acquire.py::test_a_rig_command_a_killed_harmonicff_left_running_is_not_played_beside."""
 
+import json
 import os
 
 import pytest
@@ -59,3 +60,32 @@ def test_a_folder_that_cannot_hold_the_lock_is_refused_before_anything_plays(tmp
         with pytest.raises(UserError, match="cannot be created .*nothing was played"):
             with claim_folder(folder):
                 pass
+
+
+def test_a_lock_that_is_a_link_or_a_pipe_is_refused_and_what_it_names_is_untouched(tmp_path):
+    """The holder's note is written into the lock: through a link it would truncate the file the link
+    names (a colleague's folder with `.rig-command.lock -> design.csv`); a pipe of that name would be no lock."""
+    precious = tmp_path / "design.csv"
+    precious.write_text("keep me\n")
+    linked = tmp_path / "linked"
+    linked.mkdir()
+    (linked / RIG_LOCK).symlink_to(precious)
+    with pytest.raises(UserError, match="cannot be created .*not a link"):
+        with claim_folder(linked):
+            pass
+    assert precious.read_text() == "keep me\n"
+    piped = tmp_path / "piped"
+    piped.mkdir()
+    os.mkfifo(piped / RIG_LOCK)
+    with pytest.raises(UserError, match="not a regular file"):
+        with claim_folder(piped):
+            pass
+
+
+def test_a_start_time_that_is_not_one_is_not_shown(tmp_path):
+    folder = tmp_path / "batch"
+    with claim_folder(folder):
+        note = {"process_group": 77, "started_utc": "\x1b[31m[bold]now[/bold]"}
+        (folder / RIG_LOCK).write_text(json.dumps(note))
+        said = refusal(folder)
+    assert "process group 77" in said and "started" not in said and "\x1b" not in said

@@ -13,7 +13,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from ..adapters import RIG_JSON, RigAdapter, clear_recordings, play_on, read_rig_run, recorded_on, rig_digest
+from ..adapters import RIG_JSON, RigAdapter, play_on, read_rig_run, recorded_on, rig_digest
 from ..errors import UserError
 from ..progress import ProgressSink, SilentProgress
 from ..rigfiles import read_excitation
@@ -70,11 +70,12 @@ def run_acquire(
     else:
         if same:
             progress.log(f"acquire: {folder} holds this batch recorded on another rig; this rig plays it anew")
-        with adapter.claim(folder):  # nothing cleared or exported under a rig command still playing the folder
-            clear_recordings(folder)  # before the export: a kill before the play leaves no old rig.json by it
+        progress.log(f"acquire: playing {recipe.excitation.samples} signals on the {adapter.name} rig ({folder})")
+
+        def export() -> None:  # after play_on cleared the old recordings: a kill before the play leaves no old rig.json
             run_excite(recipe, folder, scale=scale, rate_hz=rate_hz, fmt="zarr", force=True)
-            progress.log(f"acquire: playing {recipe.excitation.samples} signals on the {adapter.name} rig ({folder})")
-            run = play_on(adapter, folder)
+
+        run = play_on(adapter, folder, prepare=export)
     progress.log(f"acquire: {run.rig_seconds:.6g} s of rig time ({run.rig_seconds / 3600:.3g} h)")
     return run_import(folder, store, recipe=recipe, scale=scale, periods=periods, progress=progress, rig=run.manifest())
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..adapters import MAX_RECORD_PERIODS, RigAdapter, clear_recordings, play_on, read_rig_run, recorded_on
+from ..adapters import MAX_RECORD_PERIODS, RigAdapter, play_on, read_rig_run, recorded_on
 from ..errors import UserError
 from ..progress import ProgressSink, SilentProgress
 from ..rigfiles import read_excitation
@@ -82,14 +82,15 @@ class RigTrials:
         if recorded:
             run = read_rig_run(folder, self.adapter.name, 0.0)
         else:
-            with self.adapter.claim(folder):  # nothing cleared or exported under a command still playing it
-                clear_recordings(folder)  # before the export: a kill before the play leaves no old rig.json by it
-                table = feature_table(feats, self.recipe.grid.bins)
+            table = feature_table(feats, self.recipe.grid.bins)
+
+            def export() -> None:  # after play_on cleared the old recordings
                 export_features(
                     self.recipe, folder, feats, table, rate_hz=self.rate_hz, record_periods=self.periods,
                     note=f"refine trial {trial}",
                 )  # fmt: skip
-                run = play_on(self.adapter, folder)
+
+            run = play_on(self.adapter, folder, prepare=export)
         imp = run_import(
             folder, self.store, recipe=self.recipe, periods=self.periods, progress=self.progress, rig=run.manifest()
         )
