@@ -35,7 +35,7 @@ from pathlib import Path
 
 from .errors import UserError
 from .rig_lock import claim_folder, note_holder
-from .rigfiles import RECORDING_JSON, read_json_object
+from .rigfiles import RECORDING_JSON, read_json_object, write_text_in
 from .store import canonical_json
 
 RIG_JSON = "rig.json"
@@ -286,7 +286,7 @@ def play_on(adapter: RigAdapter, folder: Path, prepare: Callable[[], object] | N
         if prepare is not None:  # the batch exported into the folder: under the claim, after the clearing
             prepare()
         note = {"format": PLAYED_BY_FORMAT, "rig": adapter.identity()}
-        (folder / PLAYED_BY_JSON).write_text(json.dumps(note, indent=2))
+        write_text_in(folder, PLAYED_BY_JSON, json.dumps(note, indent=2))  # a link there is replaced
         return adapter.play(folder)
 
 

@@ -45,7 +45,7 @@ import numpy as np
 
 from .adapters import RIG_FORMAT, RIG_JSON, RigAdapter, RigRun, check_snr, check_timeout, read_rig_run
 from .errors import UserError
-from .rigfiles import read_excitation, write_recording_meta
+from .rigfiles import read_excitation, write_recording_meta, write_text_in
 
 NAMESPACE = "urn:harmonicff:rig"
 OBJECT = "HarmonicffRig"
@@ -302,7 +302,7 @@ def write_logs(folder: Path, logs: dict, endpoint: str) -> None:
         "per_signal_s": per.tolist(),
         "rig": {**desc, "endpoint": endpoint},
     }
-    (folder / RIG_JSON).write_text(json.dumps(run, indent=2))
+    write_text_in(folder, RIG_JSON, json.dumps(run, indent=2))
 
 
 # ------------------------------------------------------------------------------------------- server

@@ -28,7 +28,7 @@ from .errors import UserError
 from .feedforward import require_sample_rate
 from .recipes import plant_params, validate_recipe, with_plant_overrides
 from .resources import require_resources, rig_log_needs
-from .rigfiles import read_excitation, read_numeric_csv, regular_file
+from .rigfiles import read_excitation, read_numeric_csv, regular_file, write_text_in
 from .spectral import analyse
 from .virtual_rig import RECORD_CHUNK, record_to_zarr
 
@@ -142,7 +142,7 @@ def play_folder(
             "settling_judged_from": "the noisy output" if judge == "noisy" else "the model's output",
         },
     }
-    (folder / RIG_JSON).write_text(json.dumps(run, indent=2))
+    write_text_in(folder, RIG_JSON, json.dumps(run, indent=2))
     return run
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import warnings
 from dataclasses import dataclass, field
@@ -59,6 +60,27 @@ def regular_file(path: Path, folder: Path, max_bytes: int = MAX_RECORDING_BYTES)
     if real.stat().st_size > max_bytes:
         raise UserError(f"{path}: larger than {max_bytes >> 20} MiB: not a file harmonicff reads")
     return path
+
+
+def write_text_in(folder: Path, name: str, text: str) -> Path:
+    """Write `text` (UTF-8) as the file `name` in `folder`, a folder a rig or its user writes in too: into a
+    new file there first, then renamed over `name`, so a link standing at `name` is replaced, never written
+    through (a planted played_by.json -> ~/.bashrc leaves ~/.bashrc as it was), and a kill leaves the old
+    file or the new one, never half of one."""
+    folder.mkdir(parents=True, exist_ok=True)
+    target = folder / name
+    tmp = folder / f".{name}.{os.getpid()}.tmp"
+    if tmp.is_symlink() or tmp.exists():  # one a killed run of this pid left
+        tmp.unlink()
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o644)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, target)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return target
 
 
 def read_json_object(path: Path, what: str) -> dict:
@@ -115,9 +137,7 @@ def write_excitation(
         written.append(folder / "inputs.zarr")
     else:
         raise UserError(f"unknown export format {fmt!r}: use csv or zarr")
-    p = folder / EXCITATION_JSON
-    p.write_text(json.dumps(meta, indent=2))
-    written.append(p)
+    written.append(write_text_in(folder, EXCITATION_JSON, json.dumps(meta, indent=2)))
     return written
 
 
@@ -441,4 +461,4 @@ def write_recording_meta(
         meta["u_range"] = list(u_range)
     if y_range is not None:
         meta["y_range"] = list(y_range)
-    (folder / RECORDING_JSON).write_text(json.dumps(meta, indent=2))
+    write_text_in(folder, RECORDING_JSON, json.dumps(meta, indent=2))

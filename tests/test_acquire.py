@@ -3,6 +3,7 @@ The rig time it reports is the rig's own clock; a failing, slow or lying rig is 
 
 import json
 import math
+import os
 import shlex
 import sys
 from pathlib import Path
@@ -558,3 +559,84 @@ def test_acquire_plays_at_the_rate_it_is_given_and_refuses_one_the_rig_cannot_pl
         assert p.returncode == 2 and "samples per period" in p.stderr and "Traceback" not in p.stderr, p.stderr
     assert account.read_bytes() == played and Store(store).artifacts("import") == [imp]
     assert not (Store(store).root / "campaigns").exists()
+
+
+def test_a_link_planted_in_a_rig_folder_is_replaced_not_written_through(tmp_path):
+    """A rig folder is written by the rig and its user too: a link standing where harmonicff writes
+    played_by.json (or a campaign's notes, or excitation.json) is replaced by the file, and the file it
+    pointed at keeps every byte (before, played_by.json was written through the link)."""
+    from harmonicff.adapters import PLAYED_BY_JSON, play_on, played_by
+    from harmonicff.rigfiles import write_text_in
+
+    folder, outside = tmp_path / "batch", tmp_path / "precious.txt"
+    folder.mkdir()
+    outside.write_text("a user's file\n")
+    (folder / PLAYED_BY_JSON).symlink_to(outside)
+    silent = CommandAdapter(_command("pass"))  # records nothing: play_on has written its note by then
+    with pytest.raises(UserError, match="left no recording.json"):
+        play_on(silent, folder)
+    assert outside.read_text() == "a user's file\n"
+    assert not (folder / PLAYED_BY_JSON).is_symlink() and played_by(folder) == silent.identity()
+    (folder / "round.json").symlink_to(outside)
+    write_text_in(folder, "round.json", '{"a": 1}')
+    assert outside.read_text() == "a user's file\n" and json.loads((folder / "round.json").read_text()) == {"a": 1}
+    assert sorted(p.name for p in folder.iterdir()) == sorted([PLAYED_BY_JSON, "round.json", ".rig-command.lock"])
+
+
+def test_a_player_a_killed_rig_command_started_without_the_lock_is_not_played_beside(tmp_path):
+    """The rig script starts its player with Python's subprocess (which closes the inherited lock) and
+    harmonicff is killed: the player goes on, holding no lock. The rerun refuses while the command's
+    process group has a process (exit 2, naming it; nothing cleared, exported or played), and once the
+    player has finished reads its recording back."""
+    import signal
+    import time
+
+    from harmonicff.rig_lock import RIG_LOCK
+
+    from .conftest import cli
+    from .test_campaign import plays, rig_wrapper
+
+    player = (
+        "import sys, time\nfrom pathlib import Path\nfrom harmonicff.rig_process import main\n"
+        "while not (Path(sys.argv[2]) / 'release').exists():\n    time.sleep(0.05)\n"
+        "assert main([sys.argv[1], '--snr', '30', '--chains', '16']) == 0\n"
+    )
+    body = (
+        "import subprocess\n"
+        f"here = Path({str(tmp_path)!r})\n"
+        "if not (here / 'killed').exists():\n"
+        "    (here / 'killed').write_text(str(os.getpgrp()))\n"
+        f"    p = subprocess.Popen([sys.executable, '-c', {player!r}, str(folder), str(here)],\n"
+        "                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)\n"
+        "    (here / 'player').write_text(str(p.pid))\n"
+        "    os.kill(os.getppid(), signal.SIGKILL)\n"
+        "    sys.exit(0)\n"
+        "play()\n"
+    )
+    command = rig_wrapper(tmp_path, body)
+    store = tmp_path / "store"
+    args = ["acquire", "--plant", "friction", "--scale", "quick", "--rig", "command", "--rig-command", command]
+    args += ["--samples", str(SIGNALS), "--quiet"]
+    assert cli(*args, store=store).returncode == -signal.SIGKILL
+    (folder,) = store.glob("rig-runs/*")
+    pgid, player_pid = int((tmp_path / "killed").read_text()), int((tmp_path / "player").read_text())
+    before = {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file() and p.name != RIG_LOCK}
+    try:
+        again = cli(*args, store=store, check=2)
+        assert f"ran in process group {pgid}, and a process of that group still runs" in again.stderr
+        assert plays(tmp_path) == [folder.name]
+        after = {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file() and p.name != RIG_LOCK}
+        assert after == before
+    finally:
+        (tmp_path / "release").write_text("")
+    deadline = time.monotonic() + 120
+    while True:  # the player ends once it has played: its group is then empty
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            break
+        assert time.monotonic() < deadline, f"the player {player_pid} did not finish"
+        time.sleep(0.1)
+    done = cli(*args, store=store, check=0)
+    assert plays(tmp_path) == [folder.name] and (folder / RIG_JSON).is_file()  # read back, not played again
+    assert done.stdout.strip()

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import zarr
 from hypothesis import given
 from hypothesis import strategies as hs
 
@@ -48,6 +49,12 @@ def test_refine_drives_input_bin_error_below_one_percent_of_paper(quick_runs, pl
     assert m["max_abs_error"] < m["initial_max_abs_error"]
     hist = json.loads(r.artifact.file("report.json").read_text())["history"]
     assert len(hist) == QUICK_TRIALS + 1 and r.artifact.file("figures/refine.png").is_file()
+    # u.csv: one period of the refined input under a header naming its unit, as export's CSV does
+    rows = list(csv.reader(r.artifact.file("u.csv").open(encoding="utf-8")))
+    assert rows[0] == ["t_s", {"friction": "u_V", "eha": "u_A"}[plant]]
+    feats = zarr.open_group(str(r.artifact.file("input.zarr")), mode="r")["u_features"][:]
+    wave = synthesise(feats[None, :], rec.grid.harmonics, rec.solver.record_samples_per_period)[0]
+    np.testing.assert_allclose([float(x[1]) for x in rows[1:]], wave, rtol=1e-9, atol=1e-12)
 
 
 @pytest.mark.parametrize(

@@ -41,6 +41,7 @@ HOSTILE = [
     b'{"process_group": 1e400}',
     b'{"started_utc": "' + b"x" * 5000 + b'"}',
     b"{" * 100_000,
+    b'{"process_group": 99999999999999999999999}',
 ]
 
 
@@ -52,6 +53,17 @@ def test_what_the_lock_file_says_is_read_as_data(tmp_path, note):
         said = refusal(folder)
     assert "a process of unknown group" in said and "rm -rf" not in said and "xxxxx" not in said
     assert f"stop the process that holds {folder / RIG_LOCK}" in said and len(said) < 800
+
+
+@pytest.mark.parametrize("note", HOSTILE, ids=range(len(HOSTILE)))
+def test_a_free_lock_whose_note_is_not_one_is_claimed(tmp_path, note):
+    """The note of a free lock is asked whether its group still runs: one that names no group (garbage,
+    a number no process group can have) is claimed, never a traceback."""
+    folder = tmp_path / "batch"
+    folder.mkdir()
+    (folder / RIG_LOCK).write_bytes(note)
+    with claim_folder(folder) as fd:
+        assert json.loads(os.pread(fd, 4096, 0)) == {"harmonicff_pid": os.getpid()}
 
 
 def test_a_folder_that_cannot_hold_the_lock_is_refused_before_anything_plays(tmp_path):
@@ -89,3 +101,57 @@ def test_a_start_time_that_is_not_one_is_not_shown(tmp_path):
         (folder / RIG_LOCK).write_text(json.dumps(note))
         said = refusal(folder)
     assert "process group 77" in said and "started" not in said and "\x1b" not in said
+
+
+def test_a_group_the_last_command_left_running_without_the_lock_is_refused_until_it_ends(tmp_path):
+    """A rig script whose player or logger closed the lock it inherited (Python's subprocess does so by
+    default) plays on after a killed harmonicff without holding the lock; it is still in the command's
+    process group, which the note of the killed run names: refused while that group has a process, free
+    once it has none. A note harmonicff finished (it saw its command end) names no group to ask after."""
+    import subprocess
+    import sys
+
+    folder = tmp_path / "batch"
+    left = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"], process_group=0, close_fds=True)
+    try:
+        with claim_folder(folder) as fd:
+            note_holder(fd, left.pid, ["rig.sh", str(folder)])
+            # harmonicff killed here: the note of a command it never saw end stays in the file
+            killed_note = os.pread(fd, 4096, 0)
+        (folder / RIG_LOCK).write_bytes(killed_note)
+        said = refusal(folder)
+        assert f"ran in process group {left.pid}, and a process of that group still runs" in said
+        assert f"kill -TERM -- -{left.pid}" in said and f"ps -o pid,args -g {left.pid}" in said
+        assert (folder / RIG_LOCK).read_bytes() == killed_note  # a refusal leaves the note for the next rerun
+    finally:
+        left.kill()
+        left.wait()
+    with claim_folder(folder) as fd:  # the group has no process left: claimed
+        assert str(left.pid).encode() not in os.pread(fd, 4096, 0)
+    with claim_folder(folder) as fd:  # and a command harmonicff saw end leaves no group in the note
+        note_holder(fd, os.getpid() + 1, ["rig.sh"])
+    assert json.loads((folder / RIG_LOCK).read_text()) == {"harmonicff_pid": os.getpid()}
+
+
+@pytest.mark.skipif(not os.path.isfile("/proc/self/stat"), reason="tells a zombie from a process by /proc")
+def test_a_group_left_only_with_a_process_nobody_reaped_is_not_running(tmp_path):
+    """A process that has ended but was not reaped (no init reaps orphans in some containers) answers
+    signal 0; it plays nothing, so its group does not hold the folder."""
+    import subprocess
+    import sys
+    import time
+
+    folder = tmp_path / "batch"
+    ended = subprocess.Popen([sys.executable, "-c", "pass"], process_group=0)
+    try:
+        deadline = time.monotonic() + 30
+        while open(f"/proc/{ended.pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z":
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        os.killpg(ended.pid, 0)  # the zombie answers: a signal-0 test alone would refuse
+        (folder).mkdir()
+        (folder / RIG_LOCK).write_text(json.dumps({"harmonicff_pid": 1, "process_group": ended.pid}))
+        with claim_folder(folder):
+            pass
+    finally:
+        ended.wait()

@@ -47,7 +47,7 @@ def test_validate_report_files_and_numbers(quick_runs, plant):
         assert np.max(np.abs(e)) == pytest.approx(m["max_abs_error"], rel=1e-9)
         # u.csv is one period of the played input at the recorded rate
         rows = list(csv.reader(a.file("u.csv").open()))
-        assert rows[0] == ["t_s", "u"] and len(rows) == spp + 1
+        assert rows[0] == ["t_s", {"friction": "u_V", "eha": "u_A"}[plant]] and len(rows) == spp + 1
         assert float(rows[1][1]) == pytest.approx(g["u"][row, 0], rel=1e-9)
 
 

@@ -36,7 +36,7 @@ from ..modelio import load_surrogate
 from ..progress import ProgressSink, SilentProgress
 from ..resources import campaign_round_memory, require_resources, require_training_fits
 from ..results import CampaignMetrics
-from ..rigfiles import EXCITATION_JSON, read_json_object
+from ..rigfiles import EXCITATION_JSON, read_json_object, write_text_in
 from ..schemas import Campaign, Recipe, first_error
 from ..sequential import (
     Proposal,
@@ -390,7 +390,7 @@ def _play(folder: Path, adapter: RigAdapter, progress: ProgressSink, r: int):
 def _write_round_note(folder: Path, proposal: Proposal) -> None:
     note = {k: v for k, v in asdict(proposal).items() if k != "features"}
     note["disagreement_median"] = None if math.isnan(proposal.disagreement_median) else proposal.disagreement_median
-    (folder / "proposal.json").write_text(json.dumps(note, indent=2))
+    write_text_in(folder, "proposal.json", json.dumps(note, indent=2))
 
 
 def _round_record(r, folder, imp, run, U, Y, ok, data, models, recipe, plan, prior_state, display_scale) -> RoundRecord:
@@ -409,7 +409,7 @@ def _round_record(r, folder, imp, run, U, Y, ok, data, models, recipe, plan, pri
         r, folder.name, imp.artifact.key, int(imp.metrics.signals), int(imp.metrics.usable), float(run.rig_seconds),
         per, note.get("targeted", 0), note.get("explored", 0), note.get("capped", 0), err,
     )  # fmt: skip
-    path.write_text(json.dumps(asdict(rec), indent=2))
+    write_text_in(folder, ROUND_JSON, json.dumps(asdict(rec), indent=2))
     return rec
 
 

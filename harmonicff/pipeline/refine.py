@@ -35,6 +35,7 @@ from torch.func import jacrev
 
 from ..adapters import RigAdapter
 from ..errors import UserError
+from ..feedforward import csv_column
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights, j_ff
 from ..plants import build_plant
@@ -393,9 +394,9 @@ def _write_outputs(
 ) -> None:
     spp = recipe.solver.record_samples_per_period
     wave = synthesise(u[None, :], recipe.grid.harmonics, spp)[0]
-    with open(tmp / "u.csv", "w", newline="") as fh:
+    with open(tmp / "u.csv", "w", newline="", encoding="utf-8") as fh:
+        fh.write(f"t_s,{csv_column('u', input_unit)}\r\n")  # the unit, as export's CSV names it
         w = csv.writer(fh)
-        w.writerow(["t_s", "u"])
         for i, x in enumerate(wave):
             w.writerow([f"{i * recipe.grid.period_s / spp:.9g}", f"{x:.12g}"])
     g = zarr.open_group(str(tmp / "input.zarr"), mode="w")

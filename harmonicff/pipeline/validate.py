@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import zarr
 
+from ..feedforward import csv_column
 from ..linear_gains import (
     LocalGains,
     bla_of_sums,
@@ -431,9 +432,9 @@ def _write_signals(tmp: Path, recipe: Recipe, played: Played, names: list[str], 
     """u.csv: one period of the headline input (the one the metrics describe); signals.zarr: every input played."""
     spp = recipe.solver.record_samples_per_period
     t1 = played.t[:spp]
-    with open(tmp / "u.csv", "w", newline="") as fh:
+    with open(tmp / "u.csv", "w", newline="", encoding="utf-8") as fh:
+        fh.write(f"t_s,{csv_column('u', played.input_unit)}\r\n")  # the unit, as export's CSV names it
         w = csv.writer(fh)
-        w.writerow(["t_s", "u"])
         for t, u in zip(t1, played.u[row, :spp], strict=True):
             w.writerow([f"{t:.9g}", f"{u:.12g}"])
     g = zarr.open_group(str(tmp / "signals.zarr"), mode="w")
