@@ -228,6 +228,22 @@ def test_a_ctrl_c_while_the_rig_plays_stops_the_rig_command_and_what_it_started(
     assert not (out / "late").exists()
 
 
+def _acquire_killed_by_its_rig(tmp_path, body: str) -> tuple[list, Path, Path]:
+    """An acquire through the command adapter whose rig script (`body`, rig_wrapper's) kills harmonicff
+    with SIGKILL: its CLI arguments, the store and the batch folder it left."""
+    import signal
+
+    from .conftest import cli
+    from .test_campaign import rig_wrapper
+
+    store = tmp_path / "store"
+    args = ["acquire", "--plant", "friction", "--scale", "quick", "--rig", "command"]
+    args += ["--rig-command", rig_wrapper(tmp_path, body), "--samples", str(SIGNALS), "--quiet"]
+    assert cli(*args, store=store).returncode == -signal.SIGKILL
+    (folder,) = store.glob("rig-runs/*")
+    return args, store, folder
+
+
 def test_a_rig_command_a_killed_harmonicff_left_running_is_not_played_beside(tmp_path):
     """kill -9 of harmonicff leaves its rig command running (in a process group of its own, nobody stops
     it). The rerun played the same folder again beside it: two commands driving one rig, and the batch
@@ -235,13 +251,12 @@ def test_a_rig_command_a_killed_harmonicff_left_running_is_not_played_beside(tmp
     lives (exit 2, naming its process group; nothing cleared, exported or played), and once it has
     finished reads its recording back instead of playing the batch again."""
     import fcntl
-    import signal
     import time
 
     from harmonicff.rig_lock import RIG_LOCK
 
     from .conftest import cli
-    from .test_campaign import plays, rig_wrapper
+    from .test_campaign import plays
 
     body = (
         "import time\n"
@@ -253,12 +268,7 @@ def test_a_rig_command_a_killed_harmonicff_left_running_is_not_played_beside(tmp
         "        time.sleep(0.05)\n"
         "play()\n"
     )
-    command = rig_wrapper(tmp_path, body)
-    store = tmp_path / "store"
-    args = ["acquire", "--plant", "friction", "--scale", "quick", "--rig", "command", "--rig-command", command]
-    args += ["--samples", str(SIGNALS), "--quiet"]
-    assert cli(*args, store=store).returncode == -signal.SIGKILL
-    (folder,) = store.glob("rig-runs/*")
+    args, store, folder = _acquire_killed_by_its_rig(tmp_path, body)
     pgid = int((tmp_path / "killed").read_text())
     before = {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file() and p.name != RIG_LOCK}
     try:
@@ -588,13 +598,12 @@ def test_a_player_a_killed_rig_command_started_without_the_lock_is_not_played_be
     harmonicff is killed: the player goes on, holding no lock. The rerun refuses while the command's
     process group has a process (exit 2, naming it; nothing cleared, exported or played), and once the
     player has finished reads its recording back."""
-    import signal
     import time
 
     from harmonicff.rig_lock import RIG_LOCK
 
     from .conftest import cli
-    from .test_campaign import plays, rig_wrapper
+    from .test_campaign import plays
 
     player = (
         "import sys, time\nfrom pathlib import Path\nfrom harmonicff.rig_process import main\n"
@@ -613,12 +622,7 @@ def test_a_player_a_killed_rig_command_started_without_the_lock_is_not_played_be
         "    sys.exit(0)\n"
         "play()\n"
     )
-    command = rig_wrapper(tmp_path, body)
-    store = tmp_path / "store"
-    args = ["acquire", "--plant", "friction", "--scale", "quick", "--rig", "command", "--rig-command", command]
-    args += ["--samples", str(SIGNALS), "--quiet"]
-    assert cli(*args, store=store).returncode == -signal.SIGKILL
-    (folder,) = store.glob("rig-runs/*")
+    args, store, folder = _acquire_killed_by_its_rig(tmp_path, body)
     pgid, player_pid = int((tmp_path / "killed").read_text()), int((tmp_path / "player").read_text())
     before = {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file() and p.name != RIG_LOCK}
     try:
