@@ -82,7 +82,8 @@ def calibrate_plant(
     start : the rough values of the parameters to fit [SI]; each must be > 0
     U, Y : the recorded input and output spectra (N, 2H+1) [input unit, SI output unit; packed]
     max_ratio : each parameter stays within [value / max_ratio, value * max_ratio]
-    max_evaluations : most plays of the batch
+    max_evaluations : most plays of the batch the fit asks for (scipy counts an iteration's finite-difference
+        Jacobian apart: its iterations are capped at what, with len(start) plays a Jacobian, stays under it)
 
     Returns
     -------
@@ -127,7 +128,13 @@ def calibrate_plant(
         if left < len(names) + 1:
             break
         fit = least_squares(
-            residual, z, bounds=(-bound, bound), diff_step=DIFF_STEP, max_nfev=left, x_scale=1.0, method="trf"
+            residual,
+            z,
+            bounds=(-bound, bound),
+            diff_step=DIFF_STEP,
+            max_nfev=left // (len(names) + 1),
+            x_scale=1.0,
+            method="trf",
         )
         z = fit.x
     final = _steady_state(with_plant_overrides(recipe, params_at(z), "--prior-param"), U, x_ref)

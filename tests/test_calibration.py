@@ -46,8 +46,9 @@ def test_the_plants_own_parameters_are_found_from_20_percent_off(plant):
 def test_a_bound_too_tight_for_the_plant_is_said():
     rec, _ = load_recipe("friction", "quick")
     U, Y = recorded(rec, 3)
-    cal = calibrate_plant(rec, {"a1": rec.plant.a1 * 1.5}, U, Y, max_ratio=1.2, max_evaluations=8)
+    cal = calibrate_plant(rec, {"a1": rec.plant.a1 * 1.5}, U, Y, max_ratio=1.2, max_evaluations=16)
     assert cal.at_bound == ("a1",) and cal.params["a1"] == pytest.approx(rec.plant.a1 * 1.5 / 1.2, rel=1e-9)
+    assert cal.evaluations <= 16  # the plays asked for, Jacobians included
 
 
 @pytest.mark.parametrize(
