@@ -12,7 +12,7 @@ from the steady state at the first one's answer, so what the few periods leave u
 fit converges.
 
 The fit can only be as good as the model's structure: what it cannot explain is left in
-`rms_fitted_m`, for the rig's data to correct.
+`PlantCalibration.rms_fitted`, for the rig's data to correct.
 """
 
 from __future__ import annotations
@@ -22,13 +22,9 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from .errors import UserError
-from .integrate import simulate_periods
-from .periodic_input import MultisineInput
-from .plants import build_plant
-from .playback import last_period_change, steady_limit
+from .playback import play_from
 from .recipes import with_plant_overrides
 from .schemas import Recipe
 from .spectral import analyse
@@ -107,7 +103,7 @@ def calibrate_plant(
     def params_at(z: np.ndarray) -> dict[str, float]:
         return {n: float(v) for n, v in zip(names, x0 * np.exp(z), strict=True)}
 
-    def residual_from(x_ref: torch.Tensor):
+    def residual_from(x_ref: np.ndarray):
         def residual(z: np.ndarray) -> np.ndarray:
             count[0] += 1
             model = with_plant_overrides(recipe, params_at(z), "--prior-param")
@@ -137,8 +133,8 @@ def calibrate_plant(
             method="trf",
         )
         z = fit.x
-    final = _steady_state(with_plant_overrides(recipe, params_at(z), "--prior-param"), U, x_ref)
-    misfit = _spectra_from(with_plant_overrides(recipe, params_at(z), "--prior-param"), U, final) - Y
+    fitted = with_plant_overrides(recipe, params_at(z), "--prior-param")
+    misfit = _spectra_from(fitted, U, _steady_state(fitted, U, x_ref)) - Y
     at_bound = tuple(n for n, v in zip(names, z, strict=True) if abs(abs(v) - bound) < 1e-6)
     return PlantCalibration(
         params=params_at(z),
@@ -152,42 +148,16 @@ def calibrate_plant(
     )
 
 
-def _steady_state(recipe: Recipe, U: np.ndarray, x0: torch.Tensor | None) -> torch.Tensor:
-    """The plant's state at the end of a steady period for each input, played from x0 (None: rest) on
-    while any output still changes by settle_tol or more between its last two periods (at most
-    `steady_limit(recipe)` periods: what is then left unsettled only biases the fit by that much)."""
-    spp = recipe.solver.record_samples_per_period
-    plant, inp, run = _batch(recipe, U)
-    with torch.inference_mode():
-        y, x, _ = simulate_periods(plant, inp, periods=2, x0=x0, **run)
-        played = 2
-        while played < steady_limit(recipe) and not np.all(last_period_change(y, spp) < recipe.solver.settle_tol):
-            y_more, x, _ = simulate_periods(plant, inp, periods=1, x0=torch.as_tensor(x), **run)
-            y = np.concatenate([y[:, -spp:], y_more], axis=1)
-            played += 1
-    return torch.as_tensor(x)
+def _steady_state(recipe: Recipe, U: np.ndarray, x0: np.ndarray | None) -> np.ndarray:
+    """The plant's state at the end of a steady period for each input, played from x0 (None: rest) until
+    steady (`playback.play_from`; at most `steady_limit(recipe)` periods: what is then left unsettled only
+    biases the fit by that much)."""
+    return play_from(recipe, U, 2, recipe.solver.record_samples_per_period, x0=x0, until_steady=True)[1]
 
 
-def _spectra_from(recipe: Recipe, U: np.ndarray, x0: torch.Tensor) -> np.ndarray:
+def _spectra_from(recipe: Recipe, U: np.ndarray, x0: np.ndarray) -> np.ndarray:
     """The output spectra (N, 2H+1) [SI] of inputs U in their last of PERIODS periods played from x0: the
     same number of periods at every parameter, so the residual is a smooth function of them."""
     spp = recipe.solver.record_samples_per_period
-    plant, inp, run = _batch(recipe, U)
-    with torch.inference_mode():
-        y, _, _ = simulate_periods(plant, inp, periods=PERIODS, x0=x0, **run)
+    y = play_from(recipe, U, PERIODS, spp, x0=x0)[0].y
     return analyse(y[:, -spp:], recipe.grid.harmonics, 1)
-
-
-def _batch(recipe: Recipe, U: np.ndarray):
-    plant = build_plant(recipe.plant)
-    n = round(recipe.grid.period_s / recipe.solver.dt_s)
-    inp = MultisineInput(U, recipe.grid.harmonics, n, torch.float64, "cpu")
-    return (
-        plant,
-        inp,
-        {
-            "dt_s": recipe.solver.dt_s,
-            "steps_per_period": n,
-            "samples_per_period": recipe.solver.record_samples_per_period,
-        },
-    )

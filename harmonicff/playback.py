@@ -76,6 +76,20 @@ def play(
     changes between its last two periods by solver.settle_tol [SI] or more, up to `steady_limit(recipe)`
     periods in all: the whole batch, so every row has the same periods (`Played.periods`). Whether the
     last ones are steady is for the caller to check (`last_period_change`)."""
+    return play_from(recipe, u_features, periods, samples_per_period, until_steady=until_steady)[0]
+
+
+def play_from(
+    recipe: Recipe,
+    u_features: np.ndarray,
+    periods: int,
+    samples_per_period: int,
+    *,
+    x0: np.ndarray | None = None,
+    until_steady: bool = False,
+) -> tuple[Played, np.ndarray]:
+    """`play`, from the plant state `x0` (B, states) instead of rest (None: rest); also returns the state
+    at the end of the last period played, from which a later play can go on."""
     require_simulator(recipe.plant, "playing an input on the plant")
     plant = build_plant(recipe.plant)
     dt = recipe.validation.dt_s or recipe.solver.dt_s
@@ -84,9 +98,10 @@ def play(
     inp = MultisineInput(u_features, recipe.grid.harmonics, n, torch.float64, "cpu")
     run = {"dt_s": dt, "steps_per_period": n, "samples_per_period": samples_per_period}
     limit = max(periods, steady_limit(recipe)) if until_steady else periods
+    start = None if x0 is None else torch.as_tensor(x0)
     # inference mode, not no_grad: no autograd state at all, so the kernel's many small ops dispatch faster
     with torch.inference_mode():
-        y, x, faults = simulate_periods(plant, inp, periods=periods, **run)
+        y, x, faults = simulate_periods(plant, inp, periods=periods, x0=start, **run)
         played = periods
         while played < limit and not np.all(last_period_change(y, samples_per_period) < recipe.solver.settle_tol):
             more = min(STEADY_CHUNK, limit - played)  # on from the last state: as if played in one run
@@ -96,4 +111,4 @@ def play(
             played += more
     t = np.arange(played * samples_per_period) * recipe.grid.period_s / samples_per_period
     u = u_features @ synthesis_matrix(recipe.grid.harmonics, 2 * np.pi * recipe.grid.f0_hz * t).T
-    return Played(u_features, t, y, u, faults, plant.input_unit, plant.output_unit, played)
+    return Played(u_features, t, y, u, faults, plant.input_unit, plant.output_unit, played), x
