@@ -70,6 +70,9 @@ def one_case(
     members: int | None = None,  # None: the rig scale's own
     prior_members: int | None = None,  # None: the recipe's [campaign] table, else one
     reference_density: str = "uniform",
+    calibrate: bool = False,
+    fine_tune_lr: float | None = None,
+    fine_tune_epochs: int | None = None,
 ) -> dict:
     # an ensemble surrogate changes no round of a campaign: on the same store it refits, replaying nothing
     rec, scale = load_recipe(plant, "rig", {} if members is None else {"surrogate": {"members": members}})
@@ -87,6 +90,9 @@ def one_case(
             reference_density=reference_density,
             **({} if start_fraction is None else {"start_fraction": start_fraction}),
             **({} if prior_members is None or kind != "prior" else {"prior_members": prior_members}),
+            **({"calibrate_prior": True} if calibrate and kind == "prior" else {}),
+            **({"fine_tune_lr": fine_tune_lr} if fine_tune_lr is not None and kind == "prior" else {}),
+            **({"fine_tune_epochs": fine_tune_epochs} if fine_tune_epochs is not None and kind == "prior" else {}),
         )
         start_fraction = None if plan.start_fraction == DEFAULT_START else plan.start_fraction
     # the prior's networks: the plan's, for a prior case only (a one-shot or plain campaign has no prior)
@@ -95,7 +101,8 @@ def one_case(
     # a prior of one names no store or row differently: as before prior_members existed
     of_prior = "" if prior_members == 1 else f"-prior{prior_members}"
     density = "" if reference_density == "uniform" or kind == "one-shot" else f"-{reference_density}"
-    store = Store(root / (name + ("" if pool == 1 else f"-pool{pool}") + start + of_prior + density))
+    calibrated = "-calibrated" if calibrate and kind == "prior" else ""  # another campaign from round 1 on
+    store = Store(root / (name + ("" if pool == 1 else f"-pool{pool}") + start + of_prior + density + calibrated))
     adapter = virtual_adapter(snr_db=30.0, seed=seed, chains="auto", judge=judge)
     t0, wall0 = time.perf_counter(), time.time()
     if kind == "one-shot":  # the recipe's design, as many signals as the campaign's rig time buys
@@ -118,9 +125,20 @@ def one_case(
     label += "" if rec.surrogate.members == 1 else f", surrogate of {rec.surrogate.members}"
     label += "" if prior_members == 1 else f", prior of {prior_members}"
     label += f", {reference_density} references" if density else ""
+    label += ", calibrated prior" if calibrated else ""
+    label += f", fine-tune lr {fine_tune_lr:g}" if fine_tune_lr is not None and kind == "prior" else ""
+    if fine_tune_epochs is not None and kind == "prior":
+        label += (
+            ", the prior kept (no fine-tune)" if fine_tune_epochs == 0 else f", fine-tune {fine_tune_epochs} epochs"
+        )
     row = {"kind": label, "reference_pool": pool, "start_fraction": start_fraction, "members": rec.surrogate.members}
     row["prior_members"] = prior_members
     row["reference_density"] = reference_density
+    row["calibrated"] = bool(calibrated)
+    row["fine_tune_lr"] = fine_tune_lr if kind == "prior" else None
+    row["fine_tune_epochs"] = fine_tune_epochs if kind == "prior" else None
+    if calibrated:
+        row["calibration"] = res.calibration
     row |= {"budget_s": budget_s, "seed": seed, "rig_seconds": rig_s, "signals": signals, "judge": judge}
     row |= {"surrogate_test_mse": sur.metrics.test_mse, "compute_s": {"acquire": t1 - t0, "generator": t2 - t1}}
     row |= tracking(store, rec, gen.artifact.key, plant)
@@ -233,6 +251,23 @@ def main() -> None:
         default="uniform",
         help="campaigns: how a round draws the class references it targets (Campaign.reference_density)",
     )
+    ap.add_argument(
+        "--calibrate-prior",
+        action="store_true",
+        help="prior cases: fit the prior's parameters to round 0, then pre-train it again (Campaign.calibrate_prior)",
+    )
+    ap.add_argument(
+        "--fine-tune-lr",
+        type=float,
+        default=None,
+        help="prior cases: learning rate of the final surrogate fine-tuned from the prior (Campaign.fine_tune_lr)",
+    )
+    ap.add_argument(
+        "--fine-tune-epochs",
+        type=int,
+        default=None,
+        help="prior cases: epochs of that fine-tune (0: the prior kept as it is; Campaign.fine_tune_epochs)",
+    )
     ap.add_argument("--work", default=".harmonicff-study", help="stores of the cases (cached between runs)")
     ap.add_argument("--out", default="docs/results")
     a = ap.parse_args()
@@ -251,6 +286,9 @@ def main() -> None:
             a.members,
             a.prior_members,
             a.reference_density,
+            a.calibrate_prior,
+            a.fine_tune_lr,
+            a.fine_tune_epochs,
         )
         for k, b in cases
         for s in a.seeds

@@ -20,8 +20,11 @@ from . import cli_tools
 from .cli_app import Session, app, command, gate, maybe_recipe, print_metrics, recipe_from, task_args
 from .cli_options import (
     BudgetOpt,
+    CalibratePriorOpt,
     Design,
     DeviceOpt,
+    FineTuneEpochsOpt,
+    FineTuneLrOpt,
     FromOpt,
     JsonOpt,
     MaxErrorOpt,
@@ -318,6 +321,9 @@ def acquire(
         float | None,
         typer.Option(help="campaign: share of the budget for the space-filling start (default: the recipe's)"),
     ] = None,
+    calibrate_prior: CalibratePriorOpt = False,
+    fine_tune_lr: FineTuneLrOpt = None,
+    fine_tune_epochs: FineTuneEpochsOpt = None,
     folder: Annotated[str | None, folder_option("--folder", "batch folder (default: under the store)")] = None,
     rate: Annotated[float | None, typer.Option(help="the rig's sample rate [Hz]; default: the recipe's")] = None,
     session: Session = Session(),
@@ -330,10 +336,17 @@ def acquire(
     rec, sc = recipe_from(plant, plant_spec, scale, samples=samples)
     if budget is None:  # one batch: the recipe's excitation
         planned = rounds is not None or start_fraction is not None or prior_param or prior_samples
-        if planned or polish_proposals or reference_pool != 1:
+        if (
+            planned
+            or polish_proposals
+            or reference_pool != 1
+            or calibrate_prior
+            or fine_tune_lr is not None
+            or fine_tune_epochs is not None
+        ):
             raise UserError(
-                "--rounds, --start-fraction, --prior-param, --prior-samples, --polish-proposals and "
-                "--reference-pool plan a campaign: give --budget too"
+                "--rounds, --start-fraction, --prior-param, --prior-samples, --calibrate-prior, --fine-tune-lr, "
+                "--fine-tune-epochs, --polish-proposals and --reference-pool plan a campaign: give --budget too"
             )
         res = run_acquire(
             rec, session.open(), adapter, scale=sc, folder=folder, rate_hz=rate, progress=session.progress()
@@ -352,6 +365,9 @@ def acquire(
         recipe=rec,
         polish_proposals=polish_proposals,
         reference_pool=reference_pool,
+        calibrate_prior=calibrate_prior,
+        **({} if fine_tune_lr is None else {"fine_tune_lr": fine_tune_lr}),
+        **({} if fine_tune_epochs is None else {"fine_tune_epochs": fine_tune_epochs}),
         **({} if start_fraction is None else {"start_fraction": start_fraction}),
     )
     res = run_campaign(rec, session.open(), adapter, plan, scale=sc, rate_hz=rate, progress=session.progress())

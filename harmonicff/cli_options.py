@@ -185,6 +185,17 @@ PriorParamOpt = Annotated[
     typer.Option(help="campaign: the rough model for the prior is the plant with NAME=VALUE (repeatable)"),
 ]
 PriorSamplesOpt = Annotated[int, typer.Option(help="campaign: signals simulated on the prior model (0: no prior)")]
+CalibratePriorOpt = Annotated[
+    bool, typer.Option(help="campaign: fit the --prior-param values to round 0's recordings, pre-train the prior again")
+]
+FineTuneLrOpt = Annotated[
+    float | None,
+    typer.Option(help="campaign: learning rate of the final surrogate's fine-tune from the prior (default: recipe's)"),
+]
+FineTuneEpochsOpt = Annotated[
+    int | None,
+    typer.Option(help="campaign: epochs of that fine-tune (0: the prior kept as it is; default: recipe's)", min=0),
+]
 
 
 def rig_adapter(

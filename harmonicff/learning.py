@@ -104,6 +104,8 @@ def _train_one(
     Ut = torch.as_tensor(U)
     Yt = torch.as_tensor(Y)
     if init_state is None:
+        if cfg.epochs == 0:
+            raise UserError("surrogate epochs = 0 trains nothing: only a fine-tune from a prior may keep its start")
         model.fit_scales(Ut[tr], Yt[tr], linear=cfg.linear_part)
     else:
         try:

@@ -441,14 +441,20 @@ def write_surrogate_figures(folder, history: list[dict], y_true: np.ndarray, y_p
     group (DC, the Re parts, the Im parts) [report unit]."""
     plt = plain_pyplot()
     fig, ax = figure(plt, 1, 1, (7.5, 3.6))
-    epochs = [h["epoch"] for h in history]
-    ax.plot(epochs, [h["train"] for h in history], label="train")
-    ax.plot(epochs, [h["val"] for h in history], label="validation")
-    plain_log_axis(ax, np.array([h[k] for h in history for k in ("train", "val")]))
-    best = min(history, key=lambda h: h["val"])
-    ax.axvline(best["epoch"], color="0.5", ls=":", lw=1, label=f"best epoch {best['epoch']}")
-    ax.set(xlabel="epoch", ylabel="loss (standardised residual MSE)", title="Surrogate training")
-    legend_outside(ax)
+    if history:
+        epochs = [h["epoch"] for h in history]
+        ax.plot(epochs, [h["train"] for h in history], label="train")
+        ax.plot(epochs, [h["val"] for h in history], label="validation")
+        plain_log_axis(ax, np.array([h[k] for h in history for k in ("train", "val")]))
+        best = min(history, key=lambda h: h["val"])
+        ax.axvline(best["epoch"], color="0.5", ls=":", lw=1, label=f"best epoch {best['epoch']}")
+        ax.set(xlabel="epoch", ylabel="loss (standardised residual MSE)", title="Surrogate training")
+        legend_outside(ax)
+    else:  # 0 epochs: a prior kept as it is; no curve to draw, and none drawn as if there were
+        ax.text(0.5, 0.5, "0 epochs: the prior's network is kept as it is,\nnot trained on these data",
+                ha="center", va="center", transform=ax.transAxes)  # fmt: skip
+        ax.set_axis_off()
+        ax.set(title="Surrogate training")
     save(plt, fig, folder / "training.png")
 
     fig, axes = plt.subplots(1, 3, figsize=(10, 3.6))

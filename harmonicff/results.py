@@ -87,6 +87,9 @@ class CampaignMetrics(StageMetrics):
     new_data_mse: list[float | None]  # per round: the earlier rounds' ensemble on it, before training on it
     round_signals: list[int]
     round_rig_seconds: list[float]
+    # calibrate_prior: the prior's parameters fitted to round 0 (params, start [SI]; rms_start, rms_fitted
+    # [unit]: the model's output spectra against the recorded, before and after; evaluations, seconds)
+    calibration: dict | None = None
 
     def headline(self) -> str:
         return (

@@ -347,7 +347,12 @@ class Network(Schema):
 
     hidden: list[Int] = Field(description="widths of the hidden layers ([] = linear) [-]")
     activation: Literal["relu", "tanh", "gelu", "silu"] = "relu"
-    epochs: Int = Field(100, ge=1, description="maximum number of epochs [-]")
+    epochs: Int = Field(
+        100,
+        ge=0,
+        description="maximum number of epochs (0: only for a surrogate fine-tuned from a prior, whose weights "
+        "are then kept as they are) [-]",
+    )
     batch_size: Int = Field(1024, ge=1, description="minibatch size [-]")
     lr: Float = Field(1e-3, gt=0, description="peak learning rate [-]")
     lr_schedule: Literal["constant", "step", "onecycle", "cosine"] = Field(
@@ -430,6 +435,8 @@ class Generator(Schema):
     def _one_generator(cls, v: Network) -> Network:
         if v.members != 1:
             raise ValueError(f"members = {v.members}: only the surrogate can be an ensemble; remove it here")
+        if v.epochs == 0:
+            raise ValueError("epochs = 0 trains nothing: G has no prior to keep; give epochs >= 1")
         return v
 
 
@@ -511,6 +518,26 @@ class Campaign(Schema):
     )
     prior_params: dict[str, Float] = Field(
         default_factory=dict, description="the prior model: the recipe's plant with these parameters [SI]"
+    )
+    fine_tune_lr: Float | None = Field(
+        None,
+        gt=0,
+        description="learning rate of the final surrogate fine-tuned from the prior (None: the recipe's "
+        "surrogate lr, as for a fresh network); lower keeps more of what the prior knew where the rounds are "
+        "thin. The rounds do not depend on it: set on a campaign already played, only the final fit runs [1/step]",
+    )
+    fine_tune_epochs: Int | None = Field(
+        None,
+        ge=0,
+        description="epochs of the final surrogate's fine-tune from the prior (None: the recipe's surrogate "
+        "epochs; 0: the prior's network kept as it is, measured on the campaign's recordings, its envelope "
+        "theirs). The rounds do not depend on it: set on a campaign already played, only the final fit runs [-]",
+    )
+    calibrate_prior: Bool = Field(
+        False,
+        description="fit the prior's parameters (the names in prior_params, each within 2x of its value) to "
+        "round 0's recordings and pre-train the prior again on the fitted model before round 1 proposes "
+        "(calibration.calibrate_plant) [-]",
     )
     seed: Int = Field(0, ge=0, description="seed of the campaign's draws; same seed, same proposals")
 

@@ -176,11 +176,25 @@ def stage_line(command: str, res) -> None:
     out.print(res.artifact.key, highlight=False)
 
 
+def calibration_line(cal: dict, unit: str) -> str:
+    """A campaign's calibration (`CampaignMetrics.calibration`) in a line: each parameter as a factor of
+    its rough value, the misfit before and after [unit], and any parameter the fit left at its bound."""
+    moved = ", ".join(f"{n} x{v / cal['start'][n]:.3g}" for n, v in sorted(cal["params"].items()))
+    line = (
+        f"{moved} of the rough values; misfit {cal['rms_start']:.3g} -> {cal['rms_fitted']:.3g} {unit} rms on "
+        f"{cal['signals']} of round 0's recordings"
+    )
+    return line + (f"; at its bound: {', '.join(cal['at_bound'])}" if cal["at_bound"] else "")
+
+
 def campaign_lines(res) -> None:
     """What a campaign made (prior, data, spectra), why it stopped, then its surrogate as a stage line."""
     for name, r in (("prior", res.prior), ("campaign", res.campaign), ("spectra", res.spectra)):
         if r is not None:
             err.print(labelled(name, "bold", f" {r.artifact.short} {r.metrics.headline()}"), highlight=False)
+    if res.calibration is not None:
+        text = " " + calibration_line(res.calibration, res.campaign.metrics.unit)
+        err.print(labelled("calibration", "bold", text), highlight=False)
     err.print(f"campaign: {res.stopped}", highlight=False)
     stage_line("acquire (campaign surrogate)", res.surrogate)
 

@@ -72,6 +72,9 @@ def train(
     for bit. A checkpoint that does not fit (another network, a damaged file) is reported to `log` and
     training starts from the beginning.
     """
+    if cfg.epochs == 0:  # a fine-tune that keeps its start (the caller refuses it for fresh weights)
+        model.eval()
+        return TrainResult(0, math.inf, 0, 0.0, [])
     torch.manual_seed(cfg.seed)
     n = train_x.numel()
     bs = min(cfg.batch_size, n)

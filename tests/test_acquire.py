@@ -593,6 +593,7 @@ def test_a_link_planted_in_a_rig_folder_is_replaced_not_written_through(tmp_path
     assert sorted(p.name for p in folder.iterdir()) == sorted([PLAYED_BY_JSON, "round.json", ".rig-command.lock"])
 
 
+@pytest.mark.slow  # 25 s quiet: two kills and a player left running (test_rig_lock holds the group check itself)
 def test_a_player_a_killed_rig_command_started_without_the_lock_is_not_played_beside(tmp_path):
     """The rig script starts its player with Python's subprocess (which closes the inherited lock) and
     harmonicff is killed: the player goes on, holding no lock. The rerun refuses while the command's

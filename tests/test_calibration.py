@@ -43,6 +43,7 @@ def test_the_plants_own_parameters_are_found_from_20_percent_off(plant):
     assert not cal.at_bound and cal.evaluations >= 1 + len(true)
 
 
+@pytest.mark.slow  # 20 s quiet: a calibration that ends at its bound (the default run keeps the friction fit)
 def test_a_bound_too_tight_for_the_plant_is_said():
     rec, _ = load_recipe("friction", "quick")
     U, Y = recorded(rec, 3)

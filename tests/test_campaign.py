@@ -90,8 +90,8 @@ def test_a_campaign_stays_in_budget_and_its_artifact_is_its_rounds(kind, tmp_pat
 
 @pytest.mark.parametrize(
     "when",
-    [
-        "after the rig recorded",
+    [  # slow, ~60-90 s each; the default run keeps a rig's fault mid-campaign and its resume
+        pytest.param("after the rig recorded", marks=pytest.mark.slow),
         pytest.param("before the rig played", marks=pytest.mark.slow),
         pytest.param("after the rig recorded, resumed with another thread count", marks=pytest.mark.slow),
     ],
@@ -224,6 +224,69 @@ def test_with_a_prior_the_first_round_is_g_of_the_rough_model_and_the_surrogate_
     tuned, _ = load_surrogate(res.surrogate.artifact.file("model.pt"))
     assert tuned.bla.gain.equal(prior.bla.gain) and tuned.x_std.std.equal(prior.x_std.std)
     assert not tuned.net[0].weight.equal(prior.net[0].weight)
+
+
+@pytest.mark.slow  # 60 s: two priors simulated and pre-trained, a calibration, a campaign, its resume
+def test_a_calibrated_prior_is_fitted_to_round_0_and_a_resume_fits_nothing(tmp_path, monkeypatch):
+    """calibrate_prior: after round 0 the prior's rough parameters are fitted to its recordings and the
+    prior is pre-trained again on the fitted model; the rounds after and the final surrogate start from
+    it. The virtual rig plays the recipe's plant, so the fit must land nearer it than the rough values.
+    The same command again reads calibration.json back: nothing is fitted or played again."""
+    import harmonicff.calibration
+
+    rec, scale = quick("friction")
+    store = Store(tmp_path / "store")
+    true = {"a1": rec.plant.a1, "a2": rec.plant.a2}
+    rough = {"a1": true["a1"] * 1.2, "a2": true["a2"] * 0.8}
+    plan = campaign_plan(BUDGET["friction"], rounds=2, prior_params=rough, prior_samples=400, calibrate_prior=True)
+    rig = virtual_adapter(snr_db=30.0, chains=16)
+    res = run_campaign(rec, store, rig, plan, scale=scale)
+    cal = res.calibration
+    assert cal is not None and cal["start"] == rough and cal["rms_fitted"] < cal["rms_start"]
+    for n in rough:  # nearer the rig's value than the rough one, in ratio
+        assert abs(np.log(cal["params"][n] / true[n])) < abs(np.log(rough[n] / true[n])), (n, cal["params"][n], true[n])
+    # the prior the rounds after round 0 and the final surrogate fine-tune from is the fitted model's
+    assert {k: res.prior.artifact.manifest["recipe"]["plant"][k] for k in rough} == cal["params"]
+    assert res.surrogate.artifact.manifest["config"]["prior"] == res.prior.artifact.key
+    assert res.campaign.metrics.calibration == cal and res.rounds[1].targeted > 0
+    # resumed: read back, the same prior and surrogate, nothing played or fitted
+    played = plays_of(store)
+
+    def no_fit(*a, **k):
+        raise AssertionError("a resumed campaign fitted the calibration again")
+
+    monkeypatch.setattr(harmonicff.calibration, "calibrate_plant", no_fit)
+    again = run_campaign(rec, store, rig, plan, scale=scale)
+    assert again.calibration == cal and again.prior.artifact.key == res.prior.artifact.key
+    assert again.surrogate.artifact.key == res.surrogate.artifact.key and plays_of(store) == played
+    # a fine-tune rate asked of it afterwards: the same rounds and prior, only the final surrogate refitted
+    slower = plan.model_copy(update={"fine_tune_lr": rec.surrogate.lr / 10})
+    tuned = run_campaign(rec, store, rig, slower, scale=scale)
+    assert plays_of(store) == played and tuned.campaign.artifact.key == res.campaign.artifact.key
+    assert tuned.surrogate.artifact.key != res.surrogate.artifact.key
+    assert tuned.surrogate.artifact.manifest["config"]["network"]["lr"] == rec.surrogate.lr / 10
+    assert tuned.surrogate.artifact.manifest["config"]["prior"] == res.prior.artifact.key
+    # no fine-tune at all: the final surrogate is the calibrated prior's network, bit for bit, measured on
+    # the campaign's recordings
+    kept = run_campaign(rec, store, rig, plan.model_copy(update={"fine_tune_epochs": 0}), scale=scale)
+    assert plays_of(store) == played and kept.surrogate.metrics.epochs_run == 0
+    prior_model, _ = load_surrogate(res.prior.artifact.file("model.pt"))
+    kept_model, payload = load_surrogate(kept.surrogate.artifact.file("model.pt"))
+    pairs = zip(prior_model.state_dict().values(), kept_model.state_dict().values(), strict=True)
+    assert all(torch.equal(a, b) for a, b in pairs)
+    assert kept.surrogate.metrics.signals_used == kept.spectra.metrics.usable and kept.surrogate.metrics.test_mse > 0
+    # a calibration.json edited into another fit is an integrity error naming it, not another prior
+    path = next((store.root / "campaigns").glob("*")) / "calibration.json"
+    raw = json.loads(path.read_text())
+    raw["params"]["a1"] = rough["a1"] * 5
+    path.write_text(json.dumps(raw))
+    with pytest.raises(IntegrityError, match="outside the fit's bounds"):
+        run_campaign(rec, store, rig, plan, scale=scale)
+
+
+def plays_of(store: Store) -> dict[str, int]:
+    """Each round's rig.json and the nanosecond it was last written: a replayed round rewrites it."""
+    return {str(p): p.stat().st_mtime_ns for p in sorted((store.root / "campaigns").glob("*/round_*/" + RIG_JSON))}
 
 
 @pytest.mark.parametrize("kind", ["friction", "eha"])
@@ -383,6 +446,13 @@ def test_a_budget_that_is_not_a_duration_is_refused(text):
         (["--budget", "1h", "--start-fraction", "0"], "start_fraction: Input should be greater than 0"),
         (["--budget", "1h", "--start-fraction", "1.5"], "start_fraction: Input should be less than or equal to 1"),
         (["--start-fraction", "0.5"], "give --budget"),
+        (["--calibrate-prior"], "give --budget"),
+        (["--fine-tune-lr", "1e-4"], "give --budget"),
+        (["--budget", "1h", "--fine-tune-lr", "1e-4"], "--fine-tune-lr sets the final surrogate's fine-tune"),
+        (["--budget", "1h", "--fine-tune-epochs", "0"], "--fine-tune-epochs sets the final surrogate's fine-tune"),
+        (["--fine-tune-epochs", "0"], "give --budget"),
+        (["--budget", "1h", "--fine-tune-lr", "0", "--prior-param", "a1=3", "--prior-samples", "10"], "fine_tune_lr"),
+        (["--budget", "1h", "--calibrate-prior"], "--calibrate-prior fits the prior model's rough parameters"),
         # one batch's options: a campaign ignored them (and --samples gave it another key, so another campaign)
         (["--budget", "1h", "--samples", "50"], "--samples and --folder are one batch's"),
         (["--budget", "1h", "--folder", "elsewhere"], "--samples and --folder are one batch's"),
@@ -698,3 +768,125 @@ def test_a_campaign_whose_surrogates_cannot_fit_in_memory_is_refused_before_the_
     p = CliRunner().invoke(app, [*args, "--store", str(tmp_path / "s")])
     assert p.exit_code == 2 and "training the campaign's surrogates" in p.output, p.output
     assert not list((tmp_path / "s").rglob("excitation.json")) and not list((tmp_path / "s").rglob("rig.json"))
+
+
+@pytest.mark.parametrize("n", [1, 12, 64, 65, 97, 400])
+def test_the_calibration_fits_on_at_most_its_share_of_round_0_spread_over_it(n):
+    from harmonicff.pipeline.campaign import CALIBRATION_SIGNALS, calibration_rows
+
+    rows = calibration_rows(n)
+    assert len(rows) == min(n, CALIBRATION_SIGNALS) and len(set(rows.tolist())) == len(rows)
+    assert rows[0] == 0 and rows[-1] == n - 1 and np.all(np.diff(rows) > 0)
+    if n > CALIBRATION_SIGNALS:  # evenly: no gap more than one step wider than the mean
+        assert np.diff(rows).max() <= np.ceil((n - 1) / (CALIBRATION_SIGNALS - 1))
+
+
+def test_no_epochs_keeps_a_prior_and_is_refused_where_there_is_nothing_to_keep():
+    """epochs = 0 is a fine-tune that keeps its start (the prior's weights, bit for bit); a fresh surrogate
+    or a generator with no epochs would be untrained, and is refused saying so."""
+    from harmonicff.learning import TrainingRun, train_surrogate
+    from harmonicff.progress import SilentProgress
+    from harmonicff.schemas import Generator
+
+    rec, _ = quick("friction")
+    rng = np.random.default_rng(0)
+    U = rng.normal(size=(40, rec.grid.n_features))
+    Y = 0.5 * U + 0.1 * U**2
+    tr, va = np.arange(30), np.arange(30, 40)
+    start, _ = train_surrogate(
+        U, Y, tr, va, rec.surrogate.model_copy(update={"epochs": 3}), TrainingRun(SilentProgress())
+    )
+    none = rec.surrogate.model_copy(update={"epochs": 0})
+    kept, res = train_surrogate(U, Y, tr, va, none, TrainingRun(SilentProgress(), init_state=start.state_dict()))
+    assert res.epochs_run == 0 and res.history == []
+    assert all(torch.equal(a, b) for a, b in zip(start.state_dict().values(), kept.state_dict().values(), strict=True))
+    with pytest.raises(UserError, match="epochs = 0 trains nothing"):
+        train_surrogate(U, Y, tr, va, none, TrainingRun(SilentProgress()))
+    raw = rec.generator.model_dump(mode="json")
+    raw["network"]["epochs"] = 0
+    with pytest.raises(ValueError, match="G has no prior to keep"):
+        Generator(**raw)
+
+
+def test_the_fine_tune_rate_and_a_calibration_without_a_prior_name_no_campaign_differently():
+    """fine_tune_lr is the final surrogate's (its key has it), so the campaign's folder and data key do not;
+    calibrate_prior with no prior (a recipe's [campaign] table) changes nothing, so it names nothing."""
+    from harmonicff.pipeline.campaign import plan_config
+
+    base = campaign_plan(100.0, prior_params={"a1": 1.0}, prior_samples=10)
+    assert plan_config(base.model_copy(update={"fine_tune_lr": 1e-4})) == plan_config(base)
+    assert plan_config(base.model_copy(update={"fine_tune_epochs": 0})) == plan_config(base)
+    assert plan_config(base.model_copy(update={"calibrate_prior": True})) != plan_config(base)
+    plain = campaign_plan(100.0)
+    assert plan_config(plain.model_copy(update={"calibrate_prior": True})) == plan_config(plain)
+    assert "calibrate_prior" not in plan_config(base) and "fine_tune_lr" not in plan_config(base)
+
+
+def test_a_calibration_is_said_as_factors_of_the_rough_values_and_its_misfit():
+    from harmonicff.terminal import calibration_line
+
+    line = calibration_line({**GOOD_CALIBRATION, "at_bound": ["a2"]}, "deg")
+    assert line == (
+        "a1 x0.833, a2 x1.25 of the rough values; misfit 0.5 -> 0.05 deg rms on 12 of round 0's recordings; "
+        "at its bound: a2"
+    )
+
+
+GOOD_CALIBRATION = {
+    "params": {"a1": 1.0, "a2": 2.5},
+    "start": {"a1": 1.2, "a2": 2.0},
+    "rms_start": 0.5,
+    "rms_fitted": 0.05,
+    "signals": 12,
+    "evaluations": 20,
+    "seconds": 3.0,
+    "at_bound": [],
+}
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda d: d["params"].pop("a2"), "params must name the prior's parameters"),
+        (lambda d: d["params"].update(a3=1.0), "params must name the prior's parameters"),
+        (lambda d: d["params"].update(a1=-1.0), "params['a1'] is -1.0, not a number > 0"),
+        (lambda d: d["params"].update(a1=float("nan")), "not a number > 0"),
+        (lambda d: d["params"].update(a1=True), "not a number > 0"),
+        (lambda d: d["params"].update(a1="1.0"), "not a number > 0"),
+        (lambda d: d["params"].update(a1=1.2 * 2.5), "outside the fit's bounds"),
+        (lambda d: d.update(params=[1, 2]), "params must name"),
+        (lambda d: d["start"].update(a1=1.3), "not from this campaign's prior"),
+        (lambda d: d.update(signals=13), "round 0 gives it 12"),
+        (lambda d: d.update(signals="12"), "round 0 gives it 12"),
+        (lambda d: d.update(rms_fitted=float("inf")), "rms_fitted is inf"),
+        (lambda d: d.pop("evaluations"), "evaluations is None"),
+        (lambda d: d.update(at_bound=["nope"]), "at_bound must list"),
+        (lambda d: d.update(at_bound="a1"), "at_bound must list"),
+    ],
+)
+def test_a_calibration_json_that_is_not_this_campaigns_fit_is_refused_naming_it(tmp_path, edit, message):
+    """What a resumed campaign reads back instead of fitting again builds the prior every later round
+    and the final surrogate start from: anything but this plan's fit on round 0's recordings is refused."""
+    from harmonicff.pipeline.campaign import _calibration_of
+
+    plan = campaign_plan(100.0, prior_params={"a1": 1.2, "a2": 2.0}, prior_samples=10, calibrate_prior=True)
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps(GOOD_CALIBRATION))
+    assert _calibration_of(path, plan, 12) == GOOD_CALIBRATION  # the untouched one is read as written
+    raw = json.loads(json.dumps(GOOD_CALIBRATION))
+    edit(raw)
+    path.write_text(json.dumps(raw))
+    with pytest.raises(IntegrityError, match="remove the file and rerun") as exc:
+        _calibration_of(path, plan, 12)
+    assert message in str(exc.value) and str(path) in str(exc.value)
+
+
+@pytest.mark.parametrize("body", [b"[1, 2]", b"\xff\xfe", b'{"params": ', b"x" * (2**21)])
+def test_a_calibration_json_that_is_not_a_json_object_is_exit_2_material(tmp_path, body):
+    from harmonicff.pipeline.campaign import _calibration_of
+
+    plan = campaign_plan(100.0, prior_params={"a1": 1.2, "a2": 2.0}, prior_samples=10, calibrate_prior=True)
+    path = tmp_path / "calibration.json"
+    path.write_bytes(body)
+    with pytest.raises(UserError, match=str(path).replace(".", r"\.")):
+        _calibration_of(path, plan, 12)

@@ -44,6 +44,7 @@ def test_linear_custom_plant_is_tracked_exactly(tmp_path, monkeypatch):
     assert m["max_abs_error"] < 0.01 * 30.0  # < 1 % of the amplitude
 
 
+@pytest.mark.slow  # 45 s quiet: a whole pipeline and refine on a user's plant (the default run keeps the linear one)
 def test_nonlinear_custom_plant_pipeline_and_refine(tmp_path):
     st = tmp_path / "s"
     p = cli("run", "--recipe", RECIPE, "--scale", "quick", "--quiet", store=st, check=0)

@@ -9,8 +9,10 @@ from .conftest import PLANTS, cli
 pytest.importorskip("dask.distributed")
 
 
-# the EHA run costs ~40 s of worker start-up and eager integration: slow; the friction one shows the same
-@pytest.mark.parametrize("plant", [PLANTS[0], pytest.param(PLANTS[1], marks=pytest.mark.slow)])
+# a cluster's start-up and eager integration cost ~30 s (friction) and ~40 s (EHA): slow; the default
+# run keeps the unreachable-scheduler and the cluster-too-large refusals
+@pytest.mark.slow
+@pytest.mark.parametrize("plant", PLANTS)
 def test_local_cluster_of_two_workers_matches_serial(tmp_path, plant):
     samples = "2000" if plant == "friction" else "600"  # two blocks or more: two tasks
     args = ["simulate", "--plant", plant, "--scale", "quick", "--samples", samples, "--quiet"]

@@ -75,6 +75,7 @@ def test_sigkill_then_resume_is_bit_identical(tmp_path):
     assert not list(a.glob("simulate/.tmp-*"))  # no second half-run remains
 
 
+@pytest.mark.slow  # 35 s quiet: the CLI killed mid-training (test_learning resumes a checkpoint in process)
 def test_fit_surrogate_killed_mid_training_resumes_from_its_checkpoint_to_the_same_model(quick_runs, tmp_path):
     import shutil
 

@@ -56,6 +56,7 @@ from .lifecycle import StageResult, StageSpec, pinned_threads, run_stage
 
 STAGE = "campaign"
 ROUND_JSON = "round.json"
+CALIBRATION_JSON = "calibration.json"  # the prior's parameters fitted to round 0 (calibrate_prior)
 MIN_ROUND = 10  # a round of fewer signals does not move a surrogate: the budget is spent
 SAFETY = 0.95  # share of a round's budget planned: what is left after it carries the next round
 
@@ -87,6 +88,7 @@ class CampaignResult:
     rounds: list[RoundRecord]
     stopped: str
     prior: StageResult | None = None
+    calibration: dict | None = None  # calibrate_prior: the fit (CampaignMetrics.calibration's record)
 
 
 def campaign_plan(
@@ -115,6 +117,18 @@ def campaign_plan(
         raw["rounds"] = rounds
     if raw["prior_params"] and not prior_samples:
         raise UserError("--prior-param describes a prior model: give --prior-samples N (signals simulated on it)")
+    # given for this campaign, not a recipe's [campaign] default (which applies where there is a prior)
+    for name in ("fine_tune_lr", "fine_tune_epochs"):
+        if more.get(name) is not None and not prior_samples:
+            raise UserError(
+                f"--{name.replace('_', '-')} sets the final surrogate's fine-tune from the prior: give --prior-param "
+                "and --prior-samples"
+            )
+    if more.get("calibrate_prior") and not raw["prior_params"]:
+        raise UserError(
+            "--calibrate-prior fits the prior model's rough parameters to the rig: name them with --prior-param "
+            "NAME=VALUE and give --prior-samples N"
+        )
     try:
         return Campaign(**raw)
     except ValidationError as exc:
@@ -126,15 +140,24 @@ OPT_IN = {
     "reference_pool": 1,
     "prior_members": 1,
     "reference_density": "uniform",
+    "calibrate_prior": False,
 }  # options added later, and their defaults
+FINAL_ONLY = {
+    "fine_tune_lr",
+    "fine_tune_epochs",
+}  # options only the final surrogate depends on: in its key, not the campaign's
 
 
 def plan_config(plan: Campaign) -> dict:
     """The plan as its keys record it: the options added later (`OPT_IN`) only when they differ from
-    their defaults, so a campaign planned before they existed keeps its folder and its key; the prior's
-    networks only with a prior (a recipe's [campaign] table may set them for campaigns that have none)."""
-    off = {k for k, default in OPT_IN.items() if getattr(plan, k) == default}
-    return plan.model_dump(mode="json", exclude=off | (set() if plan.prior_samples else {"prior_members"}))
+    their defaults, so a campaign planned before they existed keeps its folder and its key; the final
+    surrogate's own settings (`FINAL_ONLY`) never (its key has them: a refit replays nothing); the prior's
+    networks and its calibration only with a prior (a recipe's [campaign] table may set them for campaigns
+    that have none)."""
+    off = {k for k, default in OPT_IN.items() if getattr(plan, k) == default} | FINAL_ONLY
+    return plan.model_dump(
+        mode="json", exclude=off | (set() if plan.prior_samples else {"prior_members", "calibrate_prior"})
+    )
 
 
 def campaign_folder(store: Store, recipe: Recipe, plan: Campaign, rate_hz: float, adapter: RigAdapter) -> Path:
@@ -247,6 +270,7 @@ def run_campaign(
         data: list[tuple[np.ndarray, np.ndarray]] = []
         imports: list[StageResult] = []
         result, stopped = None, f"all {plan.rounds} rounds and {TOP_UPS} top-ups played"
+        calibration = None
         for r in range(plan.rounds + TOP_UPS):
             folder = root / f"round_{r:03d}"
             models = None
@@ -274,8 +298,13 @@ def run_campaign(
             rounds.append(record)
             imports.append(imp)
             data.append((U[ok], Y[ok]))
-            result = _commit(store, recipe, plan, scale, imports, rounds)
             progress.log(_round_line(record, rounds))
+            if r == 0 and plan.calibrate_prior and prior is not None:  # before round 1 proposes with the prior
+                calibration = _calibration(root, recipe, plan, U[ok], Y[ok], display_scale, progress)
+                fitted = plan.model_copy(update={"prior_params": calibration["params"]})
+                prior = _prior_surrogate(recipe, fitted, store, scale, progress)
+                prior_state = load_surrogate(prior.artifact.file("model.pt"))[0].state_dict()
+            result = _commit(store, recipe, plan, scale, imports, rounds, calibration)
             errs = [x.new_data_mse for x in rounds if x.new_data_mse is not None]
             if plan.stop_improvement and len(errs) >= 2 and errs[-1] > (1 - plan.stop_improvement) * errs[-2]:
                 stopped = f"the surrogate's error on new rounds stopped improving ({errs[-2]:.3g} -> {errs[-1]:.3g})"
@@ -285,7 +314,9 @@ def run_campaign(
                 f"a budget of {plan.budget_s:g} s buys fewer than {MIN_ROUND} signals here (about "
                 f"{signal_cost_s([], recipe, plan):.3g} s each): raise --budget"
             )
-        return _finish(store, final, result, rounds, stopped, prior, progress)
+        if prior is not None:
+            final = fine_tuning(final, plan)
+        return _finish(store, final, result, rounds, stopped, prior, progress, calibration)
 
 
 def _round_line(record: RoundRecord, rounds: list[RoundRecord]) -> str:
@@ -299,6 +330,18 @@ def _round_line(record: RoundRecord, rounds: list[RoundRecord]) -> str:
     if record.new_data_mse is not None:
         said.append(f"surrogate MSE on it before training {record.new_data_mse:.3g}")
     return ", ".join(said)
+
+
+def fine_tuning(recipe: Recipe, plan: Campaign) -> Recipe:
+    """The recipe whose surrogate section the final surrogate is fine-tuned from the prior with: the plan's
+    fine_tune_lr and fine_tune_epochs where it sets them (0 epochs: the prior kept; patience then moot)."""
+    update = {} if plan.fine_tune_lr is None else {"lr": plan.fine_tune_lr}
+    if plan.fine_tune_epochs is not None:
+        update |= {
+            "epochs": plan.fine_tune_epochs,
+            "patience": max(1, min(recipe.surrogate.patience, plan.fine_tune_epochs)),
+        }
+    return recipe.model_copy(update={"surrogate": recipe.surrogate.model_copy(update=update)}) if update else recipe
 
 
 def _require_round_fits(recipe: Recipe, plan: Campaign, r: int, n: int, samples_per_period: int) -> None:
@@ -431,9 +474,12 @@ def _numbers_of(path: Path, names: tuple[str, ...], kind: type) -> dict:
     return out
 
 
-def _commit(store, recipe, plan, scale, imports: list[StageResult], rounds: list[RoundRecord]) -> StageResult:
+def _commit(
+    store, recipe, plan, scale, imports: list[StageResult], rounds: list[RoundRecord], calibration: dict | None
+) -> StageResult:
     """The campaign artifact of the rounds so far: their recordings as one data set, keyed by the rounds'
-    import keys and the plan."""
+    import keys and the plan (the calibration, a function of round 0's recordings and the plan, is in
+    its metrics)."""
     config = {
         "recipe": recipe.model_dump(mode="json"),
         "plan": plan_config(plan),
@@ -445,10 +491,12 @@ def _commit(store, recipe, plan, scale, imports: list[StageResult], rounds: list
         "source": str(Path(first.manifest.get("source", "")).parent),
     }
     spec = StageSpec(STAGE, config, {}, recipe.name, scale, recipe.model_dump(mode="json"), extra=extra)
-    return run_stage(store, spec, lambda tmp: _merge_into(tmp, imports, rounds))
+    return run_stage(store, spec, lambda tmp: _merge_into(tmp, imports, rounds, calibration))
 
 
-def _merge_into(tmp: Path, imports: list[StageResult], rounds: list[RoundRecord]) -> CampaignMetrics:
+def _merge_into(
+    tmp: Path, imports: list[StageResult], rounds: list[RoundRecord], calibration: dict | None = None
+) -> CampaignMetrics:
     srcs = [open_zarr(i.artifact) for i in imports]
     g = zarr.open_group(str(tmp / "data.zarr"), mode="w")
     first = srcs[0]
@@ -488,6 +536,7 @@ def _merge_into(tmp: Path, imports: list[StageResult], rounds: list[RoundRecord]
         new_data_mse=[r.new_data_mse for r in rounds],
         round_signals=[r.signals for r in rounds],
         round_rig_seconds=[r.rig_seconds for r in rounds],
+        calibration=calibration,
     )
     g.attrs.update({**dict(first.attrs), "stage": STAGE, "metrics": metrics.model_dump(mode="json")})
     return metrics
@@ -525,11 +574,105 @@ def _prior_surrogate(recipe: Recipe, plan: Campaign, store: Store, scale: str, p
     return run_fit_surrogate(store, from_key=spec.artifact.key, recipe=rough, progress=progress)
 
 
-def _finish(store, recipe, result, rounds, stopped, prior, progress) -> CampaignResult:
+def _finish(store, recipe, result, rounds, stopped, prior, progress, calibration=None) -> CampaignResult:
     from .spectra import run_spectra
     from .surrogate import run_fit_surrogate
 
     spec = run_spectra(store, from_key=result.artifact.key, progress=progress)
     prior_key = None if prior is None else prior.artifact.key
     sur = run_fit_surrogate(store, from_key=spec.artifact.key, recipe=recipe, progress=progress, prior_key=prior_key)
-    return CampaignResult(result, spec, sur, rounds, stopped, prior)
+    return CampaignResult(result, spec, sur, rounds, stopped, prior, calibration)
+
+
+def _calibration(root: Path, recipe: Recipe, plan: Campaign, U, Y, display_scale: float, progress) -> dict:
+    """calibrate_prior: the prior's parameters (the names of `plan.prior_params`) fitted to round 0's usable
+    recordings (U, Y) [input unit, SI output unit] (`calibration.calibrate_plant`), as a record whose
+    misfits are in the report unit. Written to the campaign's calibration.json; a resumed campaign reads
+    it back (checked) instead of fitting again: the fit plays the batch tens of times."""
+    from ..calibration import calibrate_plant
+
+    path = root / CALIBRATION_JSON
+    rows = calibration_rows(len(U))
+    if path.is_file():
+        note = _calibration_of(path, plan, len(rows))
+        progress.log(f"calibration: read back from {path}, fitting nothing")
+    else:
+        progress.log(
+            f"calibration: fitting the prior's {', '.join(sorted(plan.prior_params))} to {len(rows)} of round 0's "
+            f"{len(U)} usable recordings (each evaluation plays them all on the rough model)"
+        )
+        cal = calibrate_plant(recipe, dict(plan.prior_params), U[rows], Y[rows], max_ratio=CALIBRATION_RATIO)
+        note = {
+            "params": cal.params,
+            "start": cal.start,
+            "rms_start": cal.rms_start * display_scale,
+            "rms_fitted": cal.rms_fitted * display_scale,
+            "signals": cal.signals,
+            "evaluations": cal.evaluations,
+            "seconds": cal.seconds,
+            "at_bound": list(cal.at_bound),
+        }
+        write_text_in(root, CALIBRATION_JSON, json.dumps(note, indent=2))
+    moved = ", ".join(f"{n} {note['start'][n]:.4g} -> {v:.4g}" for n, v in sorted(note["params"].items()))
+    progress.log(
+        f"calibration: {moved}; misfit {note['rms_start']:.3g} -> {note['rms_fitted']:.3g} rms on "
+        f"{note['signals']} recordings ({note['evaluations']} evaluations, {note['seconds']:.0f} s)"
+        + (
+            f"; at the bound (x{CALIBRATION_RATIO:g} either way): {', '.join(note['at_bound'])}"
+            if note["at_bound"]
+            else ""
+        )
+    )
+    return note
+
+
+CALIBRATION_RATIO = 2.0  # each calibrated parameter stays within this factor of the user's rough value
+CALIBRATION_SIGNALS = 64  # a few parameters need far fewer than the 13 features x 64 residuals this gives
+
+
+def calibration_rows(n: int) -> np.ndarray:
+    """The rows of round 0's n usable recordings the calibration fits on: all of them up to
+    CALIBRATION_SIGNALS, else that many spread evenly over the round (its play order walks the design, so
+    every part of it is kept): each evaluation plays them all, and tens of evaluations make the fit."""
+    if n <= CALIBRATION_SIGNALS:
+        return np.arange(n)
+    return np.unique(np.round(np.linspace(0, n - 1, CALIBRATION_SIGNALS)).astype(np.int64))
+
+
+def _calibration_of(path: Path, plan: Campaign, signals: int) -> dict:
+    """A calibration.json read back, checked against the plan and round 0: an edited or foreign one is an
+    integrity error naming the file (the prior every later round and the final surrogate start from
+    would be built on it)."""
+    raw = read_json_object(path, "a campaign's calibration")
+
+    def bad(why: str) -> IntegrityError:
+        return IntegrityError(f"{path}: {why}; remove the file and rerun: the calibration is fitted again")
+
+    start, params = raw.get("start"), raw.get("params")
+    names = set(plan.prior_params)
+    for what, d in (("start", start), ("params", params)):
+        if not isinstance(d, dict) or set(d) != names:
+            raise bad(f"{what} must name the prior's parameters {sorted(names)}, got {str(d)[:80]}")
+        for n, v in d.items():
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+                raise bad(f"{what}[{n!r}] is {v!r:.40}, not a number > 0")
+    if any(float(start[n]) != float(plan.prior_params[n]) for n in names):
+        raise bad(f"it was fitted from {start}, not from this campaign's prior {dict(plan.prior_params)}")
+    for n in names:
+        ratio = float(params[n]) / float(start[n])
+        if not 1 / CALIBRATION_RATIO * (1 - 1e-9) <= ratio <= CALIBRATION_RATIO * (1 + 1e-9):
+            raise bad(f"params[{n!r}] is {ratio:.3g} x the prior's, outside the fit's bounds (x{CALIBRATION_RATIO:g})")
+    if raw.get("signals") != signals:
+        raise bad(f"it was fitted on {raw.get('signals')!r:.20} recordings, round 0 gives it {signals}")
+    out = {"params": {n: float(v) for n, v in params.items()}, "start": {n: float(v) for n, v in start.items()}}
+    out["signals"] = signals
+    for name, kind in (("rms_start", float), ("rms_fitted", float), ("evaluations", int), ("seconds", float)):
+        v = raw.get(name)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+            raise bad(f"{name} is {v!r:.40}, not a number >= 0")
+        out[name] = kind(v)
+    at = raw.get("at_bound")
+    if not isinstance(at, list) or not set(at) <= names:
+        raise bad(f"at_bound must list some of {sorted(names)}, got {str(at)[:80]}")
+    out["at_bound"] = [str(n) for n in at]
+    return out
