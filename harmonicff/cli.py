@@ -335,15 +335,9 @@ def acquire(
     adapter = rig_settings.adapter(rig)
     rec, sc = recipe_from(plant, plant_spec, scale, samples=samples)
     if budget is None:  # one batch: the recipe's excitation
-        planned = rounds is not None or start_fraction is not None or prior_param or prior_samples
-        if (
-            planned
-            or polish_proposals
-            or reference_pool != 1
-            or calibrate_prior
-            or fine_tune_lr is not None
-            or fine_tune_epochs is not None
-        ):
+        planned = rounds is not None or start_fraction is not None or prior_param or prior_samples or calibrate_prior
+        fine_tune = fine_tune_lr is not None or fine_tune_epochs is not None
+        if planned or fine_tune or polish_proposals or reference_pool != 1:
             raise UserError(
                 "--rounds, --start-fraction, --prior-param, --prior-samples, --calibrate-prior, --fine-tune-lr, "
                 "--fine-tune-epochs, --polish-proposals and --reference-pool plan a campaign: give --budget too"

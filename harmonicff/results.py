@@ -73,6 +73,17 @@ class ImportMetrics(StageMetrics):
         return f"{self.usable} usable / {self.signals} recordings{rig}"
 
 
+def calibration_line(cal: dict, unit: str) -> str:
+    """A campaign's calibration (`CampaignMetrics.calibration`) in a line: each parameter as a factor of
+    its rough value, the misfit before and after [unit], and any parameter the fit left at its bound."""
+    moved = ", ".join(f"{n} x{v / cal['start'][n]:.3g}" for n, v in sorted(cal["params"].items()))
+    line = (
+        f"{moved} of the rough values; misfit {cal['rms_start']:.3g} -> {cal['rms_fitted']:.3g} {unit} rms on "
+        f"{cal['signals']} of round 0's recordings"
+    )
+    return line + (f"; at its bound: {', '.join(cal['at_bound'])}" if cal["at_bound"] else "")
+
+
 class CampaignMetrics(StageMetrics):
     """A campaign's data so far: rounds, signals, rig seconds and the surrogate's error on each new round."""
 

@@ -24,7 +24,7 @@ from rich.table import Table
 from rich.text import Text
 
 from .progress import ProgressSink
-from .results import ValidateMetrics, metrics_of
+from .results import ValidateMetrics, calibration_line, metrics_of
 from .store import Artifact
 
 # No string printed is parsed as rich markup: messages carry names, paths and errors from users' files (a
@@ -174,17 +174,6 @@ def stage_line(command: str, res) -> None:
     for line in recorded_warnings([res]):
         err.print(line, highlight=False, style="yellow")
     out.print(res.artifact.key, highlight=False)
-
-
-def calibration_line(cal: dict, unit: str) -> str:
-    """A campaign's calibration (`CampaignMetrics.calibration`) in a line: each parameter as a factor of
-    its rough value, the misfit before and after [unit], and any parameter the fit left at its bound."""
-    moved = ", ".join(f"{n} x{v / cal['start'][n]:.3g}" for n, v in sorted(cal["params"].items()))
-    line = (
-        f"{moved} of the rough values; misfit {cal['rms_start']:.3g} -> {cal['rms_fitted']:.3g} {unit} rms on "
-        f"{cal['signals']} of round 0's recordings"
-    )
-    return line + (f"; at its bound: {', '.join(cal['at_bound'])}" if cal["at_bound"] else "")
 
 
 def campaign_lines(res) -> None:

@@ -706,6 +706,9 @@ def test_a_recipes_campaign_table_is_in_no_key(kind):
         ("budget_s = 3600", "budget_s belong to one campaign"),
         ("prior_samples = 10", "prior_samples belong to one campaign"),
         ('rounds = "five"', "campaign: rounds: Input should be"),
+        ("fine_tune_lr = 0", "campaign: fine_tune_lr: Input should be greater than 0"),
+        ("fine_tune_epochs = -1", "campaign: fine_tune_epochs: Input should be greater than or equal to 0"),
+        ('calibrate_prior = "perhaps"', "campaign: calibrate_prior: Input should be a valid boolean"),
     ],
 )
 def test_a_campaign_table_the_schema_refuses_is_exit_2_naming_the_file(tmp_path, table, message):
@@ -862,6 +865,9 @@ GOOD_CALIBRATION = {
         (lambda d: d.pop("evaluations"), "evaluations is None"),
         (lambda d: d.update(at_bound=["nope"]), "at_bound must list"),
         (lambda d: d.update(at_bound="a1"), "at_bound must list"),
+        (lambda d: d.update(at_bound=[["a1"]]), "at_bound must list"),  # unhashable: no TypeError
+        (lambda d: d["params"].update(a1=10**400), "not a number > 0"),  # beyond a float: no OverflowError
+        (lambda d: d.update(seconds=10**400), "seconds is"),
     ],
 )
 def test_a_calibration_json_that_is_not_this_campaigns_fit_is_refused_naming_it(tmp_path, edit, message):
@@ -890,3 +896,16 @@ def test_a_calibration_json_that_is_not_a_json_object_is_exit_2_material(tmp_pat
     path.write_bytes(body)
     with pytest.raises(UserError, match=str(path).replace(".", r"\.")):
         _calibration_of(path, plan, 12)
+
+
+@pytest.mark.parametrize("value", ["low", True, -1.0, float("nan"), 10**400, [1], {"a": 1}, 2.5])
+def test_a_round_record_number_that_is_not_one_is_an_integrity_error_naming_it(tmp_path, value):
+    """round.json / proposal.json read back by a resumed campaign: anything but a number >= 0 (an integer
+    where a count is asked) is an integrity error naming the file, never a crash (10**400 is beyond a float)."""
+    from harmonicff.pipeline.campaign import _numbers_of
+
+    path = tmp_path / "round.json"
+    path.write_text(json.dumps({"targeted": value, "capped": 3}))
+    assert _numbers_of(path, ("capped",), int) == {"capped": 3}
+    with pytest.raises(IntegrityError, match=r"round\.json: targeted is .*remove the file and rerun"):
+        _numbers_of(path, ("targeted", "capped"), int)

@@ -35,7 +35,7 @@ from ..learning import training_envelope
 from ..modelio import load_surrogate
 from ..progress import ProgressSink, SilentProgress
 from ..resources import campaign_round_memory, require_resources, require_training_fits
-from ..results import CampaignMetrics
+from ..results import CampaignMetrics, calibration_line
 from ..rigfiles import EXCITATION_JSON, read_json_object, write_text_in
 from ..schemas import Campaign, Recipe, first_error
 from ..sequential import (
@@ -88,7 +88,11 @@ class CampaignResult:
     rounds: list[RoundRecord]
     stopped: str
     prior: StageResult | None = None
-    calibration: dict | None = None  # calibrate_prior: the fit (CampaignMetrics.calibration's record)
+
+    @property
+    def calibration(self) -> dict | None:
+        """calibrate_prior: the fit, as the campaign's metrics record it (`CampaignMetrics.calibration`)."""
+        return self.campaign.metrics.calibration
 
 
 def campaign_plan(
@@ -290,7 +294,8 @@ def run_campaign(
                 )  # fmt: skip
                 _write_round_note(folder, proposal)
             run, imp = _play_and_import(folder, adapter, store, recipe, scale, plan, progress, r)
-            display_scale = float(open_zarr(imp.artifact).attrs["display_scale"])
+            attrs = open_zarr(imp.artifact).attrs
+            display_scale, unit = float(attrs["display_scale"]), str(attrs["display_unit"])
             U, Y, ok = round_spectra(imp.artifact)
             record = _round_record(
                 r, folder, imp, run, U, Y, ok, data, models, recipe, plan, prior_state, display_scale
@@ -300,7 +305,7 @@ def run_campaign(
             data.append((U[ok], Y[ok]))
             progress.log(_round_line(record, rounds))
             if r == 0 and plan.calibrate_prior and prior is not None:  # before round 1 proposes with the prior
-                calibration = _calibration(root, recipe, plan, U[ok], Y[ok], display_scale, progress)
+                calibration = _calibration(root, recipe, plan, U[ok], Y[ok], (display_scale, unit), progress)
                 fitted = plan.model_copy(update={"prior_params": calibration["params"]})
                 prior = _prior_surrogate(recipe, fitted, store, scale, progress)
                 prior_state = load_surrogate(prior.artifact.file("model.pt"))[0].state_dict()
@@ -316,7 +321,7 @@ def run_campaign(
             )
         if prior is not None:
             final = fine_tuning(final, plan)
-        return _finish(store, final, result, rounds, stopped, prior, progress, calibration)
+        return _finish(store, final, result, rounds, stopped, prior, progress)
 
 
 def _round_line(record: RoundRecord, rounds: list[RoundRecord]) -> str:
@@ -467,11 +472,23 @@ def _numbers_of(path: Path, names: tuple[str, ...], kind: type) -> dict:
         v = raw.get(name)
         if v is None:
             continue
-        ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
-        if not ok or (kind is int and v != int(v)):
+        x = finite_number(v)
+        if x is None or x < 0 or (kind is int and x != int(x)):
             raise IntegrityError(f"{path}: {name} is {v!r:.40}, not a number >= 0; remove the file and rerun")
-        out[name] = kind(v)
+        out[name] = kind(x)
     return out
+
+
+def finite_number(v) -> float | None:
+    """v as a float if a JSON file's value is a finite number (not a bool, not an integer too large for a
+    float), else None: what a campaign reads back from its own records is checked by this alone."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    try:
+        x = float(v)
+    except OverflowError:
+        return None
+    return x if math.isfinite(x) else None
 
 
 def _commit(
@@ -574,23 +591,25 @@ def _prior_surrogate(recipe: Recipe, plan: Campaign, store: Store, scale: str, p
     return run_fit_surrogate(store, from_key=spec.artifact.key, recipe=rough, progress=progress)
 
 
-def _finish(store, recipe, result, rounds, stopped, prior, progress, calibration=None) -> CampaignResult:
+def _finish(store, recipe, result, rounds, stopped, prior, progress) -> CampaignResult:
     from .spectra import run_spectra
     from .surrogate import run_fit_surrogate
 
     spec = run_spectra(store, from_key=result.artifact.key, progress=progress)
     prior_key = None if prior is None else prior.artifact.key
     sur = run_fit_surrogate(store, from_key=spec.artifact.key, recipe=recipe, progress=progress, prior_key=prior_key)
-    return CampaignResult(result, spec, sur, rounds, stopped, prior, calibration)
+    return CampaignResult(result, spec, sur, rounds, stopped, prior)
 
 
-def _calibration(root: Path, recipe: Recipe, plan: Campaign, U, Y, display_scale: float, progress) -> dict:
+def _calibration(root: Path, recipe: Recipe, plan: Campaign, U, Y, display: tuple[float, str], progress) -> dict:
     """calibrate_prior: the prior's parameters (the names of `plan.prior_params`) fitted to round 0's usable
     recordings (U, Y) [input unit, SI output unit] (`calibration.calibrate_plant`), as a record whose
-    misfits are in the report unit. Written to the campaign's calibration.json; a resumed campaign reads
-    it back (checked) instead of fitting again: the fit plays the batch tens of times."""
+    misfits are in the report unit (`display`: its scale from SI and its name). Written to the campaign's
+    calibration.json; a resumed campaign reads it back (checked) instead of fitting again: the fit plays
+    the batch tens of times."""
     from ..calibration import calibrate_plant
 
+    display_scale, unit = display
     path = root / CALIBRATION_JSON
     rows = calibration_rows(len(U))
     if path.is_file():
@@ -613,15 +632,8 @@ def _calibration(root: Path, recipe: Recipe, plan: Campaign, U, Y, display_scale
             "at_bound": list(cal.at_bound),
         }
         write_text_in(root, CALIBRATION_JSON, json.dumps(note, indent=2))
-    moved = ", ".join(f"{n} {note['start'][n]:.4g} -> {v:.4g}" for n, v in sorted(note["params"].items()))
     progress.log(
-        f"calibration: {moved}; misfit {note['rms_start']:.3g} -> {note['rms_fitted']:.3g} rms on "
-        f"{note['signals']} recordings ({note['evaluations']} evaluations, {note['seconds']:.0f} s)"
-        + (
-            f"; at the bound (x{CALIBRATION_RATIO:g} either way): {', '.join(note['at_bound'])}"
-            if note["at_bound"]
-            else ""
-        )
+        f"calibration: {calibration_line(note, unit)} ({note['evaluations']} evaluations, {note['seconds']:.0f} s)"
     )
     return note
 
@@ -654,7 +666,7 @@ def _calibration_of(path: Path, plan: Campaign, signals: int) -> dict:
         if not isinstance(d, dict) or set(d) != names:
             raise bad(f"{what} must name the prior's parameters {sorted(names)}, got {str(d)[:80]}")
         for n, v in d.items():
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+            if (finite_number(v) or 0.0) <= 0:
                 raise bad(f"{what}[{n!r}] is {v!r:.40}, not a number > 0")
     if any(float(start[n]) != float(plan.prior_params[n]) for n in names):
         raise bad(f"it was fitted from {start}, not from this campaign's prior {dict(plan.prior_params)}")
@@ -668,11 +680,12 @@ def _calibration_of(path: Path, plan: Campaign, signals: int) -> dict:
     out["signals"] = signals
     for name, kind in (("rms_start", float), ("rms_fitted", float), ("evaluations", int), ("seconds", float)):
         v = raw.get(name)
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+        x = finite_number(v)
+        if x is None or x < 0:
             raise bad(f"{name} is {v!r:.40}, not a number >= 0")
-        out[name] = kind(v)
+        out[name] = kind(x)
     at = raw.get("at_bound")
-    if not isinstance(at, list) or not set(at) <= names:
+    if not isinstance(at, list) or not all(isinstance(n, str) and n in names for n in at):
         raise bad(f"at_bound must list some of {sorted(names)}, got {str(at)[:80]}")
     out["at_bound"] = [str(n) for n in at]
     return out
