@@ -143,8 +143,10 @@ def one_case(
     row |= {"surrogate_test_mse": sur.metrics.test_mse, "compute_s": {"acquire": t1 - t0, "generator": t2 - t1}}
     row |= tracking(store, rec, gen.artifact.key, plant)
     row["compute_s"]["validate"] = time.perf_counter() - t2
-    # an ensemble's case may reuse a campaign played for the one-network case: its own files only
-    row["timings"] = timings(store.root, since=None if members is None else wall0)
+    # a case that validated now is timed from its start (its store may hold an earlier case's files, or a
+    # prior chain copied in with their first times); one read whole from the cache reports the first run
+    ran_now = any(p.stat().st_mtime >= wall0 for p in store.root.glob("validate/*/manifest.json"))
+    row["timings"] = timings(store.root, since=wall0 if ran_now or members is not None else None)
     print(json.dumps(row), file=sys.stderr, flush=True)
     return row
 
@@ -268,6 +270,12 @@ def main() -> None:
         default=None,
         help="prior cases: epochs of that fine-tune (0: the prior kept as it is; Campaign.fine_tune_epochs)",
     )
+    ap.add_argument(
+        "--merge",
+        action="store_true",
+        help="add this run's rows to OUT/<plant>/rig_time.json (a row of the same case, budget and seed "
+        "replaced) and redraw the whole report from it; with no cases, only redraw",
+    )
     ap.add_argument("--work", default=".harmonicff-study", help="stores of the cases (cached between runs)")
     ap.add_argument("--out", default="docs/results")
     a = ap.parse_args()
@@ -293,7 +301,14 @@ def main() -> None:
         for k, b in cases
         for s in a.seeds
     ]
-    write_report(a.plant, rows, Path(a.out) / a.plant)
+    out = Path(a.out) / a.plant
+    if a.merge and (out / "rig_time.json").is_file():
+        case = lambda r: (r["kind"], r["budget_s"], r["seed"])  # noqa: E731
+        new = {case(r) for r in rows}
+        rows = [r for r in json.loads((out / "rig_time.json").read_text()) if case(r) not in new] + rows
+    if not rows:
+        ap.error("no cases to run (give --budgets, --prior or --one-shot) and nothing to --merge with")
+    write_report(a.plant, rows, out)
 
 
 if __name__ == "__main__":

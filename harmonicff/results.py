@@ -77,9 +77,10 @@ def calibration_line(cal: dict, unit: str) -> str:
     """A campaign's calibration (`CampaignMetrics.calibration`) in a line: each parameter as a factor of
     its rough value, the misfit before and after [unit], and any parameter the fit left at its bound."""
     moved = ", ".join(f"{n} x{v / cal['start'][n]:.3g}" for n, v in sorted(cal["params"].items()))
+    noise = f" (their noise alone {cal['rms_noise']:.3g})" if cal.get("rms_noise") is not None else ""
     line = (
         f"{moved} of the rough values; misfit {cal['rms_start']:.3g} -> {cal['rms_fitted']:.3g} {unit} rms on "
-        f"{cal['signals']} of round 0's recordings"
+        f"{cal['signals']} of round 0's recordings{noise}"
     )
     return line + (f"; at its bound: {', '.join(cal['at_bound'])}" if cal["at_bound"] else "")
 
@@ -99,7 +100,8 @@ class CampaignMetrics(StageMetrics):
     round_signals: list[int]
     round_rig_seconds: list[float]
     # calibrate_prior: the prior's parameters fitted to round 0 (params, start [SI]; rms_start, rms_fitted
-    # [unit]: the model's output spectra against the recorded, before and after; evaluations, seconds)
+    # [unit]: the model's output spectra against the recorded, before and after; rms_noise [unit]: what
+    # the recordings' noise alone leaves; evaluations, seconds)
     calibration: dict | None = None
 
     def headline(self) -> str:

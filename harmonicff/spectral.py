@@ -127,6 +127,34 @@ def analyse(x, harmonics: int, periods: int):
     return out
 
 
+def averaged_coefficient_variance(x: np.ndarray, harmonics: int, periods: int) -> np.ndarray:
+    """Variance of each packed feature of `analyse(x, harmonics, periods)` that noise alone explains.
+
+    Estimated from the record itself: the scatter of each period's own coefficients about their mean
+    (unbiased, over `periods`), divided by `periods` (the average's variance). A periodic steady state
+    scatters only by its noise; white noise of variance s^2 on N samples a period gives s^2 / (N P) on
+    the DC and 2 s^2 / (N P) on each cosine and sine coefficient.
+
+    Parameters
+    ----------
+    x : (..., periods * N) a signal over whole periods [its unit]
+    harmonics : H of the grid
+    periods : P >= 2 (one period shows no scatter)
+
+    Returns
+    -------
+    np.ndarray : (..., 2H+1) [unit^2]
+    """
+    if periods < 2:
+        raise ValueError(f"the noise of an average needs at least 2 periods, got {periods}")
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape[-1] % periods:
+        raise ValueError(f"{x.shape[-1]} samples do not split into {periods} whole periods")
+    n = x.shape[-1] // periods
+    per = analyse(x.reshape(x.shape[:-1] + (periods, n)), harmonics, 1)
+    return per.var(axis=-2, ddof=1) / periods
+
+
 def grid_energy(features: np.ndarray) -> np.ndarray:
     """Mean square of the on-grid part of a signal: DC^2 + sum |c_k|^2 / 2 (Parseval)."""
     f = np.asarray(features)

@@ -249,6 +249,8 @@ def test_a_calibrated_prior_is_fitted_to_round_0_and_a_resume_fits_nothing(tmp_p
     assert {k: res.prior.artifact.manifest["recipe"]["plant"][k] for k in rough} == cal["params"]
     assert res.surrogate.artifact.manifest["config"]["prior"] == res.prior.artifact.key
     assert res.campaign.metrics.calibration == cal and res.rounds[1].targeted > 0
+    # the rig is the model's structure: the fit explains round 0 to what its noise alone leaves
+    assert 0 < cal["rms_noise"] and cal["rms_fitted"] <= 1.2 * cal["rms_noise"], cal
     # resumed: read back, the same prior and surrogate, nothing played or fitted
     played = plays_of(store)
 
@@ -833,6 +835,8 @@ def test_a_calibration_is_said_as_factors_of_the_rough_values_and_its_misfit():
         "a1 x0.833, a2 x1.25 of the rough values; misfit 0.5 -> 0.05 deg rms on 12 of round 0's recordings; "
         "at its bound: a2"
     )
+    line = calibration_line({**GOOD_CALIBRATION, "rms_noise": 0.0481}, "deg")
+    assert line.endswith("on 12 of round 0's recordings (their noise alone 0.0481)")
 
 
 GOOD_CALIBRATION = {

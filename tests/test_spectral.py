@@ -7,6 +7,7 @@ from harmonicff.excitation import design
 from harmonicff.schemas import Excitation, FrequencyGrid
 from harmonicff.spectral import (
     analyse,
+    averaged_coefficient_variance,
     offgrid_energy_fraction,
     sampled_peak_margin,
     scale_under_peak,
@@ -33,6 +34,28 @@ def test_sine_convention_amplitude_and_phase():
     assert f[5] == pytest.approx(2.0 * np.sin(0.7), abs=1e-12)
     assert f[6] == pytest.approx(-2.0 * np.cos(0.7), abs=1e-12)
     assert np.allclose(f, sine_features(5, [(3, 2.0, 0.7)], dc=0.3), atol=1e-12)
+
+
+@pytest.mark.parametrize("periods", [2, 4])
+def test_the_noise_of_an_averaged_spectrum_is_read_from_the_scatter_of_its_periods(periods):
+    """A periodic signal plus white noise of variance s^2: the averaged DC carries s^2 / (N P), each cosine
+    and sine coefficient 2 s^2 / (N P) (rfft over P N samples); the periodic part adds nothing. The
+    estimate from one record's periods, averaged over records, is that within its sampling error, and
+    matches the average's scatter over the records themselves."""
+    rng = np.random.default_rng(5)
+    n, h, s, records = 64, 6, 0.3, 4000
+    clean = synthesise(rng.normal(size=(1, 2 * h + 1)) * 5.0, h, n, periods)
+    x = clean + s * rng.normal(size=(records, periods * n))
+    var = averaged_coefficient_variance(x, h, periods)
+    expected = np.r_[1.0, np.full(2 * h, 2.0)] * s**2 / (n * periods)
+    tol = 5 * np.sqrt(2 / (records * (periods - 1)))  # 5 sigma of a mean of chi-squared estimates
+    assert np.max(np.abs(var.mean(axis=0) / expected - 1)) < tol
+    assert np.max(np.abs(analyse(x, h, periods).var(axis=0, ddof=1) / expected - 1)) < 5 * np.sqrt(2 / records)
+    assert var.shape == (records, 2 * h + 1)
+    with pytest.raises(ValueError, match="at least 2 periods"):
+        averaged_coefficient_variance(x, h, 1)
+    with pytest.raises(ValueError, match="whole periods"):
+        averaged_coefficient_variance(x[:, :-1], h, periods)
 
 
 def test_offgrid_energy_fraction():

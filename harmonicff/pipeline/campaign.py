@@ -47,6 +47,7 @@ from ..sequential import (
     start_design,
     train_ensemble,
 )
+from ..spectral import averaged_coefficient_variance
 from ..store import Store, canonical_json, folder_label
 from ..zarrio import DERIVED_COORDINATES, label_coordinates
 from .common import holds_store, open_zarr
@@ -188,6 +189,14 @@ def round_spectra(art) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return U, Y, ok
 
 
+def round_noise_variance(art) -> np.ndarray:
+    """(N, 2H+1) variance of each recording's averaged output spectrum that its noise alone explains [SI
+    output unit^2]: from the scatter of its logged periods (`spectral.averaged_coefficient_variance`)."""
+    g = open_zarr(art)
+    h, p = int(g.attrs["grid"]["harmonics"]), int(g.attrs["solver"]["record_periods"])
+    return averaged_coefficient_variance(g["y"][:], h, p)
+
+
 def signal_cost_s(rounds: list[RoundRecord], recipe: Recipe, plan: Campaign) -> float:
     """Rig seconds one more signal is planned at: the 90th percentile of the last round's (the signals
     most like the next ones: a start from rest costs other settling than a chain of G's inputs), else
@@ -305,7 +314,8 @@ def run_campaign(
             data.append((U[ok], Y[ok]))
             progress.log(_round_line(record, rounds))
             if r == 0 and plan.calibrate_prior and prior is not None:  # before round 1 proposes with the prior
-                calibration = _calibration(root, recipe, plan, U[ok], Y[ok], (display_scale, unit), progress)
+                noise = round_noise_variance(imp.artifact)[ok]
+                calibration = _calibration(root, recipe, plan, U[ok], Y[ok], noise, (display_scale, unit), progress)
                 fitted = plan.model_copy(update={"prior_params": calibration["params"]})
                 prior = _prior_surrogate(recipe, fitted, store, scale, progress)
                 prior_state = load_surrogate(prior.artifact.file("model.pt"))[0].state_dict()
@@ -601,17 +611,22 @@ def _finish(store, recipe, result, rounds, stopped, prior, progress) -> Campaign
     return CampaignResult(result, spec, sur, rounds, stopped, prior)
 
 
-def _calibration(root: Path, recipe: Recipe, plan: Campaign, U, Y, display: tuple[float, str], progress) -> dict:
+def _calibration(
+    root: Path, recipe: Recipe, plan: Campaign, U, Y, noise_var, display: tuple[float, str], progress
+) -> dict:
     """calibrate_prior: the prior's parameters (the names of `plan.prior_params`) fitted to round 0's usable
     recordings (U, Y) [input unit, SI output unit] (`calibration.calibrate_plant`), as a record whose
-    misfits are in the report unit (`display`: its scale from SI and its name). Written to the campaign's
-    calibration.json; a resumed campaign reads it back (checked) instead of fitting again: the fit plays
-    the batch tens of times."""
+    misfits are in the report unit (`display`: its scale from SI and its name), beside `rms_noise`, the
+    misfit the recordings' noise alone gives (from `noise_var`, their spectra's noise variance [SI^2],
+    over the rows fitted). Written to the campaign's calibration.json; a resumed campaign reads it back
+    (checked) instead of fitting again: the fit plays the batch tens of times. The noise floor is a
+    function of the recordings, so it is computed again, never read."""
     from ..calibration import calibrate_plant
 
     display_scale, unit = display
     path = root / CALIBRATION_JSON
     rows = calibration_rows(len(U))
+    rms_noise = float(np.sqrt(np.mean(noise_var[rows]))) * display_scale
     if path.is_file():
         note = _calibration_of(path, plan, len(rows))
         progress.log(f"calibration: read back from {path}, fitting nothing")
@@ -626,12 +641,14 @@ def _calibration(root: Path, recipe: Recipe, plan: Campaign, U, Y, display: tupl
             "start": cal.start,
             "rms_start": cal.rms_start * display_scale,
             "rms_fitted": cal.rms_fitted * display_scale,
+            "rms_noise": rms_noise,
             "signals": cal.signals,
             "evaluations": cal.evaluations,
             "seconds": cal.seconds,
             "at_bound": list(cal.at_bound),
         }
         write_text_in(root, CALIBRATION_JSON, json.dumps(note, indent=2))
+    note["rms_noise"] = rms_noise
     progress.log(
         f"calibration: {calibration_line(note, unit)} ({note['evaluations']} evaluations, {note['seconds']:.0f} s)"
     )
