@@ -19,6 +19,7 @@ references (`--named`) is checked against limits.md.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import time
 from pathlib import Path
@@ -147,8 +148,17 @@ def study(store: Store, n_refs: int, named: list[str], sets: int, iterations: in
 
 
 def figure(results: list[dict], path: Path) -> None:
-    """Open loop against the limit, one point a reference, a marker series a generator; the named
-    references labelled; the limit itself and 1.2x it as lines."""
+    """`draw(results)` saved as a PNG at `path`."""
+    import matplotlib.pyplot as plt
+
+    fig = draw(results)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def draw(results: list[dict]):
+    """Open loop against the limit, one point a reference, a marker series a generator (every one of
+    `results`); the named references labelled; the limit itself and 1.2x it as lines."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -156,15 +166,15 @@ def figure(results: list[dict], path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(6, 5))
     lo, hi = np.inf, 0.0
-    for res, marker in zip(results, "os^vD", strict=False):
+    for res, marker in zip(results, itertools.cycle("os^vDP<>*Xhp8"), strict=False):  # every result drawn
         lim = np.array([r["limit"] for r in res["rows"]])
         ol = np.array([r["open_loop"] for r in res["rows"]])
         lo, hi = min(lo, lim.min(), ol.min()), max(hi, lim.max(), ol.max())
         n = res["class_references"]
-        label = f"{Path(res['store']).name}: {res['within_1_2']} of {n} within 1.2x"
+        label = f"{res.get('label') or Path(res['store']).name}: {res['within_1_2']} of {n} within 1.2x"
         ax.scatter(lim[:n], ol[:n], marker=marker, label=label, alpha=0.7)
         ax.scatter(lim[n:], ol[n:], marker=marker, color="k")
-        for r in res["rows"][n:]:
+        for r in res["rows"][n:] if res is results[-1] else []:  # named once: every generator's sit together
             ax.annotate(
                 r["reference"], (r["limit"], r["open_loop"]), fontsize=7, xytext=(3, 3), textcoords="offset points"
             )
@@ -175,8 +185,7 @@ def figure(results: list[dict], path: Path) -> None:
     ax.set(ylabel=f"open loop: validate's input [{results[0]['unit']}]", title="max |e| on references of the class")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return fig
 
 
 def main() -> None:
@@ -188,10 +197,13 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=12, help="Levenberg-Marquardt iterations on the plant")
     ap.add_argument("--out", type=Path, default=None, help="a JSON list of results to add to")
     ap.add_argument("--figure", type=Path, default=None, help="with --out: plot every result in it (PNG)")
+    ap.add_argument("--label", default=None, help="the result's name in the figure (default: the store's)")
     a = ap.parse_args()
     if a.refs < 1:  # reference_class_features reads 0 as "the recipe's whole draw"
         ap.error("--refs must be at least 1")
     res = study(Store(a.store), a.refs, a.named, a.sets, a.iterations)
+    if a.label:
+        res["label"] = a.label
     for r in res["rows"]:
         what = f"open loop {r['open_loop']:.4g}, limit {r['limit']:.4g} {res['unit']}"
         print(f"{r['reference']:>10}: {what} ({r['ratio']:.2f}x), sets {r['open_loop_set']} / {r['limit_set']}")

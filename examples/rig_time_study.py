@@ -44,6 +44,13 @@ PRIOR_SAMPLES = {"friction": 20000, "eha": 40000}
 # drawn beside the points: the issue's goal at 1 h, and the grid's limit (../shared/limits.md: the best
 # input on the grid, bins zeroed; the EHA's with at most 4 components)
 DEFAULT_START = Campaign.model_fields["start_fraction"].default  # a row names its start only when it is another
+# drawn in colour in rig_time.png (median and min-max over seeds): no prior, the prior, today's design, and
+# the calibrated prior as the README recommends it; every other variant is a grey point
+HEADLINE = {
+    "friction": ["campaign", "prior", "prior, surrogate of 4, calibrated prior", "one-shot"],
+    "eha": ["campaign", "prior", "prior, start 0.5, surrogate of 4, calibrated prior, the prior kept (no fine-tune)"]
+    + ["one-shot"],
+}
 GOALS = {"sin10deg": 0.15, "sin7deg": 0.15, "twoharm": 1.8, "threeharm": 1.4}
 LIMITS = {"sin10deg": 0.127, "sin7deg": 0.105, "twoharm": 1.35, "threeharm": 1.13}
 
@@ -173,6 +180,21 @@ def spread(rows: list[dict], key, fmt: str = ".3g") -> str:
     return f"{np.median(v):{fmt}} ({v.min():{fmt}}–{v.max():{fmt}})" if len(v) > 1 else f"{v[0]:{fmt}}"
 
 
+def seed_spread(rows: list[dict], ref: str) -> tuple[list, list, list, list, str]:
+    """A point per budget of one kind's rows: rig hours (median), max |e| on `ref` (median) and its distance
+    to the min and the max over seeds, and the seed counts ("3", or "1/3" where budgets differ)."""
+    hours, med, lo, hi, counts = [], [], [], [], set()
+    for b in sorted({r["budget_s"] for r in rows}):
+        g = [r for r in rows if r["budget_s"] == b]
+        v = np.array([r[ref]["max_abs_error"] for r in g])
+        hours.append(np.median([r["rig_seconds"] for r in g]) / 3600)
+        med.append(np.median(v))
+        lo.append(med[-1] - v.min())
+        hi.append(v.max() - med[-1])
+        counts.add(len(g))
+    return hours, med, lo, hi, "/".join(str(n) for n in sorted(counts))
+
+
 def write_report(plant: str, rows: list[dict], out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "rig_time.json").write_text(json.dumps(rows, indent=2))
@@ -198,26 +220,44 @@ def write_report(plant: str, rows: list[dict], out: Path) -> None:
         lines.append("| " + " | ".join(cells) + " |")
     (out / "rig_time.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
-    from harmonicff.report import figure, legend_outside, plain_pyplot, save
+    from harmonicff.report import save
 
+    plt, fig = draw(plant, rows)
+    save(plt, fig, out / "rig_time.png")
+
+
+def draw(plant: str, rows: list[dict]):
+    """(pyplot, figure): max |e| on each named reference against rig time, a panel a reference; the
+    `HEADLINE` kinds as a median and min-max bar a budget, every other row a grey point."""
+    from harmonicff.report import figure, legend_outside, plain_pyplot
+
+    unit = rows[0]["unit"]
     plt = plain_pyplot()
-    fig, axes = figure(plt, 1, len(REFS[plant]), (4 * len(REFS[plant]) + 3, 3.6), sharey=False)
+    fig, axes = figure(plt, 1, len(REFS[plant]), (5 * len(REFS[plant]) + 3, 3.6), sharey=False)
+    headline = [k for k in HEADLINE[plant] if k in {r["kind"] for r in rows}]
     for ax, ref in zip(np.atleast_1d(axes), REFS[plant], strict=True):
-        kinds = list(dict.fromkeys(r["kind"] for r in rows))
-        for kind, marker in zip(kinds, itertools.cycle("os^vDP<>*Xhp8"), strict=False):  # every kind drawn
-            pts = [(r["rig_seconds"] / 3600, r[ref]["max_abs_error"]) for r in rows if r["kind"] == kind]
-            if pts:
-                x, y = zip(*pts, strict=True)
-                ax.plot(x, y, marker, label=kind, alpha=0.8)
+        others = [(r["rig_seconds"] / 3600, r[ref]["max_abs_error"]) for r in rows if r["kind"] not in headline]
+        if others:  # every variant is drawn, the ones the README recommends in colour
+            x, y = zip(*others, strict=True)
+            ax.plot(x, y, ".", color="0.7", label="other variants (rig_time.md)")
+        for kind, marker in zip(headline, itertools.cycle("os^vD"), strict=False):
+            hours, med, lo, hi, seeds = seed_spread([r for r in rows if r["kind"] == kind], ref)
+            label = f"{kind} ({seeds} seed{'s' if seeds != '1' else ''})"
+            ax.errorbar(hours, med, yerr=[lo, hi], fmt=marker + "-", capsize=3, label=label)
         if ref in GOALS:
             ax.axhline(GOALS[ref], color="k", ls="--", lw=1, label="goal")
             ax.axhline(LIMITS[ref], color="g", ls=":", lw=1, label="grid limit")
-        top = 1.1 * max(1.0, max(r["rig_seconds"] for r in rows) / 3600)
-        ax.set(xlabel="rig time [h]", ylabel=f"max |e| [{unit}]", title=ref, xlim=(0, top), ylim=(0, None))
+        top = 1.3 * max(1.0, max(r["rig_seconds"] for r in rows) / 3600)
+        bottom = 0.7 * min(r["rig_seconds"] for r in rows) / 3600
+        ax.set(xlabel="rig time [h]", ylabel=f"max |e| [{unit}]", title=ref, xscale="log", xlim=(bottom, top))
+        ax.set_ylim(0, None)
+        ticks = [t for t in (1 / 12, 0.25, 0.5, 1.0, 2.0, 4.0) if bottom <= t <= top]
+        ax.set_xticks(ticks, [f"{t * 60:.0f} min" if t < 1 else f"{t:g} h" for t in ticks])
+        ax.set_xticks([], minor=True)  # plain text ticks: the report's style draws no mathtext
         ax.grid(True, alpha=0.3)
     panels = list(np.atleast_1d(axes))
     legend_outside(panels[-1], panels[:-1])  # the last panel may have no goal lines: every panel's entries
-    save(plt, fig, out / "rig_time.png")
+    return plt, fig
 
 
 def main() -> None:

@@ -94,3 +94,58 @@ def test_the_class_limit_studys_plant_lm_finds_the_limit_refine_and_limits_md_fi
     assert row["limit"] == pytest.approx(refined.max_abs_error, rel=1e-3)
     assert row["limit"] == pytest.approx(0.127, rel=0.02)
     assert res["class_references"] == 1 and res["rows"][0]["limit"] <= res["rows"][0]["open_loop"]
+
+
+def _example(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, REPO / "examples" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_class_limit_figure_draws_every_generator_in_its_json():
+    """class_limit.png once drew the first five results of its JSON and dropped the rest without a word."""
+    study = _example("class_limit_study")
+
+    def rows(k):  # three class references and one named, distinct per generator
+        cls = [{"reference": f"class {i}", "open_loop": 0.2 + 0.01 * k + i, "limit": 0.1 + i} for i in range(3)]
+        return cls + [{"reference": "sin10deg", "open_loop": 0.15 + 0.01 * k, "limit": 0.127}]
+
+    results = [
+        {"store": f"gen{k}", "unit": "deg", "class_references": 3, "within_1_2": k, "rows": rows(k)} for k in range(7)
+    ]
+    fig = study.draw(results)
+    ax = fig.axes[0]
+    series = [c for c in ax.collections if not c.get_label().startswith("_")]
+    assert [c.get_label() for c in series] == [f"gen{k}: {k} of 3 within 1.2x" for k in range(7)]
+    assert [len(c.get_offsets()) for c in series] == [3] * 7  # the named reference drawn apart, in black
+    assert [t.get_text() for t in ax.texts] == ["sin10deg"]  # labelled once, not once a generator
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_the_rig_time_figure_draws_the_median_and_spread_of_each_headline_case(plant):
+    """rig_time.png: a HEADLINE kind is a point a budget at the median over seeds, its bar the min-max;
+    every other row is a grey point, none left out."""
+    study = _example("rig_time_study")
+    refs = study.REFS[plant]
+
+    def row(kind, budget, seed, err):
+        r = {"kind": kind, "budget_s": budget, "seed": seed, "rig_seconds": 0.97 * budget, "unit": "u"}
+        return r | {ref: {"max_abs_error": err * (1 + j)} for j, ref in enumerate(refs)}
+
+    head = study.HEADLINE[plant][0]
+    rows = [row(head, 900.0, s, e) for s, e in enumerate([0.4, 0.1, 0.2])] + [row(head, 3600.0, 0, 0.3)]
+    rows += [row("a variant", 900.0, s, 0.5) for s in range(2)]
+    hours, med, lo, hi, seeds = study.seed_spread(rows[:4], refs[0])
+    assert hours == pytest.approx([0.97 * 900 / 3600, 0.97]) and seeds == "1/3"
+    assert med == pytest.approx([0.2, 0.3]) and lo == pytest.approx([0.1, 0.0]) and hi == pytest.approx([0.2, 0.0])
+    _, fig = study.draw(plant, rows)
+    for ax, ref in zip(fig.axes[: len(refs)], refs, strict=True):
+        grey = [ln for ln in ax.lines if ln.get_label().startswith("other variants")]
+        assert len(grey) == 1 and len(grey[0].get_xdata()) == 2  # both variant rows
+        bars = [c for c in ax.containers if c.get_label().startswith(head)]
+        assert len(bars) == 1 and bars[0].get_label() == f"{head} (1/3 seeds)"
+        scale = 1 + refs.index(ref)
+        assert list(bars[0].lines[0].get_ydata()) == pytest.approx([0.2 * scale, 0.3 * scale])
