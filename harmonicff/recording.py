@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from .spectral import analyse, averaged_coefficient_variance, synthesise
+from .spectral import analyse, synthesise, variance_of_the_average
 
 
 @dataclass
@@ -203,7 +203,7 @@ def condition(
         # each period's on-grid signal carries noise of variance sigma^2 (2H+1)/N; the difference twice that
         floor = drift_sigma * np.sqrt(2.0 * nv_y * (2 * harmonics + 1) / n_out)
         mean = per.mean(axis=0)
-        spread = averaged_coefficient_variance(yo, harmonics, periods)
+        spread = variance_of_the_average(per)  # what the noise leaves in the averaged coefficients
         sig = np.concatenate([[mean[0] ** 2], mean[1::2] ** 2 + mean[2::2] ** 2])
         noi = np.concatenate([[spread[0]], spread[1::2] + spread[2::2]])
         with np.errstate(divide="ignore", invalid="ignore"):

@@ -151,8 +151,13 @@ def averaged_coefficient_variance(x: np.ndarray, harmonics: int, periods: int) -
     if x.shape[-1] % periods:
         raise ValueError(f"{x.shape[-1]} samples do not split into {periods} whole periods")
     n = x.shape[-1] // periods
-    per = analyse(x.reshape(x.shape[:-1] + (periods, n)), harmonics, 1)
-    return per.var(axis=-2, ddof=1) / periods
+    return variance_of_the_average(analyse(x.reshape(x.shape[:-1] + (periods, n)), harmonics, 1))
+
+
+def variance_of_the_average(per_period: np.ndarray) -> np.ndarray:
+    """(..., F) variance of the mean over axis -2 of `per_period` (..., P, F), P >= 2 samples of each
+    feature (a period's coefficients each), from their own scatter (unbiased) [unit^2]."""
+    return per_period.var(axis=-2, ddof=1) / per_period.shape[-2]
 
 
 def grid_energy(features: np.ndarray) -> np.ndarray:
