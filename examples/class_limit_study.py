@@ -92,6 +92,17 @@ def plant_lm(recipe, refs, u0, masks, weights, iterations: int, step: float) -> 
     return best, cost
 
 
+def surrogate_account(sur, recipe, refs, u, fy, samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """What F says of the inputs u (R, F) whose plant output spectra are fy (R, F): the max |e| it predicts
+    against refs (what polish minimised) and the max over the period of its output minus the plant's, both
+    on the grid [SI]. An excess over the limit that the second explains is F's error; the plant's content
+    off the grid is in the open loop's max |e| and in neither of these."""
+    h = recipe.grid.harmonics
+    with torch.no_grad():
+        y_f = synthesise(sur(torch.as_tensor(u, dtype=torch.float64)).numpy(), h, samples)
+    return max_errors(recipe, refs, y_f), np.max(np.abs(y_f - synthesise(fy, h, samples)), axis=1)
+
+
 def study(store: Store, n_refs: int, named: list[str], sets: int, iterations: int) -> dict:
     gen_art = store.latest("generator")
     tasks = [resolve_task(store, {"ref_name": r, "from_key": gen_art.key}, stage="validate") for r in named]
@@ -108,8 +119,9 @@ def study(store: Store, n_refs: int, named: list[str], sets: int, iterations: in
     u_open, _, set_open = cand.best()
     plant = tight(recipe)
     t0 = time.perf_counter()
-    _, y_open, _ = steady_spectra(plant, u_open)
+    fy_open, y_open, _ = steady_spectra(plant, u_open)
     open_loop = max_errors(recipe, refs, y_open)
+    predicted, miss = surrogate_account(sur, recipe, refs, u_open, fy_open, y_open.shape[1])
     # the K sets F ranks best for each reference, all in one LM: (reference, set) pairs are its rows
     pairs = [(i, c) for i in range(len(refs)) for c in cand.ranked(i)[:sets]]
     u0 = np.stack([cand.u[c] for _, c in pairs])
@@ -126,6 +138,8 @@ def study(store: Store, n_refs: int, named: list[str], sets: int, iterations: in
             "open_loop": float(open_loop[i] * scale),
             "limit": float(limit[i] * scale),
             "ratio": float(open_loop[i] / limit[i]),
+            "surrogate_predicted": float(predicted[i] * scale),
+            "surrogate_miss": float(miss[i] * scale),
             "open_loop_set": list(set_open[i]),
             "limit_set": list(limit_set[i]),
         }
@@ -164,7 +178,7 @@ def draw(results: list[dict]):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 5))
+    fig, ax = plt.subplots(figsize=(10.5, 5))  # the legend beside the axes: it names every result
     lo, hi = np.inf, 0.0
     for res, marker in zip(results, itertools.cycle("os^vDP<>*Xhp8"), strict=False):  # every result drawn
         lim = np.array([r["limit"] for r in res["rows"]])
@@ -183,7 +197,7 @@ def draw(results: list[dict]):
     ax.plot(x, 1.2 * x, "k--", lw=0.8, label="1.2x the limit")
     ax.set(xscale="log", yscale="log", xlabel=f"limit: best input on the grid [{results[0]['unit']}]")
     ax.set(ylabel=f"open loop: validate's input [{results[0]['unit']}]", title="max |e| on references of the class")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0)
     fig.tight_layout()
     return fig
 
@@ -206,6 +220,7 @@ def main() -> None:
         res["label"] = a.label
     for r in res["rows"]:
         what = f"open loop {r['open_loop']:.4g}, limit {r['limit']:.4g} {res['unit']}"
+        what += f", F predicts {r['surrogate_predicted']:.3g}, off the plant's by {r['surrogate_miss']:.3g} on the grid"
         print(f"{r['reference']:>10}: {what} ({r['ratio']:.2f}x), sets {r['open_loop_set']} / {r['limit_set']}")
     print(
         f"class: {res['within_1_2']} of {res['class_references']} within 1.2x; ratio median {res['ratio_median']:.2f}, "

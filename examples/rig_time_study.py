@@ -48,7 +48,11 @@ DEFAULT_START = Campaign.model_fields["start_fraction"].default  # a row names i
 # the calibrated prior as the README recommends it; every other variant is a grey point
 HEADLINE = {
     "friction": ["campaign", "prior", "prior, surrogate of 4, calibrated prior", "one-shot"],
-    "eha": ["campaign", "prior", "prior, start 0.5, surrogate of 4, calibrated prior, the prior kept (no fine-tune)"]
+    "eha": ["campaign", "prior"]
+    + [
+        "prior, start 0.5, surrogate of 4, calibrated prior, prior of 160,000 signals x 400 epochs, "
+        "the prior kept (no fine-tune)"
+    ]
     + ["one-shot"],
 }
 GOALS = {"sin10deg": 0.15, "sin7deg": 0.15, "twoharm": 1.8, "threeharm": 1.4}
@@ -80,6 +84,8 @@ def one_case(
     calibrate: bool = False,
     fine_tune_lr: float | None = None,
     fine_tune_epochs: int | None = None,
+    prior_samples: int | None = None,  # None: PRIOR_SAMPLES
+    prior_epochs: int | None = None,  # None: the recipe's [campaign] table, else the schema's
 ) -> dict:
     # an ensemble surrogate changes no round of a campaign: on the same store it refits, replaying nothing
     rec, scale = load_recipe(plant, "rig", {} if members is None else {"surrogate": {"members": members}})
@@ -90,7 +96,7 @@ def one_case(
         plan = campaign_plan(
             budget_s,
             prior_params=prior,
-            prior_samples=PRIOR_SAMPLES[plant] if prior else 0,
+            prior_samples=(prior_samples or PRIOR_SAMPLES[plant]) if prior else 0,
             seed=seed,
             recipe=rec,
             reference_pool=pool,
@@ -100,6 +106,7 @@ def one_case(
             **({"calibrate_prior": True} if calibrate and kind == "prior" else {}),
             **({"fine_tune_lr": fine_tune_lr} if fine_tune_lr is not None and kind == "prior" else {}),
             **({"fine_tune_epochs": fine_tune_epochs} if fine_tune_epochs is not None and kind == "prior" else {}),
+            **({"prior_epochs": prior_epochs} if prior_epochs is not None and kind == "prior" else {}),
         )
         start_fraction = None if plan.start_fraction == DEFAULT_START else plan.start_fraction
     # the prior's networks: the plan's, for a prior case only (a one-shot or plain campaign has no prior)
@@ -109,7 +116,11 @@ def one_case(
     of_prior = "" if prior_members == 1 else f"-prior{prior_members}"
     density = "" if reference_density == "uniform" or kind == "one-shot" else f"-{reference_density}"
     calibrated = "-calibrated" if calibrate and kind == "prior" else ""  # another campaign from round 1 on
-    store = Store(root / (name + ("" if pool == 1 else f"-pool{pool}") + start + of_prior + density + calibrated))
+    # a prior of another size is another prior (and, calibrated, another campaign): its own store and row
+    sized = (prior_samples is not None or prior_epochs is not None) and kind == "prior"
+    size = f"-prior{plan.prior_samples}x{plan.prior_epochs}" if sized else ""
+    suffix = ("" if pool == 1 else f"-pool{pool}") + start + of_prior + density + calibrated + size
+    store = Store(root / (name + suffix))
     adapter = virtual_adapter(snr_db=30.0, seed=seed, chains="auto", judge=judge)
     t0, wall0 = time.perf_counter(), time.time()
     if kind == "one-shot":  # the recipe's design, as many signals as the campaign's rig time buys
@@ -133,6 +144,7 @@ def one_case(
     label += "" if prior_members == 1 else f", prior of {prior_members}"
     label += f", {reference_density} references" if density else ""
     label += ", calibrated prior" if calibrated else ""
+    label += f", prior of {plan.prior_samples:,} signals x {plan.prior_epochs} epochs" if sized else ""
     label += f", fine-tune lr {fine_tune_lr:g}" if fine_tune_lr is not None and kind == "prior" else ""
     if fine_tune_epochs is not None and kind == "prior":
         label += (
@@ -142,6 +154,8 @@ def one_case(
     row["prior_members"] = prior_members
     row["reference_density"] = reference_density
     row["calibrated"] = bool(calibrated)
+    row["prior_samples"] = plan.prior_samples if plan is not None else 0
+    row["prior_epochs"] = plan.prior_epochs if plan is not None and plan.prior_samples else None
     row["fine_tune_lr"] = fine_tune_lr if kind == "prior" else None
     row["fine_tune_epochs"] = fine_tune_epochs if kind == "prior" else None
     if calibrated:
@@ -311,6 +325,19 @@ def main() -> None:
         help="prior cases: epochs of that fine-tune (0: the prior kept as it is; Campaign.fine_tune_epochs)",
     )
     ap.add_argument(
+        "--prior-samples",
+        type=int,
+        default=None,
+        help=f"prior cases: signals simulated on the prior model (default: {PRIOR_SAMPLES})",
+    )
+    ap.add_argument(
+        "--prior-epochs",
+        type=int,
+        default=None,
+        help="prior cases: epochs of the prior's pre-training (default: the recipe's [campaign] table, else the "
+        "schema's; Campaign.prior_epochs)",
+    )
+    ap.add_argument(
         "--merge",
         action="store_true",
         help="add this run's rows to OUT/<plant>/rig_time.json (a row of the same case, budget and seed "
@@ -337,6 +364,8 @@ def main() -> None:
             a.calibrate_prior,
             a.fine_tune_lr,
             a.fine_tune_epochs,
+            a.prior_samples,
+            a.prior_epochs,
         )
         for k, b in cases
         for s in a.seeds

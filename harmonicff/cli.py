@@ -30,6 +30,7 @@ from .cli_options import (
     MaxErrorOpt,
     PlantOpt,
     PlantRecipeOpt,
+    PriorEpochsOpt,
     PriorParamOpt,
     PriorSamplesOpt,
     QuietOpt,
@@ -311,6 +312,7 @@ def acquire(
     rounds: RoundsOpt = None,
     prior_param: PriorParamOpt = None,
     prior_samples: PriorSamplesOpt = 0,
+    prior_epochs: PriorEpochsOpt = None,
     polish_proposals: Annotated[
         bool, typer.Option(help="campaign: centre proposals on G's input polished through F (what validate plays)")
     ] = False,
@@ -336,10 +338,12 @@ def acquire(
     rec, sc = recipe_from(plant, plant_spec, scale, samples=samples)
     if budget is None:  # one batch: the recipe's excitation
         planned = rounds is not None or start_fraction is not None or prior_param or prior_samples or calibrate_prior
+        planned = planned or prior_epochs is not None
         fine_tune = fine_tune_lr is not None or fine_tune_epochs is not None
         if planned or fine_tune or polish_proposals or reference_pool != 1:
             raise UserError(
-                "--rounds, --start-fraction, --prior-param, --prior-samples, --calibrate-prior, --fine-tune-lr, "
+                "--rounds, --start-fraction, --prior-param, --prior-samples, --prior-epochs, --calibrate-prior, "
+                "--fine-tune-lr, "
                 "--fine-tune-epochs, --polish-proposals and --reference-pool plan a campaign: give --budget too"
             )
         res = run_acquire(
@@ -362,6 +366,7 @@ def acquire(
         calibrate_prior=calibrate_prior,
         **({} if fine_tune_lr is None else {"fine_tune_lr": fine_tune_lr}),
         **({} if fine_tune_epochs is None else {"fine_tune_epochs": fine_tune_epochs}),
+        **({} if prior_epochs is None else {"prior_epochs": prior_epochs}),
         **({} if start_fraction is None else {"start_fraction": start_fraction}),
     )
     res = run_campaign(rec, session.open(), adapter, plan, scale=sc, rate_hz=rate, progress=session.progress())

@@ -185,6 +185,10 @@ PriorParamOpt = Annotated[
     typer.Option(help="campaign: the rough model for the prior is the plant with NAME=VALUE (repeatable)"),
 ]
 PriorSamplesOpt = Annotated[int, typer.Option(help="campaign: signals simulated on the prior model (0: no prior)")]
+PriorEpochsOpt = Annotated[
+    int | None,
+    typer.Option(help="campaign: epochs of the prior's pre-training (default: recipe's [campaign], else 200)", min=1),
+]
 CalibratePriorOpt = Annotated[
     bool, typer.Option(help="campaign: fit the --prior-param values to round 0's recordings, pre-train the prior again")
 ]

@@ -453,6 +453,9 @@ def test_a_budget_that_is_not_a_duration_is_refused(text):
         (["--budget", "1h", "--fine-tune-lr", "1e-4"], "--fine-tune-lr sets the final surrogate's fine-tune"),
         (["--budget", "1h", "--fine-tune-epochs", "0"], "--fine-tune-epochs sets the final surrogate's fine-tune"),
         (["--fine-tune-epochs", "0"], "give --budget"),
+        (["--prior-epochs", "400"], "give --budget"),
+        (["--budget", "1h", "--prior-epochs", "400"], "--prior-epochs sets the prior's pre-training"),
+        (["--budget", "1h", "--prior-epochs", "0", "--prior-param", "a1=3", "--prior-samples", "10"], "--prior-epochs"),
         (["--budget", "1h", "--fine-tune-lr", "0", "--prior-param", "a1=3", "--prior-samples", "10"], "fine_tune_lr"),
         (["--budget", "1h", "--calibrate-prior"], "--calibrate-prior fits the prior model's rough parameters"),
         # one batch's options: a campaign ignored them (and --samples gave it another key, so another campaign)
@@ -913,3 +916,21 @@ def test_a_round_record_number_that_is_not_one_is_an_integrity_error_naming_it(t
     assert _numbers_of(path, ("capped",), int) == {"capped": 3}
     with pytest.raises(IntegrityError, match=r"round\.json: targeted is .*remove the file and rerun"):
         _numbers_of(path, ("targeted", "capped"), int)
+
+
+@pytest.mark.parametrize(("given", "expected"), [([], 200), (["--prior-epochs", "400"], 400)])
+def test_acquire_passes_prior_epochs_to_the_campaign_it_plans(tmp_path, monkeypatch, given, expected):
+    """--prior-epochs sets Campaign.prior_epochs (what the prior's pre-training runs); without it the
+    recipe's [campaign] table, else the schema's 200."""
+    from typer.testing import CliRunner
+
+    import harmonicff.pipeline.campaign as campaign
+    from harmonicff.cli import app
+
+    planned = []
+    monkeypatch.setattr(campaign, "run_campaign", lambda rec, store, adapter, plan, **kw: planned.append(plan))
+    monkeypatch.setattr("harmonicff.cli.campaign_lines", lambda res: None)
+    args = ["--budget", "1h", "--prior-param", "a1=3", "--prior-samples", "10", *given]
+    p = CliRunner().invoke(app, ["acquire", "--plant", "friction", "--scale", "quick", *args, "--store", str(tmp_path)])
+    assert p.exit_code == 0, p.output
+    assert [x.prior_epochs for x in planned] == [expected]

@@ -3,7 +3,9 @@
 import os
 import subprocess
 
+import numpy as np
 import pytest
+import torch
 
 from .conftest import PLANTS, REPO
 
@@ -149,3 +151,24 @@ def test_the_rig_time_figure_draws_the_median_and_spread_of_each_headline_case(p
         assert len(bars) == 1 and bars[0].get_label() == f"{head} (1/3 seeds)"
         scale = 1 + refs.index(ref)
         assert list(bars[0].lines[0].get_ydata()) == pytest.approx([0.2 * scale, 0.3 * scale])
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_the_class_limit_study_says_what_f_predicts_and_how_far_it_is_from_the_plant(plant):
+    """class_limit_study.surrogate_account: an F whose output is the plant's spectrum plus a DC offset d
+    predicts zero error where the reference is the plant's output, and is off the plant's by exactly |d|."""
+    from harmonicff.recipes import load_recipe
+
+    study = _example("class_limit_study")
+    rec, _ = load_recipe(plant, "quick")
+    rng = np.random.default_rng(3)
+    fy = rng.normal(0.0, 0.01, (5, 2 * rec.grid.harmonics + 1))
+    u = rng.normal(0.0, 1.0, fy.shape)
+    for d in (0.0, 2.5e-3, -7e-3):
+
+        def offset(x, d=d):
+            return torch.as_tensor(fy + d * (np.arange(fy.shape[1]) == 0))
+
+        predicted, miss = study.surrogate_account(offset, rec, fy, u, fy, 400)
+        assert miss == pytest.approx(np.full(5, abs(d)), abs=1e-15)
+        assert predicted == pytest.approx(np.full(5, abs(d)), abs=1e-15)  # the reference is fy itself

@@ -129,6 +129,8 @@ def campaign_plan(
                 f"--{name.replace('_', '-')} sets the final surrogate's fine-tune from the prior: give --prior-param "
                 "and --prior-samples"
             )
+    if more.get("prior_epochs") is not None and not prior_samples:
+        raise UserError("--prior-epochs sets the prior's pre-training: give --prior-param and --prior-samples")
     if more.get("calibrate_prior") and not raw["prior_params"]:
         raise UserError(
             "--calibrate-prior fits the prior model's rough parameters to the rig: name them with --prior-param "
