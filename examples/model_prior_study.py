@@ -22,6 +22,8 @@ import json
 import time
 from pathlib import Path
 
+from rig_time_study import PRIOR, REFS, tracking  # this folder's: the rig-time study's references and rough names
+
 from harmonicff.adapters import virtual_adapter
 from harmonicff.cli_options import duration_s
 from harmonicff.pipeline.campaign import campaign_plan, run_campaign
@@ -29,12 +31,8 @@ from harmonicff.pipeline.generator import run_fit_generator
 from harmonicff.pipeline.simulate import run_simulate
 from harmonicff.pipeline.spectra import run_spectra
 from harmonicff.pipeline.surrogate import run_fit_surrogate
-from harmonicff.pipeline.validate import run_validate
 from harmonicff.recipes import load_recipe
 from harmonicff.store import Store
-
-REFS = {"friction": ["sin10deg", "sin7deg"], "eha": ["twoharm", "threeharm", "square45mm"]}
-ROUGH = {"friction": ["a1", "a2", "alpha1", "alpha2"], "eha": ["beta", "P_s", "C_d"]}  # the study's rough names
 
 
 def main() -> None:
@@ -51,7 +49,7 @@ def main() -> None:
     t0 = time.perf_counter()
     if a.targeted:  # the campaign's own prior chain: the plant's own parameters named as the rough ones
         rec, scale = load_recipe(a.plant, "rig")
-        own = {n: float(getattr(rec.plant, n)) for n in ROUGH[a.plant]}
+        own = {n: float(getattr(rec.plant, n)) for n in PRIOR[a.plant](rec.plant)}
         plan = campaign_plan(
             duration_s(a.targeted), prior_params=own, prior_samples=a.samples, prior_epochs=a.epochs,
             prior_batch_size=a.batch_size, recipe=rec,
@@ -70,10 +68,7 @@ def main() -> None:
     t2 = time.perf_counter()
     row = {"case": name, "rig_signals": signals, "surrogate_test_mse": sur.metrics.test_mse}
     row["best_epoch"], row["epochs_run"] = sur.metrics.best_epoch, sur.metrics.epochs_run
-    for ref in REFS[a.plant]:
-        m = run_validate(store, ref_name=ref, from_key=gen.artifact.key).metrics
-        row[ref] = {"max_abs_error": m.max_abs_error, "max_error_at_input_bins": m.max_error_at_input_bins}
-        row["class_time_mse"], row["unit"] = m.validation_references.time_mse, m.unit
+    row |= tracking(store, rec, gen.artifact.key, a.plant)
     row["compute_s"] = {"surrogate": t1 - t0, "generator": t2 - t1, "validate": time.perf_counter() - t2}
     print(json.dumps(row), flush=True)
 

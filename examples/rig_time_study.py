@@ -48,12 +48,13 @@ DEFAULT_START = Campaign.model_fields["start_fraction"].default  # a row names i
 # the calibrated prior as the README recommends it; every other variant is a grey point
 HEADLINE = {
     "friction": ["campaign", "prior", "prior, surrogate of 4, calibrated prior", "one-shot"],
-    "eha": ["campaign", "prior"]
-    + [
+    "eha": [
+        "campaign",
+        "prior",
         "prior, start 0.5, surrogate of 4, calibrated prior, prior of 160,000 signals x 400 epochs, "
-        "the prior kept (no fine-tune)"
-    ]
-    + ["one-shot"],
+        "the prior kept (no fine-tune)",
+        "one-shot",
+    ],
 }
 GOALS = {"sin10deg": 0.15, "sin7deg": 0.15, "twoharm": 1.8, "threeharm": 1.4}
 LIMITS = {"sin10deg": 0.127, "sin7deg": 0.105, "twoharm": 1.35, "threeharm": 1.13}

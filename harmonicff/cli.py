@@ -337,14 +337,13 @@ def acquire(
     adapter = rig_settings.adapter(rig)
     rec, sc = recipe_from(plant, plant_spec, scale, samples=samples)
     if budget is None:  # one batch: the recipe's excitation
-        planned = rounds is not None or start_fraction is not None or prior_param or prior_samples or calibrate_prior
-        planned = planned or prior_epochs is not None
-        fine_tune = fine_tune_lr is not None or fine_tune_epochs is not None
-        if planned or fine_tune or polish_proposals or reference_pool != 1:
+        given = (rounds, start_fraction, prior_epochs, fine_tune_lr, fine_tune_epochs)
+        planned = any(v is not None for v in given) or prior_param or prior_samples or calibrate_prior
+        if planned or polish_proposals or reference_pool != 1:
             raise UserError(
                 "--rounds, --start-fraction, --prior-param, --prior-samples, --prior-epochs, --calibrate-prior, "
-                "--fine-tune-lr, "
-                "--fine-tune-epochs, --polish-proposals and --reference-pool plan a campaign: give --budget too"
+                "--fine-tune-lr, --fine-tune-epochs, --polish-proposals and --reference-pool plan a campaign: give "
+                "--budget too"
             )
         res = run_acquire(
             rec, session.open(), adapter, scale=sc, folder=folder, rate_hz=rate, progress=session.progress()

@@ -80,13 +80,9 @@ def test_the_class_limit_studys_plant_lm_finds_the_limit_refine_and_limits_md_fi
     plant from the same generator by another method (the surrogate's Jacobian with Broyden updates,
     played through playback), and the one ../shared/limits.md gives for sin10deg (0.127 deg, bins zeroed),
     from an open loop that the quick scale leaves 20x above it."""
-    import importlib.util
-
     from harmonicff.pipeline.refine import run_refine
 
-    spec = importlib.util.spec_from_file_location("class_limit_study", REPO / "examples" / "class_limit_study.py")
-    study = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(study)
+    study = _example("class_limit_study")
     st = quick_runs["friction"][0]
     res = study.study(st, 1, ["sin10deg"], 1, 8)
     row = res["rows"][-1]

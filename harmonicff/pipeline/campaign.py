@@ -123,14 +123,14 @@ def campaign_plan(
     if raw["prior_params"] and not prior_samples:
         raise UserError("--prior-param describes a prior model: give --prior-samples N (signals simulated on it)")
     # given for this campaign, not a recipe's [campaign] default (which applies where there is a prior)
-    for name in ("fine_tune_lr", "fine_tune_epochs"):
+    of_prior = {
+        "fine_tune_lr": "the final surrogate's fine-tune from the prior",
+        "fine_tune_epochs": "the final surrogate's fine-tune from the prior",
+        "prior_epochs": "the prior's pre-training",
+    }
+    for name, what in of_prior.items():
         if more.get(name) is not None and not prior_samples:
-            raise UserError(
-                f"--{name.replace('_', '-')} sets the final surrogate's fine-tune from the prior: give --prior-param "
-                "and --prior-samples"
-            )
-    if more.get("prior_epochs") is not None and not prior_samples:
-        raise UserError("--prior-epochs sets the prior's pre-training: give --prior-param and --prior-samples")
+            raise UserError(f"--{name.replace('_', '-')} sets {what}: give --prior-param and --prior-samples")
     if more.get("calibrate_prior") and not raw["prior_params"]:
         raise UserError(
             "--calibrate-prior fits the prior model's rough parameters to the rig: name them with --prior-param "
