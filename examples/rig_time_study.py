@@ -87,9 +87,11 @@ def one_case(
     fine_tune_epochs: int | None = None,
     prior_samples: int | None = None,  # None: PRIOR_SAMPLES
     prior_epochs: int | None = None,  # None: the recipe's [campaign] table, else the schema's
+    rough_prior: tuple[int, int] | None = None,  # calibrated: the rough prior's (signals, epochs); None: the prior's
 ) -> dict:
     # an ensemble surrogate changes no round of a campaign: on the same store it refits, replaying nothing
     rec, scale = load_recipe(plant, "rig", {} if members is None else {"surrogate": {"members": members}})
+    rough = rough_prior is not None and calibrate and kind == "prior"  # it sizes nothing otherwise
     name = f"{kind}-{int(budget_s)}s-seed{seed}" + ("" if judge == "model" else f"-{judge}-judge")
     plan = None
     if kind != "one-shot":  # the start: the flag, else the recipe's [campaign] table, else the schema's
@@ -108,6 +110,7 @@ def one_case(
             **({"fine_tune_lr": fine_tune_lr} if fine_tune_lr is not None and kind == "prior" else {}),
             **({"fine_tune_epochs": fine_tune_epochs} if fine_tune_epochs is not None and kind == "prior" else {}),
             **({"prior_epochs": prior_epochs} if prior_epochs is not None and kind == "prior" else {}),
+            **({"rough_prior_samples": rough_prior[0], "rough_prior_epochs": rough_prior[1]} if rough else {}),
         )
         start_fraction = None if plan.start_fraction == DEFAULT_START else plan.start_fraction
     # the prior's networks: the plan's, for a prior case only (a one-shot or plain campaign has no prior)
@@ -120,6 +123,7 @@ def one_case(
     # a prior of another size is another prior (and, calibrated, another campaign): its own store and row
     sized = (prior_samples is not None or prior_epochs is not None) and kind == "prior"
     size = f"-prior{plan.prior_samples}x{plan.prior_epochs}" if sized else ""
+    size += f"-rough{rough_prior[0]}x{rough_prior[1]}" if rough else ""  # another round 0: another campaign
     suffix = ("" if pool == 1 else f"-pool{pool}") + start + of_prior + density + calibrated + size
     store = Store(root / (name + suffix))
     adapter = virtual_adapter(snr_db=30.0, seed=seed, chains="auto", judge=judge)
@@ -146,6 +150,7 @@ def one_case(
     label += f", {reference_density} references" if density else ""
     label += ", calibrated prior" if calibrated else ""
     label += f", prior of {plan.prior_samples:,} signals x {plan.prior_epochs} epochs" if sized else ""
+    label += f", rough prior of {rough_prior[0]:,} x {rough_prior[1]}" if rough else ""
     label += f", fine-tune lr {fine_tune_lr:g}" if fine_tune_lr is not None and kind == "prior" else ""
     if fine_tune_epochs is not None and kind == "prior":
         label += (
@@ -157,6 +162,7 @@ def one_case(
     row["calibrated"] = bool(calibrated)
     row["prior_samples"] = plan.prior_samples if plan is not None else 0
     row["prior_epochs"] = plan.prior_epochs if plan is not None and plan.prior_samples else None
+    row["rough_prior"] = list(rough_prior) if rough else None
     row["fine_tune_lr"] = fine_tune_lr if kind == "prior" else None
     row["fine_tune_epochs"] = fine_tune_epochs if kind == "prior" else None
     if calibrated:
@@ -339,6 +345,15 @@ def main() -> None:
         "schema's; Campaign.prior_epochs)",
     )
     ap.add_argument(
+        "--rough-prior",
+        type=int,
+        nargs=2,
+        default=None,
+        metavar=("SIGNALS", "EPOCHS"),
+        help="calibrated prior cases: the rough prior's own signals and epochs (it proposes round 0 only; "
+        "Campaign.rough_prior_samples, rough_prior_epochs; default: the prior's)",
+    )
+    ap.add_argument(
         "--merge",
         action="store_true",
         help="add this run's rows to OUT/<plant>/rig_time.json (a row of the same case, budget and seed "
@@ -367,6 +382,7 @@ def main() -> None:
             a.fine_tune_epochs,
             a.prior_samples,
             a.prior_epochs,
+            a.rough_prior,
         )
         for k, b in cases
         for s in a.seeds

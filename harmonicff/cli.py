@@ -39,6 +39,8 @@ from .cli_options import (
     RigKind,
     RigOpt,
     RigSettings,
+    RoughPriorEpochsOpt,
+    RoughPriorSamplesOpt,
     RoundsOpt,
     SamplesOpt,
     ScaleOpt,
@@ -313,6 +315,8 @@ def acquire(
     prior_param: PriorParamOpt = None,
     prior_samples: PriorSamplesOpt = 0,
     prior_epochs: PriorEpochsOpt = None,
+    rough_prior_samples: RoughPriorSamplesOpt = None,
+    rough_prior_epochs: RoughPriorEpochsOpt = None,
     polish_proposals: Annotated[
         bool, typer.Option(help="campaign: centre proposals on G's input polished through F (what validate plays)")
     ] = False,
@@ -336,14 +340,17 @@ def acquire(
 
     adapter = rig_settings.adapter(rig)
     rec, sc = recipe_from(plant, plant_spec, scale, samples=samples)
+    optional = {"start_fraction": start_fraction, "prior_epochs": prior_epochs, "fine_tune_lr": fine_tune_lr}
+    optional |= {"fine_tune_epochs": fine_tune_epochs, "rough_prior_samples": rough_prior_samples}
+    optional |= {"rough_prior_epochs": rough_prior_epochs}
     if budget is None:  # one batch: the recipe's excitation
-        given = (rounds, start_fraction, prior_epochs, fine_tune_lr, fine_tune_epochs)
+        given = (rounds, *optional.values())
         planned = any(v is not None for v in given) or prior_param or prior_samples or calibrate_prior
         if planned or polish_proposals or reference_pool != 1:
             raise UserError(
                 "--rounds, --start-fraction, --prior-param, --prior-samples, --prior-epochs, --calibrate-prior, "
-                "--fine-tune-lr, --fine-tune-epochs, --polish-proposals and --reference-pool plan a campaign: give "
-                "--budget too"
+                "--rough-prior-samples, --rough-prior-epochs, --fine-tune-lr, --fine-tune-epochs, "
+                "--polish-proposals and --reference-pool plan a campaign: give --budget too"
             )
         res = run_acquire(
             rec, session.open(), adapter, scale=sc, folder=folder, rate_hz=rate, progress=session.progress()
@@ -363,10 +370,7 @@ def acquire(
         polish_proposals=polish_proposals,
         reference_pool=reference_pool,
         calibrate_prior=calibrate_prior,
-        **({} if fine_tune_lr is None else {"fine_tune_lr": fine_tune_lr}),
-        **({} if fine_tune_epochs is None else {"fine_tune_epochs": fine_tune_epochs}),
-        **({} if prior_epochs is None else {"prior_epochs": prior_epochs}),
-        **({} if start_fraction is None else {"start_fraction": start_fraction}),
+        **{name: value for name, value in optional.items() if value is not None},
     )
     res = run_campaign(rec, session.open(), adapter, plan, scale=sc, rate_hz=rate, progress=session.progress())
     campaign_lines(res)

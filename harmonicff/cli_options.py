@@ -189,6 +189,18 @@ PriorEpochsOpt = Annotated[
     int | None,
     typer.Option(help="campaign: epochs of the prior's pre-training (default: recipe's [campaign], else 200)", min=1),
 ]
+RoughPriorSamplesOpt = Annotated[
+    int | None,
+    typer.Option(
+        help="campaign, with --calibrate-prior: signals of the rough prior, which proposes round 0 only "
+        "(default: --prior-samples)",
+        min=1,
+    ),
+]
+RoughPriorEpochsOpt = Annotated[
+    int | None,
+    typer.Option(help="campaign, with --calibrate-prior: epochs of the rough prior (default: --prior-epochs)", min=1),
+]
 CalibratePriorOpt = Annotated[
     bool, typer.Option(help="campaign: fit the --prior-param values to round 0's recordings, pre-train the prior again")
 ]

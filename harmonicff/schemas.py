@@ -539,6 +539,20 @@ class Campaign(Schema):
         "round 0's recordings and pre-train the prior again on the fitted model before round 1 proposes "
         "(calibration.calibrate_plant) [-]",
     )
+    rough_prior_samples: Int | None = Field(
+        None,
+        ge=1,
+        description="with calibrate_prior: signals simulated on the rough model for the prior that proposes "
+        "round 0 only (the calibrated prior, of prior_samples, replaces it before round 1), so a large "
+        "calibrated prior need not pay for a rough one of its size (None: prior_samples; ignored without "
+        "calibrate_prior) [-]",
+    )
+    rough_prior_epochs: Int | None = Field(
+        None,
+        ge=1,
+        description="with calibrate_prior: epochs of that rough prior's pre-training (None: prior_epochs; "
+        "ignored without calibrate_prior) [-]",
+    )
     seed: Int = Field(0, ge=0, description="seed of the campaign's draws; same seed, same proposals")
 
 

@@ -286,6 +286,53 @@ def test_a_calibrated_prior_is_fitted_to_round_0_and_a_resume_fits_nothing(tmp_p
         run_campaign(rec, store, rig, plan, scale=scale)
 
 
+@pytest.mark.parametrize("kind", ["friction", "eha"])
+def test_a_calibrated_campaign_trains_its_rough_prior_at_its_own_size(kind, tmp_path, monkeypatch):
+    """rough_prior_samples, rough_prior_epochs: the prior that proposes round 0 of a calibrated campaign is
+    simulated and pre-trained at its own size; the calibrated prior that replaces it after round 0 at the
+    plan's prior_samples and prior_epochs. Left out of the key when not set (a campaign planned before
+    they existed keeps its folder) and when there is no calibration (they size nothing then)."""
+    import harmonicff.pipeline.campaign as campaign
+    from harmonicff.pipeline.campaign import plan_config
+
+    rec, scale = quick(kind)
+    name = {"friction": "a1", "eha": "P_s"}[kind]
+    rough = {name: 1.2 * float(getattr(rec.plant, name))}
+    sizes = {"rough_prior_samples": 120, "rough_prior_epochs": 3}
+    plan = campaign_plan(
+        BUDGET[kind], rounds=2, prior_params=rough, prior_samples=150, prior_epochs=4, calibrate_prior=True, **sizes
+    )
+    real, trained = campaign._prior_surrogate, []
+
+    class Calibrated(Exception):
+        pass
+
+    def recording(recipe, p, store, scale, progress):
+        trained.append((p.prior_samples, p.prior_epochs, dict(p.prior_params)))
+        if len(trained) > 1:  # the calibrated prior: what it would be trained at is all this test asks
+            raise Calibrated
+        res = real(recipe, p, store, scale, progress)
+        trained[-1] += (res.metrics.signals_used + res.metrics.excluded, res.metrics.epochs_run)
+        return res
+
+    fitted = {name: 1.05 * float(getattr(rec.plant, name))}
+    monkeypatch.setattr(campaign, "_prior_surrogate", recording)
+    monkeypatch.setattr(campaign, "_calibration", lambda *a, **k: {"params": fitted})
+    with pytest.raises(Calibrated):
+        run_campaign(rec, Store(tmp_path), virtual_adapter(snr_db=30.0, chains=4), plan, scale=scale)
+    assert trained == [(120, 3, rough, 120, 3), (150, 4, fitted)], trained
+    assert plan_config(plan)["rough_prior_samples"] == 120 and plan_config(plan)["rough_prior_epochs"] == 3
+    bare = Campaign(budget_s=100.0, prior_params=rough, prior_samples=150, calibrate_prior=True)
+    assert "rough_prior_samples" not in plan_config(bare) and "rough_prior_epochs" not in plan_config(bare)
+    own = bare.model_copy(update={"rough_prior_samples": 150, "rough_prior_epochs": bare.prior_epochs})
+    assert plan_config(own) == plan_config(bare)  # the prior's own size named: the same campaign
+    unused = bare.model_copy(update={"calibrate_prior": False, **sizes})
+    assert plan_config(unused) == plan_config(bare.model_copy(update={"calibrate_prior": False}))
+    assert campaign.rough_prior_plan(unused) == unused
+    with pytest.raises(UserError, match="--rough-prior-samples sizes the rough prior that a calibration replaces"):
+        campaign_plan(100.0, prior_params=rough, prior_samples=150, rough_prior_samples=120)
+
+
 def plays_of(store: Store) -> dict[str, int]:
     """Each round's rig.json and the nanosecond it was last written: a replayed round rewrites it."""
     return {str(p): p.stat().st_mtime_ns for p in sorted((store.root / "campaigns").glob("*/round_*/" + RIG_JSON))}
@@ -458,6 +505,31 @@ def test_a_budget_that_is_not_a_duration_is_refused(text):
         (["--budget", "1h", "--prior-epochs", "0", "--prior-param", "a1=3", "--prior-samples", "10"], "--prior-epochs"),
         (["--budget", "1h", "--fine-tune-lr", "0", "--prior-param", "a1=3", "--prior-samples", "10"], "fine_tune_lr"),
         (["--budget", "1h", "--calibrate-prior"], "--calibrate-prior fits the prior model's rough parameters"),
+        (["--rough-prior-samples", "100"], "give --budget"),
+        (["--rough-prior-epochs", "50"], "give --budget"),
+        (
+            ["--budget", "1h", "--prior-param", "a1=3", "--prior-samples", "10", "--rough-prior-samples", "5"],
+            "--rough-prior-samples sizes the rough prior that a calibration replaces after round 0: give "
+            "--calibrate-prior",
+        ),
+        (
+            ["--budget", "1h", "--prior-param", "a1=3", "--prior-samples", "10", "--rough-prior-epochs", "5"],
+            "--rough-prior-epochs sizes the rough prior",
+        ),
+        (
+            [
+                "--budget",
+                "1h",
+                "--calibrate-prior",
+                "--prior-param",
+                "a1=3",
+                "--prior-samples",
+                "10",
+                "--rough-prior-samples",
+                "0",
+            ],
+            "--rough-prior-samples",
+        ),
         # one batch's options: a campaign ignored them (and --samples gave it another key, so another campaign)
         (["--budget", "1h", "--samples", "50"], "--samples and --folder are one batch's"),
         (["--budget", "1h", "--folder", "elsewhere"], "--samples and --folder are one batch's"),
@@ -934,3 +1006,26 @@ def test_acquire_passes_prior_epochs_to_the_campaign_it_plans(tmp_path, monkeypa
     p = CliRunner().invoke(app, ["acquire", "--plant", "friction", "--scale", "quick", *args, "--store", str(tmp_path)])
     assert p.exit_code == 0, p.output
     assert [x.prior_epochs for x in planned] == [expected]
+
+
+@pytest.mark.parametrize(
+    ("given", "expected"),
+    [([], (None, None)), (["--rough-prior-samples", "300", "--rough-prior-epochs", "20"], (300, 20))],
+)
+def test_acquire_passes_the_rough_priors_size_to_the_campaign_it_plans(tmp_path, monkeypatch, given, expected):
+    """--rough-prior-samples, --rough-prior-epochs set Campaign.rough_prior_samples, rough_prior_epochs of a
+    calibrated campaign (None: the prior's own), and the plan's rough prior is that size."""
+    from typer.testing import CliRunner
+
+    import harmonicff.pipeline.campaign as campaign
+    from harmonicff.cli import app
+
+    planned = []
+    monkeypatch.setattr(campaign, "run_campaign", lambda rec, store, adapter, plan, **kw: planned.append(plan))
+    monkeypatch.setattr("harmonicff.cli.campaign_lines", lambda res: None)
+    args = ["--budget", "1h", "--prior-param", "a1=3", "--prior-samples", "1000", "--calibrate-prior", *given]
+    p = CliRunner().invoke(app, ["acquire", "--plant", "friction", "--scale", "quick", *args, "--store", str(tmp_path)])
+    assert p.exit_code == 0, p.output
+    assert [(x.rough_prior_samples, x.rough_prior_epochs) for x in planned] == [expected]
+    rough = campaign.rough_prior_plan(planned[0])
+    assert (rough.prior_samples, rough.prior_epochs) == (expected[0] or 1000, expected[1] or 200)

@@ -136,6 +136,13 @@ def campaign_plan(
             "--calibrate-prior fits the prior model's rough parameters to the rig: name them with --prior-param "
             "NAME=VALUE and give --prior-samples N"
         )
+    for name in ROUGH_PRIOR:  # given for this campaign: a recipe's default applies where there is a calibration
+        if more.get(name) is not None and not raw.get("calibrate_prior"):
+            raise UserError(
+                f"--{name.replace('_', '-')} sizes the rough prior that a calibration replaces after round 0: give "
+                "--calibrate-prior (without it the rough prior is the prior: size it with --prior-samples and "
+                "--prior-epochs)"
+            )
     try:
         return Campaign(**raw)
     except ValidationError as exc:
@@ -148,7 +155,10 @@ OPT_IN = {
     "prior_members": 1,
     "reference_density": "uniform",
     "calibrate_prior": False,
+    "rough_prior_samples": None,
+    "rough_prior_epochs": None,
 }  # options added later, and their defaults
+ROUGH_PRIOR = {"rough_prior_samples": "prior_samples", "rough_prior_epochs": "prior_epochs"}  # and what they size
 FINAL_ONLY = {
     "fine_tune_lr",
     "fine_tune_epochs",
@@ -159,12 +169,25 @@ def plan_config(plan: Campaign) -> dict:
     """The plan as its keys record it: the options added later (`OPT_IN`) only when they differ from
     their defaults, so a campaign planned before they existed keeps its folder and its key; the final
     surrogate's own settings (`FINAL_ONLY`) never (its key has them: a refit replays nothing); the prior's
-    networks and its calibration only with a prior (a recipe's [campaign] table may set them for campaigns
-    that have none)."""
+    networks and its calibration only with a prior, the rough prior's size only with a calibration and
+    where it is not the prior's own (a recipe's [campaign] table may set them for campaigns that have none)."""
     off = {k for k, default in OPT_IN.items() if getattr(plan, k) == default} | FINAL_ONLY
-    return plan.model_dump(
-        mode="json", exclude=off | (set() if plan.prior_samples else {"prior_members", "calibrate_prior"})
-    )
+    if not plan.prior_samples:
+        off |= {"prior_members", "calibrate_prior"}
+    if not (plan.prior_samples and plan.calibrate_prior):
+        off |= set(ROUGH_PRIOR)
+    off |= {name for name, of in ROUGH_PRIOR.items() if getattr(plan, name) == getattr(plan, of)}  # the same prior
+    return plan.model_dump(mode="json", exclude=off)
+
+
+def rough_prior_plan(plan: Campaign) -> Campaign:
+    """The plan the prior that proposes round 0 is trained by: a calibrated campaign's rough prior at its
+    own size (`rough_prior_samples`, `rough_prior_epochs`) where set, since the calibrated prior replaces
+    it before round 1; otherwise the plan itself (that prior is the campaign's prior)."""
+    if not plan.calibrate_prior:
+        return plan
+    sized = {of: getattr(plan, name) for name, of in ROUGH_PRIOR.items() if getattr(plan, name) is not None}
+    return plan.model_copy(update=sized)
 
 
 def campaign_folder(store: Store, recipe: Recipe, plan: Campaign, rate_hz: float, adapter: RigAdapter) -> Path:
@@ -276,7 +299,7 @@ def run_campaign(
     _require_training_fits(final, plan, first_cost_s)
     if not (root / "round_000" / RIG_JSON).is_file():  # the rig is needed: a wrong one is said before the prior
         adapter.check_reachable()
-    prior = _prior_surrogate(recipe, plan, store, scale, progress) if plan.prior_samples else None
+    prior = _prior_surrogate(recipe, rough_prior_plan(plan), store, scale, progress) if plan.prior_samples else None
     root.mkdir(parents=True, exist_ok=True)
     with pinned_threads(root):  # every round trains as the campaign's first process did
         prior_state = load_surrogate(prior.artifact.file("model.pt"))[0].state_dict() if prior else None
