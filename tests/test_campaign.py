@@ -307,11 +307,11 @@ def test_a_calibrated_campaign_trains_its_rough_prior_at_its_own_size(kind, tmp_
     class Calibrated(Exception):
         pass
 
-    def recording(recipe, p, store, scale, progress):
-        trained.append((p.prior_samples, p.prior_epochs, dict(p.prior_params)))
+    def recording(recipe, p, store, scale, progress, option="--prior-samples"):
+        trained.append((p.prior_samples, p.prior_epochs, dict(p.prior_params), option))
         if len(trained) > 1:  # the calibrated prior: what it would be trained at is all this test asks
             raise Calibrated
-        res = real(recipe, p, store, scale, progress)
+        res = real(recipe, p, store, scale, progress, option)
         trained[-1] += (res.metrics.signals_used + res.metrics.excluded, res.metrics.epochs_run)
         return res
 
@@ -320,7 +320,7 @@ def test_a_calibrated_campaign_trains_its_rough_prior_at_its_own_size(kind, tmp_
     monkeypatch.setattr(campaign, "_calibration", lambda *a, **k: {"params": fitted})
     with pytest.raises(Calibrated):
         run_campaign(rec, Store(tmp_path), virtual_adapter(snr_db=30.0, chains=4), plan, scale=scale)
-    assert trained == [(120, 3, rough, 120, 3), (150, 4, fitted)], trained
+    assert trained == [(120, 3, rough, "--rough-prior-samples", 120, 3), (150, 4, fitted, "--prior-samples")], trained
     assert plan_config(plan)["rough_prior_samples"] == 120 and plan_config(plan)["rough_prior_epochs"] == 3
     bare = Campaign(budget_s=100.0, prior_params=rough, prior_samples=150, calibrate_prior=True)
     assert "rough_prior_samples" not in plan_config(bare) and "rough_prior_epochs" not in plan_config(bare)
@@ -573,6 +573,11 @@ def test_a_rig_that_cannot_be_reached_is_said_before_the_prior_is_computed(tmp_p
     [
         (["--budget", "1e9h"], "campaign round 0 of 85,500,000,000 signals"),
         (["--budget", "5min", "--prior-param", "a1=480", "--prior-samples", str(10**11)], "lower --prior-samples"),
+        (
+            ["--budget", "5min", "--prior-param", "a1=480", "--prior-samples", "100", "--calibrate-prior"]
+            + ["--rough-prior-samples", str(10**11)],
+            "lower --rough-prior-samples",
+        ),
     ],
 )
 def test_a_campaign_too_large_for_the_machine_is_refused_before_writing(tmp_path, args, message):

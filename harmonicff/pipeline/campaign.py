@@ -299,7 +299,7 @@ def run_campaign(
     _require_training_fits(final, plan, first_cost_s)
     if not (root / "round_000" / RIG_JSON).is_file():  # the rig is needed: a wrong one is said before the prior
         adapter.check_reachable()
-    prior = _prior_surrogate(recipe, rough_prior_plan(plan), store, scale, progress) if plan.prior_samples else None
+    prior = _first_prior(recipe, plan, store, scale, progress) if plan.prior_samples else None
     root.mkdir(parents=True, exist_ok=True)
     with pinned_threads(root):  # every round trains as the campaign's first process did
         prior_state = load_surrogate(prior.artifact.file("model.pt"))[0].state_dict() if prior else None
@@ -594,9 +594,19 @@ def _merge_into(
     return metrics
 
 
-def _prior_surrogate(recipe: Recipe, plan: Campaign, store: Store, scale: str, progress) -> StageResult:
+def _first_prior(recipe: Recipe, plan: Campaign, store: Store, scale: str, progress) -> StageResult:
+    """The prior round 0 proposes with (`rough_prior_plan`), its messages naming the option that sized it."""
+    first = rough_prior_plan(plan)
+    option = "--prior-samples" if first.prior_samples == plan.prior_samples else "--rough-prior-samples"
+    return _prior_surrogate(recipe, first, store, scale, progress, option)
+
+
+def _prior_surrogate(
+    recipe: Recipe, plan: Campaign, store: Store, scale: str, progress, option: str = "--prior-samples"
+) -> StageResult:
     """The prior: a surrogate trained on `prior_samples` signals simulated on the rough model (the
-    recipe's plant with `prior_params`), cached like any simulate/spectra/surrogate chain."""
+    recipe's plant with `prior_params`), cached like any simulate/spectra/surrogate chain; `option` is the
+    flag that sized it, for the messages."""
     from ..recipes import with_plant_overrides
     from .simulate import run_simulate, simulate_needs
     from .spectra import run_spectra
@@ -613,7 +623,7 @@ def _prior_surrogate(recipe: Recipe, plan: Campaign, store: Store, scale: str, p
         }
     )
     what = f"the prior ({plan.prior_samples:,} simulated signals)"
-    require_resources(simulate_needs(rough), None, store.root, what, fix="lower --prior-samples")
+    require_resources(simulate_needs(rough), None, store.root, what, fix=f"lower {option}")
     progress.log(f"prior: simulating {plan.prior_samples} signals on the rough model {dict(plan.prior_params)}")
     sim = run_simulate(rough, store, scale=scale, progress=progress)
     spec = run_spectra(store, from_key=sim.artifact.key, progress=progress)
@@ -621,7 +631,7 @@ def _prior_surrogate(recipe: Recipe, plan: Campaign, store: Store, scale: str, p
         raise UserError(
             f"the prior: only {spec.metrics.usable} of its {plan.prior_samples:,} simulated signals are usable "
             f"(the rest did not settle or diverged on the rough model {dict(plan.prior_params)}); a surrogate "
-            f"needs {MIN_USABLE}: raise --prior-samples (a prior is cheap: thousands of signals take minutes)"
+            f"needs {MIN_USABLE}: raise {option} (a prior is cheap: thousands of signals take minutes)"
         )
     return run_fit_surrogate(store, from_key=spec.artifact.key, recipe=rough, progress=progress)
 
