@@ -122,27 +122,26 @@ def campaign_plan(
         raw["rounds"] = rounds
     if raw["prior_params"] and not prior_samples:
         raise UserError("--prior-param describes a prior model: give --prior-samples N (signals simulated on it)")
-    # given for this campaign, not a recipe's [campaign] default (which applies where there is a prior)
-    of_prior = {
-        "fine_tune_lr": "the final surrogate's fine-tune from the prior",
-        "fine_tune_epochs": "the final surrogate's fine-tune from the prior",
-        "prior_epochs": "the prior's pre-training",
+    # given for this campaign, not a recipe's [campaign] default (which applies where its need is met):
+    # option -> (what it does, whether what it needs is there, what to give)
+    with_prior = (bool(prior_samples), "--prior-param and --prior-samples")
+    rough = ("sizes the rough prior that a calibration replaces after round 0", bool(raw.get("calibrate_prior")),
+             "--calibrate-prior (without it the rough prior is the prior: size it with --prior-samples and "
+             "--prior-epochs)")  # fmt: skip
+    needs = {
+        "fine_tune_lr": ("sets the final surrogate's fine-tune from the prior", *with_prior),
+        "fine_tune_epochs": ("sets the final surrogate's fine-tune from the prior", *with_prior),
+        "prior_epochs": ("sets the prior's pre-training", *with_prior),
+        **dict.fromkeys(ROUGH_PRIOR, rough),
     }
-    for name, what in of_prior.items():
-        if more.get(name) is not None and not prior_samples:
-            raise UserError(f"--{name.replace('_', '-')} sets {what}: give --prior-param and --prior-samples")
+    for name, (what, met, fix) in needs.items():
+        if more.get(name) is not None and not met:
+            raise UserError(f"--{name.replace('_', '-')} {what}: give {fix}")
     if more.get("calibrate_prior") and not raw["prior_params"]:
         raise UserError(
             "--calibrate-prior fits the prior model's rough parameters to the rig: name them with --prior-param "
             "NAME=VALUE and give --prior-samples N"
         )
-    for name in ROUGH_PRIOR:  # given for this campaign: a recipe's default applies where there is a calibration
-        if more.get(name) is not None and not raw.get("calibrate_prior"):
-            raise UserError(
-                f"--{name.replace('_', '-')} sizes the rough prior that a calibration replaces after round 0: give "
-                "--calibrate-prior (without it the rough prior is the prior: size it with --prior-samples and "
-                "--prior-epochs)"
-            )
     try:
         return Campaign(**raw)
     except ValidationError as exc:
