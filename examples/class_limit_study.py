@@ -103,6 +103,13 @@ def surrogate_account(sur, recipe, refs, u, fy, samples: int) -> tuple[np.ndarra
     return max_errors(recipe, refs, y_f), np.max(np.abs(y_f - synthesise(fy, h, samples)), axis=1)
 
 
+def class_references(recipe, n: int) -> np.ndarray:
+    """The study's n references of the recipe's class, (n, 2H+1) SI features: drawn with validate's seed,
+    so no stage trained on them."""
+    rc = recipe.generator.references
+    return reference_class_features(recipe.grid, rc, n, seed=rc.seed + 2000)
+
+
 def study(store: Store, n_refs: int, named: list[str], sets: int, iterations: int) -> dict:
     gen_art = store.latest("generator")
     tasks = [resolve_task(store, {"ref_name": r, "from_key": gen_art.key}, stage="validate") for r in named]
@@ -110,9 +117,9 @@ def study(store: Store, n_refs: int, named: list[str], sets: int, iterations: in
     gen, _ = load_generator(task.generator.file("model.pt"))
     sur, sp = load_surrogate(task.surrogate.file("model.pt"))
     scale, unit = float(sp["display_scale"]), sp["display_unit"]
-    h, rc = recipe.grid.harmonics, recipe.generator.references
+    h = recipe.grid.harmonics
     weights = feature_weights(h, recipe.generator.bin_weights)
-    class_refs = reference_class_features(recipe.grid, rc, n_refs, seed=rc.seed + 2000)
+    class_refs = class_references(recipe, n_refs)
     refs = np.concatenate([class_refs, np.stack([t.reference.features for t in tasks])])
     names = [f"class {i}" for i in range(n_refs)] + named
     cand = polish(sur, gen, refs, weights, scale, recipe.validation.polish_iterations)

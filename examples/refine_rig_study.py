@@ -10,19 +10,38 @@ the one the rig tracks best; `--match input-bins` zeroes the input's own bins in
 `--rig-periods N` logs N periods a trial (more average the noise out of the measured harmonics, for more
 rig time). Rows already in `--out` for the same generator, reference, sets, match and periods are
 replaced, new ones appended.
+
+`--class N` refines the N references of the class `class_limit_study.py` draws (validate's seed: no
+stage trained on them; `--only I J` picks some by index), each as a reference file of one period;
+`--limits` names that study's JSON, and each row gets its reference's limit from the result of the same
+generator (and `--figure` draws them against it, with the rig's resolution: `noise_rss`):
+
+    python examples/refine_rig_study.py --store W --class 20 --only 0 2 --limits docs/results/eha/class_limit.json \
+        --figure docs/results/eha/refine_class.png
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
+import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from harmonicff.adapters import virtual_adapter
+from harmonicff.pipeline.common import recipe_of
 from harmonicff.pipeline.refine import run_refine
 from harmonicff.pipeline.validate import run_validate
+from harmonicff.spectral import synthesise
 from harmonicff.store import Store
+
+sys.path.insert(0, str(Path(__file__).parent))
+from class_limit_study import class_references  # noqa: E402
+
+CLASS_FILE_SAMPLES = 1024  # samples of one period in a class reference's file: its grid part, exactly
 
 
 def refine_row(
@@ -34,13 +53,18 @@ def refine_row(
     sets: int = 1,
     match: str = "grid",
     rig_periods: int = 4,
+    ref_file: Path | None = None,
 ) -> dict:
+    """Validate, refine on the virtual rig and validate again the task `ref` (a named reference, or the
+    reference in `ref_file`, then `ref` only names the row)."""
     t0 = time.perf_counter()
-    before = run_validate(store, ref_name=ref, from_key=gen_key).metrics
+    task = {"ref_name": ref} if ref_file is None else {"ref_file": ref_file}
+    before = run_validate(store, from_key=gen_key, **task).metrics
     rig = virtual_adapter(snr_db=30.0, seed=seed)
     how = {"trials": trials, "sets": sets, "match": match, "rig_periods": rig_periods}
-    refined = run_refine(store, ref_name=ref, from_key=gen_key, rig=rig, **how)
-    after = run_validate(store, ref_name=ref, from_key=refined.artifact.key).metrics
+    refined = run_refine(store, from_key=gen_key, rig=rig, **how, **task)
+    after = run_validate(store, from_key=refined.artifact.key, **task).metrics
+    history = json.loads(refined.artifact.file("report.json").read_text())["history"]
     return {
         "seed": seed,
         "reference": ref,
@@ -58,8 +82,84 @@ def refine_row(
         "before_max_error_at_input_bins": before.max_error_at_input_bins,
         "after_max_abs_error": after.max_abs_error,
         "after_max_error_at_input_bins": after.max_error_at_input_bins,
+        "noise_rss": noise_rss(history),
         "compute_s": time.perf_counter() - t0,
     }
+
+
+def noise_rss(history: list[dict]) -> float:
+    """The rig's resolution of a max |e| from harmonics: the root sum square over the grid's bins of each
+    bin's standard error, the median over a refine's trials [the report unit]. An error under it is not
+    told apart from the noise of one trial."""
+    return float(np.median([np.sqrt(np.sum(np.square(t["noise_per_bin"]))) for t in history]))
+
+
+def class_reference_files(recipe, n: int, only: list[int] | None, folder: Path) -> dict[str, Path]:
+    """The class-limit study's n class references (those in `only`, by index), each written to `folder` as
+    a reference file of one period of samples [the plant's SI output unit]: {"class i": its file}."""
+    feats = class_references(recipe, n)
+    picked = range(n) if only is None else only
+    files = {}
+    for i in picked:
+        y = synthesise(feats[i][None, :], recipe.grid.harmonics, CLASS_FILE_SAMPLES)[0]
+        path = folder / f"class{i}.toml"
+        path.write_text(f'name = "class {i}"\n[samples]\nvalues = [{", ".join(repr(float(v)) for v in y)}]\n')
+        files[f"class {i}"] = path
+    return files
+
+
+def with_limits(rows: list[dict], limits: list[dict]) -> None:
+    """Each row's reference's limit from the class-limit study's result of the row's generator, and the
+    refined max |e| against it, where the study has one."""
+    for row in rows:
+        for res in limits:
+            if res["generator"] != row["generator"]:
+                continue
+            lim = {r["reference"]: r for r in res["rows"]}.get(row["reference"])
+            if lim is not None:
+                row["limit"], row["open_loop_study"] = lim["limit"], lim["open_loop"]
+                row["after_ratio"] = row["after_max_abs_error"] / lim["limit"]
+
+
+def figure(rows: list[dict], path: Path) -> None:
+    """`draw(rows)` saved as a PNG at `path`."""
+    import matplotlib.pyplot as plt
+
+    fig = draw(rows)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def draw(rows: list[dict]):
+    """Each row with a limit: its open loop (validate's input, hollow) and the refined input (filled) on the
+    plant against the reference's limit, joined; the rig's resolution as a cross; the limit and 1.2x it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 5))
+    lim = np.array([r["limit"] for r in rows])
+    before = np.array([r["before_max_abs_error"] for r in rows])
+    after = np.array([r["after_max_abs_error"] for r in rows])
+    for x, y0, y1 in zip(lim, before, after, strict=True):
+        ax.plot([x, x], [y0, y1], color="0.6", lw=0.8)
+    ax.scatter(lim, before, facecolors="none", edgecolors="C0", label="open loop (validate's input)")
+    ax.scatter(lim, after, color="C1", label="refined on the rig, then played on the plant")
+    resolution = [r.get("noise_rss", np.nan) for r in rows]  # rows from before it was recorded have none
+    ax.scatter(lim, resolution, marker="x", color="0.3", label="the rig's resolution (noise rss)")
+    for r in rows:
+        ax.annotate(r["reference"], (r["limit"], r["after_max_abs_error"]), fontsize=7, xytext=(3, -9),
+                    textcoords="offset points")  # fmt: skip
+    x = np.array([lim.min() / 1.5, lim.max() * 1.5])
+    ax.plot(x, x, "k-", lw=0.8, label="the grid's limit")
+    ax.plot(x, 1.2 * x, "k--", lw=0.8, label="1.2x the limit")
+    unit = rows[0]["unit"]
+    ax.set(xscale="log", yscale="log", xlabel=f"limit: best input on the grid [{unit}]", ylabel=f"max |e| [{unit}]")
+    ax.set(title="refine on the rig, references of the class")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
 
 
 def case(row: dict) -> tuple:
@@ -77,24 +177,41 @@ def case(row: dict) -> tuple:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--store", type=Path, required=True)
-    ap.add_argument("--refs", nargs="+", required=True)
+    ap.add_argument("--refs", nargs="+", default=[], help="named references")
+    ap.add_argument("--class", dest="n_class", type=int, default=0, help="the class-limit study's N class references")
+    ap.add_argument("--only", type=int, nargs="+", default=None, help="with --class: these of them (index)")
+    ap.add_argument("--limits", type=Path, default=None, help="the class-limit study's JSON: each row's limit")
     ap.add_argument("--trials", type=int, default=12, help="trials after the first")
     ap.add_argument("--seed", type=int, default=0, help="the virtual rig's noise seed")
     ap.add_argument("--sets", type=int, default=1, help="component sets refined (F's lowest J_FF first)")
     ap.add_argument("--match", default="grid", help="grid or input-bins (refine --match)")
     ap.add_argument("--rig-periods", type=int, default=4, help="periods the rig logs per trial (refine --rig-periods)")
     ap.add_argument("--out", type=Path, default=None, help="a JSON list of rows to add to")
+    ap.add_argument("--figure", type=Path, default=None, help="with --limits: the rows against their limits (PNG)")
     a = ap.parse_args()
+    if not a.refs and a.n_class < 1:
+        ap.error("give --refs NAME ... or --class N (N >= 1)")
+    if a.only is not None and (a.n_class < 1 or not all(0 <= i < a.n_class for i in a.only)):
+        ap.error(f"--only takes indices of the --class draw, 0 to {a.n_class - 1}")
     store = Store(a.store)
     gen = store.latest("generator")
+    limits = json.loads(a.limits.read_text()) if a.limits else []
     rows = json.loads(a.out.read_text()) if a.out and a.out.exists() else []
-    for ref in a.refs:
-        row = refine_row(store, gen.key, ref, a.trials, a.seed, a.sets, a.match, a.rig_periods)
-        print(json.dumps(row), flush=True)
-        rows = [r for r in rows if case(r) != case(row)] + [row]
-    if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(rows, indent=2))
+    with tempfile.TemporaryDirectory() as folder:
+        tasks = {r: None for r in a.refs}
+        if a.n_class:
+            tasks |= class_reference_files(recipe_of(gen), a.n_class, a.only, Path(folder))
+        for ref, ref_file in tasks.items():
+            row = refine_row(store, gen.key, ref, a.trials, a.seed, a.sets, a.match, a.rig_periods, ref_file)
+            with_limits([row], limits)
+            print(json.dumps(row), flush=True)
+            rows = [r for r in rows if case(r) != case(row)] + [row]
+            if a.out:  # after every row: a killed study keeps what it measured
+                a.out.parent.mkdir(parents=True, exist_ok=True)
+                a.out.write_text(json.dumps(rows, indent=2))
+    if a.figure:
+        this_run = (a.sets, a.match, a.rig_periods)  # one row a reference: those refined as this run refines
+        figure([r for r in rows if "limit" in r and r["generator"] == gen.key and case(r)[2:] == this_run], a.figure)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ import itertools
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -70,65 +71,115 @@ def tracking(store: Store, rec, gen_key: str, plant: str) -> dict:
     return row
 
 
-def one_case(
-    plant: str,
-    kind: str,
-    budget_s: float,
-    seed: int,
-    root: Path,
-    judge: str = "model",
-    pool: int = 1,
-    start_fraction: float | None = None,
-    members: int | None = None,  # None: the rig scale's own
-    prior_members: int | None = None,  # None: the recipe's [campaign] table, else one
-    reference_density: str = "uniform",
-    calibrate: bool = False,
-    fine_tune_lr: float | None = None,
-    fine_tune_epochs: int | None = None,
-    prior_samples: int | None = None,  # None: PRIOR_SAMPLES
-    prior_epochs: int | None = None,  # None: the recipe's [campaign] table, else the schema's
-    rough_prior: tuple[int, int] | None = None,  # calibrated: the rough prior's (signals, epochs); None: the prior's
-) -> dict:
-    # an ensemble surrogate changes no round of a campaign: on the same store it refits, replaying nothing
-    rec, scale = load_recipe(plant, "rig", {} if members is None else {"surrogate": {"members": members}})
-    rough = rough_prior is not None and calibrate and kind == "prior"  # it sizes nothing otherwise
-    name = f"{kind}-{int(budget_s)}s-seed{seed}" + ("" if judge == "model" else f"-{judge}-judge")
-    plan = None
-    if kind != "one-shot":  # the start: the flag, else the recipe's [campaign] table, else the schema's
-        prior = PRIOR[plant](rec.plant) if kind == "prior" else {}
-        plan = campaign_plan(
-            budget_s,
-            prior_params=prior,
-            prior_samples=(prior_samples or PRIOR_SAMPLES[plant]) if prior else 0,
-            seed=seed,
-            recipe=rec,
-            reference_pool=pool,
-            reference_density=reference_density,
-            **({} if start_fraction is None else {"start_fraction": start_fraction}),
-            **({} if prior_members is None or kind != "prior" else {"prior_members": prior_members}),
-            **({"calibrate_prior": True} if calibrate and kind == "prior" else {}),
-            **({"fine_tune_lr": fine_tune_lr} if fine_tune_lr is not None and kind == "prior" else {}),
-            **({"fine_tune_epochs": fine_tune_epochs} if fine_tune_epochs is not None and kind == "prior" else {}),
-            **({"prior_epochs": prior_epochs} if prior_epochs is not None and kind == "prior" else {}),
-            **({"rough_prior_samples": rough_prior[0], "rough_prior_epochs": rough_prior[1]} if rough else {}),
-        )
-        start_fraction = None if plan.start_fraction == DEFAULT_START else plan.start_fraction
+@dataclass(frozen=True)
+class Variant:
+    """How a case differs from the plain campaign of its kind (each field: the option of the same name)."""
+
+    judge: str = "model"
+    pool: int = 1
+    start_fraction: float | None = None
+    members: int | None = None  # None: the rig scale's own
+    prior_members: int | None = None  # None: the recipe's [campaign] table, else one
+    reference_density: str = "uniform"
+    calibrate: bool = False
+    fine_tune_lr: float | None = None
+    fine_tune_epochs: int | None = None
+    prior_samples: int | None = None  # None: PRIOR_SAMPLES
+    prior_epochs: int | None = None  # None: the recipe's [campaign] table, else the schema's
+    rough_prior: tuple[int, int] | None = None  # calibrated: the rough prior's (signals, epochs); None: the prior's
+
+    @classmethod
+    def from_args(cls, a: argparse.Namespace) -> Variant:
+        """The variant the command line asks for."""
+        rough = None if a.rough_prior is None else tuple(a.rough_prior)
+        return cls(
+            a.judge, a.reference_pool, a.start_fraction, a.members, a.prior_members, a.reference_density,
+            a.calibrate_prior, a.fine_tune_lr, a.fine_tune_epochs, a.prior_samples, a.prior_epochs, rough,
+        )  # fmt: skip
+
+
+def case_plan(plant: str, kind: str, budget_s: float, seed: int, rec, v: Variant) -> Campaign | None:
+    """The campaign of a case on `rec` (None: the one-shot design); a prior's options apply to prior cases
+    only, the rough prior's to calibrated ones."""
+    if kind == "one-shot":
+        return None
+    prior = PRIOR[plant](rec.plant) if kind == "prior" else {}
+    on_prior = {"prior_members": v.prior_members, "fine_tune_lr": v.fine_tune_lr}
+    on_prior |= {"fine_tune_epochs": v.fine_tune_epochs, "prior_epochs": v.prior_epochs}
+    more = {} if v.start_fraction is None else {"start_fraction": v.start_fraction}
+    if kind == "prior":
+        more |= {k: x for k, x in on_prior.items() if x is not None}
+        more |= {"calibrate_prior": True} if v.calibrate else {}
+        if v.rough_prior is not None and v.calibrate:  # it sizes nothing otherwise
+            more |= {"rough_prior_samples": v.rough_prior[0], "rough_prior_epochs": v.rough_prior[1]}
+    return campaign_plan(
+        budget_s,
+        prior_params=prior,
+        prior_samples=(v.prior_samples or PRIOR_SAMPLES[plant]) if prior else 0,
+        seed=seed,
+        recipe=rec,
+        reference_pool=v.pool,
+        reference_density=v.reference_density,
+        **more,
+    )
+
+
+def case_start(plan: Campaign | None, v: Variant) -> float | None:
+    """The start a case's names give: the campaign's where it is not the schema's default (the flag, else
+    the recipe's [campaign] table), the flag's for the one-shot design (None: the default)."""
+    if plan is None:
+        return v.start_fraction
+    return None if plan.start_fraction == DEFAULT_START else plan.start_fraction
+
+
+def case_names(kind: str, budget_s: float, seed: int, members: int, plan: Campaign | None, v: Variant) -> tuple:
+    """A case's store folder and its row's label: the kind, budget and seed, then each way the case
+    differs from the plain one (`members`: the final surrogate's networks). Both name cached stores and
+    rows of rig_time.json, so a variant added later leaves every earlier name as it was: (folder, label)."""
+    prior_case = kind == "prior"
+    # the start: the flag, else the recipe's [campaign] table, else the schema's (a one-shot has none)
+    start_fraction = case_start(plan, v)
     # the prior's networks: the plan's, for a prior case only (a one-shot or plain campaign has no prior)
-    prior_members = plan.prior_members if kind == "prior" else 1
+    prior_members = plan.prior_members if prior_case else 1
+    rough = v.rough_prior is not None and v.calibrate and prior_case
+    name = f"{kind}-{int(budget_s)}s-seed{seed}" + ("" if v.judge == "model" else f"-{v.judge}-judge")
     start = "" if start_fraction is None else f"-start{start_fraction:g}"
     # a prior of one names no store or row differently: as before prior_members existed
     of_prior = "" if prior_members == 1 else f"-prior{prior_members}"
-    density = "" if reference_density == "uniform" or kind == "one-shot" else f"-{reference_density}"
-    calibrated = "-calibrated" if calibrate and kind == "prior" else ""  # another campaign from round 1 on
+    density = v.reference_density != "uniform" and kind != "one-shot"
+    calibrated = v.calibrate and prior_case  # another campaign from round 1 on
     # a prior of another size is another prior (and, calibrated, another campaign): its own store and row
-    sized = (prior_samples is not None or prior_epochs is not None) and kind == "prior"
+    sized = (v.prior_samples is not None or v.prior_epochs is not None) and prior_case
     size = f"-prior{plan.prior_samples}x{plan.prior_epochs}" if sized else ""
-    size += f"-rough{rough_prior[0]}x{rough_prior[1]}" if rough else ""  # another round 0: another campaign
-    suffix = ("" if pool == 1 else f"-pool{pool}") + start + of_prior + density + calibrated + size
-    store = Store(root / (name + suffix))
-    adapter = virtual_adapter(snr_db=30.0, seed=seed, chains="auto", judge=judge)
+    size += f"-rough{v.rough_prior[0]}x{v.rough_prior[1]}" if rough else ""  # another round 0: another campaign
+    folder = name + ("" if v.pool == 1 else f"-pool{v.pool}") + start + of_prior
+    folder += (f"-{v.reference_density}" if density else "") + ("-calibrated" if calibrated else "") + size
+    label = kind + ("" if v.judge == "model" else ", settling judged from the noisy output")
+    label += "" if v.pool == 1 else f", reference pool {v.pool}"
+    label += "" if start_fraction is None or kind == "one-shot" else f", start {start_fraction:g}"
+    label += "" if members == 1 else f", surrogate of {members}"
+    label += "" if prior_members == 1 else f", prior of {prior_members}"
+    label += f", {v.reference_density} references" if density else ""
+    label += ", calibrated prior" if calibrated else ""
+    label += f", prior of {plan.prior_samples:,} signals x {plan.prior_epochs} epochs" if sized else ""
+    label += f", rough prior of {v.rough_prior[0]:,} x {v.rough_prior[1]}" if rough else ""
+    label += f", fine-tune lr {v.fine_tune_lr:g}" if v.fine_tune_lr is not None and prior_case else ""
+    if v.fine_tune_epochs is not None and prior_case:
+        kept = v.fine_tune_epochs == 0
+        label += ", the prior kept (no fine-tune)" if kept else f", fine-tune {v.fine_tune_epochs} epochs"
+    return folder, label
+
+
+def one_case(plant: str, kind: str, budget_s: float, seed: int, root: Path, v: Variant = Variant()) -> dict:
+    """Run one case (a campaign, a prior campaign or the one-shot design) and validate it: its row."""
+    # an ensemble surrogate changes no round of a campaign: on the same store it refits, replaying nothing
+    rec, scale = load_recipe(plant, "rig", {} if v.members is None else {"surrogate": {"members": v.members}})
+    plan = case_plan(plant, kind, budget_s, seed, rec, v)
+    folder, label = case_names(kind, budget_s, seed, rec.surrogate.members, plan, v)
+    store = Store(root / folder)
+    adapter = virtual_adapter(snr_db=30.0, seed=seed, chains="auto", judge=v.judge)
     t0, wall0 = time.perf_counter(), time.time()
-    if kind == "one-shot":  # the recipe's design, as many signals as the campaign's rig time buys
+    if plan is None:  # the recipe's design, as many signals as the campaign's rig time buys
         cost = {"friction": 6.1, "eha": 1.82}[plant]  # s per signal back to back (837 took 1.42 h; 2482, 1.26 h)
         n = int(budget_s / cost)
         one = rec.model_copy(update={"excitation": rec.excitation.model_copy(update={"samples": n, "seed": seed})})
@@ -142,39 +193,27 @@ def one_case(
     t1 = time.perf_counter()
     gen = run_fit_generator(store, from_key=sur.artifact.key)
     t2 = time.perf_counter()
-    label = kind + ("" if judge == "model" else ", settling judged from the noisy output")
-    label += "" if pool == 1 else f", reference pool {pool}"
-    label += "" if start_fraction is None or kind == "one-shot" else f", start {start_fraction:g}"
-    label += "" if rec.surrogate.members == 1 else f", surrogate of {rec.surrogate.members}"
-    label += "" if prior_members == 1 else f", prior of {prior_members}"
-    label += f", {reference_density} references" if density else ""
-    label += ", calibrated prior" if calibrated else ""
-    label += f", prior of {plan.prior_samples:,} signals x {plan.prior_epochs} epochs" if sized else ""
-    label += f", rough prior of {rough_prior[0]:,} x {rough_prior[1]}" if rough else ""
-    label += f", fine-tune lr {fine_tune_lr:g}" if fine_tune_lr is not None and kind == "prior" else ""
-    if fine_tune_epochs is not None and kind == "prior":
-        label += (
-            ", the prior kept (no fine-tune)" if fine_tune_epochs == 0 else f", fine-tune {fine_tune_epochs} epochs"
-        )
-    row = {"kind": label, "reference_pool": pool, "start_fraction": start_fraction, "members": rec.surrogate.members}
-    row["prior_members"] = prior_members
-    row["reference_density"] = reference_density
-    row["calibrated"] = bool(calibrated)
+    prior_case = kind == "prior"
+    row = {"kind": label, "reference_pool": v.pool, "start_fraction": case_start(plan, v)}
+    row["members"] = rec.surrogate.members
+    row["prior_members"] = plan.prior_members if prior_case else 1
+    row["reference_density"] = v.reference_density
+    row["calibrated"] = v.calibrate and prior_case
     row["prior_samples"] = plan.prior_samples if plan is not None else 0
     row["prior_epochs"] = plan.prior_epochs if plan is not None and plan.prior_samples else None
-    row["rough_prior"] = list(rough_prior) if rough else None
-    row["fine_tune_lr"] = fine_tune_lr if kind == "prior" else None
-    row["fine_tune_epochs"] = fine_tune_epochs if kind == "prior" else None
-    if calibrated:
+    row["rough_prior"] = list(v.rough_prior) if v.rough_prior is not None and row["calibrated"] else None
+    row["fine_tune_lr"] = v.fine_tune_lr if prior_case else None
+    row["fine_tune_epochs"] = v.fine_tune_epochs if prior_case else None
+    if row["calibrated"]:
         row["calibration"] = res.calibration
-    row |= {"budget_s": budget_s, "seed": seed, "rig_seconds": rig_s, "signals": signals, "judge": judge}
+    row |= {"budget_s": budget_s, "seed": seed, "rig_seconds": rig_s, "signals": signals, "judge": v.judge}
     row |= {"surrogate_test_mse": sur.metrics.test_mse, "compute_s": {"acquire": t1 - t0, "generator": t2 - t1}}
     row |= tracking(store, rec, gen.artifact.key, plant)
     row["compute_s"]["validate"] = time.perf_counter() - t2
     # a case that validated now is timed from its start (its store may hold an earlier case's files, or a
     # prior chain copied in with their first times); one read whole from the cache reports the first run
     ran_now = any(p.stat().st_mtime >= wall0 for p in store.root.glob("validate/*/manifest.json"))
-    row["timings"] = timings(store.root, since=wall0 if ran_now or members is not None else None)
+    row["timings"] = timings(store.root, since=wall0 if ran_now or v.members is not None else None)
     print(json.dumps(row), file=sys.stderr, flush=True)
     return row
 
@@ -364,29 +403,8 @@ def main() -> None:
     a = ap.parse_args()
     cases = [("campaign", b) for b in a.budgets] + [("prior", b) for b in a.prior]
     cases += [("one-shot", b) for b in a.one_shot]
-    rows = [
-        one_case(
-            a.plant,
-            k,
-            duration_s(b),
-            s,
-            Path(a.work) / a.plant,
-            a.judge,
-            a.reference_pool,
-            a.start_fraction,
-            a.members,
-            a.prior_members,
-            a.reference_density,
-            a.calibrate_prior,
-            a.fine_tune_lr,
-            a.fine_tune_epochs,
-            a.prior_samples,
-            a.prior_epochs,
-            a.rough_prior,
-        )
-        for k, b in cases
-        for s in a.seeds
-    ]
+    v = Variant.from_args(a)
+    rows = [one_case(a.plant, k, duration_s(b), s, Path(a.work) / a.plant, v) for k, b in cases for s in a.seeds]
     out = Path(a.out) / a.plant
     if a.merge and (out / "rig_time.json").is_file():
         case = lambda r: (r["kind"], r["budget_s"], r["seed"])  # noqa: E731

@@ -18,36 +18,26 @@ import typer
 
 from . import cli_tools
 from .cli_app import Session, app, command, gate, maybe_recipe, print_metrics, recipe_from, task_args
+from .cli_campaign import CampaignSettings
 from .cli_options import (
-    BudgetOpt,
-    CalibratePriorOpt,
     Design,
     DeviceOpt,
-    FineTuneEpochsOpt,
-    FineTuneLrOpt,
     FromOpt,
     JsonOpt,
     MaxErrorOpt,
     PlantOpt,
     PlantRecipeOpt,
-    PriorEpochsOpt,
-    PriorParamOpt,
-    PriorSamplesOpt,
     QuietOpt,
     RecipeOpt,
     RefineMatch,
     RigKind,
     RigOpt,
     RigSettings,
-    RoughPriorEpochsOpt,
-    RoughPriorSamplesOpt,
-    RoundsOpt,
     SamplesOpt,
     ScaleOpt,
     SignalFormat,
     SpecOpt,
     TrialRigOpt,
-    duration_s,
     folder_option,
 )
 from .errors import UserError
@@ -310,48 +300,19 @@ def acquire(
     plant: PlantOpt = None,
     scale: ScaleOpt = None,
     samples: SamplesOpt = None,
-    budget: BudgetOpt = None,
-    rounds: RoundsOpt = None,
-    prior_param: PriorParamOpt = None,
-    prior_samples: PriorSamplesOpt = 0,
-    prior_epochs: PriorEpochsOpt = None,
-    rough_prior_samples: RoughPriorSamplesOpt = None,
-    rough_prior_epochs: RoughPriorEpochsOpt = None,
-    polish_proposals: Annotated[
-        bool, typer.Option(help="campaign: centre proposals on G's input polished through F (what validate plays)")
-    ] = False,
-    reference_pool: Annotated[
-        int, typer.Option(help="campaign: class references drawn per signal, the uncertain ones played", min=1)
-    ] = 1,
-    start_fraction: Annotated[
-        float | None,
-        typer.Option(help="campaign: share of the budget for the space-filling start (default: the recipe's)"),
-    ] = None,
-    calibrate_prior: CalibratePriorOpt = False,
-    fine_tune_lr: FineTuneLrOpt = None,
-    fine_tune_epochs: FineTuneEpochsOpt = None,
+    campaign: CampaignSettings = CampaignSettings(),
     folder: Annotated[str | None, folder_option("--folder", "batch folder (default: under the store)")] = None,
     rate: Annotated[float | None, typer.Option(help="the rig's sample rate [Hz]; default: the recipe's")] = None,
     session: Session = Session(),
 ):
     """Have the rig play the excitation (or, with --budget, a sequential campaign) and import it."""
     from .pipeline.acquire import run_acquire
-    from .pipeline.campaign import campaign_plan, run_campaign
+    from .pipeline.campaign import run_campaign
 
     adapter = rig_settings.adapter(rig)
     rec, sc = recipe_from(plant, plant_spec, scale, samples=samples)
-    optional = {"start_fraction": start_fraction, "prior_epochs": prior_epochs, "fine_tune_lr": fine_tune_lr}
-    optional |= {"fine_tune_epochs": fine_tune_epochs, "rough_prior_samples": rough_prior_samples}
-    optional |= {"rough_prior_epochs": rough_prior_epochs}
-    if budget is None:  # one batch: the recipe's excitation
-        given = (rounds, *optional.values())
-        planned = any(v is not None for v in given) or prior_param or prior_samples or calibrate_prior
-        if planned or polish_proposals or reference_pool != 1:
-            raise UserError(
-                "--rounds, --start-fraction, --prior-param, --prior-samples, --prior-epochs, --calibrate-prior, "
-                "--rough-prior-samples, --rough-prior-epochs, --fine-tune-lr, --fine-tune-epochs, "
-                "--polish-proposals and --reference-pool plan a campaign: give --budget too"
-            )
+    if campaign.budget is None:  # one batch: the recipe's excitation (plan refuses the campaign's options)
+        campaign.plan(rec)
         res = run_acquire(
             rec, session.open(), adapter, scale=sc, folder=folder, rate_hz=rate, progress=session.progress()
         )
@@ -361,17 +322,7 @@ def acquire(
             "--samples and --folder are one batch's size and folder; a campaign sizes its rounds from --budget and "
             "keeps them under the store's campaigns/: leave them out"
         )
-    plan = campaign_plan(
-        duration_s(budget),
-        rounds,
-        plant_params(prior_param, "--prior-param"),
-        prior_samples,
-        recipe=rec,
-        polish_proposals=polish_proposals,
-        reference_pool=reference_pool,
-        calibrate_prior=calibrate_prior,
-        **{name: value for name, value in optional.items() if value is not None},
-    )
+    plan = campaign.plan(rec)
     res = run_campaign(rec, session.open(), adapter, plan, scale=sc, rate_hz=rate, progress=session.progress())
     campaign_lines(res)
 

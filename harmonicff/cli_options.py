@@ -175,43 +175,6 @@ RigCommandOpt = Annotated[
 EndpointOpt = Annotated[str | None, typer.Option(help="with --rig opcua: the server, e.g. opc.tcp://10.0.0.5:4840")]
 TimeoutOpt = Annotated[float, typer.Option(help="seconds the rig may take for one batch")]
 SnrOpt = Annotated[float | None, typer.Option(help="virtual rig: white noise on y [dB]")]
-BudgetOpt = Annotated[
-    str | None,
-    typer.Option(help="run a sequential campaign within this rig time, e.g. 1h, 15min (default: one batch)"),
-]
-RoundsOpt = Annotated[int | None, typer.Option(help="campaign: most rounds, the space-filling start included")]
-PriorParamOpt = Annotated[
-    list[str] | None,
-    typer.Option(help="campaign: the rough model for the prior is the plant with NAME=VALUE (repeatable)"),
-]
-PriorSamplesOpt = Annotated[int, typer.Option(help="campaign: signals simulated on the prior model (0: no prior)")]
-PriorEpochsOpt = Annotated[
-    int | None,
-    typer.Option(help="campaign: epochs of the prior's pre-training (default: recipe's [campaign], else 200)", min=1),
-]
-RoughPriorSamplesOpt = Annotated[
-    int | None,
-    typer.Option(
-        help="campaign, with --calibrate-prior: signals of the rough prior, which proposes round 0 only "
-        "(default: --prior-samples)",
-        min=1,
-    ),
-]
-RoughPriorEpochsOpt = Annotated[
-    int | None,
-    typer.Option(help="campaign, with --calibrate-prior: epochs of the rough prior (default: --prior-epochs)", min=1),
-]
-CalibratePriorOpt = Annotated[
-    bool, typer.Option(help="campaign: fit the --prior-param values to round 0's recordings, pre-train the prior again")
-]
-FineTuneLrOpt = Annotated[
-    float | None,
-    typer.Option(help="campaign: learning rate of the final surrogate's fine-tune from the prior (default: recipe's)"),
-]
-FineTuneEpochsOpt = Annotated[
-    int | None,
-    typer.Option(help="campaign: epochs of that fine-tune (0: the prior kept as it is; default: recipe's)", min=0),
-]
 
 
 def rig_adapter(

@@ -28,7 +28,7 @@ NUMERICS = {
     "plants.rig",
 }
 FRONT_ENDS = {
-    "cli", "cli_app", "cli_options", "cli_tools", "terminal", "__main__",
+    "cli", "cli_app", "cli_options", "cli_campaign", "cli_tools", "terminal", "__main__",
     "bench", "distributed", "rig_process", "opcua", "api",
 }  # fmt: skip
 

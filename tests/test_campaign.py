@@ -547,6 +547,50 @@ def test_acquire_refuses_a_campaign_it_cannot_run(tmp_path, args, message):
     assert not list((tmp_path / "s").glob("campaigns/*/round_*/rig.json"))
 
 
+# a value other than the default for each planning option of acquire (CampaignSettings' fields)
+PLANNING_VALUES = {
+    "rounds": 3,
+    "prior_param": ["a1=3"],
+    "prior_samples": 100,
+    "prior_epochs": 40,
+    "rough_prior_samples": 50,
+    "rough_prior_epochs": 20,
+    "polish_proposals": True,
+    "reference_pool": 4,
+    "start_fraction": 0.25,
+    "calibrate_prior": True,
+    "fine_tune_lr": 1e-4,
+    "fine_tune_epochs": 0,
+}
+
+
+def test_acquires_campaign_options_are_refused_without_a_budget_and_planned_with_one():
+    """Every field of acquire's campaign group (those of today and any added later) is refused alone
+    without --budget, naming --budget, and with --budget the group plans exactly what campaign_plan
+    plans from the same values; a falsy value given (--fine-tune-epochs 0) counts as given."""
+    import dataclasses
+
+    from harmonicff.cli_campaign import CampaignSettings
+    from harmonicff.pipeline.campaign import campaign_plan
+
+    names = [f.name for f in dataclasses.fields(CampaignSettings) if f.name != "budget"]
+    assert sorted(names) == sorted(PLANNING_VALUES), "a new campaign option needs a value in PLANNING_VALUES"
+    rec, _ = quick("friction")
+    assert CampaignSettings().given() == [] and CampaignSettings().plan(rec) is None
+    for name in names:
+        alone = CampaignSettings(**{name: PLANNING_VALUES[name]})
+        assert alone.given() == [f"--{name.replace('_', '-')}"]
+        with pytest.raises(UserError, match="plan a campaign: give --budget too"):
+            alone.plan(rec)
+    values = {"prior_param": ["a1=3"], "prior_samples": 100, "prior_epochs": 40, "fine_tune_epochs": 0}
+    values |= {"calibrate_prior": True, "rough_prior_samples": 50, "start_fraction": 0.25, "reference_pool": 4}
+    got = CampaignSettings(budget="15min", **values).plan(rec)
+    more = {k: values[k] for k in ("prior_epochs", "fine_tune_epochs", "rough_prior_samples", "start_fraction")}
+    how = {"calibrate_prior": True, "reference_pool": 4, "polish_proposals": False}
+    want = campaign_plan(900.0, None, {"a1": 3.0}, 100, recipe=rec, **how, **more)
+    assert got == want and got.budget_s == 900.0 and got.fine_tune_epochs == 0 and got.rough_prior_samples == 50
+
+
 @pytest.mark.parametrize(
     ("rig", "message"),
     [

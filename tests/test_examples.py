@@ -96,9 +96,11 @@ def test_the_class_limit_studys_plant_lm_finds_the_limit_refine_and_limits_md_fi
 
 def _example(name: str):
     import importlib.util
+    import sys
 
     spec = importlib.util.spec_from_file_location(name, REPO / "examples" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # a dataclass in it looks its module up there
     spec.loader.exec_module(module)
     return module
 
@@ -147,6 +149,97 @@ def test_the_rig_time_figure_draws_the_median_and_spread_of_each_headline_case(p
         assert len(bars) == 1 and bars[0].get_label() == f"{head} (1/3 seeds)"
         scale = 1 + refs.index(ref)
         assert list(bars[0].lines[0].get_ydata()) == pytest.approx([0.2 * scale, 0.3 * scale])
+
+
+@pytest.mark.parametrize(
+    ("plant", "kind", "budget_s", "seed", "variant", "folder", "label"),
+    [
+        ("friction", "campaign", 3600.0, 0, {}, "campaign-3600s-seed0", "campaign"),
+        ("friction", "campaign", 3600.0, 1, {"judge": "noisy"}, "campaign-3600s-seed1-noisy-judge",
+         "campaign, settling judged from the noisy output"),
+        ("friction", "prior", 900.0, 2, {"members": 4, "calibrate": True}, "prior-900s-seed2-calibrated",
+         "prior, surrogate of 4, calibrated prior"),
+        ("friction", "one-shot", 3600.0, 0, {"members": 1}, "one-shot-3600s-seed0", "one-shot"),
+        # the EHA's rig scale has a surrogate of 4 and its [campaign] table a start of 0.5: named as such
+        ("eha", "campaign", 3600.0, 1, {"pool": 4}, "campaign-3600s-seed1-pool4-start0.5",
+         "campaign, reference pool 4, start 0.5, surrogate of 4"),
+        ("eha", "campaign", 3600.0, 1, {"start_fraction": 0.5, "members": 4}, "campaign-3600s-seed1-start0.5",
+         "campaign, start 0.5, surrogate of 4"),
+        ("eha", "prior", 900.0, 0, {"start_fraction": 0.5, "members": 8, "prior_members": 4},
+         "prior-900s-seed0-start0.5-prior4", "prior, start 0.5, surrogate of 8, prior of 4"),
+        ("eha", "prior", 900.0, 0, {"start_fraction": 0.5, "members": 4, "reference_density": "arcsine"},
+         "prior-900s-seed0-start0.5-arcsine", "prior, start 0.5, surrogate of 4, arcsine references"),
+        ("eha", "prior", 900.0, 2,
+         {"start_fraction": 0.5, "members": 4, "calibrate": True, "fine_tune_epochs": 0, "prior_samples": 160000,
+          "prior_epochs": 400},
+         "prior-900s-seed2-start0.5-calibrated-prior160000x400",
+         "prior, start 0.5, surrogate of 4, calibrated prior, prior of 160,000 signals x 400 epochs, the prior kept "
+         "(no fine-tune)"),
+        ("eha", "prior", 900.0, 0,
+         {"start_fraction": 0.5, "members": 4, "calibrate": True, "fine_tune_epochs": 0, "prior_samples": 160000,
+          "prior_epochs": 400, "rough_prior": (40000, 200)},
+         "prior-900s-seed0-start0.5-calibrated-prior160000x400-rough40000x200",
+         "prior, start 0.5, surrogate of 4, calibrated prior, prior of 160,000 signals x 400 epochs, rough prior of "
+         "40,000 x 200, the prior kept (no fine-tune)"),
+        # options of a prior case name nothing on a campaign without one; the rough prior nothing uncalibrated
+        ("eha", "campaign", 900.0, 0, {"calibrate": True, "fine_tune_epochs": 0, "rough_prior": (5, 5)},
+         "campaign-900s-seed0-start0.5", "campaign, start 0.5, surrogate of 4"),
+        ("friction", "prior", 900.0, 0, {"rough_prior": (5, 5)}, "prior-900s-seed0", "prior"),
+    ],
+)  # fmt: skip
+def test_the_rig_time_study_names_each_case_as_its_stores_and_rows_are_named(
+    plant, kind, budget_s, seed, variant, folder, label
+):
+    """case_plan and case_names give the store folders and row labels the study's results and the README
+    name (cached stores are found by them, rig_time.json's rows and the figure's headline by the label)."""
+    from harmonicff.recipes import load_recipe
+
+    study = _example("rig_time_study")
+    v = study.Variant(**variant)
+    rec, _ = load_recipe(plant, "rig", {} if v.members is None else {"surrogate": {"members": v.members}})
+    plan = study.case_plan(plant, kind, budget_s, seed, rec, v)
+    assert study.case_names(kind, budget_s, seed, rec.surrogate.members, plan, v) == (folder, label)
+    assert (plan is None) == (kind == "one-shot")
+    if plan is not None:
+        assert (plan.budget_s, plan.seed, plan.reference_pool) == (budget_s, seed, v.pool)
+        assert plan.prior_samples == (v.prior_samples or study.PRIOR_SAMPLES[plant] if kind == "prior" else 0)
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_the_refine_rig_study_refines_the_class_limit_studys_references_as_files(plant, tmp_path):
+    """refine_rig_study --class N --only I: each file holds the class-limit study's reference I, read back
+    on the grid to rounding; --limits gives a row its reference's limit from the result of its own
+    generator only."""
+    from harmonicff.recipes import load_recipe
+    from harmonicff.references import reference_from_file
+
+    _example("class_limit_study")  # refine_rig_study imports it by name
+    study = _example("refine_rig_study")
+    rec, _ = load_recipe(plant, "quick")
+    feats = study.class_references(rec, 6)
+    files = study.class_reference_files(rec, 6, [4, 1], tmp_path)
+    assert list(files) == ["class 4", "class 1"]
+    for name, path in files.items():
+        ref = reference_from_file(path, rec.grid, "m" if plant == "eha" else "rad")
+        i = int(name.split()[1])
+        assert ref.name == name and np.max(np.abs(ref.features - feats[i])) < 1e-12 * np.max(np.abs(feats[i]))
+    limits = [
+        {"generator": "g1", "rows": [{"reference": "class 1", "limit": 0.5, "open_loop": 0.9}]},
+        {"generator": "g2", "rows": [{"reference": "class 1", "limit": 0.25, "open_loop": 0.4}]},
+    ]
+    rows = [{"generator": g, "reference": r, "after_max_abs_error": 0.3} for g, r in [("g2", "class 1"), ("g2", "x")]]
+    study.with_limits(rows, limits)
+    assert rows[0]["limit"] == 0.25 and rows[0]["open_loop_study"] == 0.4 and rows[0]["after_ratio"] == 1.2
+    assert "limit" not in rows[1]
+    drawn = [dict(rows[0], before_max_abs_error=0.4, noise_rss=0.05, unit="mm", reference=f"class {i}") for i in (1, 2)]
+    ax = study.draw(drawn).axes[0]
+    points = {c.get_label(): c.get_offsets().data.tolist() for c in ax.collections}
+    assert points["open loop (validate's input)"] == [[0.25, 0.4]] * 2
+    assert points["refined on the rig, then played on the plant"] == [[0.25, 0.3]] * 2
+    assert points["the rig's resolution (noise rss)"] == [[0.25, 0.05]] * 2
+    assert [t.get_text() for t in ax.texts] == ["class 1", "class 2"]
+    history = [{"noise_per_bin": [0.03, 0.04]}, {"noise_per_bin": [0.0, 0.0]}, {"noise_per_bin": [0.06, 0.08]}]
+    assert study.noise_rss(history) == pytest.approx(0.05)  # the median trial's sqrt(0.03^2 + 0.04^2)
 
 
 @pytest.mark.parametrize("plant", PLANTS)
