@@ -92,10 +92,11 @@ class Variant:
     def from_args(cls, a: argparse.Namespace) -> Variant:
         """The variant the command line asks for."""
         rough = None if a.rough_prior is None else tuple(a.rough_prior)
+        same = ("judge", "start_fraction", "members", "prior_members", "reference_density", "fine_tune_lr")
+        same += ("fine_tune_epochs", "prior_samples", "prior_epochs")
         return cls(
-            a.judge, a.reference_pool, a.start_fraction, a.members, a.prior_members, a.reference_density,
-            a.calibrate_prior, a.fine_tune_lr, a.fine_tune_epochs, a.prior_samples, a.prior_epochs, rough,
-        )  # fmt: skip
+            pool=a.reference_pool, calibrate=a.calibrate_prior, rough_prior=rough, **{k: getattr(a, k) for k in same}
+        )
 
 
 def case_plan(plant: str, kind: str, budget_s: float, seed: int, rec, v: Variant) -> Campaign | None:
