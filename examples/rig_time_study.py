@@ -125,12 +125,21 @@ def case_plan(plant: str, kind: str, budget_s: float, seed: int, rec, v: Variant
     )
 
 
-def case_start(plan: Campaign | None, v: Variant) -> float | None:
-    """The start a case's names give: the campaign's where it is not the schema's default (the flag, else
-    the recipe's [campaign] table), the flag's for the one-shot design (None: the default)."""
-    if plan is None:
-        return v.start_fraction
-    return None if plan.start_fraction == DEFAULT_START else plan.start_fraction
+def case_facts(kind: str, plan: Campaign | None, v: Variant) -> dict:
+    """What a case is where its kind decides what a variant's option means, as its names and row record it:
+    the start (the campaign's where it is not the schema's default, the flag, else the recipe's [campaign]
+    table; the flag's for the one-shot design; None: the default), the prior's networks (the plan's, for a
+    prior case only), whether the prior is calibrated and the rough prior's size (a calibrated prior case
+    only: it sizes nothing otherwise)."""
+    prior_case = kind == "prior"
+    start = v.start_fraction if plan is None else plan.start_fraction
+    calibrated = v.calibrate and prior_case
+    return {
+        "start_fraction": None if plan is not None and start == DEFAULT_START else start,
+        "prior_members": plan.prior_members if prior_case else 1,
+        "calibrated": calibrated,
+        "rough_prior": list(v.rough_prior) if v.rough_prior is not None and calibrated else None,
+    }
 
 
 def case_names(kind: str, budget_s: float, seed: int, members: int, plan: Campaign | None, v: Variant) -> tuple:
@@ -138,22 +147,20 @@ def case_names(kind: str, budget_s: float, seed: int, members: int, plan: Campai
     differs from the plain one (`members`: the final surrogate's networks). Both name cached stores and
     rows of rig_time.json, so a variant added later leaves every earlier name as it was: (folder, label)."""
     prior_case = kind == "prior"
-    # the start: the flag, else the recipe's [campaign] table, else the schema's (a one-shot has none)
-    start_fraction = case_start(plan, v)
-    # the prior's networks: the plan's, for a prior case only (a one-shot or plain campaign has no prior)
-    prior_members = plan.prior_members if prior_case else 1
-    rough = v.rough_prior is not None and v.calibrate and prior_case
+    facts = case_facts(kind, plan, v)
+    start_fraction, prior_members = facts["start_fraction"], facts["prior_members"]
+    calibrated, rough = facts["calibrated"], facts["rough_prior"]
     name = f"{kind}-{int(budget_s)}s-seed{seed}" + ("" if v.judge == "model" else f"-{v.judge}-judge")
     start = "" if start_fraction is None else f"-start{start_fraction:g}"
     # a prior of one names no store or row differently: as before prior_members existed
     of_prior = "" if prior_members == 1 else f"-prior{prior_members}"
     density = v.reference_density != "uniform" and kind != "one-shot"
-    calibrated = v.calibrate and prior_case  # another campaign from round 1 on
     # a prior of another size is another prior (and, calibrated, another campaign): its own store and row
     sized = (v.prior_samples is not None or v.prior_epochs is not None) and prior_case
     size = f"-prior{plan.prior_samples}x{plan.prior_epochs}" if sized else ""
-    size += f"-rough{v.rough_prior[0]}x{v.rough_prior[1]}" if rough else ""  # another round 0: another campaign
+    size += f"-rough{rough[0]}x{rough[1]}" if rough else ""  # another round 0: another campaign
     folder = name + ("" if v.pool == 1 else f"-pool{v.pool}") + start + of_prior
+    # a calibrated prior is another campaign from round 1 on
     folder += (f"-{v.reference_density}" if density else "") + ("-calibrated" if calibrated else "") + size
     label = kind + ("" if v.judge == "model" else ", settling judged from the noisy output")
     label += "" if v.pool == 1 else f", reference pool {v.pool}"
@@ -163,7 +170,7 @@ def case_names(kind: str, budget_s: float, seed: int, members: int, plan: Campai
     label += f", {v.reference_density} references" if density else ""
     label += ", calibrated prior" if calibrated else ""
     label += f", prior of {plan.prior_samples:,} signals x {plan.prior_epochs} epochs" if sized else ""
-    label += f", rough prior of {v.rough_prior[0]:,} x {v.rough_prior[1]}" if rough else ""
+    label += f", rough prior of {rough[0]:,} x {rough[1]}" if rough else ""
     label += f", fine-tune lr {v.fine_tune_lr:g}" if v.fine_tune_lr is not None and prior_case else ""
     if v.fine_tune_epochs is not None and prior_case:
         kept = v.fine_tune_epochs == 0
@@ -195,14 +202,15 @@ def one_case(plant: str, kind: str, budget_s: float, seed: int, root: Path, v: V
     gen = run_fit_generator(store, from_key=sur.artifact.key)
     t2 = time.perf_counter()
     prior_case = kind == "prior"
-    row = {"kind": label, "reference_pool": v.pool, "start_fraction": case_start(plan, v)}
+    facts = case_facts(kind, plan, v)
+    row = {"kind": label, "reference_pool": v.pool, "start_fraction": facts["start_fraction"]}
     row["members"] = rec.surrogate.members
-    row["prior_members"] = plan.prior_members if prior_case else 1
+    row["prior_members"] = facts["prior_members"]
     row["reference_density"] = v.reference_density
-    row["calibrated"] = v.calibrate and prior_case
+    row["calibrated"] = facts["calibrated"]
     row["prior_samples"] = plan.prior_samples if plan is not None else 0
     row["prior_epochs"] = plan.prior_epochs if plan is not None and plan.prior_samples else None
-    row["rough_prior"] = list(v.rough_prior) if v.rough_prior is not None and row["calibrated"] else None
+    row["rough_prior"] = facts["rough_prior"]
     row["fine_tune_lr"] = v.fine_tune_lr if prior_case else None
     row["fine_tune_epochs"] = v.fine_tune_epochs if prior_case else None
     if row["calibrated"]:

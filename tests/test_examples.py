@@ -213,7 +213,6 @@ def test_the_refine_rig_study_refines_the_class_limit_studys_references_as_files
     from harmonicff.recipes import load_recipe
     from harmonicff.references import reference_from_file
 
-    _example("class_limit_study")  # refine_rig_study imports it by name
     study = _example("refine_rig_study")
     rec, _ = load_recipe(plant, "quick")
     feats = study.class_references(rec, 6)
