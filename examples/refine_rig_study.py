@@ -11,6 +11,11 @@ the one the rig tracks best; `--match input-bins` zeroes the input's own bins in
 rig time). Rows already in `--out` for the same generator, reference, sets, match and periods are
 replaced, new ones appended.
 
+`--rejudge OUT --class N` judges the class rows of `--out` (refined from the draw of N) again from the
+trials they recorded, as refine judges them now, with `--store` the folder their stores are in: each
+trial on the plant at the limit's own tolerance beside its tracking from the rig's record; nothing is
+played (`--figure` draws the first row's store's rows at `--rig-periods` from them).
+
 `--class N` refines the N references of the class `class_limit_study.py` draws (validate's seed: no
 stage trained on them; `--only I J` picks some by index), each as a reference file of one period;
 `--limits` names that study's JSON, and each row gets its reference's limit from the result of the same
@@ -33,13 +38,15 @@ import numpy as np
 
 from harmonicff.adapters import virtual_adapter
 from harmonicff.pipeline.common import recipe_of
-from harmonicff.pipeline.refine import run_refine
+from harmonicff.pipeline.refine import rig_tracking, run_refine
+from harmonicff.pipeline.rig_trial import RigTrials
 from harmonicff.pipeline.validate import run_validate
+from harmonicff.plants import build_plant
 from harmonicff.spectral import synthesise
-from harmonicff.store import Store
+from harmonicff.store import MANIFEST, Artifact, Store, read_manifest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from class_limit_study import class_references  # noqa: E402
+from class_limit_study import class_references, max_errors, steady_spectra, tight  # noqa: E402
 
 CLASS_FILE_SAMPLES = 1024  # samples of one period in a class reference's file: its grid part, exactly
 
@@ -76,6 +83,7 @@ def refine_row(
         "match": match,
         "rig_periods": rig_periods,
         "input_bins": refined.metrics.input_bins,
+        "result_trial": refined.metrics.result_trial,
         "set_results": [r.model_dump() for r in refined.metrics.sets or []],
         "rig_seconds": refined.metrics.rig_seconds,
         "before_max_abs_error": before.max_abs_error,
@@ -92,6 +100,44 @@ def noise_rss(history: list[dict]) -> float:
     bin's standard error, the median over a refine's trials [the report unit]. An error under it is not
     told apart from the noise of one trial."""
     return float(np.median([np.sqrt(np.sum(np.square(t["noise_per_bin"]))) for t in history]))
+
+
+def rejudge(row: dict, stores: Path, n_class: int) -> dict:
+    """A class row's recorded rig trials judged again, none played: each trial's input on the plant at the
+    class-limit study's tolerance (the limit's own, `class_limit_study.tight`) and its tracking from its
+    record as refine judges it today (`refine.rig_tracking`); the trial refine returned then, the one
+    it returns today, and the best of them on the plant [the report unit]."""
+    store = Store(stores / row["store"])
+    # refine's format was 5 then: its artifact no longer verifies as this version's, and is read as data
+    folder = store.folder("refine", row["refine"])
+    art = Artifact("refine", row["refine"], folder, read_manifest(folder / MANIFEST))
+    history = json.loads(art.file("report.json").read_text())["history"]
+    recipe = recipe_of(art)
+    ref = class_references(recipe, n_class)[int(row["reference"].split()[1])]  # the draw depends on its size
+    u = np.array([h["u_features"] for h in history])
+    _, y, _ = steady_spectra(tight(recipe), u)
+    scale = build_plant(recipe.plant).display_scale
+    on_plant = max_errors(recipe, np.repeat(ref[None], len(u), 0), y)
+    root = store.root / "rig-runs" / f"refine-{art.key[:16]}"
+    trials = RigTrials(virtual_adapter(snr_db=30.0, seed=row["seed"]), recipe, store, root, periods=row["rig_periods"])
+    tracking = []
+    for h in history:
+        t = trials(h["trial"], np.asarray(h["u_features"]))
+        if not t.replayed:
+            raise RuntimeError(f"trial {h['trial']} of {row['reference']} was not recorded in {root}")
+        tracking.append(rig_tracking(t.spectrum, t.spectrum_se, ref, len(t.t_s))[0])
+    then = [h for h in history if h["step"] == 0.0 or h.get("kept")][-1]["trial"]
+    now = int(np.argmin(tracking))
+    same = {k: row[k] for k in ("reference", "unit", "store", "rig_periods", "limit", "noise_rss")}
+    return same | {
+        "on_plant": (on_plant * scale).tolist(),
+        "tracking": (np.array(tracking) * scale).tolist(),
+        "returned_then": then,
+        "returned_now": now,
+        "then": float(on_plant[then] * scale),
+        "now": float(on_plant[now] * scale),
+        "best": float(on_plant.min() * scale),
+    }
 
 
 def class_reference_files(recipe, n: int, only: list[int] | None, folder: Path) -> dict[str, Path]:
@@ -188,7 +234,34 @@ def main() -> None:
     ap.add_argument("--rig-periods", type=int, default=4, help="periods the rig logs per trial (refine --rig-periods)")
     ap.add_argument("--out", type=Path, default=None, help="a JSON list of rows to add to")
     ap.add_argument("--figure", type=Path, default=None, help="with --limits: the rows against their limits (PNG)")
+    ap.add_argument(
+        "--rejudge",
+        type=Path,
+        default=None,
+        help="judge the class rows of --out again from their recorded trials (`rejudge`), --store the folder "
+        "of their stores, and write them here; nothing is played. With --figure, the first row's store's rows "
+        "at --rig-periods are drawn, on the plant at the limit's tolerance",
+    )
     a = ap.parse_args()
+    if a.rejudge:
+        if a.n_class < 1:
+            ap.error("--rejudge needs --class N, the draw its rows were refined from")
+        rows = [r for r in json.loads(a.out.read_text()) if r["reference"].startswith("class ")]
+        judged = []
+        for r in rows:
+            judged.append(rejudge(r, a.store, a.n_class))
+            j, lim = judged[-1], judged[-1]["limit"]
+            then, now = f"{j['then']:.3g} ({j['then'] / lim:.2f}x)", f"{j['now']:.3g} ({j['now'] / lim:.2f}x)"
+            where = f"{j['reference']:>9} {j['store']} {j['rig_periods']} periods, limit {lim:.3g}"
+            print(f"{where}: returned then {then}, now {now}", flush=True)
+            a.rejudge.write_text(json.dumps(judged, indent=2))
+        for k in ("then", "now", "best"):
+            print(f"{k}: {sum(j[k] <= 1.2 * j['limit'] for j in judged)} of {len(judged)} rows within 1.2x")
+        if a.figure:  # the first row's store at --rig-periods: trial 0 (validate's input) and the returned trial
+            drawn = [j for j in judged if j["store"] == judged[0]["store"] and j["rig_periods"] == a.rig_periods]
+            as_rows = [j | {"before_max_abs_error": j["on_plant"][0], "after_max_abs_error": j["now"]} for j in drawn]
+            figure(as_rows, a.figure)
+        return
     if not a.refs and a.n_class < 1:
         ap.error("give --refs NAME ... or --class N (N >= 1)")
     if a.only is not None and (a.n_class < 1 or not all(0 <= i < a.n_class for i in a.only)):

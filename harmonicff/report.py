@@ -359,7 +359,12 @@ def report_blocks(report: dict) -> list[tuple]:
             (
                 "text",
                 f"Measured after {m['settle_periods_played']} periods from rest; the output "
-                f"changed by {m['steady_state_change']:.3g} {u} between its last two periods.",
+                f"changed by {m['steady_state_change']:.3g} {u} between its last two periods"
+                + (
+                    f"; the decay of its changes leaves about {m['transient_left']:.3g} {u} of transient."
+                    if m.get("transient_left") is not None
+                    else "."
+                ),
             )
         )
     per_bin = [f"{n}: " + ", ".join(f"{x:.3g}" for x in r["error_per_bin"]) for n, r in report["results"].items()]

@@ -215,6 +215,9 @@ class ValidateMetrics(TrackingErrors):
     input: str  # what was played: G's input, polished through F, or a refined one
     max_abs_error_full_reference: float  # against the whole reference, its content off the grid included
     steady_state_change: float | None = None  # largest change between the last two periods played
+    # how far the measured output may still be from its steady state, from its changes' decay [unit]
+    # (`playback.transient_left`; None in a manifest from before it)
+    transient_left: float | None = None
     settle_periods_played: int | None = None  # before the measured window: at least validation.settle_periods
 
     # G's own input, before any polish, on the plant [unit]
@@ -239,8 +242,11 @@ class RefinedSet(BaseModel):
     bins: list[int]
     j_ff: float  # through the surrogate, at the polished input [unit^2]
     max_abs_error: float
-    max_abs_error_from_harmonics: float  # what the sets are judged by
+    max_abs_error_from_harmonics: float
     max_error_at_input_bins: float
+    # what the sets are judged by: max |e| on the plant, on a rig over the harmonics the record resolves
+    # (None in a manifest from before it)
+    max_abs_error_resolved: float | None = None
 
 
 class RefineMetrics(TrackingErrors):
@@ -256,6 +262,12 @@ class RefineMetrics(TrackingErrors):
     # the time-domain max is mostly the logger's noise, the estimate of what a noise-free record shows
     initial_max_abs_error_from_harmonics: float | None = None
     max_abs_error_from_harmonics: float | None = None
+    # the tracking figure the result is picked by (`refine.TRACKING`): max |e| on the plant; on a rig,
+    # synthesised from the grid's harmonics and those above it that stand out of the record's noise [unit];
+    # and which trial the result is (None in a manifest from before it)
+    initial_max_abs_error_resolved: float | None = None
+    max_abs_error_resolved: float | None = None
+    result_trial: int | None = None
     # what the trials drove down ("grid" or "input-bins": refine --match; a manifest from before --match
     # names none, and matched the input's bins), and J_FF measured on the plant (weighted mean square of
     # the output's error over the grid's features) [unit^2]
@@ -279,6 +291,7 @@ class RefineMetrics(TrackingErrors):
             f"refine {self.reference}: max |e| {self.initial_max_abs_error:.4g} -> {self.max_abs_error:.4g} {u}, "
             f"at the input bins {self.initial_max_error_at_input_bins:.4g} -> {self.max_error_at_input_bins:.4g} "
             f"{u} in {self.trials} trials"
+            + ("" if self.result_trial is None else f" (trial {self.result_trial} returned)")
             + (
                 f", J_FF {_g(self.initial_j_ff_measured)} -> {_g(self.j_ff_measured)} {u}^2 (what --match grid lowers)"
                 if self.match == "grid" and self.j_ff_measured is not None
@@ -289,7 +302,14 @@ class RefineMetrics(TrackingErrors):
                 ""
                 if self.rig_seconds is None
                 else f" ({self.rig_seconds:.0f} s on the {self.adapter} rig; from the measured harmonics "
-                f"{_g(self.initial_max_abs_error_from_harmonics)} -> {_g(self.max_abs_error_from_harmonics)} {u})"
+                f"{_g(self.initial_max_abs_error_from_harmonics)} -> {_g(self.max_abs_error_from_harmonics)} {u}"
+                + (
+                    ""
+                    if self.max_abs_error_resolved is None
+                    else f", with the harmonics above the grid it resolves {_g(self.initial_max_abs_error_resolved)}"
+                    f" -> {_g(self.max_abs_error_resolved)} {u}"
+                )
+                + ")"
             )
             + "".join(f"\nwarning: {w}" for w in self.warnings)
         )

@@ -214,3 +214,43 @@ def sine_features(harmonics: int, components: list[tuple[int, float, float]], dc
         f[2 * k - 1] += a * np.sin(phi)
         f[2 * k] += -a * np.cos(phi)
     return f
+
+
+RESOLVED_STANDARD_ERRORS = 3.0  # white noise alone lifts a harmonic's amplitude past this about once in 8 000
+
+
+def resolved_peak(
+    features: np.ndarray,
+    features_se: np.ndarray,
+    always: int,
+    samples_per_period: int,
+    threshold: float = RESOLVED_STANDARD_ERRORS,
+) -> tuple[float, int]:
+    """max_t |x(t)| of a periodic signal measured as the mean of several periods' spectra, over the
+    harmonics the measurement resolves [the features' unit], and how many above `always` it kept [-].
+
+    Harmonics 0..`always` (the grid's) are kept whatever their size; each harmonic above them only where
+    its amplitude exceeds `threshold` times its standard error (`features_se`, packed like `features`, the
+    spread between the periods over sqrt(periods)): a record's noise spreads over every harmonic up to
+    Nyquist, so the max over its samples is mostly the noise, while the content a plant puts above the
+    grid stands out of it in a few harmonics.
+
+    Parameters
+    ----------
+    features : packed features (2K+1,) of the signal, K harmonics [unit]
+    features_se : their standard errors (2K+1,) [unit]
+    always : the harmonics kept whatever their size (0 <= always <= K) [-]
+    samples_per_period : samples of the period synthesised (> 2K) [-]
+    threshold : standard errors a harmonic above `always` must exceed [-]
+    """
+    f = np.asarray(features, dtype=np.float64)
+    se = np.asarray(features_se, dtype=np.float64)
+    k_max = (f.shape[-1] - 1) // 2
+    amplitude, amplitude_se = bin_amplitudes(f), np.hypot(se[1::2], se[2::2])
+    keep = np.arange(1, k_max + 1) <= always
+    keep |= amplitude[1:] > threshold * amplitude_se
+    kept = f.copy()
+    kept[1::2] *= keep
+    kept[2::2] *= keep
+    peak = float(np.max(np.abs(synthesise(kept, k_max, samples_per_period))))
+    return peak, int(np.sum(keep[always:]))

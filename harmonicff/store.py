@@ -54,8 +54,8 @@ REGISTRY: dict[str, StageInfo] = {
         StageInfo("spectra", 2, ("simulate", "import", "campaign"), "spectra"),
         StageInfo("surrogate", 4, ("spectra",), "fit-surrogate"),
         StageInfo("generator", 4, ("surrogate",), "fit-generator"),
-        StageInfo("validate", 5, ("generator", "refine"), "validate"),
-        StageInfo("refine", 5, ("generator",), "refine"),
+        StageInfo("validate", 6, ("generator", "refine"), "validate"),
+        StageInfo("refine", 6, ("generator",), "refine"),
     )
 }
 STAGE_FORMATS = {name: info.format for name, info in REGISTRY.items()}

@@ -1,5 +1,6 @@
 """The example scripts chain the CLI end to end at the quick scale, for both case studies."""
 
+import json
 import os
 import subprocess
 
@@ -260,3 +261,28 @@ def test_the_class_limit_study_says_what_f_predicts_and_how_far_it_is_from_the_p
         predicted, miss = study.surrogate_account(offset, rec, fy, u, fy, 400)
         assert miss == pytest.approx(np.full(5, abs(d)), abs=1e-15)
         assert predicted == pytest.approx(np.full(5, abs(d)), abs=1e-15)  # the reference is fy itself
+
+
+@pytest.mark.slow  # ~30 s: three rig processes and the plant at the limit's tolerance
+def test_the_refine_rig_studys_rejudge_reads_refines_own_judgement_back_from_the_recorded_trials(quick_runs, tmp_path):
+    """refine_rig_study.rejudge on a class refine through the virtual rig: nothing is played again, its
+    tracking per trial is the one refine recorded (so it returns refine's own result trial), and each
+    trial's input on the plant at the limit's tolerance is what validate measures of the returned one,
+    within validate's 5 %."""
+    from harmonicff.adapters import virtual_adapter
+    from harmonicff.pipeline.refine import run_refine
+    from harmonicff.pipeline.validate import run_validate
+
+    study = _example("refine_rig_study")
+    st, rec, _ = quick_runs["friction"]
+    ((name, path),) = study.class_reference_files(rec, 3, [2], tmp_path).items()
+    r = run_refine(st, ref_file=path, trials=2, rig=virtual_adapter(snr_db=30.0, seed=5), rig_periods=4)
+    history = json.loads(r.artifact.file("report.json").read_text())["history"]
+    row = {"reference": name, "unit": "deg", "store": st.root.name, "rig_periods": 4, "limit": 0.1, "seed": 5,
+           "noise_rss": study.noise_rss(history), "refine": r.artifact.key}  # fmt: skip
+    judged = study.rejudge(row, st.root.parent, 3)
+    np.testing.assert_allclose(judged["tracking"], [h["max_abs_error_resolved"] for h in history], rtol=1e-12)
+    assert judged["returned_now"] == r.metrics.result_trial
+    after = run_validate(st, ref_file=path, from_key=r.artifact.key).metrics.max_abs_error
+    assert judged["now"] == pytest.approx(after, rel=0.05)
+    assert judged["best"] == min(judged["on_plant"]) and judged["on_plant"][judged["returned_now"]] == judged["now"]

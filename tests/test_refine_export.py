@@ -130,7 +130,9 @@ def test_refine_over_component_sets_keeps_the_set_the_plant_tracks_best(quick_ru
 def test_refine_matching_the_grid_lowers_the_plants_j_ff_below_matching_the_input_bins(quick_runs, plant, ref):
     """--match grid: least squares over every bin (J_FF on the plant), not zero error at the input's bins;
     every trial's J_FF is sum_k w_k |E_k|^2 / (2H+1) of its own error amplitudes, the kept trials lower
-    it, and from the same start it ends below what --match input-bins leaves."""
+    it, and from the same start they end below what --match input-bins leaves. What it returns is the
+    trial with the lowest max |e| of all played (on the plant, the time-domain one), its input and its
+    figures, whichever trial J_FF kept last."""
     st, rec, _ = quick_runs[plant]
     at_bins = run_refine(st, ref_name=ref, trials=5, match="input-bins")
     on_grid = run_refine(st, ref_name=ref, trials=5)  # the default
@@ -142,10 +144,17 @@ def test_refine_matching_the_grid_lowers_the_plants_j_ff_below_matching_the_inpu
         assert h["j_ff_measured"] == pytest.approx(np.sum(w * e**2) / (2 * rec.grid.harmonics + 1), rel=1e-9)
     kept = [hist[0]["j_ff_measured"]] + [h["j_ff_measured"] for h in hist[1:] if h["kept"]]
     assert kept == sorted(kept, reverse=True) and len(kept) > 1
-    assert on_grid.metrics.j_ff_measured == kept[-1] and on_grid.metrics.initial_j_ff_measured == kept[0]
+    assert on_grid.metrics.initial_j_ff_measured == kept[0]
     assert on_grid.metrics.initial_j_ff_measured == at_bins.metrics.initial_j_ff_measured  # the same start
-    assert on_grid.metrics.j_ff_measured < at_bins.metrics.j_ff_measured
-    m = on_grid.metrics  # the headline says what the trials lowered; matching bins, it says nothing of it
+    assert kept[-1] < at_bins.metrics.j_ff_measured
+    m = on_grid.metrics
+    returned = min(range(len(hist)), key=lambda i: hist[i]["max_abs_error"])
+    assert m.result_trial == hist[returned]["trial"] and m.max_abs_error == hist[returned]["max_abs_error"]
+    assert m.max_abs_error_resolved == m.max_abs_error and m.j_ff_measured == hist[returned]["j_ff_measured"]
+    report = json.loads(on_grid.artifact.file("report.json").read_text())
+    assert report["u_features"] == hist[returned]["u_features"]
+    assert f"(trial {m.result_trial} returned)" in m.headline()
+    # the headline says what the trials lowered; matching bins, it says nothing of it
     assert f"J_FF {m.initial_j_ff_measured:.3g} -> {m.j_ff_measured:.3g} {m.unit}^2" in m.headline()
     assert "J_FF" not in at_bins.metrics.headline()
     # the figure draws what the trials lowered, sqrt(J_FF) per trial in the unit; matching bins, it does not
@@ -153,6 +162,10 @@ def test_refine_matching_the_grid_lowers_the_plants_j_ff_below_matching_the_inpu
     rms = drawn["sqrt(J_FF) measured (what --match grid lowers)"]
     np.testing.assert_array_equal(rms.get_xdata(), [h["trial"] for h in hist])
     np.testing.assert_allclose(rms.get_ydata(), [math.sqrt(h["j_ff_measured"]) for h in hist], rtol=1e-12)
+    # the returned trial ringed where it was picked: its trial, its max |e|
+    lines = refine_figure(hist, "u", ref, "grid", hist[returned]).axes[0].get_lines()
+    (ring,) = [ln for ln in lines if ln.get_label() == "returned: the lowest max |e|"]
+    assert list(ring.get_xdata()) == [m.result_trial] and list(ring.get_ydata()) == [m.max_abs_error_resolved]
     hist_bins = json.loads(at_bins.artifact.file("report.json").read_text())["history"]
     assert not any(
         "J_FF" in ln.get_label() for ln in refine_figure(hist_bins, "u", ref, "input-bins").axes[0].get_lines()
@@ -438,6 +451,7 @@ def test_refine_on_a_rig_plays_each_trial_once_and_its_input_tracks_better_on_th
     import sys
 
     from harmonicff.adapters import CommandAdapter, virtual_adapter
+    from harmonicff.pipeline.common import open_zarr
     from harmonicff.pipeline.rig_trial import RigTrials
     from harmonicff.pipeline.validate import run_validate
 
@@ -451,6 +465,28 @@ def test_refine_on_a_rig_plays_each_trial_once_and_its_input_tracks_better_on_th
     assert len({h["import"] for h in hist}) == 4 and not any(h["recorded_before"] for h in hist)
     for h in hist:  # each trial's noise at its bins: the largest of its bins' standard errors
         assert h["noise_at_input_bins"] == max(h["noise_per_bin"][k] for k in h["input_bins"]) > 0
+    # the tracking a trial is judged by: its error's harmonics up to the record's Nyquist, the grid's and
+    # those above over 3 standard errors of the spread between the logged periods, computed again here
+    scale = build_plant(rec.plant).display_scale
+    ref_f = named_reference("friction", "sin10deg", rec.grid).features
+    for h in hist:
+        y = open_zarr(st.get("import", h["import"]))["y"][0].reshape(4, -1)
+        n = y.shape[1]
+        c = np.fft.rfft(y, axis=1)[:, 1 : (n - 1) // 2 + 1] / n * 2
+        mean_c, se_c = c.mean(0), np.hypot(c.real.std(0, ddof=1), c.imag.std(0, ddof=1)) / 2
+        e_c = mean_c.copy()
+        e_c[: rec.grid.harmonics] -= ref_f[1::2][: rec.grid.harmonics] + 1j * ref_f[2::2][: rec.grid.harmonics]
+        keep = np.abs(e_c) > 3 * se_c
+        keep[: rec.grid.harmonics] = True
+        dc = y.mean() - ref_f[0]
+        e = dc + np.real(
+            np.sum(
+                (e_c * keep)[:, None] * np.exp(1j * np.outer(np.arange(1, len(e_c) + 1), 2 * np.pi * np.arange(n) / n)),
+                0,
+            )
+        )
+        assert h["max_abs_error_resolved"] == pytest.approx(np.max(np.abs(e)) * scale, rel=1e-9)
+        assert h["harmonics_resolved_above_grid"] == int(keep[rec.grid.harmonics :].sum())
     kept = [h for h in hist if h["step"] == 0.0 or h.get("kept")][-1]
     assert m.noise_at_input_bins == kept["noise_at_input_bins"]
     assert bool(m.warnings) == (m.max_error_at_input_bins <= 2 * m.noise_at_input_bins)

@@ -9,6 +9,7 @@ from harmonicff.spectral import (
     analyse,
     averaged_coefficient_variance,
     offgrid_energy_fraction,
+    resolved_peak,
     sampled_peak_margin,
     scale_under_peak,
     sine_features,
@@ -56,6 +57,35 @@ def test_the_noise_of_an_averaged_spectrum_is_read_from_the_scatter_of_its_perio
         averaged_coefficient_variance(x, h, 1)
     with pytest.raises(ValueError, match="whole periods"):
         averaged_coefficient_variance(x[:, :-1], h, periods)
+
+
+def test_the_peak_over_the_resolved_harmonics_keeps_the_content_above_the_grid_and_drops_the_noise():
+    """A record of P periods: a periodic signal on the grid (H = 6) plus content at harmonics 9 and 14
+    (40 and 25 standard errors), plus white noise over every harmonic. resolved_peak keeps the grid's
+    harmonics and those two only, and its peak is the noise-free signal's within a few standard errors;
+    the grid's harmonics alone miss the content above (by more than it), the samples' max carries the
+    noise's (by more than it). With no noise (se = 0) it is the max of the whole signal, exactly."""
+    rng = np.random.default_rng(11)
+    n, h, periods, s = 256, 6, 16, 0.05
+    k = n // 2 - 1
+    clean_f = np.zeros(2 * k + 1)
+    clean_f[: 2 * h + 1] = rng.normal(size=2 * h + 1)
+    se_amp = s * np.sqrt(2 / (n * periods)) * np.sqrt(2)  # a harmonic's amplitude standard error (rfft)
+    clean_f += sine_features(k, [(9, 40 * se_amp, 0.3), (14, 25 * se_amp, 1.9)])
+    clean = synthesise(clean_f, k, n)
+    x = np.tile(clean, periods) + s * rng.normal(size=periods * n)
+    per = analyse(x.reshape(periods, n), k, 1)
+    mean, se = analyse(x[None, :], k, periods)[0], per.std(axis=0, ddof=1) / np.sqrt(periods)
+    peak, above = resolved_peak(mean, se, h, n)
+    true = np.max(np.abs(clean))
+    assert above == 2
+    assert abs(peak - true) < 5 * se_amp * np.sqrt(2 * h + 3)
+    grid_only = np.max(np.abs(synthesise(mean[: 2 * h + 1], h, n)))
+    assert abs(grid_only - true) > abs(peak - true)
+    samples = np.max(np.abs(x.reshape(periods, n).mean(axis=0)))
+    assert abs(samples - true) > abs(peak - true)
+    exact, every = resolved_peak(clean_f, np.zeros_like(clean_f), h, n)
+    assert exact == pytest.approx(true, rel=1e-12) and every == 2  # only the two harmonics above have content
 
 
 def test_offgrid_energy_fraction():

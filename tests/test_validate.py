@@ -450,3 +450,64 @@ def test_validate_measures_the_same_with_or_without_its_figures(quick_runs, tmp_
     assert sorted(p.name for p in again.artifact.path.glob("figures/*.png")) == sorted(
         p.name for p in drawn.path.glob("figures/*.png")
     )
+
+
+def test_the_transient_left_is_the_geometric_tail_of_the_changes():
+    """An output settling on one mode, y_p(t) = s(t) + c rho^p g(t): its last period is c rho^N max|g| from
+    the steady state, and transient_left says so exactly from the last three periods; a change that does
+    not shrink is unbounded, too few periods unknown, no change none."""
+    from harmonicff.playback import transient_left
+
+    n, periods = 50, 9
+    t = np.arange(n) / n
+    s, g = np.sin(2 * np.pi * t), 0.3 + np.cos(6 * np.pi * t)
+    for c, rho in [(0.2, 0.75), (-1.5, 0.4), (3.0, 0.95)]:
+        y = np.concatenate([s + c * rho**p * g for p in range(periods)])
+        left = transient_left(np.stack([y, -2 * y]), n)
+        true = abs(c) * rho ** (periods - 1) * np.max(np.abs(g))
+        np.testing.assert_allclose(left, [true, 2 * true], rtol=1e-9)
+    rounding = np.concatenate([s + (-1) ** p * 1e-15 * g for p in range(periods)])  # settled: rounding's jitter
+    assert transient_left(rounding, n)[0] == 0.0
+    growing = np.concatenate([s + 0.1 * 1.1**p * g for p in range(periods)])
+    assert transient_left(growing, n)[0] == np.inf
+    assert np.isnan(transient_left(np.tile(s, 3), n)[0]) and transient_left(np.tile(s, 4), n)[0] == 0.0
+    # from rest, the modes mixed: the larger of the last two ratios, not the last alone
+    mixed = np.concatenate([s + c * g for c in (1.0, 0.5, 0.1, 0.06)])  # changes 0.5, 0.4, 0.04 of max|g|
+    np.testing.assert_allclose(transient_left(mixed, n), 0.04 * 0.8 / 0.2 * np.max(np.abs(g)), rtol=1e-9)
+
+
+def test_validate_plays_on_until_its_max_error_is_measured_to_five_percent():
+    """With a settle_tol so loose that the period-to-period rule stops at the first periods, an error
+    measured there is off by more than 5 % of itself; play_to_steady given the references plays on until
+    the transient left is under 5 % of each max |e|, and the max |e| then is the one a long play measures,
+    within that. The rows without a reference (NaN) do not hold the batch. The EHA only: the friction
+    plant is within 1e-8 rad of its steady state after three periods, under any error its content off the
+    grid leaves (1e-3 rad here)."""
+    plant = "eha"
+    from harmonicff.playback import TRANSIENT_SHARE, play, play_to_steady, transient_left
+    from harmonicff.spectral import analyse, synthesise
+
+    rec, _ = load_recipe(plant, "quick")
+    spp, h = rec.solver.record_samples_per_period, rec.grid.harmonics
+    loose = rec.model_copy(update={"solver": rec.solver.model_copy(update={"settle_tol": 1.0})})
+    loose = loose.model_copy(update={"validation": rec.validation.model_copy(update={"settle_periods": 2})})
+    u = np.zeros((2, rec.grid.n_features))
+    amp = 0.3 if plant == "friction" else 0.05  # V, A: inside the class's input range
+    u[:, 1] = amp
+    steady = play(rec, u[:1], 20, spp).y[0, -spp:]  # within 1e-8 m of its steady state
+    ref = analyse(steady[None, :], h, 1)[0] * 1.02  # a reference 2 % off what the input tracks
+    yr = synthesise(ref, h, spp)
+    truth = np.max(np.abs(steady - yr))
+
+    def max_e(y):
+        return np.max(np.abs(y[-spp:] - yr))
+
+    early = play_to_steady(loose, u)
+    assert early.periods == loose.validation.settle_periods + loose.validation.measure_periods
+    assert abs(max_e(early.y[0]) - truth) > TRANSIENT_SHARE * truth  # the loose rule's figure is off
+    refs = np.stack([ref, np.full_like(ref, np.nan)])
+    p = play_to_steady(loose, u, refs)
+    assert p.periods > early.periods
+    assert transient_left(p.y[:1], spp)[0] <= TRANSIENT_SHARE * max_e(p.y[0])
+    assert abs(max_e(p.y[0]) - truth) <= TRANSIENT_SHARE * truth
+    assert play_to_steady(loose, u, np.full_like(refs, np.nan)).periods == early.periods

@@ -15,6 +15,13 @@ slows the first steps only. A trial that makes the error worse (J_FF measured, o
 input's bins) is not kept: the next one halves the step from the best input so far and restarts J from
 the surrogate there. No step is longer than half the current input (a trust region).
 
+What refine returns is the trial that tracks best: with `match="grid"`, the one with the lowest max |e|
+of all played (the measure the grid's limit is given in), not the last one J_FF kept, since a lower J_FF
+can leave a higher peak; with "input-bins", the lowest error at the input's bins. On the plant max |e| is
+the time-domain one; on a rig, whose logger noise makes the max over a record's samples mostly the
+noise, it is synthesised from the measured harmonics the record resolves: the grid's, and those above it
+that stand out of their own noise (`spectral.resolved_peak`), where a plant's content off the grid shows.
+
 The plant can differ from the one the surrogate was trained on (`plant_overrides`): that is what the
 method must survive on a real rig.
 """
@@ -46,7 +53,7 @@ from ..recipes import with_plant_overrides
 from ..report import figure, legend_outside, plain_log_axis, plain_pyplot, save
 from ..results import REFINE_MATCHES, RefineMetrics
 from ..schemas import Recipe
-from ..spectral import analyse, bin_amplitudes, synthesise
+from ..spectral import analyse, bin_amplitudes, resolved_peak, synthesise
 from ..store import Store
 from ..zarrio import label_coordinates
 from .common import holds_store
@@ -57,13 +64,15 @@ from .task import Task, TaskNames, input_limit_config, resolve_task, task_names
 MAX_TRIALS = 1000
 STAGE = "refine"
 NOISE_FLOOR = 2.0  # a rig trial's error at its bins within this many standard errors of its noise: a warning
+TRACKING = "max_abs_error_resolved"  # a trial record's tracking: what the result and the set are picked by
 
 
-def measure(recipe: Recipe, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Play inputs (B, F) to steady state; return measured output features (B, F), y over the measured window."""
+def measure(recipe: Recipe, u: np.ndarray, references: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Play inputs (B, F) to steady state (with `references` (B, F) [SI], to the accuracy validate measures
+    their max |e| to: `play_to_steady`); return measured output features (B, F), y over the measured window."""
     v = recipe.validation
     spp = recipe.solver.record_samples_per_period
-    p = play_to_steady(recipe, u)
+    p = play_to_steady(recipe, u, references)
     m = v.measure_periods * spp
     y = p.y[:, -m:]
     return analyse(y, recipe.grid.harmonics, v.measure_periods), y, p.faults
@@ -97,11 +106,13 @@ def run_refine(
     rig_periods : periods the rig logs per trial (>= 2; default `rig_trial.DEFAULT_PERIODS`, 4); only with
         `rig` [-]
     sets : refine this many component sets, those with the lowest J_FF through F, `trials` each, and
-        keep the one whose best trial has the lowest max |e| from its measured harmonics [-]
+        keep the one whose result tracks best (the lowest max |e|, on a rig over the harmonics it
+        resolves) [-]
     match : what the trials drive down: "grid" (default), the J_FF measured on the plant (weighted least
-        squares over every bin of the grid, `generator.bin_weights`), or "input-bins", the error at the
-        input's own bins (as many equations as unknowns, so it can reach zero; the rest of the grid is
-        left as it falls)
+        squares over every bin of the grid, `generator.bin_weights`), returning the trial with the lowest
+        max |e|, or "input-bins", the error at the input's own bins (as many equations as unknowns, so it
+        can reach zero; the rest of the grid is left as it falls), returning the trial with the lowest
+        error there
     **names : the task (`TaskNames`): `ref_name` or `ref_file`, and `from_key` (the generator whose
         polished input the trials start from; default the newest) or `plant`
 
@@ -178,7 +189,7 @@ class Correction:
 
     def config(self) -> dict:
         """What the key records: one set matched at its bins is the refine of every version before --sets
-        and --match, so `sets` and `match` appear only when they differ from that and its key stays."""
+        and --match, so `sets` and `match` appear only when they differ from that."""
         extra = {"sets": self.sets} if self.sets > 1 else {}
         if self.match != "input-bins":
             extra["match"] = self.match
@@ -187,23 +198,25 @@ class Correction:
 
 @dataclass
 class Trials:
-    """The trials of a refine run: the winning set's bins and best input [input unit, packed features],
-    its best trial's record, and every trial's record (each names its set)."""
+    """The trials of a refine run: the winning set's bins and the input returned [input unit, packed
+    features], the returned trial's record (module docstring), and every trial's record (each names its
+    set)."""
 
     bins: list[int]
     best_u: np.ndarray
-    best: dict  # the best trial's record
+    best: dict  # the returned trial's record
     history: list[dict]
     set_results: list[dict]  # per set refined, in the order played: its bins, J_FF through F, best errors
 
 
-def physics_trials(played: Recipe):
-    """Trials on the physics plant `played`: (trial, u) -> (Y, y over the measured periods, t [s], extra)."""
+def physics_trials(played: Recipe, reference: np.ndarray):
+    """Trials on the physics plant `played` of an input for the `reference` (packed features [SI]):
+    (trial, u) -> (Y, y over the measured periods, t [s], extra)."""
     spp = played.solver.record_samples_per_period
     t = np.arange(played.validation.measure_periods * spp) / (spp * played.grid.f0_hz)
 
     def record(trial: int, u: np.ndarray):
-        fy, y, faults = measure(played, u[None, :])
+        fy, y, faults = measure(played, u[None, :], reference[None, :])
         return fy[0], y[0], t, {"faults": {k: int(c[0]) for k, c in faults.items()}}
 
     return record
@@ -215,9 +228,21 @@ def rig_trials(trials: RigTrials):
     def record(trial: int, u: np.ndarray):
         r = trials(trial, u)
         extra = {"rig_seconds": r.rig_seconds, "import": r.import_key, "recorded_before": r.replayed}
-        return r.features, r.y_period, r.t_s, dict(extra, features_se=r.features_se)
+        spectrum = {"spectrum": r.spectrum, "spectrum_se": r.spectrum_se}
+        return r.features, r.y_period, r.t_s, dict(extra, features_se=r.features_se, **spectrum)
 
     return record
+
+
+def rig_tracking(
+    spectrum: np.ndarray, spectrum_se: np.ndarray, reference: np.ndarray, samples: int
+) -> tuple[float, int]:
+    """A rig trial's max |e| over the harmonics its record resolves [SI], and how many above the grid it
+    kept: the error's spectrum (the record's, `RigTrial.spectrum`, less the `reference`'s features on the
+    grid) through `spectral.resolved_peak` with the grid's harmonics always kept, over `samples` a period."""
+    e = np.array(spectrum, dtype=np.float64)
+    e[: len(reference)] -= reference
+    return resolved_peak(e, spectrum_se, (len(reference) - 1) // 2, samples)
 
 
 def refine_trials(
@@ -225,8 +250,8 @@ def refine_trials(
 ) -> Trials:
     """Refine the polished inputs of the `how.sets` component sets with the lowest J_FF through F,
     `how.trials` corrected inputs each, on the plant `played` (damped Gauss-Newton with Broyden updates) or on a rig
-    through `measure_fn` (`rig_trials`); the set whose best trial has the lowest max |e| synthesised
-    from its measured harmonics wins.
+    through `measure_fn` (`rig_trials`); the set whose returned trial has the lowest max |e| (on a rig
+    over the harmonics the record resolves) wins.
 
     Which set of ≤ N components tracks best is decided by what lies off the set, and the surrogate ranks
     sets by J_FF only as well as it knows the plant there: refining a few sets on the plant itself
@@ -241,7 +266,7 @@ def refine_trials(
             f"--sets {sets}: {ref.name} has {len(ranked)} candidate component set(s) on this grid "
             f"(its own bins plus the others G may use); give --sets {len(ranked)} or fewer"
         )
-    measure_fn = measure_fn or physics_trials(played)
+    measure_fn = measure_fn or physics_trials(played, ref.features)
     count = iter(range(sets * (how.trials + 1)))  # trial numbers run on across sets: one rig folder each
     progress.start(sets * (how.trials + 1), f"refine {ref.name}", unit="trial")
     runs = []
@@ -251,10 +276,10 @@ def refine_trials(
             rec["set"] = i
         runs.append((run, float(cand.j_ff[c])))
     progress.stop()
-    # judged on the error the measured harmonics give: a rig's noise averages out of them, while the max
-    # over a noisy record's samples is mostly the noise (docs/results/eha/refine_rig.json)
-    win, _ = min(runs, key=lambda r: r[0].best["max_abs_error_from_harmonics"])  # the first set on a tie
-    keep = ("max_abs_error", "max_abs_error_from_harmonics", "max_error_at_input_bins")
+    # judged on the tracking each set's result gives (on a rig from the harmonics the record resolves: the
+    # max over a noisy record's samples is mostly the noise, docs/results/eha/refine_rig.json)
+    win, _ = min(runs, key=lambda r: r[0].best[TRACKING])  # the first set on a tie
+    keep = ("max_abs_error", "max_abs_error_from_harmonics", TRACKING, "max_error_at_input_bins")
     summary = [{"bins": run.bins, "j_ff": j_ff, **{k: run.best[k] for k in keep}} for run, j_ff in runs]
     history = [rec for run, _ in runs for rec in run.history]
     return Trials(win.bins, win.best_u, win.best, history, summary)
@@ -271,6 +296,7 @@ def _refine_set(task: Task, models, u, bins, how: Correction, weights, measure_f
     rows = mask if match == "input-bins" else np.ones_like(mask)  # the residuals the step drives to zero
     row_w = sqrt_w if match == "grid" else np.ones_like(sqrt_w)  # J_FF's weights where it is the objective
     judged = "max_error_at_input_bins" if match == "input-bins" else "j_ff_measured"
+    returned = "max_error_at_input_bins" if match == "input-bins" else TRACKING  # module docstring
 
     def record(u):
         trial = next(count)
@@ -278,12 +304,17 @@ def _refine_set(task: Task, models, u, bins, how: Correction, weights, measure_f
         yr = ref.on_grid(task.recipe.grid, t)
         e_bins = bin_amplitudes(fy - ref.features) * scale
         e_grid = synthesise((fy - ref.features)[None, :], h, len(t))[0]
+        max_e = float(np.max(np.abs(y - yr)) * scale)
+        resolved = {TRACKING: max_e}  # on the plant: the time-domain max, noise-free
         if "features_se" in extra:  # a rig's: the noise of each bin's measured amplitude [unit]
             noise = bin_amplitudes(extra.pop("features_se")) * scale
             extra |= {"noise_per_bin": noise.tolist(), "noise_at_input_bins": float(max(noise[k] for k in bins))}
+            peak, above = rig_tracking(extra.pop("spectrum"), extra.pop("spectrum_se"), ref.features, len(t))
+            resolved = {TRACKING: peak * scale, "harmonics_resolved_above_grid": above}
         return fy, {
-            "max_abs_error": float(np.max(np.abs(y - yr)) * scale),
+            "max_abs_error": max_e,
             "max_abs_error_from_harmonics": float(np.max(np.abs(e_grid)) * scale),
+            **resolved,
             "rms_error": float(np.sqrt(np.mean((y - yr) ** 2)) * scale),
             "max_error_at_input_bins": float(max(e_bins[k] for k in bins)),
             "j_ff_measured": float(j_ff(torch.as_tensor(ref.features), torch.as_tensor(fy), weights)) * scale**2,
@@ -328,7 +359,8 @@ def _refine_set(task: Task, models, u, bins, how: Correction, weights, measure_f
         else:  # a worse trial: shorter step, and start the Jacobian afresh from the surrogate
             step_scale *= 0.5
             J = jac(best_u)
-    return Trials(list(bins), best_u, best, history, [])
+    result = min(history, key=lambda r: r[returned])  # the earliest on a tie: the first trial unless beaten
+    return Trials(list(bins), np.asarray(result["u_features"]), result, history, [])
 
 
 def _refine_into(
@@ -350,6 +382,9 @@ def _refine_into(
         initial_max_abs_error_from_harmonics=first["max_abs_error_from_harmonics"],
         max_abs_error=best["max_abs_error"],
         max_abs_error_from_harmonics=best["max_abs_error_from_harmonics"],
+        initial_max_abs_error_resolved=first[TRACKING],
+        max_abs_error_resolved=best[TRACKING],
+        result_trial=best["trial"],
         rms_error=best["rms_error"],
         max_error_at_input_bins=best["max_error_at_input_bins"],
         plant_overrides=overrides,
@@ -370,7 +405,7 @@ def _refine_into(
         )
     )
     input_unit = build_plant(played.plant).input_unit
-    _write_outputs(tmp, played, run.best_u, run.history, unit, task.reference.name, input_unit, how.match)
+    _write_outputs(tmp, played, run, unit, task.reference.name, input_unit, how.match)
     return metrics
 
 
@@ -389,9 +424,8 @@ def noise_floor_warnings(best: dict, unit: str, periods: int) -> list[str]:
     ]
 
 
-def _write_outputs(
-    tmp, recipe: Recipe, u: np.ndarray, history: list[dict], unit: str, name: str, input_unit: str, match: str
-) -> None:
+def _write_outputs(tmp, recipe: Recipe, run: Trials, unit: str, name: str, input_unit: str, match: str) -> None:
+    u, history, returned = run.best_u, run.history, run.best
     spp = recipe.solver.record_samples_per_period
     wave = synthesise(u[None, :], recipe.grid.harmonics, spp)[0]
     with open(tmp / "u.csv", "w", newline="", encoding="utf-8") as fh:
@@ -403,15 +437,16 @@ def _write_outputs(
     g.create_array("u_features", data=u, dimension_names=("feature",)).attrs["unit"] = input_unit
     label_coordinates(g, recipe.grid.f0_hz)
     g.attrs.update(unit=input_unit, packing="[DC, Re1, Im1, ..., ReH, ImH]")
-    fig = refine_figure(history, unit, name, match)
+    fig = refine_figure(history, unit, name, match, returned)
     save(plain_pyplot(), fig, tmp / "figures" / "refine.png")
     plain_pyplot().close(fig)
 
 
-def refine_figure(history: list[dict], unit: str, name: str, match: str):
+def refine_figure(history: list[dict], unit: str, name: str, match: str, returned: dict | None = None):
     """The refine figure: each trial's errors [unit], a colour per component set when several were
-    refined; with `match` "grid" also sqrt(J_FF) measured, the weighted rms the trials lower [unit].
-    Returns the matplotlib figure (the caller saves and closes it)."""
+    refined; with `match` "grid" also sqrt(J_FF) measured, the weighted rms the trials lower [unit]; the
+    `returned` trial's record (what refine returns) ringed at the figure it was picked by. Returns the
+    matplotlib figure (the caller saves and closes it)."""
     from matplotlib.ticker import MaxNLocator
 
     plt = plain_pyplot()
@@ -420,6 +455,8 @@ def refine_figure(history: list[dict], unit: str, name: str, match: str):
     shown = [("max_abs_error", "o-", "max |e| (time domain)")]
     if any("rig_seconds" in h for h in history):
         shown.append(("max_abs_error_from_harmonics", "^-.", "max |e| from the measured harmonics"))
+        if all(TRACKING in h for h in history):  # (a report from before it has none)
+            shown.append((TRACKING, "v-", "max |e| with the harmonics above the grid the rig resolves"))
     shown.append(("max_error_at_input_bins", "s--", "max |E_k| at the input's bins"))
     if match == "grid":  # what the trials lower, and so which trial is kept
         history = [dict(h, rms_j_ff=math.sqrt(h["j_ff_measured"])) for h in history]
@@ -434,6 +471,10 @@ def refine_figure(history: list[dict], unit: str, name: str, match: str):
         for key, style, label in shown:
             line = ax.plot(tr, [h[key] for h in mine], style, color=color, label=label + bins)[0]
             color = line.get_color() if bins else None  # several sets: one colour per set
+    if returned is not None:
+        by = "max_error_at_input_bins" if match == "input-bins" else TRACKING
+        what = "the error at the input's bins" if match == "input-bins" else "the lowest max |e|"
+        ax.plot([returned["trial"]], [returned[by]], "o", ms=13, mfc="none", mec="k", label=f"returned: {what}")
     plain_log_axis(ax, np.array(errors))
     ax.set(xlabel="trial", ylabel=f"error [{unit}]", title=f"refine: {name}")
     ax.grid(True, which="both", alpha=0.3)

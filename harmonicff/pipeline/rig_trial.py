@@ -30,9 +30,10 @@ DEFAULT_PERIODS = 4  # periods a rig logs per trial unless told: two for drift a
 
 @dataclass
 class RigTrial:
-    """What a trial measured: the output spectrum [SI] and each feature's standard error from the
-    spread between the analysed periods [SI], one period of y averaged over those periods [SI] with its
-    times [s], and the rig's account."""
+    """What a trial measured: the output spectrum at the grid's harmonics [SI] and each feature's
+    standard error from the spread between the analysed periods [SI], the same up to the record's Nyquist
+    (`spectrum`, `spectrum_se`: the grid's are their first 2H+1), one period of y averaged over those
+    periods [SI] with its times [s], and the rig's account."""
 
     features: np.ndarray
     features_se: np.ndarray
@@ -41,6 +42,8 @@ class RigTrial:
     rig_seconds: float
     import_key: str
     replayed: bool
+    spectrum: np.ndarray
+    spectrum_se: np.ndarray
 
 
 class RigTrials:
@@ -104,14 +107,16 @@ class RigTrials:
         g = open_zarr(imp.artifact)
         h, n = self.recipe.grid.harmonics, int(m.samples_per_period)
         periods = g["y"][0].reshape(self.periods, n)
+        k = (n - 1) // 2  # every harmonic under the record's Nyquist
         # the record's spectrum is the mean of its periods' spectra, so their spread gives its noise
-        se = analyse(periods, h, 1).std(axis=0, ddof=1) / np.sqrt(self.periods)
+        se = analyse(periods, k, 1).std(axis=0, ddof=1) / np.sqrt(self.periods)
+        spectrum = analyse(g["y"][:1], k, self.periods)[0]
         self.rig_seconds += run.rig_seconds
         t = np.arange(n) * self.recipe.grid.period_s / n
+        f = 2 * h + 1
         return RigTrial(
-            analyse(g["y"][:1], h, self.periods)[0], se, periods.mean(axis=0), t, run.rig_seconds,
-            imp.artifact.key, recorded,
-        )  # fmt: skip
+            spectrum[:f], se[:f], periods.mean(axis=0), t, run.rig_seconds, imp.artifact.key, recorded, spectrum, se
+        )
 
 
 def _exported(folder: Path) -> str | None:

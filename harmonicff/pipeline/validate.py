@@ -32,7 +32,7 @@ from ..linear_gains import (
 from ..modelio import load_generator, load_surrogate
 from ..objective import feature_weights
 from ..plants import build_plant
-from ..playback import Played, last_period_change, play_to_steady, steady_limit
+from ..playback import TRANSIENT_SHARE, Played, last_period_change, play_to_steady, steady_limit, transient_left
 from ..polish import polish
 from ..progress import ProgressSink, SilentProgress
 from ..references import Reference, reference_class_features
@@ -67,6 +67,7 @@ def tracking_metrics(recipe: Recipe, ref: Reference, played: Played, row: int, s
         "rms_error": float(np.sqrt(np.mean(e**2)) * scale),
         "max_abs_error_full_reference": float(np.max(np.abs(y - yr_full)) * scale),
         "steady_state_change": float(last_period_change(played.y[row], spp)[0] * scale),
+        "transient_left": float(transient_left(played.y[row], spp)[0] * scale),
         "error_per_bin": [float(x * scale) for x in e_bins],
         "y_features": fy.tolist(),
         "input_components": int(np.sum(bin_amplitudes(played.u_features[row]) > 1e-12)),
@@ -255,6 +256,23 @@ def steadiness_warnings(
     return out
 
 
+def transient_warnings(recipe: Recipe, tracked: dict, scale: float, unit: str) -> list[str]:
+    """A warning when the headline max |e| (`tracked`, `tracking_metrics`' [unit]) may be off by more than
+    TRANSIENT_SHARE of itself: validate plays on until it is not (`play_to_steady` with the references),
+    up to its most periods; what is left then is this warning."""
+    left, max_e = tracked["transient_left"], tracked["max_abs_error"]
+    if not left > TRANSIENT_SHARE * max_e:  # NaN (too few periods to tell) says nothing
+        return []
+    tol = recipe.solver.settle_tol * scale
+    return [
+        f"max |e| {max_e:.3g} {unit} may be off by up to {left:.3g} {unit}: after the most periods validate "
+        f"plays ({steady_limit(recipe) - recipe.validation.measure_periods} before measuring), the output "
+        f"still changed by {tracked['steady_state_change']:.3g} {unit} between its last two periods "
+        f"(solver.settle_tol {tol:.3g} {unit}), and the decay of its changes leaves that much transient; raise "
+        f"validation.settle_periods (fit-generator --recipe) and validate again"
+    ]
+
+
 def validate_parents(task: Task) -> dict[str, str]:
     """The parents of a task's validate artifact: its generator, and its refine artifact if refined."""
     parents = {"generator": task.generator.key}
@@ -319,7 +337,10 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
     # figures are drawn: the two artifacts of a task, with and without figures, measure the same
     step = gain_step(rows[primary])
     candidates = np.stack([rows[n] for n in names])
-    both = play_to_steady(recipe, np.vstack([candidates, perturbed_inputs(rows[primary], step)]))
+    probes = perturbed_inputs(rows[primary], step)
+    # every candidate measured to TRANSIENT_SHARE of its max |e|; the gains' probes to settle_tol
+    references = np.vstack([np.repeat(ref.features[None, :], len(names), 0), np.full_like(probes, np.nan)])
+    both = play_to_steady(recipe, np.vstack([candidates, probes]), references)
     played, perturbed = both.rows(slice(0, len(names))), both.rows(slice(len(names), None))
     results = {}
     for i, n in enumerate(names):
@@ -330,6 +351,7 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
     dd, an = results[primary], results.get("analytic_truncated")
     classes = class_errors_of(task, gen, sur, scale, unit)
     unsteady = steadiness_warnings(recipe, dd["steady_state_change"] / scale, classes, scale, unit)
+    unsteady += transient_warnings(recipe, dd, scale, unit)
     unsteady += refined_elsewhere(task)
     for w in unsteady:
         progress.log(f"warning: {w}")
@@ -348,6 +370,7 @@ def _validate_into(tmp: Path, task: Task, progress: ProgressSink, figures: bool)
         warnings=warnings + unsteady,
         outside_training_class=bool(warnings),
         steady_state_change=dd["steady_state_change"],
+        transient_left=dd["transient_left"],
         settle_periods_played=played.periods - v.measure_periods,
         analytic_max_abs_error=an["max_abs_error"] if an else None,
         analytic_rms_error=an["rms_error"] if an else None,
