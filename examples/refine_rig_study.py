@@ -140,6 +140,28 @@ def rejudge(row: dict, stores: Path, n_class: int) -> dict:
     }
 
 
+def rejudge_rows(rows: list[dict], stores: Path, n_class: int, out: Path, figure_path, periods: int) -> None:
+    """`rejudge` each of `rows`, printed and written to `out` as each is judged, then how many are within
+    1.2x of their limit; with `figure_path`, the first row's store's rows at `periods` drawn: trial 0
+    (validate's input) and the returned trial on the plant."""
+    judged = []
+    for r in rows:
+        judged.append(rejudge(r, stores, n_class))
+        j, lim = judged[-1], judged[-1]["limit"]
+        then, now = f"{j['then']:.3g} ({j['then'] / lim:.2f}x)", f"{j['now']:.3g} ({j['now'] / lim:.2f}x)"
+        where = f"{j['reference']:>9} {j['store']} {j['rig_periods']} periods, limit {lim:.3g}"
+        print(f"{where}: returned then {then}, now {now}", flush=True)
+        out.write_text(json.dumps(judged, indent=2))
+    for k in ("then", "now", "best"):
+        print(f"{k}: {sum(j[k] <= 1.2 * j['limit'] for j in judged)} of {len(judged)} rows within 1.2x")
+    if figure_path:
+        drawn = [j for j in judged if j["store"] == judged[0]["store"] and j["rig_periods"] == periods]
+        figure(
+            [j | {"before_max_abs_error": j["on_plant"][0], "after_max_abs_error": j["now"]} for j in drawn],
+            figure_path,
+        )
+
+
 def class_reference_files(recipe, n: int, only: list[int] | None, folder: Path) -> dict[str, Path]:
     """The class-limit study's n class references (those in `only`, by index), each written to `folder` as
     a reference file of one period of samples [the plant's SI output unit]: {"class i": its file}."""
@@ -247,20 +269,7 @@ def main() -> None:
         if a.n_class < 1:
             ap.error("--rejudge needs --class N, the draw its rows were refined from")
         rows = [r for r in json.loads(a.out.read_text()) if r["reference"].startswith("class ")]
-        judged = []
-        for r in rows:
-            judged.append(rejudge(r, a.store, a.n_class))
-            j, lim = judged[-1], judged[-1]["limit"]
-            then, now = f"{j['then']:.3g} ({j['then'] / lim:.2f}x)", f"{j['now']:.3g} ({j['now'] / lim:.2f}x)"
-            where = f"{j['reference']:>9} {j['store']} {j['rig_periods']} periods, limit {lim:.3g}"
-            print(f"{where}: returned then {then}, now {now}", flush=True)
-            a.rejudge.write_text(json.dumps(judged, indent=2))
-        for k in ("then", "now", "best"):
-            print(f"{k}: {sum(j[k] <= 1.2 * j['limit'] for j in judged)} of {len(judged)} rows within 1.2x")
-        if a.figure:  # the first row's store at --rig-periods: trial 0 (validate's input) and the returned trial
-            drawn = [j for j in judged if j["store"] == judged[0]["store"] and j["rig_periods"] == a.rig_periods]
-            as_rows = [j | {"before_max_abs_error": j["on_plant"][0], "after_max_abs_error": j["now"]} for j in drawn]
-            figure(as_rows, a.figure)
+        rejudge_rows(rows, a.store, a.n_class, a.rejudge, a.figure, a.rig_periods)
         return
     if not a.refs and a.n_class < 1:
         ap.error("give --refs NAME ... or --class N (N >= 1)")

@@ -11,7 +11,7 @@ from .integrate import simulate_periods
 from .periodic_input import MultisineInput
 from .plants import build_plant, require_simulator
 from .schemas import Recipe
-from .spectral import synthesis_matrix
+from .spectral import synthesis_matrix, synthesise
 
 
 @dataclass
@@ -102,8 +102,7 @@ def play_to_steady(recipe: Recipe, u_features: np.ndarray, references: np.ndarra
     if references is not None:
         refs = np.atleast_2d(np.asarray(references, dtype=np.float64))
         judged = ~np.isnan(refs).any(axis=1)
-        th = 2 * np.pi * np.arange(spp) / spp  # a whole period: the same samples wherever it starts
-        yr = refs[judged] @ synthesis_matrix(recipe.grid.harmonics, th).T
+        yr = synthesise(refs[judged], recipe.grid.harmonics, spp)  # a whole period: the same wherever it starts
 
         def settled(y: np.ndarray) -> bool:  # too few periods to tell (NaN): not yet
             max_e = np.max(np.abs(y[judged, -spp:] - yr), axis=1)

@@ -67,6 +67,11 @@ NOISE_FLOOR = 2.0  # a rig trial's error at its bins within this many standard e
 TRACKING = "max_abs_error_resolved"  # a trial record's tracking: what the result and the set are picked by
 
 
+def returned_by(match: str) -> str:
+    """The trial record's figure whose lowest value refine returns for `match` (module docstring)."""
+    return "max_error_at_input_bins" if match == "input-bins" else TRACKING
+
+
 def measure(recipe: Recipe, u: np.ndarray, references: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Play inputs (B, F) to steady state (with `references` (B, F) [SI], to the accuracy validate measures
     their max |e| to: `play_to_steady`); return measured output features (B, F), y over the measured window."""
@@ -296,7 +301,7 @@ def _refine_set(task: Task, models, u, bins, how: Correction, weights, measure_f
     rows = mask if match == "input-bins" else np.ones_like(mask)  # the residuals the step drives to zero
     row_w = sqrt_w if match == "grid" else np.ones_like(sqrt_w)  # J_FF's weights where it is the objective
     judged = "max_error_at_input_bins" if match == "input-bins" else "j_ff_measured"
-    returned = "max_error_at_input_bins" if match == "input-bins" else TRACKING  # module docstring
+    returned = returned_by(match)
 
     def record(u):
         trial = next(count)
@@ -472,9 +477,9 @@ def refine_figure(history: list[dict], unit: str, name: str, match: str, returne
             line = ax.plot(tr, [h[key] for h in mine], style, color=color, label=label + bins)[0]
             color = line.get_color() if bins else None  # several sets: one colour per set
     if returned is not None:
-        by = "max_error_at_input_bins" if match == "input-bins" else TRACKING
         what = "the error at the input's bins" if match == "input-bins" else "the lowest max |e|"
-        ax.plot([returned["trial"]], [returned[by]], "o", ms=13, mfc="none", mec="k", label=f"returned: {what}")
+        y = returned[returned_by(match)]
+        ax.plot([returned["trial"]], [y], "o", ms=13, mfc="none", mec="k", label=f"returned: {what}")
     plain_log_axis(ax, np.array(errors))
     ax.set(xlabel="trial", ylabel=f"error [{unit}]", title=f"refine: {name}")
     ax.grid(True, which="both", alpha=0.3)
