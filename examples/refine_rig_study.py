@@ -38,7 +38,7 @@ import numpy as np
 
 from harmonicff.adapters import virtual_adapter
 from harmonicff.pipeline.common import recipe_of
-from harmonicff.pipeline.refine import rig_tracking, run_refine
+from harmonicff.pipeline.refine import TRACKING, TRACKING_SE, returned_trial, rig_tracking, run_refine
 from harmonicff.pipeline.rig_trial import RigTrials
 from harmonicff.pipeline.validate import run_validate
 from harmonicff.plants import build_plant
@@ -105,8 +105,10 @@ def noise_rss(history: list[dict]) -> float:
 def rejudge(row: dict, stores: Path, n_class: int) -> dict:
     """A class row's recorded rig trials judged again, none played: each trial's input on the plant at the
     class-limit study's tolerance (the limit's own, `class_limit_study.tight`) and its tracking from its
-    record as refine judges it today (`refine.rig_tracking`); the trial refine returned then, the one
-    it returns today, and the best of them on the plant [the report unit]."""
+    record as refine judges it today (`refine.rig_tracking`); the trial refine returned then (the last one
+    J_FF kept: stop 47's rule), the one it returns today (`refine.returned_trial`: the lowest tracking
+    unless within the noise of the last kept one), the lowest tracking (stop 48's rule), and the best of
+    them on the plant [the report unit]."""
     store = Store(stores / row["store"])
     # refine's format was 5 then: its artifact no longer verifies as this version's, and is read as data
     folder = store.folder("refine", row["refine"])
@@ -120,22 +122,27 @@ def rejudge(row: dict, stores: Path, n_class: int) -> dict:
     on_plant = max_errors(recipe, np.repeat(ref[None], len(u), 0), y)
     root = store.root / "rig-runs" / f"refine-{art.key[:16]}"
     trials = RigTrials(virtual_adapter(snr_db=30.0, seed=row["seed"]), recipe, store, root, periods=row["rig_periods"])
-    tracking = []
-    for h in history:
+    tracking, records = [], []
+    for i, h in enumerate(history):
         t = trials(h["trial"], np.asarray(h["u_features"]))
         if not t.replayed:
             raise RuntimeError(f"trial {h['trial']} of {row['reference']} was not recorded in {root}")
-        tracking.append(rig_tracking(t.spectrum, t.spectrum_se, ref, len(t.t_s))[0])
+        peak, _, peak_se = rig_tracking(t.spectrum, t.spectrum_se, ref, len(t.t_s))
+        tracking.append(peak)
+        records.append({TRACKING: peak, TRACKING_SE: peak_se, "trial": i})
     then = [h for h in history if h["step"] == 0.0 or h.get("kept")][-1]["trial"]
-    now = int(np.argmin(tracking))
+    now = returned_trial(records, records[then], "grid")["trial"]
+    lowest = int(np.argmin(tracking))
     same = {k: row[k] for k in ("reference", "unit", "store", "rig_periods", "limit", "noise_rss")}
     return same | {
         "on_plant": (on_plant * scale).tolist(),
         "tracking": (np.array(tracking) * scale).tolist(),
         "returned_then": then,
         "returned_now": now,
+        "returned_lowest": lowest,
         "then": float(on_plant[then] * scale),
         "now": float(on_plant[now] * scale),
+        "lowest": float(on_plant[lowest] * scale),
         "best": float(on_plant.min() * scale),
     }
 
@@ -152,7 +159,7 @@ def rejudge_rows(rows: list[dict], stores: Path, n_class: int, out: Path, figure
         where = f"{j['reference']:>9} {j['store']} {j['rig_periods']} periods, limit {lim:.3g}"
         print(f"{where}: returned then {then}, now {now}", flush=True)
         out.write_text(json.dumps(judged, indent=2))
-    for k in ("then", "now", "best"):
+    for k in ("then", "lowest", "now", "best"):
         print(f"{k}: {sum(j[k] <= 1.2 * j['limit'] for j in judged)} of {len(judged)} rows within 1.2x")
     if figure_path:
         drawn = [j for j in judged if j["store"] == judged[0]["store"] and j["rig_periods"] == periods]

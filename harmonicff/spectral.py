@@ -225,9 +225,11 @@ def resolved_peak(
     always: int,
     samples_per_period: int,
     threshold: float = RESOLVED_STANDARD_ERRORS,
-) -> tuple[float, int]:
+) -> tuple[float, int, float]:
     """max_t |x(t)| of a periodic signal measured as the mean of several periods' spectra, over the
-    harmonics the measurement resolves [the features' unit], and how many above `always` it kept [-].
+    harmonics the measurement resolves [the features' unit], how many above `always` it kept [-], and the
+    standard error of x at the peak's sample from the kept harmonics' [the features' unit] (the noise of
+    the figure, the argmax taken as fixed).
 
     Harmonics 0..`always` (the grid's) are kept whatever their size; each harmonic above them only where
     its amplitude exceeds `threshold` times its standard error (`features_se`, packed like `features`, the
@@ -249,8 +251,11 @@ def resolved_peak(
     amplitude, amplitude_se = bin_amplitudes(f), np.hypot(se[1::2], se[2::2])
     keep = np.arange(1, k_max + 1) <= always
     keep |= amplitude[1:] > threshold * amplitude_se
-    kept = f.copy()
-    kept[1::2] *= keep
-    kept[2::2] *= keep
-    peak = float(np.max(np.abs(synthesise(kept, k_max, samples_per_period))))
-    return peak, int(np.sum(keep[always:]))
+    kept, kept_se = f.copy(), se.copy()
+    for x in (kept, kept_se):
+        x[1::2] *= keep
+        x[2::2] *= keep
+    x = synthesise(kept, k_max, samples_per_period)
+    at = int(np.argmax(np.abs(x)))
+    row = synthesis_matrix(k_max, np.array([2 * np.pi * at / samples_per_period]))[0]
+    return float(np.abs(x[at])), int(np.sum(keep[always:])), float(np.sqrt(np.sum((row * kept_se) ** 2)))

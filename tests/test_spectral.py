@@ -76,7 +76,7 @@ def test_the_peak_over_the_resolved_harmonics_keeps_the_content_above_the_grid_a
     x = np.tile(clean, periods) + s * rng.normal(size=periods * n)
     per = analyse(x.reshape(periods, n), k, 1)
     mean, se = analyse(x[None, :], k, periods)[0], per.std(axis=0, ddof=1) / np.sqrt(periods)
-    peak, above = resolved_peak(mean, se, h, n)
+    peak, above, _ = resolved_peak(mean, se, h, n)
     true = np.max(np.abs(clean))
     assert above == 2
     assert abs(peak - true) < 5 * se_amp * np.sqrt(2 * h + 3)
@@ -84,8 +84,26 @@ def test_the_peak_over_the_resolved_harmonics_keeps_the_content_above_the_grid_a
     assert abs(grid_only - true) > abs(peak - true)
     samples = np.max(np.abs(x.reshape(periods, n).mean(axis=0)))
     assert abs(samples - true) > abs(peak - true)
-    exact, every = resolved_peak(clean_f, np.zeros_like(clean_f), h, n)
-    assert exact == pytest.approx(true, rel=1e-12) and every == 2  # only the two harmonics above have content
+    exact, every, none = resolved_peak(clean_f, np.zeros_like(clean_f), h, n)
+    assert exact == pytest.approx(true, rel=1e-12) and every == 2 and none == 0  # only the two above have content
+
+
+def test_the_resolved_peaks_standard_error_is_the_spread_of_the_signal_at_its_peak_over_noisy_measurements():
+    """Features of a signal on H = 6 harmonics measured with Gaussian noise of standard errors se, 20 000
+    times: at the sample where the noise-free signal peaks, the measured signal's spread is the standard
+    error resolved_peak gives (to 3 %), the harmonics above the grid without content dropped (their se
+    not counted: with them kept it is larger)."""
+    rng = np.random.default_rng(4)
+    n, h, k = 128, 6, 20
+    f = np.zeros(2 * k + 1)
+    f[: 2 * h + 1] = rng.normal(size=2 * h + 1)
+    se = np.full(2 * k + 1, 0.01)
+    peak, above, peak_se = resolved_peak(f, se, h, n)
+    at = int(np.argmax(np.abs(synthesise(f, k, n))))
+    draws = f[: 2 * h + 1] + se[: 2 * h + 1] * rng.normal(size=(20_000, 2 * h + 1))
+    assert above == 0 and peak == pytest.approx(np.max(np.abs(synthesise(f, k, n))), rel=1e-12)
+    assert peak_se == pytest.approx(synthesise(draws, h, n)[:, at].std(), rel=0.03)
+    assert resolved_peak(f, se, k, n)[2] > 1.5 * peak_se  # every harmonic kept: their noise counts
 
 
 def test_offgrid_energy_fraction():

@@ -11,9 +11,19 @@ the least squares the grid's limits are defined by), or at the input's own bins 
 (`match="input-bins"`: as many equations as unknowns, so their error can go to zero while the bins
 outside the input's set fall where they do). J starts as the surrogate's Jacobian and is corrected after
 every trial by Broyden's secant update with the measured change (dU -> dY), so an inexact surrogate
-slows the first steps only. A trial that makes the error worse (J_FF measured, or the error at the
+slows the first steps only (on a rig, only by a change that stands out of the measurements'
+noise). A trial that makes the error worse (J_FF measured, or the error at the
 input's bins) is not kept: the next one halves the step from the best input so far and restarts J from
 the surrogate there. No step is longer than half the current input (a trust region).
+
+On a rig every measured figure carries the logger's noise, and near the grid's limit the residual is
+mostly that noise. Two rules keep the trials from chasing it (on the plant, where nothing is noise,
+they leave the trials as they were): a trial is kept unless it is worse by more than `KEEP_WITHIN_SE`
+standard errors of the difference (a lucky low measurement otherwise rejects every trial after it and
+halves the step to nothing), and a step is shortened to the share of it that is not the measurement's
+noise, and from the first step the noise dominates on to 1/(m+1) at the m-th (`learning_gain`): the
+learning gain below 1 with which iterative learning control averages the measurements' noise over the
+trials instead of passing each on to the next input.
 
 What refine returns is the trial that tracks best: with `match="grid"`, the one with the lowest max |e|
 of all played (the measure the grid's limit is given in), not the last one J_FF kept, since a lower J_FF
@@ -21,6 +31,9 @@ can leave a higher peak; with "input-bins", the lowest error at the input's bins
 the time-domain one; on a rig, whose logger noise makes the max over a record's samples mostly the
 noise, it is synthesised from the measured harmonics the record resolves: the grid's, and those above it
 that stand out of their own noise (`spectral.resolved_peak`), where a plant's content off the grid shows.
+On a rig the lowest is returned only where it is lower than the lower of the start and the last trial
+kept by more than the noise of the two figures (`returned_trial`): within it, the lowest of many is the
+luckiest measurement, while the last one kept is the trials' running average.
 
 The plant can differ from the one the surrogate was trained on (`plant_overrides`): that is what the
 method must survive on a real rig.
@@ -58,13 +71,16 @@ from ..store import Store
 from ..zarrio import label_coordinates
 from .common import holds_store
 from .lifecycle import StageResult, StageSpec, run_stage
-from .rig_trial import DEFAULT_PERIODS, RigTrials
+from .rig_trial import DEFAULT_PERIODS, RigTrials, trial_recipe
 from .task import Task, TaskNames, input_limit_config, resolve_task, task_names
 
 MAX_TRIALS = 1000
 STAGE = "refine"
 NOISE_FLOOR = 2.0  # a rig trial's error at its bins within this many standard errors of its noise: a warning
 TRACKING = "max_abs_error_resolved"  # a trial record's tracking: what the result and the set are picked by
+TRACKING_SE = "max_abs_error_resolved_se"  # its standard error, on a rig
+KEEP_WITHIN_SE = 2.0  # a rig trial worse by less than this many standard errors of the difference: kept
+NOISE_DOMINATED = 0.5  # a rig step whose signal share is under this is mostly the noise (`learning_gain`)
 
 
 def returned_by(match: str) -> str:
@@ -143,7 +159,8 @@ def run_refine(
         "validation": task.recipe.validation.model_dump(mode="json"),
     }
     if rig is not None:  # the trials are measurements: the rig and how it logs are what they depend on
-        config["rig"] = {**rig.identity(), "periods": rig_periods}
+        settle_tol = trial_recipe(task.recipe).solver.settle_tol  # what each trial asks the rig to settle to
+        config["rig"] = {**rig.identity(), "periods": rig_periods, "settle_tol": settle_tol}
     config |= input_limit_config(task.recipe)
     spec = StageSpec(
         STAGE,
@@ -241,13 +258,90 @@ def rig_trials(trials: RigTrials):
 
 def rig_tracking(
     spectrum: np.ndarray, spectrum_se: np.ndarray, reference: np.ndarray, samples: int
-) -> tuple[float, int]:
-    """A rig trial's max |e| over the harmonics its record resolves [SI], and how many above the grid it
-    kept: the error's spectrum (the record's, `RigTrial.spectrum`, less the `reference`'s features on the
-    grid) through `spectral.resolved_peak` with the grid's harmonics always kept, over `samples` a period."""
+) -> tuple[float, int, float]:
+    """A rig trial's max |e| over the harmonics its record resolves [SI], how many above the grid it
+    kept, and the figure's standard error [SI]: the error's spectrum (the record's, `RigTrial.spectrum`,
+    less the `reference`'s features on the grid) through `spectral.resolved_peak` with the grid's
+    harmonics always kept, over `samples` a period."""
     e = np.array(spectrum, dtype=np.float64)
     e[: len(reference)] -= reference
     return resolved_peak(e, spectrum_se, (len(reference) - 1) // 2, samples)
+
+
+def noise_figures(residual: np.ndarray, se: np.ndarray, weights: np.ndarray, scale: float) -> dict[str, float]:
+    """What the rig's noise makes of a trial's measured J_FF [unit^2]: the share its own noise adds on
+    average (`j_ff_noise`, sum_k w_k se_k^2 / n) and the standard error of the figure (`j_ff_se`, to first
+    order in the noise and its square: var = sum_k (w_k / n)^2 (4 r_k^2 se_k^2 + 2 se_k^4)), from the
+    measured `residual` (reference less measured features) and each feature's standard error `se` [SI]."""
+    n = len(residual)
+    var = np.sum((weights / n) ** 2 * (4 * residual**2 * se**2 + 2 * se**4))
+    return {"j_ff_noise": float(np.sum(weights * se**2) / n) * scale**2, "j_ff_se": float(np.sqrt(var)) * scale**2}
+
+
+def judged_se(rec: dict, match: str) -> float:
+    """The standard error of a trial's judged figure (J_FF measured, or with "input-bins" the error at the
+    input's bins) [its unit]; 0 for a trial on the plant."""
+    if "noise_at_input_bins" not in rec:
+        return 0.0
+    return rec["noise_at_input_bins"] if match == "input-bins" else rec["j_ff_se"]
+
+
+def signal_share(solve: np.ndarray, step: np.ndarray, se_rows: np.ndarray) -> float:
+    """What share of a Gauss-Newton step's size is not the noise of the residual it was computed from [-]:
+    1 - E|P n|^2 / |d|^2 (at least 0) for the step d = P e, `solve` = P, and noise n of standard errors
+    `se_rows` on the residual's rows [its unit]. Only the part of the residual the input's bins can move
+    enters the step, so a grid bin the input cannot lower does not pass for signal."""
+    noise = float(np.sum(solve**2 * se_rows[None, :] ** 2))
+    size = float(step @ step)
+    return max(0.0, 1.0 - noise / size) if size > 0 else 0.0
+
+
+def learning_gain(share: float, averaged: int) -> float:
+    """The share of a step refine takes on a rig [-], given the step's `share` of signal (`signal_share`)
+    and `averaged`, the steps since the first one the noise dominated (share under NOISE_DOMINATED), this
+    one counted (0: none yet): the share itself (a Wiener gain) until then, and from it on 1 / (averaged +
+    1), whatever the share: each step then moves the input by its share of the running mean of what the
+    noisy measurements ask for (the gain of stochastic iterative learning control). The plant stays what
+    it is between trials, so once the residual is the noise it stays the noise, and a share that rises
+    again is the noise of its own estimate."""
+    return share if averaged == 0 else 1.0 / (averaged + 1)
+
+
+def change_share(dy: np.ndarray, se_dy: np.ndarray | None) -> float:
+    """The share of a measured change `dy` of the residual's rows that is not its noise (`se_dy`, each
+    row's standard error [its unit]; None on the plant: 1) [-]: 1 - sum se_dy^2 / |dy|^2, at least 0, the
+    weight of Broyden's secant update from it. A change within the noise would write the noise into the
+    Jacobian, divided by the step: the shorter the step, the more."""
+    if se_dy is None:
+        return 1.0
+    size = float(dy @ dy)
+    return max(0.0, 1.0 - float(se_dy @ se_dy) / size) if size > 0 else 0.0
+
+
+def returned_trial(history: list[dict], current: dict, match: str) -> dict:
+    """The trial refine returns of those played (`history`, the first one the start): of the start and
+    the `current` input (the last one kept), the one lower in `returned_by(match)`'s figure, unless some
+    trial is lower than that by more than KEEP_WITHIN_SE standard errors of the difference, when the
+    lowest is returned. On the plant (no noise) that is the lowest of all (the earliest on a tie). On a
+    rig, near the grid's limit the trials differ by less than their noise, and the lowest of many is then
+    the luckiest measurement rather than the best input; the current input is the trials' running average
+    (`learning_gain`), and the start is what the open loop gives (a reference at its limit open loop,
+    where refine's steps cannot lower the max |e|, keeps it)."""
+    key = returned_by(match)
+    anchor = min((history[0], current), key=lambda r: r[key])  # the start on a tie
+    lowest = min(history, key=lambda r: r[key])  # the earliest on a tie
+    noise = "noise_at_input_bins" if match == "input-bins" else TRACKING_SE
+    se = math.hypot(lowest.get(noise, 0.0), anchor.get(noise, 0.0))
+    if se == 0.0 or lowest[key] < anchor[key] - KEEP_WITHIN_SE * se:
+        return lowest
+    return anchor
+
+
+def kept_over(rec: dict, best: dict, judged: str, match: str) -> bool:
+    """Whether trial `rec` replaces `best`: its judged figure is lower, or higher by less than
+    KEEP_WITHIN_SE standard errors of the difference (on the plant: lower)."""
+    se = math.hypot(judged_se(rec, match), judged_se(best, match))
+    return rec[judged] < best[judged] + KEEP_WITHIN_SE * se
 
 
 def refine_trials(
@@ -301,7 +395,6 @@ def _refine_set(task: Task, models, u, bins, how: Correction, weights, measure_f
     rows = mask if match == "input-bins" else np.ones_like(mask)  # the residuals the step drives to zero
     row_w = sqrt_w if match == "grid" else np.ones_like(sqrt_w)  # J_FF's weights where it is the objective
     judged = "max_error_at_input_bins" if match == "input-bins" else "j_ff_measured"
-    returned = returned_by(match)
 
     def record(u):
         trial = next(count)
@@ -311,12 +404,14 @@ def _refine_set(task: Task, models, u, bins, how: Correction, weights, measure_f
         e_grid = synthesise((fy - ref.features)[None, :], h, len(t))[0]
         max_e = float(np.max(np.abs(y - yr)) * scale)
         resolved = {TRACKING: max_e}  # on the plant: the time-domain max, noise-free
-        if "features_se" in extra:  # a rig's: the noise of each bin's measured amplitude [unit]
-            noise = bin_amplitudes(extra.pop("features_se")) * scale
+        se = extra.pop("features_se", None)
+        if se is not None:  # a rig's: the noise of each bin's measured amplitude [unit]
+            extra |= noise_figures(ref.features - fy, se, weights.numpy(), scale)
+            noise = bin_amplitudes(se) * scale
             extra |= {"noise_per_bin": noise.tolist(), "noise_at_input_bins": float(max(noise[k] for k in bins))}
-            peak, above = rig_tracking(extra.pop("spectrum"), extra.pop("spectrum_se"), ref.features, len(t))
-            resolved = {TRACKING: peak * scale, "harmonics_resolved_above_grid": above}
-        return fy, {
+            peak, above, peak_se = rig_tracking(extra.pop("spectrum"), extra.pop("spectrum_se"), ref.features, len(t))
+            resolved = {TRACKING: peak * scale, "harmonics_resolved_above_grid": above, TRACKING_SE: peak_se * scale}
+        rec = {
             "max_abs_error": max_e,
             "max_abs_error_from_harmonics": float(np.max(np.abs(e_grid)) * scale),
             **resolved,
@@ -328,43 +423,52 @@ def _refine_set(task: Task, models, u, bins, how: Correction, weights, measure_f
             "trial": trial,
             **extra,
         }
+        return fy, se, rec  # se: each feature's standard error on a rig [SI], None on the plant
 
     def jac(u):
         J = jacrev(lambda x: sur(x[None, :])[0])(torch.as_tensor(u)).detach().numpy()
         return J[np.ix_(rows, mask)] * row_w[rows, None]
 
-    fy, rec = record(u)
+    fy, se, rec = record(u)
     history = [dict(rec, u_features=u.tolist(), step=0.0)]
     progress.advance(1, max_e=rec["max_abs_error"])
-    best_u, best_fy, best = u, fy, rec
-    step_scale = 1.0
+    best_u, best_fy, best_se, best = u, fy, se, rec
+    step_scale, averaged, current = 1.0, 0, 0  # current: the history's entry of the best input so far
     J = jac(best_u)  # the surrogate's Jacobian at the start ...
     layer = gen.constraint
     for _ in range(trials):
         e = ((ref.features - best_fy) * row_w)[rows]
         JtJ = J.T @ J
-        d = np.linalg.solve(JtJ + damping * np.diag(np.diag(JtJ)) + 1e-15 * np.eye(len(JtJ)), J.T @ e)
+        lhs = JtJ + damping * np.diag(np.diag(JtJ)) + 1e-15 * np.eye(len(JtJ))
+        d = np.linalg.solve(lhs, J.T @ e)
+        gain = 1.0  # on the plant: nothing to average
+        if best_se is not None:
+            share = signal_share(np.linalg.solve(lhs, J.T), d, (best_se * row_w)[rows])
+            averaged += averaged > 0 or share < NOISE_DOMINATED
+            gain = learning_gain(share, averaged)
         radius = 0.5 * max(float(np.linalg.norm(best_u[mask])), 1e-12)  # trust region: half the input
         if np.linalg.norm(d) > radius:
             d *= radius / np.linalg.norm(d)
         cand = best_u.copy()
-        cand[mask] += step_scale * d
+        cand[mask] += step_scale * gain * d
         with torch.no_grad():  # into the envelope, onto the input's bins, then under the actuator limit
             cand = layer.limit_peak(layer.clip(torch.as_tensor(cand[None, :])) * torch.as_tensor(mask))[0].numpy()
-        fy, rec = record(cand)
+        fy, se, rec = record(cand)
         du, dy = (cand - best_u)[mask], ((fy - best_fy) * row_w)[rows]
-        if float(du @ du) > 0:  # ... corrected by what the plant did (Broyden's secant update)
-            J = J + np.outer(dy - J @ du, du) / float(du @ du)
-        improved = rec[judged] < best[judged]
-        history.append(dict(rec, u_features=cand.tolist(), step=step_scale, kept=improved))
+        se_dy = None if se is None else (np.hypot(best_se, se) * row_w)[rows]  # the change's noise, a rig's
+        if float(du @ du) > 0:  # ... corrected by what the plant did (Broyden), by the change's signal share
+            J = J + change_share(dy, se_dy) * np.outer(dy - J @ du, du) / float(du @ du)
+        improved = kept_over(rec, best, judged, match)
+        history.append(dict(rec, u_features=cand.tolist(), step=step_scale * gain, kept=improved))
         progress.advance(1, max_e=rec["max_abs_error"])
         if improved:
-            best_u, best_fy, best = cand, fy, rec
+            best_u, best_fy, best_se, best = cand, fy, se, rec
+            current = len(history) - 1
             step_scale = min(1.0, step_scale * 2)
         else:  # a worse trial: shorter step, and start the Jacobian afresh from the surrogate
             step_scale *= 0.5
             J = jac(best_u)
-    result = min(history, key=lambda r: r[returned])  # the earliest on a tie: the first trial unless beaten
+    result = returned_trial(history, history[current], match)
     return Trials(list(bins), np.asarray(result["u_features"]), result, history, [])
 
 
@@ -478,6 +582,8 @@ def refine_figure(history: list[dict], unit: str, name: str, match: str, returne
             color = line.get_color() if bins else None  # several sets: one colour per set
     if returned is not None:
         what = "the error at the input's bins" if match == "input-bins" else "the lowest max |e|"
+        if any(TRACKING_SE in h for h in history):  # a rig's: `returned_trial`
+            what = f"the start or the last kept, unless beaten on {what.removeprefix('the lowest ')} beyond the noise"
         y = returned[returned_by(match)]
         ax.plot([returned["trial"]], [y], "o", ms=13, mfc="none", mec="k", label=f"returned: {what}")
     plain_log_axis(ax, np.array(errors))

@@ -26,6 +26,19 @@ from .excite import default_rate_hz, export_features, feature_table
 from .importing import run_import
 
 DEFAULT_PERIODS = 4  # periods a rig logs per trial unless told: two for drift and noise, two more to average
+# A trial measures errors near the grid's limit (hundredths of a millimetre on the EHA). A rig that calls
+# the output settled when a period differs from the last by the solver's settle_tol (what training data
+# needs) leaves up to a few times that of transient in it (`playback.transient_left`), which refine would
+# correct as if it were the plant's steady error; a trial asks the rig to settle to this share of it, the
+# tolerance the grid's limits were found at (`examples/class_limit_study.py`).
+SETTLE_SHARE = 0.01
+
+
+def trial_recipe(recipe: Recipe) -> Recipe:
+    """The recipe a refine trial exports to the rig (excitation.json: the virtual rig settles by its
+    solver, and a rig's own script can read it too): `recipe` with its settle_tol times SETTLE_SHARE."""
+    solver = recipe.solver.model_copy(update={"settle_tol": recipe.solver.settle_tol * SETTLE_SHARE})
+    return recipe.model_copy(update={"solver": solver})
 
 
 @dataclass
@@ -89,7 +102,7 @@ class RigTrials:
 
             def export() -> None:  # after play_on cleared the old recordings
                 export_features(
-                    self.recipe, folder, feats, table, rate_hz=self.rate_hz, record_periods=self.periods,
+                    trial_recipe(self.recipe), folder, feats, table, rate_hz=self.rate_hz, record_periods=self.periods,
                     note=f"refine trial {trial}",
                 )  # fmt: skip
 
