@@ -106,9 +106,9 @@ def rejudge(row: dict, stores: Path, n_class: int) -> dict:
     """A class row's recorded rig trials judged again, none played: each trial's input on the plant at the
     class-limit study's tolerance (the limit's own, `class_limit_study.tight`) and its tracking from its
     record as refine judges it today (`refine.rig_tracking`); the trial refine returned then (the last one
-    J_FF kept: stop 47's rule), the one it returns today (`refine.returned_trial`: the lowest tracking
-    unless within the noise of the last kept one), the lowest tracking (stop 48's rule), and the best of
-    them on the plant [the report unit]."""
+    J_FF kept: stop 47's rule), the one it returns today (`refine.returned_trial`: the lower of the start
+    and the last kept one unless another beats it beyond the noise), the lowest tracking (stop 48's rule),
+    and the best of them on the plant [the report unit]."""
     store = Store(stores / row["store"])
     # refine's format was 5 then: its artifact no longer verifies as this version's, and is read as data
     folder = store.folder("refine", row["refine"])
@@ -122,21 +122,21 @@ def rejudge(row: dict, stores: Path, n_class: int) -> dict:
     on_plant = max_errors(recipe, np.repeat(ref[None], len(u), 0), y)
     root = store.root / "rig-runs" / f"refine-{art.key[:16]}"
     trials = RigTrials(virtual_adapter(snr_db=30.0, seed=row["seed"]), recipe, store, root, periods=row["rig_periods"])
-    tracking, records = [], []
+    records = []
     for i, h in enumerate(history):
         t = trials(h["trial"], np.asarray(h["u_features"]))
         if not t.replayed:
             raise RuntimeError(f"trial {h['trial']} of {row['reference']} was not recorded in {root}")
         peak, _, peak_se = rig_tracking(t.spectrum, t.spectrum_se, ref, len(t.t_s))
-        tracking.append(peak)
         records.append({TRACKING: peak, TRACKING_SE: peak_se, "trial": i})
+    tracking = np.array([r[TRACKING] for r in records])
     then = [h for h in history if h["step"] == 0.0 or h.get("kept")][-1]["trial"]
     now = returned_trial(records, records[then], "grid")["trial"]
     lowest = int(np.argmin(tracking))
     same = {k: row[k] for k in ("reference", "unit", "store", "rig_periods", "limit", "noise_rss")}
     return same | {
         "on_plant": (on_plant * scale).tolist(),
-        "tracking": (np.array(tracking) * scale).tolist(),
+        "tracking": (tracking * scale).tolist(),
         "returned_then": then,
         "returned_now": now,
         "returned_lowest": lowest,

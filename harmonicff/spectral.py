@@ -252,10 +252,10 @@ def resolved_peak(
     keep = np.arange(1, k_max + 1) <= always
     keep |= amplitude[1:] > threshold * amplitude_se
     kept, kept_se = f.copy(), se.copy()
-    for x in (kept, kept_se):
-        x[1::2] *= keep
-        x[2::2] *= keep
+    for packed in (kept, kept_se):
+        packed[1::2] *= keep
+        packed[2::2] *= keep
     x = synthesise(kept, k_max, samples_per_period)
     at = int(np.argmax(np.abs(x)))
-    row = synthesis_matrix(k_max, np.array([2 * np.pi * at / samples_per_period]))[0]
+    row = synthesis_matrix(k_max, np.array([2 * np.pi * at / samples_per_period]))[0]  # x[at] = row @ kept
     return float(np.abs(x[at])), int(np.sum(keep[always:])), float(np.sqrt(np.sum((row * kept_se) ** 2)))

@@ -11,13 +11,13 @@ the least squares the grid's limits are defined by), or at the input's own bins 
 (`match="input-bins"`: as many equations as unknowns, so their error can go to zero while the bins
 outside the input's set fall where they do). J starts as the surrogate's Jacobian and is corrected after
 every trial by Broyden's secant update with the measured change (dU -> dY), so an inexact surrogate
-slows the first steps only (on a rig, only by a change that stands out of the measurements'
-noise). A trial that makes the error worse (J_FF measured, or the error at the
+slows the first steps only (on a rig, weighted by the share of the change that is not the measurements'
+noise, `change_share`). A trial that makes the error worse (J_FF measured, or the error at the
 input's bins) is not kept: the next one halves the step from the best input so far and restarts J from
 the surrogate there. No step is longer than half the current input (a trust region).
 
 On a rig every measured figure carries the logger's noise, and near the grid's limit the residual is
-mostly that noise. Two rules keep the trials from chasing it (on the plant, where nothing is noise,
+mostly that noise. These rules keep the trials from chasing it (on the plant, where nothing is noise,
 they leave the trials as they were): a trial is kept unless it is worse by more than `KEEP_WITHIN_SE`
 standard errors of the difference (a lucky low measurement otherwise rejects every trial after it and
 halves the step to nothing), and a step is shortened to the share of it that is not the measurement's
@@ -291,9 +291,7 @@ def signal_share(solve: np.ndarray, step: np.ndarray, se_rows: np.ndarray) -> fl
     1 - E|P n|^2 / |d|^2 (at least 0) for the step d = P e, `solve` = P, and noise n of standard errors
     `se_rows` on the residual's rows [its unit]. Only the part of the residual the input's bins can move
     enters the step, so a grid bin the input cannot lower does not pass for signal."""
-    noise = float(np.sum(solve**2 * se_rows[None, :] ** 2))
-    size = float(step @ step)
-    return max(0.0, 1.0 - noise / size) if size > 0 else 0.0
+    return _not_noise(float(np.sum(solve**2 * se_rows[None, :] ** 2)), float(step @ step))
 
 
 def learning_gain(share: float, averaged: int) -> float:
@@ -312,10 +310,13 @@ def change_share(dy: np.ndarray, se_dy: np.ndarray | None) -> float:
     row's standard error [its unit]; None on the plant: 1) [-]: 1 - sum se_dy^2 / |dy|^2, at least 0, the
     weight of Broyden's secant update from it. A change within the noise would write the noise into the
     Jacobian, divided by the step: the shorter the step, the more."""
-    if se_dy is None:
-        return 1.0
-    size = float(dy @ dy)
-    return max(0.0, 1.0 - float(se_dy @ se_dy) / size) if size > 0 else 0.0
+    return 1.0 if se_dy is None else _not_noise(float(se_dy @ se_dy), float(dy @ dy))
+
+
+def _not_noise(noise: float, size: float) -> float:
+    """1 - noise / size, at least 0 (0 for a size of 0): the share of a squared size that its expected
+    noise does not make up [-]."""
+    return max(0.0, 1.0 - noise / size) if size > 0 else 0.0
 
 
 def returned_trial(history: list[dict], current: dict, match: str) -> dict:
@@ -442,9 +443,10 @@ def _refine_set(task: Task, models, u, bins, how: Correction, weights, measure_f
         lhs = JtJ + damping * np.diag(np.diag(JtJ)) + 1e-15 * np.eye(len(JtJ))
         d = np.linalg.solve(lhs, J.T @ e)
         gain = 1.0  # on the plant: nothing to average
-        if best_se is not None:
+        if best_se is not None:  # P solved apart from d, so that the plant's steps stay bit for bit
             share = signal_share(np.linalg.solve(lhs, J.T), d, (best_se * row_w)[rows])
-            averaged += averaged > 0 or share < NOISE_DOMINATED
+            if averaged or share < NOISE_DOMINATED:
+                averaged += 1
             gain = learning_gain(share, averaged)
         radius = 0.5 * max(float(np.linalg.norm(best_u[mask])), 1e-12)  # trust region: half the input
         if np.linalg.norm(d) > radius:
