@@ -29,20 +29,13 @@ import torch
 
 from harmonicff.modelio import load_generator, load_surrogate
 from harmonicff.objective import feature_weights
+from harmonicff.pipeline.rig_trial import trial_recipe
 from harmonicff.pipeline.task import resolve_task
 from harmonicff.polish import polish
 from harmonicff.references import reference_class_features
 from harmonicff.spectral import analyse, synthesise
 from harmonicff.store import Store
 from harmonicff.virtual_rig import steady_state
-
-
-def tight(recipe):
-    """The recipe with a settling tolerance 100x tighter: the finite differences below move the output by
-    far less than the recipe's tolerance allows a steady state to be off [SI]."""
-    return recipe.model_copy(
-        update={"solver": recipe.solver.model_copy(update={"settle_tol": recipe.solver.settle_tol / 100})}
-    )
 
 
 def steady_spectra(recipe, u: np.ndarray, x0=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -124,7 +117,7 @@ def study(store: Store, n_refs: int, named: list[str], sets: int, iterations: in
     names = [f"class {i}" for i in range(n_refs)] + named
     cand = polish(sur, gen, refs, weights, scale, recipe.validation.polish_iterations)
     u_open, _, set_open = cand.best()
-    plant = tight(recipe)
+    plant = trial_recipe(recipe)  # the tolerance refine's rig trials settle to: 1/100 of the recipe's
     t0 = time.perf_counter()
     fy_open, y_open, _ = steady_spectra(plant, u_open)
     open_loop = max_errors(recipe, refs, y_open)

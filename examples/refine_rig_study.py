@@ -39,14 +39,14 @@ import numpy as np
 from harmonicff.adapters import virtual_adapter
 from harmonicff.pipeline.common import recipe_of
 from harmonicff.pipeline.refine import TRACKING, TRACKING_SE, returned_trial, rig_tracking, run_refine
-from harmonicff.pipeline.rig_trial import RigTrials
+from harmonicff.pipeline.rig_trial import RigTrials, trial_recipe
 from harmonicff.pipeline.validate import run_validate
 from harmonicff.plants import build_plant
 from harmonicff.spectral import synthesise
 from harmonicff.store import MANIFEST, Artifact, Store, read_manifest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from class_limit_study import class_references, max_errors, steady_spectra, tight  # noqa: E402
+from class_limit_study import class_references, max_errors, steady_spectra  # noqa: E402
 
 CLASS_FILE_SAMPLES = 1024  # samples of one period in a class reference's file: its grid part, exactly
 
@@ -104,7 +104,7 @@ def noise_rss(history: list[dict]) -> float:
 
 def rejudge(row: dict, stores: Path, n_class: int) -> dict:
     """A class row's recorded rig trials judged again, none played: each trial's input on the plant at the
-    class-limit study's tolerance (the limit's own, `class_limit_study.tight`) and its tracking from its
+    class-limit study's tolerance (the limit's own, `rig_trial.trial_recipe`'s) and its tracking from its
     record as refine judges it today (`refine.rig_tracking`); the trial refine returned then (the last one
     J_FF kept: stop 47's rule), the one it returns today (`refine.returned_trial`: the lower of the start
     and the last kept one unless another beats it beyond the noise), the lowest tracking (stop 48's rule),
@@ -117,7 +117,7 @@ def rejudge(row: dict, stores: Path, n_class: int) -> dict:
     recipe = recipe_of(art)
     ref = class_references(recipe, n_class)[int(row["reference"].split()[1])]  # the draw depends on its size
     u = np.array([h["u_features"] for h in history])
-    _, y, _ = steady_spectra(tight(recipe), u)
+    _, y, _ = steady_spectra(trial_recipe(recipe), u)
     scale = build_plant(recipe.plant).display_scale
     on_plant = max_errors(recipe, np.repeat(ref[None], len(u), 0), y)
     root = store.root / "rig-runs" / f"refine-{art.key[:16]}"

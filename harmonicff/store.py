@@ -74,6 +74,11 @@ def folder_label(name: str) -> str:
     return ("_" + label[1:] if label.startswith(".") else label) or "_"
 
 
+def is_full_key(key) -> bool:
+    """Whether `key` is a whole artifact key: 64 lowercase hex digits, as `artifact_key` makes them."""
+    return isinstance(key, str) and len(key) == 64 and all(c in "0123456789abcdef" for c in key)
+
+
 def canonical_json(obj) -> str:
     """JSON with sorted keys and no spaces: the bytes a key is the sha256 of."""
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
@@ -97,7 +102,7 @@ def manifest_problems(stage: str, folder_name: str, manifest) -> list[str]:
     if not isinstance(manifest, dict):
         return [f"{MANIFEST}: not a JSON object"]
     key = manifest.get("key")
-    if not isinstance(key, str) or len(key) != 64:
+    if not is_full_key(key):
         return [f"{MANIFEST}: no key"]
     problems = []
     if folder_name != key[:16]:
@@ -105,6 +110,8 @@ def manifest_problems(stage: str, folder_name: str, manifest) -> list[str]:
     config, parents = manifest.get("config"), manifest.get("parents")
     if manifest.get("stage") != stage or not isinstance(config, dict) or not isinstance(parents, dict):
         problems.append(f"{MANIFEST}: stage, config or parents missing")
+    elif not all(isinstance(st, str) and is_full_key(k) for st, k in parents.items()):
+        problems.append(f"{MANIFEST}: a parent is not a stage's full key (a folder name outside the store?)")
     elif artifact_key(stage, STAGE_FORMATS[stage], config, parents) != key:
         problems.append(
             "key mismatch: the recorded config or parents do not hash to the key (edited manifest, or made by "
@@ -188,7 +195,13 @@ class Store:
         return self.root / stage / key[:16]
 
     def get(self, stage: str, key: str) -> Artifact | None:
-        """The artifact of a key, verified against its manifest, or None if there is none."""
+        """The artifact of a full key (64 hex digits), verified against its manifest, or None if there is none.
+        A prefix is refused here (its folder would hold another key, read as corruption): `resolve` takes one."""
+        if not is_full_key(key):
+            raise UserError(
+                f"{key!r} is not a full artifact key (64 hex digits); for a prefix from `harmonicff ls`, "
+                f"resolve it first (Store.resolve, or --from on the command line)"
+            )
         path = self.folder(stage, key)
         man = path / MANIFEST
         if not man.is_file():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import zarr
 
-from harmonicff.errors import IntegrityError
+from harmonicff.errors import IntegrityError, UserError
 from harmonicff.pipeline.simulate import run_simulate, simulate_config
 from harmonicff.pipeline.spectra import run_spectra
 from harmonicff.recipes import load_recipe
@@ -80,6 +80,19 @@ def test_simulate_artifact_contents(tmp_path, plant):
     feats = design(rec.grid, rec.excitation).features(rec.grid.harmonics)
     assert np.max(np.abs(s["U"][:] - feats)) < 1e-10
     assert s["usable"][:].sum() == (conv & ~div).sum()
+
+
+def test_get_takes_a_full_key_and_says_what_to_do_with_a_prefix(tmp_path):
+    """Store.get of a prefix (what `harmonicff ls` prints) is refused as a prefix, not read as a corrupt
+    folder (the folder is named by the prefix and holds the full key); a full key of nothing is None."""
+    st = Store(tmp_path)
+    art = run_simulate(small("friction"), st).artifact
+    assert st.get("simulate", art.key).path == art.path
+    for prefix in (art.key[:16], art.key[:63], art.key.upper(), "../" + art.key[3:]):
+        with pytest.raises(UserError, match="not a full artifact key.*resolve"):
+            st.get("simulate", prefix)
+    assert st.resolve(art.key[:16]).key == art.key
+    assert st.get("simulate", "0" * 64) is None
 
 
 def test_latest_parent_of_same_plant(tmp_path):

@@ -13,12 +13,12 @@ import pytest
 from typer.testing import CliRunner
 
 from harmonicff.cli import app
-from harmonicff.errors import UserError
+from harmonicff.errors import IntegrityError, UserError
 from harmonicff.pipeline.export import c_comment_text
 from harmonicff.pipeline.refine import run_refine
 from harmonicff.pipeline.validate import run_validate
 from harmonicff.recipes import load_recipe
-from harmonicff.store import MANIFEST, Store, manifest_digest
+from harmonicff.store import MANIFEST, STAGE_FORMATS, Store, artifact_key, manifest_digest
 from harmonicff.units import factor
 
 from .conftest import PLANTS, REPO, cli, dump_toml, tree_snapshot
@@ -91,6 +91,24 @@ def test_edited_config_is_a_key_mismatch(quick_runs, tmp_path):
     assert crash is None and code == 2 and "key mismatch" in out, out
     code, out, _ = invoke("fit-generator", "--store", st.root, "--quiet")
     assert code == 2 and "surrogate" in out
+
+
+def test_a_manifest_whose_parent_is_a_path_is_refused_not_followed(quick_runs, tmp_path):
+    """A colleague's artifact that names a folder outside the store as its parent, hashed and digested as
+    harmonicff would (so its key is consistent): verification refuses it before any path is built from it."""
+    st = copy_store(quick_runs, tmp_path)
+    art = st.artifacts("surrogate")[0]
+    m = json.loads((art.path / MANIFEST).read_text())
+    m["parents"]["spectra"] = "../../../../../tmp/" + "0" * 46
+    m["key"] = artifact_key("surrogate", STAGE_FORMATS["surrogate"], m["config"], m["parents"])
+    m["manifest_sha256"] = manifest_digest(m)
+    moved = art.path.parent / m["key"][:16]
+    art.path.rename(moved)
+    (moved / MANIFEST).write_text(json.dumps(m))
+    with pytest.raises(IntegrityError, match="a parent is not a stage's full key"):
+        st.get("surrogate", m["key"])
+    code, out, crash = invoke("verify", "--all", "--store", st.root)
+    assert crash is None and code == 2 and "a parent is not a stage's full key" in out, out
 
 
 @pytest.mark.parametrize("damage", ["truncate", "keyless", "list"])
