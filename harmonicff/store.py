@@ -117,8 +117,27 @@ def manifest_problems(stage: str, folder_name: str, manifest) -> list[str]:
             "key mismatch: the recorded config or parents do not hash to the key (edited manifest, or made by "
             "another format version)"
         )
+    problems += shape_problems(manifest)
     if manifest.get("manifest_sha256") != manifest_digest(manifest):
         problems.append(f"{MANIFEST}: digest mismatch (edited metrics, files or recipe) or no digest")
+    return problems
+
+
+# what a manifest's fields must be where harmonicff reads them (present or not, as the stage wrote it)
+_TEXT_FIELDS = ("plant", "scale", "created", "harmonicff_version", "source")
+_TABLE_FIELDS = ("metrics", "recipe", "rig")
+
+
+def shape_problems(manifest: dict) -> list[str]:
+    """A manifest's fields of the wrong kind (a number where the file table or a name belongs): a stage
+    writes each as a table or text, so another kind is an edit, and readers (`ls`, `verify`, the stages)
+    must not be handed it."""
+    files = manifest.get("files")
+    problems = []
+    if not isinstance(files, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
+        problems.append(f"{MANIFEST}: files is not a table of file names and digests")
+    problems += [f"{MANIFEST}: {f} is not text" for f in _TEXT_FIELDS if not isinstance(manifest.get(f, ""), str)]
+    problems += [f"{MANIFEST}: {f} is not a table" for f in _TABLE_FIELDS if not isinstance(manifest.get(f, {}), dict)]
     return problems
 
 
@@ -306,9 +325,16 @@ class Store:
                 return a
         what = " or ".join(stages) + " artifact" + (f" for plant {plant!r}" if plant else "")
         make = " or ".join(f"`harmonicff {REGISTRY[s].command}`" for s in stages if s in REGISTRY)
+        broken = [b for st in stages for b in self.broken(st)]
+        failed = (
+            f" ({len(broken)} failed verification and {'was' if len(broken) == 1 else 'were'} not used, e.g. "
+            f"{broken[0][0].parent.name}/{broken[0][0].name}: {broken[0][1]}; `harmonicff verify --all` lists them)"
+            if broken
+            else ""
+        )
         raise UserError(
-            f"no {what} in store {self.root}: run {make or 'the stage that makes it'} first (or `harmonicff "
-            f"run`), or pass --from KEY"
+            f"no {what} in store {self.root}{failed}: run {make or 'the stage that makes it'} first (or "
+            f"`harmonicff run`), or pass --from KEY"
         )
 
     def _found_marker(self, art: Artifact) -> Path:

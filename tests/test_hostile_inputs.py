@@ -503,3 +503,43 @@ def test_import_fills_gaps_of_at_most_a_tenth_of_a_period(tmp_path, gap, ok):
     if not ok:
         assert "--max-gap" in out and "more than a tenth of a period (20 of 200 samples" in out, out
         assert not store.exists() or not list(store.rglob("manifest.json"))
+
+
+# ------------------------------------------------------------------------------------ a store's manifests
+MANIFEST_FIELDS = ["key", "stage", "config", "parents", "manifest_sha256", "files", "metrics", "recipe", "plant"]
+
+
+@pytest.mark.parametrize("rehash", [False, True])
+@given(field=st.sampled_from(MANIFEST_FIELDS), value=HOSTILE)
+def test_store_manifests(quick_runs, rehash, field, value):
+    """A surrogate manifest of someone else's store with one field hostile, its digest (and, where its
+    config and parents are still tables, its key and folder) recomputed to match or not: verify, ls and
+    fit-generator read it as data: no traceback; an artifact that fails verification is named (exit 2)
+    and never read; one a hostile parent list names a path is refused, not followed."""
+    from harmonicff.store import MANIFEST, STAGE_FORMATS, artifact_key, manifest_digest
+
+    src = quick_runs["friction"][0]
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "store"
+        shutil.copytree(src.root, root, symlinks=True)
+        art = next(p for p in (root / "surrogate").iterdir() if (p / MANIFEST).is_file())
+        m = json.loads((art / MANIFEST).read_text())
+        m[field] = value
+        folder = art
+        if rehash:
+            if field not in ("key", "stage") and isinstance(m["config"], dict) and isinstance(m["parents"], dict):
+                m["key"] = artifact_key("surrogate", STAGE_FORMATS["surrogate"], m["config"], m["parents"])
+                folder = art.parent / m["key"][:16]
+                art.rename(folder)
+            m["manifest_sha256"] = manifest_digest(m)
+        (folder / MANIFEST).write_text(json.dumps(m))
+        code, out, crash = invoke("verify", "--all", "--store", root)
+        assert crash is None and code in (0, 2), out
+        if field == "parents" and not (isinstance(value, dict) and not value):
+            assert code == 2, out  # no hostile value here is a table of stages' full keys
+        code_ls, out_ls, crash = invoke("ls", "--store", root)
+        assert crash is None and code_ls in (0, 2), out_ls
+        code_fg, out_fg, crash = invoke("fit-generator", "--store", root, "--quiet")
+        assert crash is None and code_fg in (0, 2), out_fg
+        if code == 2:
+            assert code_fg == 2 and folder.name in out_fg, out_fg  # never trained from, and named
