@@ -87,10 +87,15 @@ def test_the_class_limit_studys_plant_lm_finds_the_limit_refine_and_limits_md_fi
     st = quick_runs["friction"][0]
     res = study.study(st, 1, ["sin10deg"], 1, 8)
     row = res["rows"][-1]
-    refined = run_refine(st, ref_name="sin10deg", trials=10).metrics
+    res_refine = run_refine(st, ref_name="sin10deg", trials=10)
+    refined = res_refine.metrics
+    last = json.loads((res_refine.artifact.path / "report.json").read_text())["history"][-1]
     assert row["open_loop"] > 10 * row["limit"]
     assert row["open_loop"] == pytest.approx(refined.initial_max_abs_error, rel=1e-3)  # the same input
-    assert row["limit"] == pytest.approx(refined.max_abs_error, rel=1e-3)
+    # both solve the grid's least squares: refine's last trial is at the LM's optimum; what refine returns
+    # is the trial with the lowest max |e| (one on the way there may be lower: 0.1262 against 0.1268)
+    assert last["j_ff_measured"] < 1e-12 and row["limit"] == pytest.approx(last["max_abs_error"], rel=1e-5)
+    assert refined.max_abs_error <= last["max_abs_error"]
     assert row["limit"] == pytest.approx(0.127, rel=0.02)
     assert res["class_references"] == 1 and res["rows"][0]["limit"] <= res["rows"][0]["open_loop"]
 
