@@ -16,6 +16,9 @@ trials they recorded, as refine judges them now, with `--store` the folder their
 trial on the plant at the limit's own tolerance beside its tracking from the rig's record; nothing is
 played (`--figure` draws the first row's store's rows at `--rig-periods` from them).
 
+`--summary` prints, for each generator with class rows in `--out`, how many of the class-limit study's
+references are within 1.2x their limit, each at its best refined row or, if none, its open loop.
+
 `--class N` refines the N references of the class `class_limit_study.py` draws (validate's seed: no
 stage trained on them; `--only I J` picks some by index), each as a reference file of one period;
 `--limits` names that study's JSON, and each row gets its reference's limit from the result of the same
@@ -196,6 +199,35 @@ def with_limits(rows: list[dict], limits: list[dict]) -> None:
                 row["after_ratio"] = row["after_max_abs_error"] / lim["limit"]
 
 
+def class_summary(rows: list[dict], limits: list[dict], within: float = 1.2) -> list[dict]:
+    """Each generator of the class-limit study's `limits` with class rows in `rows`: every class reference
+    at its best refined ratio over the rows of it (any sets and periods) or, where none was refined, at
+    its open loop (the study's); how many are within `within` x their limit, the ratios' median and max,
+    the excess over the limit (median and max, [the report unit]) and the refined rows' rig seconds."""
+    out = []
+    for res in limits:
+        mine = [r for r in rows if r["generator"] == res["generator"] and "after_ratio" in r]
+        if not mine:
+            continue
+        per_ref = []
+        for lim in (r for r in res["rows"] if r["reference"].startswith("class ")):
+            refined = [r for r in mine if r["reference"] == lim["reference"]]
+            best = min(refined, key=lambda r: r["after_ratio"]) if refined else None
+            after = best["after_max_abs_error"] if best else lim["open_loop"]
+            per_ref.append((lim["reference"], after / lim["limit"], max(after - lim["limit"], 0.0), best))
+        ratio = np.array([p[1] for p in per_ref])
+        excess = np.array([p[2] for p in per_ref])
+        rig = [p[3]["rig_seconds"] for p in per_ref if p[3]]
+        out.append({
+            "generator": res["generator"], "store": res.get("store"), "references": len(per_ref),
+            "refined": len(rig), "within": int(np.sum(ratio <= within)), "ratio_median": float(np.median(ratio)),
+            "ratio_max": float(ratio.max()), "excess_median": float(np.median(excess)),
+            "excess_max": float(excess.max()), "rig_seconds": [min(rig), max(rig)],
+            "misses": [p[0] for p in per_ref if p[1] > within],
+        })  # fmt: skip
+    return out
+
+
 def figure(rows: list[dict], path: Path) -> None:
     """`draw(rows)` saved as a PNG at `path`."""
     import matplotlib.pyplot as plt
@@ -251,7 +283,7 @@ def case(row: dict) -> tuple:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--store", type=Path, required=True)
+    ap.add_argument("--store", type=Path, default=None, help="the campaign's store (not with --summary)")
     ap.add_argument("--refs", nargs="+", default=[], help="named references")
     ap.add_argument("--class", dest="n_class", type=int, default=0, help="the class-limit study's N class references")
     ap.add_argument("--only", type=int, nargs="+", default=None, help="with --class: these of them (index)")
@@ -271,7 +303,20 @@ def main() -> None:
         "of their stores, and write them here; nothing is played. With --figure, the first row's store's rows "
         "at --rig-periods are drawn, on the plant at the limit's tolerance",
     )
+    ap.add_argument(
+        "--summary",
+        action="store_true",
+        help="print each generator's class from the rows of --out and --limits (`class_summary`); nothing is played",
+    )
     a = ap.parse_args()
+    if a.summary:
+        if not (a.out and a.limits):
+            ap.error("--summary reads --out (the rows) and --limits (the class-limit study)")
+        for line in class_summary(json.loads(a.out.read_text()), json.loads(a.limits.read_text())):
+            print(json.dumps(line))
+        return
+    if a.store is None:
+        ap.error("--store is needed to refine or rejudge")
     if a.rejudge:
         if a.n_class < 1:
             ap.error("--rejudge needs --class N, the draw its rows were refined from")

@@ -247,6 +247,37 @@ def test_the_refine_rig_study_refines_the_class_limit_studys_references_as_files
     assert study.noise_rss(history) == pytest.approx(0.05)  # the median trial's sqrt(0.03^2 + 0.04^2)
 
 
+def test_the_refine_rig_studys_summary_counts_each_class_reference_once_at_its_best_or_open_loop():
+    """refine_rig_study.class_summary: a reference refined twice counts once, at its better row; one not
+    refined counts at the class-limit study's open loop; another generator's rows and named references are
+    not counted."""
+    study = _example("refine_rig_study")
+    limits = [
+        {"generator": "g", "store": "s", "rows": [
+            {"reference": "class 0", "limit": 0.01, "open_loop": 0.15},
+            {"reference": "class 1", "limit": 1.0, "open_loop": 1.10},
+            {"reference": "class 2", "limit": 0.5, "open_loop": 0.70},
+            {"reference": "twoharm", "limit": 1.35, "open_loop": 9.0},
+        ]},
+        {"generator": "other", "rows": [{"reference": "class 0", "limit": 1.0, "open_loop": 1.0}]},
+    ]  # fmt: skip
+
+    def row(ref, after, rig, gen="g"):
+        return {"generator": gen, "reference": ref, "after_max_abs_error": after, "after_ratio": 0.0,
+                "rig_seconds": rig}  # fmt: skip
+
+    rows = [row("class 0", 0.0143, 109.0), row("class 0", 0.0106, 234.0), row("class 2", 0.80, 60.0),
+            row("class 1", 0.5, 1.0, gen="h")]  # fmt: skip
+    for r in rows:
+        r["after_ratio"] = r["after_max_abs_error"] / {"class 0": 0.01, "class 1": 1.0, "class 2": 0.5}[r["reference"]]
+    (line,) = study.class_summary(rows, limits)
+    assert line["references"] == 3 and line["refined"] == 2 and line["misses"] == ["class 2"]
+    assert line["within"] == 2  # class 0 at 1.06 (its better row), class 1 at its open loop 1.10
+    assert line["ratio_max"] == pytest.approx(1.6) and line["ratio_median"] == pytest.approx(1.1)
+    assert line["excess_max"] == pytest.approx(0.3) and line["excess_median"] == pytest.approx(0.1)
+    assert line["rig_seconds"] == [60.0, 234.0]
+
+
 @pytest.mark.parametrize("plant", PLANTS)
 def test_the_class_limit_study_says_what_f_predicts_and_how_far_it_is_from_the_plant(plant):
     """class_limit_study.surrogate_account: an F whose output is the plant's spectrum plus a DC offset d
