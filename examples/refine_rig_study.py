@@ -206,7 +206,11 @@ def class_summary(rows: list[dict], limits: list[dict], within: float = 1.2) -> 
     the excess over the limit (median and max, [the report unit]) and the refined rows' rig seconds."""
     out = []
     for res in limits:
-        mine = [r for r in rows if r["generator"] == res["generator"] and "after_ratio" in r]
+        mine = [
+            r
+            for r in rows
+            if r["generator"] == res["generator"] and "after_ratio" in r and r["reference"].startswith("class ")
+        ]
         if not mine:
             continue
         per_ref = []

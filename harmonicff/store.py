@@ -382,8 +382,8 @@ class Store:
         """Problems found when recomputing every digest of the manifest (empty list = intact)."""
         problems = manifest_problems(art.stage, art.path.name, art.manifest)
         want = art.manifest.get("files", {})
-        if not isinstance(want, dict):
-            return [*problems, f"{MANIFEST}: files is not a table"]
+        if not isinstance(want, dict):  # manifest_problems has said so (shape_problems): nothing to compare
+            return problems
         have = digest_tree(art.path)
         for name, digest in want.items():
             if name not in have:
