@@ -63,7 +63,7 @@ def smoke_note(results) -> None:
     the data came from a rig, and repeat what a cache hit's validate warned of when it was built (on stderr)."""
     for line in recorded_warnings(results):
         err.print(line, highlight=False, style="yellow")
-    sources = {(getattr(r.metrics, "data", None) or {}).get("source", "") for r in results}
+    sources = {getattr(getattr(r.metrics, "data", None), "source", "") for r in results}
     for note in (scale_note({r.artifact.manifest.get("scale", "") for r in results}), model_note(sources)):
         if note:
             err.print(note, highlight=False, style="yellow")

@@ -8,7 +8,7 @@ given (`extra="allow"`), so a manifest holds everything a stage measured.
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, field_validator, model_serializer, model_validator
 
 # what refine's trials can match (refine --match): every bin of the grid, or the input's own bins
 REFINE_MATCHES = ("input-bins", "grid")
@@ -68,9 +68,53 @@ class ImportMetrics(StageMetrics):
     input_gain: float | None = None
     input_gain_off: bool = False
 
+    # detail: what the checks found and what the recordings were (the defaults: a manifest from before)
+    native_samples_per_period: float | None = None  # at the recordings' own rate [-]
+    filled_samples: int = 0  # missing samples filled by the spline, in the usable recordings
+    recordings_with_filled_samples: int = 0
+    clipped_u: int = 0  # samples at the input's or output's range [-]
+    clipped_y: int = 0
+    drift_max: float | None = None  # change between the first and last period analysed [-, relative]
+    drift_median: float | None = None
+    recorded_before_settle_s: int = 0  # recordings analysed from before the settling time
+    settled_by_rig: bool = False
+    snr_db_y_median: float | None = None  # estimated from the spread between periods [dB]
+    snr_db_y_p05: float | None = None
+    snr_db_u_median: float | None = None
+    snr_db_bin_y_median: list[float | None] = []  # per grid bin [dB]
+    units: dict[str, str] = {}  # the recordings' units, "u" and "y"
+    ignored_files: int = 0
+    source: str = ""  # the folder the recordings came from
+
     def headline(self) -> str:
         rig = "" if self.rig_seconds is None else f", {self.rig_seconds / 3600:.3g} h of rig time"
         return f"{self.usable} usable / {self.signals} recordings{rig}"
+
+
+class CalibrationRecord(BaseModel):
+    """What `CampaignMetrics.calibration` holds: the prior's parameters fitted to round 0 (params, from
+    start [SI], each > 0), the misfit before and after and the recordings' noise alone [unit], how many
+    recordings, evaluations and seconds, and the parameters left at a bound."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    params: dict[str, float]
+    start: dict[str, float]
+    rms_start: float
+    rms_fitted: float
+    rms_noise: float | None = None
+    signals: int
+    evaluations: int
+    seconds: float
+    at_bound: list[str]
+
+    @model_validator(mode="after")
+    def _one_set_of_parameters(self) -> CalibrationRecord:
+        if set(self.params) != set(self.start) or not set(self.at_bound) <= set(self.params):
+            raise ValueError("params, start and at_bound must name the same parameters")
+        if not all(v > 0 for v in self.start.values()):
+            raise ValueError("every start value must be > 0")
+        return self
 
 
 def calibration_line(cal: dict, unit: str) -> str:
@@ -103,6 +147,13 @@ class CampaignMetrics(StageMetrics):
     # [unit]: the model's output spectra against the recorded, before and after; rms_noise [unit]: what
     # the recordings' noise alone leaves; evaluations, seconds)
     calibration: dict | None = None
+
+    @field_validator("calibration")
+    @classmethod
+    def _a_calibration_record(cls, cal: dict | None) -> dict | None:
+        # kept a dict (what callers and calibration_line read), checked as the record a stage writes: strictly,
+        # as the campaign stage writes it, so text where a figure belongs is refused, not coerced
+        return None if cal is None else CalibrationRecord.model_validate(cal, strict=True).model_dump()
 
     def headline(self) -> str:
         return (
@@ -179,6 +230,37 @@ class GeneratorMetrics(TrainedMetrics):
         return f"MSE train {self.mse(self.train_mse)}, val {self.mse(self.val_mse)}; {self.references} references"
 
 
+class DataLineage(BaseModel):
+    """Where a validated generator's training data came from (`pipeline.common.data_lineage`): the lineage
+    root's stage and key, its data-quality figures (`pipeline.common.DATA_KEYS`, those it has), and for
+    recordings the folder they were read from."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    source: str
+    key: str
+    signals: int | None = None
+    usable: int | None = None
+    flagged: int | None = None
+    periods: int | None = None
+    resampled: bool | None = None
+    filled_samples: int | None = None
+    rejected_missing: int | None = None
+    rejected_clipped: int | None = None
+    rejected_short: int | None = None
+    drifting: int | None = None
+    snr_db_y_median: float | None = None  # [dB]
+    snr_db_y_p05: float | None = None
+    snr_db_u_median: float | None = None
+    rig_seconds: float | None = None  # [s]
+    recordings: str | None = None
+
+    @model_serializer(mode="wrap")
+    def _figures_it_has(self, handler) -> dict:
+        # a root has only some of the figures: the manifest lists those, as data_lineage gave them
+        return {k: v for k, v in handler(self).items() if v is not None}
+
+
 class ClassErrors(StageMetrics):
     """Tracking over validation references of the training class, played on the plant: MSEs in `unit`²."""
 
@@ -232,6 +314,9 @@ class ValidateMetrics(TrackingErrors):
     analytic_max_abs_error: float | None = None
     analytic_rms_error: float | None = None
     validation_references: ClassErrors | None = None
+    data: DataLineage | None = None  # None: a manifest from before it
+    # the polished input's component bins and its J_FF through F, keyed jff_<unit>2 (empty: not polished)
+    polish: dict[str, float | list[int]] = {}
 
 
 class RefinedSet(BaseModel):

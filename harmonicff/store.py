@@ -25,9 +25,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from filelock import FileLock, ReadWriteLock, Timeout
+from pydantic import ValidationError
 
 from ._version import __version__
 from .errors import IntegrityError, UserError
+from .results import METRICS
 
 
 @dataclass(frozen=True)
@@ -129,15 +131,28 @@ _TABLE_FIELDS = ("metrics", "recipe", "rig")
 
 
 def shape_problems(manifest: dict) -> list[str]:
-    """A manifest's fields of the wrong kind (a number where the file table or a name belongs): a stage
-    writes each as a table or text, so another kind is an edit, and readers (`ls`, `verify`, the stages)
-    must not be handed it."""
+    """A manifest's fields of the wrong kind (a number where the file table or a name belongs, text where
+    a count belongs): a stage writes each as a table or text, and its metrics as its stage's model
+    (`results.METRICS`), so another kind is an edit, and readers (`ls`, `verify`, the stages) must not be
+    handed it."""
     files = manifest.get("files")
     problems = []
     if not isinstance(files, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
         problems.append(f"{MANIFEST}: files is not a table of file names and digests")
     problems += [f"{MANIFEST}: {f} is not text" for f in _TEXT_FIELDS if not isinstance(manifest.get(f, ""), str)]
     problems += [f"{MANIFEST}: {f} is not a table" for f in _TABLE_FIELDS if not isinstance(manifest.get(f, {}), dict)]
+    metrics, model = manifest.get("metrics", {}), METRICS.get(manifest.get("stage"))
+    if isinstance(metrics, dict) and model is not None:
+        try:  # strict: a count written as text or a float is an edit, not something to coerce
+            model.model_validate(metrics, strict=True)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(x) for x in first["loc"]) or "metrics"
+            problems.append(
+                f"{MANIFEST}: metrics.{where} is not what the {manifest['stage']} stage writes ({first['msg']}"
+                + (f"; {exc.error_count() - 1} more" if exc.error_count() > 1 else "")
+                + ")"
+            )
     return problems
 
 

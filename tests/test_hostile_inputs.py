@@ -543,3 +543,63 @@ def test_store_manifests(quick_runs, rehash, field, value):
         assert crash is None and code_fg in (0, 2), out_fg
         if code == 2:
             assert code_fg == 2 and folder.name in out_fg, out_fg  # never trained from, and named
+
+
+# a figure of each stage's metrics that a later reader computes from or formats (`stage`, path in metrics)
+METRIC_FIGURES = [
+    ("spectra", "usable"),
+    ("spectra", "offgrid_energy_y_max"),
+    ("surrogate", "unit"),
+    ("surrogate", "test_mse"),
+    ("generator", "warnings"),
+    ("generator", "reference_coverage"),
+    ("validate", "max_abs_error"),
+    ("validate", "warnings"),
+    ("validate", "data"),
+    ("validate", "data.signals"),
+    ("validate", "polish"),
+]
+NEXT_STAGE = {
+    "spectra": ["fit-surrogate"],
+    "surrogate": ["fit-generator"],
+    "generator": ["validate", "--ref", "sin10deg"],
+    "validate": ["validate", "--ref", "sin10deg"],  # the reference quick_runs validated: a cache hit
+}
+
+
+@given(where=st.sampled_from(METRIC_FIGURES), value=HOSTILE)
+def test_store_manifest_metrics(quick_runs, where, value):
+    """One figure of a colleague's manifest's metrics hostile and its digest recomputed (metrics are not in
+    the key, so key and folder still hold): verify, ls, the next stage (building from it, or validate's
+    cache hit reading it back) and export read it as data: no traceback; an artifact that fails
+    verification is named (exit 2) and never built from."""
+    from harmonicff.store import MANIFEST, manifest_digest
+
+    stage, path = where
+    src = quick_runs["friction"][0]
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "store"
+        shutil.copytree(src.root, root, symlinks=True)
+        if stage != "validate":  # so the next stage builds from the hostile artifact
+            order = list(NEXT_STAGE)
+            for later in order[order.index(stage) + 1 :]:
+                shutil.rmtree(root / later, ignore_errors=True)
+        art = next(p for p in (root / stage).iterdir() if (p / MANIFEST).is_file())
+        m = json.loads((art / MANIFEST).read_text())
+        *outer, name = path.split(".")
+        table = m["metrics"]
+        for k in outer:
+            table = table[k]
+        table[name] = value
+        m["manifest_sha256"] = manifest_digest(m)
+        (art / MANIFEST).write_text(json.dumps(m))
+        code, out, crash = invoke("verify", "--all", "--store", root)
+        assert crash is None and code in (0, 2), out
+        code_ls, out_ls, crash = invoke("ls", "--store", root)
+        assert crash is None and code_ls in (0, 2), out_ls
+        code_next, out_next, crash = invoke(*NEXT_STAGE[stage], "--store", root, "--quiet")
+        assert crash is None and code_next in (0, 2), out_next
+        if code == 2:
+            assert code_next == 2 and art.name in out_next, out_next  # never built from, and named
+        code_ex, out_ex, crash = invoke("export", "--out", Path(tmp) / "ff.csv", "--store", root)
+        assert crash is None and code_ex in (0, 2), out_ex

@@ -111,6 +111,75 @@ def test_a_manifest_whose_parent_is_a_path_is_refused_not_followed(quick_runs, t
     assert crash is None and code == 2 and "a parent is not a stage's full key" in out, out
 
 
+@pytest.mark.parametrize("plant", PLANTS)
+@pytest.mark.parametrize("value", ["400", 1e308 * 10, None, [1, 2]])
+def test_a_count_of_the_wrong_kind_in_a_manifests_metrics_fails_verification(quick_runs, tmp_path, plant, value):
+    """A colleague's spectra artifact whose `usable` count is text, infinite, missing or a list, its digest
+    recomputed (metrics are not part of the key): fit-surrogate's memory check read it with int() and
+    crashed with a traceback. Verification now checks the metrics as the stage's model, strictly, so the
+    artifact is named as failing and nothing is trained from it."""
+    st = copy_store(quick_runs, tmp_path, plant)
+    for later in ("surrogate", "generator", "validate"):
+        shutil.rmtree(st.root / later, ignore_errors=True)  # so fit-surrogate builds from the spectra
+    art = st.artifacts("spectra")[0]
+    m = json.loads((art.path / MANIFEST).read_text())
+    m["metrics"]["usable"] = value
+    m["manifest_sha256"] = manifest_digest(m)
+    (art.path / MANIFEST).write_text(json.dumps(m))
+    code, out, crash = invoke("verify", "--all", "--store", st.root)
+    assert crash is None and code == 2 and "metrics.usable is not what the spectra stage writes" in out, out
+    code, out, crash = invoke("fit-surrogate", "--store", st.root, "--quiet")
+    assert crash is None and code == 2 and art.short in out and "failed verification" in out, out
+    assert not (st.root / "surrogate").exists() or not list((st.root / "surrogate").glob("*/manifest.json"))
+    code, out, crash = invoke("ls", "--store", st.root)
+    assert crash is None and art.short in out, out
+
+
+def test_a_campaigns_calibration_must_name_one_set_of_parameters():
+    """calibration_line divides each fitted parameter by its start: a manifest whose start lacks one (or is
+    0) was a KeyError or ZeroDivisionError in the terminal; the stage's model refuses it, and so
+    verification does."""
+    from pydantic import ValidationError
+
+    from harmonicff.results import CampaignMetrics, calibration_line
+
+    good = {
+        "params": {"a1": 2.0},
+        "start": {"a1": 1.0},
+        "rms_start": 0.5,
+        "rms_fitted": 0.1,
+        "rms_noise": None,
+        "signals": 64,
+        "evaluations": 30,
+        "seconds": 12.0,
+        "at_bound": ["a1"],
+    }
+    base = {
+        "unit": "deg",
+        "rounds": 1,
+        "signals": 64,
+        "usable": 64,
+        "rig_seconds": 100.0,
+        "rig_seconds_per_signal_median": 1.5,
+        "rig_seconds_per_signal_p90": 1.6,
+        "rig_seconds_per_signal_max": 2.0,
+        "new_data_mse": [None],
+        "round_signals": [64],
+        "round_rig_seconds": [100.0],
+    }
+    m = CampaignMetrics.model_validate({**base, "calibration": good}, strict=True)
+    assert calibration_line(m.calibration, "deg").startswith("a1 x2 of the rough values; misfit 0.5 -> 0.1 deg")
+    for bad in (
+        {**good, "start": {}},
+        {**good, "start": {"a1": 0.0}},
+        {**good, "at_bound": ["beta"]},
+        {**good, "rms_start": "0.5"},
+        {**good, "extra": 1},
+    ):
+        with pytest.raises(ValidationError):
+            CampaignMetrics.model_validate({**base, "calibration": bad}, strict=True)
+
+
 @pytest.mark.parametrize("damage", ["truncate", "keyless", "list"])
 def test_broken_manifest_is_an_error_of_that_artifact_only(quick_runs, tmp_path, damage):
     st = copy_store(quick_runs, tmp_path)

@@ -670,16 +670,16 @@ def _calibration(
             f"{len(U)} usable recordings (each evaluation plays them all on the rough model)"
         )
         cal = calibrate_plant(recipe, dict(plan.prior_params), U[rows], Y[rows], max_ratio=CALIBRATION_RATIO)
-        note = {
-            "params": cal.params,
-            "start": cal.start,
-            "rms_start": cal.rms_start * display_scale,
-            "rms_fitted": cal.rms_fitted * display_scale,
+        note = {  # the kinds CampaignMetrics' CalibrationRecord asks for, strictly
+            "params": {n: float(v) for n, v in cal.params.items()},
+            "start": {n: float(v) for n, v in cal.start.items()},
+            "rms_start": float(cal.rms_start * display_scale),
+            "rms_fitted": float(cal.rms_fitted * display_scale),
             "rms_noise": rms_noise,
-            "signals": cal.signals,
-            "evaluations": cal.evaluations,
-            "seconds": cal.seconds,
-            "at_bound": list(cal.at_bound),
+            "signals": int(cal.signals),
+            "evaluations": int(cal.evaluations),
+            "seconds": float(cal.seconds),
+            "at_bound": [str(n) for n in cal.at_bound],
         }
         write_text_in(root, CALIBRATION_JSON, json.dumps(note, indent=2))
     note["rms_noise"] = rms_noise
