@@ -16,8 +16,13 @@ trials they recorded, as refine judges them now, with `--store` the folder their
 trial on the plant at the limit's own tolerance beside its tracking from the rig's record; nothing is
 played (`--figure` draws the first row's store's rows at `--rig-periods` from them).
 
-`--summary` prints, for each generator with class rows in `--out`, how many of the class-limit study's
-references are within 1.2x their limit, each at its best refined row or, if none, its open loop.
+`--summary` prints, for each generator with class rows in `--out` (and `--rows`), how many of the
+class-limit study's references are within 1.2x their limit, each at its best refined row or, if none, its
+open loop; `--figure` then draws `--seed`'s generator's best row of each reference refined:
+
+    python examples/refine_rig_study.py --summary --out docs/results/eha/refine_class_stop51.json \
+        --rows docs/results/eha/refine_class_stop50.json docs/results/eha/refine_class_stop49.json \
+        --limits docs/results/eha/class_limit.json --seed 1 --figure docs/results/eha/refine_class_stop51.png
 
 `--class N` refines the N references of the class `class_limit_study.py` draws (validate's seed: no
 stage trained on them; `--only I J` picks some by index), each as a reference file of one period;
@@ -232,6 +237,24 @@ def class_summary(rows: list[dict], limits: list[dict], within: float = 1.2) -> 
     return out
 
 
+def best_rows(rows: list[dict], generator: str) -> list[dict]:
+    """The generator's best row of each class reference refined (its lowest ratio over any sets and
+    periods, as `class_summary` counts it), in class order, each named with the levers it took (periods
+    a trial other than 16, sets other than 1): what `--summary --figure` draws."""
+    best = {}
+    for r in rows:
+        if r["generator"] == generator and "after_ratio" in r and r["reference"].startswith("class "):
+            if r["reference"] not in best or r["after_ratio"] < best[r["reference"]]["after_ratio"]:
+                best[r["reference"]] = r
+    out = []
+    for name, r in sorted(best.items(), key=lambda kv: int(kv[0].split()[1])):
+        levers = ([f"{r['rig_periods']} periods"] if r.get("rig_periods", 4) != 16 else []) + (
+            [f"{r['sets']} sets"] if r.get("sets", 1) > 1 else []
+        )
+        out.append({**r, "reference": name + (f" ({', '.join(levers)})" if levers else "")})
+    return out
+
+
 def figure(rows: list[dict], path: Path) -> None:
     """`draw(rows)` saved as a PNG at `path`."""
     import matplotlib.pyplot as plt
@@ -310,14 +333,22 @@ def main() -> None:
     ap.add_argument(
         "--summary",
         action="store_true",
-        help="print each generator's class from the rows of --out and --limits (`class_summary`); nothing is played",
+        help="print each generator's class from the rows of --out (and --rows) and --limits (`class_summary`); "
+        "nothing is played. With --figure, --seed's generator's best row of each class reference is drawn",
     )
+    ap.add_argument("--rows", type=Path, nargs="+", default=[], help="with --summary: more JSON lists of rows")
     a = ap.parse_args()
     if a.summary:
         if not (a.out and a.limits):
             ap.error("--summary reads --out (the rows) and --limits (the class-limit study)")
-        for line in class_summary(json.loads(a.out.read_text()), json.loads(a.limits.read_text())):
+        rows = [r for f in (a.out, *a.rows) for r in json.loads(f.read_text())]
+        for line in class_summary(rows, json.loads(a.limits.read_text())):
             print(json.dumps(line))
+        if a.figure:
+            gens = {r["generator"] for r in rows if r.get("seed") == a.seed and r["reference"].startswith("class ")}
+            if len(gens) != 1:
+                ap.error(f"--figure with --summary draws one generator: the rows of --seed {a.seed} name {len(gens)}")
+            figure(best_rows(rows, gens.pop()), a.figure)
         return
     if a.store is None:
         ap.error("--store is needed to refine or rejudge")

@@ -276,6 +276,15 @@ def test_the_refine_rig_studys_summary_counts_each_class_reference_once_at_its_b
     assert line["ratio_max"] == pytest.approx(1.6) and line["ratio_median"] == pytest.approx(1.1)
     assert line["excess_max"] == pytest.approx(0.3) and line["excess_median"] == pytest.approx(0.1)
     assert line["rig_seconds"] == [60.0, 234.0]
+    # what --summary --figure draws: the same best row of each reference, named with its levers, in class order
+    rows[0] |= {"rig_periods": 16, "sets": 1}
+    rows[1] |= {"rig_periods": 64, "sets": 3}
+    rows[2] |= {"rig_periods": 16, "sets": 1}
+    best = study.best_rows(rows, "g")
+    assert [(r["reference"], r["rig_seconds"]) for r in best] == [
+        ("class 0 (64 periods, 3 sets)", 234.0),
+        ("class 2", 60.0),
+    ]
 
 
 @pytest.mark.parametrize("plant", PLANTS)
