@@ -141,15 +141,16 @@ def shape_problems(manifest: dict) -> list[str]:
         problems.append(f"{MANIFEST}: files is not a table of file names and digests")
     problems += [f"{MANIFEST}: {f} is not text" for f in _TEXT_FIELDS if not isinstance(manifest.get(f, ""), str)]
     problems += [f"{MANIFEST}: {f} is not a table" for f in _TABLE_FIELDS if not isinstance(manifest.get(f, {}), dict)]
-    metrics, model = manifest.get("metrics", {}), METRICS.get(manifest.get("stage"))
+    stage, metrics = manifest.get("stage"), manifest.get("metrics", {})
+    model = METRICS.get(stage) if isinstance(stage, str) else None  # another stage: manifest_problems says so
     if isinstance(metrics, dict) and model is not None:
         try:  # strict: a count written as text or a float is an edit, not something to coerce
             model.model_validate(metrics, strict=True)
         except ValidationError as exc:
             first = exc.errors()[0]
-            where = ".".join(str(x) for x in first["loc"]) or "metrics"
+            where = ".".join(["metrics", *(str(x) for x in first["loc"])])
             problems.append(
-                f"{MANIFEST}: metrics.{where} is not what the {manifest['stage']} stage writes ({first['msg']}"
+                f"{MANIFEST}: {where} is not what the {stage} stage writes ({first['msg']}"
                 + (f"; {exc.error_count() - 1} more" if exc.error_count() > 1 else "")
                 + ")"
             )

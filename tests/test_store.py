@@ -181,3 +181,30 @@ def test_presettled_simulate_stores_its_counts_and_keeps_other_keys(tmp_path, pl
     assert "presettle_periods" not in zarr.open_group(
         str(run_simulate(rec, Store(tmp_path / "off")).artifact.file("data.zarr")), mode="r"
     )
+
+
+SPECTRA_METRICS = {"samples": 800, "usable": 796, "excluded": 4, "offgrid_energy_y_median": 1e-6,
+                   "offgrid_energy_y_p99": 1e-4, "offgrid_energy_y_max": None}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("stage", "metrics", "problem"),
+    [
+        ("spectra", SPECTRA_METRICS, None),
+        ("spectra", SPECTRA_METRICS | {"usable": "796"}, "metrics.usable is not what the spectra stage writes"),
+        ("spectra", SPECTRA_METRICS | {"usable": 796.0}, "metrics.usable is not what the spectra stage writes"),
+        ("spectra", SPECTRA_METRICS | {"offgrid_energy_y_max": [1]}, "metrics.offgrid_energy_y_max is not"),
+        ("spectra", SPECTRA_METRICS | {"later_detail": "kept"}, None),  # a figure a stage added: detail, kept
+        ("spectra", [1, 2], "metrics is not a table"),
+        ([1, 2], {"usable": "x"}, None),  # no stage's model to check: manifest_problems names the stage
+        ({"a": 1}, {}, None),
+        ("no-such-stage", {"usable": "x"}, None),
+    ],
+)
+def test_shape_problems_checks_metrics_as_the_stages_model_strictly(stage, metrics, problem):
+    """A count written as text or as a float is an edit, not coerced; an unknown or unhashable stage is no
+    crash (manifest_problems reports the stage itself)."""
+    from harmonicff.store import shape_problems
+
+    found = shape_problems({"stage": stage, "metrics": metrics, "files": {}})
+    assert (found == []) if problem is None else (len(found) == 1 and problem in found[0]), found
