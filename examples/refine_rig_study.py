@@ -211,17 +211,12 @@ def class_summary(rows: list[dict], limits: list[dict], within: float = 1.2) -> 
     the excess over the limit (median and max, [the report unit]) and the refined rows' rig seconds."""
     out = []
     for res in limits:
-        mine = [
-            r
-            for r in rows
-            if r["generator"] == res["generator"] and "after_ratio" in r and r["reference"].startswith("class ")
-        ]
+        mine = best_by_reference(rows, res["generator"])
         if not mine:
             continue
         per_ref = []
         for lim in (r for r in res["rows"] if r["reference"].startswith("class ")):
-            refined = [r for r in mine if r["reference"] == lim["reference"]]
-            best = min(refined, key=lambda r: r["after_ratio"]) if refined else None
+            best = mine.get(lim["reference"])
             after = best["after_max_abs_error"] if best else lim["open_loop"]
             per_ref.append((lim["reference"], after / lim["limit"], max(after - lim["limit"], 0.0), best))
         ratio = np.array([p[1] for p in per_ref])
@@ -237,20 +232,24 @@ def class_summary(rows: list[dict], limits: list[dict], within: float = 1.2) -> 
     return out
 
 
-def best_rows(rows: list[dict], generator: str) -> list[dict]:
-    """The generator's best row of each class reference refined (its lowest ratio over any sets and
-    periods, as `class_summary` counts it), in class order, each named with the levers it took (periods
-    a trial other than 16, sets other than 1): what `--summary --figure` draws."""
+def best_by_reference(rows: list[dict], generator: str) -> dict[str, dict]:
+    """The generator's best row (lowest ratio to its limit, over any sets and periods) of each class
+    reference refined, by reference name."""
     best = {}
     for r in rows:
         if r["generator"] == generator and "after_ratio" in r and r["reference"].startswith("class "):
             if r["reference"] not in best or r["after_ratio"] < best[r["reference"]]["after_ratio"]:
                 best[r["reference"]] = r
+    return best
+
+
+def best_rows(rows: list[dict], generator: str) -> list[dict]:
+    """`best_by_reference` in class order, each row named with the levers it took (periods a trial other
+    than 16, sets other than 1): what `--summary --figure` draws."""
     out = []
-    for name, r in sorted(best.items(), key=lambda kv: int(kv[0].split()[1])):
-        levers = ([f"{r['rig_periods']} periods"] if r.get("rig_periods", 4) != 16 else []) + (
-            [f"{r['sets']} sets"] if r.get("sets", 1) > 1 else []
-        )
+    for name, r in sorted(best_by_reference(rows, generator).items(), key=lambda kv: int(kv[0].split()[1])):
+        _, _, sets, _, periods = case(r)
+        levers = ([f"{periods} periods"] if periods != 16 else []) + ([f"{sets} sets"] if sets > 1 else [])
         out.append({**r, "reference": name + (f" ({', '.join(levers)})" if levers else "")})
     return out
 

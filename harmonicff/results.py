@@ -412,6 +412,7 @@ METRICS: dict[str, type[StageMetrics]] = {
 }
 
 
-def metrics_of(stage: str, raw: dict) -> StageMetrics:
-    """A manifest's metrics as the stage's model (validated: a manifest is data)."""
-    return METRICS[stage].model_validate(raw)
+def metrics_of(stage: str, raw: dict, strict: bool = False) -> StageMetrics:
+    """A manifest's metrics as the stage's model (validated: a manifest is data); `strict`: of the kinds
+    the stage writes, nothing coerced (what verification asks, `store.shape_problems`)."""
+    return METRICS[stage].model_validate(raw, strict=strict)

@@ -29,7 +29,7 @@ from pydantic import ValidationError
 
 from ._version import __version__
 from .errors import IntegrityError, UserError
-from .results import METRICS
+from .results import METRICS, metrics_of
 
 
 @dataclass(frozen=True)
@@ -142,10 +142,9 @@ def shape_problems(manifest: dict) -> list[str]:
     problems += [f"{MANIFEST}: {f} is not text" for f in _TEXT_FIELDS if not isinstance(manifest.get(f, ""), str)]
     problems += [f"{MANIFEST}: {f} is not a table" for f in _TABLE_FIELDS if not isinstance(manifest.get(f, {}), dict)]
     stage, metrics = manifest.get("stage"), manifest.get("metrics", {})
-    model = METRICS.get(stage) if isinstance(stage, str) else None  # another stage: manifest_problems says so
-    if isinstance(metrics, dict) and model is not None:
+    if isinstance(metrics, dict) and isinstance(stage, str) and stage in METRICS:  # else manifest_problems says
         try:  # strict: a count written as text or a float is an edit, not something to coerce
-            model.model_validate(metrics, strict=True)
+            metrics_of(stage, metrics, strict=True)
         except ValidationError as exc:
             first = exc.errors()[0]
             where = ".".join(["metrics", *(str(x) for x in first["loc"])])

@@ -300,10 +300,6 @@ def artifacts_table(arts: list[Artifact]) -> Rows:
 
 
 def summary_of(a: Artifact) -> str:
-    """An artifact's headline from its typed metrics; metrics its stage's model does not read (another
-    version's) as their first figures, `name=value`."""
-    m = a.manifest.get("metrics", {})
-    try:
-        return metrics_of(a.stage, m).headline()
-    except ValueError:
-        return ", ".join(f"{k}={v}" for k, v in list(m.items())[:4] if not isinstance(v, (dict, list)))
+    """An artifact's headline from its typed metrics (a listed artifact's metrics passed verification as
+    its stage's model: `store.shape_problems`)."""
+    return metrics_of(a.stage, a.manifest.get("metrics", {})).headline()

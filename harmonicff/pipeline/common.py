@@ -12,6 +12,7 @@ from ..devices import require_device
 from ..errors import IntegrityError, UserError
 from ..progress import ProgressSink, SilentProgress
 from ..recipes import validate_recipe
+from ..results import DataLineage
 from ..schemas import Recipe
 from ..store import DATA_STAGES, REGISTRY, Artifact, Store
 from .lifecycle import StageResult, StageSpec, run_stage
@@ -240,22 +241,8 @@ def open_zarr(art: Artifact) -> zarr.Group:
     return zarr.open_group(str(art.file("data.zarr")), mode="r")
 
 
-DATA_KEYS = (
-    "signals",
-    "usable",
-    "flagged",
-    "periods",
-    "resampled",
-    "filled_samples",
-    "rejected_missing",
-    "rejected_clipped",
-    "rejected_short",
-    "drifting",
-    "snr_db_y_median",
-    "snr_db_y_p05",
-    "snr_db_u_median",
-    "rig_seconds",
-)
+# the data-quality figures a lineage root's metrics may carry into validate's `data` (results.DataLineage)
+DATA_KEYS = tuple(k for k in DataLineage.model_fields if k not in ("source", "key", "recordings"))
 
 
 def lineage_root(store: Store, art: Artifact) -> Artifact | None:

@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from pydantic import ValidationError
 
 from ..errors import IntegrityError
 from ..results import StageMetrics, metrics_of
@@ -75,14 +74,9 @@ class StageResult:
 
 
 def stored_metrics(art: Artifact) -> StageMetrics:
-    """The metrics of an artifact's manifest, as its stage's model."""
-    try:
-        return metrics_of(art.stage, art.manifest.get("metrics", {}))
-    except ValidationError as exc:
-        raise IntegrityError(
-            f"artifact {art.stage}/{art.short}: its metrics do not match the stage's ({exc.error_count()} "
-            f"problem(s), e.g. {exc.errors()[0]['loc']}); remove {art.path} and rerun the stage"
-        ) from None
+    """The metrics of an artifact's manifest, as its stage's model (the store's verification has checked
+    them as that model, strictly, before it hands the artifact over: `store.shape_problems`)."""
+    return metrics_of(art.stage, art.manifest.get("metrics", {}))
 
 
 def run_stage(
