@@ -506,6 +506,24 @@ def test_import_fills_gaps_of_at_most_a_tenth_of_a_period(tmp_path, gap, ok):
 
 
 # ------------------------------------------------------------------------------------ a store's manifests
+def _lineage(store, art) -> dict:
+    """An artifact and its ancestors, by stage, through the parents its manifest records."""
+    out, todo = {}, [art]
+    while todo:
+        a = todo.pop()
+        out[a.stage] = a
+        todo += [store.get(stage, key) for stage, key in a.manifest["parents"].items()]
+    return out
+
+
+def _keep_only(stage_folder: Path, name: str) -> None:
+    """Remove every artifact folder of a stage but `name` (a copied store other tests of this worker added
+    to), so the next command reads the artifact a test made hostile and no other of its stage."""
+    for other in stage_folder.iterdir():
+        if other.is_dir() and other.name != name:
+            shutil.rmtree(other)
+
+
 MANIFEST_FIELDS = ["key", "stage", "config", "parents", "manifest_sha256", "files", "metrics", "recipe", "plant"]
 
 
@@ -518,11 +536,13 @@ def test_store_manifests(quick_runs, rehash, field, value):
     and never read; one a hostile parent list names a path is refused, not followed."""
     from harmonicff.store import MANIFEST, STAGE_FORMATS, artifact_key, manifest_digest
 
-    src = quick_runs["friction"][0]
+    src, _, results = quick_runs["friction"]
+    made = _lineage(src, results[0].artifact)["surrogate"]
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "store"
         shutil.copytree(src.root, root, symlinks=True)
-        art = next(p for p in (root / "surrogate").iterdir() if (p / MANIFEST).is_file())
+        _keep_only(root / "surrogate", made.path.name)  # the one fit-generator reads, whatever else this worker made
+        art = root / "surrogate" / made.path.name
         m = json.loads((art / MANIFEST).read_text())
         m[field] = value
         folder = art
@@ -576,15 +596,20 @@ def test_store_manifest_metrics(quick_runs, where, value):
     from harmonicff.store import MANIFEST, manifest_digest
 
     stage, path = where
-    src = quick_runs["friction"][0]
+    src, _, results = quick_runs["friction"]
+    # the quick run's own artifact of the stage (for validate, sin10deg's): the store other tests of this
+    # worker have added to may hold more of that stage, and the next command must read this one
+    validated = next(r.artifact for r in results if r.metrics.reference == "sin10deg")
+    made = _lineage(src, validated)[stage]
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "store"
         shutil.copytree(src.root, root, symlinks=True)
+        _keep_only(root / stage, made.path.name)
         if stage != "validate":  # so the next stage builds from the hostile artifact
             order = list(NEXT_STAGE)
             for later in order[order.index(stage) + 1 :]:
                 shutil.rmtree(root / later, ignore_errors=True)
-        art = next(p for p in (root / stage).iterdir() if (p / MANIFEST).is_file())
+        art = root / stage / made.path.name
         m = json.loads((art / MANIFEST).read_text())
         *outer, name = path.split(".")
         table = m["metrics"]
