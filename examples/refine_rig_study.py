@@ -115,7 +115,8 @@ def rejudge(row: dict, stores: Path, n_class: int) -> dict:
     class-limit study's tolerance (the limit's own, `rig_trial.trial_recipe`'s) and its tracking from its
     record as refine judges it today (`refine.rig_tracking`); the trial refine returned then (the last one
     J_FF kept: stop 47's rule), the one it returns today (`refine.returned_trial`: the lower of the start
-    and the last kept one unless another beats it beyond the noise), the lowest tracking (stop 48's rule),
+    and the last kept one, by J_FF where their tracking is within the noise, unless another beats it beyond
+    the noise; J_FF as the trial recorded it), the lowest tracking (stop 48's rule),
     and the best of them on the plant [the report unit]."""
     store = Store(stores / row["store"])
     # refine's format was 5 then: its artifact no longer verifies as this version's, and is read as data
@@ -136,7 +137,7 @@ def rejudge(row: dict, stores: Path, n_class: int) -> dict:
         if not t.replayed:
             raise RuntimeError(f"trial {h['trial']} of {row['reference']} was not recorded in {root}")
         peak, _, peak_se = rig_tracking(t.spectrum, t.spectrum_se, ref, len(t.t_s))
-        records.append({TRACKING: peak, TRACKING_SE: peak_se, "trial": i})
+        records.append({TRACKING: peak, TRACKING_SE: peak_se, "j_ff_measured": h["j_ff_measured"], "trial": i})
     tracking = np.array([r[TRACKING] for r in records])
     then = [h for h in history if h["step"] == 0.0 or h.get("kept")][-1]["trial"]
     now = returned_trial(records, records[then], "grid")["trial"]

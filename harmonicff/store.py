@@ -57,7 +57,7 @@ REGISTRY: dict[str, StageInfo] = {
         StageInfo("surrogate", 4, ("spectra",), "fit-surrogate"),
         StageInfo("generator", 4, ("surrogate",), "fit-generator"),
         StageInfo("validate", 6, ("generator", "refine"), "validate"),
-        StageInfo("refine", 7, ("generator",), "refine"),
+        StageInfo("refine", 8, ("generator",), "refine"),
     )
 }
 STAGE_FORMATS = {name: info.format for name, info in REGISTRY.items()}

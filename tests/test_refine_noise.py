@@ -1,9 +1,13 @@
 """refine on a noisy rig: what the logger's noise makes of a trial's figures, the learning gain that
 averages it over the trials, which trial is kept and which is returned (`harmonicff.pipeline.refine`)."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
+from hypothesis import given
+from hypothesis import strategies as st
 
 from harmonicff.modelio import load_generator, load_surrogate
 from harmonicff.objective import feature_weights, j_ff
@@ -95,6 +99,69 @@ def test_a_rig_trial_within_the_noise_of_the_best_is_kept_and_the_returned_one_i
     assert R.returned_trial([at_its_limit, lucky, current], current, "grid") is at_its_limit
     on_plant = [{R.TRACKING: 0.3, "trial": 0}, {R.TRACKING: 0.2, "trial": 1}, {R.TRACKING: 0.25, "trial": 2}]
     assert R.returned_trial(on_plant, on_plant[2], "grid") is on_plant[1]
+
+
+def test_a_start_and_a_last_trial_the_record_cannot_tell_apart_are_told_apart_by_their_measured_j_ff():
+    """returned_trial: a start and a last kept trial whose tracking differs by 1.9 standard errors of the
+    difference: the one with the lower measured J_FF (the start on equal J_FF); by 2.1: the lower tracking,
+    whatever the J_FF; a third trial lower than the J_FF's pick by more than 2 standard errors still wins;
+    on the plant (no noise) J_FF does not enter."""
+    se = np.hypot(0.003, 0.004)
+    start = _rig_record(1.0, 0.01, 0.050, 0.004, 0)
+    near = _rig_record(0.8, 0.01, 0.050 + 1.9 * se, 0.003, 5)  # a higher peak within the noise, lower J_FF
+    assert R.returned_trial([start, near], near, "grid") is near
+    assert R.returned_trial([start, dict(near, j_ff_measured=1.0)], dict(near, j_ff_measured=1.0), "grid") is start
+    far = _rig_record(0.8, 0.01, 0.050 + 2.1 * se, 0.003, 5)
+    assert R.returned_trial([start, far], far, "grid") is start
+    lower_start = dict(start, **{R.TRACKING: 0.050 + 1.9 * se - 0.0001, "j_ff_measured": 0.7})
+    assert R.returned_trial([lower_start, near], near, "grid") is lower_start  # its J_FF is lower too
+    clearly = _rig_record(1.2, 0.01, 0.050 - 2.1 * np.hypot(0.004, 0.003), 0.003, 3)  # under the start too
+    assert R.returned_trial([start, clearly, near], near, "grid") is clearly
+    # "input-bins" keeps and returns by the error at the input's bins: J_FF does not enter
+    a = dict(start, max_error_at_input_bins=0.050, noise_at_input_bins=0.004)
+    b = dict(near, max_error_at_input_bins=0.050 + 1.9 * se, noise_at_input_bins=0.003)
+    assert R.returned_trial([a, b], b, "input-bins") is a
+    on_plant = [
+        {R.TRACKING: 0.3, "j_ff_measured": 2.0, "trial": 0},
+        {R.TRACKING: 0.31, "j_ff_measured": 1.0, "trial": 1},
+    ]
+    assert R.returned_trial(on_plant, on_plant[1], "grid") is on_plant[0]
+
+
+_FIGURE = st.floats(1e-3, 1.0)
+_TRIAL = st.tuples(_FIGURE, st.floats(1e-4, 0.1), _FIGURE, st.floats(1e-4, 0.1))  # J_FF, its se, tracking, its se
+
+
+@given(trials=st.lists(_TRIAL, min_size=2, max_size=12), current=st.integers(0, 11), octaves=st.integers(-10, 10))
+def test_the_returned_trial_is_the_start_the_current_or_one_clearly_lower_and_no_unit_changes_it(
+    trials, current, octaves
+):
+    """returned_trial over random rig histories: what it returns is the start, the current input, or the
+    lowest in tracking of all, lower than the start or the current one by more than KEEP_WITHIN_SE
+    standard errors of the difference; it is never higher in tracking than the lower of start and current
+    by more than KEEP_WITHIN_SE standard errors of their difference; and the same trial is returned with
+    every figure in another unit (tracking scaled by c, J_FF by c^2; c a power of 2, so that the scaled
+    figures are exact and a comparison on the noise's edge cannot round the other way)."""
+    history = [_rig_record(j, jse, tr, trse, i) for i, (j, jse, tr, trse) in enumerate(trials)]
+    cur = history[current % len(history)]
+    got = R.returned_trial(history, cur, "grid")
+    start, k, s, w = history[0], R.TRACKING, R.TRACKING_SE, R.KEEP_WITHIN_SE
+    if got is not start and got is not cur:
+        assert got[k] == min(h[k] for h in history)
+        assert any(got[k] < a[k] - w * math.hypot(got[s], a[s]) for a in (start, cur))
+    low = min(start[k], cur[k])
+    assert got[k] <= low + w * math.hypot(start[s], cur[s]) + 1e-12
+    scale = 2.0**octaves
+    scaled = [
+        dict(
+            h,
+            j_ff_measured=h["j_ff_measured"] * scale**2,
+            j_ff_se=h["j_ff_se"] * scale**2,
+            **{k: h[k] * scale, s: h[s] * scale},
+        )
+        for h in history
+    ]
+    assert R.returned_trial(scaled, scaled[cur["trial"]], "grid")["trial"] == got["trial"]
 
 
 def test_broydens_update_from_a_rig_trial_is_weighted_by_the_changes_signal_share():

@@ -33,7 +33,9 @@ noise, it is synthesised from the measured harmonics the record resolves: the gr
 that stand out of their own noise (`spectral.resolved_peak`), where a plant's content off the grid shows.
 On a rig the lowest is returned only where it is lower than the lower of the start and the last trial
 kept by more than the noise of the two figures (`returned_trial`): within it, the lowest of many is the
-luckiest measurement, while the last one kept is the trials' running average.
+luckiest measurement, while the last one kept is the trials' running average. Where the start and the
+last one kept are themselves within that noise of each other, the one with the lower measured J_FF is
+the anchor: a peak is one bin's draw, J_FF averages every bin's noise.
 
 The plant can differ from the one the surrogate was trained on (`plant_overrides`): that is what the
 method must survive on a real rig.
@@ -86,6 +88,12 @@ NOISE_DOMINATED = 0.5  # a rig step whose signal share is under this is mostly t
 def returned_by(match: str) -> str:
     """The trial record's figure whose lowest value refine returns for `match` (module docstring)."""
     return "max_error_at_input_bins" if match == "input-bins" else TRACKING
+
+
+def judged_by(match: str) -> str:
+    """The trial record's figure a trial is kept by for `match` (`kept_over`): the error at the input's
+    bins with "input-bins", else J_FF measured."""
+    return "max_error_at_input_bins" if match == "input-bins" else "j_ff_measured"
 
 
 def measure(recipe: Recipe, u: np.ndarray, references: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -327,11 +335,19 @@ def returned_trial(history: list[dict], current: dict, match: str) -> dict:
     rig, near the grid's limit the trials differ by less than their noise, and the lowest of many is then
     the luckiest measurement rather than the best input; the current input is the trials' running average
     (`learning_gain`), and the start is what the open loop gives (a reference at its limit open loop,
-    where refine's steps cannot lower the max |e|, keeps it)."""
+    where refine's steps cannot lower the max |e|, keeps it). Where the start and the current input are
+    within KEEP_WITHIN_SE standard errors of each other, the one lower in the figure the trials were kept
+    by (`judged_by`) stands for the two (the start on a tie): the peak is one bin's draw of the noise, J_FF
+    averages the noise of every bin."""
     key = returned_by(match)
-    anchor = min((history[0], current), key=lambda r: r[key])  # the start on a tie
-    lowest = min(history, key=lambda r: r[key])  # the earliest on a tie
     noise = "noise_at_input_bins" if match == "input-bins" else TRACKING_SE
+    start = history[0]
+    anchor = min((start, current), key=lambda r: r[key])  # the start on a tie
+    within = KEEP_WITHIN_SE * math.hypot(start.get(noise, 0.0), current.get(noise, 0.0))
+    if abs(start[key] - current[key]) <= within and within > 0.0:
+        # the record cannot tell the two apart by their peaks (docstring)
+        anchor = min((start, current), key=lambda r: r[judged_by(match)])
+    lowest = min(history, key=lambda r: r[key])  # the earliest on a tie
     se = math.hypot(lowest.get(noise, 0.0), anchor.get(noise, 0.0))
     if se == 0.0 or lowest[key] < anchor[key] - KEEP_WITHIN_SE * se:
         return lowest
@@ -395,7 +411,7 @@ def _refine_set(task: Task, models, u, bins, how: Correction, weights, measure_f
     sqrt_w = np.sqrt(weights.numpy())
     rows = mask if match == "input-bins" else np.ones_like(mask)  # the residuals the step drives to zero
     row_w = sqrt_w if match == "grid" else np.ones_like(sqrt_w)  # J_FF's weights where it is the objective
-    judged = "max_error_at_input_bins" if match == "input-bins" else "j_ff_measured"
+    judged = judged_by(match)
 
     def record(u):
         trial = next(count)

@@ -17,7 +17,7 @@ from ..results import SurrogateMetrics
 from ..schemas import Recipe
 from ..store import Store
 from .common import learning_stage, open_zarr
-from .lifecycle import pinned_threads
+from .lifecycle import pinned_threads, stored_metrics
 
 STAGE = "surrogate"
 MIN_USABLE = 10  # usable signals a surrogate is fitted on: train, validation and test each need some
@@ -80,7 +80,7 @@ def require_surrogate_fits(recipe: Recipe, rows: int) -> None:
 
 def _require_fits(parent, recipe: Recipe) -> None:
     """The stage's preflight: the surrogate on the parent's usable signals (its manifest's count)."""
-    require_surrogate_fits(recipe, int(parent.manifest.get("metrics", {}).get("usable", 0)))
+    require_surrogate_fits(recipe, stored_metrics(parent).usable)
 
 
 run_fit_surrogate = learning_stage(
