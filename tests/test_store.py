@@ -183,6 +183,9 @@ def test_presettled_simulate_stores_its_counts_and_keeps_other_keys(tmp_path, pl
     )
 
 
+IMPORT_METRICS = {"signals": 8, "usable": 7, "periods": 4, "sample_rate_hz": 1000.0, "samples_per_period": 64,
+                  "resampled": False, "drifting": 1, "rejected_missing": 0, "rejected_clipped": 0,
+                  "rejected_short": 0, "snr_db_y_median": 31.5, "units": {"u": "V", "y": "rad"}}  # fmt: skip
 SPECTRA_METRICS = {"samples": 800, "usable": 796, "excluded": 4, "offgrid_energy_y_median": 1e-6,
                    "offgrid_energy_y_p99": 1e-4, "offgrid_energy_y_max": None}  # fmt: skip
 
@@ -199,6 +202,12 @@ SPECTRA_METRICS = {"samples": 800, "usable": 796, "excluded": 4, "offgrid_energy
         ([1, 2], {"usable": "x"}, None),  # no stage's model to check: manifest_problems names the stage
         ({"a": 1}, {}, None),
         ("no-such-stage", {"usable": "x"}, None),
+        ("import", IMPORT_METRICS, None),
+        # the figures validate's data line formats and ls prints: text where a number or a table belongs
+        ("import", IMPORT_METRICS | {"snr_db_y_median": "42"}, "metrics.snr_db_y_median is not what the import"),
+        ("import", IMPORT_METRICS | {"rig_seconds": "3600"}, "metrics.rig_seconds is not what the import"),
+        ("import", IMPORT_METRICS | {"units": "V"}, "metrics.units is not what the import"),
+        ("import", IMPORT_METRICS | {"source": ["/etc"]}, "metrics.source is not what the import"),
     ],
 )
 def test_shape_problems_checks_metrics_as_the_stages_model_strictly(stage, metrics, problem):

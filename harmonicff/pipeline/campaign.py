@@ -35,7 +35,7 @@ from ..learning import training_envelope
 from ..modelio import load_surrogate
 from ..progress import ProgressSink, SilentProgress
 from ..resources import campaign_round_memory, require_resources, require_training_fits
-from ..results import CampaignMetrics, calibration_line
+from ..results import CalibrationRecord, CampaignMetrics, calibration_line
 from ..rigfiles import EXCITATION_JSON, read_json_object, write_text_in
 from ..schemas import Campaign, Recipe, first_error
 from ..sequential import (
@@ -670,17 +670,17 @@ def _calibration(
             f"{len(U)} usable recordings (each evaluation plays them all on the rough model)"
         )
         cal = calibrate_plant(recipe, dict(plan.prior_params), U[rows], Y[rows], max_ratio=CALIBRATION_RATIO)
-        note = {  # the kinds CampaignMetrics' CalibrationRecord asks for, strictly
-            "params": {n: float(v) for n, v in cal.params.items()},
-            "start": {n: float(v) for n, v in cal.start.items()},
-            "rms_start": float(cal.rms_start * display_scale),
-            "rms_fitted": float(cal.rms_fitted * display_scale),
-            "rms_noise": rms_noise,
-            "signals": int(cal.signals),
-            "evaluations": int(cal.evaluations),
-            "seconds": float(cal.seconds),
-            "at_bound": [str(n) for n in cal.at_bound],
-        }
+        note = CalibrationRecord(  # the record CampaignMetrics checks strictly: plain floats, ints and names
+            params=cal.params,
+            start=cal.start,
+            rms_start=cal.rms_start * display_scale,
+            rms_fitted=cal.rms_fitted * display_scale,
+            rms_noise=rms_noise,
+            signals=cal.signals,
+            evaluations=cal.evaluations,
+            seconds=cal.seconds,
+            at_bound=list(cal.at_bound),
+        ).model_dump()
         write_text_in(root, CALIBRATION_JSON, json.dumps(note, indent=2))
     note["rms_noise"] = rms_noise
     progress.log(

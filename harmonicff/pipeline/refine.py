@@ -344,7 +344,7 @@ def returned_trial(history: list[dict], current: dict, match: str) -> dict:
     start = history[0]
     anchor = min((start, current), key=lambda r: r[key])  # the start on a tie
     within = KEEP_WITHIN_SE * math.hypot(start.get(noise, 0.0), current.get(noise, 0.0))
-    if abs(start[key] - current[key]) <= within and within > 0.0:
+    if within > 0.0 and abs(start[key] - current[key]) <= within:
         # the record cannot tell the two apart by their peaks (docstring)
         anchor = min((start, current), key=lambda r: r[judged_by(match)])
     lowest = min(history, key=lambda r: r[key])  # the earliest on a tie
