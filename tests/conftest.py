@@ -123,6 +123,36 @@ class QuickRuns(Mapping):
         return len(PLANTS)
 
 
+def lineage(store, art) -> dict:
+    """An artifact and its ancestors, by stage, through the parents its manifest records."""
+    out, todo = {}, [art]
+    while todo:
+        a = todo.pop()
+        out[a.stage] = a
+        todo += [store.get(stage, key) for stage, key in a.manifest["parents"].items()]
+    return out
+
+
+def copy_quick_store(quick_runs, plant: str, dst: Path):
+    """A copy of the worker's quick store of `plant` holding the quick run's own artifacts and no other.
+
+    The worker's store is shared by every test the worker runs, and some add artifacts to it (a validate of
+    a reference file, a refine); a test that edits "the" artifact of a stage in a copy, or reads a stage's
+    newest, must find the quick run's, whatever ran before it on that worker (CI failed once on a test
+    that edited another test's artifact)."""
+    from harmonicff.store import STAGES, Store
+
+    src, _, results = quick_runs[plant]
+    own = {a.path.name for r in results for a in lineage(src, r.artifact).values()}
+    shutil.copytree(src.root, dst, symlinks=True)
+    for stage in STAGES:
+        folder = dst / stage
+        for other in folder.iterdir() if folder.is_dir() else ():
+            if other.is_dir() and not other.name.startswith(".") and other.name not in own:
+                shutil.rmtree(other)
+    return Store(dst)
+
+
 @pytest.fixture(scope="session")
 def quick_runs(tmp_path_factory, worker_id):
     """The quick pipeline of both plants (`QuickRuns`): quick_runs[plant] is (store, recipe, run_all's

@@ -27,7 +27,7 @@ from harmonicff.recipes import load_recipe
 from harmonicff.references import reference_from_file
 from harmonicff.schemas import Campaign
 
-from .conftest import REPO, dump_toml, tree_snapshot
+from .conftest import REPO, dump_toml, lineage, tree_snapshot
 
 settings.register_profile(
     "ci", max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True
@@ -506,16 +506,6 @@ def test_import_fills_gaps_of_at_most_a_tenth_of_a_period(tmp_path, gap, ok):
 
 
 # ------------------------------------------------------------------------------------ a store's manifests
-def _lineage(store, art) -> dict:
-    """An artifact and its ancestors, by stage, through the parents its manifest records."""
-    out, todo = {}, [art]
-    while todo:
-        a = todo.pop()
-        out[a.stage] = a
-        todo += [store.get(stage, key) for stage, key in a.manifest["parents"].items()]
-    return out
-
-
 def _keep_only(stage_folder: Path, name: str) -> None:
     """Remove every artifact folder of a stage but `name` (a copied store other tests of this worker added
     to), so the next command reads the artifact a test made hostile and no other of its stage."""
@@ -537,7 +527,7 @@ def test_store_manifests(quick_runs, rehash, field, value):
     from harmonicff.store import MANIFEST, STAGE_FORMATS, artifact_key, manifest_digest
 
     src, _, results = quick_runs["friction"]
-    made = _lineage(src, results[0].artifact)["surrogate"]
+    made = lineage(src, results[0].artifact)["surrogate"]
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "store"
         shutil.copytree(src.root, root, symlinks=True)
@@ -600,7 +590,7 @@ def test_store_manifest_metrics(quick_runs, where, value):
     # the quick run's own artifact of the stage (for validate, sin10deg's): the store other tests of this
     # worker have added to may hold more of that stage, and the next command must read this one
     validated = next(r.artifact for r in results if r.metrics.reference == "sin10deg")
-    made = _lineage(src, validated)[stage]
+    made = lineage(src, validated)[stage]
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "store"
         shutil.copytree(src.root, root, symlinks=True)

@@ -23,7 +23,7 @@ from harmonicff.plants import build_plant
 from harmonicff.references import named_reference
 from harmonicff.spectral import synthesise
 
-from .conftest import PLANTS, cli
+from .conftest import PLANTS, cli, copy_quick_store
 
 NAMED_REFS = {"friction": "sin10deg", "eha": "twoharm"}
 
@@ -522,22 +522,19 @@ def test_the_actuator_limit_holds_for_the_polished_the_refined_and_the_exported_
     """generator.peak_input_limit capped G's own output only: the polish (on by default) moved the input
     within the envelope alone, so what validate played, export wrote and refine tried on the plant (or a
     rig) went past the actuator limit the user gave, 1.33x here. Every one of them now keeps to it."""
-    import shutil
-
     import zarr
 
     from harmonicff.pipeline.generator import run_fit_generator
     from harmonicff.pipeline.validate import run_validate
-    from harmonicff.store import Store
 
-    st = Store(tmp_path / "s")
-    shutil.copytree(quick_runs[plant][0].root, st.root, symlinks=True)
+    st = copy_quick_store(quick_runs, plant, tmp_path / "s")
     rec = quick_runs[plant][1]
     H, ref = rec.grid.harmonics, NAMED_REFS[plant]
     free = zarr.open_group(str(run_validate(st, ref_name=ref).artifact.path / "signals.zarr"), mode="r")
     limit = 0.75 * float(peak_of(free["u_features"][list(free.attrs["inputs"]).index("data_driven_polished")], H)[0])
     limited = rec.model_copy(update={"generator": rec.generator.model_copy(update={"peak_input_limit": limit})})
-    gen = run_fit_generator(st, from_key=st.artifacts("surrogate")[0].key, recipe=limited).artifact
+    (sur,) = st.artifacts("surrogate")
+    gen = run_fit_generator(st, from_key=sur.key, recipe=limited).artifact
 
     art = run_validate(st, ref_name=ref, from_key=gen.key).artifact
     played = zarr.open_group(str(art.path / "signals.zarr"), mode="r")

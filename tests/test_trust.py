@@ -21,7 +21,7 @@ from harmonicff.recipes import load_recipe
 from harmonicff.store import MANIFEST, STAGE_FORMATS, Store, artifact_key, manifest_digest
 from harmonicff.units import factor
 
-from .conftest import PLANTS, REPO, cli, dump_toml, tree_snapshot
+from .conftest import PLANTS, REPO, cli, copy_quick_store, dump_toml, tree_snapshot
 
 runner = CliRunner()
 
@@ -38,14 +38,19 @@ def invoke(*args):
 
 
 def copy_store(quick_runs, tmp_path, plant="friction") -> Store:
-    st, _, _ = quick_runs[plant]
-    dst = tmp_path / "copy"
-    shutil.copytree(st.root, dst, symlinks=True)
-    return Store(dst)
+    """The quick run's own artifacts, so "the" artifact of a stage below is the quick run's (validate: one
+    per named reference)."""
+    return copy_quick_store(quick_runs, plant, tmp_path / "copy")
+
+
+def only(st: Store, stage: str):
+    """The one artifact of a stage in a `copy_store` (unpacked, so a second one fails the test here)."""
+    (art,) = st.artifacts(stage)
+    return art
 
 
 def manifest_path(st: Store, stage: str):
-    return st.artifacts(stage)[0].path / MANIFEST
+    return only(st, stage).path / MANIFEST
 
 
 def edit_manifest(path, change, redigest: bool) -> None:
@@ -97,7 +102,7 @@ def test_a_manifest_whose_parent_is_a_path_is_refused_not_followed(quick_runs, t
     """A colleague's artifact that names a folder outside the store as its parent, hashed and digested as
     harmonicff would (so its key is consistent): verification refuses it before any path is built from it."""
     st = copy_store(quick_runs, tmp_path)
-    art = st.artifacts("surrogate")[0]
+    art = only(st, "surrogate")
     m = json.loads((art.path / MANIFEST).read_text())
     m["parents"]["spectra"] = "../../../../../tmp/" + "0" * 46
     m["key"] = artifact_key("surrogate", STAGE_FORMATS["surrogate"], m["config"], m["parents"])
@@ -121,7 +126,7 @@ def test_a_count_of_the_wrong_kind_in_a_manifests_metrics_fails_verification(qui
     st = copy_store(quick_runs, tmp_path, plant)
     for later in ("surrogate", "generator", "validate"):
         shutil.rmtree(st.root / later, ignore_errors=True)  # so fit-surrogate builds from the spectra
-    art = st.artifacts("spectra")[0]
+    art = only(st, "spectra")
     m = json.loads((art.path / MANIFEST).read_text())
     m["metrics"]["usable"] = value
     m["manifest_sha256"] = manifest_digest(m)
@@ -218,7 +223,7 @@ def test_rig_folder_naming_code_never_runs_it(tmp_path):
 def test_a_lineage_whose_data_artifact_is_gone_is_refused(quick_runs, tmp_path, command):
     """A recorded recipe can only be trusted as far as the data artifact its key names can check it."""
     st = copy_store(quick_runs, tmp_path)
-    shutil.rmtree(st.artifacts("simulate")[0].path)
+    shutil.rmtree(only(st, "simulate").path)
     code, out, crash = invoke(*command, "--store", st.root, "--quiet")
     assert crash is None and code == 2 and "is gone" in out, out
 
@@ -703,8 +708,8 @@ def test_a_reference_class_outside_the_surrogates_outputs_is_refused_or_warned(q
 
     st = copy_store(quick_runs, tmp_path, plant)
     rec = quick_runs[plant][1]
-    sur = st.artifacts("surrogate")[0]
-    spec = open_zarr(st.artifacts("spectra")[0])
+    sur = only(st, "surrogate")
+    spec = open_zarr(only(st, "spectra"))
     Y = spec["Y"][:][spec["usable"][:]]
     cfg = rec.surrogate
     tr, _, _ = split_indices(len(Y), cfg.val_fraction, cfg.test_fraction, cfg.seed)
@@ -712,7 +717,7 @@ def test_a_reference_class_outside_the_surrogates_outputs_is_refused_or_warned(q
     # the largest AC output amplitude F was trained on, and the built generator's coverage of the class
     assert payload["envelope"]["output_amp_max"] == pytest.approx(bin_amplitudes(Y[tr])[:, 1:].max(), rel=1e-12)
     refs = reference_class_features(rec.grid, rec.generator.references)
-    gen = st.artifacts("generator")[0]
+    gen = only(st, "generator")
     coverage = gen.manifest["metrics"]["reference_coverage"]
     assert coverage == pytest.approx(bin_amplitudes(refs)[:, 1:].max() / bin_amplitudes(Y[tr])[:, 1:].max())
     assert coverage < COVERAGE_WARNED and gen.manifest["metrics"]["warnings"] == []
@@ -749,7 +754,7 @@ def test_an_export_says_its_peak_and_warns_beyond_the_training_inputs(quick_runs
 
     st = copy_store(quick_runs, tmp_path, plant)
     rec = quick_runs[plant][1]
-    spec = open_zarr(st.artifacts("spectra")[0])
+    spec = open_zarr(only(st, "spectra"))
     U = spec["U"][:][spec["usable"][:]]
     tr, _, _ = split_indices(len(U), rec.surrogate.val_fraction, rec.surrogate.test_fraction, rec.surrogate.seed)
     # the training inputs' largest peak, independently: each synthesised at 4096 points per period
@@ -758,7 +763,7 @@ def test_an_export_says_its_peak_and_warns_beyond_the_training_inputs(quick_runs
     X = U[tr]
     u = X[:, :1] + sum(X[:, [2 * k - 1]] * np.cos(k * th) - X[:, [2 * k]] * np.sin(k * th) for k in range(1, H + 1))
     true_peak = np.abs(u).max()
-    recorded = load_surrogate(st.artifacts("surrogate")[0].file("model.pt"))[1]["envelope"]["input_peak_max"]
+    recorded = load_surrogate(only(st, "surrogate").file("model.pt"))[1]["envelope"]["input_peak_max"]
     assert true_peak * (1 - 2e-3) <= recorded <= true_peak * (1 + 1e-12)
 
     ref = {"friction": "sin10deg", "eha": "twoharm"}[plant]
