@@ -48,7 +48,12 @@ DEFAULT_START = Campaign.model_fields["start_fraction"].default  # a row names i
 # drawn in colour in rig_time.png (median and min-max over seeds): no prior, the prior, today's design, and
 # the calibrated prior as the README recommends it; every other variant is a grey point
 HEADLINE = {
-    "friction": ["campaign", "prior", "prior, surrogate of 4, calibrated prior", "one-shot"],
+    "friction": [
+        "campaign, surrogate of 4",
+        "prior, surrogate of 4",
+        "prior, surrogate of 4, calibrated prior",
+        "one-shot",
+    ],
     "eha": [
         "campaign",
         "prior",

@@ -160,8 +160,10 @@ def test_the_rig_time_figure_draws_the_median_and_spread_of_each_headline_case(p
 @pytest.mark.parametrize(
     ("plant", "kind", "budget_s", "seed", "variant", "folder", "label"),
     [
-        ("friction", "campaign", 3600.0, 0, {}, "campaign-3600s-seed0", "campaign"),
-        ("friction", "campaign", 3600.0, 1, {"judge": "noisy"}, "campaign-3600s-seed1-noisy-judge",
+        # the friction rig scale's surrogate of 4 names the row, not the store (the campaign does not depend on it)
+        ("friction", "campaign", 3600.0, 0, {}, "campaign-3600s-seed0", "campaign, surrogate of 4"),
+        ("friction", "campaign", 3600.0, 0, {"members": 1}, "campaign-3600s-seed0", "campaign"),
+        ("friction", "campaign", 3600.0, 1, {"judge": "noisy", "members": 1}, "campaign-3600s-seed1-noisy-judge",
          "campaign, settling judged from the noisy output"),
         ("friction", "prior", 900.0, 2, {"members": 4, "calibrate": True}, "prior-900s-seed2-calibrated",
          "prior, surrogate of 4, calibrated prior"),
@@ -190,7 +192,7 @@ def test_the_rig_time_figure_draws_the_median_and_spread_of_each_headline_case(p
         # options of a prior case name nothing on a campaign without one; the rough prior nothing uncalibrated
         ("eha", "campaign", 900.0, 0, {"calibrate": True, "fine_tune_epochs": 0, "rough_prior": (5, 5)},
          "campaign-900s-seed0-start0.5", "campaign, start 0.5, surrogate of 4"),
-        ("friction", "prior", 900.0, 0, {"rough_prior": (5, 5)}, "prior-900s-seed0", "prior"),
+        ("friction", "prior", 900.0, 0, {"rough_prior": (5, 5)}, "prior-900s-seed0", "prior, surrogate of 4"),
     ],
 )  # fmt: skip
 def test_the_rig_time_study_names_each_case_as_its_stores_and_rows_are_named(
