@@ -143,12 +143,12 @@ def copy_quick_store(quick_runs, plant: str, dst: Path):
     from harmonicff.store import STAGES, Store
 
     src, _, results = quick_runs[plant]
-    own = {a.path.name for r in results for a in lineage(src, r.artifact).values()}
+    own = {(a.stage, a.path.name) for r in results for a in lineage(src, r.artifact).values()}
     shutil.copytree(src.root, dst, symlinks=True)
     for stage in STAGES:
         folder = dst / stage
         for other in folder.iterdir() if folder.is_dir() else ():
-            if other.is_dir() and not other.name.startswith(".") and other.name not in own:
+            if other.is_dir() and not other.name.startswith(".") and (stage, other.name) not in own:
                 shutil.rmtree(other)
     return Store(dst)
 
