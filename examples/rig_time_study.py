@@ -410,7 +410,8 @@ def main() -> None:
         "--merge",
         action="store_true",
         help="add this run's rows to OUT/<plant>/rig_time.json (a row of the same case, budget and seed "
-        "replaced) and redraw the whole report from it; with no cases, only redraw",
+        "replaced) and redraw the whole report from it; with no cases (`--budgets` given with no budget: its "
+        "default is 1h), only redraw",
     )
     ap.add_argument("--work", default=".harmonicff-study", help="stores of the cases (cached between runs)")
     ap.add_argument("--out", default="docs/results")
