@@ -342,11 +342,10 @@ def returned_trial(history: list[dict], current: dict, match: str) -> dict:
     key = returned_by(match)
     noise = "noise_at_input_bins" if match == "input-bins" else TRACKING_SE
     start = history[0]
-    anchor = min((start, current), key=lambda r: r[key])  # the start on a tie
     within = KEEP_WITHIN_SE * math.hypot(start.get(noise, 0.0), current.get(noise, 0.0))
-    if within > 0.0 and abs(start[key] - current[key]) <= within:
-        # the record cannot tell the two apart by their peaks (docstring)
-        anchor = min((start, current), key=lambda r: r[judged_by(match)])
+    # where the record cannot tell the two apart by their peaks, the figure they were kept by (docstring)
+    tied = within > 0.0 and abs(start[key] - current[key]) <= within
+    anchor = min((start, current), key=lambda r: r[judged_by(match) if tied else key])  # the start on a tie
     lowest = min(history, key=lambda r: r[key])  # the earliest on a tie
     se = math.hypot(lowest.get(noise, 0.0), anchor.get(noise, 0.0))
     if se == 0.0 or lowest[key] < anchor[key] - KEEP_WITHIN_SE * se:
